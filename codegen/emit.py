@@ -1,0 +1,219 @@
+"""CasADi Functions -> deterministic, standalone C, header, manifest and README in generated/<model>/.
+
+Generation happens in memory (`render`), so writing (`write`) and the stale check (`check`) compare the
+very same bytes. CasADi's output is post-processed in exactly three places, each asserted to match:
+the unused work arguments of every wrapper are cast to void (stock output fails -Wextra -Werror), a
+banner is put on top, and `<model>_model_hash()` is appended so that a compiled library can be checked
+against the manifest it was built from.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import re
+import tempfile
+from pathlib import Path
+
+import casadi as ca
+
+from codegen import symbolic
+from codegen.spec import PARAMETER_NAMES, PARAMETER_UNITS, ModelSpec
+from runtime.errors import StaleGeneratedError
+
+PACKAGE_ROOT = Path(__file__).resolve().parents[1]
+MODELS_DIR = Path(__file__).resolve().parent / "models"
+GENERATED_DIR = PACKAGE_ROOT / "generated"
+FORMAT_VERSION = 1
+
+# Every CasADi code-generation option in one place; changing one changes the bytes of generated/.
+CODEGEN_OPTIONS = {"with_header": True, "casadi_int": "long long int", "casadi_real": "double",
+                   "verbose": False, "indent": 2}
+
+_WRAPPER = re.compile(r"(static int casadi_f\d+\(const casadi_real\*\* arg, casadi_real\*\* res, "
+                      r"casadi_int\* iw, casadi_real\* w, int mem\) \{\n)")
+_RELEASE = re.compile(r"(CASADI_SYMBOL_EXPORT void \w+_release\(int mem\) \{\n)")
+_CLOSING = '#ifdef __cplusplus\n} /* extern "C" */\n#endif\n'
+
+
+def model_files() -> list[Path]:
+    """Every model file of codegen/models/, sorted by name."""
+    return sorted(MODELS_DIR.glob("*.toml"))
+
+
+def render(spec: ModelSpec, source: str) -> dict[str, bytes]:
+    """Every file of generated/<model>/ as bytes, keyed by file name; `source` is the model file's label."""
+    model = symbolic.build(spec)
+    c_text, h_text = _casadi_sources(model)
+    banner = _banner(spec, source)
+    hash_fn = f'const char* {spec.name}_model_hash(void)'
+    c_text = _append_before_closing(banner + c_text,
+                                    f'CASADI_SYMBOL_EXPORT {hash_fn} {{ return "{spec.model_hash}"; }}\n\n')
+    h_text = _append_before_closing(banner + h_text, f"{hash_fn};\n")
+    files = {f"{spec.name}.c": c_text.encode(), f"{spec.name}.h": h_text.encode()}
+    manifest = _manifest(model, source, files)
+    files["manifest.json"] = (json.dumps(manifest, indent=2, sort_keys=True) + "\n").encode()
+    files["README.md"] = _readme(model, manifest).encode()
+    return files
+
+
+def write(spec: ModelSpec, source: str, out_dir: Path = GENERATED_DIR) -> Path:
+    """Write generated/<model>/ (removing files that generation no longer makes); returns the folder."""
+    folder = Path(out_dir) / spec.name
+    folder.mkdir(parents=True, exist_ok=True)
+    files = render(spec, source)
+    for stale in sorted(set(p.name for p in folder.iterdir() if p.is_file()) - set(files)):
+        (folder / stale).unlink()
+    for name, data in files.items():
+        (folder / name).write_bytes(data)
+    return folder
+
+
+def check(spec: ModelSpec, source: str, out_dir: Path = GENERATED_DIR) -> None:
+    """Raise StaleGeneratedError naming the first file (and line) of generated/<model>/ that differs."""
+    folder = Path(out_dir) / spec.name
+    files = render(spec, source)
+    fix = "run `spacecl codegen` and commit generated/"
+    if not folder.is_dir():
+        raise StaleGeneratedError(f"{folder}: missing; {fix}")
+    extra = sorted(set(p.name for p in folder.iterdir() if p.is_file()) - set(files))
+    if extra:
+        raise StaleGeneratedError(f"{folder / extra[0]}: not made by codegen any more; {fix}")
+    for name, data in files.items():
+        path = folder / name
+        if not path.is_file():
+            raise StaleGeneratedError(f"{path}: missing; {fix}")
+        old = path.read_bytes()
+        if old != data:
+            raise StaleGeneratedError(f"{path}: stale ({_first_difference(old, data)}); {fix}")
+
+
+def source_label(path: Path) -> str:
+    """The model file's path relative to the project (no absolute paths in generated files)."""
+    path = Path(path).resolve()
+    try:
+        return path.relative_to(PACKAGE_ROOT).as_posix()
+    except ValueError:
+        return path.name
+
+
+def _casadi_sources(model: symbolic.SymbolicModel) -> tuple[str, str]:
+    name = model.spec.name
+    generator = ca.CodeGenerator(f"{name}.c", {**CODEGEN_OPTIONS, "prefix": f"{name}_"})
+    for fn in model.functions:
+        generator.add(fn)
+    with tempfile.TemporaryDirectory() as tmp:
+        generator.generate(tmp + "/")
+        c_text = Path(tmp, f"{name}.c").read_text()
+        h_text = Path(tmp, f"{name}.h").read_text()
+    c_text = _substitute(_WRAPPER, r"\1  (void)iw; (void)w; (void)mem;\n", c_text, len(model.functions))
+    c_text = _substitute(_RELEASE, r"\1  (void)mem;\n", c_text, len(model.functions))
+    return c_text, h_text
+
+
+def _substitute(pattern: re.Pattern, replacement: str, text: str, expected: int) -> str:
+    new, count = pattern.subn(replacement, text)
+    if count != expected:
+        raise RuntimeError(f"CasADi {ca.__version__} output changed shape: pattern {pattern.pattern!r} "
+                           f"matched {count} times, expected {expected}; update codegen/emit.py")
+    return new
+
+
+def _append_before_closing(text: str, addition: str) -> str:
+    head, sep, tail = text.rpartition(_CLOSING)
+    if not sep:
+        raise RuntimeError(f"CasADi {ca.__version__} output has no closing extern \"C\" block; update codegen/emit.py")
+    return head + addition + sep + tail
+
+
+def _banner(spec: ModelSpec, source: str) -> str:
+    return (f"/* {spec.name}: generated by `spacecl codegen` from {source}. Do not edit.\n"
+            f" * model hash {spec.model_hash}\n"
+            f" * Regenerate with `spacecl codegen`; `spacecl codegen --check` tells whether this file is stale.\n"
+            f" * See manifest.json for every function's inputs and outputs and README.md for how to build it.\n"
+            f" */\n")
+
+
+def _manifest(model: symbolic.SymbolicModel, source: str, files: dict[str, bytes]) -> dict:
+    spec = model.spec
+    limits = [b.limits for b in spec.bodies[1:]]
+    return {
+        "format_version": FORMAT_VERSION,
+        "model": spec.name,
+        "description": spec.description,
+        "source": source,
+        "model_hash": spec.model_hash,
+        "generator": {"casadi": ca.__version__, "codegen_options": CODEGEN_OPTIONS,
+                      "function_options": symbolic.FUNCTION_OPTIONS},
+        "dimensions": {"n": spec.n, "qb": 7, "nu": 6 + spec.n, "h": len(PARAMETER_NAMES)},
+        "parameters": {"names": list(PARAMETER_NAMES), "units": list(PARAMETER_UNITS),
+                       "h_true": spec.h_true.tolist(), "body": spec.unknown.name},
+        "joint_limits": {key: [getattr(lim, key) for lim in limits] for key in ("position", "rate", "acceleration")},
+        "bodies": spec.to_dict()["bodies"],
+        "functions": [_function_entry(doc, fn) for doc, fn in zip(symbolic.FUNCTIONS, model.functions)],
+        "files": {name: hashlib.sha256(data).hexdigest() for name, data in sorted(files.items())},
+    }
+
+
+def _function_entry(doc: symbolic.FunctionDoc, fn: ca.Function) -> dict:
+    def ports(names, size):
+        return [{"name": nm, "shape": list(size(i))} for i, nm in enumerate(names)]
+    return {
+        "name": fn.name(), "short": doc.name, "summary": doc.summary,
+        "inputs": ports(doc.inputs, fn.size_in), "outputs": ports(doc.outputs, fn.size_out),
+        "work": {"sz_arg": fn.sz_arg(), "sz_res": fn.sz_res(), "sz_iw": fn.sz_iw(), "sz_w": fn.sz_w()},
+        "n_instructions": fn.n_instructions(),
+    }
+
+
+def _first_difference(old: bytes, new: bytes) -> str:
+    old_lines, new_lines = old.decode(errors="replace").splitlines(), new.decode(errors="replace").splitlines()
+    for number, (a, b) in enumerate(zip(old_lines, new_lines), start=1):
+        if a != b:
+            return f"first difference at line {number}: committed {a[:80]!r}, generated {b[:80]!r}"
+    return f"committed has {len(old_lines)} lines, generated {len(new_lines)}"
+
+
+def _readme(model: symbolic.SymbolicModel, manifest: dict) -> str:
+    name = model.spec.name
+    rows = "\n".join(
+        f"| `{f['name']}` | {_ports(f['inputs'])} | {_ports(f['outputs'])} | {f['work']['sz_w']} | {f['summary']} |"
+        for f in manifest["functions"])
+    return f"""# `{name}`: generated C (do not edit)
+
+Generated by `spacecl codegen` from `{manifest['source']}` with CasADi {manifest['generator']['casadi']}
+(model hash `{manifest['model_hash']}`). {manifest['description']}.
+
+## Files
+- `{name}.c`, `{name}.h`: every function below, standalone C99: no heap allocation, no dependency but libm.
+- `manifest.json`: dimensions, parameter names and units, joint limits, each function's inputs, outputs
+  and work sizes, and the sha256 of the sources.
+
+## Build
+```sh
+gcc -std=c99 -Wall -Wextra -Werror -pedantic -O2 -c {name}.c          # double
+gcc -std=c99 -Wall -Wextra -Werror -pedantic -O2 -Dcasadi_real=float -c {name}.c   # float typedef
+```
+Link with `-lm`. All internal symbols carry the prefix `{name}_`, so several models link into one binary.
+
+## Calling convention (CasADi's)
+`int f(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem)`: `arg[i]`
+points to input i and `res[i]` to output i, dense and column-major; `w` must hold `f_SZ_W` reals and `iw`
+`f_SZ_IW` integers (from the header); `mem` is 0; the return value is 0. `casadi_int` is `long long int`
+(what `casadi.external` expects). `{name}_model_hash()` returns the model hash of the manifest.
+
+Coordinates (the project's MODEL.md): `qb = (r0, eta, eps)` with a scalar-first unit quaternion, `nu = (v_b,
+w_b, dtheta)` with `v_b` and `w_b` in the inertial frame, `h = [1/m, a_x, a_y, a_z, I_xx, I_xy, I_xz, I_yy,
+I_yz, I_zz]` of the last body (CoM offset and inertia in its frame, inertia about its CoM).
+
+| function | inputs | outputs | sz_w | computes |
+|---|---|---|---|---|
+{rows}
+"""
+
+
+def _ports(ports: list[dict]) -> str:
+    """'qb[7], H[12x12]' from manifest port entries."""
+    def shape(rows, cols):
+        return f"{rows}" if cols == 1 else f"{rows}x{cols}"
+    return ", ".join(f"{p['name']}[{shape(*p['shape'])}]" for p in ports)

@@ -1,0 +1,29 @@
+"""Rotations and cross products on CasADi SX, in the conventions of MODEL.md."""
+
+from __future__ import annotations
+
+import casadi as ca
+
+
+def skew(v) -> ca.SX:
+    """[v x], the 3x3 matrix with skew(v) @ u = v x u."""
+    return ca.vertcat(ca.horzcat(0, -v[2], v[1]),
+                      ca.horzcat(v[2], 0, -v[0]),
+                      ca.horzcat(-v[1], v[0], 0))
+
+
+def quaternion_to_rotation(eta, eps) -> ca.SX:
+    """R_0 = (eta^2 - eps.eps) E + 2 eps eps^T + 2 eta [eps x], scalar-first q = (eta, eps); base -> inertial."""
+    return (eta**2 - ca.dot(eps, eps)) * ca.SX.eye(3) + 2 * ca.mtimes(eps, eps.T) + 2 * eta * skew(eps)
+
+
+def quaternion_rate(eta, eps, w) -> tuple[ca.SX, ca.SX]:
+    """d/dt (eta, eps) = 1/2 (0, w) (x) (eta, eps) for the angular velocity w in the inertial frame."""
+    return -0.5 * ca.dot(w, eps), 0.5 * (eta * w + ca.cross(w, eps))
+
+
+def axis_rotation(axis: tuple[float, float, float], theta) -> ca.SX:
+    """Rot(k, theta) by Rodrigues' formula for a constant unit axis k; exact zeros stay structural."""
+    k = ca.DM(axis)
+    c, s = ca.cos(theta), ca.sin(theta)
+    return c * ca.SX.eye(3) + (1 - c) * ca.mtimes(k, k.T) + s * skew(k)

@@ -1,0 +1,86 @@
+"""ModelSpec -> the CasADi Functions that are generated as C, built once per model.
+
+Every Function is named `<model>_<name>` and takes and returns dense column vectors/matrices in the
+order listed in `FUNCTIONS`; the runtime, the manifest and the tests all read that one table.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+
+from codegen import dynamics, identification
+from codegen.dynamics import Chain, Symbols
+from codegen.spec import ModelSpec
+
+
+@dataclass(frozen=True)
+class FunctionDoc:
+    """What a generated function computes, for the manifest and the generated README."""
+
+    name: str
+    inputs: tuple[str, ...]
+    outputs: tuple[str, ...]
+    summary: str
+
+
+FUNCTIONS = (
+    FunctionDoc("dynamics", ("qb", "theta", "nu", "h"), ("H", "c"),
+                "Mass matrix H and bias forces c of [0; tau] = H dnu + c (Eq. 5)"),
+    FunctionDoc("momentum", ("qb", "theta", "nu", "h"), ("P", "L"),
+                "Linear momentum P and angular momentum L about the inertial origin (Eq. 1)"),
+    FunctionDoc("momentum_regressor", ("qb", "theta", "nu"), ("y", "Phi"),
+                "y and Phi with Phi h* - y = [0; L] constant when P = 0 (Eq. 2)"),
+    FunctionDoc("regressor", ("qb", "theta", "nu", "dnu"), ("z", "Psi"),
+                "z = dy/dt and Psi = dPhi/dt, with z = Psi h* (Eq. 3, 6)"),
+    FunctionDoc("attitude_dynamics", ("qb", "theta", "nu", "h"), ("Hbo", "Hbmo", "cbo"),
+                "Base-attitude sub-dynamics 0 = Hbo dw_b + Hbmo ddtheta + cbo (Eq. 23-24)"),
+    FunctionDoc("base_response", ("qb", "theta", "nu", "ddtheta", "h"), ("dnu", "tau"),
+                "dnu = (dv_b, dw_b, ddtheta) for commanded joint accelerations, and the torques tau (Eq. 21)"),
+    FunctionDoc("forward_dynamics", ("qb", "theta", "nu", "tau", "h"), ("dnu",),
+                "dnu = H^-1 ([0; tau] - c), the torque-driven free-floating response"),
+)
+
+# CasADi Function options: common-subexpression elimination shrinks the generated C.
+FUNCTION_OPTIONS = {"cse": True}
+
+
+@dataclass(frozen=True)
+class SymbolicModel:
+    """The spec and its generated Functions, in the order of FUNCTIONS."""
+
+    spec: ModelSpec
+    functions: tuple[ca.Function, ...]
+
+    def function(self, name: str) -> ca.Function:
+        """The Function `<model>_<name>`."""
+        for doc, fn in zip(FUNCTIONS, self.functions):
+            if doc.name == name:
+                return fn
+        raise KeyError(f"no generated function {name!r}; known: {[d.name for d in FUNCTIONS]}")
+
+
+def build(spec: ModelSpec) -> SymbolicModel:
+    """Build every Function of FUNCTIONS for `spec` from one symbolic chain."""
+    sym = Symbols.make(spec.n)
+    ddtheta, tau = ca.SX.sym("ddtheta", spec.n), ca.SX.sym("tau", spec.n)
+    chain = Chain(spec, sym)
+    H = dynamics.mass_matrix(chain)
+    c = dynamics.bias_forces(chain, sym)
+    inputs = {"qb": sym.qb, "theta": sym.theta, "nu": sym.nu, "dnu": sym.dnu, "h": sym.h,
+              "ddtheta": ddtheta, "tau": tau}
+    outputs = {
+        "dynamics": (H, c),
+        "momentum": dynamics.momentum(chain),
+        "momentum_regressor": identification.momentum_regressor(chain),
+        "regressor": identification.regressor(chain, sym),
+        "attitude_dynamics": dynamics.attitude_dynamics(H, c),
+        "base_response": dynamics.base_response(H, c, ddtheta),
+        "forward_dynamics": (dynamics.forward_dynamics(H, c, tau),),
+    }
+    functions = tuple(
+        ca.Function(f"{spec.name}_{doc.name}", [inputs[i] for i in doc.inputs], list(outputs[doc.name]),
+                    list(doc.inputs), list(doc.outputs), FUNCTION_OPTIONS)
+        for doc in FUNCTIONS)
+    return SymbolicModel(spec, functions)

@@ -1,0 +1,34 @@
+"""The typed errors a user of spacecl catches.
+
+Every message names what was wrong, where (file, body, field, argument) and, where there is one, the
+command that fixes it. No module of this package depends on anything heavier than the standard library,
+so both `codegen` and `runtime` raise these.
+"""
+
+
+class SpaceclError(Exception):
+    """Base class of every error spacecl raises on purpose."""
+
+
+class ModelError(SpaceclError, ValueError):
+    """A model file that cannot describe a physical system (names the file, body and field)."""
+
+
+class ShapeError(SpaceclError, ValueError):
+    """An argument of the wrong shape (names the function, the argument, expected and received)."""
+
+
+class NonFiniteError(SpaceclError, ValueError):
+    """A NaN or infinite value in an input (names the function, the argument and the first bad entry)."""
+
+
+class LibraryError(SpaceclError, RuntimeError):
+    """The compiled library is missing, cannot be built or cannot be loaded."""
+
+
+class StaleLibraryError(LibraryError):
+    """A compiled library or a generated folder that does not match the model (says which command fixes it)."""
+
+
+class StaleGeneratedError(SpaceclError, RuntimeError):
+    """generated/ differs from what codegen/ produces from the model files (names the first stale file)."""

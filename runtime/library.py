@@ -1,0 +1,188 @@
+"""generated/<model>/ -> a compiled shared library in a cache, loaded with ctypes, wrapped per function.
+
+The cache key is the sha256 of the generated sources and the compile command, so a regenerated model is
+rebuilt on first use and an old build is never picked up. Loading checks three things and refuses with
+`StaleLibraryError` (saying which command fixes it): the sources match the sha256 in the manifest, the
+library's `<model>_model_hash()` matches the manifest, and the model file the manifest names (when it is
+there) still has that hash.
+
+Each `CFunction` owns preallocated input, output and work buffers. `__call__` checks shapes and
+finiteness before anything reaches C; `call_unchecked()` is the hot-loop path that evaluates whatever the
+runtime wrote into `inputs` and leaves the results in `outputs` (views, column-major).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import json
+import os
+import shlex
+import subprocess
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from runtime.errors import LibraryError, NonFiniteError, ShapeError, StaleLibraryError
+
+PACKAGE_ROOT = Path(__file__).resolve().parents[1]
+GENERATED_DIR = Path(os.environ.get("SPACECL_GENERATED", PACKAGE_ROOT / "generated"))
+CACHE_DIR = Path(os.environ.get("SPACECL_CACHE", Path.home() / ".cache" / "spacecl"))
+COMPILE_FLAGS = ("-std=c99", "-O2", "-fPIC", "-shared")
+
+
+def read_manifest(folder: Path) -> dict:
+    """The manifest of a generated folder; LibraryError says how to create it when it is missing."""
+    path = Path(folder) / "manifest.json"
+    if not path.is_file():
+        raise LibraryError(f"{path}: missing; run `spacecl codegen` to generate {Path(folder).name}")
+    return json.loads(path.read_text())
+
+
+def compiler() -> str:
+    """The C compiler: $CC, else cc."""
+    return os.environ.get("CC", "cc")
+
+
+def library_path(folder: Path, manifest: dict, cache_dir: Path = CACHE_DIR) -> Path:
+    """Where the library built from these exact sources and flags lives in the cache."""
+    digest = hashlib.sha256()
+    for name in sorted(manifest["files"]):
+        digest.update(manifest["files"][name].encode())
+    digest.update(" ".join((compiler(),) + COMPILE_FLAGS).encode())
+    return Path(cache_dir) / f"{manifest['model']}-{digest.hexdigest()[:16]}" / f"lib{manifest['model']}.so"
+
+
+def build_library(folder: Path, cache_dir: Path = CACHE_DIR) -> Path:
+    """Compile generated/<model>/<model>.c into the cache (atomic rename); returns the library path."""
+    folder = Path(folder)
+    manifest = read_manifest(folder)
+    check_sources(folder, manifest)
+    target = library_path(folder, manifest, cache_dir)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=target.parent) as tmp:
+        out = Path(tmp) / target.name
+        cmd = [compiler(), *COMPILE_FLAGS, "-o", str(out), str(folder / f"{manifest['model']}.c"), "-lm"]
+        try:
+            result = subprocess.run(cmd, capture_output=True, text=True)
+        except FileNotFoundError:
+            raise LibraryError(f"no C compiler {cmd[0]!r} found; install gcc or set $CC") from None
+        if result.returncode != 0:
+            raise LibraryError(f"compiling {manifest['model']} failed: {shlex.join(cmd)}\n{result.stderr}")
+        os.replace(out, target)
+    return target
+
+
+def check_sources(folder: Path, manifest: dict) -> None:
+    """Refuse generated sources that differ from the sha256 recorded in their manifest."""
+    for name, expected in sorted(manifest["files"].items()):
+        path = Path(folder) / name
+        if not path.is_file():
+            raise StaleLibraryError(f"{path}: missing; run `spacecl codegen` to regenerate {manifest['model']}")
+        if hashlib.sha256(path.read_bytes()).hexdigest() != expected:
+            raise StaleLibraryError(f"{path}: does not match its manifest (edited by hand?); "
+                                    f"run `spacecl codegen` to regenerate {manifest['model']}")
+
+
+def load_library(folder: Path, build: bool = True, cache_dir: Path = CACHE_DIR,
+                 path: Path | None = None) -> tuple[ctypes.CDLL, dict]:
+    """Load the compiled library of a generated folder (building it first when `build`); returns (lib, manifest).
+
+    `path` loads a library built elsewhere instead of the cached one; it is checked all the same.
+    """
+    folder = Path(folder)
+    manifest = read_manifest(folder)
+    check_sources(folder, manifest)
+    model = manifest["model"]
+    if path is None:
+        path = library_path(folder, manifest, cache_dir)
+        if not path.is_file():
+            if not build:
+                raise LibraryError(f"{model}: no compiled library at {path}; run `spacecl build {model}`")
+            path = build_library(folder, cache_dir)
+    elif not Path(path).is_file():
+        raise LibraryError(f"{path}: no such library; run `spacecl build {model}`")
+    try:
+        lib = ctypes.CDLL(str(path))
+    except OSError as err:
+        raise LibraryError(f"{path}: cannot be loaded ({err}); run `spacecl build {model}`") from None
+    _check_library_hash(lib, manifest, path)
+    return lib, manifest
+
+
+def _check_library_hash(lib: ctypes.CDLL, manifest: dict, path: Path) -> None:
+    model = manifest["model"]
+    try:
+        fn = getattr(lib, f"{model}_model_hash")
+    except AttributeError:
+        raise StaleLibraryError(f"{path}: has no {model}_model_hash(); it was not built from generated/{model}; "
+                                f"run `spacecl build {model}`") from None
+    fn.restype, fn.argtypes = ctypes.c_char_p, []
+    built = fn().decode()
+    if built != manifest["model_hash"]:
+        raise StaleLibraryError(f"{path}: built for model hash {built[:12]}..., but generated/{model} has "
+                                f"{manifest['model_hash'][:12]}...; run `spacecl build {model}`")
+
+
+class CFunction:
+    """One generated function with its own preallocated buffers (one instance per user of it)."""
+
+    def __init__(self, lib: ctypes.CDLL, entry: dict):
+        self.name = entry["name"]
+        self.input_names = tuple(p["name"] for p in entry["inputs"])
+        self.output_names = tuple(p["name"] for p in entry["outputs"])
+        self.input_shapes = tuple(_shape(p) for p in entry["inputs"])
+        self.output_shapes = tuple(_shape(p) for p in entry["outputs"])
+        self.inputs = tuple(np.zeros(shape) for shape in self.input_shapes)
+        self.outputs = tuple(np.zeros(shape, order="F") for shape in self.output_shapes)
+        work = entry["work"]
+        self._arg = (ctypes.c_void_p * work["sz_arg"])(*(a.ctypes.data for a in self.inputs))
+        self._res = (ctypes.c_void_p * work["sz_res"])(*(a.ctypes.data for a in self.outputs))
+        self._iw = np.zeros(max(work["sz_iw"], 1), dtype=np.int64)
+        self._w = np.zeros(max(work["sz_w"], 1))
+        fn = getattr(lib, self.name)
+        fn.argtypes = [ctypes.c_void_p] * 4 + [ctypes.c_int]
+        fn.restype = ctypes.c_int
+        self._call = functools.partial(fn, ctypes.c_void_p(ctypes.addressof(self._arg)),
+                                       ctypes.c_void_p(ctypes.addressof(self._res)),
+                                       ctypes.c_void_p(self._iw.ctypes.data), ctypes.c_void_p(self._w.ctypes.data), 0)
+
+    def call_unchecked(self) -> None:
+        """Evaluate on the current contents of `inputs`; results land in `outputs`. No checks: hot loop only."""
+        self._call()
+
+    def __call__(self, *args) -> tuple[np.ndarray, ...]:
+        """Checked evaluation: each argument must have its input's shape (a column may be given flat) and be finite."""
+        self.load(*args)
+        return self.run()
+
+    def load(self, *args) -> None:
+        """Check the arguments and copy them into `inputs`; nothing reaches C."""
+        if len(args) != len(self.inputs):
+            raise ShapeError(f"{self.name}: takes {len(self.inputs)} arguments {self.input_names}, got {len(args)}")
+        for name, shape, buffer, value in zip(self.input_names, self.input_shapes, self.inputs, args):
+            buffer[...] = self._checked(name, shape, value)
+
+    def run(self) -> tuple[np.ndarray, ...]:
+        """Evaluate on `inputs` and return copies of the outputs."""
+        if self._call() != 0:
+            raise LibraryError(f"{self.name}: the generated function returned an error")
+        return tuple(out.copy() for out in self.outputs)
+
+    def _checked(self, name: str, shape: tuple[int, ...], value) -> np.ndarray:
+        array = np.asarray(value, dtype=float)
+        if array.shape != shape and not (len(shape) == 1 and array.shape == shape + (1,)):
+            raise ShapeError(f"{self.name}: argument '{name}' must have shape {shape}, got {array.shape}")
+        array = array.reshape(shape)
+        bad = np.flatnonzero(~np.isfinite(array))
+        if bad.size:
+            raise NonFiniteError(f"{self.name}: argument '{name}' has a non-finite entry at index {bad[0]} "
+                                 f"({array.flat[bad[0]]})")
+        return array
+
+
+def _shape(port: dict) -> tuple[int, ...]:
+    rows, cols = port["shape"]
+    return (rows,) if cols == 1 else (rows, cols)

@@ -1,0 +1,125 @@
+"""The immutable `Model` (manifest + compiled library) and the per-run `Workspace` of generated functions.
+
+As in Pinocchio's model/data split: a Model is loaded once and never changes; every simulation run asks it
+for a fresh `Workspace`, whose `CFunction`s own their buffers, so two runs never share state.
+
+    model = Model.load("paper6dof")
+    H, c = model.dynamics(qb, theta, nu, model.h_true)          # checked, returns copies
+    ws = model.workspace()                                       # hot loop: write inputs, call, read outputs
+"""
+
+from __future__ import annotations
+
+from collections import namedtuple
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from runtime.errors import ModelError, StaleLibraryError
+from runtime.library import GENERATED_DIR, PACKAGE_ROOT, CACHE_DIR, CFunction, load_library
+
+QUATERNION_TOL = 1e-6   # |norm(q) - 1| accepted by the checked calls
+
+
+@dataclass(frozen=True)
+class JointLimits:
+    """Per-joint symmetric limits (n,): rad, rad/s, rad/s^2."""
+
+    position: np.ndarray
+    rate: np.ndarray
+    acceleration: np.ndarray
+
+
+class Workspace:
+    """Fresh CFunction instances, one per generated function, as attributes named by their short name."""
+
+    def __init__(self, lib, manifest: dict):
+        for entry in manifest["functions"]:
+            setattr(self, entry["short"], CFunction(lib, entry))
+
+
+@dataclass(frozen=True)
+class Model:
+    """A loaded model: dimensions, truth, limits and the library. Build with `Model.load`."""
+
+    name: str
+    n: int
+    h_true: np.ndarray
+    parameter_names: tuple[str, ...]
+    parameter_units: tuple[str, ...]
+    limits: JointLimits
+    manifest: dict = field(repr=False)
+    _lib: object = field(repr=False)
+    _checked: Workspace = field(repr=False)
+
+    @staticmethod
+    def load(name: str = "paper6dof", generated_dir: Path = GENERATED_DIR, build: bool = True,
+             library: Path | None = None, cache_dir: Path = CACHE_DIR) -> "Model":
+        """Load generated/<name>/, compiling it into the cache on first use (unless `build=False`)."""
+        folder = Path(generated_dir) / name
+        if not folder.is_dir():
+            known = sorted(p.name for p in Path(generated_dir).glob("*/manifest.json"))
+            raise ModelError(f"unknown model {name!r}: no folder {folder}; generated models: "
+                             f"{[Path(k).parent.name for k in known] or 'none'} (run `spacecl codegen`)")
+        lib, manifest = load_library(folder, build=build, cache_dir=cache_dir, path=library)
+        _check_model_file(manifest)
+        limits = manifest["joint_limits"]
+        params = manifest["parameters"]
+        h_true = np.array(params["h_true"])
+        h_true.setflags(write=False)
+        return Model(name=manifest["model"], n=manifest["dimensions"]["n"], h_true=h_true,
+                     parameter_names=tuple(params["names"]), parameter_units=tuple(params["units"]),
+                     limits=JointLimits(*(np.array(limits[k]) for k in ("position", "rate", "acceleration"))),
+                     manifest=manifest, _lib=lib, _checked=Workspace(lib, manifest))
+
+    def workspace(self) -> Workspace:
+        """New buffers for every generated function (one per simulation run)."""
+        return Workspace(self._lib, self.manifest)
+
+    @property
+    def function_names(self) -> tuple[str, ...]:
+        return tuple(entry["short"] for entry in self.manifest["functions"])
+
+    def evaluate(self, function: str, *args):
+        """Checked call of a generated function: shapes, finiteness, unit quaternion, 1/m > 0.
+
+        Returns a namedtuple of copies named by the function's outputs (e.g. `.H`, `.c`).
+        """
+        fn = getattr(self._checked, function, None)
+        if not isinstance(fn, CFunction):
+            raise AttributeError(f"model {self.name} has no function {function!r}; known: {self.function_names}")
+        fn.load(*args)   # shapes and finiteness; the physical checks follow, all before C runs
+        for name, value in zip(fn.input_names, fn.inputs):
+            if name == "qb":
+                norm = float(np.linalg.norm(value[3:7]))
+                if abs(norm - 1.0) > QUATERNION_TOL:
+                    raise ModelError(f"{fn.name}: the quaternion qb[3:7] must be unit, got norm {norm:.9g}")
+            elif name == "h" and not value[0] > 0.0:
+                raise ModelError(f"{fn.name}: h[0] = 1/m must be positive, got {value[0]}")
+        return _result_type(fn.name, fn.output_names)(*fn.run())
+
+    def __getattr__(self, function: str):
+        """model.dynamics(...), model.regressor(...), ...: checked calls by short name."""
+        if function.startswith("_") or function not in self.function_names:
+            raise AttributeError(f"{type(self).__name__!r} object has no attribute {function!r}")
+        return lambda *args: self.evaluate(function, *args)
+
+
+def _result_type(name: str, fields: tuple[str, ...]):
+    return _RESULT_TYPES.setdefault((name, fields), namedtuple(name, fields))
+
+
+_RESULT_TYPES: dict = {}
+
+
+def _check_model_file(manifest: dict) -> None:
+    """Refuse a generated folder whose model file has changed since generation (when that file is here)."""
+    source = PACKAGE_ROOT / manifest["source"]
+    if not source.is_file():
+        return
+    from codegen.spec import load_model   # pure Python, no CasADi
+    current = load_model(source).model_hash
+    if current != manifest["model_hash"]:
+        raise StaleLibraryError(f"generated/{manifest['model']} was generated from an older {manifest['source']}; "
+                                "run `spacecl codegen`")
