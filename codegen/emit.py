@@ -156,6 +156,9 @@ def _manifest(model: symbolic.SymbolicModel, source: str, files: dict[str, bytes
 
 
 def _function_entry(doc: symbolic.FunctionDoc, fn: ca.Function) -> dict:
+    for i in range(fn.n_out()):
+        if not fn.sparsity_out(i).is_dense():
+            raise RuntimeError(f"{fn.name()}: output {i} is sparse; the runtime and the README promise dense outputs")
     def ports(names, size):
         return [{"name": nm, "shape": list(size(i))} for i, nm in enumerate(names)]
     return {

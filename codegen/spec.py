@@ -159,14 +159,14 @@ def check_inertia(inertia, where: str) -> tuple[tuple[float, float, float], ...]
     tensor = _matrix(inertia, where)
     scale = max(np.abs(tensor).max(), 1e-300)
     if np.abs(tensor - tensor.T).max() > _SYMMETRY_TOL * scale:
-        raise ModelError(f"{where}: inertia is not symmetric: {tensor.tolist()}")
+        raise ModelError(f"{where}: not symmetric: {tensor.tolist()}")
     moments = np.linalg.eigvalsh(tensor)
     tol = _EIGEN_TOL * abs(np.trace(tensor))
     if moments[0] <= tol:
-        raise ModelError(f"{where}: inertia is not positive definite (principal moments {moments.tolist()})")
+        raise ModelError(f"{where}: not positive definite (principal moments {moments.tolist()})")
     if moments[2] > moments[0] + moments[1] + tol:
         raise ModelError(
-            f"{where}: inertia breaks the triangle inequality: principal moments {moments.tolist()}, "
+            f"{where}: breaks the triangle inequality: principal moments {moments.tolist()}, "
             f"largest {moments[2]:.6g} > sum of the other two {moments[0] + moments[1]:.6g}")
     return tuple(tuple(float(v) for v in row) for row in tensor)
 
@@ -175,7 +175,7 @@ def check_mass(mass, where: str) -> float:
     """A finite, positive mass in kg."""
     value = _number(mass, where)
     if not value > 0.0:
-        raise ModelError(f"{where}: mass must be positive, got {value}")
+        raise ModelError(f"{where}: must be positive, got {value}")
     return value
 
 

@@ -79,8 +79,9 @@ def build(spec: ModelSpec) -> SymbolicModel:
         "base_response": dynamics.base_response(H, c, ddtheta),
         "forward_dynamics": (dynamics.forward_dynamics(H, c, tau),),
     }
-    functions = tuple(
-        ca.Function(f"{spec.name}_{doc.name}", [inputs[i] for i in doc.inputs], list(outputs[doc.name]),
-                    list(doc.inputs), list(doc.outputs), FUNCTION_OPTIONS)
+    functions = tuple(  # dense outputs: the C writes every entry, column-major, structural zeros included
+        ca.Function(f"{spec.name}_{doc.name}", [inputs[i] for i in doc.inputs],
+                    [ca.densify(out) for out in outputs[doc.name]], list(doc.inputs), list(doc.outputs),
+                    FUNCTION_OPTIONS)
         for doc in FUNCTIONS)
     return SymbolicModel(spec, functions)

@@ -59,9 +59,9 @@ class Model:
         """Load generated/<name>/, compiling it into the cache on first use (unless `build=False`)."""
         folder = Path(generated_dir) / name
         if not folder.is_dir():
-            known = sorted(p.name for p in Path(generated_dir).glob("*/manifest.json"))
+            known = sorted(p.parent.name for p in Path(generated_dir).glob("*/manifest.json"))
             raise ModelError(f"unknown model {name!r}: no folder {folder}; generated models: "
-                             f"{[Path(k).parent.name for k in known] or 'none'} (run `spacecl codegen`)")
+                             f"{known or 'none'} (run `spacecl codegen`)")
         lib, manifest = load_library(folder, build=build, cache_dir=cache_dir, path=library)
         _check_model_file(manifest)
         limits = manifest["joint_limits"]

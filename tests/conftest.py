@@ -1,0 +1,105 @@
+"""Shared fixtures: model specs, their symbolic models, compiled runtime models and random states."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from codegen import emit
+from codegen.spec import ModelSpec, load_model, model_from_dict
+from codegen.symbolic import SymbolicModel, build
+from runtime.model import Model
+
+TESTS = Path(__file__).resolve().parent
+PAPER_TOML = emit.MODELS_DIR / "paper6dof.toml"
+ARM3_TOML = TESTS / "models" / "arm3.toml"
+
+
+@pytest.fixture(scope="session")
+def paper_spec() -> ModelSpec:
+    return load_model(PAPER_TOML)
+
+
+@pytest.fixture(scope="session")
+def arm3_spec() -> ModelSpec:
+    return load_model(ARM3_TOML)
+
+
+@pytest.fixture(scope="session", params=["paper6dof", "arm3"])
+def any_spec(request, paper_spec, arm3_spec) -> ModelSpec:
+    """Every test using this runs on the paper model and on the 3-joint arm (the builder is general in n)."""
+    return {"paper6dof": paper_spec, "arm3": arm3_spec}[request.param]
+
+
+_SYMBOLIC: dict[str, SymbolicModel] = {}
+
+
+def symbolic_model(spec: ModelSpec) -> SymbolicModel:
+    """The CasADi model of a spec, built once per session."""
+    if spec.name not in _SYMBOLIC:
+        _SYMBOLIC[spec.name] = build(spec)
+    return _SYMBOLIC[spec.name]
+
+
+@pytest.fixture(scope="session")
+def paper_model() -> Model:
+    """The committed generated/paper6dof, compiled into a per-session cache."""
+    return Model.load("paper6dof")
+
+
+@pytest.fixture(scope="session")
+def arm3_generated(tmp_path_factory) -> Path:
+    """generated/ for the 3-joint arm, written to a temporary folder."""
+    out = tmp_path_factory.mktemp("generated")
+    emit.write(load_model(ARM3_TOML), emit.source_label(ARM3_TOML), out)
+    return out
+
+
+@pytest.fixture(scope="session")
+def arm3_model(arm3_generated) -> Model:
+    return Model.load("arm3", generated_dir=arm3_generated)
+
+
+def runtime_model(spec: ModelSpec, request) -> Model:
+    """The compiled runtime model of `spec` (paper6dof or arm3)."""
+    return request.getfixturevalue("paper_model" if spec.name == "paper6dof" else "arm3_model")
+
+
+def random_state(rng: np.random.Generator, n: int, zero_momentum_mass_matrix=None):
+    """(qb, theta, nu): a random pose with a unit quaternion, r0 away from the origin, moderate rates.
+
+    With `zero_momentum_mass_matrix` (a function (qb, theta) -> H) the base velocity is shifted so that
+    the total linear momentum P = H[0:3] nu is zero, as the identification model requires.
+    """
+    quat = rng.normal(size=4)
+    quat /= np.linalg.norm(quat)
+    qb = np.concatenate([rng.normal(scale=0.5, size=3), quat])
+    theta = rng.uniform(-1.0, 1.0, size=n)
+    nu = rng.normal(scale=0.3, size=6 + n)
+    if zero_momentum_mass_matrix is not None:
+        H = zero_momentum_mass_matrix(qb, theta)
+        nu[0:3] -= H[0:3] @ nu / H[0, 0]
+    return qb, theta, nu
+
+
+def chain_dict(spec: ModelSpec) -> dict:
+    """A spec as the plain chain dict the independent references take."""
+    bodies = spec.bodies
+    return {"mass": np.array([b.mass for b in bodies]), "a": np.array([b.a for b in bodies]),
+            "b": np.array([b.b if i < spec.n else (0.0, 0.0, 0.0) for i, b in enumerate(bodies)]),
+            "inertia": np.array([b.inertia for b in bodies]), "axis": np.array([b.axis for b in bodies[1:]])}
+
+
+def spec_from_chain(chain: dict, name: str, limits=(1.0, 1.0, 1.0)) -> ModelSpec:
+    """A ModelSpec from a plain chain dict (the last body carries the unknown parameters)."""
+    bodies = []
+    for i, mass in enumerate(chain["mass"]):
+        body = {"name": f"body{i}", "mass": float(mass), "b": [float(v) for v in chain["b"][i]],
+                "inertia": np.asarray(chain["inertia"][i], dtype=float).tolist()}
+        if i > 0:
+            body.update(a=[float(v) for v in chain["a"][i]], axis=[float(v) for v in chain["axis"][i - 1]])
+        bodies.append(body)
+    return model_from_dict({"name": name, "unknown_body": f"body{len(bodies) - 1}", "bodies": bodies,
+                            "joint_limits": dict(zip(("position", "rate", "acceleration"), limits))})

@@ -1,0 +1,186 @@
+"""The generated C as a product: parity with CasADi, determinism, the stale check, strict and float builds,
+no heap, a manifest that describes it, and `casadi.external` loading it."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from codegen import emit
+from codegen.spec import load_model
+from conftest import ARM3_TOML, PAPER_TOML, random_state, runtime_model, symbolic_model
+from runtime.cli import main as cli
+from runtime.errors import StaleGeneratedError
+from runtime.library import library_path, read_manifest
+
+PARITY_TOL = 1e-12        # normwise relative error of C against CasADi
+STRICT = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-O2"]
+LIBM = {"sin", "cos", "sincos", "sqrt", "tan", "atan2", "exp", "log", "pow", "fabs", "fmax", "fmin"}
+ISSUE_SIGNATURES = {   # the calling order users and the runtime rely on
+    "dynamics": (["qb", "theta", "nu", "h"], ["H", "c"]),
+    "momentum": (["qb", "theta", "nu", "h"], ["P", "L"]),
+    "momentum_regressor": (["qb", "theta", "nu"], ["y", "Phi"]),
+    "regressor": (["qb", "theta", "nu", "dnu"], ["z", "Psi"]),
+    "attitude_dynamics": (["qb", "theta", "nu", "h"], ["Hbo", "Hbmo", "cbo"]),
+}
+
+
+def random_inputs(rng, names, n, h):
+    qb, theta, nu = random_state(rng, n)
+    pool = {"qb": qb, "theta": theta, "nu": nu, "dnu": rng.normal(size=6 + n), "h": h,
+            "ddtheta": rng.normal(size=n), "tau": rng.normal(size=n)}
+    return [pool[name] for name in names]
+
+
+def test_c_equals_casadi(any_spec, request):
+    """Every generated function, over random inputs and a perturbed h, to 1e-12 relative."""
+    model = runtime_model(any_spec, request)
+    symbolic = symbolic_model(any_spec)
+    rng = np.random.default_rng(20)
+    for entry in model.manifest["functions"]:
+        names = [p["name"] for p in entry["inputs"]]
+        for _ in range(5):
+            h = any_spec.h_true * rng.uniform(0.5, 1.5, size=10)
+            args = random_inputs(rng, names, model.n, h)
+            ours = model.evaluate(entry["short"], *args)
+            theirs = symbolic.function(entry["short"])(*args)
+            theirs = theirs if isinstance(theirs, tuple) else (theirs,)
+            for name, a, b in zip(entry["outputs"], ours, theirs):
+                b = np.array(b).reshape(a.shape, order="F") if a.ndim == 2 else np.array(b).ravel()
+                err = np.linalg.norm(a - b) / max(np.linalg.norm(b), 1e-300)
+                assert err <= PARITY_TOL, f"{entry['name']}.{name['name']}: {err:.3g}"
+
+
+def test_signatures_match_the_issue(paper_model):
+    functions = {e["short"]: e for e in paper_model.manifest["functions"]}
+    for short, (inputs, outputs) in ISSUE_SIGNATURES.items():
+        entry = functions[short]
+        assert entry["name"] == f"paper6dof_{short}"
+        assert [p["name"] for p in entry["inputs"]] == inputs
+        assert [p["name"] for p in entry["outputs"]] == outputs
+    shapes = {p["name"]: p["shape"] for e in functions.values() for p in e["inputs"] + e["outputs"]}
+    assert shapes["qb"] == [7, 1] and shapes["H"] == [12, 12] and shapes["Phi"] == [6, 10]
+    assert shapes["Psi"] == [6, 10] and shapes["Hbmo"] == [3, 6] and shapes["Hbo"] == [3, 3]
+
+
+def test_manifest_describes_the_model(paper_spec):
+    manifest = read_manifest(emit.GENERATED_DIR / "paper6dof")
+    assert manifest["model_hash"] == paper_spec.model_hash
+    assert manifest["generator"]["casadi"] == ca.__version__
+    assert manifest["source"] == "codegen/models/paper6dof.toml"
+    np.testing.assert_array_equal(manifest["parameters"]["h_true"], paper_spec.h_true)
+    assert manifest["joint_limits"]["rate"] == [0.5] * 6
+    assert manifest["dimensions"] == {"n": 6, "qb": 7, "nu": 12, "h": 10}
+
+
+def test_generation_is_deterministic_and_committed_files_are_fresh(paper_spec):
+    first = emit.render(paper_spec, emit.source_label(PAPER_TOML))
+    second = emit.render(load_model(PAPER_TOML), emit.source_label(PAPER_TOML))
+    assert first == second
+    emit.check(paper_spec, emit.source_label(PAPER_TOML))   # the committed generated/ is up to date
+    text = b"".join(first.values()).decode()
+    assert "/work" not in text and "/tmp" not in text and "/root" not in text, "absolute path in generated files"
+
+
+def test_check_names_the_stale_file(tmp_path, paper_spec, capsys):
+    label = emit.source_label(PAPER_TOML)
+    folder = emit.write(paper_spec, label, tmp_path)
+    emit.check(paper_spec, label, tmp_path)
+    c_file = folder / "paper6dof.c"
+    c_file.write_text(c_file.read_text().replace("return 0;", "return 1;", 1))
+    with pytest.raises(StaleGeneratedError, match=r"paper6dof\.c: stale \(first difference at line \d+"):
+        emit.check(paper_spec, label, tmp_path)
+    assert cli(["codegen", "--check", "--out", str(tmp_path), str(PAPER_TOML)]) == 1
+    assert "paper6dof.c: stale" in capsys.readouterr().err
+    emit.write(paper_spec, label, tmp_path)
+    (folder / "manifest.json").unlink()
+    with pytest.raises(StaleGeneratedError, match="manifest.json: missing"):
+        emit.check(paper_spec, label, tmp_path)
+    emit.write(paper_spec, label, tmp_path)
+    (folder / "notes.txt").write_text("x")
+    with pytest.raises(StaleGeneratedError, match="notes.txt: not made by codegen"):
+        emit.check(paper_spec, label, tmp_path)
+
+
+def test_check_fails_when_the_model_changes(tmp_path, paper_spec):
+    label = emit.source_label(PAPER_TOML)
+    emit.write(paper_spec, label, tmp_path)
+    changed = tmp_path / "paper6dof.toml"
+    changed.write_text(PAPER_TOML.read_text().replace("mass = 12.0", "mass = 12.5"))
+    with pytest.raises(StaleGeneratedError, match="paper6dof.c: stale"):
+        emit.check(load_model(changed), label, tmp_path)
+
+
+@pytest.fixture(scope="module")
+def isolated_sources(tmp_path_factory) -> Path:
+    """generated/paper6dof alone in an empty folder: nothing else is on the include path."""
+    folder = tmp_path_factory.mktemp("isolated") / "paper6dof"
+    shutil.copytree(emit.GENERATED_DIR / "paper6dof", folder)
+    return folder
+
+
+@pytest.mark.parametrize("real", ["double", "float"])
+def test_strict_c99_build_with_only_libm(isolated_sources, real):
+    """gcc -std=c99 -Wall -Wextra -Werror -pedantic, in double and with casadi_real = float; links with -lm only."""
+    obj = isolated_sources / f"paper6dof_{real}.o"
+    flags = STRICT + ([f"-Dcasadi_real={real}"] if real == "float" else [])
+    subprocess.run(["gcc", *flags, "-c", "paper6dof.c", "-o", obj.name], cwd=isolated_sources, check=True,
+                   capture_output=True, text=True)
+    undefined = subprocess.run(["nm", "-u", obj.name], cwd=isolated_sources, check=True, capture_output=True,
+                               text=True).stdout.split()
+    undefined = {sym for sym in undefined if sym != "U"}
+    assert undefined <= LIBM | {f"{s}f" for s in LIBM}, f"symbols beyond libm: {sorted(undefined - LIBM)}"
+    assert not undefined & {"malloc", "calloc", "realloc", "free"}
+
+
+def test_c_main_links_and_runs(isolated_sources):
+    """A plain C program using only the folder's header, linked with -lm, evaluates H at rest."""
+    (isolated_sources / "main.c").write_text("""
+#include <stdio.h>
+#include "paper6dof.h"
+int main(void) {
+  casadi_real qb[7] = {0, 0, 0, 1, 0, 0, 0}, theta[6] = {0}, nu[12] = {0};
+  casadi_real h[10] = {1.0 / 30, -0.27, 0, 0.43, 13.98, -0.69, 0.13, 16.78, 0.51, 14.05};
+  casadi_real H[144], c[12], w[paper6dof_dynamics_SZ_W + 1];
+  casadi_int iw[paper6dof_dynamics_SZ_IW + 1];
+  const casadi_real* arg[paper6dof_dynamics_SZ_ARG] = {qb, theta, nu, h};
+  casadi_real* res[paper6dof_dynamics_SZ_RES] = {H, c};
+  if (paper6dof_dynamics(arg, res, iw, w, 0)) return 1;
+  printf("%.6f %s\\n", H[0], paper6dof_model_hash());
+  return 0;
+}
+""")
+    subprocess.run(["gcc", *STRICT, "main.c", "paper6dof.c", "-o", "main", "-lm"], cwd=isolated_sources,
+                   check=True, capture_output=True, text=True)
+    out = subprocess.run(["./main"], cwd=isolated_sources, check=True, capture_output=True, text=True).stdout
+    total_mass, model_hash = out.split()
+    assert float(total_mass) == 476.0
+    assert model_hash == read_manifest(isolated_sources)["model_hash"]
+
+
+def test_casadi_external_loads_the_library(paper_model, paper_spec):
+    """CasADi's own calling convention: casadi.external on the cached library gives the same numbers."""
+    folder = emit.GENERATED_DIR / "paper6dof"
+    lib = library_path(folder, read_manifest(folder))
+    external = ca.external("paper6dof_regressor", str(lib))
+    rng = np.random.default_rng(21)
+    args = random_inputs(rng, ["qb", "theta", "nu", "dnu"], 6, None)
+    z, Psi = external(*args)
+    ours = paper_model.regressor(*args)
+    np.testing.assert_allclose(np.array(z).ravel(), ours.z, rtol=1e-14, atol=1e-12)
+    np.testing.assert_allclose(np.array(Psi), ours.Psi, rtol=1e-14, atol=1e-12)
+
+
+def test_other_model_generates_standalone(arm3_generated, arm3_spec, tmp_path):
+    folder = arm3_generated / "arm3"
+    manifest = json.loads((folder / "manifest.json").read_text())
+    assert manifest["dimensions"]["n"] == 3
+    emit.check(arm3_spec, emit.source_label(ARM3_TOML), arm3_generated)
+    subprocess.run(["gcc", *STRICT, "-c", "arm3.c", "-o", str(tmp_path / "arm3.o")], cwd=folder, check=True,
+                   capture_output=True)

@@ -1,0 +1,145 @@
+"""H, c, momentum and the derived dynamics of the CasADi model against independent derivations.
+
+References: Pinocchio (free-flyer mapped to MODEL.md coordinates), a sympy Lagrangian on small chains,
+and a plain numpy forward kinematics; all in tests/reference/, sharing no code with codegen/.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from conftest import chain_dict, random_state, spec_from_chain, symbolic_model
+from tests.reference.pinocchio_ref import PinocchioChain, numpy_kinetic_energy, numpy_momentum, paper6dof_chain
+from tests.reference.sympy_lagrange import LagrangianChain, small_chain
+
+STATES = 5
+REL_TOL = 1e-11   # relative to the largest entry of the reference
+
+
+def call(spec, name, *args):
+    """Evaluate the CasADi Function `<model>_<name>` and return flat numpy outputs (matrices as 2-D)."""
+    out = symbolic_model(spec).function(name)(*args)
+    out = out if isinstance(out, tuple) else (out,)
+    return tuple(np.array(o).squeeze(axis=1) if o.shape[1] == 1 else np.array(o) for o in out)
+
+
+def mass_matrix_of(spec):
+    return lambda qb, theta: call(spec, "dynamics", qb, theta, np.zeros(6 + spec.n), spec.h_true)[0]
+
+
+def assert_close(actual, reference, what, rel=REL_TOL):
+    scale = max(np.abs(reference).max(), 1.0)
+    err = np.abs(np.asarray(actual) - reference).max() / scale
+    assert err <= rel, f"{what}: relative error {err:.3g} > {rel:g}"
+
+
+def test_paper_model_file_matches_model_md(paper_spec):
+    """The TOML against an independent transcription of MODEL.md Table 1 (in the Pinocchio reference)."""
+    ours, theirs = chain_dict(paper_spec), paper6dof_chain()
+    for key in ours:
+        np.testing.assert_array_equal(ours[key], theirs[key], err_msg=key)
+    np.testing.assert_allclose(paper_spec.h_true, [1 / 30, -0.27, 0, 0.43, 13.98, -0.69, 0.13, 16.78, 0.51, 14.05],
+                               rtol=1e-15)
+
+
+def test_mass_matrix_symmetric_positive_definite(any_spec):
+    rng = np.random.default_rng(1)
+    for _ in range(STATES):
+        qb, theta, nu = random_state(rng, any_spec.n)
+        H, _ = call(any_spec, "dynamics", qb, theta, nu, any_spec.h_true)
+        np.testing.assert_array_equal(H, H.T)
+        assert np.linalg.eigvalsh(H)[0] > 0.0
+
+
+def test_kinetic_energy_is_half_nu_H_nu(any_spec):
+    """1/2 nu^T H nu against sum 1/2 (m |dr|^2 + w^T I w) from a plain numpy forward kinematics."""
+    rng = np.random.default_rng(2)
+    chain = chain_dict(any_spec)
+    for _ in range(STATES):
+        qb, theta, nu = random_state(rng, any_spec.n)
+        H, _ = call(any_spec, "dynamics", qb, theta, nu, any_spec.h_true)
+        energy = numpy_kinetic_energy(chain, qb, theta, nu)
+        assert abs(0.5 * nu @ H @ nu - energy) <= 1e-12 * energy
+
+
+def test_dynamics_and_momentum_match_pinocchio(any_spec):
+    rng = np.random.default_rng(3)
+    pin = PinocchioChain(chain_dict(any_spec))
+    for _ in range(STATES):
+        qb, theta, nu = random_state(rng, any_spec.n)
+        H, c = call(any_spec, "dynamics", qb, theta, nu, any_spec.h_true)
+        assert_close(H, pin.mass_matrix(qb, theta), "H")
+        assert_close(c, pin.bias(qb, theta, nu), "c")
+        P, L = call(any_spec, "momentum", qb, theta, nu, any_spec.h_true)
+        P_ref, L_ref = pin.momentum(qb, theta, nu)
+        assert_close(P, P_ref, "P")
+        assert_close(L, L_ref, "L")
+        tau = rng.normal(size=any_spec.n)
+        (dnu,) = call(any_spec, "forward_dynamics", qb, theta, nu, tau, any_spec.h_true)
+        assert_close(dnu, pin.forward_dynamics(qb, theta, nu, tau), "forward dynamics")
+
+
+def test_momentum_matches_numpy_and_base_rows_of_H(any_spec):
+    """P, L against plain numpy sums; rows 1-6 of H nu are P and the angular momentum about r0 (MODEL.md)."""
+    rng = np.random.default_rng(4)
+    chain = chain_dict(any_spec)
+    for _ in range(STATES):
+        qb, theta, nu = random_state(rng, any_spec.n)
+        P, L = call(any_spec, "momentum", qb, theta, nu, any_spec.h_true)
+        P_ref, L_ref = numpy_momentum(chain, qb, theta, nu)
+        assert_close(P, P_ref, "P")
+        assert_close(L, L_ref, "L")
+        H, _ = call(any_spec, "dynamics", qb, theta, nu, any_spec.h_true)
+        assert_close((H @ nu)[0:3], P, "H nu, linear rows")
+        assert_close((H @ nu)[3:6], L - np.cross(qb[0:3], P), "H nu, angular rows about r0")
+
+
+@pytest.mark.parametrize("n", [1, 2])
+def test_dynamics_match_sympy_lagrangian(n):
+    """A Lagrangian in Euler angles, mapped to MODEL.md coordinates, on small asymmetric chains."""
+    chain = small_chain(n)
+    spec = spec_from_chain(chain, f"lagrange{n}")
+    reference = LagrangianChain(chain)
+    rng = np.random.default_rng(10 + n)
+    for _ in range(STATES):
+        qb, theta, nu = random_state(rng, n)
+        H, c = call(spec, "dynamics", qb, theta, nu, spec.h_true)
+        H_ref, c_ref = reference.dynamics(qb, theta, nu)
+        assert_close(H, H_ref, "H", rel=1e-10)
+        assert_close(c, c_ref, "c", rel=1e-10)
+
+
+def test_dynamics_depend_on_h_as_the_unknown_body(any_spec):
+    """Evaluating at another h equals the model whose last body has those parameters (Pinocchio)."""
+    chain = chain_dict(any_spec)
+    chain["mass"][-1] = 55.0
+    chain["a"][-1] = [0.1, -0.2, 0.6]
+    chain["inertia"][-1] = [[40.0, 2.0, -1.5], [2.0, 35.0, 0.8], [-1.5, 0.8, 30.0]]
+    other = spec_from_chain(chain, "other")
+    pin = PinocchioChain(chain)
+    qb, theta, nu = random_state(np.random.default_rng(5), any_spec.n)
+    H, c = call(any_spec, "dynamics", qb, theta, nu, other.h_true)
+    assert_close(H, pin.mass_matrix(qb, theta), "H at another h")
+    assert_close(c, pin.bias(qb, theta, nu), "c at another h")
+
+
+def test_attitude_dynamics_consistent_with_H_and_c(any_spec):
+    """Eq. (24) from H and c, and Eq. (23) holding for the base response to joint accelerations (Eq. 21)."""
+    rng = np.random.default_rng(6)
+    n, h = any_spec.n, any_spec.h_true
+    for _ in range(STATES):
+        qb, theta, nu = random_state(rng, n)
+        H, c = call(any_spec, "dynamics", qb, theta, nu, h)
+        Hbo, Hbmo, cbo = call(any_spec, "attitude_dynamics", qb, theta, nu, h)
+        M, H_vw, J_Tw = H[0, 0], H[0:3, 3:6], H[0:3, 6:]
+        assert_close(Hbo, H[3:6, 3:6] - H_vw.T @ H_vw / M, "Hbo")
+        assert_close(Hbmo, H[3:6, 6:] - H_vw.T @ J_Tw / M, "Hbmo")
+        assert_close(cbo, c[3:6] - H_vw.T @ c[0:3] / M, "cbo")
+        np.testing.assert_array_equal(Hbo, Hbo.T)
+        assert np.linalg.eigvalsh(Hbo)[0] > 0.0
+        ddtheta = rng.normal(size=n)
+        dnu, tau = call(any_spec, "base_response", qb, theta, nu, ddtheta, h)
+        np.testing.assert_array_equal(dnu[6:], ddtheta)
+        assert_close(Hbo @ dnu[3:6] + Hbmo @ ddtheta + cbo, np.zeros(3), "Eq. (23)", rel=1e-11)
+        assert_close(H @ dnu + c, np.concatenate([np.zeros(6), tau]), "Eq. (5) with the base response")

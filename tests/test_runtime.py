@@ -1,0 +1,152 @@
+"""The runtime loader: cached build, checked calls that refuse bad input before C, the unchecked hot-loop
+path, and refusals of missing, stale or foreign libraries and of stale generated folders."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from codegen import emit
+from conftest import random_state
+from runtime.errors import LibraryError, ModelError, NonFiniteError, ShapeError, StaleLibraryError
+from runtime.library import build_library, library_path, read_manifest
+from runtime.model import Model
+
+
+@pytest.fixture()
+def state(paper_model):
+    return random_state(np.random.default_rng(30), paper_model.n)
+
+
+def test_checked_call_returns_named_copies(paper_model, state):
+    out = paper_model.dynamics(*state, paper_model.h_true)
+    assert out.H.shape == (12, 12) and out.c.shape == (12,)
+    out.H[0, 0] = -1.0
+    assert paper_model.dynamics(*state, paper_model.h_true).H[0, 0] == 476.0
+    column = paper_model.dynamics(state[0][:, None], state[1], state[2], paper_model.h_true)
+    np.testing.assert_array_equal(column.H, paper_model.dynamics(*state, paper_model.h_true).H)
+
+
+def test_unchecked_path_equals_checked(paper_model, state):
+    ws = paper_model.workspace()
+    fn = ws.regressor
+    dnu = np.random.default_rng(31).normal(size=12)
+    for buffer, value in zip(fn.inputs, (*state, dnu)):
+        buffer[:] = value
+    fn.call_unchecked()
+    checked = paper_model.regressor(*state, dnu)
+    np.testing.assert_array_equal(fn.outputs[0], checked.z)
+    np.testing.assert_array_equal(fn.outputs[1], checked.Psi)
+    assert paper_model.workspace().regressor.inputs[0] is not fn.inputs[0], "workspaces must not share buffers"
+
+
+@pytest.mark.parametrize("index, value, error, message", [
+    (0, np.zeros(6), ShapeError, r"paper6dof_dynamics: argument 'qb' must have shape \(7,\), got \(6,\)"),
+    (2, np.zeros((12, 2)), ShapeError, r"argument 'nu' must have shape \(12,\), got \(12, 2\)"),
+    (3, np.zeros(9), ShapeError, r"argument 'h' must have shape \(10,\)"),
+    (1, np.array([0, 0, np.nan, 0, 0, 0]), NonFiniteError, r"argument 'theta' has a non-finite entry at index 2"),
+    (2, np.r_[np.zeros(11), np.inf], NonFiniteError, r"argument 'nu' has a non-finite entry at index 11"),
+])
+def test_checked_call_refuses_bad_input(paper_model, state, index, value, error, message):
+    args = [*state, paper_model.h_true]
+    args[index] = value
+    with pytest.raises(error, match=message):
+        paper_model.dynamics(*args)
+
+
+def test_checked_call_refuses_non_physical_input(paper_model, state):
+    qb, theta, nu = state
+    with pytest.raises(ModelError, match=r"quaternion qb\[3:7\] must be unit, got norm 2"):
+        paper_model.dynamics(np.r_[qb[:3], 2 * qb[3:]], theta, nu, paper_model.h_true)
+    h = paper_model.h_true.copy()
+    h[0] = 0.0
+    with pytest.raises(ModelError, match=r"h\[0\] = 1/m must be positive"):
+        paper_model.attitude_dynamics(qb, theta, nu, h)
+    with pytest.raises(ShapeError, match=r"takes 4 arguments"):
+        paper_model.dynamics(qb, theta, nu)
+    with pytest.raises(AttributeError, match="no attribute 'inverse_dynamics'"):
+        paper_model.inverse_dynamics
+
+
+@pytest.fixture()
+def generated_copy(tmp_path) -> Path:
+    """A private copy of generated/ (so tests can break it) and an empty cache beside it."""
+    shutil.copytree(emit.GENERATED_DIR / "paper6dof", tmp_path / "generated" / "paper6dof")
+    return tmp_path
+
+
+def test_missing_build_says_how_to_fix(generated_copy):
+    with pytest.raises(LibraryError, match=r"no compiled library .* run `spacecl build paper6dof`"):
+        Model.load(generated_dir=generated_copy / "generated", cache_dir=generated_copy / "cache", build=False)
+    with pytest.raises(LibraryError, match=r"no such library; run `spacecl build paper6dof`"):
+        Model.load(generated_dir=generated_copy / "generated", library=generated_copy / "nothing.so")
+    with pytest.raises(ModelError, match=r"unknown model 'paper7dof'.*generated models: \['paper6dof'\]"):
+        Model.load("paper7dof", generated_dir=generated_copy / "generated")
+
+
+def test_missing_manifest_says_how_to_fix(generated_copy):
+    (generated_copy / "generated" / "paper6dof" / "manifest.json").unlink()
+    with pytest.raises(LibraryError, match=r"manifest.json: missing; run `spacecl codegen`"):
+        Model.load(generated_dir=generated_copy / "generated", cache_dir=generated_copy / "cache")
+
+
+def test_edited_sources_are_refused(generated_copy):
+    c_file = generated_copy / "generated" / "paper6dof" / "paper6dof.c"
+    c_file.write_text(c_file.read_text() + "\n/* local edit */\n")
+    with pytest.raises(StaleLibraryError, match=r"paper6dof.c: does not match its manifest.*spacecl codegen"):
+        Model.load(generated_dir=generated_copy / "generated", cache_dir=generated_copy / "cache")
+
+
+def test_library_of_another_model_version_is_refused(generated_copy):
+    """A library loaded by path whose embedded model hash is not the manifest's is refused."""
+    folder = generated_copy / "generated" / "paper6dof"
+    old = build_library(folder, generated_copy / "cache")
+    manifest = read_manifest(folder)
+    manifest["model_hash"] = "0" * 64      # as if generated/ had been regenerated for another model
+    (folder / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(StaleLibraryError, match=r"built for model hash .* run `spacecl build paper6dof`"):
+        Model.load(generated_dir=generated_copy / "generated", library=old)
+
+
+def test_foreign_library_is_refused(generated_copy, tmp_path):
+    with pytest.raises(StaleLibraryError, match=r"has no paper6dof_model_hash"):
+        Model.load(generated_dir=generated_copy / "generated", library=Path(np.__file__).parent / "_core" /
+                   next(p.name for p in (Path(np.__file__).parent / "_core").glob("_multiarray_umath*.so")))
+    broken = tmp_path / "libbroken.so"
+    broken.write_text("not a library")
+    with pytest.raises(LibraryError, match=r"cannot be loaded"):
+        Model.load(generated_dir=generated_copy / "generated", library=broken)
+
+
+def test_generated_folder_older_than_model_file_is_refused(tmp_path, arm3_spec):
+    """generated/ made from a model file that has changed since: the runtime says to regenerate."""
+    from conftest import ARM3_TOML
+    emit.write(arm3_spec, emit.source_label(ARM3_TOML), tmp_path)
+    manifest = read_manifest(tmp_path / "arm3")
+    assert manifest["source"] == "tests/models/arm3.toml"
+    original = ARM3_TOML.read_text()
+    try:
+        ARM3_TOML.write_text(original.replace("mass = 150.0", "mass = 151.0"))
+        with pytest.raises(StaleLibraryError, match=r"generated from an older tests/models/arm3.toml; run `spacecl codegen`"):
+            Model.load("arm3", generated_dir=tmp_path, cache_dir=tmp_path / "cache")
+    finally:
+        ARM3_TOML.write_text(original)
+
+
+def test_build_is_cached_and_keyed_by_sources(paper_model):
+    folder = emit.GENERATED_DIR / "paper6dof"
+    path = library_path(folder, read_manifest(folder))
+    assert path.is_file()
+    mtime = path.stat().st_mtime_ns
+    Model.load()
+    assert path.stat().st_mtime_ns == mtime, "a second load must not rebuild"
+
+
+def test_compiler_failure_is_reported(generated_copy, monkeypatch):
+    monkeypatch.setenv("CC", "no-such-compiler-xyz")
+    with pytest.raises(LibraryError, match=r"no C compiler 'no-such-compiler-xyz' found"):
+        build_library(generated_copy / "generated" / "paper6dof", generated_copy / "cache")
