@@ -110,12 +110,49 @@ class Chain:
 
 
 def mass_matrix(chain: Chain) -> ca.SX:
-    """H = sum_i m_i J_Ti^T J_Ti + J_Ri^T I_i J_Ri (Eq. 5), built symmetric entry by entry."""
-    full = 0
-    for i in range(chain.n + 1):
-        J_T, J_R = chain.jacobians(i)
-        full = full + chain.mass[i] * ca.mtimes(J_T.T, J_T) + ca.mtimes([J_R.T, chain.inertia[i], J_R])
-    return _symmetric(full)
+    """H of Eq. (5) by composite bodies (CRBA in the inertial frame).
+
+    Subtree j (bodies j..n, reference point o_j = p_j, o_0 = r_0) has mass M_j, first moment
+    h_j = sum m_i (r_i - o_j) and inertia Ibar_j = sum I_i + m_i S(r_i - o_j), S(d) = (d.d) E - d d^T,
+    accumulated from the tip. A unit rate of joint j gives the subtree the linear momentum
+    f_j = k_j x h_j and the angular momentum g_j = Ibar_j k_j about p_j, hence
+    H_vv = M_0 E, H_vw = -[h_0 x], H_ww = Ibar_0, H_vtheta[:, j] = f_j,
+    H_wtheta[:, j] = g_j + (p_j - r_0) x f_j, H_thetatheta[i, j] = k_i . (g_j + (p_j - p_i) x f_j), i <= j.
+    """
+    n = chain.n
+    origins = [chain.r[0]] + chain.p
+    mass, first, inertia = [None] * (n + 1), [None] * (n + 1), [None] * (n + 1)
+    for j in range(n, -1, -1):
+        d = chain.r[j] - origins[j]
+        mass[j] = chain.mass[j]
+        first[j] = chain.mass[j] * d
+        inertia[j] = chain.inertia[j] + chain.mass[j] * _parallel_axis(d)
+        if j < n:
+            shift = origins[j + 1] - origins[j]
+            mass[j] = mass[j] + mass[j + 1]
+            first[j] = first[j] + first[j + 1] + mass[j + 1] * shift
+            cross_terms = 2 * ca.dot(first[j + 1], shift) * ca.SX.eye(3) \
+                - ca.mtimes(first[j + 1], shift.T) - ca.mtimes(shift, first[j + 1].T)
+            inertia[j] = inertia[j] + inertia[j + 1] + _symmetric(cross_terms) + mass[j + 1] * _parallel_axis(shift)
+    H = ca.SX(6 + n, 6 + n)
+    H[0:3, 0:3] = mass[0] * ca.SX.eye(3)
+    H[0:3, 3:6] = -skew(first[0])
+    H[3:6, 0:3] = H[0:3, 3:6].T
+    H[3:6, 3:6] = _symmetric(inertia[0])
+    for j in range(1, n + 1):
+        f = ca.cross(chain.k[j - 1], first[j])
+        g = ca.mtimes(inertia[j], chain.k[j - 1])
+        col = 5 + j
+        H[0:3, col] = f
+        H[3:6, col] = g + ca.cross(origins[j] - chain.r[0], f)
+        for i in range(1, j + 1):
+            H[5 + i, col] = ca.dot(chain.k[i - 1], g + ca.cross(origins[j] - origins[i], f))
+    return _symmetric(H)
+
+
+def _parallel_axis(d: ca.SX) -> ca.SX:
+    """S(d) = (d.d) E - d d^T, the inertia of a unit point mass at offset d."""
+    return _symmetric(ca.dot(d, d) * ca.SX.eye(3) - ca.mtimes(d, d.T))
 
 
 def bias_forces(chain: Chain, sym: Symbols) -> ca.SX:

@@ -18,6 +18,7 @@ import functools
 import hashlib
 import json
 import os
+import platform
 import shlex
 import subprocess
 import tempfile
@@ -30,7 +31,10 @@ from runtime.errors import LibraryError, NonFiniteError, ShapeError, StaleLibrar
 PACKAGE_ROOT = Path(__file__).resolve().parents[1]
 GENERATED_DIR = Path(os.environ.get("SPACECL_GENERATED", PACKAGE_ROOT / "generated"))
 CACHE_DIR = Path(os.environ.get("SPACECL_CACHE", Path.home() / ".cache" / "spacecl"))
-COMPILE_FLAGS = ("-std=c99", "-O2", "-fPIC", "-shared")
+# -march=native: the library is built on the machine that runs it, and VEX-encoded code avoids the
+# SSE/AVX transition stalls next to glibc's AVX libm (H + c: 1.1 us at plain -O2, 0.58 us here).
+# -ffp-contract=off keeps the results those of the plain C (no FMA contraction).
+COMPILE_FLAGS = ("-std=c99", "-O2", "-march=native", "-ffp-contract=off", "-fPIC", "-shared")
 
 
 def read_manifest(folder: Path) -> dict:
@@ -52,7 +56,18 @@ def library_path(folder: Path, manifest: dict, cache_dir: Path = CACHE_DIR) -> P
     for name in sorted(manifest["files"]):
         digest.update(manifest["files"][name].encode())
     digest.update(" ".join((compiler(),) + COMPILE_FLAGS).encode())
+    digest.update(_cpu_signature().encode())   # -march=native: a build is only valid on this CPU
     return Path(cache_dir) / f"{manifest['model']}-{digest.hexdigest()[:16]}" / f"lib{manifest['model']}.so"
+
+
+def _cpu_signature() -> str:
+    """The CPU model and feature flags (Linux), or the machine type elsewhere."""
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        return platform.machine()
+    wanted = [line for line in lines if line.startswith(("model name", "flags"))]
+    return "\n".join(sorted(set(wanted))) or platform.machine()
 
 
 def build_library(folder: Path, cache_dir: Path = CACHE_DIR) -> Path:
@@ -143,15 +158,13 @@ class CFunction:
         self._iw = np.zeros(max(work["sz_iw"], 1), dtype=np.int64)
         self._w = np.zeros(max(work["sz_w"], 1))
         fn = getattr(lib, self.name)
-        fn.argtypes = [ctypes.c_void_p] * 4 + [ctypes.c_int]
-        fn.restype = ctypes.c_int
+        fn.restype = ctypes.c_int   # no argtypes: the prebuilt c_void_p/c_int objects pass without conversion
         self._call = functools.partial(fn, ctypes.c_void_p(ctypes.addressof(self._arg)),
                                        ctypes.c_void_p(ctypes.addressof(self._res)),
-                                       ctypes.c_void_p(self._iw.ctypes.data), ctypes.c_void_p(self._w.ctypes.data), 0)
-
-    def call_unchecked(self) -> None:
-        """Evaluate on the current contents of `inputs`; results land in `outputs`. No checks: hot loop only."""
-        self._call()
+                                       ctypes.c_void_p(self._iw.ctypes.data), ctypes.c_void_p(self._w.ctypes.data),
+                                       ctypes.c_int(0))
+        # The hot-loop path: evaluate on the current `inputs`, results in `outputs`; no checks, no method frame.
+        self.call_unchecked = self._call
 
     def __call__(self, *args) -> tuple[np.ndarray, ...]:
         """Checked evaluation: each argument must have its input's shape (a column may be given flat) and be finite."""
@@ -176,8 +189,8 @@ class CFunction:
         if array.shape != shape and not (len(shape) == 1 and array.shape == shape + (1,)):
             raise ShapeError(f"{self.name}: argument '{name}' must have shape {shape}, got {array.shape}")
         array = array.reshape(shape)
-        bad = np.flatnonzero(~np.isfinite(array))
-        if bad.size:
+        if not np.isfinite(array).all():
+            bad = np.flatnonzero(~np.isfinite(array))
             raise NonFiniteError(f"{self.name}: argument '{name}' has a non-finite entry at index {bad[0]} "
                                  f"({array.flat[bad[0]]})")
         return array

@@ -107,7 +107,11 @@ class Model:
 
 
 def _result_type(name: str, fields: tuple[str, ...]):
-    return _RESULT_TYPES.setdefault((name, fields), namedtuple(name, fields))
+    """One namedtuple class per function, made on first use (making one costs ~50 us)."""
+    key = (name, fields)
+    if key not in _RESULT_TYPES:
+        _RESULT_TYPES[key] = namedtuple(name, fields)
+    return _RESULT_TYPES[key]
 
 
 _RESULT_TYPES: dict = {}
