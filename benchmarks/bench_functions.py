@@ -78,7 +78,7 @@ def sample_inputs(model: Model, names, rng):
     quat /= np.linalg.norm(quat)
     pool = {"qb": np.r_[rng.normal(size=3), quat], "theta": rng.normal(size=model.n),
             "nu": rng.normal(size=6 + model.n), "dnu": rng.normal(size=6 + model.n), "h": model.h_true.copy(),
-            "ddtheta": rng.normal(size=model.n), "tau": rng.normal(size=model.n)}
+            "ddtheta": rng.normal(size=model.n), "tau": rng.normal(size=model.n), "dt": np.array([0.01])}
     return [pool[name] for name in names]
 
 

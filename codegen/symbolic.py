@@ -12,6 +12,7 @@ import casadi as ca
 
 from codegen import dynamics, identification
 from codegen.dynamics import Chain, Symbols
+from codegen.spatial import quaternion_rate
 from codegen.spec import ModelSpec
 
 
@@ -40,6 +41,13 @@ FUNCTIONS = (
                 "dnu = (dv_b, dw_b, ddtheta) for commanded joint accelerations, and the torques tau (Eq. 21)"),
     FunctionDoc("forward_dynamics", ("qb", "theta", "nu", "tau", "h"), ("dnu",),
                 "dnu = H^-1 ([0; tau] - c), the torque-driven free-floating response"),
+    FunctionDoc("plant_step", ("qb", "theta", "nu", "ddtheta", "h", "dt"), ("qb_next", "theta_next", "nu_next", "dnu"),
+                "One RK4 step of the plant under joint accelerations held over dt (quaternion renormalized); "
+                "dnu at the start of the step"),
+    FunctionDoc("plant_step_torque", ("qb", "theta", "nu", "tau", "h", "dt"),
+                ("qb_next", "theta_next", "nu_next", "dnu"),
+                "One RK4 step of the plant under joint torques held over dt (quaternion renormalized); "
+                "dnu at the start of the step"),
 )
 
 # CasADi Function options: common-subexpression elimination shrinks the generated C.
@@ -79,9 +87,43 @@ def build(spec: ModelSpec) -> SymbolicModel:
         "base_response": dynamics.base_response(H, c, ddtheta),
         "forward_dynamics": (dynamics.forward_dynamics(H, c, tau),),
     }
-    functions = tuple(  # dense outputs: the C writes every entry, column-major, structural zeros included
-        ca.Function(f"{spec.name}_{doc.name}", [inputs[i] for i in doc.inputs],
-                    [ca.densify(out) for out in outputs[doc.name]], list(doc.inputs), list(doc.outputs),
-                    FUNCTION_OPTIONS)
-        for doc in FUNCTIONS)
+    functions = {  # dense outputs: the C writes every entry, column-major, structural zeros included
+        doc.name: ca.Function(f"{spec.name}_{doc.name}", [inputs[i] for i in doc.inputs],
+                              [ca.densify(out) for out in outputs[doc.name]], list(doc.inputs), list(doc.outputs),
+                              FUNCTION_OPTIONS)
+        for doc in FUNCTIONS if doc.name in outputs}
+    for doc, rate in (("plant_step", functions["base_response"]), ("plant_step_torque", functions["forward_dynamics"])):
+        functions[doc] = _rk4_step(f"{spec.name}_{doc}", rate, spec.n, _doc(doc))
+    functions = tuple(functions[doc.name] for doc in FUNCTIONS)
     return SymbolicModel(spec, functions)
+
+
+def _doc(name: str) -> FunctionDoc:
+    return next(doc for doc in FUNCTIONS if doc.name == name)
+
+
+def _rk4_step(name: str, rate: ca.Function, n: int, doc: FunctionDoc) -> ca.Function:
+    """x_next = RK4 over dt of dx/dt = (v_b, dq/dt, dtheta, dnu(x, u)) with u held; the quaternion renormalized.
+
+    Built in MX so that the C calls the generated `rate` function four times instead of inlining it.
+    """
+    qb, theta, nu = ca.MX.sym("qb", 7), ca.MX.sym("theta", n), ca.MX.sym("nu", 6 + n)
+    u, h, dt = ca.MX.sym(doc.inputs[3], n), ca.MX.sym("h", 10), ca.MX.sym("dt")
+
+    def derivative(x):
+        q, th, v = x[0:7], x[7:7 + n], x[7 + n:]
+        dnu = rate(q, th, v, u, h)
+        dnu = dnu[0] if isinstance(dnu, (list, tuple)) else dnu
+        deta, deps = quaternion_rate(q[3], q[4:7], v[3:6])
+        return ca.vertcat(v[0:3], deta, deps, v[6:], dnu), dnu
+
+    x = ca.vertcat(qb, theta, nu)
+    k1, dnu0 = derivative(x)
+    k2, _ = derivative(x + dt / 2 * k1)
+    k3, _ = derivative(x + dt / 2 * k2)
+    k4, _ = derivative(x + dt * k3)
+    x_next = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    quat = x_next[3:7] / ca.norm_2(x_next[3:7])
+    return ca.Function(name, [qb, theta, nu, u, h, dt],
+                       [ca.vertcat(x_next[0:3], quat), x_next[7:7 + n], x_next[7 + n:], dnu0],
+                       list(doc.inputs), list(doc.outputs))

@@ -32,3 +32,15 @@ class StaleLibraryError(LibraryError):
 
 class StaleGeneratedError(SpaceclError, RuntimeError):
     """generated/ differs from what codegen/ produces from the model files (names the first stale file)."""
+
+
+class ScenarioError(SpaceclError, ValueError):
+    """A scenario file that cannot be run (names the file and the key)."""
+
+
+class SimulationDiverged(SpaceclError, RuntimeError):
+    """A run that produced a non-finite state or estimate; `result` holds what was logged up to then."""
+
+    def __init__(self, message: str, result=None):
+        super().__init__(message)
+        self.result = result

@@ -22,6 +22,9 @@ from runtime.library import library_path, read_manifest
 PARITY_TOL = 1e-12        # normwise relative error of C against CasADi
 STRICT = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-O2"]
 LIBM = {"sin", "cos", "sincos", "sqrt", "tan", "atan2", "exp", "log", "pow", "fabs", "fmax", "fmin"}
+# gcc turns the zero-fill loop of casadi_copy into memset; GCC requires even freestanding targets to
+# provide memset/memcpy/memmove/memcmp, so these are not a dependency beyond the compiler's own.
+COMPILER_RUNTIME = {"memset", "memcpy", "memmove", "memcmp"}
 ISSUE_SIGNATURES = {   # the calling order users and the runtime rely on
     "dynamics": (["qb", "theta", "nu", "h"], ["H", "c"]),
     "momentum": (["qb", "theta", "nu", "h"], ["P", "L"]),
@@ -34,7 +37,7 @@ ISSUE_SIGNATURES = {   # the calling order users and the runtime rely on
 def random_inputs(rng, names, n, h):
     qb, theta, nu = random_state(rng, n)
     pool = {"qb": qb, "theta": theta, "nu": nu, "dnu": rng.normal(size=6 + n), "h": h,
-            "ddtheta": rng.normal(size=n), "tau": rng.normal(size=n)}
+            "ddtheta": rng.normal(size=n), "tau": rng.normal(size=n), "dt": np.array([0.01])}
     return [pool[name] for name in names]
 
 
@@ -135,7 +138,8 @@ def test_strict_c99_build_with_only_libm(isolated_sources, real):
     undefined = subprocess.run(["nm", "-u", obj.name], cwd=isolated_sources, check=True, capture_output=True,
                                text=True).stdout.split()
     undefined = {sym for sym in undefined if sym != "U"}
-    assert undefined <= LIBM | {f"{s}f" for s in LIBM}, f"symbols beyond libm: {sorted(undefined - LIBM)}"
+    allowed = LIBM | {f"{s}f" for s in LIBM} | COMPILER_RUNTIME
+    assert undefined <= allowed, f"symbols beyond libm: {sorted(undefined - allowed)}"
     assert not undefined & {"malloc", "calloc", "realloc", "free"}
 
 

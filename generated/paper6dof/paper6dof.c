@@ -34,6 +34,8 @@ extern "C" {
 #endif
 
 /* Add prefix to internal symbols */
+#define casadi_copy CASADI_PREFIX(copy)
+#define casadi_dot CASADI_PREFIX(dot)
 #define casadi_f0 CASADI_PREFIX(f0)
 #define casadi_f1 CASADI_PREFIX(f1)
 #define casadi_f2 CASADI_PREFIX(f2)
@@ -41,6 +43,9 @@ extern "C" {
 #define casadi_f4 CASADI_PREFIX(f4)
 #define casadi_f5 CASADI_PREFIX(f5)
 #define casadi_f6 CASADI_PREFIX(f6)
+#define casadi_f7 CASADI_PREFIX(f7)
+#define casadi_f8 CASADI_PREFIX(f8)
+#define casadi_norm_2 CASADI_PREFIX(norm_2)
 #define casadi_s0 CASADI_PREFIX(s0)
 #define casadi_s1 CASADI_PREFIX(s1)
 #define casadi_s2 CASADI_PREFIX(s2)
@@ -50,7 +55,9 @@ extern "C" {
 #define casadi_s6 CASADI_PREFIX(s6)
 #define casadi_s7 CASADI_PREFIX(s7)
 #define casadi_s8 CASADI_PREFIX(s8)
+#define casadi_s9 CASADI_PREFIX(s9)
 #define casadi_sq CASADI_PREFIX(sq)
+#define casadi_zeros CASADI_PREFIX(zeros)
 
 /* Symbol visibility in DLLs */
 #ifndef CASADI_SYMBOL_EXPORT
@@ -68,6 +75,28 @@ extern "C" {
 #endif
 
 casadi_real casadi_sq(casadi_real x) { return x*x;}
+
+void casadi_copy(const casadi_real* x, casadi_int n, casadi_real* y) {
+  casadi_int i;
+  if (y) {
+    if (x) {
+      for (i=0; i<n; ++i) *y++ = *x++;
+    } else {
+      for (i=0; i<n; ++i) *y++ = 0.;
+    }
+  }
+}
+
+casadi_real casadi_dot(casadi_int n, const casadi_real* x, const casadi_real* y) {
+  casadi_int i;
+  casadi_real r = 0;
+  for (i=0; i<n; ++i) r += *x++ * *y++;
+  return r;
+}
+
+casadi_real casadi_norm_2(casadi_int n, const casadi_real* x) {
+  return sqrt(casadi_dot(n, x, x));
+}
 
 /* Configuration this file was compiled with */
 CASADI_SYMBOL_EXPORT void paper6dof__casadi_version(int* major, int* minor, int* patch) {
@@ -87,6 +116,10 @@ static const casadi_int casadi_s5[3] = {3, 1, 1};
 static const casadi_int casadi_s6[3] = {6, 10, 1};
 static const casadi_int casadi_s7[3] = {3, 3, 1};
 static const casadi_int casadi_s8[3] = {3, 6, 1};
+static const casadi_int casadi_s9[3] = {1, 1, 1};
+
+static const casadi_real casadi_zeros[12] = 
+  {0.};
 
 /* paper6dof_dynamics:(qb[7],theta[6],nu[12],h[10])->(H[12x12],c[12]) */
 static int casadi_f0(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
@@ -19265,6 +19298,660 @@ CASADI_SYMBOL_EXPORT int paper6dof_forward_dynamics_work_bytes(casadi_int *sz_ar
   if (sz_res) *sz_res = 1*sizeof(casadi_real*);
   if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
   if (sz_w) *sz_w = 0*sizeof(casadi_real);
+  return 0;
+}
+
+/* paper6dof_plant_step:(qb[7],theta[6],nu[12],ddtheta[6],h[10],dt)->(qb_next[7],theta_next[6],nu_next[12],dnu[12]) */
+static int casadi_f7(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  (void)iw; (void)w; (void)mem;
+  casadi_int i;
+  casadi_real **res1=res+4, *rr, *w00=w+412, *w01=w+419, *w02=w+425, *w03=w+437, w04, w05, *w06=w+462, w07, *w08=w+465, *w09=w+468;
+  casadi_real w10, w11, w12, w13, w14, w15, w16, w17, *w18=w+471, *w19=w+477, *w21=w+483, *w22=w+495;
+  casadi_real *w23=w+520, *w24=w+545, *w25=w+557, *w26=w+582, *w27=w+586;
+  const casadi_real **arg1=arg+6, *cr, *cs, *wr02, *wr06, *wr08, *wr18, *wr20;
+  casadi_copy(arg[0], 7, w00);
+  casadi_copy(arg[1], 6, w01);
+  wr02 = arg[2] ? arg[2] : casadi_zeros;
+  rr=w03;
+  for (i=0, cs=w00; i<7; ++i) *rr++ = *cs++;
+  for (i=0, cs=w01; i<6; ++i) *rr++ = *cs++;
+  for (i=0, cs=wr02; i<12; ++i) *rr++ = *cs++;
+  w04 = arg[5] ? arg[5][0] : 0;
+  w05 = 6.;
+  w05  = (w04/w05);
+  wr06 = wr02+0;
+  w07 = -5.0000000000000000e-01;
+  wr08 = wr02+3;
+  for (rr=w09, cs=w00+4; cs!=w00+7; cs+=1) *rr++ = *cs;
+  w10 = casadi_dot(3, wr08, w09);
+  w07 *= w10;
+  w10 = 5.0000000000000000e-01;
+  for (rr=(&w11), cs=w00+3; cs!=w00+4; cs+=1) *rr++ = *cs;
+  for (i=0, rr=w08, cs=wr08; i<3; ++i) (*rr++)  = (w11*(*cs++));
+  w11 = wr02[4];
+  for (rr=(&w12), cs=w00+6; cs!=w00+7; cs+=1) *rr++ = *cs;
+  w13  = (w11*w12);
+  w14 = wr02[5];
+  for (rr=(&w15), cs=w00+5; cs!=w00+6; cs+=1) *rr++ = *cs;
+  w16  = (w14*w15);
+  w13 -= w16;
+  for (rr=(&w16), cs=w00+4; cs!=w00+5; cs+=1) *rr++ = *cs;
+  w14 *= w16;
+  w17 = wr02[3];
+  w12  = (w17*w12);
+  w14 -= w12;
+  w17 *= w15;
+  w11 *= w16;
+  w17 -= w11;
+  rr=w09;
+  *rr++ = w13;
+  *rr++ = w14;
+  *rr++ = w17;
+  for (i=0, rr=w08, cs=w09; i<3; ++i) (*rr++) += (*cs++);
+  for (i=0, rr=w08, cs=w08; i<3; ++i) (*rr++)  = (w10*(*cs++));
+  wr18 = wr02+6;
+  casadi_copy(arg[3], 6, w19);
+  wr20 = arg[4] ? arg[4] : casadi_zeros;
+  arg1[0]=w00;
+  arg1[1]=w01;
+  arg1[2]=wr02;
+  arg1[3]=w19;
+  arg1[4]=wr20;
+  res1[0]=w21;
+  res1[1]=0;
+  if (casadi_f5(arg1, res1, iw, w, 0)) return 1;
+  rr=w22;
+  for (i=0, cs=wr06; i<3; ++i) *rr++ = *cs++;
+  *rr++ = w07;
+  for (i=0, cs=w08; i<3; ++i) *rr++ = *cs++;
+  for (i=0, cs=wr18; i<6; ++i) *rr++ = *cs++;
+  for (i=0, cs=w21; i<12; ++i) *rr++ = *cs++;
+  w07 = 2.;
+  w07  = (w04/w07);
+  for (i=0, rr=w23, cs=w22; i<25; ++i) (*rr++)  = (w07*(*cs++));
+  for (i=0, rr=w23, cr=w03, cs=w23; i<25; ++i) (*rr++)  = ((*cr++)+(*cs++));
+  for (rr=w06, cs=w23+13; cs!=w23+16; cs+=1) *rr++ = *cs;
+  w07 = -5.0000000000000000e-01;
+  for (rr=w08, cs=w23+16; cs!=w23+19; cs+=1) *rr++ = *cs;
+  for (rr=w09, cs=w23+4; cs!=w23+7; cs+=1) *rr++ = *cs;
+  w10 = casadi_dot(3, w08, w09);
+  w07 *= w10;
+  w10 = 5.0000000000000000e-01;
+  for (rr=(&w13), cs=w23+3; cs!=w23+4; cs+=1) *rr++ = *cs;
+  for (i=0, rr=w08, cs=w08; i<3; ++i) (*rr++)  = (w13*(*cs++));
+  for (rr=(&w13), cs=w23+17; cs!=w23+18; cs+=1) *rr++ = *cs;
+  for (rr=(&w14), cs=w23+6; cs!=w23+7; cs+=1) *rr++ = *cs;
+  w17  = (w13*w14);
+  for (rr=(&w11), cs=w23+18; cs!=w23+19; cs+=1) *rr++ = *cs;
+  for (rr=(&w16), cs=w23+5; cs!=w23+6; cs+=1) *rr++ = *cs;
+  w15  = (w11*w16);
+  w17 -= w15;
+  for (rr=(&w15), cs=w23+4; cs!=w23+5; cs+=1) *rr++ = *cs;
+  w11 *= w15;
+  for (rr=(&w12), cs=w23+16; cs!=w23+17; cs+=1) *rr++ = *cs;
+  w14  = (w12*w14);
+  w11 -= w14;
+  w12 *= w16;
+  w13 *= w15;
+  w12 -= w13;
+  rr=w09;
+  *rr++ = w17;
+  *rr++ = w11;
+  *rr++ = w12;
+  for (i=0, rr=w08, cs=w09; i<3; ++i) (*rr++) += (*cs++);
+  for (i=0, rr=w08, cs=w08; i<3; ++i) (*rr++)  = (w10*(*cs++));
+  for (rr=w18, cs=w23+19; cs!=w23+25; cs+=1) *rr++ = *cs;
+  for (rr=w00, cs=w23+0; cs!=w23+7; cs+=1) *rr++ = *cs;
+  for (rr=w01, cs=w23+7; cs!=w23+13; cs+=1) *rr++ = *cs;
+  for (rr=w02, cs=w23+13; cs!=w23+25; cs+=1) *rr++ = *cs;
+  arg1[0]=w00;
+  arg1[1]=w01;
+  arg1[2]=w02;
+  arg1[3]=w19;
+  arg1[4]=wr20;
+  res1[0]=w24;
+  res1[1]=0;
+  if (casadi_f5(arg1, res1, iw, w, 0)) return 1;
+  rr=w23;
+  for (i=0, cs=w06; i<3; ++i) *rr++ = *cs++;
+  *rr++ = w07;
+  for (i=0, cs=w08; i<3; ++i) *rr++ = *cs++;
+  for (i=0, cs=w18; i<6; ++i) *rr++ = *cs++;
+  for (i=0, cs=w24; i<12; ++i) *rr++ = *cs++;
+  for (i=0, rr=w25, cs=w23; i<25; ++i) *rr++ = (2.* *cs++ );
+  for (i=0, rr=w22, cs=w25; i<25; ++i) (*rr++) += (*cs++);
+  w07 = 2.;
+  w07  = (w04/w07);
+  for (i=0, rr=w23, cs=w23; i<25; ++i) (*rr++)  = (w07*(*cs++));
+  for (i=0, rr=w23, cr=w03, cs=w23; i<25; ++i) (*rr++)  = ((*cr++)+(*cs++));
+  for (rr=w06, cs=w23+13; cs!=w23+16; cs+=1) *rr++ = *cs;
+  w07 = -5.0000000000000000e-01;
+  for (rr=w08, cs=w23+16; cs!=w23+19; cs+=1) *rr++ = *cs;
+  for (rr=w09, cs=w23+4; cs!=w23+7; cs+=1) *rr++ = *cs;
+  w10 = casadi_dot(3, w08, w09);
+  w07 *= w10;
+  w10 = 5.0000000000000000e-01;
+  for (rr=(&w17), cs=w23+3; cs!=w23+4; cs+=1) *rr++ = *cs;
+  for (i=0, rr=w08, cs=w08; i<3; ++i) (*rr++)  = (w17*(*cs++));
+  for (rr=(&w17), cs=w23+17; cs!=w23+18; cs+=1) *rr++ = *cs;
+  for (rr=(&w11), cs=w23+6; cs!=w23+7; cs+=1) *rr++ = *cs;
+  w12  = (w17*w11);
+  for (rr=(&w13), cs=w23+18; cs!=w23+19; cs+=1) *rr++ = *cs;
+  for (rr=(&w15), cs=w23+5; cs!=w23+6; cs+=1) *rr++ = *cs;
+  w16  = (w13*w15);
+  w12 -= w16;
+  for (rr=(&w16), cs=w23+4; cs!=w23+5; cs+=1) *rr++ = *cs;
+  w13 *= w16;
+  for (rr=(&w14), cs=w23+16; cs!=w23+17; cs+=1) *rr++ = *cs;
+  w11  = (w14*w11);
+  w13 -= w11;
+  w14 *= w15;
+  w17 *= w16;
+  w14 -= w17;
+  rr=w09;
+  *rr++ = w12;
+  *rr++ = w13;
+  *rr++ = w14;
+  for (i=0, rr=w08, cs=w09; i<3; ++i) (*rr++) += (*cs++);
+  for (i=0, rr=w08, cs=w08; i<3; ++i) (*rr++)  = (w10*(*cs++));
+  for (rr=w18, cs=w23+19; cs!=w23+25; cs+=1) *rr++ = *cs;
+  for (rr=w00, cs=w23+0; cs!=w23+7; cs+=1) *rr++ = *cs;
+  for (rr=w01, cs=w23+7; cs!=w23+13; cs+=1) *rr++ = *cs;
+  for (rr=w24, cs=w23+13; cs!=w23+25; cs+=1) *rr++ = *cs;
+  arg1[0]=w00;
+  arg1[1]=w01;
+  arg1[2]=w24;
+  arg1[3]=w19;
+  arg1[4]=wr20;
+  res1[0]=w02;
+  res1[1]=0;
+  if (casadi_f5(arg1, res1, iw, w, 0)) return 1;
+  rr=w23;
+  for (i=0, cs=w06; i<3; ++i) *rr++ = *cs++;
+  *rr++ = w07;
+  for (i=0, cs=w08; i<3; ++i) *rr++ = *cs++;
+  for (i=0, cs=w18; i<6; ++i) *rr++ = *cs++;
+  for (i=0, cs=w02; i<12; ++i) *rr++ = *cs++;
+  for (i=0, rr=w25, cs=w23; i<25; ++i) *rr++ = (2.* *cs++ );
+  for (i=0, rr=w22, cs=w25; i<25; ++i) (*rr++) += (*cs++);
+  for (i=0, rr=w23, cs=w23; i<25; ++i) (*rr++)  = (w04*(*cs++));
+  for (i=0, rr=w23, cr=w03, cs=w23; i<25; ++i) (*rr++)  = ((*cr++)+(*cs++));
+  for (rr=w06, cs=w23+13; cs!=w23+16; cs+=1) *rr++ = *cs;
+  w04 = -5.0000000000000000e-01;
+  for (rr=w08, cs=w23+16; cs!=w23+19; cs+=1) *rr++ = *cs;
+  for (rr=w09, cs=w23+4; cs!=w23+7; cs+=1) *rr++ = *cs;
+  w07 = casadi_dot(3, w08, w09);
+  w04 *= w07;
+  w07 = 5.0000000000000000e-01;
+  for (rr=(&w10), cs=w23+3; cs!=w23+4; cs+=1) *rr++ = *cs;
+  for (i=0, rr=w08, cs=w08; i<3; ++i) (*rr++)  = (w10*(*cs++));
+  for (rr=(&w10), cs=w23+17; cs!=w23+18; cs+=1) *rr++ = *cs;
+  for (rr=(&w12), cs=w23+6; cs!=w23+7; cs+=1) *rr++ = *cs;
+  w13  = (w10*w12);
+  for (rr=(&w14), cs=w23+18; cs!=w23+19; cs+=1) *rr++ = *cs;
+  for (rr=(&w17), cs=w23+5; cs!=w23+6; cs+=1) *rr++ = *cs;
+  w16  = (w14*w17);
+  w13 -= w16;
+  for (rr=(&w16), cs=w23+4; cs!=w23+5; cs+=1) *rr++ = *cs;
+  w14 *= w16;
+  for (rr=(&w15), cs=w23+16; cs!=w23+17; cs+=1) *rr++ = *cs;
+  w12  = (w15*w12);
+  w14 -= w12;
+  w15 *= w17;
+  w10 *= w16;
+  w15 -= w10;
+  rr=w09;
+  *rr++ = w13;
+  *rr++ = w14;
+  *rr++ = w15;
+  for (i=0, rr=w08, cs=w09; i<3; ++i) (*rr++) += (*cs++);
+  for (i=0, rr=w08, cs=w08; i<3; ++i) (*rr++)  = (w07*(*cs++));
+  for (rr=w18, cs=w23+19; cs!=w23+25; cs+=1) *rr++ = *cs;
+  for (rr=w00, cs=w23+0; cs!=w23+7; cs+=1) *rr++ = *cs;
+  for (rr=w01, cs=w23+7; cs!=w23+13; cs+=1) *rr++ = *cs;
+  for (rr=w02, cs=w23+13; cs!=w23+25; cs+=1) *rr++ = *cs;
+  arg1[0]=w00;
+  arg1[1]=w01;
+  arg1[2]=w02;
+  arg1[3]=w19;
+  arg1[4]=wr20;
+  res1[0]=w24;
+  res1[1]=0;
+  if (casadi_f5(arg1, res1, iw, w, 0)) return 1;
+  rr=w23;
+  for (i=0, cs=w06; i<3; ++i) *rr++ = *cs++;
+  *rr++ = w04;
+  for (i=0, cs=w08; i<3; ++i) *rr++ = *cs++;
+  for (i=0, cs=w18; i<6; ++i) *rr++ = *cs++;
+  for (i=0, cs=w24; i<12; ++i) *rr++ = *cs++;
+  for (i=0, rr=w22, cs=w23; i<25; ++i) (*rr++) += (*cs++);
+  for (i=0, rr=w22, cs=w22; i<25; ++i) (*rr++)  = (w05*(*cs++));
+  for (i=0, rr=w03, cs=w22; i<25; ++i) (*rr++) += (*cs++);
+  for (rr=w06, cs=w03+0; cs!=w03+3; cs+=1) *rr++ = *cs;
+  casadi_copy(w06, 3, res[0]);
+  for (rr=w26, cs=w03+3; cs!=w03+7; cs+=1) *rr++ = *cs;
+  for (rr=w27, cs=w03+3; cs!=w03+7; cs+=1) *rr++ = *cs;
+  w05 = casadi_norm_2(4, w27);
+  for (i=0, rr=w26; i<4; ++i) (*rr++) /= w05;
+  if (res[0]) casadi_copy(w26, 4, res[0]+3);
+  for (rr=w18, cs=w03+7; cs!=w03+13; cs+=1) *rr++ = *cs;
+  casadi_copy(w18, 6, res[1]);
+  for (rr=w24, cs=w03+13; cs!=w03+25; cs+=1) *rr++ = *cs;
+  casadi_copy(w24, 12, res[2]);
+  casadi_copy(w21, 12, res[3]);
+  return 0;
+}
+
+CASADI_SYMBOL_EXPORT int paper6dof_plant_step(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
+  return casadi_f7(arg, res, iw, w, mem);
+}
+
+CASADI_SYMBOL_EXPORT int paper6dof_plant_step_checkout(void) {
+  return 0;
+}
+
+CASADI_SYMBOL_EXPORT void paper6dof_plant_step_release(int mem) {
+  (void)mem;
+}
+
+CASADI_SYMBOL_EXPORT void paper6dof_plant_step_incref(void) {
+}
+
+CASADI_SYMBOL_EXPORT void paper6dof_plant_step_decref(void) {
+}
+
+CASADI_SYMBOL_EXPORT casadi_int paper6dof_plant_step_n_in(void) { return 6;}
+
+CASADI_SYMBOL_EXPORT casadi_int paper6dof_plant_step_n_out(void) { return 4;}
+
+CASADI_SYMBOL_EXPORT casadi_real paper6dof_plant_step_default_in(casadi_int i) {
+  switch (i) {
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const char* paper6dof_plant_step_name_in(casadi_int i) {
+  switch (i) {
+    case 0: return "qb";
+    case 1: return "theta";
+    case 2: return "nu";
+    case 3: return "ddtheta";
+    case 4: return "h";
+    case 5: return "dt";
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const char* paper6dof_plant_step_name_out(casadi_int i) {
+  switch (i) {
+    case 0: return "qb_next";
+    case 1: return "theta_next";
+    case 2: return "nu_next";
+    case 3: return "dnu";
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const casadi_int* paper6dof_plant_step_sparsity_in(casadi_int i) {
+  switch (i) {
+    case 0: return casadi_s0;
+    case 1: return casadi_s1;
+    case 2: return casadi_s2;
+    case 3: return casadi_s1;
+    case 4: return casadi_s3;
+    case 5: return casadi_s9;
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const casadi_int* paper6dof_plant_step_sparsity_out(casadi_int i) {
+  switch (i) {
+    case 0: return casadi_s0;
+    case 1: return casadi_s1;
+    case 2: return casadi_s2;
+    case 3: return casadi_s2;
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT int paper6dof_plant_step_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 11;
+  if (sz_res) *sz_res = 6;
+  if (sz_iw) *sz_iw = 0;
+  if (sz_w) *sz_w = 590;
+  return 0;
+}
+
+CASADI_SYMBOL_EXPORT int paper6dof_plant_step_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 11*sizeof(const casadi_real*);
+  if (sz_res) *sz_res = 6*sizeof(casadi_real*);
+  if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
+  if (sz_w) *sz_w = 590*sizeof(casadi_real);
+  return 0;
+}
+
+/* paper6dof_plant_step_torque:(qb[7],theta[6],nu[12],tau[6],h[10],dt)->(qb_next[7],theta_next[6],nu_next[12],dnu[12]) */
+static int casadi_f8(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  (void)iw; (void)w; (void)mem;
+  casadi_int i;
+  casadi_real **res1=res+4, *rr, *w00=w+370, *w01=w+377, *w02=w+383, *w03=w+395, w04, w05, *w06=w+420, w07, *w08=w+423, *w09=w+426;
+  casadi_real w10, w11, w12, w13, w14, w15, w16, w17, *w18=w+429, *w19=w+435, *w21=w+441, *w22=w+453;
+  casadi_real *w23=w+478, *w24=w+503, *w25=w+515, *w26=w+540, *w27=w+544;
+  const casadi_real **arg1=arg+6, *cr, *cs, *wr02, *wr06, *wr08, *wr18, *wr20;
+  casadi_copy(arg[0], 7, w00);
+  casadi_copy(arg[1], 6, w01);
+  wr02 = arg[2] ? arg[2] : casadi_zeros;
+  rr=w03;
+  for (i=0, cs=w00; i<7; ++i) *rr++ = *cs++;
+  for (i=0, cs=w01; i<6; ++i) *rr++ = *cs++;
+  for (i=0, cs=wr02; i<12; ++i) *rr++ = *cs++;
+  w04 = arg[5] ? arg[5][0] : 0;
+  w05 = 6.;
+  w05  = (w04/w05);
+  wr06 = wr02+0;
+  w07 = -5.0000000000000000e-01;
+  wr08 = wr02+3;
+  for (rr=w09, cs=w00+4; cs!=w00+7; cs+=1) *rr++ = *cs;
+  w10 = casadi_dot(3, wr08, w09);
+  w07 *= w10;
+  w10 = 5.0000000000000000e-01;
+  for (rr=(&w11), cs=w00+3; cs!=w00+4; cs+=1) *rr++ = *cs;
+  for (i=0, rr=w08, cs=wr08; i<3; ++i) (*rr++)  = (w11*(*cs++));
+  w11 = wr02[4];
+  for (rr=(&w12), cs=w00+6; cs!=w00+7; cs+=1) *rr++ = *cs;
+  w13  = (w11*w12);
+  w14 = wr02[5];
+  for (rr=(&w15), cs=w00+5; cs!=w00+6; cs+=1) *rr++ = *cs;
+  w16  = (w14*w15);
+  w13 -= w16;
+  for (rr=(&w16), cs=w00+4; cs!=w00+5; cs+=1) *rr++ = *cs;
+  w14 *= w16;
+  w17 = wr02[3];
+  w12  = (w17*w12);
+  w14 -= w12;
+  w17 *= w15;
+  w11 *= w16;
+  w17 -= w11;
+  rr=w09;
+  *rr++ = w13;
+  *rr++ = w14;
+  *rr++ = w17;
+  for (i=0, rr=w08, cs=w09; i<3; ++i) (*rr++) += (*cs++);
+  for (i=0, rr=w08, cs=w08; i<3; ++i) (*rr++)  = (w10*(*cs++));
+  wr18 = wr02+6;
+  casadi_copy(arg[3], 6, w19);
+  wr20 = arg[4] ? arg[4] : casadi_zeros;
+  arg1[0]=w00;
+  arg1[1]=w01;
+  arg1[2]=wr02;
+  arg1[3]=w19;
+  arg1[4]=wr20;
+  res1[0]=w21;
+  if (casadi_f6(arg1, res1, iw, w, 0)) return 1;
+  rr=w22;
+  for (i=0, cs=wr06; i<3; ++i) *rr++ = *cs++;
+  *rr++ = w07;
+  for (i=0, cs=w08; i<3; ++i) *rr++ = *cs++;
+  for (i=0, cs=wr18; i<6; ++i) *rr++ = *cs++;
+  for (i=0, cs=w21; i<12; ++i) *rr++ = *cs++;
+  w07 = 2.;
+  w07  = (w04/w07);
+  for (i=0, rr=w23, cs=w22; i<25; ++i) (*rr++)  = (w07*(*cs++));
+  for (i=0, rr=w23, cr=w03, cs=w23; i<25; ++i) (*rr++)  = ((*cr++)+(*cs++));
+  for (rr=w06, cs=w23+13; cs!=w23+16; cs+=1) *rr++ = *cs;
+  w07 = -5.0000000000000000e-01;
+  for (rr=w08, cs=w23+16; cs!=w23+19; cs+=1) *rr++ = *cs;
+  for (rr=w09, cs=w23+4; cs!=w23+7; cs+=1) *rr++ = *cs;
+  w10 = casadi_dot(3, w08, w09);
+  w07 *= w10;
+  w10 = 5.0000000000000000e-01;
+  for (rr=(&w13), cs=w23+3; cs!=w23+4; cs+=1) *rr++ = *cs;
+  for (i=0, rr=w08, cs=w08; i<3; ++i) (*rr++)  = (w13*(*cs++));
+  for (rr=(&w13), cs=w23+17; cs!=w23+18; cs+=1) *rr++ = *cs;
+  for (rr=(&w14), cs=w23+6; cs!=w23+7; cs+=1) *rr++ = *cs;
+  w17  = (w13*w14);
+  for (rr=(&w11), cs=w23+18; cs!=w23+19; cs+=1) *rr++ = *cs;
+  for (rr=(&w16), cs=w23+5; cs!=w23+6; cs+=1) *rr++ = *cs;
+  w15  = (w11*w16);
+  w17 -= w15;
+  for (rr=(&w15), cs=w23+4; cs!=w23+5; cs+=1) *rr++ = *cs;
+  w11 *= w15;
+  for (rr=(&w12), cs=w23+16; cs!=w23+17; cs+=1) *rr++ = *cs;
+  w14  = (w12*w14);
+  w11 -= w14;
+  w12 *= w16;
+  w13 *= w15;
+  w12 -= w13;
+  rr=w09;
+  *rr++ = w17;
+  *rr++ = w11;
+  *rr++ = w12;
+  for (i=0, rr=w08, cs=w09; i<3; ++i) (*rr++) += (*cs++);
+  for (i=0, rr=w08, cs=w08; i<3; ++i) (*rr++)  = (w10*(*cs++));
+  for (rr=w18, cs=w23+19; cs!=w23+25; cs+=1) *rr++ = *cs;
+  for (rr=w00, cs=w23+0; cs!=w23+7; cs+=1) *rr++ = *cs;
+  for (rr=w01, cs=w23+7; cs!=w23+13; cs+=1) *rr++ = *cs;
+  for (rr=w02, cs=w23+13; cs!=w23+25; cs+=1) *rr++ = *cs;
+  arg1[0]=w00;
+  arg1[1]=w01;
+  arg1[2]=w02;
+  arg1[3]=w19;
+  arg1[4]=wr20;
+  res1[0]=w24;
+  if (casadi_f6(arg1, res1, iw, w, 0)) return 1;
+  rr=w23;
+  for (i=0, cs=w06; i<3; ++i) *rr++ = *cs++;
+  *rr++ = w07;
+  for (i=0, cs=w08; i<3; ++i) *rr++ = *cs++;
+  for (i=0, cs=w18; i<6; ++i) *rr++ = *cs++;
+  for (i=0, cs=w24; i<12; ++i) *rr++ = *cs++;
+  for (i=0, rr=w25, cs=w23; i<25; ++i) *rr++ = (2.* *cs++ );
+  for (i=0, rr=w22, cs=w25; i<25; ++i) (*rr++) += (*cs++);
+  w07 = 2.;
+  w07  = (w04/w07);
+  for (i=0, rr=w23, cs=w23; i<25; ++i) (*rr++)  = (w07*(*cs++));
+  for (i=0, rr=w23, cr=w03, cs=w23; i<25; ++i) (*rr++)  = ((*cr++)+(*cs++));
+  for (rr=w06, cs=w23+13; cs!=w23+16; cs+=1) *rr++ = *cs;
+  w07 = -5.0000000000000000e-01;
+  for (rr=w08, cs=w23+16; cs!=w23+19; cs+=1) *rr++ = *cs;
+  for (rr=w09, cs=w23+4; cs!=w23+7; cs+=1) *rr++ = *cs;
+  w10 = casadi_dot(3, w08, w09);
+  w07 *= w10;
+  w10 = 5.0000000000000000e-01;
+  for (rr=(&w17), cs=w23+3; cs!=w23+4; cs+=1) *rr++ = *cs;
+  for (i=0, rr=w08, cs=w08; i<3; ++i) (*rr++)  = (w17*(*cs++));
+  for (rr=(&w17), cs=w23+17; cs!=w23+18; cs+=1) *rr++ = *cs;
+  for (rr=(&w11), cs=w23+6; cs!=w23+7; cs+=1) *rr++ = *cs;
+  w12  = (w17*w11);
+  for (rr=(&w13), cs=w23+18; cs!=w23+19; cs+=1) *rr++ = *cs;
+  for (rr=(&w15), cs=w23+5; cs!=w23+6; cs+=1) *rr++ = *cs;
+  w16  = (w13*w15);
+  w12 -= w16;
+  for (rr=(&w16), cs=w23+4; cs!=w23+5; cs+=1) *rr++ = *cs;
+  w13 *= w16;
+  for (rr=(&w14), cs=w23+16; cs!=w23+17; cs+=1) *rr++ = *cs;
+  w11  = (w14*w11);
+  w13 -= w11;
+  w14 *= w15;
+  w17 *= w16;
+  w14 -= w17;
+  rr=w09;
+  *rr++ = w12;
+  *rr++ = w13;
+  *rr++ = w14;
+  for (i=0, rr=w08, cs=w09; i<3; ++i) (*rr++) += (*cs++);
+  for (i=0, rr=w08, cs=w08; i<3; ++i) (*rr++)  = (w10*(*cs++));
+  for (rr=w18, cs=w23+19; cs!=w23+25; cs+=1) *rr++ = *cs;
+  for (rr=w00, cs=w23+0; cs!=w23+7; cs+=1) *rr++ = *cs;
+  for (rr=w01, cs=w23+7; cs!=w23+13; cs+=1) *rr++ = *cs;
+  for (rr=w24, cs=w23+13; cs!=w23+25; cs+=1) *rr++ = *cs;
+  arg1[0]=w00;
+  arg1[1]=w01;
+  arg1[2]=w24;
+  arg1[3]=w19;
+  arg1[4]=wr20;
+  res1[0]=w02;
+  if (casadi_f6(arg1, res1, iw, w, 0)) return 1;
+  rr=w23;
+  for (i=0, cs=w06; i<3; ++i) *rr++ = *cs++;
+  *rr++ = w07;
+  for (i=0, cs=w08; i<3; ++i) *rr++ = *cs++;
+  for (i=0, cs=w18; i<6; ++i) *rr++ = *cs++;
+  for (i=0, cs=w02; i<12; ++i) *rr++ = *cs++;
+  for (i=0, rr=w25, cs=w23; i<25; ++i) *rr++ = (2.* *cs++ );
+  for (i=0, rr=w22, cs=w25; i<25; ++i) (*rr++) += (*cs++);
+  for (i=0, rr=w23, cs=w23; i<25; ++i) (*rr++)  = (w04*(*cs++));
+  for (i=0, rr=w23, cr=w03, cs=w23; i<25; ++i) (*rr++)  = ((*cr++)+(*cs++));
+  for (rr=w06, cs=w23+13; cs!=w23+16; cs+=1) *rr++ = *cs;
+  w04 = -5.0000000000000000e-01;
+  for (rr=w08, cs=w23+16; cs!=w23+19; cs+=1) *rr++ = *cs;
+  for (rr=w09, cs=w23+4; cs!=w23+7; cs+=1) *rr++ = *cs;
+  w07 = casadi_dot(3, w08, w09);
+  w04 *= w07;
+  w07 = 5.0000000000000000e-01;
+  for (rr=(&w10), cs=w23+3; cs!=w23+4; cs+=1) *rr++ = *cs;
+  for (i=0, rr=w08, cs=w08; i<3; ++i) (*rr++)  = (w10*(*cs++));
+  for (rr=(&w10), cs=w23+17; cs!=w23+18; cs+=1) *rr++ = *cs;
+  for (rr=(&w12), cs=w23+6; cs!=w23+7; cs+=1) *rr++ = *cs;
+  w13  = (w10*w12);
+  for (rr=(&w14), cs=w23+18; cs!=w23+19; cs+=1) *rr++ = *cs;
+  for (rr=(&w17), cs=w23+5; cs!=w23+6; cs+=1) *rr++ = *cs;
+  w16  = (w14*w17);
+  w13 -= w16;
+  for (rr=(&w16), cs=w23+4; cs!=w23+5; cs+=1) *rr++ = *cs;
+  w14 *= w16;
+  for (rr=(&w15), cs=w23+16; cs!=w23+17; cs+=1) *rr++ = *cs;
+  w12  = (w15*w12);
+  w14 -= w12;
+  w15 *= w17;
+  w10 *= w16;
+  w15 -= w10;
+  rr=w09;
+  *rr++ = w13;
+  *rr++ = w14;
+  *rr++ = w15;
+  for (i=0, rr=w08, cs=w09; i<3; ++i) (*rr++) += (*cs++);
+  for (i=0, rr=w08, cs=w08; i<3; ++i) (*rr++)  = (w07*(*cs++));
+  for (rr=w18, cs=w23+19; cs!=w23+25; cs+=1) *rr++ = *cs;
+  for (rr=w00, cs=w23+0; cs!=w23+7; cs+=1) *rr++ = *cs;
+  for (rr=w01, cs=w23+7; cs!=w23+13; cs+=1) *rr++ = *cs;
+  for (rr=w02, cs=w23+13; cs!=w23+25; cs+=1) *rr++ = *cs;
+  arg1[0]=w00;
+  arg1[1]=w01;
+  arg1[2]=w02;
+  arg1[3]=w19;
+  arg1[4]=wr20;
+  res1[0]=w24;
+  if (casadi_f6(arg1, res1, iw, w, 0)) return 1;
+  rr=w23;
+  for (i=0, cs=w06; i<3; ++i) *rr++ = *cs++;
+  *rr++ = w04;
+  for (i=0, cs=w08; i<3; ++i) *rr++ = *cs++;
+  for (i=0, cs=w18; i<6; ++i) *rr++ = *cs++;
+  for (i=0, cs=w24; i<12; ++i) *rr++ = *cs++;
+  for (i=0, rr=w22, cs=w23; i<25; ++i) (*rr++) += (*cs++);
+  for (i=0, rr=w22, cs=w22; i<25; ++i) (*rr++)  = (w05*(*cs++));
+  for (i=0, rr=w03, cs=w22; i<25; ++i) (*rr++) += (*cs++);
+  for (rr=w06, cs=w03+0; cs!=w03+3; cs+=1) *rr++ = *cs;
+  casadi_copy(w06, 3, res[0]);
+  for (rr=w26, cs=w03+3; cs!=w03+7; cs+=1) *rr++ = *cs;
+  for (rr=w27, cs=w03+3; cs!=w03+7; cs+=1) *rr++ = *cs;
+  w05 = casadi_norm_2(4, w27);
+  for (i=0, rr=w26; i<4; ++i) (*rr++) /= w05;
+  if (res[0]) casadi_copy(w26, 4, res[0]+3);
+  for (rr=w18, cs=w03+7; cs!=w03+13; cs+=1) *rr++ = *cs;
+  casadi_copy(w18, 6, res[1]);
+  for (rr=w24, cs=w03+13; cs!=w03+25; cs+=1) *rr++ = *cs;
+  casadi_copy(w24, 12, res[2]);
+  casadi_copy(w21, 12, res[3]);
+  return 0;
+}
+
+CASADI_SYMBOL_EXPORT int paper6dof_plant_step_torque(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
+  return casadi_f8(arg, res, iw, w, mem);
+}
+
+CASADI_SYMBOL_EXPORT int paper6dof_plant_step_torque_checkout(void) {
+  return 0;
+}
+
+CASADI_SYMBOL_EXPORT void paper6dof_plant_step_torque_release(int mem) {
+  (void)mem;
+}
+
+CASADI_SYMBOL_EXPORT void paper6dof_plant_step_torque_incref(void) {
+}
+
+CASADI_SYMBOL_EXPORT void paper6dof_plant_step_torque_decref(void) {
+}
+
+CASADI_SYMBOL_EXPORT casadi_int paper6dof_plant_step_torque_n_in(void) { return 6;}
+
+CASADI_SYMBOL_EXPORT casadi_int paper6dof_plant_step_torque_n_out(void) { return 4;}
+
+CASADI_SYMBOL_EXPORT casadi_real paper6dof_plant_step_torque_default_in(casadi_int i) {
+  switch (i) {
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const char* paper6dof_plant_step_torque_name_in(casadi_int i) {
+  switch (i) {
+    case 0: return "qb";
+    case 1: return "theta";
+    case 2: return "nu";
+    case 3: return "tau";
+    case 4: return "h";
+    case 5: return "dt";
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const char* paper6dof_plant_step_torque_name_out(casadi_int i) {
+  switch (i) {
+    case 0: return "qb_next";
+    case 1: return "theta_next";
+    case 2: return "nu_next";
+    case 3: return "dnu";
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const casadi_int* paper6dof_plant_step_torque_sparsity_in(casadi_int i) {
+  switch (i) {
+    case 0: return casadi_s0;
+    case 1: return casadi_s1;
+    case 2: return casadi_s2;
+    case 3: return casadi_s1;
+    case 4: return casadi_s3;
+    case 5: return casadi_s9;
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const casadi_int* paper6dof_plant_step_torque_sparsity_out(casadi_int i) {
+  switch (i) {
+    case 0: return casadi_s0;
+    case 1: return casadi_s1;
+    case 2: return casadi_s2;
+    case 3: return casadi_s2;
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT int paper6dof_plant_step_torque_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 11;
+  if (sz_res) *sz_res = 5;
+  if (sz_iw) *sz_iw = 0;
+  if (sz_w) *sz_w = 548;
+  return 0;
+}
+
+CASADI_SYMBOL_EXPORT int paper6dof_plant_step_torque_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 11*sizeof(const casadi_real*);
+  if (sz_res) *sz_res = 5*sizeof(casadi_real*);
+  if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
+  if (sz_w) *sz_w = 548*sizeof(casadi_real);
   return 0;
 }
 

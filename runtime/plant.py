@@ -1,0 +1,55 @@
+"""The true plant: the free-floating base + arm with the true h*, zero external wrench (Eq. 5, 21).
+
+Per run state on top of an immutable Model. One `step` is one generated RK4 step (the C function
+`<model>_plant_step` or `_plant_step_torque`) with the input held over dt and the quaternion renormalized;
+it also returns the accelerations at the start of the step, which is what an accelerometer/encoder
+pipeline would report for that instant. The run starts at rest (P = 0, L = 0), so the momentum monitor
+reports any drift from zero.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from runtime.model import Model
+
+
+class Plant:
+    """x = (qb, theta, nu), advanced by `step(u)` with u = joint accelerations or torques."""
+
+    def __init__(self, model: Model, h_true: np.ndarray, dt: float, drive: str = "acceleration",
+                 qb0=(0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0), theta0=None):
+        n = model.n
+        ws = model.workspace()
+        self.n, self.dt = n, dt
+        self._step = ws.plant_step if drive == "acceleration" else ws.plant_step_torque
+        self._momentum = ws.momentum
+        qb, theta, nu, u, h, step_dt = self._step.inputs
+        qb[:] = qb0
+        theta[:] = 0.0 if theta0 is None else theta0
+        nu[:] = 0.0
+        h[:] = h_true
+        step_dt[:] = dt
+        self._momentum.inputs[3][:] = h_true
+        self.qb, self.theta, self.nu, self.u = qb, theta, nu, u   # views of the C inputs: the state lives there
+        self.dnu = np.zeros(6 + n)
+
+    def step(self, u: np.ndarray) -> np.ndarray:
+        """Advance one step under input u held over dt; returns dnu at the start of the step (a view)."""
+        self.u[:] = u
+        self._step.call_unchecked()
+        qb_next, theta_next, nu_next, dnu = self._step.outputs
+        self.dnu[:] = dnu
+        self.qb[:] = qb_next
+        self.theta[:] = theta_next
+        self.nu[:] = nu_next
+        return self.dnu
+
+    def momentum(self) -> np.ndarray:
+        """(P, L) of the current state (6,), with the true parameters."""
+        fn = self._momentum
+        fn.inputs[0][:] = self.qb
+        fn.inputs[1][:] = self.theta
+        fn.inputs[2][:] = self.nu
+        fn.call_unchecked()
+        return np.concatenate(fn.outputs)
