@@ -18,6 +18,8 @@ typical use:
   spacecl codegen              regenerate generated/ from every model file
   spacecl codegen --check      fail (exit 1) if generated/ is stale, naming the file
   spacecl build                compile the generated C into the cache and print the library path
+  spacecl simulate scenarios/paper_80pct.toml --out out/paper   one closed-loop run, results and plots
+  spacecl reproduce --out out/reproduce                          the paper's Section 5 runs and a report
 """
 
 
@@ -55,6 +57,24 @@ def _parser() -> argparse.ArgumentParser:
     build.add_argument("models", nargs="*", metavar="MODEL", help="model names (default: every generated model)")
     build.add_argument("--generated", type=Path, default=None, metavar="DIR", help="generated folder (default: generated/)")
     build.set_defaults(run=_build)
+
+    sim = sub.add_parser("simulate", help="run one scenario: summary, time series and plots",
+                         description="Run the closed loop of a scenario file (keys and defaults: scenarios/paper_80pct.toml) "
+                                     "and write DIR/summary.json, DIR/series.npz, DIR/series.csv ('name [unit]' headers) "
+                                     "and PNG plots.")
+    sim.add_argument("scenario", type=Path, metavar="SCENARIO.toml")
+    sim.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder (created)")
+    sim.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    sim.add_argument("--quiet", action="store_true", help="no progress bar")
+    sim.set_defaults(run=_simulate)
+
+    rep = sub.add_parser("reproduce", help="run the paper's Section 5 set and write a report",
+                         description="Run scenarios/paper_80pct, paper_10pct, paper_no_feedback, paper_gradient, "
+                                     "paper_max_min_eig and other_target; write each run to DIR/<name>/ and "
+                                     "DIR/report.md with every claim of Section 5 beside what was measured.")
+    rep.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder (created)")
+    rep.add_argument("--no-series", action="store_true", help="write summaries and plots only (no NPZ/CSV)")
+    rep.set_defaults(run=_reproduce)
     return parser
 
 
@@ -87,6 +107,44 @@ def _build(args) -> int:
         path = build_library(generated / name)
         print(f"{name}: {path} ({time.perf_counter() - start:.1f} s)")
     return 0
+
+
+def _simulate(args) -> int:
+    from runtime.errors import SimulationDiverged
+    from runtime.model import Model
+    from runtime.scenario import load_scenario
+    from runtime.simulation import simulate
+    scenario = load_scenario(args.scenario)
+    model = Model.load(scenario.model)
+    try:
+        result = simulate(model, scenario, progress=not args.quiet)
+    except SimulationDiverged as err:
+        if err.result is not None:
+            err.result.save(args.out)
+            print(f"spacecl simulate: what was logged until then is in {args.out}", file=sys.stderr)
+        raise
+    result.save(args.out)
+    if not args.no_plots:
+        from runtime.report import plot_result
+        plot_result(result, args.out, title=args.scenario.stem)
+    s = result.summary
+    print(f"{args.scenario.stem}: 1 % at {_seconds(s['t_converge'])}, error at {scenario.duration:g} s "
+          f"{s['param_error_final_max']:.2e}, attitude median {s['base_attitude_median_deg']:.2e} deg, "
+          f"max |theta| {max(s['joint_abs_max_rad']):.2f} rad, {s['wall_time_s']:.1f} s; results in {args.out}")
+    return 0
+
+
+def _reproduce(args) -> int:
+    from runtime.reproduce import reproduce
+    claims = reproduce(args.out, write_series=not args.no_series)
+    for claim in claims:
+        print(f"[{'holds' if claim.holds else 'does not hold'}] {claim.claim}: {claim.measured}")
+    print(f"report: {args.out / 'report.md'}")
+    return 0
+
+
+def _seconds(t) -> str:
+    return "never" if t is None else f"{t:.1f} s"
 
 
 if __name__ == "__main__":

@@ -13,7 +13,6 @@ nothing here imports matplotlib.
 
 from __future__ import annotations
 
-import csv
 import json
 import math
 import time
@@ -51,22 +50,21 @@ class SimulationResult:
     parameter_names: tuple[str, ...]
     limits: dict = field(default_factory=dict)
 
-    def save(self, out_dir: str | Path) -> Path:
-        """Write series.npz, series.csv and summary.json (with the scenario and units) into out_dir."""
+    def save(self, out_dir: str | Path, series: bool = True) -> Path:
+        """Write summary.json (with the scenario and units) and, with `series`, series.npz and series.csv."""
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
-        np.savez_compressed(out / "series.npz", h_true=self.h_true, **self.series)
-        with open(out / "series.csv", "w", newline="") as f:
-            writer = csv.writer(f)
-            columns = []
+        if series:
+            np.savez_compressed(out / "series.npz", h_true=self.h_true, **self.series)
+            headers, columns = [], []
             for name, array in self.series.items():
                 flat = array.reshape(len(array), -1)
-                labels = [name] if flat.shape[1] == 1 and array.ndim == 1 else \
-                    [f"{name}[{self._label(name, j)}]" for j in range(flat.shape[1])]
-                columns += [(f"{label} [{UNITS.get(name, '')}]", flat[:, j]) for j, label in enumerate(labels)]
-            writer.writerow([c[0] for c in columns])
-            for row in zip(*(c[1] for c in columns)):
-                writer.writerow([f"{v:.10g}" for v in row])
+                single = array.ndim == 1
+                headers += [f"{name if single else f'{name}[{self._label(name, j)}]'} [{UNITS.get(name, '')}]"
+                            for j in range(flat.shape[1])]
+                columns.append(flat)
+            np.savetxt(out / "series.csv", np.hstack(columns), fmt="%.10g", delimiter=",",
+                       header=",".join(headers), comments="")
         meta = {"summary": self.summary, "scenario": self.scenario, "h_true": self.h_true.tolist(),
                 "parameter_names": list(self.parameter_names), "limits": self.limits, "units": UNITS}
         (out / "summary.json").write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
