@@ -1,0 +1,81 @@
+"""Scenario files: defaults are the paper's, and bad files are refused naming the key (CLI: exit 1, no traceback)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from runtime.cli import main as cli
+from runtime.errors import ModelError, ScenarioError
+from runtime.model import Model
+from runtime.reproduce import SCENARIOS_DIR
+from runtime.scenario import Scenario, load_scenario, scenario_from_dict, truth_parameters
+
+
+def test_defaults_are_the_papers():
+    s = Scenario()
+    assert (s.model, s.duration, s.dt, s.seed, s.steps) == ("paper6dof", 200.0, 0.01, 0, 20000)
+    e, c = s.estimator, s.controller
+    assert (e.law, e.initial, e.stack, e.gamma, e.xi1, e.xi2_threshold, e.p_high, e.p_low) == \
+        ("concurrent", 0.8, "fifo", 1.0, 0.01, 0.001, 20, 1)                      # Eq. (35)-(36)
+    assert (c.k_o1, c.k_o2, c.k_theta1, c.k_theta2, c.xi3, c.xi4) == (5.0, 10.0, 5.0, 10.0, 1e-5, 0.1)  # Eq. (35), (37)
+    assert c.amplitude == math.pi / 4 and c.period == 100.0 and c.prioritization == "pinv" and c.joint_feedback
+
+
+def test_shipped_scenarios_load():
+    paper = load_scenario(SCENARIOS_DIR / "paper_80pct.toml")
+    assert paper == Scenario(truth=paper.truth)          # the file spells out the defaults
+    np.testing.assert_allclose(truth_parameters(paper, Model.load().h_true), Model.load().h_true, rtol=1e-15)
+    for path in sorted(SCENARIOS_DIR.glob("*.toml")):
+        load_scenario(path)
+
+
+@pytest.mark.parametrize("data, message", [
+    ({"dt": 0.0}, r"dt: must be positive, got 0"),
+    ({"dt": -0.01}, r"dt: must be positive"),
+    ({"duration": "long"}, r"duration: must be a finite number"),
+    ({"seed": 1.5}, r"seed: must be an integer"),
+    ({"colour": 1}, r"unknown key\(s\) \['colour'\]"),
+    ({"estimator": {"law": "kalman"}}, r"estimator.law: must be one of \['concurrent', 'gradient'\]"),
+    ({"estimator": {"stack": "lifo"}}, r"estimator.stack: must be one of"),
+    ({"estimator": {"rate": 1}}, r"unknown key\(s\) \['estimator.rate'\]"),
+    ({"estimator": {"capacity": 0}}, r"estimator.capacity: must be positive"),
+    ({"estimator": 3}, r"estimator must be a table"),
+    ({"controller": {"joint_feedback": "yes"}}, r"controller.joint_feedback: must be true or false"),
+    ({"controller": {"prioritization": "magic"}}, r"controller.prioritization: must be one of"),
+    ({"truth": {"com": [0.1, 0.2]}}, r"truth.com: must be a list of 3 numbers"),
+    ({"truth": {"inertia": [1, 2, 3]}}, r"truth.inertia: must be a list of 6 numbers"),
+    ({"truth": {"mass": -30.0}}, r"truth.mass: must be positive"),
+    ({"measurement": {"state_noise": -1.0}}, r"measurement.state_noise: must not be negative"),
+])
+def test_refusals_name_the_key(data, message):
+    with pytest.raises(ScenarioError, match=message):
+        scenario_from_dict(data, where="s.toml")
+
+
+def test_non_physical_truth_inertia_is_refused():
+    scenario = scenario_from_dict({"truth": {"inertia": [1.0, 0, 0, 1.0, 0, 5.0]}}, where="s.toml")
+    with pytest.raises(ScenarioError, match=r"truth.inertia: breaks the triangle inequality"):
+        truth_parameters(scenario, Model.load().h_true)
+
+
+def test_cli_refuses_bad_files_without_traceback(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("duration = [\n")
+    assert cli(["simulate", str(bad), "--out", str(tmp_path / "o")]) == 1
+    assert "not valid TOML" in capsys.readouterr().err
+    bad.write_text('model = "paper7dof"\n')
+    assert cli(["simulate", str(bad), "--out", str(tmp_path / "o")]) == 1
+    assert "unknown model 'paper7dof'" in capsys.readouterr().err
+    bad.write_text('[estimator]\nlaw = "kalman"\n')
+    assert cli(["simulate", str(bad), "--out", str(tmp_path / "o")]) == 1
+    assert "estimator.law" in capsys.readouterr().err
+    assert cli(["simulate", str(tmp_path / "missing.toml"), "--out", str(tmp_path / "o")]) == 1
+    assert "no such scenario file" in capsys.readouterr().err
+
+
+def test_unknown_model_is_a_model_error():
+    with pytest.raises(ModelError, match="unknown model"):
+        Model.load("nope")

@@ -1,0 +1,132 @@
+"""Closed-loop runs, as short as they can be and still mean something; the 200 s runs live in
+`spacecl reproduce` (docs/reproduce/report.md)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from runtime.cli import main as cli
+from runtime.errors import SimulationDiverged
+from runtime.scenario import Scenario
+from runtime.simulation import SimulationResult, simulate
+
+TIMING_KEYS = {"wall_time_s", "controller_step_us_median", "controller_step_us_p99", "time_share"}
+TIMING_SERIES = {"controller_us", "estimator_us", "plant_us"}
+
+
+@pytest.fixture(scope="module")
+def runs(paper_model):
+    """The 30 s runs several tests read (about half a second each)."""
+    base = Scenario(duration=30.0)
+    return {
+        "paper": simulate(paper_model, base),
+        "gradient": simulate(paper_model, base.replace(estimator={"law": "gradient"})),
+        "no_feedback": simulate(paper_model, base.replace(controller={"joint_feedback": False})),
+    }
+
+
+def test_identification_model_holds_along_the_closed_loop(runs):
+    s = runs["paper"].summary
+    assert s["regressor_residual_max"] <= 1e-6          # Psi h* = z, relative, noise-free
+    assert s["momentum_drift_max"] <= 1e-8              # from rest: P = L = 0 throughout (N s, N m s)
+
+
+def test_concurrent_learning_converges_and_beats_the_gradient_law(runs):
+    cl, grad = runs["paper"].summary, runs["gradient"].summary
+    assert cl["t_converge"] is not None and cl["t_converge"] <= 30.0
+    assert grad["t_converge"] is None or grad["t_converge"] >= 2 * cl["t_converge"]
+    assert grad["param_error_final_max"] >= 10 * cl["param_error_final_max"]
+    assert cl["lambda_min_theta_min"] == 0.0 and np.nanmin(runs["paper"].series["lambda_min"][100:-1]) > 0.0
+
+
+def test_base_attitude_stays_still(runs):
+    s = runs["paper"].summary
+    assert s["base_attitude_median_deg"] <= 2e-4
+    assert s["base_attitude_frac_below_2e-4deg"] >= 0.5
+    assert s["base_attitude_max_after_10s_deg"] <= 0.05
+
+
+def test_joint_feedback_prevents_drift(runs):
+    assert max(runs["paper"].summary["joint_abs_max_rad"]) < 2.5
+    assert max(runs["no_feedback"].summary["joint_abs_max_rad"]) > 5.0
+
+
+def test_max_min_eig_stack_converges_within_20s(paper_model):
+    s = simulate(paper_model, Scenario(duration=20.0).replace(estimator={"stack": "max_min_eig"})).summary
+    assert s["t_converge"] is not None and s["t_converge"] <= 20.0
+
+
+def test_other_target_is_identified(paper_model):
+    scenario = Scenario(duration=60.0).replace(truth={"mass": 80.0, "com": (0.1, -0.2, 0.6),
+                                                      "inertia": (40.0, 2.0, -1.5, 35.0, 0.8, 30.0)},
+                                               estimator={"initial": 0.5})
+    result = simulate(paper_model, scenario)
+    assert result.h_true[0] == 1 / 80.0
+    assert result.summary["t_converge"] is not None
+    assert result.summary["regressor_residual_max"] <= 1e-6
+
+
+def test_torque_drive_runs_the_same_loop(paper_model):
+    result = simulate(paper_model, Scenario(duration=10.0, drive="torque"))
+    s = result.summary
+    assert np.isfinite(result.series["h"]).all() and s["momentum_drift_max"] <= 1e-8
+    assert s["param_error_final_max"] < 0.05 and s["base_attitude_max_after_10s_deg"] is not None
+
+
+def deterministic_part(result: SimulationResult):
+    summary = {k: v for k, v in result.summary.items() if k not in TIMING_KEYS}
+    series = {k: v for k, v in result.series.items() if k not in TIMING_SERIES}
+    return summary, series
+
+
+@pytest.mark.parametrize("noise", [0.0, 1e-6])
+def test_same_scenario_and_seed_give_identical_results(paper_model, noise):
+    scenario = Scenario(duration=3.0).replace(measurement={"state_noise": noise, "accel_noise": 10 * noise})
+    (s1, x1), (s2, x2) = (deterministic_part(simulate(paper_model, scenario)) for _ in range(2))
+    assert json.dumps(s1, sort_keys=True) == json.dumps(s2, sort_keys=True)
+    for name in x1:
+        np.testing.assert_array_equal(x1[name], x2[name], err_msg=name)
+    if noise:
+        s3, _ = deterministic_part(simulate(paper_model, scenario.replace(seed=1)))
+        assert s3["h_final"] != s1["h_final"]
+
+
+def test_divergence_stops_with_a_clear_error_and_keeps_the_log(paper_model, tmp_path, capsys):
+    unstable = Scenario(duration=20.0).replace(controller={"k_theta1": 1e4, "k_theta2": 1e8})
+    with pytest.raises(SimulationDiverged, match=r"paper6dof: the run diverged \(non-finite state or estimate at t = ") as err:
+        simulate(paper_model, unstable)
+    partial = err.value.result
+    assert 1 < len(partial.series["t"]) < unstable.steps
+    assert np.isfinite(partial.series["theta"][:-1]).all()
+    path = tmp_path / "unstable.toml"
+    path.write_text("duration = 20.0\n[controller]\nk_theta1 = 1e4\nk_theta2 = 1e8\n")
+    assert cli(["simulate", str(path), "--out", str(tmp_path / "out"), "--quiet"]) == 1
+    assert "the run diverged" in capsys.readouterr().err
+    assert SimulationResult.load(tmp_path / "out").series["t"].size == len(partial.series["t"])
+
+
+def test_save_load_and_cli_outputs(paper_model, tmp_path):
+    path = tmp_path / "short.toml"
+    path.write_text("duration = 2.0\n")
+    assert cli(["simulate", str(path), "--out", str(tmp_path / "run"), "--quiet"]) == 0
+    out = tmp_path / "run"
+    for name in ("summary.json", "series.npz", "series.csv", "parameters.png", "parameter_errors.png",
+                 "auxiliary.png", "lambda_min.png", "base_attitude.png", "joints.png"):
+        assert (out / name).is_file(), name
+    header = (out / "series.csv").read_text().splitlines()[0].split(",")
+    assert header[0] == "t [s]" and "h[inv_mass] [mixed (see parameter_units)]" in header
+    assert "attitude_deg [deg]" in header and "theta[5] [rad]" in header
+    loaded = SimulationResult.load(out)
+    rows = np.loadtxt(out / "series.csv", delimiter=",", skiprows=1)
+    assert rows.shape == (201, len(header))
+    np.testing.assert_allclose(rows[:, 0], loaded.series["t"])
+    summary = json.loads((out / "summary.json").read_text())["summary"]
+    for key in ("t_converge", "t_converge_5pct", "t_converge_01pct", "param_error_final", "base_attitude_max_deg",
+                "base_attitude_max_after_10s_deg", "base_attitude_median_deg", "base_attitude_frac_below_2e-4deg",
+                "joint_abs_max_rad", "joint_limit_violation_max_rad", "joint_rate_violation_max",
+                "joint_accel_violation_max", "lambda_min_theta_min", "momentum_drift_max", "wall_time_s"):
+        assert key in summary, key
+    assert len(summary["param_error_final"]) == 10 and len(summary["joint_abs_max_rad"]) == 6
