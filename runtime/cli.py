@@ -74,6 +74,8 @@ def _parser() -> argparse.ArgumentParser:
                                      "DIR/report.md with every claim of Section 5 beside what was measured.")
     rep.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder (created)")
     rep.add_argument("--no-series", action="store_true", help="write summaries and plots only (no NPZ/CSV)")
+    rep.add_argument("--duration", type=float, default=None, metavar="S",
+                     help="simulate S seconds instead of the scenarios' 200 (a quick look; the claims need 200)")
     rep.set_defaults(run=_reproduce)
     return parser
 
@@ -136,7 +138,7 @@ def _simulate(args) -> int:
 
 def _reproduce(args) -> int:
     from runtime.reproduce import reproduce
-    claims = reproduce(args.out, write_series=not args.no_series)
+    claims = reproduce(args.out, write_series=not args.no_series, duration=args.duration)
     for claim in claims:
         print(f"[{'holds' if claim.holds else 'does not hold'}] {claim.claim}: {claim.measured}")
     print(f"report: {args.out / 'report.md'}")

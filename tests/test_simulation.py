@@ -130,3 +130,17 @@ def test_save_load_and_cli_outputs(paper_model, tmp_path):
                 "joint_accel_violation_max", "lambda_min_theta_min", "momentum_drift_max", "wall_time_s"):
         assert key in summary, key
     assert len(summary["param_error_final"]) == 10 and len(summary["joint_abs_max_rad"]) == 6
+
+
+def test_reproduce_writes_the_report(tmp_path, capsys):
+    """The whole `spacecl reproduce` pipeline on 3 s runs (the committed report uses 200 s)."""
+    assert cli(["reproduce", "--out", str(tmp_path), "--duration", "3", "--no-series"]) == 0
+    report = (tmp_path / "report.md").read_text()
+    claims = json.loads((tmp_path / "claims.json").read_text())
+    assert len(claims) == 12 and all(set(c) == {"source", "claim", "measured", "holds"} for c in claims)
+    for name in ("paper_80pct", "paper_10pct", "paper_no_feedback", "paper_gradient", "paper_max_min_eig",
+                 "other_target"):
+        assert f"![parameter_errors]({name}/parameter_errors.png)" in report
+        assert (tmp_path / name / "parameter_errors.png").is_file() and (tmp_path / name / "summary.json").is_file()
+        assert not (tmp_path / name / "series.csv").exists()
+    assert "3 s, the scenario files" in report and "holds" in capsys.readouterr().out
