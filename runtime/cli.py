@@ -20,6 +20,7 @@ typical use:
   spacecl build                compile the generated C into the cache and print the library path
   spacecl simulate scenarios/paper_80pct.toml --out out/paper   one closed-loop run, results and plots
   spacecl reproduce --out out/reproduce                          the paper's Section 5 runs and a report
+  spacecl compare scenarios/paper_80pct.toml --out out/compare   pseudoinverse against bounded QP
 """
 
 
@@ -77,6 +78,15 @@ def _parser() -> argparse.ArgumentParser:
     rep.add_argument("--duration", type=float, default=None, metavar="S",
                      help="simulate S seconds instead of the scenarios' 200 (a quick look; the claims need 200)")
     rep.set_defaults(run=_reproduce)
+
+    cmp_ = sub.add_parser("compare", help="run a scenario with the pseudoinverse and with the bounded QP",
+                          description="Run SCENARIO twice, with prioritization 'pinv' (Eq. 32-33) and 'qp' (bounded "
+                                      "QP, Clarabel), same seed, truth and estimator; write DIR/pinv/, DIR/qp/, "
+                                      "DIR/comparison.md, DIR/comparison.json and overlay plots.")
+    cmp_.add_argument("scenario", type=Path, metavar="SCENARIO.toml")
+    cmp_.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder (created)")
+    cmp_.add_argument("--quiet", action="store_true", help="no progress bars")
+    cmp_.set_defaults(run=_compare)
     return parser
 
 
@@ -142,6 +152,14 @@ def _reproduce(args) -> int:
     for claim in claims:
         print(f"[{'holds' if claim.holds else 'does not hold'}] {claim.claim}: {claim.measured}")
     print(f"report: {args.out / 'report.md'}")
+    return 0
+
+
+def _compare(args) -> int:
+    from runtime.reproduce import compare
+    from runtime.scenario import load_scenario
+    compare(load_scenario(args.scenario), args.out, progress=not args.quiet, label=args.scenario.stem)
+    print((args.out / "comparison.md").read_text())
     return 0
 
 

@@ -29,6 +29,7 @@ import numpy as np
 from scipy.linalg import lapack
 
 from runtime.model import Model
+from runtime.qp import BoundedQP
 from runtime.scenario import ControllerConfig
 
 
@@ -36,9 +37,11 @@ class Command(NamedTuple):
     """One control step: the joint-acceleration command and what the logs keep of it."""
 
     ddtheta: np.ndarray
-    sigma_min: float        # smallest singular value of Hbmo_hat
+    sigma_min: float        # smallest singular value of Hbmo_hat (NaN when the QP solved the step)
     damped: bool            # the pseudoinverse was damped this step
     hbo_indefinite: bool    # Hbo_hat had a negative eigenvalue (Lambda_2 active)
+    slack: float            # QP: attitude-task violation (0 with "pinv")
+    fallback: bool          # QP: Clarabel did not solve, the pseudoinverse law was used
 
 
 def attitude_error(q, q_d) -> np.ndarray:
@@ -82,6 +85,9 @@ class ReactionlessController:
         self._attitude = model.workspace().attitude_dynamics
         self._dw_prev = np.zeros(3)
         self._K1, self._K2 = config.k_o1, config.k_o2
+        self._qp = BoundedQP(model.n, model.limits, dt, config.qp_slack_weight, config.qp_max_iter,
+                             config.qp_braking) \
+            if config.prioritization == "qp" else None
         theta_d, dtheta_d, ddtheta_d = self.reference(np.arange(steps + 1) * dt)   # on the run's time grid
         # Eq. (30) split into what depends on time only and the feedback: bound = feedforward - k1 dtheta - k2 theta
         self._feedforward = ddtheta_d + (config.k_theta1 * dtheta_d + config.k_theta2 * theta_d
@@ -145,12 +151,18 @@ class ReactionlessController:
         return self._feedforward[k] - (cfg.k_theta1 * dtheta + cfg.k_theta2 * theta)
 
     def command(self, k: int, qb, theta, nu, h_hat) -> Command:
-        """ddtheta_c of Eq. (32)-(33) at step k of the run."""
+        """ddtheta_c at step k of the run: Eq. (32)-(33), or the bounded QP (falling back to Eq. 32)."""
         Hbmo, b, indefinite = self.attitude_task(qb, theta, nu, h_hat)
-        pinv, sigma, damped = damped_pinv(Hbmo, self.config.sigma_min)
         bound = self.joint_task(k, theta, nu[6:])
+        fallback = False
+        if self._qp is not None:
+            step = self._qp.solve(Hbmo, b, bound, theta, nu[6:])
+            if step is not None:
+                return Command(step.ddtheta, math.nan, False, indefinite, step.slack, False)
+            fallback = True
+        pinv, sigma, damped = damped_pinv(Hbmo, self.config.sigma_min)
         ddtheta = bound + pinv @ (b - Hbmo @ bound)       # = ddtheta_att + (E - Hbmo^+ Hbmo) ddtheta_bound
-        return Command(ddtheta, sigma, damped, indefinite)
+        return Command(ddtheta, sigma, damped, indefinite, 0.0, fallback)
 
     def observe(self, dnu: np.ndarray) -> None:
         """Keep the measured base angular acceleration for the next step's ds."""

@@ -5,7 +5,6 @@ Everything here reads results; nothing runs a simulation except `reproduce`, whi
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import matplotlib
@@ -28,10 +27,7 @@ def plot_result(result: SimulationResult, out_dir: str | Path, title: str = "") 
     for name, (paint, caption) in PLOTS.items():
         fig = paint(result)
         fig.suptitle(f"{title}: {caption}" if title else caption)
-        path = out / f"{name}.png"
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-        paths.append(path)
+        paths.append(_save(fig, out / f"{name}.png"))
     return paths
 
 
@@ -107,8 +103,6 @@ def _joints(r: SimulationResult):
     return fig
 
 
-def write_json(path: Path, data) -> None:
-    path.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
 
 
 PLOTS = {
@@ -119,3 +113,84 @@ PLOTS = {
     "base_attitude": (_base_attitude, "base attitude deviation from the initial attitude"),
     "joints": (_joints, "joint angles and the position limits (dashed)"),
 }
+
+
+COMPARISON_ROWS = (   # (label, summary key, format); a list-valued key shows its maximum
+    ("position limit: max excess (rad)", "joint_limit_violation_max_rad", ".2e"),
+    ("position limit: time outside (s)", "joint_time_outside_position_s", ".2f"),
+    ("rate limit: max excess (rad/s)", "joint_rate_violation_max", ".2e"),
+    ("rate limit: time outside (s)", "joint_time_outside_rate_s", ".2f"),
+    ("acceleration limit: max excess (rad/s^2)", "joint_accel_violation_max", ".2e"),
+    ("acceleration limit: time outside (s)", "joint_time_outside_accel_s", ".2f"),
+    ("joint range: max abs angle (rad)", "joint_abs_max_rad", ".3f"),
+    ("base attitude: max (deg)", "base_attitude_max_deg", ".2e"),
+    ("base attitude: max after 10 s (deg)", "base_attitude_max_after_10s_deg", ".2e"),
+    ("base attitude: median (deg)", "base_attitude_median_deg", ".2e"),
+    ("base attitude: fraction below 2e-4 deg", "base_attitude_frac_below_2e-4deg", ".3f"),
+    ("identification: all errors below 5 % from (s)", "t_converge_5pct", ".1f"),
+    ("identification: all errors below 1 % from (s)", "t_converge", ".1f"),
+    ("identification: all errors below 0.1 % from (s)", "t_converge_01pct", ".1f"),
+    ("identification: largest final error", "param_error_final_max", ".2e"),
+    ("QP slack: max", "qp_slack_max", ".2e"),
+    ("QP fallbacks to the pseudoinverse", "qp_fallbacks", "d"),
+    ("controller step: median (us)", "controller_step_us_median", ".0f"),
+    ("controller step: p99 (us)", "controller_step_us_p99", ".0f"),
+    ("wall time (s)", "wall_time_s", ".1f"),
+)
+
+
+def comparison(results: dict[str, SimulationResult]) -> tuple[str, dict]:
+    """(Markdown table, JSON-ready dict) of the same scenario run with each prioritization."""
+    names = list(results)
+    data = {label: {name: _value(results[name].summary.get(key)) for name in names}
+            for label, key, _ in COMPARISON_ROWS}
+    lines = ["| metric | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    for label, key, spec in COMPARISON_ROWS:
+        cells = ["never" if data[label][n] is None and key.startswith("t_converge") else
+                 "n/a" if data[label][n] is None else format(data[label][n], spec) for n in names]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n", data
+
+
+def _value(v):
+    return max(v) if isinstance(v, list) else v
+
+
+def plot_comparison(results: dict[str, SimulationResult], out_dir: str | Path) -> list[Path]:
+    """Overlay plots of the runs: joint angles and rates against their limits, base attitude, largest error."""
+    out = Path(out_dir)
+    paths = []
+    for name, channel, limit_key, ylabel in (("joints_overlay", "theta", "position", "theta [rad]"),
+                                             ("rates_overlay", "dtheta", "rate", "dtheta [rad/s]")):
+        fig, axes = _figure(1, len(results), size=(7 * len(results), 4.5), sharey=True, squeeze=False)
+        for ax, (run, r) in zip(axes[0], results.items()):
+            for i in range(r.series[channel].shape[1]):
+                ax.plot(r.series["t"], r.series[channel][:, i], lw=0.9, label=f"joint {i + 1}")
+            for limit in sorted(set(r.limits.get(limit_key, []))):
+                ax.axhline(limit, color="k", ls="--", lw=0.8)
+                ax.axhline(-limit, color="k", ls="--", lw=0.8)
+            ax.set(title=run, xlabel="t [s]", ylabel=ylabel)
+            ax.grid(alpha=0.3)
+        axes[0][0].legend(ncol=3, fontsize=8)
+        fig.suptitle(f"{ylabel.split()[0]} and the limits (dashed)")
+        paths.append(_save(fig, out / f"{name}.png"))
+    for name, channel, ylabel, reduce in (("attitude_overlay", "attitude_deg", "base attitude deviation [deg]", None),
+                                          ("error_overlay", "param_error", "largest parameter error", np.max)):
+        fig, ax = _figure()
+        for run, r in results.items():
+            values = r.series[channel] if reduce is None else reduce(r.series[channel], axis=1)
+            ax.semilogy(r.series["t"], np.maximum(values, 1e-12), lw=0.9, label=run)
+        ax.axhline(ATTITUDE_THRESHOLD_DEG if reduce is None else 0.01, color="k", ls="--", lw=0.8)
+        ax.set(xlabel="t [s]", ylabel=ylabel)
+        ax.legend()
+        ax.grid(alpha=0.3, which="both")
+        fig.suptitle(ylabel)
+        paths.append(_save(fig, out / f"{name}.png"))
+    return paths
+
+
+def _save(fig, path: Path) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -54,7 +54,7 @@ class EstimatorConfig:
 class ControllerConfig:
     """Adaptive reactionless control Eq. (19)-(33) with the gains of Eq. (35)-(37)."""
 
-    prioritization: str = "pinv"     # "pinv" (Eq. 32-33)
+    prioritization: str = "pinv"     # "pinv" (Eq. 32-33) or "qp" (bounded QP, runtime/qp.py)
     joint_feedback: bool = True      # false: the null-space task is the reference acceleration alone (Figs. 9-10)
     k_o1: float = 5.0
     k_o2: float = 10.0
@@ -66,6 +66,9 @@ class ControllerConfig:
     period: float = 100.0            # T_i = period / i (s)
     sigma_min: float = 1e-2          # Hbmo singular value below which the pseudoinverse is damped (kg m^2)
     inv_mass_floor: float = 1e-4     # 1/m used by the controller is at least this (1/kg)
+    qp_slack_weight: float = 1e5     # weight of the L1 slack on the attitude task (units of 1/b)
+    qp_max_iter: int = 50            # Clarabel iteration limit; beyond it the step falls back to "pinv"
+    qp_braking: float = 0.5          # braking curve deceleration, as a fraction of the acceleration limit
 
 
 @dataclass(frozen=True)
@@ -102,11 +105,12 @@ _CHOICES = {
     "estimator.stack": ("fifo", "max_min_eig"),
     "estimator.select": ("farthest", "recent"),
     "estimator.xi2_norm": ("relative", "absolute"),
-    "controller.prioritization": ("pinv",),
+    "controller.prioritization": ("pinv", "qp"),
 }
 _POSITIVE = {"duration", "dt", "estimator.capacity", "estimator.gamma", "estimator.p_high", "estimator.p_low",
              "controller.k_o1", "controller.k_o2", "controller.k_theta1", "controller.k_theta2", "controller.xi3",
              "controller.xi4", "controller.period", "controller.sigma_min", "controller.inv_mass_floor",
+             "controller.qp_slack_weight", "controller.qp_max_iter", "controller.qp_braking",
              "truth.mass"}
 _NON_NEGATIVE = {"estimator.xi1", "estimator.xi2_threshold", "measurement.state_noise", "measurement.accel_noise",
                  "controller.amplitude", "estimator.initial"}

@@ -29,12 +29,14 @@ from runtime.plant import Plant
 from runtime.scenario import Scenario, truth_parameters
 
 ATTITUDE_THRESHOLD_DEG = 2e-4     # the paper's "less than 0.0002 deg most of the time"
+LIMIT_TOL = {"position": 1e-4, "rate": 1e-6, "acceleration": 1e-6}   # "outside a limit" means beyond it by more
 
 UNITS = {
     "t": "s", "h": "mixed (see parameter_units)", "h_bar": "1", "d": "mixed", "param_error": "1",
     "lambda_min": "1", "p_used": "1", "xi2": "1", "attitude_deg": "deg", "qb": "m | 1", "theta": "rad",
     "dtheta": "rad/s", "ddtheta_cmd": "rad/s^2", "dw_b": "rad/s^2", "momentum": "N s | N m s",
     "regressor_residual": "1", "sigma_min": "kg m^2", "damped": "1", "hbo_indefinite": "1",
+    "qp_slack": "N m", "qp_fallback": "1",
     "controller_us": "us", "estimator_us": "us", "plant_us": "us",
 }
 
@@ -125,7 +127,7 @@ def simulate(model: Model, scenario: Scenario, progress: bool = False) -> Simula
             info = estimator.update(z, Psi)
             log.ddtheta[k], log.dnu[k], log.d[k], log.z[k], log.Psi[k] = cmd.ddtheta, dnu, info.d, z, Psi
             log.scalars[k] = (info.lambda_min, info.p_used, info.xi2, cmd.sigma_min, cmd.damped, cmd.hbo_indefinite,
-                              toc - tic, clock() - tac, tac - toc)
+                              cmd.slack, cmd.fallback, toc - tic, clock() - tac, tac - toc)
             if not math.isfinite(float(estimator.h.sum()) + float(plant.nu.sum())):   # a NaN anywhere reaches nu
                 raise FloatingPointError(f"non-finite state or estimate at t = {(k + 1) * dt:.4g} s")
             if bar is not None and k % 100 == 0:
@@ -164,8 +166,8 @@ def _progress(steps: int, enabled: bool):
     return tqdm(total=steps, unit="step", unit_scale=True, desc="simulate", leave=False)
 
 
-_SCALARS = ("lambda_min", "p_used", "xi2", "sigma_min", "damped", "hbo_indefinite", "controller_us",
-            "estimator_us", "plant_us")
+_SCALARS = ("lambda_min", "p_used", "xi2", "sigma_min", "damped", "hbo_indefinite", "qp_slack", "qp_fallback",
+            "controller_us", "estimator_us", "plant_us")
 
 
 class _Log:
@@ -246,6 +248,10 @@ def _summary(s: dict, model: Model, scenario: Scenario, wall: float) -> dict:
     def excess(values, limit):
         return float(np.nanmax(np.maximum(np.abs(values) - limit, 0.0))) if len(values) else 0.0
 
+    def outside(values, limit, tol):
+        """Seconds during which some joint is beyond its limit by more than tol."""
+        return float(np.sum((np.abs(values) > limit + tol).any(axis=1)) * scenario.dt)
+
     step_rows = ~np.isnan(s["controller_us"])
     return {
         "t_converge": time_within(t, err, 0.01),
@@ -262,10 +268,15 @@ def _summary(s: dict, model: Model, scenario: Scenario, wall: float) -> dict:
         "joint_limit_violation_max_rad": excess(s["theta"], lim.position),
         "joint_rate_violation_max": excess(s["dtheta"], lim.rate),
         "joint_accel_violation_max": excess(s["ddtheta_cmd"][step_rows], lim.acceleration),
+        "joint_time_outside_position_s": outside(s["theta"], lim.position, LIMIT_TOL["position"]),
+        "joint_time_outside_rate_s": outside(s["dtheta"], lim.rate, LIMIT_TOL["rate"]),
+        "joint_time_outside_accel_s": outside(s["ddtheta_cmd"][step_rows], lim.acceleration, LIMIT_TOL["acceleration"]),
         "lambda_min_theta_min": float(np.nanmin(s["lambda_min"])) if step_rows.any() else None,
         "momentum_drift_max": float(np.abs(s["momentum"] - s["momentum"][0]).max()),
         "regressor_residual_max": float(np.nanmax(s["regressor_residual"])) if step_rows.any() else None,
         "pinv_damped_steps": int(np.nansum(s["damped"])),
+        "qp_slack_max": float(np.nanmax(s["qp_slack"])) if step_rows.any() else None,
+        "qp_fallbacks": int(np.nansum(s["qp_fallback"])),
         "hbo_indefinite_steps": int(np.nansum(s["hbo_indefinite"])),
         "controller_step_us_median": float(np.nanmedian(s["controller_us"])) if step_rows.any() else None,
         "controller_step_us_p99": float(np.nanpercentile(s["controller_us"], 99)) if step_rows.any() else None,
