@@ -22,6 +22,7 @@ VARIANTS = {
     "max_min_eig stack": {"estimator": {"stack": "max_min_eig"}},
     "gradient law": {"estimator": {"law": "gradient"}},
     "torque drive": {"drive": "torque"},
+    "QP prioritization": {"controller": {"prioritization": "qp"}},
 }
 
 
