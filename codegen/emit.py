@@ -34,6 +34,11 @@ _WRAPPER = re.compile(r"(static int casadi_f\d+\(const casadi_real\*\* arg, casa
                       r"casadi_int\* iw, casadi_real\* w, int mem\) \{\n)")
 _RELEASE = re.compile(r"(CASADI_SYMBOL_EXPORT void \w+_release\(int mem\) \{\n)")
 _CLOSING = '#ifdef __cplusplus\n} /* extern "C" */\n#endif\n'
+# The single-precision variant: every libm call to its f form, every floating literal to a float literal.
+_LIBM_CALL = re.compile(r"\b(sin|cos|tan|asin|acos|atan|atan2|sinh|cosh|tanh|exp|log|log10|pow|sqrt|fabs|fmin|fmax|"
+                        r"floor|ceil|fmod|erf|copysign)\(")
+_FLOAT_LITERAL = re.compile(r"(?<![\w.])(\d+\.\d*(?:[eE][+-]?\d+)?|\d+[eE][+-]?\d+|\.\d+(?:[eE][+-]?\d+)?)(?![\w.])")
+_REAL_TYPEDEF = "#define casadi_real double\n"
 
 
 def model_files() -> list[Path]:
@@ -50,7 +55,9 @@ def render(spec: ModelSpec, source: str) -> dict[str, bytes]:
     c_text = _append_before_closing(banner + c_text,
                                     f'CASADI_SYMBOL_EXPORT {hash_fn} {{ return "{spec.model_hash}"; }}\n\n')
     h_text = _append_before_closing(banner + h_text, f"{hash_fn};\n")
-    files = {f"{spec.name}.c": c_text.encode(), f"{spec.name}.h": h_text.encode()}
+    files = {f"{spec.name}.c": c_text.encode(), f"{spec.name}.h": h_text.encode(),
+             f"float/{spec.name}.c": _single_precision(c_text).encode(),
+             f"float/{spec.name}.h": _single_precision(h_text).encode()}
     manifest = _manifest(model, source, files)
     files["manifest.json"] = (json.dumps(manifest, indent=2, sort_keys=True) + "\n").encode()
     files["README.md"] = _readme(model, manifest).encode()
@@ -60,13 +67,18 @@ def render(spec: ModelSpec, source: str) -> dict[str, bytes]:
 def write(spec: ModelSpec, source: str, out_dir: Path = GENERATED_DIR) -> Path:
     """Write generated/<model>/ (removing files that generation no longer makes); returns the folder."""
     folder = Path(out_dir) / spec.name
-    folder.mkdir(parents=True, exist_ok=True)
     files = render(spec, source)
-    for stale in sorted(set(p.name for p in folder.iterdir() if p.is_file()) - set(files)):
+    for stale in sorted(_present(folder) - set(files)):
         (folder / stale).unlink()
     for name, data in files.items():
+        (folder / name).parent.mkdir(parents=True, exist_ok=True)
         (folder / name).write_bytes(data)
     return folder
+
+
+def _present(folder: Path) -> set[str]:
+    """Files below folder, as posix paths relative to it."""
+    return {p.relative_to(folder).as_posix() for p in folder.rglob("*") if p.is_file()} if folder.is_dir() else set()
 
 
 def check(spec: ModelSpec, source: str, out_dir: Path = GENERATED_DIR) -> None:
@@ -76,7 +88,7 @@ def check(spec: ModelSpec, source: str, out_dir: Path = GENERATED_DIR) -> None:
     fix = "run `spacecl codegen` and commit generated/"
     if not folder.is_dir():
         raise StaleGeneratedError(f"{folder}: missing; {fix}")
-    extra = sorted(set(p.name for p in folder.iterdir() if p.is_file()) - set(files))
+    extra = sorted(_present(folder) - set(files))
     if extra:
         raise StaleGeneratedError(f"{folder / extra[0]}: not made by codegen any more; {fix}")
     for name, data in files.items():
@@ -109,6 +121,16 @@ def _casadi_sources(model: symbolic.SymbolicModel) -> tuple[str, str]:
     c_text = _substitute(_WRAPPER, r"\1  (void)iw; (void)w; (void)mem;\n", c_text, len(model.functions))
     c_text = _substitute(_RELEASE, r"\1  (void)mem;\n", c_text, len(model.functions))
     return c_text, h_text
+
+
+def _single_precision(text: str) -> str:
+    """The same C in single precision: float typedef, f-suffixed libm calls and literals (CasADi's own
+    `casadi_real` option changes only the typedef, so a float build would still compute in double)."""
+    if _REAL_TYPEDEF not in text:
+        raise RuntimeError(f"CasADi {ca.__version__} output has no '{_REAL_TYPEDEF.strip()}'; update codegen/emit.py")
+    text = text.replace(_REAL_TYPEDEF, "#define casadi_real float\n")
+    text = _LIBM_CALL.sub(lambda m: f"{m.group(1)}f(", text)
+    return _FLOAT_LITERAL.sub(lambda m: m.group(1) + "f", text)
 
 
 def _substitute(pattern: re.Pattern, replacement: str, text: str, expected: int) -> str:

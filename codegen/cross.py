@@ -1,0 +1,142 @@
+"""Cross-builds of generated/<model>/ for Cortex-M and runs under QEMU (mps2-an386, mps2-an500).
+
+The bare-metal harness lives in embedded/ (start-up, linker script, semihosting). `harness_source` writes
+a main() that evaluates every generated function on fixed inputs and prints each output's raw bits in
+hex; `run` builds it for a board and a precision, runs it in QEMU and parses what it printed.
+"""
+
+from __future__ import annotations
+
+import shutil
+import struct
+import subprocess
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from codegen.emit import GENERATED_DIR, PACKAGE_ROOT
+
+EMBEDDED_DIR = PACKAGE_ROOT / "embedded"
+GCC, QEMU = "arm-none-eabi-gcc", "qemu-system-arm"
+# -ffp-contract pinned: no FMA contraction, so the M7 double build computes what the host computes.
+COMMON_FLAGS = ("-std=c99", "-O2", "-ffp-contract=off", "-Wall", "-Wextra", "-Wdouble-promotion",
+                "-Wfloat-conversion", "-Werror")
+LINK_FLAGS = ("-nostartfiles", "--specs=nano.specs", "--specs=nosys.specs")
+
+
+@dataclass(frozen=True)
+class Board:
+    name: str
+    cpu: str
+    flags: tuple[str, ...]
+
+
+BOARDS = {
+    "mps2-an386": Board("mps2-an386", "cortex-m4",
+                        ("-mcpu=cortex-m4", "-mthumb", "-mfloat-abi=hard", "-mfpu=fpv4-sp-d16")),
+    "mps2-an500": Board("mps2-an500", "cortex-m7",
+                        ("-mcpu=cortex-m7", "-mthumb", "-mfloat-abi=hard", "-mfpu=fpv5-d16")),
+}
+
+
+def missing_tools() -> list[str]:
+    """The cross tools that are not on PATH."""
+    return [tool for tool in (GCC, QEMU, "arm-none-eabi-nm", "arm-none-eabi-objdump") if shutil.which(tool) is None]
+
+
+def source_folder(model: str, real: str, generated: Path = GENERATED_DIR) -> Path:
+    """generated/<model>/ for double, generated/<model>/float/ for float."""
+    return Path(generated) / model / ("float" if real == "float" else "")
+
+
+def compile_object(source: Path, board: Board, out: Path, include: tuple[Path, ...] = (),
+                   extra: tuple[str, ...] = ()) -> Path:
+    """arm-none-eabi-gcc -c with the board's and the strict flags; raises with gcc's stderr on failure."""
+    cmd = [GCC, *board.flags, *COMMON_FLAGS, *extra, *(f"-I{p}" for p in include), "-c", str(source), "-o", str(out)]
+    _run(cmd)
+    return out
+
+
+def harness_source(manifest: dict, cases: dict[str, list[np.ndarray]], real: str) -> str:
+    """C main() calling every function of `cases` (short name -> inputs) and printing its outputs' bits."""
+    suffix = "f" if real == "float" else ""
+    lines = ['#include "semihost.h"', f'#include "{manifest["model"]}.h"', ""]
+    body = []
+    work = max(f["work"]["sz_w"] for f in manifest["functions"]) + 1
+    iwork = max(f["work"]["sz_iw"] for f in manifest["functions"]) + 1
+    lines += [f"static casadi_real w[{work}];", f"static casadi_int iw[{iwork}];"]
+    for entry in manifest["functions"]:
+        name, short = entry["name"], entry["short"]
+        for i, value in enumerate(cases[short]):
+            literals = ", ".join(repr(float(v)) + suffix for v in np.ravel(value, order="F"))
+            lines.append(f"static const casadi_real {short}_in{i}[] = {{{literals}}};")
+        for i, port in enumerate(entry["outputs"]):
+            lines.append(f"static casadi_real {short}_out{i}[{port['shape'][0] * port['shape'][1]}];")
+        args = ", ".join(f"{short}_in{i}" for i in range(len(entry["inputs"])))
+        outs = ", ".join(f"{short}_out{i}" for i in range(len(entry["outputs"])))
+        body += [f"  {{ const casadi_real *arg[{name}_SZ_ARG] = {{{args}}};",
+                 f"    casadi_real *res[{name}_SZ_RES] = {{{outs}}};",
+                 f"    unsigned k;",
+                 f"    if ({name}(arg, res, iw, w, 0)) return 2;",
+                 f'    semihost_write("{short}\\n");']
+        for i, port in enumerate(entry["outputs"]):
+            size = port["shape"][0] * port["shape"][1]
+            body += [f"    for (k = 0; k < {size}u; ++k) semihost_hex(&{short}_out{i}[k], sizeof(casadi_real));",
+                     '    semihost_write("\\n");']
+        body.append("  }")
+    return "\n".join(lines + ["", "int main(void) {"] + body + ['  semihost_write("END\\n");', "  return 0;", "}", ""])
+
+
+def build_harness(model: str, real: str, board: Board, cases: dict, work_dir: Path,
+                  generated: Path = GENERATED_DIR) -> Path:
+    """Compile and link the harness ELF for a board and precision into work_dir."""
+    from runtime.library import read_manifest
+    src = source_folder(model, real, generated)
+    manifest = read_manifest(Path(generated) / model)
+    work_dir.mkdir(parents=True, exist_ok=True)
+    main = work_dir / "harness.c"
+    main.write_text(harness_source(manifest, cases, real))
+    objects = [compile_object(src / f"{model}.c", board, work_dir / f"{model}.o"),
+               compile_object(main, board, work_dir / "harness.o", include=(src, EMBEDDED_DIR)),
+               compile_object(EMBEDDED_DIR / "startup.c", board, work_dir / "startup.o", include=(EMBEDDED_DIR,)),
+               compile_object(EMBEDDED_DIR / "semihost.c", board, work_dir / "semihost.o")]
+    elf = work_dir / "harness.elf"
+    _run([GCC, *board.flags, *LINK_FLAGS, "-T", str(EMBEDDED_DIR / "link.ld"), *map(str, objects), "-lm",
+          "-o", str(elf)])
+    return elf
+
+
+def run(elf: Path, board: Board, timeout: float = 60.0) -> str:
+    """Run the ELF in QEMU with semihosting; returns what it printed (QEMU sends semihosting output to
+    stderr), raises on a nonzero exit or a time-out."""
+    cmd = [QEMU, "-M", board.name, "-nographic", "-monitor", "none", "-serial", "none",
+           "-semihosting-config", "enable=on,target=native", "-kernel", str(elf)]
+    result = subprocess.run(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, timeout=timeout)
+    if result.returncode != 0 or "END" not in result.stdout:
+        raise RuntimeError(f"{board.name}: {elf.name} exited with {result.returncode}\n{result.stdout[-3000:]}")
+    return result.stdout
+
+
+def parse(output: str, manifest: dict, real: str) -> dict[str, list[np.ndarray]]:
+    """Function short name -> its outputs (shaped, column-major) from the harness's hex lines."""
+    fmt, width = ("<f", 4) if real == "float" else ("<d", 8)
+    lines = output.splitlines()
+    results = {}
+    for entry in manifest["functions"]:
+        at = lines.index(entry["short"])
+        outputs = []
+        for i, port in enumerate(entry["outputs"]):
+            words = lines[at + 1 + i].split()
+            values = [struct.unpack(fmt, int(word, 16).to_bytes(width, "little"))[0] for word in words]
+            rows, cols = port["shape"]
+            outputs.append(np.array(values, dtype=float).reshape((rows, cols), order="F").squeeze(axis=1)
+                           if cols == 1 else np.array(values, dtype=float).reshape((rows, cols), order="F"))
+        results[entry["short"]] = outputs
+    return results
+
+
+def _run(cmd: list[str]) -> None:
+    result = subprocess.run(cmd, capture_output=True, text=True)
+    if result.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)}\n{result.stderr}")

@@ -1,0 +1,34 @@
+/* Semihosting output with integer code only: printing the raw bits keeps stdio (and its double
+ * helpers) out of the float image. */
+#include "semihost.h"
+
+static uint32_t call(uint32_t op, const void *arg) {
+  register uint32_t r0 __asm__("r0") = op;
+  register const void *r1 __asm__("r1") = arg;
+  __asm volatile("bkpt 0xAB" : "+r"(r0) : "r"(r1) : "memory");
+  return r0;
+}
+
+void semihost_write(const char *text) { (void)call(0x04u, text); }
+
+void semihost_exit(int code) {
+  static uint32_t block[2];
+  block[0] = 0x20026u;                 /* ADP_Stopped_ApplicationExit */
+  block[1] = (uint32_t)code;
+  (void)call(0x20u, block);            /* SYS_EXIT_EXTENDED: the exit code reaches QEMU's status */
+  for (;;) {}
+}
+
+void semihost_hex(const void *data, unsigned bytes) {
+  static const char digits[] = "0123456789abcdef";
+  const unsigned char *p = (const unsigned char *)data;
+  char text[2 * 8 + 2];
+  unsigned i, n = 0;
+  for (i = bytes; i-- > 0;) {          /* little-endian: the most significant byte last in memory */
+    text[n++] = digits[p[i] >> 4];
+    text[n++] = digits[p[i] & 0xFu];
+  }
+  text[n++] = ' ';
+  text[n] = '\0';
+  semihost_write(text);
+}

@@ -1,0 +1,102 @@
+"""Embedded-grade C: the float variant is single precision through and through, and every generated function
+gives the host's numbers on Cortex-M under QEMU (float on mps2-an386, double on mps2-an500).
+
+Needs gcc-arm-none-eabi, libnewlib-arm-none-eabi and qemu-system-arm (.ci/run installs them): under CI a
+missing tool fails these tests, elsewhere they are skipped saying what is missing.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+
+import numpy as np
+import pytest
+
+from codegen import cross, emit
+from runtime.errors import StaleGeneratedError
+from runtime.library import read_manifest
+
+MODEL = "paper6dof"
+FLOAT_TOL = 1e-5      # normwise relative, float32 on the M4F against the host's double
+DOUBLE_TOL = 1e-13    # double on the M7 against the host (newlib's libm may differ from glibc's)
+DOUBLE_HELPERS = re.compile(r"__aeabi_(d\w+|f2d|i2d|ui2d|l2d|ul2d)|__(adddf3|muldf3|divdf3|extendsfdf2)")
+DOUBLE_LIBM = {"sin", "cos", "tan", "sqrt", "exp", "log", "pow", "atan2", "fabs", "fmin", "fmax"}
+
+
+def require_cross_tools():
+    missing = cross.missing_tools()
+    if missing:
+        if os.environ.get("CI"):
+            pytest.fail(f"cross toolchain missing under CI: {missing} (.ci/run installs them)")
+        pytest.skip(f"cross toolchain not installed: {missing} (apt-get install gcc-arm-none-eabi "
+                    "libnewlib-arm-none-eabi qemu-system-arm)")
+
+
+@pytest.fixture(scope="module")
+def manifest():
+    return read_manifest(emit.GENERATED_DIR / MODEL)
+
+
+@pytest.fixture(scope="module")
+def cases(manifest, paper_model):
+    """Fixed inputs for every function, rounded to float32 so that every build sees the same bits."""
+    rng = np.random.default_rng(80)
+    quat = rng.normal(size=4)
+    quat /= np.linalg.norm(quat)
+
+    def f32(x):
+        return np.asarray(x, dtype=np.float32).astype(float)
+
+    pool = {"qb": f32(np.r_[0.1, -0.2, 0.3, quat]), "theta": f32(rng.uniform(-1, 1, 6)),
+            "nu": f32(rng.normal(scale=0.3, size=12)), "dnu": f32(rng.normal(size=12)), "h": f32(paper_model.h_true),
+            "ddtheta": f32(rng.normal(size=6)), "tau": f32(rng.normal(size=6)), "dt": f32([0.01])}
+    return {e["short"]: [pool[p["name"]] for p in e["inputs"]] for e in manifest["functions"]}
+
+
+def test_float_variant_compiles_pure_single_precision_on_the_host(tmp_path):
+    """Host gcc, strict flags plus -Wdouble-promotion -Wfloat-conversion: only float libm functions remain."""
+    src = emit.GENERATED_DIR / MODEL / "float" / f"{MODEL}.c"
+    flags = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-O2", "-Wdouble-promotion", "-Wfloat-conversion"]
+    subprocess.run(["gcc", *flags, "-c", str(src), "-o", str(tmp_path / "f.o")], check=True, capture_output=True)
+    undefined = set(subprocess.run(["nm", "-u", str(tmp_path / "f.o")], check=True, capture_output=True,
+                                   text=True).stdout.split()) - {"U"}
+    assert not undefined & DOUBLE_LIBM, f"double libm calls left: {sorted(undefined & DOUBLE_LIBM)}"
+    assert undefined & {"sinf", "cosf", "sincosf"}, "the float variant should call the float trigonometry"
+
+
+@pytest.mark.parametrize("board", ["mps2-an386", "mps2-an500"])
+def test_float_objects_have_no_double_arithmetic(board, tmp_path):
+    require_cross_tools()
+    b = cross.BOARDS[board]
+    obj = cross.compile_object(emit.GENERATED_DIR / MODEL / "float" / f"{MODEL}.c", b, tmp_path / "f.o")
+    symbols = subprocess.run(["arm-none-eabi-nm", "-u", str(obj)], check=True, capture_output=True,
+                             text=True).stdout.split()
+    assert not [s for s in symbols if DOUBLE_HELPERS.search(s)], symbols
+    assert not set(symbols) & DOUBLE_LIBM
+    disassembly = subprocess.run(["arm-none-eabi-objdump", "-d", str(obj)], check=True, capture_output=True,
+                                 text=True).stdout
+    assert ".f64" not in disassembly
+
+
+@pytest.mark.parametrize("real, board, tol", [("float", "mps2-an386", FLOAT_TOL), ("double", "mps2-an500", DOUBLE_TOL)])
+def test_qemu_parity_with_the_host(real, board, tol, manifest, cases, paper_model, tmp_path):
+    require_cross_tools()
+    b = cross.BOARDS[board]
+    elf = cross.build_harness(MODEL, real, b, cases, tmp_path)
+    results = cross.parse(cross.run(elf, b), manifest, real)
+    for entry in manifest["functions"]:
+        host = paper_model.evaluate(entry["short"], *cases[entry["short"]])
+        for port, ours, theirs in zip(entry["outputs"], results[entry["short"]], host):
+            err = np.linalg.norm(ours - theirs) / max(np.linalg.norm(theirs), 1e-300)
+            assert err <= tol, f"{board} {real}: {entry['name']}.{port['name']} relative error {err:.2e}"
+
+
+def test_float_variant_is_covered_by_the_stale_check(tmp_path, paper_spec):
+    label = emit.source_label(emit.MODELS_DIR / f"{MODEL}.toml")
+    folder = emit.write(paper_spec, label, tmp_path)
+    target = folder / "float" / f"{MODEL}.c"
+    target.write_text(target.read_text().replace("sinf(", "sin(", 1))
+    with pytest.raises(StaleGeneratedError, match=r"float/paper6dof.c: stale"):
+        emit.check(paper_spec, label, tmp_path)
