@@ -230,8 +230,8 @@ symbols carry the prefix `{name}_`, so several models link into one binary.
 
 Both variants compile clean with `-std=c99 -Wall -Wextra -Werror -Wdouble-promotion -Wfloat-conversion`;
 the float objects reference no `__aeabi_d*` helper and no double libm function. Enable the FPU (CPACR)
-before calling them. Sizes, stack and accuracy per function: `docs/embedded.md` in the repository
-(`python benchmarks/bench_embedded.py`); the QEMU harness that checks them is `embedded/`.
+before calling them. Sizes, stack and accuracy per function: [docs/embedded.md](../../docs/embedded.md)
+(`python benchmarks/bench_embedded.py`); the QEMU harness that checks them is [embedded/](../../embedded/).
 
 ## Calling convention (CasADi's)
 `int f(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem)`: `arg[i]`
