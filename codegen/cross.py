@@ -59,7 +59,8 @@ def compile_object(source: Path, board: Board, out: Path, include: tuple[Path, .
 
 
 def harness_source(manifest: dict, cases: dict[str, list[np.ndarray]], real: str) -> str:
-    """C main() calling every function of `cases` (short name -> inputs) and printing its outputs' bits."""
+    """C main() calling every function of the manifest on its inputs in `cases` (short name -> inputs, one
+    entry per function) and printing its outputs' bits."""
     suffix = "f" if real == "float" else ""
     lines = ['#include "semihost.h"', f'#include "{manifest["model"]}.h"', ""]
     body = []

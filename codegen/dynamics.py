@@ -95,19 +95,6 @@ class Chain:
             self.dr.append(dp_i + ca.cross(w_i, offset))
         self.inertia = [ca.mtimes([R, I, R.T]) for R, I in zip(self.R, inertia_local)]
 
-    def jacobians(self, i: int) -> tuple[ca.SX, ca.SX]:
-        """J_T (3 x 6+n) and J_R (3 x 6+n) with dr_i = J_T nu and w_i = J_R nu."""
-        cols_t = [ca.SX.eye(3), -skew(self.r[i] - self.r[0])]
-        cols_r = [ca.SX(3, 3), ca.SX.eye(3)]
-        for j in range(1, self.n + 1):
-            if j <= i:
-                cols_t.append(ca.cross(self.k[j - 1], self.r[i] - self.p[j - 1]))
-                cols_r.append(self.k[j - 1])
-            else:
-                cols_t.append(ca.SX(3, 1))
-                cols_r.append(ca.SX(3, 1))
-        return ca.horzcat(*cols_t), ca.horzcat(*cols_r)
-
 
 def mass_matrix(chain: Chain) -> ca.SX:
     """H of Eq. (5) by composite bodies (CRBA in the inertial frame).

@@ -1,10 +1,11 @@
 """CasADi Functions -> deterministic, standalone C, header, manifest and README in generated/<model>/.
 
 Generation happens in memory (`render`), so writing (`write`) and the stale check (`check`) compare the
-very same bytes. CasADi's output is post-processed in exactly three places, each asserted to match:
-the unused work arguments of every wrapper are cast to void (stock output fails -Wextra -Werror), a
-banner is put on top, and `<model>_model_hash()` is appended so that a compiled library can be checked
-against the manifest it was built from.
+very same bytes. CasADi's output is post-processed in these places, each asserted to match: the unused
+`iw`, `w`, `mem` of every wrapper and the `mem` of every `_release` are cast to void (stock output fails
+-Wextra -Werror), a banner is put on top, `<model>_model_hash()` is appended so that a compiled library can
+be checked against the manifest it was built from, and the single-precision variant in float/ rewrites
+the typedef, the libm calls and the literals.
 """
 
 from __future__ import annotations

@@ -42,6 +42,8 @@ class Command(NamedTuple):
     hbo_indefinite: bool    # Hbo_hat had a negative eigenvalue (Lambda_2 active)
     slack: float            # QP: attitude-task violation (0 with "pinv")
     fallback: bool          # QP: Clarabel did not solve, the pseudoinverse law was used
+    almost: bool            # QP: Clarabel reported AlmostSolved (reduced accuracy)
+    bound_conflict: bool    # QP: some joint's bounds crossed and were collapsed to braking
 
 
 def attitude_error(q, q_d) -> np.ndarray:
@@ -54,8 +56,8 @@ def attitude_error(q, q_d) -> np.ndarray:
 
 
 def attitude_error_deg(q: np.ndarray, q_d: np.ndarray) -> np.ndarray:
-    """Angle (deg) of the rotation from q_d to q (one quaternion or rows of them): 2 atan2(|vec(e)|, |e_0|),
-    e = q (x) q_d^*."""
+    """Angle (deg) of the rotation from q_d to q (one quaternion or rows of them): 2 atan2(|vec(e)|, |e_0|)
+    with e = q_d^* (x) q (the same angle as q (x) q_d^*)."""
     q = np.atleast_2d(q)
     scalar = q @ q_d
     vector = q_d[0] * q[:, 1:] - q[:, :1] * q_d[1:] - np.cross(q_d[1:], q[:, 1:])
@@ -158,11 +160,12 @@ class ReactionlessController:
         if self._qp is not None:
             step = self._qp.solve(Hbmo, b, bound, theta, nu[6:])
             if step is not None:
-                return Command(step.ddtheta, math.nan, False, indefinite, step.slack, False)
+                return Command(step.ddtheta, math.nan, False, indefinite, step.slack, False, step.almost,
+                               step.bound_conflict)
             fallback = True
         pinv, sigma, damped = damped_pinv(Hbmo, self.config.sigma_min)
         ddtheta = bound + pinv @ (b - Hbmo @ bound)       # = ddtheta_att + (E - Hbmo^+ Hbmo) ddtheta_bound
-        return Command(ddtheta, sigma, damped, indefinite, 0.0, fallback)
+        return Command(ddtheta, sigma, damped, indefinite, 0.0, fallback, False, False)
 
     def observe(self, dnu: np.ndarray) -> None:
         """Keep the measured base angular acceleration for the next step's ds."""

@@ -66,11 +66,11 @@ class Model:
         _check_model_file(manifest)
         limits = manifest["joint_limits"]
         params = manifest["parameters"]
-        h_true = np.array(params["h_true"])
-        h_true.setflags(write=False)
+        h_true, *limit_arrays = (_read_only(params["h_true"]),
+                                 *(_read_only(limits[k]) for k in ("position", "rate", "acceleration")))
         return Model(name=manifest["model"], n=manifest["dimensions"]["n"], h_true=h_true,
                      parameter_names=tuple(params["names"]), parameter_units=tuple(params["units"]),
-                     limits=JointLimits(*(np.array(limits[k]) for k in ("position", "rate", "acceleration"))),
+                     limits=JointLimits(*limit_arrays),
                      manifest=manifest, _lib=lib, _checked=Workspace(lib, manifest))
 
     def workspace(self) -> Workspace:
@@ -104,6 +104,12 @@ class Model:
         if function.startswith("_") or function not in self.function_names:
             raise AttributeError(f"{type(self).__name__!r} object has no attribute {function!r}")
         return lambda *args: self.evaluate(function, *args)
+
+
+def _read_only(values) -> np.ndarray:
+    array = np.array(values, dtype=float)
+    array.setflags(write=False)
+    return array
 
 
 def _result_type(name: str, fields: tuple[str, ...]):

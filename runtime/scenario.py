@@ -83,6 +83,9 @@ class Scenario:
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     controller: ControllerConfig = field(default_factory=ControllerConfig)
 
+    def __post_init__(self):
+        _validate(self)
+
     @property
     def steps(self) -> int:
         return int(round(self.duration / self.dt))
@@ -112,7 +115,8 @@ _POSITIVE = {"duration", "dt", "estimator.capacity", "estimator.gamma", "estimat
              "controller.xi4", "controller.period", "controller.sigma_min", "controller.inv_mass_floor",
              "controller.qp_slack_weight", "controller.qp_max_iter", "controller.qp_braking",
              "truth.mass"}
-_NON_NEGATIVE = {"estimator.xi1", "estimator.xi2_threshold", "measurement.state_noise", "measurement.accel_noise",
+_AT_MOST_ONE = {"controller.qp_braking"}    # a fraction of the acceleration limit
+_NON_NEGATIVE = {"seed", "estimator.xi1", "estimator.xi2_threshold", "measurement.state_noise", "measurement.accel_noise",
                  "controller.amplitude", "estimator.initial"}
 _LENGTHS = {"truth.com": 3, "truth.inertia": 6}
 
@@ -182,8 +186,30 @@ def _value(key: str, value, default, where: str):
 def _check_sign(key: str, value, where: str) -> None:
     if key in _POSITIVE and not value > 0:
         raise ScenarioError(f"{where}: {key}: must be positive, got {value}")
+    if key in _AT_MOST_ONE and value > 1:
+        raise ScenarioError(f"{where}: {key}: must be at most 1, got {value}")
     if key in _NON_NEGATIVE and not value >= 0:
         raise ScenarioError(f"{where}: {key}: must not be negative, got {value}")
+
+
+def _validate(scenario: Scenario, where: str = "scenario") -> None:
+    """Every field's type, choice and sign (however the Scenario was made), and the checks across fields."""
+    for f in dataclasses.fields(scenario):
+        value = getattr(scenario, f.name)
+        if dataclasses.is_dataclass(value):
+            for g in dataclasses.fields(value):
+                item = getattr(value, g.name)
+                if item is not None:
+                    _value(f"{f.name}.{g.name}", list(item) if isinstance(item, tuple) else item, g.default, where)
+        else:
+            _value(f.name, value, f.default, where)
+    steps = round(scenario.duration / scenario.dt)
+    if steps < 1 or abs(steps * scenario.dt - scenario.duration) > 1e-9 * scenario.duration:
+        raise ScenarioError(f"{where}: duration: must be a whole number (>= 1) of steps dt = {scenario.dt}, "
+                            f"got {scenario.duration}")
+    if scenario.estimator.p_low > scenario.estimator.p_high:
+        raise ScenarioError(f"{where}: estimator.p_low: must not exceed estimator.p_high "
+                            f"({scenario.estimator.p_low} > {scenario.estimator.p_high})")
 
 
 def _is_number(value) -> bool:

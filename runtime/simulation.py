@@ -3,8 +3,8 @@
 Step k (t_k = k dt): measure x_k (with optional noise); the controller computes ddtheta_k from x_k and
 h_k (Eq. 32); the plant advances to x_{k+1} and reports dnu_k, the accelerations at t_k under ddtheta_k;
 the estimator turns (x_k, dnu_k) into z_k, Psi_k and updates h_k -> h_{k+1}. Row k of the result holds
-x_k, h_k and what step k produced; the last row (t = duration) holds the final state and estimate and NaN
-for the per-step channels.
+the true x_k, h_k and what step k produced (the controller and estimator saw x_k through the measurement
+noise); the last row (t = duration) holds the final state and estimate and NaN for the per-step channels.
 
 `SimulationResult` is the only thing the run hands on: named arrays with units, the summary, and
 save/load as NPZ + CSV (`name [unit]` headers) + summary.json. Plotting takes a result (runtime/report.py);
@@ -33,10 +33,10 @@ LIMIT_TOL = {"position": 1e-4, "rate": 1e-6, "acceleration": 1e-6}   # "outside 
 
 UNITS = {
     "t": "s", "h": "mixed (see parameter_units)", "h_bar": "1", "d": "mixed", "param_error": "1",
-    "lambda_min": "1", "p_used": "1", "xi2": "1", "attitude_deg": "deg", "qb": "m | 1", "theta": "rad",
+    "lambda_min": "1", "p_used": "1", "xi2": "units of z (absolute) or 1 (relative)", "attitude_deg": "deg", "qb": "m | 1", "theta": "rad",
     "dtheta": "rad/s", "ddtheta_cmd": "rad/s^2", "dw_b": "rad/s^2", "momentum": "N s | N m s",
     "regressor_residual": "1", "sigma_min": "kg m^2", "damped": "1", "hbo_indefinite": "1",
-    "qp_slack": "N m", "qp_fallback": "1",
+    "qp_slack": "N m", "qp_fallback": "1", "qp_almost": "1", "qp_bound_conflict": "1",
     "controller_us": "us", "estimator_us": "us", "plant_us": "us",
 }
 
@@ -105,8 +105,8 @@ def simulate(model: Model, scenario: Scenario, progress: bool = False) -> Simula
     k = 0
     try:
         for k in range(steps + 1):
+            log.x[k, 0:7], log.x[k, 7:7 + n], log.x[k, 7 + n:] = plant.qb, plant.theta, plant.nu   # the truth
             qb, theta, nu = _measure(plant, noise.state_noise, rng)
-            log.x[k, 0:7], log.x[k, 7:7 + n], log.x[k, 7 + n:] = qb, theta, nu
             log.h[k] = estimator.h
             if k == steps:
                 break
@@ -127,12 +127,13 @@ def simulate(model: Model, scenario: Scenario, progress: bool = False) -> Simula
             info = estimator.update(z, Psi)
             log.ddtheta[k], log.dnu[k], log.d[k], log.z[k], log.Psi[k] = cmd.ddtheta, dnu, info.d, z, Psi
             log.scalars[k] = (info.lambda_min, info.p_used, info.xi2, cmd.sigma_min, cmd.damped, cmd.hbo_indefinite,
-                              cmd.slack, cmd.fallback, toc - tic, clock() - tac, tac - toc)
+                              cmd.slack, cmd.fallback, cmd.almost, cmd.bound_conflict, toc - tic, clock() - tac,
+                              tac - toc)
             if not math.isfinite(float(estimator.h.sum()) + float(plant.nu.sum())):   # a NaN anywhere reaches nu
                 raise FloatingPointError(f"non-finite state or estimate at t = {(k + 1) * dt:.4g} s")
             if bar is not None and k % 100 == 0:
                 bar.update(min(100, steps - k))
-    except FloatingPointError as err:
+    except (FloatingPointError, np.linalg.LinAlgError) as err:
         result = _result(model, scenario, h_true, log, k + 1, controller.q_d, clock() - t0)
         raise SimulationDiverged(f"{scenario.model}: the run diverged ({err}); {k + 1} rows kept", result) from None
     finally:
@@ -167,7 +168,7 @@ def _progress(steps: int, enabled: bool):
 
 
 _SCALARS = ("lambda_min", "p_used", "xi2", "sigma_min", "damped", "hbo_indefinite", "qp_slack", "qp_fallback",
-            "controller_us", "estimator_us", "plant_us")
+            "qp_almost", "qp_bound_conflict", "controller_us", "estimator_us", "plant_us")
 
 
 class _Log:
@@ -218,15 +219,19 @@ def _momentum(model: Model, x: np.ndarray, h_true: np.ndarray) -> np.ndarray:
     return out
 
 
+COM_SCALE_FLOOR = 1e-3   # m: a CoM at the joint (|a*| = 0) measures the CoM errors against 1 mm
+
+
 def parameter_scale(h_true: np.ndarray) -> np.ndarray:
-    """Per-parameter error scale: |1/m*|, |a*| for the CoM entries, trace(I*)/3 for the inertia entries."""
+    """Per-parameter error scale: |1/m*|, |a*| for the CoM entries (at least COM_SCALE_FLOOR), trace(I*)/3 for
+    the inertia entries."""
     trace = h_true[4] + h_true[7] + h_true[9]
-    return np.array([abs(h_true[0])] + [np.linalg.norm(h_true[1:4])] * 3 + [trace / 3] * 6)
+    return np.array([abs(h_true[0])] + [max(np.linalg.norm(h_true[1:4]), COM_SCALE_FLOOR)] * 3 + [trace / 3] * 6)
 
 
 def time_within(t: np.ndarray, error: np.ndarray, threshold: float) -> float | None:
     """The first time after which every parameter error stays below threshold (None if it never does)."""
-    above = np.flatnonzero(error.max(axis=1) >= threshold)
+    above = np.flatnonzero(~(error.max(axis=1) < threshold))    # a NaN error counts as not converged
     if above.size == 0:
         return float(t[0])
     return None if above[-1] == len(t) - 1 else float(t[above[-1] + 1])
@@ -277,6 +282,8 @@ def _summary(s: dict, model: Model, scenario: Scenario, wall: float) -> dict:
         "pinv_damped_steps": int(np.nansum(s["damped"])),
         "qp_slack_max": float(np.nanmax(s["qp_slack"])) if step_rows.any() else None,
         "qp_fallbacks": int(np.nansum(s["qp_fallback"])),
+        "qp_almost_solved_steps": int(np.nansum(s["qp_almost"])),
+        "qp_bound_conflict_steps": int(np.nansum(s["qp_bound_conflict"])),
         "hbo_indefinite_steps": int(np.nansum(s["hbo_indefinite"])),
         "controller_step_us_median": float(np.nanmedian(s["controller_us"])) if step_rows.any() else None,
         "controller_step_us_p99": float(np.nanpercentile(s["controller_us"], 99)) if step_rows.any() else None,

@@ -79,3 +79,19 @@ def test_cli_refuses_bad_files_without_traceback(tmp_path, capsys):
 def test_unknown_model_is_a_model_error():
     with pytest.raises(ModelError, match="unknown model"):
         Model.load("nope")
+
+
+@pytest.mark.parametrize("changes, message", [
+    ({"estimator": {"law": "Concurrent"}}, r"estimator.law: must be one of"),
+    ({"controller": {"prioritization": "QP"}}, r"controller.prioritization: must be one of \['pinv', 'qp'\]"),
+    ({"duration": -5.0}, r"duration: must be positive"),
+    ({"duration": 1.005}, r"duration: must be a whole number \(>= 1\) of steps dt = 0.01"),
+    ({"duration": 0.004}, r"duration: must be a whole number"),
+    ({"controller": {"qp_braking": 1.5}}, r"controller.qp_braking: must be at most 1"),
+    ({"seed": -1}, r"seed: must not be negative"),
+    ({"estimator": {"p_low": 30}}, r"estimator.p_low: must not exceed estimator.p_high"),
+])
+def test_scenarios_made_in_code_are_validated_too(changes, message):
+    """Scenario.replace (used by compare, reproduce --duration and the benchmarks) checks like a file does."""
+    with pytest.raises(ScenarioError, match=message):
+        Scenario().replace(**changes)

@@ -144,3 +144,16 @@ def test_reproduce_writes_the_report(tmp_path, capsys):
         assert (tmp_path / name / "parameter_errors.png").is_file() and (tmp_path / name / "summary.json").is_file()
         assert not (tmp_path / name / "series.csv").exists()
     assert "3 s, the scenario files" in report and "holds" in capsys.readouterr().out
+
+
+def test_noise_reaches_the_loop_but_not_the_momentum_monitor(paper_model):
+    """The log and the summary describe the true plant; only the controller and estimator see the noise."""
+    noisy = simulate(paper_model, Scenario(duration=3.0).replace(measurement={"state_noise": 1e-4}))
+    clean = simulate(paper_model, Scenario(duration=3.0))
+    assert noisy.summary["momentum_drift_max"] <= 1e-8
+    assert noisy.summary["h_final"] != clean.summary["h_final"]
+
+
+def test_zero_com_truth_keeps_errors_finite(paper_model):
+    result = simulate(paper_model, Scenario(duration=2.0).replace(truth={"com": (0.0, 0.0, 0.0)}))
+    assert np.isfinite(result.series["param_error"]).all()
