@@ -73,18 +73,7 @@ def float_accuracy(model: str, work: Path) -> dict[str, float]:
     """Largest normwise relative error over each function's outputs, float on the M4F against the host."""
     manifest = read_manifest(emit.GENERATED_DIR / model)
     host = Model.load(model)
-    rng = np.random.default_rng(80)
-    quat = rng.normal(size=4)
-    quat /= np.linalg.norm(quat)
-    n = host.n
-
-    def f32(x):
-        return np.asarray(x, dtype=np.float32).astype(float)
-
-    pool = {"qb": f32(np.r_[0.1, -0.2, 0.3, quat]), "theta": f32(rng.uniform(-1, 1, n)),
-            "nu": f32(rng.normal(scale=0.3, size=6 + n)), "dnu": f32(rng.normal(size=6 + n)), "h": f32(host.h_true),
-            "ddtheta": f32(rng.normal(size=n)), "tau": f32(rng.normal(size=n)), "dt": f32([0.01])}
-    cases = {e["short"]: [pool[p["name"]] for p in e["inputs"]] for e in manifest["functions"]}
+    cases = cross.fixed_inputs(manifest, host.h_true)
     board = cross.BOARDS["mps2-an386"]
     results = cross.parse(cross.run(cross.build_harness(model, "float", board, cases, work / "qemu"), board),
                           manifest, "float")

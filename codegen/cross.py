@@ -50,6 +50,23 @@ def source_folder(model: str, real: str, generated: Path = GENERATED_DIR) -> Pat
     return Path(generated) / model / ("float" if real == "float" else "")
 
 
+def fixed_inputs(manifest: dict, h: np.ndarray, seed: int = 80) -> dict[str, list[np.ndarray]]:
+    """Seeded inputs for every function (short name -> inputs), rounded to float32 so that every build, float or
+    double, host or target, sees the same bits."""
+    rng = np.random.default_rng(seed)
+    n = manifest["dimensions"]["n"]
+    quat = rng.normal(size=4)
+    quat /= np.linalg.norm(quat)
+
+    def f32(x):
+        return np.asarray(x, dtype=np.float32).astype(float)
+
+    pool = {"qb": f32(np.r_[0.1, -0.2, 0.3, quat]), "theta": f32(rng.uniform(-1, 1, n)),
+            "nu": f32(rng.normal(scale=0.3, size=6 + n)), "dnu": f32(rng.normal(size=6 + n)), "h": f32(h),
+            "ddtheta": f32(rng.normal(size=n)), "tau": f32(rng.normal(size=n)), "dt": f32([0.01])}
+    return {e["short"]: [pool[p["name"]] for p in e["inputs"]] for e in manifest["functions"]}
+
+
 def compile_object(source: Path, board: Board, out: Path, include: tuple[Path, ...] = (),
                    extra: tuple[str, ...] = ()) -> Path:
     """arm-none-eabi-gcc -c with the board's and the strict flags; raises with gcc's stderr on failure."""
@@ -78,7 +95,7 @@ def harness_source(manifest: dict, cases: dict[str, list[np.ndarray]], real: str
         outs = ", ".join(f"{short}_out{i}" for i in range(len(entry["outputs"])))
         body += [f"  {{ const casadi_real *arg[{name}_SZ_ARG] = {{{args}}};",
                  f"    casadi_real *res[{name}_SZ_RES] = {{{outs}}};",
-                 f"    unsigned k;",
+                 "    unsigned k;",
                  f"    if ({name}(arg, res, iw, w, 0)) return 2;",
                  f'    semihost_write("{short}\\n");']
         for i, port in enumerate(entry["outputs"]):

@@ -12,6 +12,9 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
+from codegen.spec import check_inertia, check_mass, inertia_from_parameters, parameters_from_body
 from runtime.errors import ModelError, ScenarioError
 
 
@@ -216,11 +219,8 @@ def _is_number(value) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool)
 
 
-def truth_parameters(scenario: Scenario, h_model) -> "np.ndarray":
+def truth_parameters(scenario: Scenario, h_model) -> np.ndarray:
     """h* of the run: the model file's values with the scenario's [truth] overrides, physically checked."""
-    import numpy as np
-
-    from codegen.spec import check_inertia, check_mass, inertia_from_parameters, parameters_from_body
     truth = scenario.truth
     try:
         mass = check_mass(truth.mass, "truth.mass") if truth.mass is not None else 1.0 / h_model[0]

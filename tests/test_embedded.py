@@ -41,18 +41,7 @@ def manifest():
 
 @pytest.fixture(scope="module")
 def cases(manifest, paper_model):
-    """Fixed inputs for every function, rounded to float32 so that every build sees the same bits."""
-    rng = np.random.default_rng(80)
-    quat = rng.normal(size=4)
-    quat /= np.linalg.norm(quat)
-
-    def f32(x):
-        return np.asarray(x, dtype=np.float32).astype(float)
-
-    pool = {"qb": f32(np.r_[0.1, -0.2, 0.3, quat]), "theta": f32(rng.uniform(-1, 1, 6)),
-            "nu": f32(rng.normal(scale=0.3, size=12)), "dnu": f32(rng.normal(size=12)), "h": f32(paper_model.h_true),
-            "ddtheta": f32(rng.normal(size=6)), "tau": f32(rng.normal(size=6)), "dt": f32([0.01])}
-    return {e["short"]: [pool[p["name"]] for p in e["inputs"]] for e in manifest["functions"]}
+    return cross.fixed_inputs(manifest, paper_model.h_true)
 
 
 def test_float_variant_compiles_pure_single_precision_on_the_host(tmp_path):
