@@ -117,16 +117,20 @@ def inertia_from_parameters(h) -> np.ndarray:
     return tensor
 
 
-def load_model(path: str | Path) -> ModelSpec:
-    """Read and validate a model file; raises ModelError naming the file, body and field."""
+def read_toml(path: str | Path, error: type[Exception], kind: str) -> dict:
+    """A TOML file as plain data; raises `error` naming the file when it is missing or not TOML."""
     path = Path(path)
     try:
-        data = tomllib.loads(path.read_text())
+        return tomllib.loads(path.read_text())
     except FileNotFoundError:
-        raise ModelError(f"{path}: no such model file") from None
+        raise error(f"{path}: no such {kind} file") from None
     except tomllib.TOMLDecodeError as err:
-        raise ModelError(f"{path}: not valid TOML: {err}") from None
-    return model_from_dict(data, where=str(path))
+        raise error(f"{path}: not valid TOML: {err}") from None
+
+
+def load_model(path: str | Path) -> ModelSpec:
+    """Read and validate a model file; raises ModelError naming the file, body and field."""
+    return model_from_dict(read_toml(path, ModelError, "model"), where=str(path))
 
 
 def model_from_dict(data: dict, where: str = "<model>") -> ModelSpec:

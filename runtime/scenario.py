@@ -8,13 +8,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from codegen.spec import check_inertia, check_mass, inertia_from_parameters, parameters_from_body
+from codegen.spec import check_inertia, check_mass, inertia_from_parameters, parameters_from_body, read_toml
 from runtime.errors import ModelError, ScenarioError
 
 
@@ -126,14 +125,7 @@ _LENGTHS = {"truth.com": 3, "truth.inertia": 6}
 
 def load_scenario(path: str | Path) -> Scenario:
     """Read and validate a scenario file."""
-    path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ScenarioError(f"{path}: no such scenario file") from None
-    except tomllib.TOMLDecodeError as err:
-        raise ScenarioError(f"{path}: not valid TOML: {err}") from None
-    return scenario_from_dict(data, where=str(path))
+    return scenario_from_dict(read_toml(path, ScenarioError, "scenario"), where=str(path))
 
 
 def scenario_from_dict(data: dict, where: str = "<scenario>") -> Scenario:
