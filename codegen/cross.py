@@ -13,8 +13,10 @@ import subprocess
 from dataclasses import dataclass
 from pathlib import Path
 
+import casadi as ca
 import numpy as np
 
+from codegen import identification
 from codegen.emit import GENERATED_DIR, PACKAGE_ROOT
 
 EMBEDDED_DIR = PACKAGE_ROOT / "embedded"
@@ -63,8 +65,16 @@ def fixed_inputs(manifest: dict, h: np.ndarray, seed: int = 80) -> dict[str, lis
 
     pool = {"qb": f32(np.r_[0.1, -0.2, 0.3, quat]), "theta": f32(rng.uniform(-1, 1, n)),
             "nu": f32(rng.normal(scale=0.3, size=6 + n)), "dnu": f32(rng.normal(size=6 + n)), "h": f32(h),
+            "hr": f32(_reduced(f32(h), manifest["parameters"]["known_mass"])),
             "ddtheta": f32(rng.normal(size=n)), "tau": f32(rng.normal(size=n)), "dt": f32([0.01])}
     return {e["short"]: [pool[p["name"]] for p in e["inputs"]] for e in manifest["functions"]}
+
+
+def _reduced(h: np.ndarray, known_mass: float) -> np.ndarray:
+    """hr of h by codegen.identification's map (evaluated, not re-derived)."""
+    h_sym = ca.SX.sym("h", 10)
+    reduced = ca.Function("reduced", [h_sym], [identification.reduced_parameters(h_sym, known_mass)])
+    return np.array(reduced(h)).ravel()
 
 
 def compile_object(source: Path, board: Board, out: Path, include: tuple[Path, ...] = (),

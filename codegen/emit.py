@@ -18,7 +18,7 @@ from pathlib import Path
 
 import casadi as ca
 
-from codegen import symbolic
+from codegen import identification, symbolic
 from codegen.spec import PARAMETER_NAMES, PARAMETER_UNITS, ModelSpec
 from runtime.errors import StaleGeneratedError
 
@@ -170,7 +170,10 @@ def _manifest(model: symbolic.SymbolicModel, source: str, files: dict[str, bytes
                       "function_options": symbolic.FUNCTION_OPTIONS},
         "dimensions": {"n": spec.n, "qb": 7, "nu": 6 + spec.n, "h": len(PARAMETER_NAMES)},
         "parameters": {"names": list(PARAMETER_NAMES), "units": list(PARAMETER_UNITS),
-                       "h_true": spec.h_true.tolist(), "body": spec.unknown.name},
+                       "h_true": spec.h_true.tolist(), "body": spec.unknown.name,
+                       "known_mass": identification.known_mass(spec),
+                       "reduced_names": list(identification.REDUCED_PARAMETER_NAMES),
+                       "reduced_units": list(identification.REDUCED_PARAMETER_UNITS)},
         "joint_limits": {key: [getattr(lim, key) for lim in limits] for key in ("position", "rate", "acceleration")},
         "bodies": spec.to_dict()["bodies"],
         "functions": [_function_entry(doc, fn) for doc, fn in zip(symbolic.FUNCTIONS, model.functions)],
@@ -243,7 +246,12 @@ points to input i and `res[i]` to output i, dense and column-major; `arg` and `r
 
 Coordinates (the project's MODEL.md): `qb = (r0, eta, eps)` with a scalar-first unit quaternion, `nu = (v_b,
 w_b, dtheta)` with `v_b` and `w_b` in the inertial frame, `h = [1/m, a_x, a_y, a_z, I_xx, I_xy, I_xz, I_yy,
-I_yz, I_zz]` of the last body (CoM offset and inertia in its frame, inertia about its CoM).
+I_yz, I_zz]` of the last body (CoM offset and inertia in its frame, inertia about its CoM). `hr = [mu, c_x,
+c_y, c_z, J_xx, J_xy, J_xz, J_yy, J_yz, J_zz]` (kg, kg m, kg m^2) are the reduced parameters: mu = M_k m/(M_k + m)
+with M_k = {manifest['parameters']['known_mass']!r} kg the mass of the known bodies, c = mu a, J = I + mu (|a|^2 E -
+a a^T). The sensitivities differentiate with respect to the measurement errors `e = (dr0, dphi, dtheta, dv_b,
+dw_b, ddtheta)` (12 + 2n): dr0, dv_b, dw_b in the inertial frame, dphi a small base-frame rotation
+(q_measured = q (x) (1, dphi/2)).
 
 ## Accuracy to expect
 Double: the round-off of the operations (the M7 build reproduced the host's outputs bit for bit in the

@@ -35,6 +35,21 @@ FUNCTIONS = (
                 "y and Phi with Phi h* - y = [0; L] constant when P = 0 (Eq. 2)"),
     FunctionDoc("regressor", ("qb", "theta", "nu", "dnu"), ("z", "Psi"),
                 "z = dy/dt and Psi = dPhi/dt, with z = Psi h* (Eq. 3, 6)"),
+    FunctionDoc("reduced_regressor", ("qb", "theta", "nu"), ("yr", "Psir"),
+                "yr = -L_k^cm and Psir with Psir hr* - yr = L_c, the angular momentum about the system CoM "
+                "(N m s), constant for any P; independent of r0 and v_b"),
+    FunctionDoc("reduced_parameters", ("h",), ("hr",),
+                "hr = [mu, c, J] (kg, kg m, kg m^2 x6) of h: mu = M_k m/(M_k + m), c = mu a, "
+                "J = I + mu (|a|^2 E - a a^T), M_k = parameters.known_mass"),
+    FunctionDoc("parameters_from_reduced", ("hr",), ("h",),
+                "h of hr: 1/m = 1/mu - 1/M_k, a = c/mu, I = J - (|c|^2 E - c c^T)/mu"),
+    FunctionDoc("momentum_sensitivity", ("qb", "theta", "nu"), ("dy", "dPhi"),
+                "dy = dy/de [6 x ne] and dPhi = d vec(Phi)/de [60 x ne] (vec column-major) for the measurement "
+                "errors e = (dr0, dphi, dtheta, dv_b, dw_b, ddtheta), ne = 12 + 2n, dphi a base-frame rotation: "
+                "q (x) (1, dphi/2)"),
+    FunctionDoc("reduced_sensitivity", ("qb", "theta", "nu"), ("dyr", "dPsir"),
+                "dyr = dyr/de [3 x ne] and dPsir = d vec(Psir)/de [30 x ne] for the same e; "
+                "the dr0 and dv_b columns are zero"),
     FunctionDoc("attitude_dynamics", ("qb", "theta", "nu", "h"), ("Hbo", "Hbmo", "cbo"),
                 "Base-attitude sub-dynamics 0 = Hbo dw_b + Hbmo ddtheta + cbo (Eq. 23-24)"),
     FunctionDoc("base_response", ("qb", "theta", "nu", "ddtheta", "h"), ("dnu", "tau"),
@@ -76,13 +91,22 @@ def build(spec: ModelSpec) -> SymbolicModel:
     chain = Chain(spec, sym)
     H = dynamics.mass_matrix(chain)
     c = dynamics.bias_forces(chain, sym)
-    inputs = {"qb": sym.qb, "theta": sym.theta, "nu": sym.nu, "dnu": sym.dnu, "h": sym.h,
+    hr = ca.SX.sym("hr", 10)
+    known_mass = identification.known_mass(spec)
+    inputs = {"qb": sym.qb, "theta": sym.theta, "nu": sym.nu, "dnu": sym.dnu, "h": sym.h, "hr": hr,
               "ddtheta": ddtheta, "tau": tau}
+    momentum_regressor = identification.momentum_regressor(chain)
+    reduced_regressor = identification.reduced_regressor(chain, sym)
     outputs = {
         "dynamics": (H, c),
         "momentum": dynamics.momentum(chain),
-        "momentum_regressor": identification.momentum_regressor(chain),
+        "momentum_regressor": momentum_regressor,
         "regressor": identification.regressor(chain, sym),
+        "reduced_regressor": reduced_regressor,
+        "reduced_parameters": (identification.reduced_parameters(sym.h, known_mass),),
+        "parameters_from_reduced": (identification.parameters_from_reduced(hr, known_mass),),
+        "momentum_sensitivity": identification.sensitivity(momentum_regressor, sym),
+        "reduced_sensitivity": identification.sensitivity(reduced_regressor, sym),
         "attitude_dynamics": dynamics.attitude_dynamics(H, c),
         "base_response": dynamics.base_response(H, c, ddtheta),
         "forward_dynamics": (dynamics.forward_dynamics(H, c, tau),),

@@ -10,8 +10,12 @@ theta_d,i = A sin(2 pi t / T_i), T_i = T / i; without joint feedback, ddtheta_bo
 Priority, Eq. (32)-(33): ddtheta_c = ddtheta_att + (E - Hbmo^+ Hbmo) ddtheta_bound.
 
 Safeguards (the paper leaves them open):
-- ds uses the base angular acceleration measured at the previous step (the current one depends on the
-  command being computed). It only acts where Hbo_hat is indefinite (Lambda_2 = 0 otherwise).
+- ds uses the base angular acceleration of the previous step, differenced from the measured base rates (the
+  current one depends on the command being computed; no accelerometer is assumed). It only acts where Hbo_hat
+  is indefinite (Lambda_2 = 0 otherwise).
+- Without a usable sample (dropout, stale, NaN, outlier) `hold` repeats the last command for `fault_hold` s,
+  then brakes the joints to rest at `qp_braking` of their acceleration limit, dead-reckoning the joint rates
+  from the commands: with the joints at rest the base stays still (zero momentum).
 - The controller evaluates the model at h_hat with 1/m clipped to at least `inv_mass_floor`: an estimate
   crossing 1/m = 0 would otherwise make Hbo_hat infinite.
 - Hbmo^+ = Hbmo^T (Hbmo Hbmo^T + rho^2 E)^-1, with rho = 0 (the exact pseudoinverse) while the smallest
@@ -86,6 +90,12 @@ class ReactionlessController:
         self.q_d = np.array(q_desired, dtype=float)
         self._attitude = model.workspace().attitude_dynamics
         self._dw_prev = np.zeros(3)
+        self._w_prev, self._t_prev = None, None
+        self.dt = dt
+        self._last = np.zeros(model.n)          # last command, and the joint rates dead-reckoned from it
+        self._rates = np.zeros(model.n)
+        self._held = 0.0
+        self._brake = config.qp_braking * model.limits.acceleration
         self._K1, self._K2 = config.k_o1, config.k_o2
         self._qp = BoundedQP(model.n, model.limits, dt, config.qp_slack_weight, config.qp_max_iter,
                              config.qp_braking) \
@@ -153,6 +163,22 @@ class ReactionlessController:
         return self._feedforward[k] - (cfg.k_theta1 * dtheta + cfg.k_theta2 * theta)
 
     def command(self, k: int, qb, theta, nu, h_hat) -> Command:
+        """ddtheta_c at step k of the run (Eq. 32-33 or the bounded QP), remembered for `hold`."""
+        cmd = self._command(k, qb, theta, nu, h_hat)
+        self._last[:] = cmd.ddtheta
+        self._rates[:] = nu[6:] + self.dt * cmd.ddtheta
+        self._held = 0.0
+        return cmd
+
+    def hold(self) -> Command:
+        """The command of a step without a usable sample (module docstring)."""
+        self._held += self.dt
+        if self._held > self.config.fault_hold:
+            self._last[:] = np.clip(-self._rates / self.dt, -self._brake, self._brake)
+        self._rates += self.dt * self._last
+        return Command(self._last.copy(), math.nan, False, False, 0.0, False, False, False)
+
+    def _command(self, k: int, qb, theta, nu, h_hat) -> Command:
         """ddtheta_c at step k of the run: Eq. (32)-(33), or the bounded QP (falling back to Eq. 32)."""
         Hbmo, b, indefinite = self.attitude_task(qb, theta, nu, h_hat)
         bound = self.joint_task(k, theta, nu[6:])
@@ -167,6 +193,8 @@ class ReactionlessController:
         ddtheta = bound + pinv @ (b - Hbmo @ bound)       # = ddtheta_att + (E - Hbmo^+ Hbmo) ddtheta_bound
         return Command(ddtheta, sigma, damped, indefinite, 0.0, fallback, False, False)
 
-    def observe(self, dnu: np.ndarray) -> None:
-        """Keep the measured base angular acceleration for the next step's ds."""
-        self._dw_prev[:] = dnu[3:6]
+    def observe(self, t: float, w_b: np.ndarray) -> None:
+        """Keep the base angular acceleration differenced from two accepted samples, for the next step's ds."""
+        if self._w_prev is not None and t > self._t_prev:
+            self._dw_prev[:] = (w_b - self._w_prev) / (t - self._t_prev)
+        self._w_prev, self._t_prev = w_b.copy(), t

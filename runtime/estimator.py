@@ -1,4 +1,13 @@
-"""Concurrent-learning identification of h (Section 3 of the paper), and the gradient-law baseline.
+"""Identification laws on the rows A x = b of a data form (runtime/forms.py), and the consistency projection.
+
+- "information" (the default): weighted recursive least squares, the limit of an unbounded history stack;
+  see `InformationLaw`.
+- "concurrent": the paper's concurrent learning, Eq. (8)-(18), on any form (below, with (z, Psi) = (b, A)).
+- "gradient": Eq. (7), the same step with no past points.
+`Identifier` ties a form and a law into the per-run estimator the simulation drives; `consistent_parameters`
+is what the controller is given (1/m >= floor, an inertia that a rigid body can have).
+
+Concurrent learning of h (Section 3 of the paper), and the gradient-law baseline.
 
 Data. Each step brings z (6) and Psi (6x10) with z = Psi h* (Eq. 6). Following Eq. (15), a data point is
 normalized by its own ||z||: W = Psi / ||z||, zbar = z / ||z||. The scaling Eq. (16) takes
@@ -39,30 +48,36 @@ import math
 import numpy as np
 from scipy.linalg import lapack
 
+from codegen.spec import inertia_from_parameters
+from runtime.forms import DataForm, ReducedForm, Rows, make_form
+from runtime.model import Model
 from runtime.scenario import EstimatorConfig
 
 Z_FLOOR = 1e-12
+WELL_POSED_RATIO = 100.0     # information: the data outweigh the prior by this in every direction
+INERTIA_MARGIN = 1e-6        # consistency: eigenvalues of tr(I)/2 E - I at least this times the largest
 
 
 class EstimatorStep(NamedTuple):
     """What one update reports (for the logs)."""
 
-    lambda_min: float     # lambda_min(Thetabar), Condition 1
-    p_used: int           # past points used this step
-    xi2: float            # Eq. (14)
-    d: np.ndarray         # scaling diag D(t) (10,)
+    lambda_min: float     # concurrent: lambda_min(Thetabar), Condition 1 (NaN for the information law)
+    p_used: int           # concurrent: past points used this step
+    xi2: float            # Eq. (14): ||A x - b|| before the update
+    d: np.ndarray         # concurrent: scaling diag D(t) (p,); information: ones
+    well_posed: bool      # information: the data outweigh the prior (bias compensation may act)
 
 
 class HistoryStack:
     """Bounded store of past data points: W_k (6x10), zbar_k (6), their Gram terms and raw Psi_k."""
 
-    def __init__(self, capacity: int, rule: str):
+    def __init__(self, capacity: int, rule: str, size: int = 10, rows: int = 6):
         self.capacity, self.rule = capacity, rule
-        self.gram = np.zeros((capacity, 10, 10))     # W_k^T W_k
-        self.rhs = np.zeros((capacity, 10))          # W_k^T zbar_k
-        self.psi = np.zeros((capacity, 60))          # raw Psi_k, flattened, for Eq. (13)
+        self.gram = np.zeros((capacity, size, size))     # W_k^T W_k
+        self.rhs = np.zeros((capacity, size))            # W_k^T zbar_k
+        self.psi = np.zeros((capacity, rows * size))     # raw Psi_k, flattened, for Eq. (13)
         self.order = np.zeros(capacity, dtype=np.int64)   # recording counter of each slot
-        self.total_gram, self.total_rhs = np.zeros((10, 10)), np.zeros(10)   # sums over the stored points
+        self.total_gram, self.total_rhs = np.zeros((size, size)), np.zeros(size)   # sums over the stored points
         self.size = 0
         self._count = 0
         self._last = None                            # raw Psi of the most recent recording
@@ -123,17 +138,18 @@ class HistoryStack:
         return self.gram[chosen].sum(axis=0), self.rhs[chosen].sum(axis=0), p
 
 
-class Estimator:
-    """Per-run identification state: the estimate h and, for concurrent learning, the history stack."""
+class ConcurrentLaw:
+    """Per-run concurrent-learning state (Eq. 8, or Eq. 7 without a stack): the estimate x and the stack."""
 
-    def __init__(self, config: EstimatorConfig, h0: np.ndarray, dt: float):
+    def __init__(self, config: EstimatorConfig, x0: np.ndarray, dt: float, rows: int):
         self.config, self.dt = config, dt
-        self.h = np.array(h0, dtype=float)
-        self.stack = HistoryStack(config.capacity, config.stack) if config.law == "concurrent" else None
+        self.x = np.array(x0, dtype=float)
+        self.stack = HistoryStack(config.capacity, config.stack, len(x0), rows) if config.law == "concurrent" else None
 
-    def update(self, z: np.ndarray, Psi: np.ndarray) -> EstimatorStep:
-        """One exact step of Eq. (8) (or Eq. 7) over dt with the data (z, Psi) of this instant."""
-        cfg = self.config
+    def update(self, rows: Rows) -> EstimatorStep:
+        """One exact step of Eq. (8) (or Eq. 7) over dt with the data (z, Psi) = (b, A) of this instant."""
+        cfg, Psi, z = self.config, rows.A, rows.b
+        size = Psi.shape[1]
         norm_z = math.sqrt(z @ z)
         has_data = norm_z > Z_FLOOR
         inv_z = 1.0 / norm_z if has_data else 0.0     # no data: W = 0, zbar = 0
@@ -142,8 +158,8 @@ class Estimator:
             columns = np.sqrt(np.einsum("ij,ij->j", W, W))
             d = 1.0 / np.where(columns > 0.0, columns, 1.0)
         else:
-            d = np.ones(10)
-        r = Psi @ self.h - z
+            d = np.ones(size)
+        r = Psi @ self.x - z
         xi2 = math.sqrt(r @ r) * (inv_z if cfg.xi2_norm == "relative" and has_data else 1.0)
         gram, rhs = W.T @ W, W.T @ zbar
         used = 0
@@ -163,6 +179,169 @@ class Estimator:
         gdt = cfg.gamma * self.dt
         rate = np.maximum(lam * gdt, 1e-300)
         em = np.expm1(-rate)
-        c = (V.T @ (self.h / d)) * (1.0 + em) - (em * gdt / rate) * (V.T @ (d * rhs))
-        self.h = d * (V @ c)
-        return EstimatorStep(lambda_min=max(float(lam[0]), 0.0), p_used=used, xi2=xi2, d=d)
+        c = (V.T @ (self.x / d)) * (1.0 + em) - (em * gdt / rate) * (V.T @ (d * rhs))
+        self.x = d * (V @ c)
+        return EstimatorStep(lambda_min=max(float(lam[0]), 0.0), p_used=used, xi2=xi2, d=d, well_posed=True)
+
+    def outlier_distance(self, rows: Rows) -> float:
+        """No residual model: the paper's law screens no outliers (NaN)."""
+        return math.nan
+
+
+class InformationLaw:
+    """Weighted recursive least squares with a prior, errors-in-variables compensation and optional forgetting.
+
+    The estimate minimizes (x - x0)^T Lambda0 (x - x0) + sum_k f^(t - t_k) r_k^T S_k^-1 r_k, r_k = A_k x - b_k,
+    with Lambda0 = diag(1/sigma0^2) a weak prior on the initial guess and f = exp(-dt / forgetting_time)
+    (1 without forgetting). S_k is the residual covariance the sensors cause, to first order at the current
+    estimate: S_k = G Sigma_e G^T + floor^2, G[:, j] = dA_j x - db_j (d/de_j of the residual), Sigma_e the
+    sensor error covariance (runtime/sensors.py) and floor = residual_floor (1 + |b|) per row (model and
+    integration error; it keeps noise-free weights finite). Accumulated: Info = sum A^T S^-1 A, rhs = sum A^T
+    S^-1 b.
+
+    Errors in variables: A itself is measured, so E[A^T W A] = A0^T W A0 + E[dA^T W dA] and the plain
+    solution is biased towards zero. With Sigma_e = C C^T, B = sum_l (dA C_l)^T W (dA C_l) and beta =
+    sum_l (dA C_l)^T W (db C_l) are those expectations; once the data are well posed (Info - 2 B outweighs
+    WELL_POSED_RATIO Lambda0 in every direction, so the compensated matrix keeps at least half of the
+    information) the normal equations become (Lambda0 + Info - B) x = Lambda0 x0 + rhs - beta. Before that,
+    plain weighted LS. Forms without a sensitivity (derivative) get the floor as their weights and no
+    compensation.
+    """
+
+    def __init__(self, config: EstimatorConfig, x0: np.ndarray, prior_sigma: np.ndarray, covariance: np.ndarray,
+                 dt: float):
+        self.config = config
+        size = len(x0)
+        self.x0, self.x = np.array(x0, dtype=float), np.array(x0, dtype=float)
+        self.prior = 1.0 / np.asarray(prior_sigma, dtype=float) ** 2
+        self.info, self.rhs = np.zeros((size, size)), np.zeros(size)
+        self.bias, self.bias_rhs = np.zeros((size, size)), np.zeros(size)
+        values, vectors = np.linalg.eigh(covariance)
+        keep = values > 0.0
+        self._C = vectors[:, keep] * np.sqrt(values[keep])        # Sigma_e = C C^T, only the noisy directions
+        self.decay = math.exp(-dt / config.forgetting_time) if config.forgetting_time > 0 else 1.0
+        self.well_posed = False
+        self._chol = None           # Cholesky factor of the scaled normal matrix, and its scaling
+        self._scale = None
+
+    def residual_covariance(self, rows: Rows) -> np.ndarray:
+        """S of one sample at the current estimate (rows x rows)."""
+        floor = self.config.residual_floor * (1.0 + np.abs(rows.b))
+        S = np.diag(floor * floor)
+        if rows.dA is not None and self._C.shape[1]:
+            G = rows.dA @ self.x - rows.db          # (ne, rows): d residual / d e_j
+            GC = self._C.T @ G
+            S += GC.T @ GC
+        return S
+
+    def outlier_distance(self, rows: Rows) -> float:
+        """Mahalanobis distance of the residual against S + A P A^T (P the estimate's covariance); NaN while the
+        data are not well posed or the form has no sensitivity."""
+        if not self.well_posed or rows.dA is None:
+            return math.nan
+        r = rows.A @ self.x - rows.b
+        AD = rows.A * self._scale                    # P = D (D M D)^-1 D, and (D M D) = L L^T is factored
+        S = self.residual_covariance(rows) + AD @ lapack.dpotrs(self._chol, AD.T, lower=1)[0]
+        return math.sqrt(max(r @ np.linalg.solve(S, r), 0.0))
+
+    def update(self, rows: Rows) -> EstimatorStep:
+        cfg, A, b = self.config, rows.A, rows.b
+        xi2 = float(np.linalg.norm(A @ self.x - b))
+        W = np.linalg.inv(self.residual_covariance(rows))
+        AtW = A.T @ W
+        f = self.decay
+        self.info = f * self.info + AtW @ A
+        self.rhs = f * self.rhs + AtW @ b
+        compensate = cfg.bias_compensation and rows.dA is not None and self._C.shape[1] > 0
+        if compensate:
+            dA = np.einsum("jl,jrp->lrp", self._C, rows.dA)
+            db = self._C.T @ rows.db
+            WdA = np.einsum("rs,lsp->lrp", W, dA)
+            self.bias = f * self.bias + np.einsum("lrp,lrq->pq", dA, WdA)
+            self.bias_rhs = f * self.bias_rhs + np.einsum("lrp,lr->p", WdA, db)
+        self.well_posed = lapack.dpotrf(self.info - 2.0 * self.bias - np.diag(WELL_POSED_RATIO * self.prior))[1] == 0
+        M, v = np.diag(self.prior) + self.info, self.prior * self.x0 + self.rhs
+        if compensate and self.well_posed:
+            M, v = M - self.bias, v - self.bias_rhs
+        scale = 1.0 / np.sqrt(np.diag(M))                       # Jacobi scaling: the units differ by 1e6
+        chol, info = lapack.dpotrf(M * np.outer(scale, scale), lower=1)
+        if info != 0:
+            raise FloatingPointError(f"information law: the normal matrix lost positive definiteness "
+                                     f"(LAPACK dpotrf info {info})")
+        self._chol, self._scale = chol, scale
+        self.x = scale * lapack.dpotrs(chol, scale * v, lower=1)[0]
+        return EstimatorStep(lambda_min=math.nan, p_used=0, xi2=xi2, d=np.ones(len(self.x)),
+                             well_posed=bool(self.well_posed))
+
+
+def consistent_parameters(h: np.ndarray, inv_mass_floor: float) -> tuple[np.ndarray, bool]:
+    """(h', projected): 1/m at least inv_mass_floor and an inertia a rigid body can have.
+
+    A central inertia I is that of some mass distribution iff tr(I)/2 E - I is positive semidefinite (the
+    triangle inequality; Wensing et al.'s pseudo-inertia condition at the CoM); the projection clips that
+    matrix's eigenvalues to at least INERTIA_MARGIN times its largest (so I is positive definite) and maps
+    back, I = tr(Sigma) E - Sigma. The CoM offset is free.
+    """
+    out = np.array(h, dtype=float)
+    projected = False
+    if not out[0] >= inv_mass_floor:
+        out[0] = inv_mass_floor
+        projected = True
+    inertia = inertia_from_parameters(out)
+    sigma = 0.5 * np.trace(inertia) * np.eye(3) - inertia
+    if lapack.dpotrf(sigma - INERTIA_MARGIN * np.trace(sigma) * np.eye(3))[1] == 0:
+        return out, projected     # every eigenvalue above the margin (tr(Sigma) >= the largest): consistent
+    values, vectors = np.linalg.eigh(sigma)
+    floor = INERTIA_MARGIN * max(abs(values).max(), 1e-12)
+    if values.min() < floor:
+        sigma = (vectors * np.maximum(values, floor)) @ vectors.T
+        inertia = np.trace(sigma) * np.eye(3) - sigma
+        out[4:10] = [inertia[0, 0], inertia[0, 1], inertia[0, 2], inertia[1, 1], inertia[1, 2], inertia[2, 2]]
+        projected = True
+    return out, projected
+
+
+def prior_sigma(form: DataForm, x0: np.ndarray, config: EstimatorConfig) -> np.ndarray:
+    """1-sigma of the prior per unknown: prior_scale times the initial guess's size per group (1/m or mu;
+    the CoM entries by |a| or |c|, at least 1 cm (times mu); the inertia entries by tr/3), prior_momentum for L."""
+    s = config.prior_scale
+    first = abs(x0[0])
+    com = max(np.linalg.norm(x0[1:4]), 1e-2 * (first if isinstance(form, ReducedForm) else 1.0))
+    trace = abs(x0[4] + x0[7] + x0[9]) / 3.0
+    sigma = np.array([first] + [com] * 3 + [trace] * 6) * s
+    return np.concatenate([sigma, np.full(len(x0) - 10, config.prior_momentum)])
+
+
+class Identifier:
+    """Per-run identification: a data form, a law, the current estimate (h, L) and the controller's h."""
+
+    def __init__(self, model: Model, config: EstimatorConfig, covariance: np.ndarray, h0: np.ndarray, dt: float,
+                 inv_mass_floor: float):
+        self.config, self.inv_mass_floor = config, inv_mass_floor
+        self.form = make_form(model, config.form, config.accelerations)
+        x0 = self.form.from_h(np.asarray(h0, dtype=float))
+        rows = 3 if config.form == "reduced" else 6
+        if config.law == "information":
+            self.law = InformationLaw(config, x0, prior_sigma(self.form, x0, config), covariance, dt)
+        else:
+            self.law = ConcurrentLaw(config, x0, dt, rows)
+        self.projections = 0
+        self._refresh()
+
+    def rows(self, sample, previous=None, dnu=None) -> Rows:
+        return self.form.rows(sample, previous, dnu)
+
+    def outlier_distance(self, rows: Rows) -> float:
+        return self.law.outlier_distance(rows)
+
+    def update(self, rows: Rows) -> EstimatorStep:
+        step = self.law.update(rows)
+        self._refresh()
+        return step
+
+    def _refresh(self) -> None:
+        x = self.law.x
+        self.h = self.form.to_h(x)
+        self.L = self.form.momentum(x)
+        self.h_control, self.projected = consistent_parameters(self.h, self.inv_mass_floor)
+        self.projections += self.projected

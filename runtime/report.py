@@ -24,7 +24,7 @@ def plot_result(result: SimulationResult, out_dir: str | Path, title: str = "") 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = []
-    for name, (paint, caption) in PLOTS.items():
+    for name, (paint, caption) in plots_for(result).items():
         fig = paint(result)
         fig.suptitle(f"{title}: {caption}" if title else caption)
         paths.append(_save(fig, out / f"{name}.png"))
@@ -103,6 +103,32 @@ def _joints(r: SimulationResult):
     return fig
 
 
+def _momentum_estimate(r: SimulationResult):
+    fig, ax = _figure()
+    t, L = r.series["t"], r.series["L_estimate"]
+    truth = r.summary.get("L_true", [np.nan] * 3)
+    for i, axis in enumerate("xyz"):
+        line, = ax.plot(t, L[:, i], lw=1, label=f"L_{axis}")
+        ax.axhline(truth[i], color=line.get_color(), ls="--", lw=0.8)
+    ax.set(xlabel="t [s]", ylabel="angular momentum about the system CoM [N m s]")
+    ax.legend(ncol=3, fontsize=8)
+    ax.grid(alpha=0.3)
+    return fig
+
+
+def _screening(r: SimulationResult):
+    fig, ax = _figure()
+    t, distance, rejected = r.series["t"], r.series["outlier_distance"], r.series["rejected"]
+    ax.semilogy(t, np.maximum(distance, 1e-3), lw=0.6, label="residual (Mahalanobis, sigma)")
+    threshold = r.scenario["estimator"]["outlier_sigma"]
+    ax.axhline(threshold, color="k", ls="--", lw=0.8, label=f"outlier threshold {threshold:g} sigma")
+    bad = rejected >= 0
+    if bad.any():
+        ax.plot(t[bad], np.full(bad.sum(), threshold * 2), "rv", ms=4, label="rejected samples")
+    ax.set(xlabel="t [s]", ylabel="sigma")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3, which="both")
+    return fig
 
 
 PLOTS = {
@@ -110,9 +136,23 @@ PLOTS = {
     "parameter_errors": (_parameter_errors, "parameter errors, normalized as in summary.json"),
     "auxiliary": (_auxiliary, "auxiliary (scaled) parameters h_bar = D^-1 h, Eq. (17)"),
     "lambda_min": (_lambda_min, "minimum eigenvalue of Theta_bar (Condition 1)"),
+    "momentum": (_momentum_estimate, "estimated angular momentum (solid) and its true value (dashed)"),
+    "screening": (_screening, "sample screening: residual against the outlier threshold"),
     "base_attitude": (_base_attitude, "base attitude deviation from the initial attitude"),
     "joints": (_joints, "joint angles and the position limits (dashed)"),
 }
+LAW_PLOTS = {"information": ("auxiliary", "lambda_min"), "concurrent": ("momentum", "screening"),
+             "gradient": ("momentum", "screening")}     # the plots a law has no data for
+
+
+def plots_for(result: SimulationResult) -> dict:
+    """The plots of PLOTS that a run has data for: the concurrent law's scaling and lambda_min, or the
+    information law's momentum estimate and screening."""
+    estimator = result.scenario["estimator"]
+    skip = set(LAW_PLOTS[estimator["law"]])
+    if estimator["form"] == "derivative":
+        skip.add("momentum")
+    return {name: entry for name, entry in PLOTS.items() if name not in skip}
 
 
 COMPARISON_ROWS = (   # (label, summary key, format); a list-valued key shows its maximum

@@ -26,24 +26,87 @@ class Truth:
     inertia: tuple[float, ...] | None = None       # xx, xy, xz, yy, yz, zz, kg m^2, about the CoM
 
 
-@dataclass(frozen=True)
-class Measurement:
-    """Gaussian noise (standard deviations) added to what the estimator and controller see."""
+# Sensor presets (1-sigma, SI units, one sample per step): what a post-capture GNC system measures.
+SENSOR_PRESETS = {
+    #            attitude gyro   gyro_bias encoder joint_rate base_position base_velocity base_velocity_tau
+    "none":    (0.0,     0.0,   0.0,      0.0,    0.0,       0.0,          0.0,          1.0),
+    "low":     (1e-5,    1e-5,  1e-7,     1e-5,   1e-5,      1e-3,         1e-4,         1.0),
+    "nominal": (2e-5,    3e-5,  1e-6,     3e-5,   1e-4,      1e-3,         3e-4,         1.0),
+    "high":    (5e-5,    1e-4,  5e-6,     1e-4,   1e-3,      1e-3,         1e-3,         1.0),
+}
+SENSOR_FIELDS = ("attitude", "gyro", "gyro_bias", "encoder", "joint_rate", "base_position", "base_velocity",
+                 "base_velocity_tau")
 
-    state_noise: float = 0.0   # on qb (renormalized), theta, nu (SI units)
-    accel_noise: float = 0.0   # on dnu (m/s^2, rad/s^2)
+
+@dataclass(frozen=True)
+class Sensors:
+    """What the estimator and the controller see (runtime/sensors.py); a field left out takes the preset's value."""
+
+    preset: str = "nominal"                 # "none", "low", "nominal" or "high" (SENSOR_PRESETS)
+    attitude: float | None = None           # star tracker, rad per axis (small rotation in the base frame)
+    gyro: float | None = None               # rad/s per axis, white, base frame
+    gyro_bias: float | None = None          # rad/s per axis, constant, drawn once per run
+    encoder: float | None = None            # rad, white
+    joint_rate: float | None = None         # rad/s, white (joint_rate_source = "tachometer")
+    joint_rate_source: str = "tachometer"   # "tachometer" or "encoders" (rates differenced from the encoders)
+    base_position: float | None = None      # m per axis, white (relative navigation)
+    base_velocity: float | None = None      # m/s per axis, first-order Gauss-Markov (stationary sigma)
+    base_velocity_tau: float | None = None  # s, correlation time of the base-velocity error
+
+    def sigma(self, name: str) -> float:
+        """The value in force for one field: the override, else the preset's."""
+        value = getattr(self, name)
+        return SENSOR_PRESETS[self.preset][SENSOR_FIELDS.index(name)] if value is None else value
+
+    @property
+    def noise_free(self) -> bool:
+        return all(self.sigma(name) == 0.0 for name in SENSOR_FIELDS if name != "base_velocity_tau")
+
+
+@dataclass(frozen=True)
+class Capture:
+    """The state the plant starts in, right after the capture (the desired base attitude is the initial one)."""
+
+    base_angular_velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)   # rad/s, inertial frame
+    joint_rates: tuple[float, ...] | None = None                         # rad/s (n); None: zeros
+    linear_momentum: tuple[float, float, float] = (0.0, 0.0, 0.0)         # N s; v_b is solved so that P equals it
+
+
+@dataclass(frozen=True)
+class Faults:
+    """Injected sensor and actuator faults (times in s from the start of the run)."""
+
+    nan_at: tuple[float, ...] = ()                      # a sample whose every channel is NaN
+    stale: tuple[tuple[float, float], ...] = ()         # [t0, t1): the sensors repeat the sample of t0
+    dropout: tuple[tuple[float, float], ...] = ()       # [t0, t1): no sample arrives
+    outlier_at: tuple[float, ...] = ()                  # a sample with outlier_size added to every channel
+    outlier_size: float = 0.05                          # rad, rad/s, m, m/s alike (attitude: rotation about x)
+    joint_lock: tuple[float, float] | None = None       # (joint 1..n, t): that joint stops and stays locked
+    accel_limit: float | None = None                    # rad/s^2: the actuators saturate the applied accelerations
 
 
 @dataclass(frozen=True)
 class EstimatorConfig:
-    """Concurrent learning, Eq. (8)-(18), and its open choices (see runtime/estimator.py)."""
+    """Identification: the data form, the law and their options (runtime/estimator.py)."""
 
-    law: str = "concurrent"          # "concurrent" (Eq. 8) or "gradient" (Eq. 7, instantaneous data only)
-    initial: float = 0.8             # initial estimate = initial * truth, elementwise
+    form: str = "reduced"            # "reduced" (no v_b, no accelerations), "momentum" (y = Phi h, Eq. 2) or
+                                     # "derivative" (z = Psi h, Eq. 3: needs accelerations)
+    law: str = "information"         # "information" (weighted recursive LS), "concurrent" (Eq. 8) or "gradient" (Eq. 7)
+    accelerations: str = "differenced"   # derivative form: "differenced" from the measured velocities, or
+                                     # "exact_plant" (the plant's own accelerations: reproduces the paper only)
+    initial: float = 0.8             # initial estimate = initial * truth, elementwise (h)
+    # information law
+    prior_scale: float = 10.0        # prior 1-sigma = prior_scale * |initial estimate| (per parameter group)
+    prior_momentum: float = 10.0     # prior 1-sigma of the unknown angular momentum L (N m s)
+    bias_compensation: bool = True   # errors-in-variables compensation once it is well posed
+    forgetting_time: float = 0.0     # s; 0: no forgetting (information accumulates for the whole run)
+    residual_floor: float = 1e-6     # relative floor of a row's noise (model and integration error)
+    outlier_sigma: float = 8.0       # a sample whose residual is beyond this many sigma is rejected
+    # concurrent learning (the paper's law)
     stack: str = "fifo"              # "fifo" or "max_min_eig"
     capacity: int = 20               # history-stack size
     select: str = "farthest"         # which p points: "farthest" (largest Eq. 13 distance) or "recent"
-    gamma: float = 1.0               # Gamma = gamma * E10 (Eq. 35)
+    gamma: float = 1.0               # Gamma = gamma * E (Eq. 35)
     xi1: float = 0.01                # Eq. (13)
     xi2_threshold: float = 0.001     # Eq. (14): p = p_high if xi2 > threshold else p_low
     xi2_norm: str = "absolute"       # "absolute": ||Psi h - z|| as Eq. (14) reads; "relative": divided by ||z||
@@ -71,6 +134,8 @@ class ControllerConfig:
     qp_slack_weight: float = 1e5     # weight of the L1 slack on the attitude task (units of 1/b)
     qp_max_iter: int = 50            # Clarabel iteration limit; beyond it the step falls back to "pinv"
     qp_braking: float = 0.5          # braking curve deceleration, as a fraction of the acceleration limit
+    fault_hold: float = 0.1          # s: without a usable sample the last command is held this long, then the
+                                     # joints brake to rest (at qp_braking of their acceleration limit)
 
 
 @dataclass(frozen=True)
@@ -81,7 +146,9 @@ class Scenario:
     seed: int = 0
     drive: str = "acceleration"      # plant input: "acceleration" (ZOH joint accelerations) or "torque"
     truth: Truth = field(default_factory=Truth)
-    measurement: Measurement = field(default_factory=Measurement)
+    sensors: Sensors = field(default_factory=Sensors)
+    capture: Capture = field(default_factory=Capture)
+    faults: Faults = field(default_factory=Faults)
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     controller: ControllerConfig = field(default_factory=ControllerConfig)
 
@@ -106,21 +173,34 @@ class Scenario:
 
 _CHOICES = {
     "drive": ("acceleration", "torque"),
-    "estimator.law": ("concurrent", "gradient"),
+    "sensors.preset": tuple(SENSOR_PRESETS),
+    "sensors.joint_rate_source": ("tachometer", "encoders"),
+    "estimator.form": ("reduced", "momentum", "derivative"),
+    "estimator.law": ("information", "concurrent", "gradient"),
+    "estimator.accelerations": ("differenced", "exact_plant"),
     "estimator.stack": ("fifo", "max_min_eig"),
     "estimator.select": ("farthest", "recent"),
     "estimator.xi2_norm": ("relative", "absolute"),
     "controller.prioritization": ("pinv", "qp"),
 }
 _POSITIVE = {"duration", "dt", "estimator.capacity", "estimator.gamma", "estimator.p_high", "estimator.p_low",
+             "estimator.prior_scale", "estimator.prior_momentum", "estimator.residual_floor",
+             "estimator.outlier_sigma", "sensors.base_velocity_tau",
              "controller.k_o1", "controller.k_o2", "controller.k_theta1", "controller.k_theta2", "controller.xi3",
              "controller.xi4", "controller.period", "controller.sigma_min", "controller.inv_mass_floor",
              "controller.qp_slack_weight", "controller.qp_max_iter", "controller.qp_braking",
-             "truth.mass"}
+             "truth.mass", "faults.accel_limit"}
 _AT_MOST_ONE = {"controller.qp_braking"}    # a fraction of the acceleration limit
-_NON_NEGATIVE = {"seed", "estimator.xi1", "estimator.xi2_threshold", "measurement.state_noise", "measurement.accel_noise",
-                 "controller.amplitude", "estimator.initial"}
-_LENGTHS = {"truth.com": 3, "truth.inertia": 6}
+_NON_NEGATIVE = {"seed", "estimator.xi1", "estimator.xi2_threshold", "controller.amplitude", "estimator.initial",
+                 "estimator.forgetting_time", "controller.fault_hold", "faults.outlier_size",
+                 *(f"sensors.{name}" for name in SENSOR_FIELDS)}
+_LENGTHS = {"truth.com": 3, "truth.inertia": 6, "capture.base_angular_velocity": 3, "capture.linear_momentum": 3,
+            "faults.joint_lock": 2}
+_VECTORS = {"capture.joint_rates", "faults.nan_at", "faults.outlier_at"}      # lists of numbers, any length
+_INTERVALS = {"faults.stale", "faults.dropout"}                               # lists of [t0, t1] with t0 < t1
+_REMOVED = {"measurement": "the [measurement] table (state_noise, accel_noise) is gone: describe the sensors "
+                           "in [sensors] (preset = \"none\" | \"low\" | \"nominal\" | \"high\", and per-sensor "
+                           "sigmas attitude, gyro, gyro_bias, encoder, joint_rate, base_position, base_velocity)"}
 
 
 def load_scenario(path: str | Path) -> Scenario:
@@ -137,6 +217,8 @@ def _build(cls, data: dict, where: str, prefix: str):
     if not isinstance(data, dict):
         raise ScenarioError(f"{where}: {prefix.rstrip('.') or 'scenario'} must be a table")
     fields = {f.name: f for f in dataclasses.fields(cls)}
+    for name in set(data) & set(_REMOVED) if cls is Scenario else ():
+        raise ScenarioError(f"{where}: {name}: {_REMOVED[name]}")
     unknown = sorted(set(data) - set(fields))
     if unknown:
         raise ScenarioError(f"{where}: unknown key(s) {[prefix + k for k in unknown]}; "
@@ -154,8 +236,21 @@ def _build(cls, data: dict, where: str, prefix: str):
 
 
 def _value(key: str, value, default, where: str):
+    if key in _INTERVALS:
+        if not isinstance(value, (list, tuple)) or not all(
+                isinstance(v, (list, tuple)) and len(v) == 2 and all(_is_number(x) and math.isfinite(x) for x in v)
+                and 0 <= v[0] < v[1] for v in value):
+            raise ScenarioError(f"{where}: {key}: must be a list of [t0, t1] intervals (s, 0 <= t0 < t1), got {value!r}")
+        return tuple((float(a), float(b)) for a, b in value)
+    if key in _VECTORS:
+        if not isinstance(value, (list, tuple)) or not all(_is_number(v) and math.isfinite(v) for v in value):
+            raise ScenarioError(f"{where}: {key}: must be a list of finite numbers, got {value!r}")
+        if key.startswith("faults.") and any(v < 0 for v in value):
+            raise ScenarioError(f"{where}: {key}: times must not be negative, got {value!r}")
+        return tuple(float(v) for v in value)
     if key in _LENGTHS:
-        if not isinstance(value, list) or len(value) != _LENGTHS[key] or not all(_is_number(v) for v in value):
+        if not isinstance(value, (list, tuple)) or len(value) != _LENGTHS[key] or \
+                not all(_is_number(v) and math.isfinite(v) for v in value):
             raise ScenarioError(f"{where}: {key}: must be a list of {_LENGTHS[key]} numbers, got {value!r}")
         return tuple(float(v) for v in value)
     if isinstance(default, bool):
@@ -205,6 +300,18 @@ def _validate(scenario: Scenario, where: str = "scenario") -> None:
     if scenario.estimator.p_low > scenario.estimator.p_high:
         raise ScenarioError(f"{where}: estimator.p_low: must not exceed estimator.p_high "
                             f"({scenario.estimator.p_low} > {scenario.estimator.p_high})")
+    if scenario.estimator.accelerations == "exact_plant" and scenario.estimator.form != "derivative":
+        raise ScenarioError(f"{where}: estimator.accelerations: only the derivative form uses accelerations "
+                            f"(form = {scenario.estimator.form!r})")
+    faults = scenario.faults
+    if faults.joint_lock is not None:
+        joint, at = faults.joint_lock
+        if joint != int(joint) or joint < 1 or at < 0:
+            raise ScenarioError(f"{where}: faults.joint_lock: must be [joint (1..n), t (s, >= 0)], got "
+                                f"{list(faults.joint_lock)}")
+    for key, value in (("faults.joint_lock", faults.joint_lock), ("faults.accel_limit", faults.accel_limit)):
+        if value is not None and scenario.drive != "acceleration":
+            raise ScenarioError(f"{where}: {key}: needs drive = \"acceleration\" (got {scenario.drive!r})")
 
 
 def _is_number(value) -> bool:

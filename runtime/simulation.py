@@ -1,10 +1,12 @@
-"""One closed-loop run: plant -> measurements -> controller and estimator -> plant, and its result.
+"""One closed-loop run: plant -> sensors -> screening -> controller and estimator -> plant, and its result.
 
-Step k (t_k = k dt): measure x_k (with optional noise); the controller computes ddtheta_k from x_k and
-h_k (Eq. 32); the plant advances to x_{k+1} and reports dnu_k, the accelerations at t_k under ddtheta_k;
-the estimator turns (x_k, dnu_k) into z_k, Psi_k and updates h_k -> h_{k+1}. Row k of the result holds
-the true x_k, h_k and what step k produced (the controller and estimator saw x_k through the measurement
-noise); the last row (t = duration) holds the final state and estimate and NaN for the per-step channels.
+Step k (t_k = k dt): the sensors sample x_k (runtime/sensors.py, faults applied); the sample is screened
+(dropout, NaN, quaternion, stale time stamp, then the estimator's outlier test); the controller computes
+ddtheta_k from the sample and the consistent estimate h_k (Eq. 32 or the QP), or holds without a usable
+sample; the actuators apply it (saturation and joint lock faults); the plant advances to x_{k+1}; the
+estimator turns the accepted sample into rows and updates h_k -> h_{k+1} (with `exact_plant` accelerations,
+the plant's dnu_k too). Row k of the result holds the true x_k, the measured x_k, h_k and what step k
+produced; the last row (t = duration) holds the final state and estimate and NaN for the per-step channels.
 
 `SimulationResult` is the only thing the run hands on: named arrays with units, the summary, and
 save/load as NPZ + CSV (`name [unit]` headers) + summary.json. Plotting takes a result (runtime/report.py);
@@ -23,16 +25,20 @@ import numpy as np
 
 from runtime.controller import ReactionlessController, attitude_error_deg
 from runtime.errors import ScenarioError, SimulationDiverged
-from runtime.estimator import Estimator
+from runtime.estimator import Identifier
 from runtime.model import Model
-from runtime.plant import Plant
-from runtime.scenario import Scenario, truth_parameters
+from runtime.plant import Plant, capture_velocity, momentum_about_com
+from runtime.scenario import SENSOR_FIELDS, Scenario, truth_parameters
+from runtime.sensors import REJECTION_REASONS, SensorSuite, screen
 
 ATTITUDE_THRESHOLD_DEG = 2e-4     # the paper's "less than 0.0002 deg most of the time"
 LIMIT_TOL = {"position": 1e-4, "rate": 1e-6, "acceleration": 1e-6}   # "outside a limit" means beyond it by more
 
 UNITS = {
     "t": "s", "h": "mixed (see parameter_units)", "h_bar": "1", "d": "mixed", "param_error": "1",
+    "L_estimate": "N m s", "measured_qb": "m | 1", "measured_theta": "rad", "measured_nu": "m/s | rad/s",
+    "ddtheta_applied": "rad/s^2", "rejected": "index in rejection_reasons (-1: accepted)", "outlier_distance": "sigma",
+    "projected": "1", "well_posed": "1",
     "lambda_min": "1", "p_used": "1", "xi2": "units of z (absolute) or 1 (relative)", "attitude_deg": "deg", "qb": "m | 1", "theta": "rad",
     "dtheta": "rad/s", "ddtheta_cmd": "rad/s^2", "dw_b": "rad/s^2", "momentum": "N s | N m s",
     "regressor_residual": "1", "sigma_min": "kg m^2", "damped": "1", "hbo_indefinite": "1",
@@ -92,70 +98,123 @@ def simulate(model: Model, scenario: Scenario, progress: bool = False) -> Simula
     n, dt, steps = model.n, scenario.dt, scenario.steps
     h_true = truth_parameters(scenario, model.h_true)
     rng = np.random.default_rng(scenario.seed)
-    plant = Plant(model, h_true, dt, scenario.drive)
-    estimator = Estimator(scenario.estimator, scenario.estimator.initial * h_true, dt)
+    plant = Plant(model, h_true, dt, scenario.drive, nu0=_initial_velocity(model, scenario, h_true))
+    sensors = SensorSuite(scenario.sensors, scenario.faults, n, dt, rng, plant.nu[6:].copy())
     controller = ReactionlessController(model, scenario.controller, plant.qb[3:7].copy(), dt, steps)
-    ws = model.workspace()
-    regressor, inverse = ws.regressor, ws.base_response
+    estimator = Identifier(model, scenario.estimator, sensors.error_covariance(), scenario.estimator.initial * h_true,
+                           dt, scenario.controller.inv_mass_floor)
+    form = estimator.form
+    P0, L0 = momentum_about_com(model, h_true, plant.qb, plant.theta, plant.nu)
+    x_true = form.from_h(h_true)
+    x_true[10:] = L0[:len(x_true) - 10]      # the constants of the form: L about the system CoM
+    inverse = model.workspace().base_response
+    actuators = _Actuators(scenario, n, dt)
     log = _Log(steps + 1, n)
-    noise = scenario.measurement
     bar = _progress(steps, progress)
     clock = time.perf_counter
     t0 = clock()
     k = 0
+    accepted = None           # the last accepted sample
+    rejected = dict.fromkeys(REJECTION_REASONS, 0)
     try:
         for k in range(steps + 1):
+            t = k * dt
             log.x[k, 0:7], log.x[k, 7:7 + n], log.x[k, 7 + n:] = plant.qb, plant.theta, plant.nu   # the truth
-            qb, theta, nu = _measure(plant, noise.state_noise, rng)
             log.h[k] = estimator.h
+            if estimator.L is not None:
+                log.L[k] = estimator.L
+            sample = sensors.measure(t, plant.qb, plant.theta, plant.nu)
+            if sample is not None:
+                log.meas[k] = np.concatenate([sample.qb, sample.theta, sample.nu])
             if k == steps:
                 break
+            reason = screen(sample, accepted.t if accepted is not None else None)
+            rows, distance = None, math.nan
+            if reason is None and not form.needs_plant_accelerations and (accepted is not None or not form.needs_previous):
+                rows = estimator.rows(sample, accepted)
+                distance = estimator.outlier_distance(rows)
+                if distance > scenario.estimator.outlier_sigma:
+                    reason = "outlier"
             tic = clock()
-            cmd = controller.command(k, qb, theta, nu, estimator.h)
+            if reason is None:
+                cmd = controller.command(k, sample.qb, sample.theta, sample.nu, estimator.h_control)
+            else:
+                cmd = controller.hold()
+                rejected[reason] += 1
             toc = clock()
-            u = cmd.ddtheta if scenario.drive == "acceleration" else _torque(inverse, qb, theta, nu, cmd.ddtheta,
-                                                                               estimator.h, controller)
+            u = actuators.apply(t, cmd.ddtheta, plant.nu[6:])
+            if scenario.drive == "torque":
+                log.applied[k] = u
+                last = sample if reason is None else accepted
+                u = _torque(inverse, last, u, estimator.h_control) if last is not None else np.zeros(n)
+            else:
+                log.applied[k] = u
             dnu = plant.step(u)
             tac = clock()
-            if noise.accel_noise:
-                dnu = dnu + rng.normal(scale=noise.accel_noise, size=dnu.shape)
-            controller.observe(dnu)
-            inputs = regressor.inputs
-            inputs[0][:], inputs[1][:], inputs[2][:], inputs[3][:] = qb, theta, nu, dnu
-            regressor.call_unchecked()
-            z, Psi = regressor.outputs
-            info = estimator.update(z, Psi)
-            log.ddtheta[k], log.dnu[k], log.d[k], log.z[k], log.Psi[k] = cmd.ddtheta, dnu, info.d, z, Psi
-            log.scalars[k] = (info.lambda_min, info.p_used, info.xi2, cmd.sigma_min, cmd.damped, cmd.hbo_indefinite,
+            info, residual_rel = None, math.nan
+            if reason is None:
+                if form.needs_plant_accelerations:
+                    rows = estimator.rows(sample, dnu=dnu)
+                if rows is not None:
+                    residual = rows.A @ x_true - rows.b
+                    residual_rel = math.sqrt(residual @ residual / max(rows.b @ rows.b, 1e-300))
+                    info = estimator.update(rows)
+                controller.observe(sample.t, sample.nu[3:6])
+                accepted = sample
+            log.ddtheta[k], log.dnu[k] = cmd.ddtheta, dnu
+            if info is not None:
+                log.d[k] = info.d[:10]
+            log.scalars[k] = (info.lambda_min if info else np.nan, info.p_used if info else np.nan,
+                              info.xi2 if info else np.nan, cmd.sigma_min, cmd.damped, cmd.hbo_indefinite,
                               cmd.slack, cmd.fallback, cmd.almost, cmd.bound_conflict, toc - tic, clock() - tac,
-                              tac - toc)
+                              tac - toc, REJECTION_REASONS.index(reason) if reason else -1, distance,
+                              estimator.projected, info.well_posed if info else np.nan, residual_rel)
             if not math.isfinite(float(estimator.h.sum()) + float(plant.nu.sum())):   # a NaN anywhere reaches nu
                 raise FloatingPointError(f"non-finite state or estimate at t = {(k + 1) * dt:.4g} s")
             if bar is not None and k % 100 == 0:
                 bar.update(min(100, steps - k))
     except (FloatingPointError, np.linalg.LinAlgError) as err:
-        result = _result(model, scenario, h_true, log, k + 1, controller.q_d, clock() - t0)
+        result = _result(model, scenario, h_true, log, k + 1, controller.q_d, clock() - t0, estimator, rejected, L0, P0)
         raise SimulationDiverged(f"{scenario.model}: the run diverged ({err}); {k + 1} rows kept", result) from None
     finally:
         if bar is not None:
             bar.close()
-    return _result(model, scenario, h_true, log, steps + 1, controller.q_d, clock() - t0)
+    return _result(model, scenario, h_true, log, steps + 1, controller.q_d, clock() - t0, estimator, rejected, L0, P0)
 
 
-def _measure(plant: Plant, std: float, rng: np.random.Generator):
-    """What the sensors report: the state, with Gaussian noise of `std` and the quaternion renormalized."""
-    if not std:
-        return plant.qb.copy(), plant.theta.copy(), plant.nu.copy()
-    qb = plant.qb + rng.normal(scale=std, size=7)
-    qb[3:7] /= np.linalg.norm(qb[3:7])
-    return qb, plant.theta + rng.normal(scale=std, size=plant.n), plant.nu + rng.normal(scale=std, size=6 + plant.n)
+def _initial_velocity(model: Model, scenario: Scenario, h_true: np.ndarray) -> np.ndarray:
+    """nu at the capture: the scenario's base and joint rates, v_b solved for the linear momentum."""
+    capture = scenario.capture
+    rates = np.zeros(model.n) if capture.joint_rates is None else np.array(capture.joint_rates)
+    if rates.shape != (model.n,):
+        raise ScenarioError(f"capture.joint_rates: model {model.name} has {model.n} joints, got {len(rates)} rates")
+    qb = np.array([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
+    return capture_velocity(model, h_true, qb, np.zeros(model.n), np.array(capture.base_angular_velocity), rates,
+                            capture.linear_momentum)
 
 
-def _torque(inverse, qb, theta, nu, ddtheta, h_hat, controller) -> np.ndarray:
-    """Computed torque for the commanded accelerations with the estimated model (torque-driven plant)."""
-    for buffer, value in zip(inverse.inputs, (qb, theta, nu, ddtheta, h_hat)):
+class _Actuators:
+    """What the joints do with a command: the saturation and joint-lock faults (acceleration drive)."""
+
+    def __init__(self, scenario: Scenario, n: int, dt: float):
+        faults = scenario.faults
+        self.dt, self.limit = dt, faults.accel_limit
+        self.lock = None if faults.joint_lock is None else (int(faults.joint_lock[0]) - 1, faults.joint_lock[1])
+        if self.lock is not None and self.lock[0] >= n:
+            raise ScenarioError(f"faults.joint_lock: joint {self.lock[0] + 1} does not exist (the model has {n})")
+
+    def apply(self, t: float, command: np.ndarray, dtheta: np.ndarray) -> np.ndarray:
+        u = command if self.limit is None else np.clip(command, -self.limit, self.limit)
+        if self.lock is not None and t >= self.lock[1] - 0.5 * self.dt:
+            u = u.copy()
+            u[self.lock[0]] = -dtheta[self.lock[0]] / self.dt     # RK4 with u held: the rate is exactly 0 after the step
+        return u
+
+
+def _torque(inverse, sample, ddtheta, h_hat) -> np.ndarray:
+    """Computed torque for the accelerations u with the consistent estimate at the last accepted sample."""
+    for buffer, value in zip(inverse.inputs, (sample.qb, sample.theta, sample.nu, ddtheta, h_hat)):
         buffer[:] = value
-    inverse.inputs[4][0] = max(h_hat[0], controller.config.inv_mass_floor)
     inverse.call_unchecked()
     return inverse.outputs[1].copy()
 
@@ -168,7 +227,8 @@ def _progress(steps: int, enabled: bool):
 
 
 _SCALARS = ("lambda_min", "p_used", "xi2", "sigma_min", "damped", "hbo_indefinite", "qp_slack", "qp_fallback",
-            "qp_almost", "qp_bound_conflict", "controller_us", "estimator_us", "plant_us")
+            "qp_almost", "qp_bound_conflict", "controller_us", "estimator_us", "plant_us", "rejected",
+            "outlier_distance", "projected", "well_posed", "regressor_residual")
 
 
 class _Log:
@@ -176,12 +236,13 @@ class _Log:
 
     def __init__(self, rows: int, n: int):
         self.x = np.zeros((rows, 13 + 2 * n))       # (qb, theta, nu)
+        self.meas = np.full((rows, 13 + 2 * n), np.nan)   # the measured (qb, theta, nu); NaN: no sample
         self.h = np.zeros((rows, 10))
+        self.L = np.full((rows, 3), np.nan)
+        self.applied = np.full((rows, n), np.nan)
         self.ddtheta = np.full((rows, n), np.nan)
         self.dnu = np.full((rows, 6 + n), np.nan)
         self.d = np.full((rows, 10), np.nan)
-        self.z = np.full((rows, 6), np.nan)
-        self.Psi = np.full((rows, 6, 10), np.nan)
         self.scalars = np.full((rows, len(_SCALARS)), np.nan)
 
     def series(self, model: Model, rows: int, h_true: np.ndarray, q_d: np.ndarray, dt: float) -> dict:
@@ -189,17 +250,14 @@ class _Log:
         n = model.n
         x = self.x[:rows]
         qb, nu = x[:, 0:7], x[:, 7 + n:]
-        z, Psi = self.z[:rows], self.Psi[:rows]
-        residual = Psi @ h_true - z
-        z2 = np.einsum("ij,ij->i", z, z)
+        meas = self.meas[:rows]
         series = {
             "t": np.arange(rows) * dt, "h": self.h[:rows], "h_bar": self.h[:rows] / self.d[:rows], "d": self.d[:rows],
             "param_error": np.abs(self.h[:rows] - h_true) / parameter_scale(h_true),
             "attitude_deg": attitude_error_deg(qb[:, 3:7], q_d), "qb": qb, "theta": x[:, 7:7 + n], "dtheta": nu[:, 6:],
-            "ddtheta_cmd": self.ddtheta[:rows], "dw_b": self.dnu[:rows, 3:6], "momentum": _momentum(model, x, h_true),
-            # relative ||Psi h* - z|| / ||z||; 0 where z = 0 exactly (at rest with no command), NaN on the last row
-            "regressor_residual": np.sqrt(np.divide(np.einsum("ij,ij->i", residual, residual), z2,
-                                                    out=np.where(np.isnan(z2), np.nan, 0.0), where=z2 > 0)),
+            "ddtheta_cmd": self.ddtheta[:rows], "ddtheta_applied": self.applied[:rows], "dw_b": self.dnu[:rows, 3:6],
+            "momentum": _momentum(model, x, h_true), "L_estimate": self.L[:rows],
+            "measured_qb": meas[:, 0:7], "measured_theta": meas[:, 7:7 + n], "measured_nu": meas[:, 7 + n:],
         }
         for j, name in enumerate(_SCALARS):
             series[name] = self.scalars[:rows, j] * (1e6 if name.endswith("_us") else 1.0)
@@ -237,12 +295,62 @@ def time_within(t: np.ndarray, error: np.ndarray, threshold: float) -> float | N
     return None if above[-1] == len(t) - 1 else float(t[above[-1] + 1])
 
 
-def _result(model: Model, scenario: Scenario, h_true, log: _Log, rows: int, q_d, wall: float) -> SimulationResult:
+def _result(model: Model, scenario: Scenario, h_true, log: _Log, rows: int, q_d, wall: float, estimator: Identifier,
+            rejected: dict, L0: np.ndarray, P0: np.ndarray) -> SimulationResult:
     s = log.series(model, rows, h_true, q_d, scenario.dt)
     limits = {"position": model.limits.position.tolist(), "rate": model.limits.rate.tolist(),
               "acceleration": model.limits.acceleration.tolist()}
-    return SimulationResult(s, _summary(s, model, scenario, wall), scenario.to_dict(), h_true,
-                            model.parameter_names, limits)
+    summary = _summary(s, model, scenario, wall)
+    summary.update(_identification_summary(s, model, scenario, estimator, rejected, L0, P0))
+    return SimulationResult(s, summary, scenario.to_dict(), h_true, model.parameter_names, limits)
+
+
+def _identification_summary(s: dict, model: Model, scenario: Scenario, estimator: Identifier, rejected: dict,
+                            L0: np.ndarray, P0: np.ndarray) -> dict:
+    """Sensors, screening, the momentum constants and the linear-momentum residual test."""
+    sensors = scenario.sensors
+    L_est = estimator.L
+    P_est, P_sigma = _linear_momentum_test(s, model, scenario, estimator.h_control)
+    return {
+        "estimator": {"form": scenario.estimator.form, "law": scenario.estimator.law,
+                      "accelerations": scenario.estimator.accelerations if scenario.estimator.form == "derivative"
+                      else "none"},
+        "sensors": {"preset": sensors.preset, "noise_free": sensors.noise_free,
+                    "joint_rate_source": sensors.joint_rate_source,
+                    **{name: sensors.sigma(name) for name in SENSOR_FIELDS}},
+        "samples_rejected": int(sum(rejected.values())),
+        "samples_rejected_by_reason": rejected,
+        "projections": int(estimator.projections),
+        "L_true": L0.tolist(),
+        "L_estimate": None if L_est is None else L_est.tolist(),
+        "L_error": None if L_est is None else float(np.linalg.norm(L_est - L0)),
+        "P_true": P0.tolist(),
+        "P_estimate": P_est.tolist(),
+        "P_estimate_sigma": P_sigma,
+        "linear_momentum_detected": bool(np.any(np.abs(P_est) > 3.0 * P_sigma)),
+    }
+
+
+def _linear_momentum_test(s: dict, model: Model, scenario: Scenario, h_hat: np.ndarray) -> tuple[np.ndarray, float]:
+    """P from the measured states of the second half of the run at the final estimate (Eq. 1), averaged, and
+    its 1-sigma: the base-velocity error (Gauss-Markov, sigma_v, tau) averaged over the window, times the
+    total mass, plus 1e-6 N s for round-off. The identification forms assume P = 0 (the reduced one holds
+    for any P); this says whether it was."""
+    meas, t = s["measured_nu"], s["t"]
+    ok = np.isfinite(meas).all(axis=1) & (t >= t[-1] / 2)
+    fn = model.workspace().momentum
+    fn.inputs[3][:] = h_hat
+    total = np.zeros(3)
+    for qb, theta, nu in zip(s["measured_qb"][ok], s["measured_theta"][ok], meas[ok]):
+        fn.inputs[0][:], fn.inputs[1][:], fn.inputs[2][:] = qb, theta, nu
+        fn.call_unchecked()
+        total += fn.outputs[0]
+    count = max(int(ok.sum()), 1)
+    mass = 1.0 / h_hat[0] + model.manifest["parameters"]["known_mass"]
+    window = max(count * scenario.dt, scenario.dt)
+    sensors = scenario.sensors
+    sigma_v = sensors.sigma("base_velocity") * math.sqrt(min(1.0, 2.0 * sensors.sigma("base_velocity_tau") / window))
+    return total / count, mass * sigma_v + 1e-6
 
 
 def _summary(s: dict, model: Model, scenario: Scenario, wall: float) -> dict:
@@ -276,9 +384,9 @@ def _summary(s: dict, model: Model, scenario: Scenario, wall: float) -> dict:
         "joint_time_outside_position_s": outside(s["theta"], lim.position, LIMIT_TOL["position"]),
         "joint_time_outside_rate_s": outside(s["dtheta"], lim.rate, LIMIT_TOL["rate"]),
         "joint_time_outside_accel_s": outside(s["ddtheta_cmd"][step_rows], lim.acceleration, LIMIT_TOL["acceleration"]),
-        "lambda_min_theta_min": float(np.nanmin(s["lambda_min"])) if step_rows.any() else None,
+        "lambda_min_theta_min": _nan_reduce(np.nanmin, s["lambda_min"]),
         "momentum_drift_max": float(np.abs(s["momentum"] - s["momentum"][0]).max()),
-        "regressor_residual_max": float(np.nanmax(s["regressor_residual"])) if step_rows.any() else None,
+        "regressor_residual_max": _nan_reduce(np.nanmax, s["regressor_residual"]),
         "pinv_damped_steps": int(np.nansum(s["damped"])),
         "qp_slack_max": float(np.nanmax(s["qp_slack"])) if step_rows.any() else None,
         "qp_fallbacks": int(np.nansum(s["qp_fallback"])),
@@ -291,6 +399,12 @@ def _summary(s: dict, model: Model, scenario: Scenario, wall: float) -> dict:
         "steps": int(step_rows.sum()),
         "wall_time_s": wall,
     }
+
+
+def _nan_reduce(reduce, values: np.ndarray) -> float | None:
+    """reduce over the finite entries, None when there is none (e.g. lambda_min of the information law)."""
+    finite = values[np.isfinite(values)]
+    return float(reduce(finite)) if finite.size else None
 
 
 def _time_share(s: dict) -> dict:

@@ -31,12 +31,18 @@ ISSUE_SIGNATURES = {   # the calling order users and the runtime rely on
     "momentum_regressor": (["qb", "theta", "nu"], ["y", "Phi"]),
     "regressor": (["qb", "theta", "nu", "dnu"], ["z", "Psi"]),
     "attitude_dynamics": (["qb", "theta", "nu", "h"], ["Hbo", "Hbmo", "cbo"]),
+    "reduced_regressor": (["qb", "theta", "nu"], ["yr", "Psir"]),
+    "reduced_parameters": (["h"], ["hr"]),
+    "parameters_from_reduced": (["hr"], ["h"]),
+    "momentum_sensitivity": (["qb", "theta", "nu"], ["dy", "dPhi"]),
+    "reduced_sensitivity": (["qb", "theta", "nu"], ["dyr", "dPsir"]),
 }
 
 
-def random_inputs(rng, names, n, h):
+def random_inputs(rng, names, n, h, hr=None):
+    """Inputs by name; `hr` is the reduced h (pass the map's value of h, so that it is physically plausible)."""
     qb, theta, nu = random_state(rng, n)
-    pool = {"qb": qb, "theta": theta, "nu": nu, "dnu": rng.normal(size=6 + n), "h": h,
+    pool = {"qb": qb, "theta": theta, "nu": nu, "dnu": rng.normal(size=6 + n), "h": h, "hr": hr,
             "ddtheta": rng.normal(size=n), "tau": rng.normal(size=n), "dt": np.array([0.01])}
     return [pool[name] for name in names]
 
@@ -50,7 +56,8 @@ def test_c_equals_casadi(any_spec, request):
         names = [p["name"] for p in entry["inputs"]]
         for _ in range(5):
             h = any_spec.h_true * rng.uniform(0.5, 1.5, size=10)
-            args = random_inputs(rng, names, model.n, h)
+            hr = np.array(symbolic.function("reduced_parameters")(h)).ravel()
+            args = random_inputs(rng, names, model.n, h, hr)
             ours = model.evaluate(entry["short"], *args)
             theirs = symbolic.function(entry["short"])(*args)
             theirs = theirs if isinstance(theirs, tuple) else (theirs,)
@@ -70,6 +77,9 @@ def test_signatures_match_the_issue(paper_model):
     shapes = {p["name"]: p["shape"] for e in functions.values() for p in e["inputs"] + e["outputs"]}
     assert shapes["qb"] == [7, 1] and shapes["H"] == [12, 12] and shapes["Phi"] == [6, 10]
     assert shapes["Psi"] == [6, 10] and shapes["Hbmo"] == [3, 6] and shapes["Hbo"] == [3, 3]
+    assert shapes["hr"] == [10, 1] and shapes["Psir"] == [3, 10] and shapes["yr"] == [3, 1]
+    assert shapes["dy"] == [6, 24] and shapes["dPhi"] == [60, 24]
+    assert shapes["dyr"] == [3, 24] and shapes["dPsir"] == [30, 24]
 
 
 def test_manifest_describes_the_model(paper_spec):
@@ -80,6 +90,8 @@ def test_manifest_describes_the_model(paper_spec):
     np.testing.assert_array_equal(manifest["parameters"]["h_true"], paper_spec.h_true)
     assert manifest["joint_limits"]["rate"] == [0.5] * 6
     assert manifest["dimensions"] == {"n": 6, "qb": 7, "nu": 12, "h": 10}
+    assert manifest["parameters"]["known_mass"] == sum(b.mass for b in paper_spec.bodies[:-1])
+    assert manifest["parameters"]["reduced_names"][0] == "mu" and manifest["parameters"]["reduced_units"][0] == "kg"
 
 
 def test_generation_is_deterministic_and_committed_files_are_fresh(paper_spec):

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 from scipy.linalg import expm
 
-from runtime.estimator import Estimator, HistoryStack
+from runtime.estimator import ConcurrentLaw, HistoryStack
+from runtime.forms import Rows
 from runtime.scenario import EstimatorConfig
 
 H_STAR = np.array([1 / 30, -0.27, 0.0, 0.43, 13.98, -0.69, 0.13, 16.78, 0.51, 14.05])
@@ -18,7 +19,20 @@ EXACT_TOL = 1e-10
 
 
 def config(**changes) -> EstimatorConfig:
-    return dataclasses.replace(EstimatorConfig(), **changes)
+    """The paper's estimator (derivative form, concurrent learning) with changes."""
+    return dataclasses.replace(EstimatorConfig(form="derivative", law="concurrent"), **changes)
+
+
+class Estimator(ConcurrentLaw):
+    """The concurrent law on the derivative form's rows (z, Psi), its estimate x = h."""
+
+    def __init__(self, cfg: EstimatorConfig, h0, dt: float):
+        super().__init__(cfg, h0, dt, rows=6)
+
+    def update(self, z, Psi):
+        return super().update(Rows(Psi, z, None, None))
+
+    h = property(lambda self: self.x, lambda self, value: setattr(self, "x", value))
 
 
 def reference_step(h, Psi, z, gamma, dt):

@@ -3,6 +3,10 @@
 Starting with P = 0 and a nonzero angular momentum L, a small-step RK4 of the forward dynamics must keep
 P and L constant, Phi h* - y = [0; L] constant, z = Psi h* at every step, z = dy/dt by finite
 differences, and least squares over the stacked Psi must give back h*.
+
+The reduced rows hold for any P: along a motion with P != 0, Psir hr* - yr = L_c = L - r_c x P (r_c from
+H, an independent route), least squares over [Psir, -E] gives back [hr*, L_c], and they do not see r0 or
+v_b. The maps h <-> hr against numpy, and the measurement-error sensitivities against central differences.
 """
 
 from __future__ import annotations
@@ -10,6 +14,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from codegen.spec import INERTIA_ENTRIES
 from conftest import random_state, runtime_model
 
 DT = 1e-3          # s; RK4's momentum drift at this step is below round-off of the sums (~1e-13)
@@ -19,6 +24,12 @@ REGRESSOR_TOL = 1e-12     # Psi h* = z, relative to |z|
 CONSTANT_TOL = 1e-10      # Phi h* - y = [0; L0], relative to |L0|
 DERIVATIVE_TOL = 1e-5     # z against the central difference of y, relative to max |z|
 LSQ_TOL = 1e-9            # relative error of h from least squares
+REDUCED_TOL = 1e-10       # Psir hr* - yr = L_c, relative to |L_c|
+REDUCED_LSQ_TOL = 1e-8    # [hr, L_c] from least squares, relative
+MAP_TOL = 1e-13           # h -> hr -> h and hr against numpy, relative per block (1/m, a, I)
+SENSITIVITY_TOL = 1e-6    # against central differences, relative per column
+FD_STEP = 1e-6
+DRIFT = np.array([0.5, -0.3, 0.2])   # N s, the total linear momentum of the drifting motion
 
 
 def quaternion_rate(quat, w):
@@ -51,16 +62,28 @@ def simulate(model, qb, theta, nu, torque):
     return np.array(states), np.array(accels)
 
 
-@pytest.fixture(scope="module", params=["paper6dof", "arm3"])
-def motion(request, paper_spec, arm3_spec):
-    spec = {"paper6dof": paper_spec, "arm3": arm3_spec}[request.param]
-    model = runtime_model(spec, request)
+def free_motion(model, P=np.zeros(3)):
+    """A torque-driven free motion from a random state whose total linear momentum is P."""
     rng = np.random.default_rng(7)
-    qb, theta, nu = random_state(rng, model.n, lambda q, t: model.dynamics(q, t, np.zeros(6 + model.n),
-                                                                           model.h_true).H)
+    at_rest = lambda q, t: model.dynamics(q, t, np.zeros(6 + model.n), model.h_true).H
+    qb, theta, nu = random_state(rng, model.n, at_rest)
+    nu[0:3] += P / at_rest(qb, theta)[0, 0]
     amplitude, omega = rng.normal(scale=5.0, size=model.n), rng.uniform(2.0, 8.0, size=model.n)
     states, accels = simulate(model, qb, theta, nu, lambda t: amplitude * np.sin(omega * t))
     return model, states, accels
+
+
+@pytest.fixture(scope="module", params=["paper6dof", "arm3"])
+def motion(request, paper_spec, arm3_spec):
+    spec = {"paper6dof": paper_spec, "arm3": arm3_spec}[request.param]
+    return free_motion(runtime_model(spec, request))
+
+
+@pytest.fixture(scope="module", params=["paper6dof", "arm3"])
+def drifting_motion(request, paper_spec, arm3_spec):
+    """The same kind of motion with P = DRIFT != 0."""
+    spec = {"paper6dof": paper_spec, "arm3": arm3_spec}[request.param]
+    return free_motion(runtime_model(spec, request), DRIFT)
 
 
 def split(model, x):
@@ -109,3 +132,127 @@ def test_momentum_regressor_does_not_need_h(motion):
     names = {entry["short"]: [p["name"] for p in entry["inputs"]] for entry in model.manifest["functions"]}
     assert names["momentum_regressor"] == ["qb", "theta", "nu"]
     assert names["regressor"] == ["qb", "theta", "nu", "dnu"]
+
+
+def momentum_about_com(model, x):
+    """L_c = L - r_c x P with r_c = r0 + h0/M read from H (H[0:3, 3:6] = -[h0 x], M = H[0, 0]), and P."""
+    qb, theta, nu = split(model, x)
+    P, L = model.momentum(qb, theta, nu, model.h_true)
+    H = model.dynamics(qb, theta, nu, model.h_true).H
+    S = H[0:3, 3:6]
+    r_c = qb[0:3] + np.array([-S[2, 1], -S[0, 2], -S[1, 0]]) / H[0, 0]
+    return L - np.cross(r_c, P), P
+
+
+def test_reduced_regressor_gives_the_momentum_about_the_com(drifting_motion):
+    """P != 0: Psir hr* - yr = L_c = L - r_c x P at every step, L_c constant; [hr*, L_c] from least squares."""
+    model, states, _ = drifting_motion
+    hr = model.reduced_parameters(model.h_true).hr
+    L_c0, P0 = momentum_about_com(model, states[0])
+    np.testing.assert_allclose(P0, DRIFT, rtol=1e-12)
+    assert np.linalg.norm(L_c0) > 1.0
+    rows, rhs = [], []
+    for x in states:
+        L_c, _ = momentum_about_com(model, x)
+        yr, Psir = model.reduced_regressor(*split(model, x))
+        assert np.abs(Psir @ hr - yr - L_c).max() <= REDUCED_TOL * np.linalg.norm(L_c0)
+        assert np.abs(L_c - L_c0).max() <= REDUCED_TOL * np.linalg.norm(L_c0)
+        rows.append(np.hstack([Psir, -np.eye(3)]))
+        rhs.append(yr)
+    solution = np.linalg.lstsq(np.concatenate(rows[::10]), np.concatenate(rhs[::10]), rcond=None)[0]
+    truth = np.concatenate([hr, L_c0])
+    assert np.linalg.norm(solution - truth) <= REDUCED_LSQ_TOL * np.linalg.norm(truth)
+
+
+def test_reduced_regressor_gives_L_when_P_is_zero(motion):
+    model, states, _ = motion
+    hr = model.reduced_parameters(model.h_true).hr
+    for x in states[::50]:
+        _, L = model.momentum(*split(model, x), model.h_true)
+        yr, Psir = model.reduced_regressor(*split(model, x))
+        assert np.abs(Psir @ hr - yr - L).max() <= REDUCED_TOL * np.linalg.norm(L)
+
+
+def test_reduced_rows_do_not_see_r0_or_v_b(any_spec, request):
+    model = runtime_model(any_spec, request)
+    rng = np.random.default_rng(31)
+    for _ in range(5):
+        qb, theta, nu = random_state(rng, model.n)
+        moved_qb, moved_nu = qb.copy(), nu.copy()
+        moved_qb[0:3] += rng.normal(scale=10.0, size=3)
+        moved_nu[0:3] += rng.normal(scale=3.0, size=3)
+        for name in ("reduced_regressor", "reduced_sensitivity"):
+            for a, b in zip(model.evaluate(name, qb, theta, nu), model.evaluate(name, moved_qb, theta, moved_nu)):
+                np.testing.assert_array_equal(a, b)
+
+
+def random_parameters(rng):
+    """A physically consistent h: a mass, a CoM offset and the central inertia of a random point cloud."""
+    mass = rng.uniform(1.0, 100.0)
+    points = rng.normal(scale=rng.uniform(0.1, 1.0, size=3), size=(20, 3))
+    points -= points.mean(axis=0)
+    inertia = mass / len(points) * sum(p @ p * np.eye(3) - np.outer(p, p) for p in points)
+    entries = [inertia[r, c] for r, c in INERTIA_ENTRIES]
+    return np.concatenate([[1 / mass], rng.normal(scale=0.5, size=3), entries])
+
+
+def reduced_reference(h, known_mass):
+    """mu, c, J of h in numpy, straight from the definitions."""
+    m, a = 1 / h[0], h[1:4]
+    mu = known_mass * m / (known_mass + m)
+    J = np.zeros((3, 3))
+    for value, (r, c) in zip(h[4:10], INERTIA_ENTRIES):
+        J[r, c] = J[c, r] = value
+    J += mu * (a @ a * np.eye(3) - np.outer(a, a))
+    return np.concatenate([[mu], mu * a, [J[r, c] for r, c in INERTIA_ENTRIES]])
+
+
+def assert_blocks_close(actual, expected, tol):
+    for block in (slice(0, 1), slice(1, 4), slice(4, 10)):
+        assert np.linalg.norm(actual[block] - expected[block]) <= tol * np.linalg.norm(expected[block])
+
+
+def test_reduced_parameter_maps(any_spec, request):
+    model = runtime_model(any_spec, request)
+    known_mass = sum(body.mass for body in any_spec.bodies[:-1])
+    assert model.manifest["parameters"]["known_mass"] == known_mass
+    rng = np.random.default_rng(32)
+    for h in [model.h_true] + [random_parameters(rng) for _ in range(20)]:
+        hr = model.reduced_parameters(h).hr
+        assert_blocks_close(hr, reduced_reference(h, known_mass), MAP_TOL)
+        assert_blocks_close(model.parameters_from_reduced(hr).h, h, MAP_TOL)
+
+
+def perturbed(qb, theta, nu, e):
+    """The measured inputs for the error e = (dr0, dphi, dtheta, dv_b, dw_b, ddtheta): q (x) (1, dphi/2), normalised."""
+    n = theta.size
+    eta, eps, half = qb[3], qb[4:7], e[3:6] / 2
+    quat = np.concatenate([[eta - eps @ half], eta * half + eps + np.cross(eps, half)])
+    return np.concatenate([qb[0:3] + e[0:3], quat / np.linalg.norm(quat)]), theta + e[6:6 + n], nu + e[6 + n:]
+
+
+@pytest.mark.parametrize("function, sensitivity", [("momentum_regressor", "momentum_sensitivity"),
+                                                   ("reduced_regressor", "reduced_sensitivity")])
+def test_sensitivities_equal_central_differences(any_spec, request, function, sensitivity):
+    model = runtime_model(any_spec, request)
+    n, ne = model.n, 12 + 2 * model.n
+    rng = np.random.default_rng(33)
+    for _ in range(3):
+        qb, theta, nu = random_state(rng, n)
+        derivatives = model.evaluate(sensitivity, qb, theta, nu)
+        for out, derivative in enumerate(derivatives):
+            assert derivative.shape[1] == ne
+            central = np.zeros_like(derivative)
+            for j in range(ne):
+                step = np.zeros(ne)
+                step[j] = FD_STEP
+                plus = model.evaluate(function, *perturbed(qb, theta, nu, step))[out]
+                minus = model.evaluate(function, *perturbed(qb, theta, nu, -step))[out]
+                central[:, j] = np.ravel((plus - minus) / (2 * FD_STEP), order="F")
+            floor = 1e-3 * np.linalg.norm(derivative)
+            for j in range(ne):
+                scale = max(np.linalg.norm(derivative[:, j]), floor)
+                assert np.linalg.norm(derivative[:, j] - central[:, j]) <= SENSITIVITY_TOL * scale, \
+                    f"{sensitivity} output {out} column {j}"
+            if function == "reduced_regressor":   # dr0 and dv_b columns
+                assert not derivative[:, [0, 1, 2, 6 + n, 7 + n, 8 + n]].any()

@@ -11,7 +11,8 @@ import pytest
 
 from runtime.controller import ReactionlessController, damped_pinv
 from runtime.qp import BoundedQP, joint_bounds
-from runtime.scenario import ControllerConfig, Scenario
+from conftest import PAPER
+from runtime.scenario import ControllerConfig
 from runtime.simulation import simulate
 from test_controller import at_rest_momentum_state
 
@@ -107,14 +108,14 @@ def test_solver_failure_falls_back_to_the_pseudoinverse_and_is_counted(paper_mod
     reference = ReactionlessController(model, ControllerConfig(), np.array([1.0, 0, 0, 0]), DT, 10)
     np.testing.assert_array_equal(cmd.ddtheta, reference.command(3, qb, theta, nu, model.h_true).ddtheta)
     assert cmd.fallback
-    summary = simulate(model, Scenario(duration=0.5).replace(controller={"prioritization": "qp",
+    summary = simulate(model, PAPER.replace(duration=0.5, controller={"prioritization": "qp",
                                                                          "qp_max_iter": 1})).summary
     assert summary["qp_fallbacks"] == 50
 
 
 def test_closed_loop_qp_keeps_the_limits(paper_model):
     """A 30 s QP run: every limit held, no slack, no fallback, identification and attitude as required."""
-    result = simulate(paper_model, Scenario(duration=30.0).replace(controller={"prioritization": "qp"}))
+    result = simulate(paper_model, PAPER.replace(duration=30.0, controller={"prioritization": "qp"}))
     s = result.summary
     assert s["joint_limit_violation_max_rad"] <= 1e-4
     assert s["joint_rate_violation_max"] <= 1e-6 and s["joint_accel_violation_max"] <= 1e-6

@@ -14,19 +14,25 @@ from runtime.reproduce import SCENARIOS_DIR
 from runtime.scenario import Scenario, load_scenario, scenario_from_dict, truth_parameters
 
 
-def test_defaults_are_the_papers():
+def test_defaults_are_the_papers_gains_with_the_robust_estimator_and_nominal_sensors():
     s = Scenario()
     assert (s.model, s.duration, s.dt, s.seed, s.steps) == ("paper6dof", 200.0, 0.01, 0, 20000)
     e, c = s.estimator, s.controller
-    assert (e.law, e.initial, e.stack, e.gamma, e.xi1, e.xi2_threshold, e.p_high, e.p_low) == \
-        ("concurrent", 0.8, "fifo", 1.0, 0.01, 0.001, 20, 1)                      # Eq. (35)-(36)
+    assert (e.form, e.law, e.bias_compensation, s.sensors.preset) == ("reduced", "information", True, "nominal")
+    assert (e.initial, e.stack, e.gamma, e.xi1, e.xi2_threshold, e.p_high, e.p_low) == \
+        (0.8, "fifo", 1.0, 0.01, 0.001, 20, 1)                      # Eq. (35)-(36), for the concurrent law
     assert (c.k_o1, c.k_o2, c.k_theta1, c.k_theta2, c.xi3, c.xi4) == (5.0, 10.0, 5.0, 10.0, 1e-5, 0.1)  # Eq. (35), (37)
     assert c.amplitude == math.pi / 4 and c.period == 100.0 and c.prioritization == "pinv" and c.joint_feedback
 
 
 def test_shipped_scenarios_load():
     paper = load_scenario(SCENARIOS_DIR / "paper_80pct.toml")
-    assert paper == Scenario(truth=paper.truth)          # the file spells out the defaults
+    # the file names the paper's choices; everything else is the default
+    assert paper == Scenario(truth=paper.truth).replace(
+        sensors={"preset": "none"}, estimator={"form": "derivative", "accelerations": "exact_plant", "law": "concurrent"})
+    for name in ("paper_10pct", "paper_gradient", "paper_max_min_eig", "paper_no_feedback", "other_target"):
+        s = load_scenario(SCENARIOS_DIR / f"{name}.toml")
+        assert (s.sensors.preset, s.estimator.form, s.estimator.accelerations) == ("none", "derivative", "exact_plant")
     np.testing.assert_allclose(truth_parameters(paper, Model.load().h_true), Model.load().h_true, rtol=1e-15)
     for path in sorted(SCENARIOS_DIR.glob("*.toml")):
         load_scenario(path)
@@ -38,7 +44,25 @@ def test_shipped_scenarios_load():
     ({"duration": "long"}, r"duration: must be a finite number"),
     ({"seed": 1.5}, r"seed: must be an integer"),
     ({"colour": 1}, r"unknown key\(s\) \['colour'\]"),
-    ({"estimator": {"law": "kalman"}}, r"estimator.law: must be one of \['concurrent', 'gradient'\]"),
+    ({"estimator": {"law": "kalman"}}, r"estimator.law: must be one of \['information', 'concurrent', 'gradient'\]"),
+    ({"estimator": {"form": "integral"}}, r"estimator.form: must be one of \['reduced', 'momentum', 'derivative'\]"),
+    ({"estimator": {"accelerations": "exact_plant"}}, r"estimator.accelerations: only the derivative form"),
+    ({"estimator": {"outlier_sigma": 0}}, r"estimator.outlier_sigma: must be positive"),
+    ({"sensors": {"preset": "perfect"}}, r"sensors.preset: must be one of \['none', 'low', 'nominal', 'high'\]"),
+    ({"sensors": {"gyro": -1e-5}}, r"sensors.gyro: must not be negative"),
+    ({"sensors": {"joint_rate_source": "gps"}}, r"sensors.joint_rate_source: must be one of"),
+    ({"sensors": {"base_velocity_tau": 0.0}}, r"sensors.base_velocity_tau: must be positive"),
+    ({"sensors": {"magnetometer": 1.0}}, r"unknown key\(s\) \['sensors.magnetometer'\]"),
+    ({"capture": {"base_angular_velocity": [0.1, 0.0]}}, r"capture.base_angular_velocity: must be a list of 3"),
+    ({"capture": {"linear_momentum": [0.0, float("nan"), 0.0]}}, r"capture.linear_momentum: must be a list of 3"),
+    ({"capture": {"joint_rates": "fast"}}, r"capture.joint_rates: must be a list of finite numbers"),
+    ({"faults": {"stale": [[5.0, 2.0]]}}, r"faults.stale: must be a list of \[t0, t1\] intervals"),
+    ({"faults": {"dropout": [3.0, 4.0]}}, r"faults.dropout: must be a list of \[t0, t1\] intervals"),
+    ({"faults": {"nan_at": [-1.0]}}, r"faults.nan_at: times must not be negative"),
+    ({"faults": {"joint_lock": [0, 5.0]}}, r"faults.joint_lock: must be \[joint \(1..n\), t"),
+    ({"faults": {"joint_lock": [2.5, 5.0]}}, r"faults.joint_lock: must be \[joint"),
+    ({"faults": {"accel_limit": 0.0}}, r"faults.accel_limit: must be positive"),
+    ({"drive": "torque", "faults": {"accel_limit": 1.0}}, r"faults.accel_limit: needs drive = \"acceleration\""),
     ({"estimator": {"stack": "lifo"}}, r"estimator.stack: must be one of"),
     ({"estimator": {"rate": 1}}, r"unknown key\(s\) \['estimator.rate'\]"),
     ({"estimator": {"capacity": 0}}, r"estimator.capacity: must be positive"),
@@ -48,7 +72,8 @@ def test_shipped_scenarios_load():
     ({"truth": {"com": [0.1, 0.2]}}, r"truth.com: must be a list of 3 numbers"),
     ({"truth": {"inertia": [1, 2, 3]}}, r"truth.inertia: must be a list of 6 numbers"),
     ({"truth": {"mass": -30.0}}, r"truth.mass: must be positive"),
-    ({"measurement": {"state_noise": -1.0}}, r"measurement.state_noise: must not be negative"),
+    ({"measurement": {"state_noise": 1e-4}}, r"measurement: the \[measurement\] table \(state_noise, accel_noise\) "
+                                              r"is gone: describe the sensors in \[sensors\]"),
 ])
 def test_refusals_name_the_key(data, message):
     with pytest.raises(ScenarioError, match=message):

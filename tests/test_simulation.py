@@ -10,6 +10,7 @@ import pytest
 
 from runtime.cli import main as cli
 from runtime.errors import SimulationDiverged
+from conftest import PAPER
 from runtime.scenario import Scenario
 from runtime.simulation import SimulationResult, simulate
 
@@ -20,7 +21,7 @@ TIMING_SERIES = {"controller_us", "estimator_us", "plant_us"}
 @pytest.fixture(scope="module")
 def runs(paper_model):
     """The 30 s runs several tests read (about half a second each)."""
-    base = Scenario(duration=30.0)
+    base = PAPER.replace(duration=30.0)
     return {
         "paper": simulate(paper_model, base),
         "gradient": simulate(paper_model, base.replace(estimator={"law": "gradient"})),
@@ -55,14 +56,14 @@ def test_joint_feedback_prevents_drift(runs):
 
 
 def test_max_min_eig_stack_converges_within_20s(paper_model):
-    s = simulate(paper_model, Scenario(duration=20.0).replace(estimator={"stack": "max_min_eig"})).summary
+    s = simulate(paper_model, PAPER.replace(duration=20.0, estimator={"stack": "max_min_eig"})).summary
     assert s["t_converge"] is not None and s["t_converge"] <= 20.0
 
 
 def test_other_target_is_identified(paper_model):
-    scenario = Scenario(duration=60.0).replace(truth={"mass": 80.0, "com": (0.1, -0.2, 0.6),
+    scenario = PAPER.replace(duration=60.0, truth={"mass": 80.0, "com": (0.1, -0.2, 0.6),
                                                       "inertia": (40.0, 2.0, -1.5, 35.0, 0.8, 30.0)},
-                                               estimator={"initial": 0.5})
+                             estimator={"initial": 0.5})
     result = simulate(paper_model, scenario)
     assert result.h_true[0] == 1 / 80.0
     assert result.summary["t_converge"] is not None
@@ -70,7 +71,7 @@ def test_other_target_is_identified(paper_model):
 
 
 def test_torque_drive_runs_the_same_loop(paper_model):
-    result = simulate(paper_model, Scenario(duration=10.0, drive="torque"))
+    result = simulate(paper_model, PAPER.replace(duration=10.0, drive="torque"))
     s = result.summary
     assert np.isfinite(result.series["h"]).all() and s["momentum_drift_max"] <= 1e-8
     assert s["param_error_final_max"] < 0.05 and s["base_attitude_max_after_10s_deg"] is not None
@@ -82,9 +83,10 @@ def deterministic_part(result: SimulationResult):
     return summary, series
 
 
-@pytest.mark.parametrize("noise", [0.0, 1e-6])
-def test_same_scenario_and_seed_give_identical_results(paper_model, noise):
-    scenario = Scenario(duration=3.0).replace(measurement={"state_noise": noise, "accel_noise": 10 * noise})
+@pytest.mark.parametrize("preset", ["none", "nominal"])
+def test_same_scenario_and_seed_give_identical_results(paper_model, preset):
+    scenario = Scenario(duration=3.0).replace(sensors={"preset": preset})
+    noise = preset != "none"
     (s1, x1), (s2, x2) = (deterministic_part(simulate(paper_model, scenario)) for _ in range(2))
     assert json.dumps(s1, sort_keys=True) == json.dumps(s2, sort_keys=True)
     for name in x1:
@@ -95,7 +97,7 @@ def test_same_scenario_and_seed_give_identical_results(paper_model, noise):
 
 
 def test_divergence_stops_with_a_clear_error_and_keeps_the_log(paper_model, tmp_path, capsys):
-    unstable = Scenario(duration=20.0).replace(controller={"k_theta1": 1e4, "k_theta2": 1e8})
+    unstable = PAPER.replace(duration=20.0, controller={"k_theta1": 1e4, "k_theta2": 1e8})
     with pytest.raises(SimulationDiverged, match=r"paper6dof: the run diverged \(non-finite state or estimate at t = ") as err:
         simulate(paper_model, unstable)
     partial = err.value.result
@@ -114,7 +116,7 @@ def test_save_load_and_cli_outputs(paper_model, tmp_path):
     assert cli(["simulate", str(path), "--out", str(tmp_path / "run"), "--quiet"]) == 0
     out = tmp_path / "run"
     for name in ("summary.json", "series.npz", "series.csv", "parameters.png", "parameter_errors.png",
-                 "auxiliary.png", "lambda_min.png", "base_attitude.png", "joints.png"):
+                 "momentum.png", "screening.png", "base_attitude.png", "joints.png"):   # the default law's plots
         assert (out / name).is_file(), name
     header = (out / "series.csv").read_text().splitlines()[0].split(",")
     assert header[0] == "t [s]" and "h[inv_mass] [mixed (see parameter_units)]" in header
@@ -148,12 +150,12 @@ def test_reproduce_writes_the_report(tmp_path, capsys):
 
 def test_noise_reaches_the_loop_but_not_the_momentum_monitor(paper_model):
     """The log and the summary describe the true plant; only the controller and estimator see the noise."""
-    noisy = simulate(paper_model, Scenario(duration=3.0).replace(measurement={"state_noise": 1e-4}))
-    clean = simulate(paper_model, Scenario(duration=3.0))
+    noisy = simulate(paper_model, PAPER.replace(duration=3.0, sensors={"preset": "high"}))
+    clean = simulate(paper_model, PAPER.replace(duration=3.0))
     assert noisy.summary["momentum_drift_max"] <= 1e-8
     assert noisy.summary["h_final"] != clean.summary["h_final"]
 
 
 def test_zero_com_truth_keeps_errors_finite(paper_model):
-    result = simulate(paper_model, Scenario(duration=2.0).replace(truth={"com": (0.0, 0.0, 0.0)}))
+    result = simulate(paper_model, PAPER.replace(duration=2.0, truth={"com": (0.0, 0.0, 0.0)}))
     assert np.isfinite(result.series["param_error"]).all()

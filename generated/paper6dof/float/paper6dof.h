@@ -94,6 +94,96 @@ int paper6dof_regressor_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casad
 #define paper6dof_regressor_SZ_RES 2
 #define paper6dof_regressor_SZ_IW 0
 #define paper6dof_regressor_SZ_W 0
+int paper6dof_reduced_regressor(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
+int paper6dof_reduced_regressor_checkout(void);
+void paper6dof_reduced_regressor_release(int mem);
+void paper6dof_reduced_regressor_incref(void);
+void paper6dof_reduced_regressor_decref(void);
+casadi_int paper6dof_reduced_regressor_n_in(void);
+casadi_int paper6dof_reduced_regressor_n_out(void);
+casadi_real paper6dof_reduced_regressor_default_in(casadi_int i);
+const char* paper6dof_reduced_regressor_name_in(casadi_int i);
+const char* paper6dof_reduced_regressor_name_out(casadi_int i);
+const casadi_int* paper6dof_reduced_regressor_sparsity_in(casadi_int i);
+const casadi_int* paper6dof_reduced_regressor_sparsity_out(casadi_int i);
+int paper6dof_reduced_regressor_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+int paper6dof_reduced_regressor_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+#define paper6dof_reduced_regressor_SZ_ARG 3
+#define paper6dof_reduced_regressor_SZ_RES 2
+#define paper6dof_reduced_regressor_SZ_IW 0
+#define paper6dof_reduced_regressor_SZ_W 0
+int paper6dof_reduced_parameters(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
+int paper6dof_reduced_parameters_checkout(void);
+void paper6dof_reduced_parameters_release(int mem);
+void paper6dof_reduced_parameters_incref(void);
+void paper6dof_reduced_parameters_decref(void);
+casadi_int paper6dof_reduced_parameters_n_in(void);
+casadi_int paper6dof_reduced_parameters_n_out(void);
+casadi_real paper6dof_reduced_parameters_default_in(casadi_int i);
+const char* paper6dof_reduced_parameters_name_in(casadi_int i);
+const char* paper6dof_reduced_parameters_name_out(casadi_int i);
+const casadi_int* paper6dof_reduced_parameters_sparsity_in(casadi_int i);
+const casadi_int* paper6dof_reduced_parameters_sparsity_out(casadi_int i);
+int paper6dof_reduced_parameters_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+int paper6dof_reduced_parameters_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+#define paper6dof_reduced_parameters_SZ_ARG 1
+#define paper6dof_reduced_parameters_SZ_RES 1
+#define paper6dof_reduced_parameters_SZ_IW 0
+#define paper6dof_reduced_parameters_SZ_W 0
+int paper6dof_parameters_from_reduced(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
+int paper6dof_parameters_from_reduced_checkout(void);
+void paper6dof_parameters_from_reduced_release(int mem);
+void paper6dof_parameters_from_reduced_incref(void);
+void paper6dof_parameters_from_reduced_decref(void);
+casadi_int paper6dof_parameters_from_reduced_n_in(void);
+casadi_int paper6dof_parameters_from_reduced_n_out(void);
+casadi_real paper6dof_parameters_from_reduced_default_in(casadi_int i);
+const char* paper6dof_parameters_from_reduced_name_in(casadi_int i);
+const char* paper6dof_parameters_from_reduced_name_out(casadi_int i);
+const casadi_int* paper6dof_parameters_from_reduced_sparsity_in(casadi_int i);
+const casadi_int* paper6dof_parameters_from_reduced_sparsity_out(casadi_int i);
+int paper6dof_parameters_from_reduced_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+int paper6dof_parameters_from_reduced_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+#define paper6dof_parameters_from_reduced_SZ_ARG 1
+#define paper6dof_parameters_from_reduced_SZ_RES 1
+#define paper6dof_parameters_from_reduced_SZ_IW 0
+#define paper6dof_parameters_from_reduced_SZ_W 0
+int paper6dof_momentum_sensitivity(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
+int paper6dof_momentum_sensitivity_checkout(void);
+void paper6dof_momentum_sensitivity_release(int mem);
+void paper6dof_momentum_sensitivity_incref(void);
+void paper6dof_momentum_sensitivity_decref(void);
+casadi_int paper6dof_momentum_sensitivity_n_in(void);
+casadi_int paper6dof_momentum_sensitivity_n_out(void);
+casadi_real paper6dof_momentum_sensitivity_default_in(casadi_int i);
+const char* paper6dof_momentum_sensitivity_name_in(casadi_int i);
+const char* paper6dof_momentum_sensitivity_name_out(casadi_int i);
+const casadi_int* paper6dof_momentum_sensitivity_sparsity_in(casadi_int i);
+const casadi_int* paper6dof_momentum_sensitivity_sparsity_out(casadi_int i);
+int paper6dof_momentum_sensitivity_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+int paper6dof_momentum_sensitivity_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+#define paper6dof_momentum_sensitivity_SZ_ARG 3
+#define paper6dof_momentum_sensitivity_SZ_RES 2
+#define paper6dof_momentum_sensitivity_SZ_IW 0
+#define paper6dof_momentum_sensitivity_SZ_W 0
+int paper6dof_reduced_sensitivity(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
+int paper6dof_reduced_sensitivity_checkout(void);
+void paper6dof_reduced_sensitivity_release(int mem);
+void paper6dof_reduced_sensitivity_incref(void);
+void paper6dof_reduced_sensitivity_decref(void);
+casadi_int paper6dof_reduced_sensitivity_n_in(void);
+casadi_int paper6dof_reduced_sensitivity_n_out(void);
+casadi_real paper6dof_reduced_sensitivity_default_in(casadi_int i);
+const char* paper6dof_reduced_sensitivity_name_in(casadi_int i);
+const char* paper6dof_reduced_sensitivity_name_out(casadi_int i);
+const casadi_int* paper6dof_reduced_sensitivity_sparsity_in(casadi_int i);
+const casadi_int* paper6dof_reduced_sensitivity_sparsity_out(casadi_int i);
+int paper6dof_reduced_sensitivity_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+int paper6dof_reduced_sensitivity_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+#define paper6dof_reduced_sensitivity_SZ_ARG 3
+#define paper6dof_reduced_sensitivity_SZ_RES 2
+#define paper6dof_reduced_sensitivity_SZ_IW 0
+#define paper6dof_reduced_sensitivity_SZ_W 0
 int paper6dof_attitude_dynamics(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
 int paper6dof_attitude_dynamics_checkout(void);
 void paper6dof_attitude_dynamics_release(int mem);
