@@ -79,6 +79,7 @@ def sample_inputs(model: Model, names, rng):
     pool = {"qb": np.r_[rng.normal(size=3), quat], "theta": rng.normal(size=model.n),
             "nu": rng.normal(size=6 + model.n), "dnu": rng.normal(size=6 + model.n), "h": model.h_true.copy(),
             "ddtheta": rng.normal(size=model.n), "tau": rng.normal(size=model.n), "dt": np.array([0.01])}
+    pool["hr"] = model.reduced_parameters(model.h_true).hr
     return [pool[name] for name in names]
 
 

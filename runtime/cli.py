@@ -21,6 +21,7 @@ typical use:
   spacecl simulate scenarios/paper_80pct.toml --out out/paper   one closed-loop run, results and plots
   spacecl reproduce --out out/reproduce                          the paper's Section 5 runs and a report
   spacecl compare scenarios/paper_80pct.toml --out out/compare   pseudoinverse against bounded QP
+  spacecl noise-study --out out/noise                            identification per sensor level (long)
 """
 
 
@@ -87,6 +88,26 @@ def _parser() -> argparse.ArgumentParser:
     cmp_.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder (created)")
     cmp_.add_argument("--quiet", action="store_true", help="no progress bars")
     cmp_.set_defaults(run=_compare)
+
+    from runtime.study import ESTIMATORS, LEVELS, MAIN_ESTIMATORS, MAIN_LEVELS, PRIORITIZATIONS
+    noise = sub.add_parser("noise-study", help="identification and attitude per sensor level, estimator and "
+                                               "prioritization, over seeds",
+                           description="Run the default scenario for every sensor preset, estimator (form/law) "
+                                       "and prioritization over SEEDS seeds (a process pool), and write DIR/runs.csv "
+                                       "(one row per run), DIR/study.json, DIR/report.md (tables and the issue's "
+                                       "thresholds) and DIR/final_error.png. The full study (4 x 4 x 2 x 5 = 160 "
+                                       "runs of 200 s) takes about half an hour on 2 cores.")
+    noise.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder (created)")
+    noise.add_argument("--seeds", type=int, default=5, metavar="N", help="seeds per cell (default 5)")
+    noise.add_argument("--duration", type=float, default=200.0, metavar="S", help="seconds per run (default 200)")
+    noise.add_argument("--levels", nargs="+", default=list(MAIN_LEVELS), choices=list(LEVELS),
+                       help=f"sensor levels (default: {' '.join(MAIN_LEVELS)})")
+    noise.add_argument("--estimators", nargs="+", default=list(MAIN_ESTIMATORS), choices=list(ESTIMATORS),
+                       help=f"form/law pairs (default: {' '.join(MAIN_ESTIMATORS)})")
+    noise.add_argument("--prioritizations", nargs="+", default=list(PRIORITIZATIONS), choices=PRIORITIZATIONS)
+    noise.add_argument("--jobs", type=int, default=None, metavar="N", help="worker processes (default: all cores)")
+    noise.add_argument("--quiet", action="store_true", help="no progress bar")
+    noise.set_defaults(run=_noise_study)
     return parser
 
 
@@ -160,6 +181,21 @@ def _compare(args) -> int:
     from runtime.scenario import load_scenario
     compare(load_scenario(args.scenario), args.out, progress=not args.quiet, label=args.scenario.stem)
     print((args.out / "comparison.md").read_text())
+    return 0
+
+
+def _noise_study(args) -> int:
+    from runtime.study import noise_study
+    if args.seeds < 1 or args.duration <= 0:
+        print("spacecl noise-study: error: --seeds must be >= 1 and --duration positive", file=sys.stderr)
+        return 2
+    study = noise_study(args.out, seeds=args.seeds, duration=args.duration, levels=args.levels,
+                        estimators=args.estimators, prioritizations=args.prioritizations, jobs=args.jobs,
+                        progress=not args.quiet)
+    for check in study["threshold_checks"]:
+        print(f"[{'holds' if check['holds'] else 'does not hold'}] {check['level']}: {check['what']} "
+              f"{check['worst']} (bound {check['bound']:g})")
+    print(f"report: {args.out / 'report.md'}")
     return 0
 
 

@@ -201,7 +201,7 @@ class InformationLaw:
 
     Errors in variables: A itself is measured, so E[A^T W A] = A0^T W A0 + E[dA^T W dA] and the plain
     solution is biased towards zero. With Sigma_e = C C^T, B = sum_l (dA C_l)^T W (dA C_l) and beta =
-    sum_l (dA C_l)^T W (db C_l) are those expectations; once the data are well posed (Info - 2 B outweighs
+    sum_l (dA C_l)^T W (db C_l) are those expectations (dA C_l = sum_j C[j, l] dA_j); once the data are well posed (Info - 2 B outweighs
     WELL_POSED_RATIO Lambda0 in every direction, so the compensated matrix keeps at least half of the
     information) the normal equations become (Lambda0 + Info - B) x = Lambda0 x0 + rhs - beta. Before that,
     plain weighted LS. Forms without a sensitivity (derivative) get the floor as their weights and no
@@ -216,23 +216,37 @@ class InformationLaw:
         self.prior = 1.0 / np.asarray(prior_sigma, dtype=float) ** 2
         self.info, self.rhs = np.zeros((size, size)), np.zeros(size)
         self.bias, self.bias_rhs = np.zeros((size, size)), np.zeros(size)
+        self._ones = np.ones(size)
         values, vectors = np.linalg.eigh(covariance)
         keep = values > 0.0
-        self._C = vectors[:, keep] * np.sqrt(values[keep])        # Sigma_e = C C^T, only the noisy directions
+        self._CT = (vectors[:, keep] * np.sqrt(values[keep])).T   # Sigma_e = C C^T, only the noisy directions
+        self._prior_matrix = np.diag(self.prior)
+        self._well_posed_floor = np.diag(WELL_POSED_RATIO * self.prior)
         self.decay = math.exp(-dt / config.forgetting_time) if config.forgetting_time > 0 else 1.0
         self.well_posed = False
         self._chol = None           # Cholesky factor of the scaled normal matrix, and its scaling
         self._scale = None
+        self._sample = None         # (rows, S, C^T dA, C^T db) of the last sample weighed
+
+    def _weigh(self, rows: Rows):
+        """(S, C^T dA (m, rows, p), C^T db (m, rows)) of one sample at the current estimate, once per sample."""
+        if self._sample is not None and self._sample[0] is rows:
+            return self._sample[1:]
+        floor = self.config.residual_floor * (1.0 + np.abs(rows.b))
+        S = np.diag(floor * floor)
+        dA = db = None
+        if rows.dA is not None and self._CT.shape[0]:
+            ne, r, p = rows.dA.shape
+            dA = (self._CT @ rows.dA.reshape(ne, r * p)).reshape(-1, r, p)
+            db = self._CT @ rows.db
+            G = dA @ self.x - db                    # C^T (d residual / d e): (m, rows)
+            S += G.T @ G
+        self._sample = (rows, S, dA, db)
+        return S, dA, db
 
     def residual_covariance(self, rows: Rows) -> np.ndarray:
         """S of one sample at the current estimate (rows x rows)."""
-        floor = self.config.residual_floor * (1.0 + np.abs(rows.b))
-        S = np.diag(floor * floor)
-        if rows.dA is not None and self._C.shape[1]:
-            G = rows.dA @ self.x - rows.db          # (ne, rows): d residual / d e_j
-            GC = self._C.T @ G
-            S += GC.T @ GC
-        return S
+        return self._weigh(rows)[0]
 
     def outlier_distance(self, rows: Rows) -> float:
         """Mahalanobis distance of the residual against S + A P A^T (P the estimate's covariance); NaN while the
@@ -247,31 +261,29 @@ class InformationLaw:
     def update(self, rows: Rows) -> EstimatorStep:
         cfg, A, b = self.config, rows.A, rows.b
         xi2 = float(np.linalg.norm(A @ self.x - b))
-        W = np.linalg.inv(self.residual_covariance(rows))
-        AtW = A.T @ W
+        S, dA, db = self._weigh(rows)
+        T = np.linalg.cholesky(np.linalg.inv(S)).T      # W = S^-1 = T^T T: whitened rows T A, T b
+        Aw, bw = T @ A, T @ b
         f = self.decay
-        self.info = f * self.info + AtW @ A
-        self.rhs = f * self.rhs + AtW @ b
-        compensate = cfg.bias_compensation and rows.dA is not None and self._C.shape[1] > 0
-        if compensate:
-            dA = np.einsum("jl,jrp->lrp", self._C, rows.dA)
-            db = self._C.T @ rows.db
-            WdA = np.einsum("rs,lsp->lrp", W, dA)
-            self.bias = f * self.bias + np.einsum("lrp,lrq->pq", dA, WdA)
-            self.bias_rhs = f * self.bias_rhs + np.einsum("lrp,lr->p", WdA, db)
-        self.well_posed = lapack.dpotrf(self.info - 2.0 * self.bias - np.diag(WELL_POSED_RATIO * self.prior))[1] == 0
-        M, v = np.diag(self.prior) + self.info, self.prior * self.x0 + self.rhs
+        self.info = f * self.info + Aw.T @ Aw
+        self.rhs = f * self.rhs + Aw.T @ bw
+        compensate = cfg.bias_compensation and dA is not None
+        if compensate:                               # B = sum_l (T dA_l)^T (T dA_l), beta = sum_l (T dA_l)^T T db_l
+            dAw = (T @ dA).reshape(-1, A.shape[1])
+            self.bias = f * self.bias + dAw.T @ dAw
+            self.bias_rhs = f * self.bias_rhs + dAw.T @ (db @ T.T).ravel()
+        self.well_posed = lapack.dpotrf(self.info - 2.0 * self.bias - self._well_posed_floor)[1] == 0
+        M, v = self._prior_matrix + self.info, self.prior * self.x0 + self.rhs
         if compensate and self.well_posed:
             M, v = M - self.bias, v - self.bias_rhs
-        scale = 1.0 / np.sqrt(np.diag(M))                       # Jacobi scaling: the units differ by 1e6
+        scale = 1.0 / np.sqrt(M.diagonal())                    # Jacobi scaling: the units differ by 1e6
         chol, info = lapack.dpotrf(M * np.outer(scale, scale), lower=1)
         if info != 0:
             raise FloatingPointError(f"information law: the normal matrix lost positive definiteness "
                                      f"(LAPACK dpotrf info {info})")
         self._chol, self._scale = chol, scale
         self.x = scale * lapack.dpotrs(chol, scale * v, lower=1)[0]
-        return EstimatorStep(lambda_min=math.nan, p_used=0, xi2=xi2, d=np.ones(len(self.x)),
-                             well_posed=bool(self.well_posed))
+        return EstimatorStep(lambda_min=math.nan, p_used=0, xi2=xi2, d=self._ones, well_posed=bool(self.well_posed))
 
 
 def consistent_parameters(h: np.ndarray, inv_mass_floor: float) -> tuple[np.ndarray, bool]:

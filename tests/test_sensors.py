@@ -1,0 +1,135 @@
+"""The sensor models: presets as the issue lists them, noise statistics against the configured sigmas, the
+error covariance the estimator weighs with against the empirical one, faults and screening."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from runtime.scenario import SENSOR_PRESETS, Faults, Sensors
+from runtime.sensors import Sample, SensorSuite, quaternion_multiply, rotation, screen, small_rotation
+
+N, DT = 6, 0.01
+SAMPLES = 20000
+STAT_TOL = 0.05          # relative error of a standard deviation estimated from SAMPLES draws (~0.5 % sd)
+
+
+def state(rng):
+    quat = rng.normal(size=4)
+    quat /= np.linalg.norm(quat)
+    return np.r_[rng.normal(size=3), quat], rng.uniform(-1, 1, N), rng.normal(scale=0.1, size=6 + N)
+
+
+def errors(sample: Sample, qb, theta, nu) -> np.ndarray:
+    """e = (dr0, dphi, dtheta, dv_b, dw_b, ddtheta) of a sample (dphi from q^* (x) q_m, base frame)."""
+    conj = np.r_[qb[3], -qb[4:7]]
+    turn = quaternion_multiply(conj, sample.qb[3:7])
+    dphi = 2.0 * turn[1:] * np.sign(turn[0])
+    return np.concatenate([sample.qb[0:3] - qb[0:3], dphi, sample.theta - theta, sample.nu - nu])
+
+
+def test_presets_are_the_issues_table():
+    assert SENSOR_PRESETS["nominal"] == (2e-5, 3e-5, 1e-6, 3e-5, 1e-4, 1e-3, 3e-4, 1.0)
+    assert SENSOR_PRESETS["high"] == (5e-5, 1e-4, 5e-6, 1e-4, 1e-3, 1e-3, 1e-3, 1.0)
+    assert SENSOR_PRESETS["low"] == (1e-5, 1e-5, 1e-7, 1e-5, 1e-5, 1e-3, 1e-4, 1.0)
+    assert all(v == 0 for v in SENSOR_PRESETS["none"][:7])
+    s = Sensors(preset="nominal", gyro=7e-5)
+    assert s.sigma("gyro") == 7e-5 and s.sigma("encoder") == 3e-5 and not s.noise_free
+    assert Sensors(preset="none").noise_free
+
+
+def test_noise_free_sensors_report_the_state():
+    rng = np.random.default_rng(1)
+    qb, theta, nu = state(rng)
+    sample = SensorSuite(Sensors(preset="none"), Faults(), N, DT, rng, nu[6:]).measure(0.0, qb, theta, nu)
+    np.testing.assert_allclose(np.concatenate([sample.qb, sample.theta, sample.nu]),
+                               np.concatenate([qb, theta, nu]), rtol=0, atol=1e-15)
+
+
+@pytest.mark.parametrize("source", ["tachometer", "encoders"])
+def test_error_covariance_is_the_empirical_one(source):
+    """Sampling a fixed state many times: the covariance of e equals error_covariance() (per entry, relative
+    to the diagonal), the gyro bias excepted (one draw per run: it shows as a constant offset)."""
+    rng = np.random.default_rng(2)
+    qb, theta, nu = state(rng)
+    suite = SensorSuite(Sensors(preset="high", joint_rate_source=source, base_velocity_tau=1e-3), Faults(), N, DT,
+                        rng, np.zeros(N))
+    e = np.array([errors(suite.measure(k * DT, qb, theta, nu), qb, theta, nu) for k in range(SAMPLES)])
+    gyro = slice(9 + N, 12 + N)
+    np.testing.assert_allclose(e[:, gyro].mean(axis=0), suite.gyro_bias @ rotation(qb[3:7]).T, atol=3e-6)
+    empirical = np.cov(e[:, :], rowvar=False)
+    expected = suite.error_covariance()
+    expected[gyro, gyro] -= np.eye(3) * suite.config.sigma("gyro_bias") ** 2     # the bias is not a spread
+    scale = np.sqrt(np.outer(np.diag(expected), np.diag(expected)))
+    relative = np.abs(empirical - expected) / scale
+    assert relative.max() < 4 * STAT_TOL, np.unravel_index(relative.argmax(), relative.shape)
+    if source == "encoders":   # the rate error is the differenced angle error: correlated with it
+        assert expected[6, 12 + N] == pytest.approx(suite.s_enc ** 2 / DT)
+
+
+def test_base_velocity_error_is_gauss_markov():
+    """Stationary sigma and lag-k correlation exp(-k dt / tau)."""
+    rng = np.random.default_rng(3)
+    qb, theta, nu = state(rng)
+    tau = 0.2
+    suite = SensorSuite(Sensors(preset="nominal", base_velocity_tau=tau), Faults(), N, DT, rng, np.zeros(N))
+    v = np.array([suite.measure(k * DT, qb, theta, nu).nu[0] - nu[0] for k in range(4 * SAMPLES)])
+    assert v.std() == pytest.approx(3e-4, rel=0.1)
+    lag = 10
+    correlation = np.corrcoef(v[:-lag], v[lag:])[0, 1]
+    assert correlation == pytest.approx(np.exp(-lag * DT / tau), abs=0.05)
+
+
+def test_differenced_encoders_are_the_difference_of_the_readings():
+    rng = np.random.default_rng(4)
+    qb, theta, nu = state(rng)
+    suite = SensorSuite(Sensors(preset="nominal", joint_rate_source="encoders"), Faults(), N, DT, rng, nu[6:])
+    first = suite.measure(0.0, qb, theta, nu)
+    second = suite.measure(DT, qb, theta + DT * nu[6:], nu)
+    np.testing.assert_allclose(second.nu[6:], (second.theta - first.theta) / DT, rtol=1e-12)
+
+
+def test_attitude_noise_is_a_small_rotation_of_the_base_frame():
+    quat = np.array([0.8, 0.2, -0.4, 0.4]) / np.linalg.norm([0.8, 0.2, -0.4, 0.4])
+    phi = np.array([1e-4, -2e-4, 3e-4])
+    turned = rotation(small_rotation(quat, phi))
+    skew = np.array([[0, -phi[2], phi[1]], [phi[2], 0, -phi[0]], [-phi[1], phi[0], 0]])
+    np.testing.assert_allclose(turned, rotation(quat) @ (np.eye(3) + skew), atol=1e-7)   # second order: ~1e-7
+
+
+def test_faults_dropout_stale_nan_outlier():
+    rng = np.random.default_rng(5)
+    qb, theta, nu = state(rng)
+    faults = Faults(nan_at=(0.05,), stale=((0.10, 0.13),), dropout=((0.20, 0.22),), outlier_at=(0.30,),
+                    outlier_size=0.5)
+    suite = SensorSuite(Sensors(preset="none"), faults, N, DT, rng, nu[6:])
+    out = {round(k * DT, 2): suite.measure(k * DT, qb, theta, nu) for k in range(35)}
+    assert np.isnan(out[0.05].qb).all() and np.isfinite(out[0.06].qb).all()
+    assert out[0.10] is out[0.09] and out[0.12] is out[0.09] and out[0.13] is not out[0.09]
+    assert out[0.12].t == pytest.approx(0.09)
+    assert out[0.20] is None and out[0.21] is None and out[0.22] is not None
+    np.testing.assert_allclose(out[0.30].theta, theta + 0.5)
+    np.testing.assert_allclose(out[0.30].nu, nu + 0.5)
+
+
+def test_screen_names_the_reason():
+    qb = np.r_[0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0]
+    good = Sample(1.0, qb, np.zeros(N), np.zeros(6 + N))
+    assert screen(good, 0.99) is None and screen(good, None) is None
+    assert screen(None, 0.99) == "dropout"
+    assert screen(good._replace(theta=np.r_[np.nan, np.zeros(N - 1)]), 0.99) == "non_finite"
+    assert screen(good._replace(nu=np.r_[np.inf, np.zeros(5 + N)]), 0.99) == "non_finite"
+    assert screen(good._replace(qb=np.zeros(7)), 0.99) == "quaternion"
+    assert screen(good._replace(qb=np.r_[0.0, 0.0, 0.0, 1.01, 0.0, 0.0, 0.0]), 0.99) == "quaternion"
+    assert screen(good, 1.0) == "stale" and screen(good, 1.5) == "stale"
+
+
+def test_a_fault_does_not_shift_the_noise_sequence():
+    """The noise is drawn every step, so the samples after a dropout equal those of a run without it."""
+    rng_a, rng_b = np.random.default_rng(6), np.random.default_rng(6)
+    qb, theta, nu = state(np.random.default_rng(7))
+    a = SensorSuite(Sensors(), Faults(dropout=((0.02, 0.05),)), N, DT, rng_a, nu[6:])
+    b = SensorSuite(Sensors(), Faults(), N, DT, rng_b, nu[6:])
+    for k in range(8):
+        sa, sb = a.measure(k * DT, qb, theta, nu), b.measure(k * DT, qb, theta, nu)
+    np.testing.assert_array_equal(sa.nu, sb.nu)
