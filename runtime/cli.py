@@ -161,9 +161,12 @@ def _simulate(args) -> int:
         from runtime.report import plot_result
         plot_result(result, args.out, title=args.scenario.stem)
     s = result.summary
-    print(f"{args.scenario.stem}: 1 % at {_seconds(s['t_converge'])}, error at {scenario.duration:g} s "
-          f"{s['param_error_final_max']:.2e}, attitude median {s['base_attitude_median_deg']:.2e} deg, "
-          f"max |theta| {max(s['joint_abs_max_rad']):.2f} rad, {s['wall_time_s']:.1f} s; results in {args.out}")
+    momentum = f", L error {s['L_error']:.1e} N m s" if s["L_error"] is not None else ""
+    print(f"{args.scenario.stem} ({s['estimator']['form']}/{s['estimator']['law']}, sensors "
+          f"{s['sensors']['preset']}): 1 % at {_seconds(s['t_converge'])}, error at {scenario.duration:g} s "
+          f"{s['param_error_final_max']:.2e}{momentum}, attitude median {s['base_attitude_median_deg']:.2e} deg, "
+          f"max |theta| {max(s['joint_abs_max_rad']):.2f} rad, {s['samples_rejected']} samples rejected, "
+          f"{s['wall_time_s']:.1f} s; results in {args.out}")
     return 0
 
 

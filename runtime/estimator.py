@@ -332,11 +332,10 @@ class Identifier:
         self.config, self.inv_mass_floor = config, inv_mass_floor
         self.form = make_form(model, config.form, config.accelerations)
         x0 = self.form.from_h(np.asarray(h0, dtype=float))
-        rows = 3 if config.form == "reduced" else 6
         if config.law == "information":
             self.law = InformationLaw(config, x0, prior_sigma(self.form, x0, config), covariance, dt)
         else:
-            self.law = ConcurrentLaw(config, x0, dt, rows)
+            self.law = ConcurrentLaw(config, x0, dt, self.form.rows)
         self.projections = 0
         self._refresh()
 

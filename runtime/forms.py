@@ -21,7 +21,7 @@ import numpy as np
 from runtime.model import Model
 from runtime.sensors import Sample
 
-MOMENTUM_NAMES = ("L_x", "L_y", "L_z")
+MU_FLOOR = 1e-9          # reduced form: mu is mapped back to h with at least this times M_k
 
 
 class Rows(NamedTuple):
@@ -36,6 +36,7 @@ class Rows(NamedTuple):
 class DataForm:
     """A form of the identification model: unknowns x = (10 parameters, constants), rows from samples."""
 
+    rows = 6                     # rows per sample
     needs_previous = False       # rows use the previous sample (differenced accelerations)
     needs_plant_accelerations = False
     has_momentum = True          # x ends with the angular momentum constant L (3)
@@ -84,13 +85,18 @@ def _sensitivity(dy: np.ndarray, dM: np.ndarray, rows: int, constants: int) -> t
 class ReducedForm(DataForm):
     """Psir hr - L_c = yr (3 rows, no v_b, no accelerations)."""
 
+    rows = 3
+
     def __init__(self, model: Model):
         super().__init__(model)
         self._minus_e = -np.eye(3)
+        self._mu_floor = MU_FLOOR * model.manifest["parameters"]["known_mass"]
 
     def to_h(self, x):
+        """h of hr; an estimate with mu <= 0 (no positive mass has it) maps with mu at its floor (a tiny mass,
+        which the controller's projection then clips at its 1/m floor)."""
         hr = x[:10].copy()
-        hr[0] = max(hr[0], 1e-12 * abs(hr[0]) + 1e-300)   # mu > 0: the map divides by it
+        hr[0] = max(hr[0], self._mu_floor)
         return self._call(self._ws.parameters_from_reduced, hr)[0].copy()
 
     def from_h(self, h):

@@ -153,9 +153,10 @@ QUATERNION_TOL = 1e-3      # |norm(q) - 1| of a sample's quaternion beyond which
 REJECTION_REASONS = ("dropout", "non_finite", "quaternion", "stale", "outlier")
 
 
-def screen(sample: Sample | None, last_accepted_t: float | None) -> str | None:
+def screen(sample: Sample | None, last: Sample | None, noisy: bool) -> str | None:
     """Why a sample cannot be used (a REJECTION_REASONS entry), or None: no sample, a NaN or infinite channel,
-    a quaternion that is not unit (zero included), a time stamp not newer than the last accepted one. The
+    a quaternion that is not unit (zero included), a time stamp not newer than the last accepted sample's, or
+    (with noisy sensors, which never repeat a reading) the very same readings again: a frozen sensor. The
     outlier test needs the estimator (runtime/estimator.py)."""
     if sample is None:
         return "dropout"
@@ -163,6 +164,7 @@ def screen(sample: Sample | None, last_accepted_t: float | None) -> str | None:
         return "non_finite"
     if abs(float(np.linalg.norm(sample.qb[3:7])) - 1.0) > QUATERNION_TOL:
         return "quaternion"
-    if last_accepted_t is not None and not sample.t > last_accepted_t:
+    if last is not None and (not sample.t > last.t or noisy and np.array_equal(sample.nu, last.nu)
+                             and np.array_equal(sample.theta, last.theta)):
         return "stale"
     return None

@@ -128,7 +128,7 @@ def simulate(model: Model, scenario: Scenario, progress: bool = False) -> Simula
                 log.meas[k] = np.concatenate([sample.qb, sample.theta, sample.nu])
             if k == steps:
                 break
-            reason = screen(sample, accepted.t if accepted is not None else None)
+            reason = screen(sample, accepted, not scenario.sensors.noise_free)
             rows, distance = None, math.nan
             if reason is None and not form.needs_plant_accelerations and (accepted is not None or not form.needs_previous):
                 rows = estimator.rows(sample, accepted)

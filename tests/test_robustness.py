@@ -107,3 +107,27 @@ def test_joint_lock_and_actuator_saturation(paper_model):
     free = np.delete(np.arange(6), 1)
     assert np.abs(applied[:, free]).max() <= 0.05 + 1e-15 < np.abs(commanded[:, free]).max()
     assert np.isfinite(result.series["h"]).all()
+
+
+def random_target(rng):
+    """A physically consistent target: mass 10-300 kg, CoM in a 1 m box, principal moments from a radius of
+    gyration of 0.15-0.6 m that satisfy the triangle inequality, turned by a random rotation."""
+    mass = float(np.exp(rng.uniform(np.log(10.0), np.log(300.0))))
+    while True:
+        moments = rng.uniform(0.3, 1.0, 3) * mass * rng.uniform(0.15, 0.6) ** 2
+        if all(moments[i] < moments[(i + 1) % 3] + moments[(i + 2) % 3] for i in range(3)):
+            break
+    rotation, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    inertia = rotation @ np.diag(moments) @ rotation.T
+    return {"mass": mass, "com": tuple(rng.uniform(-0.5, 0.5, 3)),
+            "inertia": tuple(inertia[r, c] for r, c in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)))}
+
+
+@pytest.mark.parametrize("seed", [21, 22])
+def test_targets_never_seen_are_identified_with_nominal_sensors(paper_model, seed):
+    rng = np.random.default_rng(seed)
+    scenario = Scenario(duration=30.0, seed=seed).replace(truth=random_target(rng),
+                                                          estimator={"initial": float(rng.uniform(0.3, 1.7))})
+    s = simulate(paper_model, scenario).summary
+    assert s["t_converge"] is not None and s["t_converge"] <= 20.0
+    assert s["param_error_final_max"] < 1e-2 and s["L_error"] < 3e-3

@@ -115,13 +115,16 @@ def test_faults_dropout_stale_nan_outlier():
 def test_screen_names_the_reason():
     qb = np.r_[0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0]
     good = Sample(1.0, qb, np.zeros(N), np.zeros(6 + N))
-    assert screen(good, 0.99) is None and screen(good, None) is None
-    assert screen(None, 0.99) == "dropout"
-    assert screen(good._replace(theta=np.r_[np.nan, np.zeros(N - 1)]), 0.99) == "non_finite"
-    assert screen(good._replace(nu=np.r_[np.inf, np.zeros(5 + N)]), 0.99) == "non_finite"
-    assert screen(good._replace(qb=np.zeros(7)), 0.99) == "quaternion"
-    assert screen(good._replace(qb=np.r_[0.0, 0.0, 0.0, 1.01, 0.0, 0.0, 0.0]), 0.99) == "quaternion"
-    assert screen(good, 1.0) == "stale" and screen(good, 1.5) == "stale"
+    before = Sample(0.99, qb, np.ones(N), np.zeros(6 + N))
+    assert screen(good, before, True) is None and screen(good, None, True) is None
+    assert screen(None, before, True) == "dropout"
+    assert screen(good._replace(theta=np.r_[np.nan, np.zeros(N - 1)]), before, True) == "non_finite"
+    assert screen(good._replace(nu=np.r_[np.inf, np.zeros(5 + N)]), before, True) == "non_finite"
+    assert screen(good._replace(qb=np.zeros(7)), before, True) == "quaternion"
+    assert screen(good._replace(qb=np.r_[0.0, 0.0, 0.0, 1.01, 0.0, 0.0, 0.0]), before, True) == "quaternion"
+    assert screen(good, good, True) == "stale" and screen(good, before._replace(t=1.5), True) == "stale"
+    frozen = good._replace(t=1.01)           # new time stamp, the same readings: a frozen sensor
+    assert screen(frozen, good, True) == "stale" and screen(frozen, good, False) is None   # noise-free: legal
 
 
 def test_a_fault_does_not_shift_the_noise_sequence():
