@@ -55,6 +55,7 @@ from runtime.scenario import EstimatorConfig
 
 Z_FLOOR = 1e-12
 WELL_POSED_RATIO = 100.0     # information: the data outweigh the prior by this in every direction
+OUTLIER_BURST = 10           # samples: a longer run of large residuals is a mismatch, not outliers
 INERTIA_MARGIN = 1e-6        # consistency: eigenvalues of tr(I)/2 E - I at least this times the largest
 
 
@@ -196,8 +197,11 @@ class InformationLaw:
     (1 without forgetting). S_k is the residual covariance the sensors cause, to first order at the current
     estimate: S_k = G Sigma_e G^T + floor^2, G[:, j] = dA_j x - db_j (d/de_j of the residual), Sigma_e the
     sensor error covariance (runtime/sensors.py) and floor = residual_floor (1 + |b|) per row (model and
-    integration error; it keeps noise-free weights finite). Accumulated: Info = sum A^T S^-1 A, rhs = sum A^T
-    S^-1 b.
+    integration error; it keeps noise-free weights finite). The weights use S_w, the same with Sigma_w, in
+    which a time-correlated error (the Gauss-Markov base velocity) counts with its long-run variance
+    sigma^2 (1 + phi) / (1 - phi): samples 1 s apart in error are not 100 independent measurements, and
+    weighting them as such makes the estimate overconfident. Accumulated: Info = sum A^T S_w^-1 A,
+    rhs = sum A^T S_w^-1 b.
 
     Errors in variables: A itself is measured, so E[A^T W A] = A0^T W A0 + E[dA^T W dA] and the plain
     solution is biased towards zero. With Sigma_e = C C^T, B = sum_l (dA C_l)^T W (dA C_l) and beta =
@@ -209,7 +213,7 @@ class InformationLaw:
     """
 
     def __init__(self, config: EstimatorConfig, x0: np.ndarray, prior_sigma: np.ndarray, covariance: np.ndarray,
-                 dt: float):
+                 dt: float, weight_covariance: np.ndarray | None = None):
         self.config = config
         size = len(x0)
         self.x0, self.x = np.array(x0, dtype=float), np.array(x0, dtype=float)
@@ -217,6 +221,8 @@ class InformationLaw:
         self.info, self.rhs = np.zeros((size, size)), np.zeros(size)
         self.bias, self.bias_rhs = np.zeros((size, size)), np.zeros(size)
         self._ones = np.ones(size)
+        self._covariance = np.asarray(covariance, dtype=float)
+        self._weight_covariance = self._covariance if weight_covariance is None else np.asarray(weight_covariance)
         values, vectors = np.linalg.eigh(covariance)
         keep = values > 0.0
         self._CT = (vectors[:, keep] * np.sqrt(values[keep])).T   # Sigma_e = C C^T, only the noisy directions
@@ -229,20 +235,23 @@ class InformationLaw:
         self._sample = None         # (rows, S, C^T dA, C^T db) of the last sample weighed
 
     def _weigh(self, rows: Rows):
-        """(S, C^T dA (m, rows, p), C^T db (m, rows)) of one sample at the current estimate, once per sample."""
+        """(S, S_w, C^T dA (m, rows, p), C^T db (m, rows)) of one sample at the current estimate, once per
+        sample: S the residual covariance, S_w the one the weights use (time-correlated errors inflated)."""
         if self._sample is not None and self._sample[0] is rows:
             return self._sample[1:]
         floor = self.config.residual_floor * (1.0 + np.abs(rows.b))
         S = np.diag(floor * floor)
+        S_w = S.copy()
         dA = db = None
         if rows.dA is not None and self._CT.shape[0]:
             ne, r, p = rows.dA.shape
+            G = rows.dA @ self.x - rows.db              # d residual / d e: (ne, rows)
+            S += G.T @ self._covariance @ G
+            S_w += G.T @ self._weight_covariance @ G
             dA = (self._CT @ rows.dA.reshape(ne, r * p)).reshape(-1, r, p)
             db = self._CT @ rows.db
-            G = dA @ self.x - db                    # C^T (d residual / d e): (m, rows)
-            S += G.T @ G
-        self._sample = (rows, S, dA, db)
-        return S, dA, db
+        self._sample = (rows, S, S_w, dA, db)
+        return S, S_w, dA, db
 
     def residual_covariance(self, rows: Rows) -> np.ndarray:
         """S of one sample at the current estimate (rows x rows)."""
@@ -261,8 +270,8 @@ class InformationLaw:
     def update(self, rows: Rows) -> EstimatorStep:
         cfg, A, b = self.config, rows.A, rows.b
         xi2 = float(np.linalg.norm(A @ self.x - b))
-        S, dA, db = self._weigh(rows)
-        T = np.linalg.cholesky(np.linalg.inv(S)).T      # W = S^-1 = T^T T: whitened rows T A, T b
+        _, S_w, dA, db = self._weigh(rows)
+        T = np.linalg.cholesky(np.linalg.inv(S_w)).T    # W = S_w^-1 = T^T T: whitened rows T A, T b
         Aw, bw = T @ A, T @ b
         f = self.decay
         self.info = f * self.info + Aw.T @ Aw
@@ -325,18 +334,27 @@ def prior_sigma(form: DataForm, x0: np.ndarray, config: EstimatorConfig) -> np.n
 
 
 class Identifier:
-    """Per-run identification: a data form, a law, the current estimate (h, L) and the controller's h."""
+    """Per-run identification: a data form, a law, the current estimate (h, L) and the controller's h.
+
+    Outliers: a sample whose residual is beyond `outlier_sigma` is rejected, but only in bursts of at most
+    OUTLIER_BURST samples; a longer run of large residuals is a mismatch between the estimate and the data (a
+    wrong early estimate, a changed target), not bad samples, and is used (and counted as `residual_alarms`)
+    so that the estimator cannot lock itself out.
+    """
 
     def __init__(self, model: Model, config: EstimatorConfig, covariance: np.ndarray, h0: np.ndarray, dt: float,
-                 inv_mass_floor: float):
+                 inv_mass_floor: float, weight_covariance: np.ndarray | None = None):
         self.config, self.inv_mass_floor = config, inv_mass_floor
         self.form = make_form(model, config.form, config.accelerations)
         x0 = self.form.from_h(np.asarray(h0, dtype=float))
         if config.law == "information":
-            self.law = InformationLaw(config, x0, prior_sigma(self.form, x0, config), covariance, dt)
+            self.law = InformationLaw(config, x0, prior_sigma(self.form, x0, config), covariance, dt,
+                                      weight_covariance)
         else:
-            self.law = ConcurrentLaw(config, x0, dt, self.form.rows)
+            self.law = ConcurrentLaw(config, x0, dt, self.form.row_count)
         self.projections = 0
+        self.residual_alarms = 0
+        self._burst = 0
         self._refresh()
 
     def rows(self, sample, previous=None, dnu=None) -> Rows:
@@ -344,6 +362,17 @@ class Identifier:
 
     def outlier_distance(self, rows: Rows) -> float:
         return self.law.outlier_distance(rows)
+
+    def is_outlier(self, distance: float) -> bool:
+        """Whether a sample at this residual distance is rejected (class docstring)."""
+        if not distance > self.config.outlier_sigma:
+            self._burst = 0
+            return False
+        self._burst += 1
+        if self._burst > OUTLIER_BURST:
+            self.residual_alarms += 1
+            return False
+        return True
 
     def update(self, rows: Rows) -> EstimatorStep:
         step = self.law.update(rows)

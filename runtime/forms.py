@@ -36,7 +36,7 @@ class Rows(NamedTuple):
 class DataForm:
     """A form of the identification model: unknowns x = (10 parameters, constants), rows from samples."""
 
-    rows = 6                     # rows per sample
+    row_count = 6                # rows per sample
     needs_previous = False       # rows use the previous sample (differenced accelerations)
     needs_plant_accelerations = False
     has_momentum = True          # x ends with the angular momentum constant L (3)
@@ -85,7 +85,7 @@ def _sensitivity(dy: np.ndarray, dM: np.ndarray, rows: int, constants: int) -> t
 class ReducedForm(DataForm):
     """Psir hr - L_c = yr (3 rows, no v_b, no accelerations)."""
 
-    rows = 3
+    row_count = 3
 
     def __init__(self, model: Model):
         super().__init__(model)

@@ -13,7 +13,8 @@ multipliers it is zero whenever the attitude task can hold within the bounds, an
 least violation; every step records it.
 
 Bounds (per joint, ZOH acceleration u over dt, v the rate, theta_max, v_max, a_max the limits): after the
-step the rate is w = v + dt u and the angle theta + dt (v + w) / 2. Braking: the joint must still be able
+step the rate is w = v + dt u and the angle theta + dt (v + w) / 2. A joint measured beyond its limit (a
+perturbed start, or encoder noise while it rides the limit) returns at the rate (excess / RETURN_TIME). Braking: the joint must still be able
 to stop before the limit at full deceleration, theta + dt (v + w)/2 + w^2 / (2 a_max) <= theta_max for
 w >= 0, which bounds w by the positive root of a quadratic (and, when already moving away, by the angle
 alone). That set is invariant under u = -a_max, so the bounds never conflict with the acceleration limit
@@ -38,6 +39,10 @@ import numpy as np
 import scipy.sparse as sp
 
 ACCEPTED = (clarabel.SolverStatus.Solved, clarabel.SolverStatus.AlmostSolved)
+# s: a joint measured beyond its position limit is brought back at (excess / RETURN_TIME), not within one step.
+# Measured on encoders (sigma 3e-5 rad) a joint riding its limit is "beyond" every other sample; a one-step
+# return then demands ~0.6 rad/s^2 jerks that the attitude task has to absorb (the base took 0.3 deg).
+RETURN_TIME = 1.0
 
 
 class QPStep(NamedTuple):
@@ -68,14 +73,18 @@ def joint_bounds(theta, dtheta, dt, position, rate, acceleration, braking: float
 
 
 def _braking_rate(theta: float, v: float, dt: float, theta_max: float, a_max: float) -> float:
-    """Largest next rate w with theta + dt (v + w)/2 + max(w, 0)^2 / (2 a_max) <= theta_max."""
+    """Largest next rate w with theta + dt (v + w)/2 + max(w, 0)^2 / (2 a_max) <= theta_max; beyond the limit,
+    the return rate -(theta - theta_max) / RETURN_TIME instead of a return within one step."""
     c = theta + 0.5 * dt * v - theta_max                  # w^2 + a dt w + 2 a c <= 0 for w >= 0
     disc = (a_max * dt) ** 2 - 8.0 * a_max * c
     if disc >= 0.0:
         root = 0.5 * (-a_max * dt + math.sqrt(disc))
         if root >= 0.0:
             return root
-    return min(0.0, 2.0 * (theta_max - theta) / dt - v)   # w < 0: only the angle after the step counts
+    one_step = 2.0 * (theta_max - theta) / dt - v         # w < 0: only the angle after the step counts
+    if theta > theta_max:
+        return min(0.0, max(one_step, (theta_max - theta) / RETURN_TIME))
+    return min(0.0, one_step)
 
 
 class BoundedQP:

@@ -95,6 +95,15 @@ class SensorSuite:
             cov[angles, rates] = cov[rates, angles] = self.s_enc ** 2 / self.dt
         return cov
 
+    def weight_covariance(self) -> np.ndarray:
+        """error_covariance() with the Gauss-Markov velocity error at its long-run variance sigma_v^2 (1 + phi) /
+        (1 - phi), phi = exp(-dt / tau): the information n consecutive samples carry about a constant (what the
+        estimator's weights need; one sample's spread is error_covariance())."""
+        cov = self.error_covariance()
+        velocity = np.arange(6 + self.n, 9 + self.n)
+        cov[velocity, velocity] *= (1.0 + self._phi) / (1.0 - self._phi)
+        return cov
+
     def measure(self, t: float, qb: np.ndarray, theta: np.ndarray, nu: np.ndarray) -> Sample | None:
         """The sample of time t of the true state (qb, theta, nu), faults applied; None for a dropout."""
         sample = self._noisy(t, qb, theta, nu)     # drawn every step, so a fault does not shift the noise

@@ -102,7 +102,7 @@ def simulate(model: Model, scenario: Scenario, progress: bool = False) -> Simula
     sensors = SensorSuite(scenario.sensors, scenario.faults, n, dt, rng, plant.nu[6:].copy())
     controller = ReactionlessController(model, scenario.controller, plant.qb[3:7].copy(), dt, steps)
     estimator = Identifier(model, scenario.estimator, sensors.error_covariance(), scenario.estimator.initial * h_true,
-                           dt, scenario.controller.inv_mass_floor)
+                           dt, scenario.controller.inv_mass_floor, sensors.weight_covariance())
     form = estimator.form
     P0, L0 = momentum_about_com(model, h_true, plant.qb, plant.theta, plant.nu)
     x_true = form.from_h(h_true)
@@ -133,7 +133,7 @@ def simulate(model: Model, scenario: Scenario, progress: bool = False) -> Simula
             if reason is None and not form.needs_plant_accelerations and (accepted is not None or not form.needs_previous):
                 rows = estimator.rows(sample, accepted)
                 distance = estimator.outlier_distance(rows)
-                if distance > scenario.estimator.outlier_sigma:
+                if estimator.is_outlier(distance):
                     reason = "outlier"
             tic = clock()
             if reason is None:
@@ -321,6 +321,7 @@ def _identification_summary(s: dict, model: Model, scenario: Scenario, estimator
         "samples_rejected": int(sum(rejected.values())),
         "samples_rejected_by_reason": rejected,
         "projections": int(estimator.projections),
+        "residual_alarms": int(estimator.residual_alarms),
         "L_true": L0.tolist(),
         "L_estimate": None if L_est is None else L_est.tolist(),
         "L_error": None if L_est is None else float(np.linalg.norm(L_est - L0)),

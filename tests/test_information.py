@@ -134,3 +134,15 @@ def test_projection_keeps_consistent_estimates_and_repairs_the_others(paper_mode
     negative = h.copy()
     negative[4:10] = [-1.0, 0.0, 0.0, -2.0, 0.0, -3.0]
     assert physical(consistent_parameters(negative, 1e-4)[0])
+
+
+def test_only_short_bursts_are_outliers_a_long_run_is_a_mismatch(paper_model):
+    """Up to OUTLIER_BURST consecutive samples beyond the threshold are rejected; after that they are used and
+    counted as residual alarms (the estimate, not the samples, is wrong), so the estimator cannot lock out."""
+    from runtime.estimator import OUTLIER_BURST, Identifier
+    ident = Identifier(paper_model, EstimatorConfig(), np.eye(24) * 1e-8, paper_model.h_true, 0.01, 1e-4)
+    limit = ident.config.outlier_sigma
+    assert not ident.is_outlier(limit / 2) and not ident.is_outlier(float("nan"))
+    verdicts = [ident.is_outlier(10 * limit) for _ in range(OUTLIER_BURST + 5)]
+    assert verdicts == [True] * OUTLIER_BURST + [False] * 5 and ident.residual_alarms == 5
+    assert not ident.is_outlier(0.0) and ident.is_outlier(10 * limit)      # a clean sample ends the burst

@@ -139,3 +139,18 @@ def test_compare_writes_the_table_and_overlays(tmp_path, capsys):
                  "error_overlay.png", "pinv/summary.json", "qp/summary.json", "qp/joints.png"):
         assert (out / name).is_file(), name
     assert "| metric | pinv | qp |" in capsys.readouterr().out
+
+
+def test_a_joint_measured_beyond_its_limit_returns_gently():
+    """Encoder noise puts a joint that rides its limit a few 1e-5 rad beyond it every other sample; the bound
+    then asks for a return at excess / RETURN_TIME, not within one step (which cost the base 0.3 deg)."""
+    from runtime.qp import RETURN_TIME
+    position, rate, acceleration = LIMITS_LISTS
+    excess = 3e-5
+    theta = np.array([position[0] + excess] + [0.0] * 5)
+    lo, hi, conflict = joint_bounds(theta, np.zeros(6), DT, position, rate, acceleration, 0.5)
+    assert not conflict and lo[0] <= hi[0]
+    assert hi[0] == pytest.approx(-excess / RETURN_TIME / DT, rel=1e-9)        # -3e-3 rad/s^2, not -0.6
+    inside = joint_bounds(np.array([position[0] - 1e-3] + [0.0] * 5), np.zeros(6), DT, position, rate,
+                          acceleration, 0.5)
+    assert inside[1][0] > 0.0
