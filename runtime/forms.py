@@ -73,23 +73,31 @@ class DataForm:
         return fn.outputs
 
 
-def _sensitivity(dy: np.ndarray, dM: np.ndarray, rows: int, constants: int) -> tuple[np.ndarray, np.ndarray]:
-    """(dA, db) from the generated sensitivities: dM[r + rows c, j] = d M[r, c] / d e_j; constants columns are
-    exact (no measurement error in -E)."""
-    ne = dy.shape[1]
-    dA = np.zeros((ne, rows, 10 + constants))
-    dA[:, :, :10] = dM.reshape((rows, 10, ne), order="F").transpose(2, 0, 1)
-    return dA, dy.T.copy()
+class _MomentumRows(DataForm):
+    """Rows M x_p - C L = y of a generated (y, M) and their generated sensitivity: the constant L enters through C."""
+
+    regressor = sensitivity = ""     # generated function names
+    constant = np.zeros((0, 3))      # C, (row_count x 3)
+
+    def rows(self, sample, previous=None, dnu=None):
+        args = (sample.qb, sample.theta, sample.nu)
+        y, M = self._call(getattr(self._ws, self.regressor), *args)
+        dy, dM = self._call(getattr(self._ws, self.sensitivity), *args)
+        ne, r = dy.shape[1], self.row_count
+        dA = np.zeros((ne, r, 13))   # the -C columns carry no measurement error
+        dA[:, :, :10] = dM.reshape((r, 10, ne), order="F").transpose(2, 0, 1)   # dM[i + r j, e] = d M[i, j] / d e
+        return Rows(np.hstack([M, -self.constant]), y.copy(), dA, dy.T.copy())
 
 
-class ReducedForm(DataForm):
+class ReducedForm(_MomentumRows):
     """Psir hr - L_c = yr (3 rows, no v_b, no accelerations)."""
 
     row_count = 3
+    regressor, sensitivity = "reduced_regressor", "reduced_sensitivity"
+    constant = np.eye(3)
 
     def __init__(self, model: Model):
         super().__init__(model)
-        self._minus_e = -np.eye(3)
         self._mu_floor = MU_FLOOR * model.manifest["parameters"]["known_mass"]
 
     def to_h(self, x):
@@ -102,25 +110,12 @@ class ReducedForm(DataForm):
     def from_h(self, h):
         return np.concatenate([self._call(self._ws.reduced_parameters, h)[0], np.zeros(3)])
 
-    def rows(self, sample, previous=None, dnu=None):
-        y, Psi = self._call(self._ws.reduced_regressor, sample.qb, sample.theta, sample.nu)
-        dy, dPsi = self._call(self._ws.reduced_sensitivity, sample.qb, sample.theta, sample.nu)
-        dA, db = _sensitivity(dy, dPsi, 3, 3)
-        return Rows(np.hstack([Psi, self._minus_e]), y.copy(), dA, db)
 
-
-class MomentumForm(DataForm):
+class MomentumForm(_MomentumRows):
     """Phi h - [0; L] = y (Eq. 2, 6 rows), with P = 0."""
 
-    def __init__(self, model: Model):
-        super().__init__(model)
-        self._constant = np.vstack([np.zeros((3, 3)), -np.eye(3)])
-
-    def rows(self, sample, previous=None, dnu=None):
-        y, Phi = self._call(self._ws.momentum_regressor, sample.qb, sample.theta, sample.nu)
-        dy, dPhi = self._call(self._ws.momentum_sensitivity, sample.qb, sample.theta, sample.nu)
-        dA, db = _sensitivity(dy, dPhi, 6, 3)
-        return Rows(np.hstack([Phi, self._constant]), y.copy(), dA, db)
+    regressor, sensitivity = "momentum_regressor", "momentum_sensitivity"
+    constant = np.vstack([np.zeros((3, 3)), np.eye(3)])
 
 
 class DerivativeForm(DataForm):

@@ -116,6 +116,7 @@ def simulate(model: Model, scenario: Scenario, progress: bool = False) -> Simula
     k = 0
     accepted = None           # the last accepted sample
     rejected = dict.fromkeys(REJECTION_REASONS, 0)
+    noisy = not scenario.sensors.noise_free
     try:
         for k in range(steps + 1):
             t = k * dt
@@ -128,13 +129,7 @@ def simulate(model: Model, scenario: Scenario, progress: bool = False) -> Simula
                 log.meas[k] = np.concatenate([sample.qb, sample.theta, sample.nu])
             if k == steps:
                 break
-            reason = screen(sample, accepted, not scenario.sensors.noise_free)
-            rows, distance = None, math.nan
-            if reason is None and not form.needs_plant_accelerations and (accepted is not None or not form.needs_previous):
-                rows = estimator.rows(sample, accepted)
-                distance = estimator.outlier_distance(rows)
-                if estimator.is_outlier(distance):
-                    reason = "outlier"
+            reason, rows, distance = _screen(estimator, sample, accepted, noisy)
             tic = clock()
             if reason is None:
                 cmd = controller.command(k, sample.qb, sample.theta, sample.nu, estimator.h_control)
@@ -142,13 +137,10 @@ def simulate(model: Model, scenario: Scenario, progress: bool = False) -> Simula
                 cmd = controller.hold()
                 rejected[reason] += 1
             toc = clock()
-            u = actuators.apply(t, cmd.ddtheta, plant.nu[6:])
+            u = log.applied[k] = actuators.apply(t, cmd.ddtheta, plant.nu[6:])
             if scenario.drive == "torque":
-                log.applied[k] = u
                 last = sample if reason is None else accepted
                 u = _torque(inverse, last, u, estimator.h_control) if last is not None else np.zeros(n)
-            else:
-                log.applied[k] = u
             dnu = plant.step(u)
             tac = clock()
             info, residual_rel = None, math.nan
@@ -180,6 +172,18 @@ def simulate(model: Model, scenario: Scenario, progress: bool = False) -> Simula
         if bar is not None:
             bar.close()
     return _result(model, scenario, h_true, log, steps + 1, controller.q_d, clock() - t0, estimator, rejected, L0, P0)
+
+
+def _screen(estimator: Identifier, sample, accepted, noisy: bool):
+    """(reason or None, rows or None, outlier distance) of a sample: the sensor checks, then, where the form
+    can make its rows before the plant step, the estimator's outlier test."""
+    reason = screen(sample, accepted, noisy)
+    form = estimator.form
+    if reason is not None or form.needs_plant_accelerations or (form.needs_previous and accepted is None):
+        return reason, None, math.nan
+    rows = estimator.rows(sample, accepted)
+    distance = estimator.outlier_distance(rows)
+    return ("outlier" if estimator.is_outlier(distance) else None), rows, distance
 
 
 def _initial_velocity(model: Model, scenario: Scenario, h_true: np.ndarray) -> np.ndarray:
