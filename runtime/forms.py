@@ -138,7 +138,7 @@ class DerivativeForm(DataForm):
         else:
             args = (sample.qb, sample.theta, sample.nu, dnu)
         z, Psi = self._call(self._ws.regressor, *args)
-        return Rows(Psi.copy(), z.copy(), None, None)
+        return Rows(Psi.copy(order="K"), z.copy(), None, None)   # column-major as generated: the same BLAS sums
 
 
 def make_form(model: Model, form: str, accelerations: str) -> DataForm:

@@ -123,9 +123,13 @@ class SensorSuite:
         """The state with one standard-normal draw per step: (r0, dphi, theta, rates, gyro, Gauss-Markov)."""
         n = self.n
         w = self.rng.standard_normal(12 + 2 * n)
-        quat = qb[3:7]
-        quat_m = small_rotation(quat, self.s_att * w[3:6])
-        omega_m = rotation(quat).T @ nu[3:6] + self.gyro_bias + self.s_gyro * w[6 + 2 * n:9 + 2 * n]
+        quat, R = qb[3:7], rotation(qb[3:7])
+        omega_error = self.gyro_bias + self.s_gyro * w[6 + 2 * n:9 + 2 * n]
+        if self.s_att:
+            quat_m = small_rotation(quat, self.s_att * w[3:6])
+            w_m = rotation(quat_m) @ (R.T @ nu[3:6] + omega_error)
+        else:   # exact: noise-free sensors report the state to the last bit
+            quat_m, w_m = quat.copy(), nu[3:6] + R @ omega_error
         theta_m = theta + self.s_enc * w[6:6 + n]
         if self.differenced:
             if self._previous_encoder is None:   # the joints moved at the capture rates before the first sample
@@ -138,7 +142,7 @@ class SensorSuite:
         v_m = nu[0:3] + self._velocity_error
         self._velocity_error = self._phi * self._velocity_error + self._gm_gain * w[9 + 2 * n:]
         return Sample(t, np.concatenate([qb[0:3] + self.s_pos * w[0:3], quat_m]), theta_m,
-                      np.concatenate([v_m, rotation(quat_m) @ omega_m, rate_m]))
+                      np.concatenate([v_m, w_m, rate_m]))
 
     def _outlier(self, sample: Sample) -> Sample:
         size = self.faults.outlier_size

@@ -42,8 +42,8 @@ def test_noise_free_sensors_report_the_state():
     rng = np.random.default_rng(1)
     qb, theta, nu = state(rng)
     sample = SensorSuite(Sensors(preset="none"), Faults(), N, DT, rng, nu[6:]).measure(0.0, qb, theta, nu)
-    np.testing.assert_allclose(np.concatenate([sample.qb, sample.theta, sample.nu]),
-                               np.concatenate([qb, theta, nu]), rtol=0, atol=1e-15)
+    np.testing.assert_array_equal(np.concatenate([sample.qb, sample.theta, sample.nu]),
+                                  np.concatenate([qb, theta, nu]))        # to the last bit: the paper's runs
 
 
 @pytest.mark.parametrize("source", ["tachometer", "encoders"])
