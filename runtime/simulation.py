@@ -341,16 +341,11 @@ def _linear_momentum_test(s: dict, model: Model, scenario: Scenario, h_hat: np.n
     its 1-sigma: the base-velocity error (Gauss-Markov, sigma_v, tau) averaged over the window, times the
     total mass, plus 1e-6 N s for round-off. The identification forms assume P = 0 (the reduced one holds
     for any P); this says whether it was."""
-    meas, t = s["measured_nu"], s["t"]
-    ok = np.isfinite(meas).all(axis=1) & (t >= t[-1] / 2)
-    fn = model.workspace().momentum
-    fn.inputs[3][:] = h_hat
-    total = np.zeros(3)
-    for qb, theta, nu in zip(s["measured_qb"][ok], s["measured_theta"][ok], meas[ok]):
-        fn.inputs[0][:], fn.inputs[1][:], fn.inputs[2][:] = qb, theta, nu
-        fn.call_unchecked()
-        total += fn.outputs[0]
+    t = s["t"]
+    measured = np.hstack([s["measured_qb"], s["measured_theta"], s["measured_nu"]])
+    ok = np.isfinite(measured).all(axis=1) & (t >= t[-1] / 2)
     count = max(int(ok.sum()), 1)
+    total = _momentum(model, measured[ok], h_hat)[:, :3].sum(axis=0)
     mass = 1.0 / h_hat[0] + model.manifest["parameters"]["known_mass"]
     window = max(count * scenario.dt, scenario.dt)
     sensors = scenario.sensors
