@@ -23,8 +23,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from codegen import cross, emit  # noqa: E402
-from runtime.library import read_manifest  # noqa: E402
+from codegen import cross  # noqa: E402
+from spacecl.paths import GENERATED_DIR, read_manifest  # noqa: E402
 from runtime.model import Model  # noqa: E402
 
 BUILDS = (("M4F float", "float", "mps2-an386"), ("M4F double", "double", "mps2-an386"),
@@ -71,7 +71,7 @@ def measure(model: str, real: str, board: str, work: Path) -> dict[str, tuple[in
 
 def float_accuracy(model: str, work: Path) -> dict[str, float]:
     """Largest normwise relative error over each function's outputs, float on the M4F against the host."""
-    manifest = read_manifest(emit.GENERATED_DIR / model)
+    manifest = read_manifest(GENERATED_DIR / model)
     host = Model.load(model)
     cases = cross.fixed_inputs(manifest, host.h_true)
     board = cross.BOARDS["mps2-an386"]
@@ -90,7 +90,7 @@ def main() -> None:
     missing = cross.missing_tools()
     if missing:
         sys.exit(f"missing cross tools {missing}: apt-get install gcc-arm-none-eabi libnewlib-arm-none-eabi qemu-system-arm")
-    manifest = read_manifest(emit.GENERATED_DIR / args.model)
+    manifest = read_manifest(GENERATED_DIR / args.model)
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
         builds = {label: measure(args.model, real, board, work) for label, real, board in BUILDS}

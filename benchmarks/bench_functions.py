@@ -27,6 +27,7 @@ from codegen import emit, symbolic  # noqa: E402
 from codegen.spec import load_model  # noqa: E402
 from runtime.library import build_library  # noqa: E402
 from runtime.model import Model  # noqa: E402
+from spacecl import paths  # noqa: E402
 
 C_LOOP = r"""
 #define _POSIX_C_SOURCE 199309L
@@ -106,7 +107,7 @@ def main() -> None:
     parser.add_argument("--json", type=Path, help="also write the numbers as JSON")
     args = parser.parse_args()
 
-    path = emit.MODELS_DIR / f"{args.model}.toml"
+    path = paths.MODELS_DIR / f"{args.model}.toml"
     spec = load_model(path)
     start = time.perf_counter()
     sym = symbolic.build(spec)
@@ -120,7 +121,7 @@ def main() -> None:
         build_library(folder, Path(tmp) / "cache")
         compile_s = time.perf_counter() - start
     model = Model.load(args.model)
-    folder = emit.GENERATED_DIR / args.model
+    folder = paths.GENERATED_DIR / args.model
     c_ns = c_loop(folder, model.manifest, args.reps, ["-O2"])
     native_ns = c_loop(folder, model.manifest, args.reps, ["-O2", "-march=native", "-ffp-contract=off"])
     ws = model.workspace()

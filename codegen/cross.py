@@ -17,9 +17,8 @@ import casadi as ca
 import numpy as np
 
 from codegen import identification
-from codegen.emit import GENERATED_DIR, PACKAGE_ROOT
+from spacecl.paths import EMBEDDED_DIR, GENERATED_DIR, read_manifest
 
-EMBEDDED_DIR = PACKAGE_ROOT / "embedded"
 GCC, QEMU = "arm-none-eabi-gcc", "qemu-system-arm"
 # -ffp-contract pinned: no FMA contraction, so the M7 double build computes what the host computes.
 COMMON_FLAGS = ("-std=c99", "-O2", "-ffp-contract=off", "-Wall", "-Wextra", "-Wdouble-promotion",
@@ -119,7 +118,6 @@ def harness_source(manifest: dict, cases: dict[str, list[np.ndarray]], real: str
 def build_harness(model: str, real: str, board: Board, cases: dict, work_dir: Path,
                   generated: Path = GENERATED_DIR) -> Path:
     """Compile and link the harness ELF for a board and precision into work_dir."""
-    from runtime.library import read_manifest
     src = source_folder(model, real, generated)
     manifest = read_manifest(Path(generated) / model)
     work_dir.mkdir(parents=True, exist_ok=True)

@@ -20,11 +20,9 @@ import casadi as ca
 
 from codegen import identification, symbolic
 from codegen.spec import PARAMETER_NAMES, PARAMETER_UNITS, ModelSpec
-from runtime.errors import StaleGeneratedError
+from spacecl.errors import StaleGeneratedError
+from spacecl.paths import GENERATED_DIR, MODELS_DIR, PACKAGE_ROOT
 
-PACKAGE_ROOT = Path(__file__).resolve().parents[1]
-MODELS_DIR = Path(__file__).resolve().parent / "models"
-GENERATED_DIR = PACKAGE_ROOT / "generated"
 FORMAT_VERSION = 1
 
 # Every CasADi code-generation option in one place; changing one changes the bytes of generated/.

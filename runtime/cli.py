@@ -7,7 +7,8 @@ import sys
 import time
 from pathlib import Path
 
-from runtime.errors import SpaceclError
+from codegen import command as codegen_command
+from spacecl.errors import SpaceclError
 
 DESCRIPTION = """\
 spacecl: identification and reactionless control of a space manipulator after it captured an unknown
@@ -46,12 +47,8 @@ def _parser() -> argparse.ArgumentParser:
     gen = sub.add_parser("codegen", help="generate (or --check) the C of model files into generated/",
                          description="Build each model's symbolic dynamics with CasADi and write generated/<model>/: "
                                      "C source, header, manifest.json and README.md.")
-    gen.add_argument("models", nargs="*", type=Path, metavar="MODEL.toml",
-                     help="model files (default: every file in codegen/models/)")
-    gen.add_argument("--out", type=Path, default=None, metavar="DIR", help="output folder (default: generated/)")
-    gen.add_argument("--check", action="store_true",
-                     help="write nothing; exit 1 naming the first stale file if generated/ differs")
-    gen.set_defaults(run=_codegen)
+    codegen_command.add_arguments(gen)
+    gen.set_defaults(run=codegen_command.run)
 
     build = sub.add_parser("build", help="compile generated C into the build cache",
                            description="Compile generated/<model>/<model>.c into a shared library in the cache "
@@ -111,25 +108,9 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _codegen(args) -> int:
-    from codegen import emit   # CasADi is needed here only
-    from codegen.spec import load_model
-    out = args.out or emit.GENERATED_DIR
-    paths = args.models or emit.model_files()
-    for path in paths:
-        spec = load_model(path)
-        start = time.perf_counter()
-        if args.check:
-            emit.check(spec, emit.source_label(path), out)
-            print(f"{spec.name}: generated/{spec.name} is up to date ({time.perf_counter() - start:.1f} s)")
-        else:
-            folder = emit.write(spec, emit.source_label(path), out)
-            print(f"{spec.name}: wrote {folder} ({time.perf_counter() - start:.1f} s)")
-    return 0
-
-
 def _build(args) -> int:
-    from runtime.library import GENERATED_DIR, build_library
+    from runtime.library import build_library
+    from spacecl.paths import GENERATED_DIR
     generated = args.generated or GENERATED_DIR
     names = args.models or sorted(p.parent.name for p in generated.glob("*/manifest.json"))
     if not names:
@@ -143,7 +124,7 @@ def _build(args) -> int:
 
 
 def _simulate(args) -> int:
-    from runtime.errors import SimulationDiverged
+    from spacecl.errors import SimulationDiverged
     from runtime.model import Model
     from runtime.scenario import load_scenario
     from runtime.simulation import simulate

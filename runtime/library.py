@@ -16,7 +16,6 @@ from __future__ import annotations
 import ctypes
 import functools
 import hashlib
-import json
 import os
 import platform
 import shlex
@@ -26,23 +25,12 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.errors import LibraryError, NonFiniteError, ShapeError, StaleLibraryError
-
-PACKAGE_ROOT = Path(__file__).resolve().parents[1]
-GENERATED_DIR = Path(os.environ.get("SPACECL_GENERATED", PACKAGE_ROOT / "generated"))
-CACHE_DIR = Path(os.environ.get("SPACECL_CACHE", Path.home() / ".cache" / "spacecl"))
+from spacecl.errors import LibraryError, NonFiniteError, ShapeError, StaleLibraryError
+from spacecl.paths import CACHE_DIR, read_manifest
 # -march=native: the library is built on the machine that runs it, and VEX-encoded code avoids the
 # SSE/AVX transition stalls next to glibc's AVX libm (H + c: 1.1 us at plain -O2, 0.58 us here).
 # -ffp-contract=off keeps the results those of the plain C (no FMA contraction).
 COMPILE_FLAGS = ("-std=c99", "-O2", "-march=native", "-ffp-contract=off", "-fPIC", "-shared")
-
-
-def read_manifest(folder: Path) -> dict:
-    """The manifest of a generated folder; LibraryError says how to create it when it is missing."""
-    path = Path(folder) / "manifest.json"
-    if not path.is_file():
-        raise LibraryError(f"{path}: missing; run `spacecl codegen` to generate {Path(folder).name}")
-    return json.loads(path.read_text())
 
 
 def compiler() -> str:

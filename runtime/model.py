@@ -16,8 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.errors import ModelError, StaleLibraryError
-from runtime.library import GENERATED_DIR, PACKAGE_ROOT, CACHE_DIR, CFunction, load_library
+from spacecl.errors import ModelError, StaleLibraryError
+from runtime.library import CFunction, load_library
+from spacecl.paths import CACHE_DIR, GENERATED_DIR, PACKAGE_ROOT
 
 QUATERNION_TOL = 1e-6   # |norm(q) - 1| accepted by the checked calls
 

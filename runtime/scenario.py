@@ -14,11 +14,18 @@ from pathlib import Path
 import numpy as np
 
 from codegen.spec import check_inertia, check_mass, inertia_from_parameters, parameters_from_body, read_toml
-from runtime.errors import ModelError, ScenarioError
+from spacecl.errors import ModelError, ScenarioError
+
+
+class _Section:
+    """A table of the scenario file; every value is checked however the section is made (file or code)."""
+
+    def __post_init__(self):
+        _validate_section(self, _SECTION_NAMES[type(self)], type(self).__name__)
 
 
 @dataclass(frozen=True)
-class Truth:
+class Truth(_Section):
     """The true last-body parameters; None takes the model file's value."""
 
     mass: float | None = None                      # kg
@@ -39,7 +46,7 @@ SENSOR_FIELDS = ("attitude", "gyro", "gyro_bias", "encoder", "joint_rate", "base
 
 
 @dataclass(frozen=True)
-class Sensors:
+class Sensors(_Section):
     """What the estimator and the controller see (runtime/sensors.py); a field left out takes the preset's value."""
 
     preset: str = "nominal"                 # "none", "low", "nominal" or "high" (SENSOR_PRESETS)
@@ -64,7 +71,7 @@ class Sensors:
 
 
 @dataclass(frozen=True)
-class Capture:
+class Capture(_Section):
     """The state the plant starts in, right after the capture (the desired base attitude is the initial one)."""
 
     base_angular_velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)   # rad/s, inertial frame
@@ -73,7 +80,7 @@ class Capture:
 
 
 @dataclass(frozen=True)
-class Faults:
+class Faults(_Section):
     """Injected sensor and actuator faults (times in s from the start of the run)."""
 
     nan_at: tuple[float, ...] = ()                      # a sample whose every channel is NaN
@@ -86,7 +93,7 @@ class Faults:
 
 
 @dataclass(frozen=True)
-class EstimatorConfig:
+class EstimatorConfig(_Section):
     """Identification: the data form, the law and their options (runtime/estimator.py)."""
 
     form: str = "reduced"            # "reduced" (no v_b, no accelerations), "momentum" (y = Phi h, Eq. 2) or
@@ -116,7 +123,7 @@ class EstimatorConfig:
 
 
 @dataclass(frozen=True)
-class ControllerConfig:
+class ControllerConfig(_Section):
     """Adaptive reactionless control Eq. (19)-(33) with the gains of Eq. (35)-(37)."""
 
     prioritization: str = "pinv"     # "pinv" (Eq. 32-33) or "qp" (bounded QP, runtime/qp.py)
@@ -171,6 +178,8 @@ class Scenario:
         return dataclasses.asdict(self)
 
 
+_SECTION_NAMES = {Truth: "truth", Sensors: "sensors", Capture: "capture", Faults: "faults",
+                  EstimatorConfig: "estimator", ControllerConfig: "controller"}
 _CHOICES = {
     "drive": ("acceleration", "torque"),
     "sensors.preset": tuple(SENSOR_PRESETS),
@@ -286,12 +295,7 @@ def _validate(scenario: Scenario, where: str = "scenario") -> None:
     """Every field's type, choice and sign (however the Scenario was made), and the checks across fields."""
     for f in dataclasses.fields(scenario):
         value = getattr(scenario, f.name)
-        if dataclasses.is_dataclass(value):
-            for g in dataclasses.fields(value):
-                item = getattr(value, g.name)
-                if item is not None:
-                    _value(f"{f.name}.{g.name}", list(item) if isinstance(item, tuple) else item, g.default, where)
-        else:
+        if not isinstance(value, _Section):   # a section checked itself when it was made
             _value(f.name, value, f.default, where)
     steps = round(scenario.duration / scenario.dt)
     if steps < 1 or abs(steps * scenario.dt - scenario.duration) > 1e-9 * scenario.duration:
@@ -312,6 +316,14 @@ def _validate(scenario: Scenario, where: str = "scenario") -> None:
     for key, value in (("faults.joint_lock", faults.joint_lock), ("faults.accel_limit", faults.accel_limit)):
         if value is not None and scenario.drive != "acceleration":
             raise ScenarioError(f"{where}: {key}: needs drive = \"acceleration\" (got {scenario.drive!r})")
+
+
+def _validate_section(section: _Section, name: str, where: str) -> None:
+    """Every field of one section: type, choice and sign (ScenarioError names `where` and the key)."""
+    for f in dataclasses.fields(section):
+        item = getattr(section, f.name)
+        if item is not None:
+            _value(f"{name}.{f.name}", list(item) if isinstance(item, tuple) else item, f.default, where)
 
 
 def _is_number(value) -> bool:

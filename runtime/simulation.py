@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from runtime.controller import ReactionlessController, attitude_error_deg
-from runtime.errors import ScenarioError, SimulationDiverged
+from spacecl.errors import ScenarioError, SimulationDiverged
 from runtime.estimator import Identifier
 from runtime.model import Model
 from runtime.plant import Plant, capture_velocity, momentum_about_com

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.errors import SimulationDiverged
+from spacecl.errors import SimulationDiverged
 
 LEVELS = {   # label -> [sensors] of the scenario
     "none": {"preset": "none"}, "low": {"preset": "low"}, "nominal": {"preset": "nominal"}, "high": {"preset": "high"},

@@ -12,11 +12,12 @@ from codegen.spec import ModelSpec, load_model, model_from_dict
 from codegen.symbolic import SymbolicModel, build
 from runtime.model import Model
 from runtime.scenario import load_scenario
+from spacecl import paths
 
 TESTS = Path(__file__).resolve().parent
 # The paper's run: noise-free sensors, exact plant accelerations, derivative form, concurrent learning (FIFO)
 PAPER = load_scenario(TESTS.parent / "scenarios" / "paper_80pct.toml")
-PAPER_TOML = emit.MODELS_DIR / "paper6dof.toml"
+PAPER_TOML = paths.MODELS_DIR / "paper6dof.toml"
 ARM3_TOML = TESTS / "models" / "arm3.toml"
 
 

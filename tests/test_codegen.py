@@ -16,8 +16,10 @@ from codegen import emit
 from codegen.spec import load_model
 from conftest import ARM3_TOML, PAPER_TOML, random_state, runtime_model, symbolic_model
 from runtime.cli import main as cli
-from runtime.errors import StaleGeneratedError
-from runtime.library import library_path, read_manifest
+from spacecl.errors import StaleGeneratedError
+from runtime.library import library_path
+from spacecl import paths
+from spacecl.paths import read_manifest
 
 PARITY_TOL = 1e-12        # normwise relative error of C against CasADi
 STRICT = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-O2"]
@@ -83,7 +85,7 @@ def test_signatures_match_the_issue(paper_model):
 
 
 def test_manifest_describes_the_model(paper_spec):
-    manifest = read_manifest(emit.GENERATED_DIR / "paper6dof")
+    manifest = read_manifest(paths.GENERATED_DIR / "paper6dof")
     assert manifest["model_hash"] == paper_spec.model_hash
     assert manifest["generator"]["casadi"] == ca.__version__
     assert manifest["source"] == "codegen/models/paper6dof.toml"
@@ -136,7 +138,7 @@ def test_check_fails_when_the_model_changes(tmp_path, paper_spec):
 def isolated_sources(tmp_path_factory) -> Path:
     """generated/paper6dof alone in an empty folder: nothing else is on the include path."""
     folder = tmp_path_factory.mktemp("isolated") / "paper6dof"
-    shutil.copytree(emit.GENERATED_DIR / "paper6dof", folder)
+    shutil.copytree(paths.GENERATED_DIR / "paper6dof", folder)
     return folder
 
 
@@ -182,7 +184,7 @@ int main(void) {
 
 def test_casadi_external_loads_the_library(paper_model, paper_spec):
     """CasADi's own calling convention: casadi.external on the cached library gives the same numbers."""
-    folder = emit.GENERATED_DIR / "paper6dof"
+    folder = paths.GENERATED_DIR / "paper6dof"
     lib = library_path(folder, read_manifest(folder))
     external = ca.external("paper6dof_regressor", str(lib))
     rng = np.random.default_rng(21)

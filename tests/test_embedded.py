@@ -15,8 +15,9 @@ import numpy as np
 import pytest
 
 from codegen import cross, emit
-from runtime.errors import StaleGeneratedError
-from runtime.library import read_manifest
+from spacecl.errors import StaleGeneratedError
+from spacecl import paths
+from spacecl.paths import read_manifest
 
 MODEL = "paper6dof"
 FLOAT_TOL = 1e-5      # normwise relative, float32 on the M4F against the host's double
@@ -36,7 +37,7 @@ def require_cross_tools():
 
 @pytest.fixture(scope="module")
 def manifest():
-    return read_manifest(emit.GENERATED_DIR / MODEL)
+    return read_manifest(paths.GENERATED_DIR / MODEL)
 
 
 @pytest.fixture(scope="module")
@@ -46,7 +47,7 @@ def cases(manifest, paper_model):
 
 def test_float_variant_compiles_pure_single_precision_on_the_host(tmp_path):
     """Host gcc, strict flags plus -Wdouble-promotion -Wfloat-conversion: only float libm functions remain."""
-    src = emit.GENERATED_DIR / MODEL / "float" / f"{MODEL}.c"
+    src = paths.GENERATED_DIR / MODEL / "float" / f"{MODEL}.c"
     flags = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-O2", "-Wdouble-promotion", "-Wfloat-conversion"]
     subprocess.run(["gcc", *flags, "-c", str(src), "-o", str(tmp_path / "f.o")], check=True, capture_output=True)
     undefined = set(subprocess.run(["nm", "-u", str(tmp_path / "f.o")], check=True, capture_output=True,
@@ -59,7 +60,7 @@ def test_float_variant_compiles_pure_single_precision_on_the_host(tmp_path):
 def test_float_objects_have_no_double_arithmetic(board, tmp_path):
     require_cross_tools()
     b = cross.BOARDS[board]
-    obj = cross.compile_object(emit.GENERATED_DIR / MODEL / "float" / f"{MODEL}.c", b, tmp_path / "f.o")
+    obj = cross.compile_object(paths.GENERATED_DIR / MODEL / "float" / f"{MODEL}.c", b, tmp_path / "f.o")
     symbols = subprocess.run(["arm-none-eabi-nm", "-u", str(obj)], check=True, capture_output=True,
                              text=True).stdout.split()
     assert not [s for s in symbols if DOUBLE_HELPERS.search(s)], symbols
@@ -83,7 +84,7 @@ def test_qemu_parity_with_the_host(real, board, tol, manifest, cases, paper_mode
 
 
 def test_float_variant_is_covered_by_the_stale_check(tmp_path, paper_spec):
-    label = emit.source_label(emit.MODELS_DIR / f"{MODEL}.toml")
+    label = emit.source_label(paths.MODELS_DIR / f"{MODEL}.toml")
     folder = emit.write(paper_spec, label, tmp_path)
     target = folder / "float" / f"{MODEL}.c"
     target.write_text(target.read_text().replace("sinf(", "sin(", 1))

@@ -12,9 +12,11 @@ import pytest
 
 from codegen import emit
 from conftest import random_state
-from runtime.errors import LibraryError, ModelError, NonFiniteError, ShapeError, StaleLibraryError
-from runtime.library import build_library, library_path, read_manifest
+from spacecl.errors import LibraryError, ModelError, NonFiniteError, ShapeError, StaleLibraryError
+from runtime.library import build_library, library_path
 from runtime.model import Model
+from spacecl import paths
+from spacecl.paths import read_manifest
 
 
 @pytest.fixture()
@@ -75,7 +77,7 @@ def test_checked_call_refuses_non_physical_input(paper_model, state):
 @pytest.fixture()
 def generated_copy(tmp_path) -> Path:
     """A private copy of generated/ (so tests can break it) and an empty cache beside it."""
-    shutil.copytree(emit.GENERATED_DIR / "paper6dof", tmp_path / "generated" / "paper6dof")
+    shutil.copytree(paths.GENERATED_DIR / "paper6dof", tmp_path / "generated" / "paper6dof")
     return tmp_path
 
 
@@ -138,7 +140,7 @@ def test_generated_folder_older_than_model_file_is_refused(tmp_path, arm3_spec):
 
 
 def test_build_is_cached_and_keyed_by_sources(paper_model):
-    folder = emit.GENERATED_DIR / "paper6dof"
+    folder = paths.GENERATED_DIR / "paper6dof"
     path = library_path(folder, read_manifest(folder))
     assert path.is_file()
     mtime = path.stat().st_mtime_ns

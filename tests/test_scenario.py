@@ -8,10 +8,11 @@ import numpy as np
 import pytest
 
 from runtime.cli import main as cli
-from runtime.errors import ModelError, ScenarioError
+from spacecl.errors import ModelError, ScenarioError
 from runtime.model import Model
 from runtime.reproduce import SCENARIOS_DIR
-from runtime.scenario import Scenario, load_scenario, scenario_from_dict, truth_parameters
+from runtime.scenario import (ControllerConfig, EstimatorConfig, Scenario, load_scenario, scenario_from_dict,
+                              truth_parameters)
 
 
 def test_defaults_are_the_papers_gains_with_the_robust_estimator_and_nominal_sensors():
@@ -120,3 +121,12 @@ def test_scenarios_made_in_code_are_validated_too(changes, message):
     """Scenario.replace (used by compare, reproduce --duration and the benchmarks) checks like a file does."""
     with pytest.raises(ScenarioError, match=message):
         Scenario().replace(**changes)
+
+
+@pytest.mark.parametrize("section, key, value", [
+    (EstimatorConfig, "stack", "lifo"), (EstimatorConfig, "select", "nearest"), (EstimatorConfig, "law", "rls"),
+    (ControllerConfig, "prioritization", "QP"), (ControllerConfig, "sigma_min", -1.0)])
+def test_a_section_made_in_code_is_checked_too(section, key, value):
+    """A misspelt option is refused however the section is made, not silently run as another variant."""
+    with pytest.raises(ScenarioError, match=rf"{section.__name__}: \w+\.{key}: must be"):
+        section(**{key: value})

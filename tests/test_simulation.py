@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from runtime.cli import main as cli
-from runtime.errors import SimulationDiverged
+from spacecl.errors import SimulationDiverged
 from conftest import PAPER
 from runtime.scenario import Scenario
 from runtime.simulation import SimulationResult, simulate

@@ -11,7 +11,7 @@ import pytest
 
 from codegen.spec import inertia_from_parameters, load_model, model_from_dict, parameters_from_body
 from conftest import PAPER_TOML
-from runtime.errors import ModelError
+from spacecl.errors import ModelError
 
 PAPER = tomllib.loads(PAPER_TOML.read_text())
 

@@ -1,0 +1,27 @@
+"""Where the project's files live: one definition each, honoured by codegen and runtime alike.
+
+`SPACECL_GENERATED` moves generated/ (both where codegen writes and where the runtime reads), `SPACECL_CACHE`
+the build cache of compiled libraries.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+from spacecl.errors import LibraryError
+
+PACKAGE_ROOT = Path(__file__).resolve().parents[1]
+MODELS_DIR = PACKAGE_ROOT / "codegen" / "models"
+GENERATED_DIR = Path(os.environ.get("SPACECL_GENERATED", PACKAGE_ROOT / "generated"))
+EMBEDDED_DIR = PACKAGE_ROOT / "embedded"
+CACHE_DIR = Path(os.environ.get("SPACECL_CACHE", Path.home() / ".cache" / "spacecl"))
+
+
+def read_manifest(folder: Path) -> dict:
+    """The manifest of a generated folder; LibraryError says how to create it when it is missing."""
+    path = Path(folder) / "manifest.json"
+    if not path.is_file():
+        raise LibraryError(f"{path}: missing; run `spacecl codegen` to generate {Path(folder).name}")
+    return json.loads(path.read_text())
