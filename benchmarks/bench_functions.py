@@ -24,6 +24,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from codegen import emit, symbolic  # noqa: E402
+from codegen.layout import example_inputs  # noqa: E402
 from codegen.spec import load_model  # noqa: E402
 from runtime.library import build_library  # noqa: E402
 from runtime.model import Model  # noqa: E402
@@ -79,7 +80,8 @@ def sample_inputs(model: Model, names, rng):
     quat /= np.linalg.norm(quat)
     pool = {"qb": np.r_[rng.normal(size=3), quat], "theta": rng.normal(size=model.n),
             "nu": rng.normal(size=6 + model.n), "dnu": rng.normal(size=6 + model.n), "h": model.h_true.copy(),
-            "ddtheta": rng.normal(size=model.n), "tau": rng.normal(size=model.n), "dt": np.array([0.01])}
+            "ddtheta": rng.normal(size=model.n), "tau": rng.normal(size=model.n), "dt": np.array([0.01]),
+            "h_hat": model.h_true.copy(), **example_inputs(model.manifest, quat[::-1])}
     pool["hr"] = model.reduced_parameters(model.h_true).hr
     return [pool[name] for name in names]
 

@@ -16,29 +16,28 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from runtime.controller import ReactionlessController, damped_pinv  # noqa: E402
 from runtime.model import Model  # noqa: E402
 from runtime.qp import BoundedQP  # noqa: E402
 from runtime.scenario import Scenario  # noqa: E402
 from runtime.simulation import simulate  # noqa: E402
+from tests.reference.controller import damped_pinv  # noqa: E402
 
 
 def recorded_tasks(model: Model, steps: int):
-    """(Hbmo, b, target, theta, dtheta) at every step of a QP run of `steps` steps."""
+    """(Hbmo, b, target, theta, dtheta) at every step of a QP run of `steps` steps (what the QP was given)."""
     scenario = Scenario(duration=steps * 0.01).replace(controller={"prioritization": "qp"})
     tasks = []
-    original = ReactionlessController.command
+    original = BoundedQP.solve
 
-    def spy(self, k, qb, theta, nu, h_hat):
-        Hbmo, b, _ = self.attitude_task(qb, theta, nu, h_hat)
-        tasks.append((Hbmo.copy(), b.copy(), self.joint_task(k, theta, nu[6:]).copy(), theta.copy(), nu[6:].copy()))
-        return original(self, k, qb, theta, nu, h_hat)
+    def spy(self, Hbmo, b, target, theta, dtheta):
+        tasks.append((Hbmo.copy(), b.copy(), target.copy(), theta.copy(), dtheta.copy()))
+        return original(self, Hbmo, b, target, theta, dtheta)
 
-    ReactionlessController.command = spy
+    BoundedQP.solve = spy
     try:
         simulate(model, scenario)
     finally:
-        ReactionlessController.command = original
+        BoundedQP.solve = original
     return tasks
 
 

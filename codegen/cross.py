@@ -17,6 +17,7 @@ import casadi as ca
 import numpy as np
 
 from codegen import identification
+from codegen.layout import example_inputs
 from spacecl.paths import EMBEDDED_DIR, GENERATED_DIR, read_manifest
 
 GCC, QEMU = "arm-none-eabi-gcc", "qemu-system-arm"
@@ -65,7 +66,8 @@ def fixed_inputs(manifest: dict, h: np.ndarray, seed: int = 80) -> dict[str, lis
     pool = {"qb": f32(np.r_[0.1, -0.2, 0.3, quat]), "theta": f32(rng.uniform(-1, 1, n)),
             "nu": f32(rng.normal(scale=0.3, size=6 + n)), "dnu": f32(rng.normal(size=6 + n)), "h": f32(h),
             "hr": f32(_reduced(f32(h), manifest["parameters"]["known_mass"])),
-            "ddtheta": f32(rng.normal(size=n)), "tau": f32(rng.normal(size=n)), "dt": f32([0.01])}
+            "ddtheta": f32(rng.normal(size=n)), "tau": f32(rng.normal(size=n)), "dt": f32([0.01]), "h_hat": f32(h)}
+    pool.update({name: f32(value) for name, value in example_inputs(manifest, quat[::-1]).items()})
     return {e["short"]: [pool[p["name"]] for p in e["inputs"]] for e in manifest["functions"]}
 
 

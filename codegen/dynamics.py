@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import casadi as ca
 
+from codegen.linalg import ldl_solve
 from codegen.spatial import axis_rotation, quaternion_rate, quaternion_to_rotation, skew
 from codegen.spec import INERTIA_ENTRIES, ModelSpec
 
@@ -209,25 +210,6 @@ def base_response(H: ca.SX, c: ca.SX, ddtheta: ca.SX) -> tuple[ca.SX, ca.SX]:
 def forward_dynamics(H: ca.SX, c: ca.SX, tau: ca.SX) -> ca.SX:
     """dnu = H^-1 ([0; tau] - c): the free-floating response to joint torques (zero external wrench)."""
     return ldl_solve(H, ca.vertcat(ca.SX.zeros(6), tau) - c)
-
-
-def ldl_solve(A: ca.SX, b: ca.SX) -> ca.SX:
-    """Solve A x = b for a symmetric positive definite A by an unrolled LDL^T factorization (no pivoting)."""
-    size = A.shape[0]
-    L = [[None] * size for _ in range(size)]
-    D = [None] * size
-    for j in range(size):
-        D[j] = A[j, j] - sum((L[j][k] ** 2 * D[k] for k in range(j)), ca.SX(0))
-        for i in range(j + 1, size):
-            L[i][j] = (A[i, j] - sum((L[i][k] * L[j][k] * D[k] for k in range(j)), ca.SX(0))) / D[j]
-    x = [None] * size
-    for i in range(size):           # L y = b
-        x[i] = b[i] - sum((L[i][k] * x[k] for k in range(i)), ca.SX(0))
-    for i in range(size):           # D z = y
-        x[i] = x[i] / D[i]
-    for i in reversed(range(size)):  # L^T x = z
-        x[i] = x[i] - sum((L[k][i] * x[k] for k in range(i + 1, size)), ca.SX(0))
-    return ca.vertcat(*x)
 
 
 def _tensor(entries: ca.SX) -> ca.SX:

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import casadi as ca
 
-from codegen import identification, symbolic
+from codegen import identification, layout, symbolic
 from codegen.spec import PARAMETER_NAMES, PARAMETER_UNITS, ModelSpec
 from spacecl.errors import StaleGeneratedError
 from spacecl.paths import GENERATED_DIR, MODELS_DIR, PACKAGE_ROOT
@@ -38,6 +38,10 @@ _LIBM_CALL = re.compile(r"\b(sin|cos|tan|asin|acos|atan|atan2|sinh|cosh|tanh|exp
                         r"floor|ceil|fmod|erf|copysign)\(")
 _FLOAT_LITERAL = re.compile(r"(?<![\w.])(\d+\.\d*(?:[eE][+-]?\d+)?|\d+[eE][+-]?\d+|\.\d+(?:[eE][+-]?\d+)?)(?![\w.])")
 _REAL_TYPEDEF = "#define casadi_real double\n"
+# The vectors of the generated steps (state, parameters, diagnostics), described in the manifest.
+LAYOUTS = {"controller_state": layout.CONTROLLER_STATE, "controller_parameters": layout.CONTROLLER_PARAMETERS,
+           "controller_diagnostics": layout.CONTROLLER_DIAGNOSTICS, "estimator_state": layout.ESTIMATOR_STATE,
+           "estimator_parameters": layout.ESTIMATOR_PARAMETERS, "estimator_diagnostics": layout.ESTIMATOR_DIAGNOSTICS}
 
 
 def model_files() -> list[Path]:
@@ -117,7 +121,9 @@ def _casadi_sources(model: symbolic.SymbolicModel) -> tuple[str, str]:
         generator.generate(tmp + "/")
         c_text = Path(tmp, f"{name}.c").read_text()
         h_text = Path(tmp, f"{name}.h").read_text()
-    c_text = _substitute(_WRAPPER, r"\1  (void)iw; (void)w; (void)mem;\n", c_text, len(model.functions))
+    internal = {f.name() for fn in model.functions for f in fn.find_functions()} - {fn.name() for fn in model.functions}
+    c_text = _substitute(_WRAPPER, r"\1  (void)iw; (void)w; (void)mem;\n", c_text,
+                         len(model.functions) + len(internal))       # the steps' cores are internal functions
     c_text = _substitute(_RELEASE, r"\1  (void)mem;\n", c_text, len(model.functions))
     return c_text, h_text
 
@@ -175,6 +181,7 @@ def _manifest(model: symbolic.SymbolicModel, source: str, files: dict[str, bytes
         "joint_limits": {key: [getattr(lim, key) for lim in limits] for key in ("position", "rate", "acceleration")},
         "bodies": spec.to_dict()["bodies"],
         "functions": [_function_entry(doc, fn) for doc, fn in zip(symbolic.FUNCTIONS, model.functions)],
+        "layouts": {name: table.describe(layout.dimensions(spec.n)) for name, table in LAYOUTS.items()},
         "files": {name: hashlib.sha256(data).hexdigest() for name, data in sorted(files.items())},
     }
 

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import casadi as ca
 
-from codegen import dynamics, identification
+from codegen import control, dynamics, estimation, identification
 from codegen.dynamics import Chain, Symbols
 from codegen.spatial import quaternion_rate
 from codegen.spec import ModelSpec
@@ -63,6 +63,12 @@ FUNCTIONS = (
                 ("qb_next", "theta_next", "nu_next", "dnu"),
                 "One RK4 step of the plant under joint torques held over dt (quaternion renormalized); "
                 "dnu at the start of the step"),
+    FunctionDoc("controller_step", control.INPUTS, control.OUTPUTS,
+                "One step of the adaptive reactionless controller (Eq. 19-33, damped pseudoinverse priority, fault "
+                "hold and braking); state, p and diagnostics laid out as manifest.layouts says"),
+    FunctionDoc("estimator_step", estimation.INPUTS, estimation.OUTPUTS,
+                "One step of the information law on the reduced form (weights, outlier test, errors-in-variables "
+                "compensation, update, consistency projection); vectors laid out as manifest.layouts says"),
 )
 
 # CasADi Function options: common-subexpression elimination shrinks the generated C.
@@ -118,6 +124,11 @@ def build(spec: ModelSpec) -> SymbolicModel:
         for doc in FUNCTIONS if doc.name in outputs}
     for doc, rate in (("plant_step", functions["base_response"]), ("plant_step_torque", functions["forward_dynamics"])):
         functions[doc] = _rk4_step(f"{spec.name}_{doc}", rate, spec.n, _doc(doc))
+    functions["controller_step"] = control.controller_step(f"{spec.name}_controller_step",
+                                                           functions["attitude_dynamics"], spec.n)
+    functions["estimator_step"] = estimation.estimator_step(
+        f"{spec.name}_estimator_step", functions["reduced_regressor"], functions["reduced_sensitivity"],
+        functions["parameters_from_reduced"], spec.n)
     functions = tuple(functions[doc.name] for doc in FUNCTIONS)
     return SymbolicModel(spec, functions)
 

@@ -49,7 +49,8 @@ import numpy as np
 from scipy.linalg import lapack
 
 from codegen.spec import inertia_from_parameters
-from runtime.forms import DataForm, ReducedForm, Rows, make_form
+from codegen.layout import field_slices, vector
+from runtime.forms import MU_FLOOR, DataForm, ReducedForm, Rows, make_form
 from runtime.model import Model
 from runtime.scenario import EstimatorConfig
 
@@ -355,10 +356,33 @@ class Identifier:
         self.projections = 0
         self.residual_alarms = 0
         self._burst = 0
+        self._pending = (None, None, False, None)
+        self.rows_used: Rows | None = None      # the rows of the last update (None: the sample was not used)
         self._refresh()
 
     def rows(self, sample, previous=None, dnu=None) -> Rows:
         return self.form.rows(sample, previous, dnu)
+
+    def screen(self, sample, accepted, usable: bool) -> tuple[bool, float]:
+        """(outlier, distance) of a sample that passed the sensor checks (`usable`); the update waits for `commit`.
+        Rows that need the plant's accelerations or a previous sample are made (and not screened) at commit."""
+        self._pending = (sample, accepted, usable, None)
+        form = self.form
+        if not usable or form.needs_plant_accelerations or (form.needs_previous and accepted is None):
+            return False, math.nan
+        rows = self.rows(sample, accepted)
+        distance = self.outlier_distance(rows)
+        outlier = self.is_outlier(distance)
+        self._pending = (sample, accepted, usable and not outlier, rows)
+        return outlier, distance
+
+    def commit(self, dnu=None) -> EstimatorStep | None:
+        """The update with the screened sample (None when it was not used); `dnu`: the plant's accelerations."""
+        sample, accepted, usable, rows = self._pending
+        if usable and self.form.needs_plant_accelerations:
+            rows = self.rows(sample, dnu=dnu)
+        self.rows_used = rows if usable else None
+        return self.update(rows) if self.rows_used is not None else None
 
     def outlier_distance(self, rows: Rows) -> float:
         return self.law.outlier_distance(rows)
@@ -385,3 +409,102 @@ class Identifier:
         self.L = self.form.momentum(x)
         self.h_control, self.projected = consistent_parameters(self.h, self.inv_mass_floor)
         self.projections += self.projected
+
+
+class GeneratedEstimator:
+    """Per-run identification by the generated estimator step (codegen/estimation.py, the C a target links):
+    the information law on the reduced form with its outlier test and consistency projection.
+
+    The same two-phase use as `Identifier`: `screen` runs the step on a sample (the verdict is needed before the
+    controller acts, which must still see the estimate before this sample), `commit` makes its result current.
+    The parameter vector is packed from the scenario by the names of the manifest's layout.
+    """
+
+    def __init__(self, model: Model, config: EstimatorConfig, covariance: np.ndarray, h0: np.ndarray, dt: float,
+                 inv_mass_floor: float, weight_covariance: np.ndarray | None = None):
+        if config.law != "information" or config.form != "reduced":
+            raise ValueError(f"the generated estimator step is the information law on the reduced form, not "
+                             f"{config.law!r} on {config.form!r}")
+        self.config = config
+        self.form = ReducedForm(model)
+        x0 = self.form.from_h(np.asarray(h0, dtype=float))
+        weight = covariance if weight_covariance is None else weight_covariance
+        variance, cross = _covariance_parts(covariance, model.n)
+        weight_variance, weight_cross = _covariance_parts(weight, model.n)
+        layouts = model.manifest["layouts"]
+        self._state = field_slices(layouts["estimator_state"])
+        self._diag = field_slices(layouts["estimator_diagnostics"])
+        self._fn = model.workspace().estimator_step
+        inputs = self._fn.inputs
+        inputs[0][:] = vector(layouts["estimator_state"], {"x": x0})
+        inputs[5][:] = vector(layouts["estimator_parameters"], {
+            "x0": x0, "prior": 1.0 / prior_sigma(self.form, x0, config) ** 2,
+            "error_variance": variance, "error_cross": cross, "weight_variance": weight_variance,
+            "weight_cross": weight_cross, "decay": math.exp(-dt / config.forgetting_time) if config.forgetting_time > 0
+            else 1.0, "residual_floor": config.residual_floor, "outlier_sigma": config.outlier_sigma,
+            "bias_compensation": float(config.bias_compensation),
+            "mu_floor": MU_FLOOR * model.manifest["parameters"]["known_mass"], "inv_mass_floor": inv_mass_floor})
+        self._usable = False
+        self.screen(None, None, False)       # no sample: the outputs of the initial state, nothing changes
+        self.commit()
+
+    def screen(self, sample, accepted, usable: bool) -> tuple[bool, float]:
+        """(outlier, distance): runs the step on the sample (`usable`: it passed the sensor checks)."""
+        state, qb, theta, nu, flag, _ = self._fn.inputs
+        flag[0] = usable
+        if usable:
+            qb[:], theta[:], nu[:] = sample.qb, sample.theta, sample.nu
+        self._fn.call_unchecked()
+        diag, d = self._fn.outputs[4], self._diag
+        self._usable = bool(diag[d["accepted"]][0])
+        return bool(diag[d["outlier"]][0]), float(diag[d["distance"]][0])
+
+    def commit(self, dnu=None) -> EstimatorStep | None:
+        """Make the screened step current; the step's report when the sample updated the estimate."""
+        state_next, h, h_control, L, diag, A, b = self._fn.outputs
+        d = self._diag
+        if diag[d["failed"]][0]:
+            raise FloatingPointError("information law: the normal matrix lost positive definiteness")
+        self._fn.inputs[0][:] = state_next
+        self.h, self.h_control, self.L = h.copy(), h_control.copy(), L.copy()
+        self.projected = bool(diag[d["projected"]][0])
+        self.rows_used = Rows(A.copy(), b.copy(), None, None) if self._usable else None
+        if not self._usable:
+            return None
+        return EstimatorStep(lambda_min=math.nan, p_used=0, xi2=float(diag[d["xi2"]][0]), d=np.ones(10),
+                             well_posed=bool(diag[d["well_posed"]][0]))
+
+    @property
+    def x(self) -> np.ndarray:
+        """The current estimate (hr, L_c)."""
+        return self._fn.inputs[0][self._state["x"]].copy()
+
+    @property
+    def projections(self) -> int:
+        return int(self._fn.inputs[0][self._state["projections"]][0])
+
+    @property
+    def residual_alarms(self) -> int:
+        return int(self._fn.inputs[0][self._state["alarms"]][0])
+
+
+def _covariance_parts(covariance: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """(diagonal, angle-rate covariance per joint) of a sensor error covariance; ValueError if it has any other
+    off-diagonal entry (the generated step assumes that structure, runtime/sensors.py makes it)."""
+    cov = np.asarray(covariance, dtype=float)
+    angles, rates = np.arange(6, 6 + n), np.arange(12 + n, 12 + 2 * n)
+    rest = cov - np.diag(cov.diagonal())
+    cross = rest[angles, rates].copy()
+    rest[angles, rates] = rest[rates, angles] = 0.0
+    if np.any(rest != 0.0):
+        i, j = np.argwhere(rest != 0.0)[0]
+        raise ValueError(f"sensor error covariance: entry ({i}, {j}) is not on the diagonal or an angle-rate pair")
+    return cov.diagonal().copy(), cross
+
+
+def make_estimator(model: Model, config: EstimatorConfig, covariance: np.ndarray, h0: np.ndarray, dt: float,
+                   inv_mass_floor: float, weight_covariance: np.ndarray | None = None):
+    """The run's estimator: the generated step for the information law on the reduced form (the default), the
+    numpy laws (runtime/estimator.py) for the others until they are generated too."""
+    cls = GeneratedEstimator if (config.law, config.form) == ("information", "reduced") else Identifier
+    return cls(model, config, covariance, h0, dt, inv_mass_floor, weight_covariance)

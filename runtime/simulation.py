@@ -23,9 +23,9 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.controller import ReactionlessController, attitude_error_deg
+from runtime.controller import Controller, attitude_error_deg
 from spacecl.errors import ScenarioError, SimulationDiverged
-from runtime.estimator import Identifier
+from runtime.estimator import make_estimator
 from runtime.model import Model
 from runtime.plant import Plant, capture_velocity, momentum_about_com
 from runtime.scenario import SENSOR_FIELDS, Scenario, truth_parameters
@@ -100,9 +100,10 @@ def simulate(model: Model, scenario: Scenario, progress: bool = False) -> Simula
     rng = np.random.default_rng(scenario.seed)
     plant = Plant(model, h_true, dt, scenario.drive, nu0=_initial_velocity(model, scenario, h_true))
     sensors = SensorSuite(scenario.sensors, scenario.faults, n, dt, rng, plant.nu[6:].copy())
-    controller = ReactionlessController(model, scenario.controller, plant.qb[3:7].copy(), dt, steps)
-    estimator = Identifier(model, scenario.estimator, sensors.error_covariance(), scenario.estimator.initial * h_true,
-                           dt, scenario.controller.inv_mass_floor, sensors.weight_covariance())
+    controller = Controller(model, scenario.controller, plant.qb[3:7].copy(), dt)
+    estimator = make_estimator(model, scenario.estimator, sensors.error_covariance(),
+                               scenario.estimator.initial * h_true, dt, scenario.controller.inv_mass_floor,
+                               sensors.weight_covariance())
     form = estimator.form
     P0, L0 = momentum_about_com(model, h_true, plant.qb, plant.theta, plant.nu)
     x_true = form.from_h(h_true)
@@ -129,12 +130,13 @@ def simulate(model: Model, scenario: Scenario, progress: bool = False) -> Simula
                 log.meas[k] = np.concatenate([sample.qb, sample.theta, sample.nu])
             if k == steps:
                 break
-            reason, rows, distance = _screen(estimator, sample, accepted, noisy)
+            reason = screen(sample, accepted, noisy)
+            outlier, distance = estimator.screen(sample, accepted, reason is None)
+            if outlier:
+                reason = "outlier"
             tic = clock()
-            if reason is None:
-                cmd = controller.command(k, sample.qb, sample.theta, sample.nu, estimator.h_control)
-            else:
-                cmd = controller.hold()
+            cmd = controller.step(t, sample if reason is None else None, estimator.h_control)
+            if reason is not None:
                 rejected[reason] += 1
             toc = clock()
             u = log.applied[k] = actuators.apply(t, cmd.ddtheta, plant.nu[6:])
@@ -143,15 +145,12 @@ def simulate(model: Model, scenario: Scenario, progress: bool = False) -> Simula
                 u = _torque(inverse, last, u, estimator.h_control) if last is not None else np.zeros(n)
             dnu = plant.step(u)
             tac = clock()
-            info, residual_rel = None, math.nan
+            info, residual_rel = estimator.commit(dnu), math.nan
+            rows = estimator.rows_used
+            if rows is not None:
+                residual = rows.A @ x_true - rows.b
+                residual_rel = math.sqrt(residual @ residual / max(rows.b @ rows.b, 1e-300))
             if reason is None:
-                if form.needs_plant_accelerations:
-                    rows = estimator.rows(sample, dnu=dnu)
-                if rows is not None:
-                    residual = rows.A @ x_true - rows.b
-                    residual_rel = math.sqrt(residual @ residual / max(rows.b @ rows.b, 1e-300))
-                    info = estimator.update(rows)
-                controller.observe(sample.t, sample.nu[3:6])
                 accepted = sample
             log.ddtheta[k], log.dnu[k] = cmd.ddtheta, dnu
             if info is not None:
@@ -172,18 +171,6 @@ def simulate(model: Model, scenario: Scenario, progress: bool = False) -> Simula
         if bar is not None:
             bar.close()
     return _result(model, scenario, h_true, log, steps + 1, controller.q_d, clock() - t0, estimator, rejected, L0, P0)
-
-
-def _screen(estimator: Identifier, sample, accepted, noisy: bool):
-    """(reason or None, rows or None, outlier distance) of a sample: the sensor checks, then, where the form
-    can make its rows before the plant step, the estimator's outlier test."""
-    reason = screen(sample, accepted, noisy)
-    form = estimator.form
-    if reason is not None or form.needs_plant_accelerations or (form.needs_previous and accepted is None):
-        return reason, None, math.nan
-    rows = estimator.rows(sample, accepted)
-    distance = estimator.outlier_distance(rows)
-    return ("outlier" if estimator.is_outlier(distance) else None), rows, distance
 
 
 def _initial_velocity(model: Model, scenario: Scenario, h_true: np.ndarray) -> np.ndarray:
@@ -299,7 +286,7 @@ def time_within(t: np.ndarray, error: np.ndarray, threshold: float) -> float | N
     return None if above[-1] == len(t) - 1 else float(t[above[-1] + 1])
 
 
-def _result(model: Model, scenario: Scenario, h_true, log: _Log, rows: int, q_d, wall: float, estimator: Identifier,
+def _result(model: Model, scenario: Scenario, h_true, log: _Log, rows: int, q_d, wall: float, estimator,
             rejected: dict, L0: np.ndarray, P0: np.ndarray) -> SimulationResult:
     s = log.series(model, rows, h_true, q_d, scenario.dt)
     limits = {"position": model.limits.position.tolist(), "rate": model.limits.rate.tolist(),
@@ -309,7 +296,7 @@ def _result(model: Model, scenario: Scenario, h_true, log: _Log, rows: int, q_d,
     return SimulationResult(s, summary, scenario.to_dict(), h_true, model.parameter_names, limits)
 
 
-def _identification_summary(s: dict, model: Model, scenario: Scenario, estimator: Identifier, rejected: dict,
+def _identification_summary(s: dict, model: Model, scenario: Scenario, estimator, rejected: dict,
                             L0: np.ndarray, P0: np.ndarray) -> dict:
     """Sensors, screening, the momentum constants and the linear-momentum residual test."""
     sensors = scenario.sensors

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -107,3 +108,13 @@ def spec_from_chain(chain: dict, name: str, limits=(1.0, 1.0, 1.0)) -> ModelSpec
         bodies.append(body)
     return model_from_dict({"name": name, "unknown_body": f"body{len(bodies) - 1}", "bodies": bodies,
                             "joint_limits": dict(zip(("position", "rate", "acceleration"), limits))})
+
+
+def relative_error(ours: np.ndarray, theirs: np.ndarray) -> float:
+    """Normwise relative error; NaN entries (a step's "not defined yet" outputs) must be NaN in both, else inf."""
+    ours, theirs = np.asarray(ours, dtype=float), np.asarray(theirs, dtype=float)
+    nan = np.isnan(theirs)
+    if not np.array_equal(nan, np.isnan(ours)):
+        return math.inf
+    ours, theirs = ours[~nan], theirs[~nan]
+    return float(np.linalg.norm(ours - theirs) / max(np.linalg.norm(theirs), 1e-300))

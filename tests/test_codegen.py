@@ -14,7 +14,8 @@ import pytest
 
 from codegen import emit
 from codegen.spec import load_model
-from conftest import ARM3_TOML, PAPER_TOML, random_state, runtime_model, symbolic_model
+from codegen.layout import example_inputs
+from conftest import ARM3_TOML, PAPER_TOML, random_state, relative_error, runtime_model, symbolic_model
 from runtime.cli import main as cli
 from spacecl.errors import StaleGeneratedError
 from runtime.library import library_path
@@ -41,11 +42,13 @@ ISSUE_SIGNATURES = {   # the calling order users and the runtime rely on
 }
 
 
-def random_inputs(rng, names, n, h, hr=None):
-    """Inputs by name; `hr` is the reduced h (pass the map's value of h, so that it is physically plausible)."""
+def random_inputs(rng, names, n, h, hr=None, manifest=None):
+    """Inputs by name; `hr` is the reduced h (pass the map's value of h, so that it is physically plausible);
+    the steps' own inputs (state, p, ...) need the manifest."""
     qb, theta, nu = random_state(rng, n)
-    pool = {"qb": qb, "theta": theta, "nu": nu, "dnu": rng.normal(size=6 + n), "h": h, "hr": hr,
-            "ddtheta": rng.normal(size=n), "tau": rng.normal(size=n), "dt": np.array([0.01])}
+    pool = {"qb": qb, "theta": theta, "nu": nu, "dnu": rng.normal(size=6 + n), "h": h, "hr": hr, "h_hat": h,
+            "ddtheta": rng.normal(size=n), "tau": rng.normal(size=n), "dt": np.array([0.01]),
+            **(example_inputs(manifest, rng.permutation(qb[3:7])) if manifest else {})}
     return [pool[name] for name in names]
 
 
@@ -59,13 +62,13 @@ def test_c_equals_casadi(any_spec, request):
         for _ in range(5):
             h = any_spec.h_true * rng.uniform(0.5, 1.5, size=10)
             hr = np.array(symbolic.function("reduced_parameters")(h)).ravel()
-            args = random_inputs(rng, names, model.n, h, hr)
+            args = random_inputs(rng, names, model.n, h, hr, model.manifest)
             ours = model.evaluate(entry["short"], *args)
             theirs = symbolic.function(entry["short"])(*args)
             theirs = theirs if isinstance(theirs, tuple) else (theirs,)
             for name, a, b in zip(entry["outputs"], ours, theirs):
                 b = np.array(b).reshape(a.shape, order="F") if a.ndim == 2 else np.array(b).ravel()
-                err = np.linalg.norm(a - b) / max(np.linalg.norm(b), 1e-300)
+                err = relative_error(a, b)
                 assert err <= PARITY_TOL, f"{entry['name']}.{name['name']}: {err:.3g}"
 
 

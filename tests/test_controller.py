@@ -1,23 +1,35 @@
-"""The reactionless controller: Eq. (28) makes the true base obey Hbo ds/dt = -Lambda_1 s, the joint task
-stays in the null space, and non-physical estimates do not blow up the command."""
+"""The generated controller step (codegen/control.py, run as C through runtime/controller.py).
+
+Against hand-computed cases: Eq. (28) makes the true base obey Hbo ds/dt = -Lambda_1 s, the joint task stays in
+the null space, the damping switches exactly at sigma_min, Lambda_2 is the negative part of Hbo with the
+sign of Eq. (27), the fault hold repeats then brakes. Against the oracle (tests/reference/controller.py, the
+numpy controller the runtime ran before): every command of recorded closed-loop runs, with and without
+sensor noise, faults, joint feedback, and with estimates that make Hbo indefinite.
+"""
 
 from __future__ import annotations
 
 import dataclasses
 
+import casadi as ca
 import numpy as np
 import pytest
 
-from conftest import random_state
-from runtime.controller import ReactionlessController, attitude_error, attitude_error_deg, damped_pinv
+from codegen import control
+from conftest import PAPER, random_state
+from tests.reference.controller import ReactionlessController, damped_pinv
+from runtime import simulation
+from runtime.controller import Command, Controller, attitude_error_deg
 from runtime.scenario import ControllerConfig
+from runtime.sensors import Sample
 
-DT, STEPS = 0.01, 100
+DT = 0.01
+Q_D = np.array([1.0, 0.0, 0.0, 0.0])
+COMMAND_TOL = 1e-9        # relative, against the oracle: LAPACK vs unrolled LDL/Jacobi round-off, not more
 
 
-def controller(model, **changes):
-    cfg = dataclasses.replace(ControllerConfig(), **changes)
-    return ReactionlessController(model, cfg, np.array([1.0, 0.0, 0.0, 0.0]), DT, STEPS)
+def controller(model, **changes) -> Controller:
+    return Controller(model, dataclasses.replace(ControllerConfig(), **changes), Q_D, DT)
 
 
 def at_rest_momentum_state(model, seed):
@@ -25,41 +37,72 @@ def at_rest_momentum_state(model, seed):
     return random_state(rng, model.n, lambda q, t: model.dynamics(q, t, np.zeros(12), model.h_true).H)
 
 
+def sample(qb, theta, nu, t=0.0) -> Sample:
+    return Sample(t, qb, theta, nu)
+
+
 def hamilton(a, b):
     return np.r_[a[0] * b[0] - a[1:] @ b[1:], a[0] * b[1:] + b[0] * a[1:] + np.cross(a[1:], b[1:])]
 
 
+def sx(fn, *shapes):
+    """Evaluate an SX builder of codegen/control.py on numbers (a CasADi Function made on the fly)."""
+    symbols = [ca.SX.sym(f"x{i}", *s) for i, s in enumerate(shapes)]
+    out = fn(*symbols)
+    out = out if isinstance(out, tuple) else (out,)
+    f = ca.Function("f", symbols, list(out))
+    return lambda *args: [np.array(v) for v in f(*args)] if len(out) > 1 else np.array(f(*args))
+
+
 def test_attitude_error_is_minus_the_vector_part_of_the_error_quaternion():
     rng = np.random.default_rng(60)
-    q, q_d = rng.normal(size=4), rng.normal(size=4)
-    q, q_d = q / np.linalg.norm(q), q_d / np.linalg.norm(q_d)
-    np.testing.assert_allclose(attitude_error(q, q_d), -hamilton(q, q_d * [1, -1, -1, -1])[1:], atol=1e-15)
+    error = sx(control.attitude_error, (4, 1), (4, 1))
+    for _ in range(5):
+        q, q_d = rng.normal(size=4), rng.normal(size=4)
+        q, q_d = q / np.linalg.norm(q), q_d / np.linalg.norm(q_d)
+        np.testing.assert_allclose(error(q, q_d).ravel(), -hamilton(q, q_d * [1, -1, -1, -1])[1:], atol=1e-15)
     small = np.r_[np.cos(np.radians(0.01) / 2), np.sin(np.radians(0.01) / 2), 0, 0]
     np.testing.assert_allclose(attitude_error_deg(small, np.r_[1.0, 0, 0, 0]), [0.01], rtol=1e-9)
 
 
-def test_reference_trajectories(paper_model):
+def test_reference_trajectories():
     """theta_d,i = pi/4 sin(2 pi t / T_i), T_i = 100 / i (Eq. 30 and Section 5)."""
-    theta_d, dtheta_d, ddtheta_d = controller(paper_model).reference(np.array([12.5]))
-    i = np.arange(1, 7)
-    w = 2 * np.pi * i / 100
-    np.testing.assert_allclose(theta_d[0], np.pi / 4 * np.sin(w * 12.5), rtol=1e-14)
-    np.testing.assert_allclose(dtheta_d[0], np.pi / 4 * w * np.cos(w * 12.5), rtol=1e-14)
-    np.testing.assert_allclose(ddtheta_d[0], -w ** 2 * theta_d[0], rtol=1e-12)
+    theta_d, dtheta_d, ddtheta_d = sx(lambda t: control.joint_reference(t, 6, np.pi / 4, 100.0), (1, 1))(12.5)
+    w = 2 * np.pi * np.arange(1, 7) / 100
+    np.testing.assert_allclose(theta_d.ravel(), np.pi / 4 * np.sin(w * 12.5), rtol=1e-14)
+    np.testing.assert_allclose(dtheta_d.ravel(), np.pi / 4 * w * np.cos(w * 12.5), rtol=1e-14)
+    np.testing.assert_allclose(ddtheta_d.ravel(), -w ** 2 * theta_d.ravel(), rtol=1e-12)
+
+
+def _reference_velocity(q, w, q_d, k1, k2, step=1e-6):
+    """(deta_ref, s) from the definitions: delta_eps = -vec(q (x) q_d^*), its rate by a central difference of
+    the attitude rotated about the inertial w (q(t) = (cos, sin w/|w|) (x) q)."""
+    def delta_eps(q):
+        return -hamilton(q, q_d * [1, -1, -1, -1])[1:]
+
+    def rotated(tau):
+        angle = np.linalg.norm(w) * tau
+        return hamilton(np.r_[np.cos(angle / 2), np.sin(angle / 2) * w / np.linalg.norm(w)], q)
+
+    rate = (delta_eps(rotated(step)) - delta_eps(rotated(-step))) / (2 * step)
+    s = k1 * delta_eps(q) - w
+    return k1 * rate + k2 * s, s
 
 
 @pytest.mark.parametrize("seed", [61, 62, 63])
 def test_true_model_gives_the_closed_loop_of_eq_29(paper_model, seed):
-    """With h_hat = h*: Hbo (deta_ref - dw_b) = -Lambda_1 s for the true base response to the command."""
+    """With h_hat = h*: Hbo (deta_ref - dw_b) = -Lambda_1 s for the true base response to the command, deta_ref
+    and s computed here from their definitions (Eq. 19-20), not by the controller."""
     model = paper_model
     qb, theta, nu = at_rest_momentum_state(model, seed)
-    ctl = controller(model)
-    cmd = ctl.command(7, qb, theta, nu, model.h_true)
+    q_d = np.r_[0.9, 0.1, -0.3, 0.2] / np.linalg.norm([0.9, 0.1, -0.3, 0.2])
+    cfg = ControllerConfig()
+    cmd = Controller(model, cfg, q_d, DT).step(0.07, sample(qb, theta, nu), model.h_true)
     dnu, _ = model.base_response(qb, theta, nu, cmd.ddtheta, model.h_true)
     Hbo = model.attitude_dynamics(qb, theta, nu, model.h_true).Hbo
-    deta_ref, s = ctl.reference_velocity(qb[3:7], nu[3:6])
-    lambda_1 = Hbo / 2 + ControllerConfig().xi4 * np.eye(3)
-    np.testing.assert_allclose(Hbo @ (deta_ref - dnu[3:6]), -lambda_1 @ s, atol=1e-9 * np.abs(Hbo).max())
+    deta_ref, s = _reference_velocity(qb[3:7], nu[3:6], q_d, cfg.k_o1, cfg.k_o2)
+    lambda_1 = Hbo / 2 + cfg.xi4 * np.eye(3)
+    np.testing.assert_allclose(Hbo @ (deta_ref - dnu[3:6]), -lambda_1 @ s, atol=1e-7 * np.abs(Hbo).max())
     assert not cmd.damped and not cmd.hbo_indefinite
 
 
@@ -67,40 +110,155 @@ def test_joint_task_stays_in_the_null_space(paper_model):
     model = paper_model
     qb, theta, nu = at_rest_momentum_state(model, 64)
     h_hat = 0.8 * model.h_true
-    with_pd = controller(model).command(30, qb, theta, nu, h_hat).ddtheta
-    without = controller(model, joint_feedback=False).command(30, qb, theta, nu, h_hat).ddtheta
+    with_pd = controller(model).step(0.3, sample(qb, theta, nu), h_hat).ddtheta
+    without = controller(model, joint_feedback=False).step(0.3, sample(qb, theta, nu), h_hat).ddtheta
     Hbmo = model.attitude_dynamics(qb, theta, nu, h_hat).Hbmo
     assert np.abs(with_pd - without).max() > 1e-3
     np.testing.assert_allclose(Hbmo @ with_pd, Hbmo @ without, atol=1e-12 * np.abs(Hbmo).max())
 
 
-def test_damped_pseudoinverse_is_exact_when_well_conditioned_and_bounded_when_not():
+@pytest.mark.parametrize("ratio", [0.3, 0.9, 0.99, 1.01, 1.1, 3.0])
+def test_damping_switches_at_sigma_min_exactly(ratio):
+    """Hbmo with sigma_3 = ratio * sigma_min: damped iff ratio < 1, the command that of the oracle's damped
+    pseudoinverse (which is the exact one above the threshold), ||Hbmo^+|| <= 1/sigma_min."""
     rng = np.random.default_rng(65)
-    A = rng.normal(size=(3, 6))
-    pinv, sigma, damped = damped_pinv(A, 1e-2)
-    np.testing.assert_allclose(pinv, np.linalg.pinv(A), atol=1e-12)
-    assert not damped and sigma > 1e-2
-    for scale in (1e-3, 1e-6, 0.0):
-        B = A.copy()
-        B[2] = B[0] + scale * rng.normal(size=6)           # nearly rank 2
-        pinv, sigma, damped = damped_pinv(B, 1e-2)
-        assert damped and np.isfinite(pinv).all()
-        assert np.linalg.norm(pinv, 2) <= 1 / 1e-2 * (1 + 1e-9), "||Hbmo^+|| must stay below 1/sigma_min"
+    U, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    V, _ = np.linalg.qr(rng.normal(size=(6, 3)))
+    sigma_min = 1e-2
+    A = U @ np.diag([2.0, 0.5, ratio * sigma_min]) @ V.T
+    b, bound = rng.normal(size=3), rng.normal(size=6)
+    ddtheta, sigma, damped = sx(lambda A, b, t: control.damped_priority(A, b, t, sigma_min),
+                                (3, 6), (3, 1), (6, 1))(A, b, bound)
+    pinv, sigma_ref, damped_ref = damped_pinv(A, sigma_min)
+    assert bool(damped) == (ratio < 1) == damped_ref
+    np.testing.assert_allclose(sigma.item(), ratio * sigma_min, rtol=1e-9)
+    np.testing.assert_allclose(ddtheta.ravel(), bound + pinv @ (b - A @ bound), rtol=1e-9)
+    if ratio >= 1:
+        np.testing.assert_allclose(ddtheta.ravel(), bound + np.linalg.pinv(A) @ (b - A @ bound), rtol=1e-8)
+    assert np.linalg.norm(pinv, 2) <= 1 / sigma_min * (1 + 1e-9)
+
+
+def test_lambda_2_is_the_negative_part_of_hbo():
+    """Lambda_2 = sum over zeta_i < 0 of (xi_3 - zeta_i) mu_i mu_i^T (Eq. 27), by numpy's eigh here."""
+    rng = np.random.default_rng(66)
+    xi3 = 1e-5
+    part = sx(lambda H: control.negative_part(H, xi3), (3, 3))
+    for zeta in ([2.0, -0.5, 1.0], [-1.0, -3.0, 4.0], [1.0, 2.0, 3.0], [-2.0, -2.0, 5.0]):
+        Q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+        Hbo = Q @ np.diag(zeta) @ Q.T
+        Lambda2, indefinite = part(Hbo)
+        values, vectors = np.linalg.eigh(Hbo)
+        neg = values < 0
+        expected = (vectors[:, neg] * (xi3 - values[neg])) @ vectors[:, neg].T
+        np.testing.assert_allclose(Lambda2, expected, atol=1e-12 * np.abs(zeta).max())
+        assert bool(indefinite) == bool(neg.any())
 
 
 def test_indefinite_or_non_physical_estimates_keep_the_command_finite(paper_model):
     model = paper_model
     qb, theta, nu = at_rest_momentum_state(model, 66)
-    ctl = controller(model)
     bad_inertia = model.h_true.copy()
     bad_inertia[4:10] = -60.0 * np.array([1, 0, 0, 1, 0, 1])       # makes Hbo_hat indefinite
     Hbo = model.attitude_dynamics(qb, theta, nu, bad_inertia).Hbo
     assert np.linalg.eigvalsh(Hbo)[0] < 0
-    cmd = ctl.command(10, qb, theta, nu, bad_inertia)
+    cmd = controller(model).step(0.1, sample(qb, theta, nu), bad_inertia)
     assert cmd.hbo_indefinite and np.isfinite(cmd.ddtheta).all()
-    reference = ctl.command(10, qb, theta, nu, model.h_true).ddtheta
+    reference = controller(model).step(0.1, sample(qb, theta, nu), model.h_true).ddtheta
     assert np.abs(cmd.ddtheta).max() < 100 * max(np.abs(reference).max(), 1.0)
     for inv_mass in (0.0, -0.01):                                  # 1/m crossing zero: clipped to the floor
         h = model.h_true.copy()
         h[0] = inv_mass
-        assert np.isfinite(ctl.command(10, qb, theta, nu, h).ddtheta).all()
+        assert np.isfinite(controller(model).step(0.1, sample(qb, theta, nu), h).ddtheta).all()
+
+
+def test_without_samples_the_command_is_held_then_the_joints_brake(paper_model):
+    """fault_hold = 0.1 s: ten steps repeat the last command, then -rates/dt clipped to braking * a_max, with
+    the rates dead-reckoned from the commands."""
+    model = paper_model
+    qb, theta, nu = at_rest_momentum_state(model, 67)
+    ctl = controller(model)
+    last = ctl.step(0.0, sample(qb, theta, nu), model.h_true).ddtheta
+    rates = nu[6:] + DT * last
+    brake = ControllerConfig().qp_braking * model.limits.acceleration
+    for k in range(1, 600):                   # the held command spins the joints up to ~4 rad/s: 4 s of braking
+        cmd = ctl.step(k * DT, None, model.h_true)
+        expected = last if k * DT <= 0.1 + 1e-12 else np.clip(-rates / DT, -brake, brake)
+        np.testing.assert_allclose(cmd.ddtheta, expected, rtol=1e-12, atol=1e-15)
+        assert np.isnan(cmd.sigma_min) and not cmd.damped
+        rates = rates + DT * cmd.ddtheta
+        last = cmd.ddtheta
+    assert np.abs(rates).max() < 1e-12        # braked to rest
+
+
+class _Recorder(Controller):
+    """The generated controller, remembering every step's inputs and command."""
+
+    log: list = []
+
+    def step(self, t, smp, h_hat):
+        cmd = super().step(t, smp, h_hat)
+        _Recorder.log.append((t, smp, np.array(h_hat), cmd))
+        return cmd
+
+
+def _oracle_replay(model, config: ControllerConfig, q_d, steps, log) -> list[Command]:
+    """The oracle driven with the recorded inputs, as the simulation drove it before the step was generated."""
+    oracle = ReactionlessController(model, config, q_d, DT, steps)
+    out = []
+    for t, smp, h_hat, _ in log:
+        if smp is None:
+            out.append(oracle.hold())
+        else:
+            out.append(oracle.command(int(round(t / DT)), smp.qb, smp.theta, smp.nu, h_hat))
+            oracle.observe(smp.t, smp.nu[3:6])
+    return out
+
+
+RUNS = {
+    "paper": PAPER.replace(duration=5.0),
+    "no feedback": PAPER.replace(duration=3.0, controller={"joint_feedback": False}),
+    "nominal sensors, faults": PAPER.replace(
+        duration=5.0, sensors={"preset": "nominal"},
+        faults={"dropout": [[1.0, 1.5]], "stale": [[2.0, 2.05]], "nan_at": [3.0], "outlier_at": [3.5]}),
+    "gains changed": PAPER.replace(duration=3.0, controller={"k_o1": 2.0, "xi4": 0.5, "sigma_min": 0.5,
+                                                             "amplitude": 0.3, "period": 40.0}),
+}
+
+
+@pytest.mark.parametrize("run", sorted(RUNS))
+def test_every_command_of_a_recorded_run_equals_the_oracle(paper_model, monkeypatch, run):
+    scenario = RUNS[run]
+    _Recorder.log = []
+    monkeypatch.setattr(simulation, "Controller", _Recorder)
+    result = simulation.simulate(paper_model, scenario)
+    log = _Recorder.log
+    q_d = result.series["qb"][0, 3:7]
+    oracle = _oracle_replay(paper_model, scenario.controller, q_d, scenario.steps, log)
+    held = 0
+    for (t, smp, _, ours), theirs in zip(log, oracle):
+        scale = max(np.linalg.norm(theirs.ddtheta), 1e-3)
+        assert np.linalg.norm(ours.ddtheta - theirs.ddtheta) <= COMMAND_TOL * scale, f"t = {t}"
+        assert (ours.damped, ours.hbo_indefinite) == (theirs.damped, theirs.hbo_indefinite), f"t = {t}"
+        held += smp is None
+    if run == "nominal sensors, faults":
+        assert held >= 50          # the dropout alone is 50 steps: the hold and the braking were compared
+
+
+def test_estimates_that_make_hbo_indefinite_give_the_oracle_command(paper_model):
+    """Lambda_2 acts only where Hbo_hat is indefinite, which no closed-loop run reaches: recorded states with a
+    non-physical inertia estimate, replayed through both."""
+    model = paper_model
+    _Recorder.log = []
+    run = simulation.simulate
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(simulation, "Controller", _Recorder)
+        run(model, PAPER.replace(duration=1.0))
+    bad = model.h_true.copy()
+    bad[4:10] = -60.0 * np.array([1, 0, 0, 1, 0, 1])
+    log = [(t, smp, bad * (1 + 0.01 * np.sin(t)), None) for t, smp, _, _ in _Recorder.log]
+    ours = Controller(model, ControllerConfig(), Q_D, DT)
+    theirs = _oracle_replay(model, ControllerConfig(), Q_D, len(log), log)
+    for (t, smp, h_hat, _), ref in zip(log, theirs):
+        cmd = ours.step(t, smp, h_hat)
+        assert cmd.hbo_indefinite and ref.hbo_indefinite
+        assert np.linalg.norm(cmd.ddtheta - ref.ddtheta) <= COMMAND_TOL * np.linalg.norm(ref.ddtheta), f"t = {t}"

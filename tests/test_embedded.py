@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from codegen import cross, emit
+from conftest import relative_error
 from spacecl.errors import StaleGeneratedError
 from spacecl import paths
 from spacecl.paths import read_manifest
@@ -22,6 +23,10 @@ from spacecl.paths import read_manifest
 MODEL = "paper6dof"
 FLOAT_TOL = 1e-5      # normwise relative, float32 on the M4F against the host's double
 DOUBLE_TOL = 1e-13    # double on the M7 against the host (newlib's libm may differ from glibc's)
+# In single precision the information law's normal equations (weights of 1e12 against a unit prior, condition
+# numbers up to 1e8 on real data) lose every digit: its float build must stay finite, not accurate; run it in
+# double (docs/embedded.md).
+FLOAT_UNFIT = {"estimator_step"}
 DOUBLE_HELPERS = re.compile(r"__aeabi_(d\w+|f2d|i2d|ui2d|l2d|ul2d)|__(adddf3|muldf3|divdf3|extendsfdf2)")
 DOUBLE_LIBM = {"sin", "cos", "tan", "sqrt", "exp", "log", "pow", "atan2", "fabs", "fmin", "fmax"}
 
@@ -79,7 +84,10 @@ def test_qemu_parity_with_the_host(real, board, tol, manifest, cases, paper_mode
     for entry in manifest["functions"]:
         host = paper_model.evaluate(entry["short"], *cases[entry["short"]])
         for port, ours, theirs in zip(entry["outputs"], results[entry["short"]], host):
-            err = np.linalg.norm(ours - theirs) / max(np.linalg.norm(theirs), 1e-300)
+            if real == "float" and entry["short"] in FLOAT_UNFIT:
+                assert np.array_equal(np.isfinite(ours), np.isfinite(theirs)), f"{entry['name']}.{port['name']}"
+                continue
+            err = relative_error(ours, theirs)
             assert err <= tol, f"{board} {real}: {entry['name']}.{port['name']} relative error {err:.2e}"
 
 

@@ -9,7 +9,9 @@ import dataclasses
 import numpy as np
 import pytest
 
-from runtime.controller import ReactionlessController, damped_pinv
+from runtime.controller import Controller
+from runtime.sensors import Sample
+from tests.reference.controller import damped_pinv
 from runtime.qp import BoundedQP, joint_bounds
 from conftest import PAPER
 from runtime.scenario import ControllerConfig
@@ -103,10 +105,10 @@ def test_solver_failure_falls_back_to_the_pseudoinverse_and_is_counted(paper_mod
     model = paper_model
     qb, theta, nu = at_rest_momentum_state(model, 74)
     starving = dataclasses.replace(ControllerConfig(), prioritization="qp", qp_max_iter=1)
-    ctl = ReactionlessController(model, starving, np.array([1.0, 0, 0, 0]), DT, 10)
-    cmd = ctl.command(3, qb, theta, nu, model.h_true)
-    reference = ReactionlessController(model, ControllerConfig(), np.array([1.0, 0, 0, 0]), DT, 10)
-    np.testing.assert_array_equal(cmd.ddtheta, reference.command(3, qb, theta, nu, model.h_true).ddtheta)
+    sample = Sample(0.03, qb, theta, nu)
+    cmd = Controller(model, starving, np.array([1.0, 0, 0, 0]), DT).step(0.03, sample, model.h_true)
+    reference = Controller(model, ControllerConfig(), np.array([1.0, 0, 0, 0]), DT)
+    np.testing.assert_array_equal(cmd.ddtheta, reference.step(0.03, sample, model.h_true).ddtheta)
     assert cmd.fallback
     summary = simulate(model, PAPER.replace(duration=0.5, controller={"prioritization": "qp",
                                                                          "qp_max_iter": 1})).summary

@@ -1,0 +1,206 @@
+"""The estimator step on CasADi SX: the information law on the reduced form, with the outlier test and the
+consistency projection, as one pure function that Python and the target both run.
+
+    estimator_step(estimator_state, qb, theta, nu, usable, estimator_p)
+        -> (estimator_state_next, h, h_control, L, estimator_diagnostics, A, b)
+
+with the vectors of codegen/layout.py (ESTIMATOR_STATE, ESTIMATOR_PARAMETERS, ESTIMATOR_DIAGNOSTICS); x =
+(hr, L_c) are the unknowns of the reduced rows A x = b, A = [Psir, -E], b = yr (codegen/identification.py).
+
+Per usable sample (the caller has refused dropouts, NaN, non-unit quaternions and stale samples):
+1. Weights at the current estimate: G = dA x - db (d residual / d e), S = diag(floor^2) + G^T Sigma_e G and
+   S_w the same with Sigma_w (time-correlated errors at their long-run variance), floor = residual_floor (1 + |b|).
+2. Outlier test: d = sqrt(r^T (S + A P A^T)^-1 r), r = A x - b, P = M^-1 of the last update, once the data
+   are well posed (else NaN). A sample with d > outlier_sigma is rejected, unless more than outlier_burst
+   samples in a row were: a longer run is a mismatch, not outliers, and is used and counted (alarms).
+3. Update (weighted recursive least squares with a prior, forgetting factor f): with S_w = L D L^T and
+   T = D^-1/2 L^-1, Info <- f Info + (T A)^T (T A), rhs <- f rhs + (T A)^T (T b); errors in variables (C C^T =
+   Sigma_e, lower by blocks: Sigma_e is diagonal but for each joint's angle-rate covariance): B <- f B +
+   sum_l (T dA_l)^T (T dA_l), beta <- f beta + sum_l (T dA_l)^T (T db_l), dA_l = sum_j C[j, l] dA_j. Well posed when Info - 2 B - ratio Lambda0 is positive definite; then M = Lambda0 + Info - B,
+   v = Lambda0 x0 + rhs - beta (plain M = Lambda0 + Info, v = Lambda0 x0 + rhs before). x = M^-1 v through the
+   Jacobi-scaled LDL^T (the units of x differ by 1e6).
+4. h = parameters_from_reduced(hr) with mu at least mu_floor; h_control = h with 1/m >= inv_mass_floor and an
+   inertia a rigid body can have: the eigenvalues of Sigma = tr(I)/2 E - I clipped to at least inertia_margin
+   times the largest (fixed-sweep Jacobi), I = tr(Sigma) E - Sigma.
+A sample that is not usable, or rejected, changes nothing but the counters. `failed` reports a normal matrix
+that lost positive definiteness (the caller stops the run).
+"""
+
+from __future__ import annotations
+
+import math
+
+import casadi as ca
+
+from codegen import linalg
+from codegen.layout import ESTIMATOR_DIAGNOSTICS, ESTIMATOR_PARAMETERS, ESTIMATOR_STATE, dimensions
+
+EIGEN_SWEEPS = 5
+
+INPUTS = ("estimator_state", "qb", "theta", "nu", "usable", "estimator_p")
+OUTPUTS = ("estimator_state_next", "h", "h_control", "L", "estimator_diagnostics", "A", "b")
+
+
+def _matrix(vector: ca.SX, rows: int) -> ca.SX:
+    return ca.reshape(vector, rows, vector.numel() // rows)
+
+
+def _joint_pairs(n: int) -> list[tuple[int, int]]:
+    """(angle, rate) indices of each joint's errors in e = (dr0, dphi, dtheta, dv_b, dw_b, ddtheta)."""
+    return [(6 + i, 12 + n + i) for i in range(n)]
+
+
+def _covariance(variance: ca.SX, cross: ca.SX, n: int) -> ca.SX:
+    """Sigma: the variances on the diagonal, each joint's angle-rate covariance off it."""
+    Sigma = ca.diag(variance)
+    for i, (angle, rate) in enumerate(_joint_pairs(n)):
+        Sigma[angle, rate] = Sigma[rate, angle] = cross[i]
+    return Sigma
+
+
+def _covariance_factor(variance: ca.SX, cross: ca.SX, n: int) -> ca.SX:
+    """C with C C^T = Sigma (lower, by 1x1 and 2x2 Cholesky blocks; a zero variance gives a zero column)."""
+    C = ca.diag(ca.sqrt(variance))
+    for i, (angle, rate) in enumerate(_joint_pairs(n)):
+        a, c, b = variance[angle], cross[i], variance[rate]
+        below = ca.if_else(a > 0, c / ca.sqrt(a), 0)
+        C[rate, angle] = below
+        C[rate, rate] = ca.sqrt(ca.fmax(b - below * below, 0))
+    return C
+
+
+def _whiten(S: ca.SX, M: ca.SX) -> ca.SX:
+    """T M with T = D^-1/2 L^-1 for S = L D L^T: (T M)^T (T M) = M^T S^-1 M."""
+    L, D, _ = linalg.ldl(S)
+    r = len(D)
+    rows = []
+    for i in range(r):
+        rows.append(M[i, :] - sum((L[i][k] * rows[k] for k in range(i)), ca.SX.zeros(1, M.shape[1])))
+    return ca.vertcat(*[rows[i] / ca.sqrt(D[i]) for i in range(r)])
+
+
+def _scaled_solve(M: ca.SX, v: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX, list, list]:
+    """(x, ok, scale, L, D): M x = v through the Jacobi-scaled LDL^T (scale = diag(M)^-1/2)."""
+    scale = 1 / ca.sqrt(ca.diag(M))
+    L, D, ok = linalg.ldl(M * ca.mtimes(scale, scale.T))
+    return scale * linalg.ldl_substitute(L, D, scale * v), ok, scale, L, D
+
+
+def _normal_matrix(P: dict, info, rhs, bias, bias_rhs, well_posed) -> tuple[ca.SX, ca.SX]:
+    """(M, v) of step 3: the prior plus the data, compensated once well posed."""
+    prior = P["prior"]
+    compensate = ca.logic_and(P["bias_compensation"] > 0, well_posed)
+    M = ca.diag(prior) + info - ca.if_else(compensate, bias, ca.SX.zeros(*bias.shape))
+    v = prior * P["x0"] + rhs - ca.if_else(compensate, bias_rhs, ca.SX.zeros(*bias_rhs.shape))
+    return M, v
+
+
+def consistent_parameters(h: ca.SX, inv_mass_floor, margin) -> tuple[ca.SX, ca.SX]:
+    """(h_control, projected) of step 4."""
+    inv_mass = ca.fmax(h[0], inv_mass_floor)
+    I = ca.vertcat(ca.horzcat(h[4], h[5], h[6]), ca.horzcat(h[5], h[7], h[8]), ca.horzcat(h[6], h[8], h[9]))
+    sigma = 0.5 * ca.trace(I) * ca.SX.eye(3) - I
+    _, _, fine = linalg.ldl(sigma - margin * ca.trace(sigma) * ca.SX.eye(3))
+    values, V = linalg.jacobi_eigen(sigma, EIGEN_SWEEPS)
+    largest = ca.fmax(ca.fmax(ca.fabs(values[0]), ca.fabs(values[1])), ca.fabs(values[2]))
+    floor = margin * ca.fmax(largest, 1e-12)
+    clip = ca.logic_and(ca.logic_not(fine), linalg.smallest(values) < floor)
+    clipped = ca.mtimes([V, ca.diag(ca.fmax(values, floor)), V.T])
+    J = ca.trace(clipped) * ca.SX.eye(3) - clipped
+    entries = ca.vertcat(J[0, 0], J[0, 1], J[0, 2], J[1, 1], J[1, 2], J[2, 2])
+    inertia = ca.if_else(clip, entries, h[4:10])
+    projected = ca.logic_or(ca.logic_not(h[0] >= inv_mass_floor), clip)
+    return ca.vertcat(inv_mass, h[1:4], inertia), projected
+
+
+def estimator_step(name: str, regressor: ca.Function, sensitivity: ca.Function, from_reduced: ca.Function,
+                   n: int) -> ca.Function:
+    """The Function `name` of the module docstring; regressor (qb, theta, nu) -> (yr, Psir), sensitivity
+    -> (dyr [3 x ne], dPsir [30 x ne]), from_reduced hr -> h: the model's generated reduced-form functions.
+    Built in MX so that the C calls the generated regressor and sensitivity instead of copies of them."""
+    dims = dimensions(n)
+    state, p = ca.MX.sym("state", ESTIMATOR_STATE.size(dims)), ca.MX.sym("p", ESTIMATOR_PARAMETERS.size(dims))
+    qb, theta, nu, usable = ca.MX.sym("qb", 7), ca.MX.sym("theta", n), ca.MX.sym("nu", 6 + n), ca.MX.sym("usable")
+    yr, Psir = regressor(qb, theta, nu)
+    dyr, dPsir = sensitivity(qb, theta, nu)
+    core = _estimator_core(f"{name}_core", from_reduced, n)
+    return ca.Function(name, [state, qb, theta, nu, usable, p], core(state, yr, Psir, dyr, dPsir, usable, p),
+                       list(INPUTS), list(OUTPUTS))
+
+
+def _estimator_core(name: str, from_reduced: ca.Function, n: int) -> ca.Function:
+    """Everything of the step but the regressor and its sensitivity, which come in as (yr, Psir, dyr, dPsir)."""
+    dims = dimensions(n)
+    ne, size = dims["ne"], dims["x"]
+    state = ca.SX.sym("state", ESTIMATOR_STATE.size(dims))
+    p = ca.SX.sym("p", ESTIMATOR_PARAMETERS.size(dims))
+    usable = ca.SX.sym("usable")
+    yr, Psir, dyr, dPsir = ca.SX.sym("yr", 3), ca.SX.sym("Psir", 3, 10), ca.SX.sym("dyr", 3, ne), ca.SX.sym("dPsir", 30, ne)
+    S_ = {k: state[v] for k, v in ESTIMATOR_STATE.slices(dims).items()}
+    P = {k: p[v] for k, v in ESTIMATOR_PARAMETERS.slices(dims).items()}
+    x, info, rhs = S_["x"], _matrix(S_["info"], size), S_["rhs"]
+    bias, bias_rhs, well_posed = _matrix(S_["bias"], size), S_["bias_rhs"], S_["well_posed"] > 0
+
+    rows = 3
+    A, b = ca.horzcat(Psir, -ca.SX.eye(3)), yr
+    dA = [ca.horzcat(ca.reshape(dPsir[:, j], rows, 10), ca.SX.zeros(rows, 3)) for j in range(ne)]   # d A / d e_j
+    db = [dyr[:, j] for j in range(ne)]
+
+    # 1. weights
+    floor = P["residual_floor"] * (1 + ca.fabs(b))
+    G = ca.horzcat(*[ca.mtimes(dA[j], x) - db[j] for j in range(ne)])        # rows x ne
+    S = ca.diag(floor * floor) + ca.mtimes([G, _covariance(P["error_variance"], P["error_cross"], n), G.T])
+    S_w = ca.diag(floor * floor) + ca.mtimes([G, _covariance(P["weight_variance"], P["weight_cross"], n), G.T])
+    # 2. outlier test against the last update's M
+    r = ca.mtimes(A, x) - b
+    M_old, _ = _normal_matrix(P, info, rhs, bias, bias_rhs, well_posed)
+    _, _, scale_old, L_old, D_old = _scaled_solve(M_old, ca.SX.zeros(size))
+    AD = A * ca.repmat(scale_old.T, rows, 1)
+    S_total = S + ca.mtimes(AD, linalg.ldl_substitute(L_old, D_old, AD.T))
+    distance = ca.if_else(well_posed, ca.sqrt(ca.fmax(ca.dot(r, linalg.ldl_solve(S_total, r)), 0)), math.nan)
+    large = distance > P["outlier_sigma"]          # NaN compares false
+    burst = ca.if_else(usable > 0, ca.if_else(large, S_["burst"] + 1, 0), S_["burst"])
+    alarm = ca.logic_and(usable > 0, ca.logic_and(large, burst > P["outlier_burst"]))
+    outlier = ca.logic_and(usable > 0, ca.logic_and(large, ca.logic_not(burst > P["outlier_burst"])))
+    accept = ca.logic_and(usable > 0, ca.logic_not(outlier))
+    # 3. update
+    f = P["decay"]
+    Aw, bw = _whiten(S_w, A), _whiten(S_w, b)
+    C = _covariance_factor(P["error_variance"], P["error_cross"], n)
+    info_new = f * info + ca.mtimes(Aw.T, Aw)
+    rhs_new = f * rhs + ca.mtimes(Aw.T, bw)
+    bias_new, bias_rhs_new = f * bias, f * bias_rhs
+    for l in range(ne):
+        terms = [j for j in range(ne) if not C[j, l].is_zero()]     # column l of C: one or two entries
+        dA_l = sum((C[j, l] * dA[j] for j in terms), ca.SX.zeros(rows, size))
+        db_l = sum((C[j, l] * db[j] for j in terms), ca.SX.zeros(rows, 1))
+        dAw_l = _whiten(S_w, dA_l)
+        bias_new += ca.mtimes(dAw_l.T, dAw_l)
+        bias_rhs_new += ca.mtimes(dAw_l.T, _whiten(S_w, db_l))
+    compensating = P["bias_compensation"] > 0
+    bias_new = ca.if_else(compensating, bias_new, bias)
+    bias_rhs_new = ca.if_else(compensating, bias_rhs_new, bias_rhs)
+    _, _, posed = linalg.ldl(info_new - 2 * bias_new - ca.diag(P["well_posed_ratio"] * P["prior"]))
+    M, v = _normal_matrix(P, info_new, rhs_new, bias_new, bias_rhs_new, posed)
+    x_new, solvable, _, _, _ = _scaled_solve(M, v)
+    failed = ca.logic_and(accept, ca.logic_not(solvable))
+
+    def keep(new, old):
+        return ca.if_else(accept, new, old)
+
+    x_next = keep(x_new, x)
+    # 4. parameters for the caller and the controller
+    hr = ca.vertcat(ca.fmax(x_next[0], P["mu_floor"]), x_next[1:10])
+    h = from_reduced(hr)
+    h_control, projected = consistent_parameters(h, P["inv_mass_floor"], P["inertia_margin"])
+    values = {"x": x_next, "info": ca.vec(keep(info_new, info)), "rhs": keep(rhs_new, rhs),
+              "bias": ca.vec(keep(bias_new, bias)), "bias_rhs": keep(bias_rhs_new, bias_rhs),
+              "well_posed": keep(posed, S_["well_posed"]), "burst": burst, "alarms": S_["alarms"] + alarm,
+              "projections": S_["projections"] + ca.logic_and(accept, projected)}
+    state_next = ca.vertcat(*[values[fld.name] for fld in ESTIMATOR_STATE.fields])
+    diagnostics = {"xi2": ca.norm_2(r), "distance": distance, "outlier": outlier, "accepted": accept,
+                   "well_posed": keep(posed, S_["well_posed"]), "projected": projected, "failed": failed}
+    diag = ca.vertcat(*[diagnostics[fld.name] for fld in ESTIMATOR_DIAGNOSTICS.fields])
+    outputs = [state_next, h, h_control, x_next[10:13], diag, A, b]
+    return ca.Function(name, [state, yr, Psir, dyr, dPsir, usable, p], [ca.densify(out) for out in outputs],
+                       {"cse": True})

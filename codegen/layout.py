@@ -1,0 +1,175 @@
+"""The vectors the generated steps take and return, described field by field (no CasADi here).
+
+A step keeps its state, gains and diagnostics in flat real vectors so that a C caller needs nothing but
+arrays; a `Layout` names each field, its size (a number, or a dimension: "n" for one entry per joint), unit, default
+and meaning, and gives the offsets. The manifest carries every layout (runtime and C users lay the vectors
+out from it), and the scenario's defaults for these gains are the ones written here.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Field:
+    name: str
+    size: int | str                 # an int, or a dimension's name ("n": one entry per joint)
+    unit: str
+    default: float | None           # None: from the model or the run (`doc` says which)
+    doc: str
+
+    def length(self, dims: dict[str, int]) -> int:
+        return dims[self.size] if isinstance(self.size, str) else self.size
+
+
+@dataclass(frozen=True)
+class Layout:
+    fields: tuple[Field, ...]
+
+    def size(self, dims: dict[str, int]) -> int:
+        return sum(f.length(dims) for f in self.fields)
+
+    def slices(self, dims: dict[str, int]) -> dict[str, slice]:
+        """Field name -> its slice of the vector, for the dimensions `dims` (name -> size)."""
+        out, offset = {}, 0
+        for f in self.fields:
+            out[f.name] = slice(offset, offset + f.length(dims))
+            offset += f.length(dims)
+        return out
+
+    def default(self, name: str) -> float:
+        """The default of a scalar field (what the scenario defaults to)."""
+        value = next(f.default for f in self.fields if f.name == name)
+        if value is None:
+            raise KeyError(f"{name}: no fixed default (it comes from the model or the run)")
+        return value
+
+    def describe(self, dims: dict[str, int]) -> list[dict]:
+        """The manifest's entry: name, offset, size, unit, default, doc of every field."""
+        slices = self.slices(dims)
+        return [{"name": f.name, "offset": slices[f.name].start, "size": f.length(dims), "unit": f.unit,
+                 "default": f.default, "doc": f.doc} for f in self.fields]
+
+
+def dimensions(n: int) -> dict[str, int]:
+    """The sizes the layouts name: joints n, measurement errors ne = 12 + 2n, unknowns x = 13 of the reduced form
+    (hr and L_c), and x2 = 13^2 (matrices stored column-major)."""
+    return {"n": n, "ne": 12 + 2 * n, "x": 13, "x2": 169}
+
+
+def vector(entries: list[dict], values: dict) -> np.ndarray:
+    """A step's vector from its manifest description (`Layout.describe`): each field from `values`, else its
+    default; a field with neither raises KeyError naming it."""
+    out = np.empty(sum(e["size"] for e in entries))
+    for e in entries:
+        value = values.get(e["name"], e["default"])
+        if value is None:
+            raise KeyError(f"{e['name']} ({e['doc']}): no default, a value is needed")
+        out[e["offset"]:e["offset"] + e["size"]] = value
+    return out
+
+
+def field_slices(entries: list[dict]) -> dict[str, slice]:
+    """Field name -> slice of a step's vector, from its manifest description (`Layout.describe`)."""
+    return {e["name"]: slice(e["offset"], e["offset"] + e["size"]) for e in entries}
+
+
+def example_inputs(manifest: dict, q_d: np.ndarray) -> dict[str, np.ndarray]:
+    """Plausible values of the steps' own inputs (states, t, usable, parameter vectors) for parity tests and
+    benchmarks: the default gains, the desired attitude q_d, the model's limits, unit sensor variances."""
+    layouts, n = manifest["layouts"], manifest["dimensions"]["n"]
+    ne = 12 + 2 * n
+    x0 = np.r_[manifest["parameters"]["h_true"], np.zeros(3)]
+    return {"controller_state": vector(layouts["controller_state"], {}), "t": np.array([1.25]),
+            "usable": np.array([1.0]),
+            "controller_p": vector(layouts["controller_parameters"],
+                                   {"q_d": q_d, "acceleration_limit": manifest["joint_limits"]["acceleration"]}),
+            "estimator_state": vector(layouts["estimator_state"], {"x": x0}),
+            "estimator_p": vector(layouts["estimator_parameters"], {
+                "x0": x0, "prior": np.ones(13), "error_variance": np.full(ne, 1e-8), "error_cross": np.zeros(n),
+                "weight_variance": np.full(ne, 1e-8), "weight_cross": np.zeros(n), "mu_floor": 1e-6})}
+
+
+# Adaptive reactionless control, Eq. (19)-(33), with the gains of Eq. (35)-(37).
+CONTROLLER_PARAMETERS = Layout((
+    Field("dt", 1, "s", 0.01, "control step (the command is held over it)"),
+    Field("q_d", 4, "1", None, "desired base attitude (eta, eps); the run sets the attitude at capture"),
+    Field("k_o1", 1, "1/s", 5.0, "K_o1 of eta_ref = K_o1 delta_eps (Eq. 20)"),
+    Field("k_o2", 1, "1/s", 10.0, "K_o2 of deta_ref (Eq. 20)"),
+    Field("xi3", 1, "kg m^2", 1e-5, "xi_3 of Lambda_2 (Eq. 27)"),
+    Field("xi4", 1, "kg m^2/s", 0.1, "xi_4 of Lambda_1 = Hbo/2 + xi_4 E (Eq. 26)"),
+    Field("k_theta1", 1, "1/s", 5.0, "k_1 of the joint task (Eq. 30)"),
+    Field("k_theta2", 1, "1/s^2", 10.0, "k_2 of the joint task (Eq. 30)"),
+    Field("amplitude", 1, "rad", math.pi / 4, "theta_d,i = amplitude sin(2 pi t i / period) (Eq. 30)"),
+    Field("period", 1, "s", 100.0, "T of T_i = T / i (Eq. 30)"),
+    Field("joint_feedback", 1, "1", 1.0, "1: Eq. (30) with feedback; 0: the reference acceleration alone"),
+    Field("sigma_min", 1, "kg m^2", 1e-2, "Hbmo singular value below which the pseudoinverse is damped"),
+    Field("inv_mass_floor", 1, "1/kg", 1e-4, "1/m of the estimate is used at least at this value"),
+    Field("fault_hold", 1, "s", 0.1, "without a usable sample the last command is held this long, then the "
+                                     "joints brake"),
+    Field("braking", 1, "1", 0.5, "braking deceleration as a fraction of the acceleration limit"),
+    Field("acceleration_limit", "n", "rad/s^2", None, "joint acceleration limits (the model's)"),
+))
+CONTROLLER_STATE = Layout((
+    Field("dw_prev", 3, "rad/s^2", 0.0, "base angular acceleration differenced from the last two usable samples"),
+    Field("w_prev", 3, "rad/s", 0.0, "base angular velocity of the last usable sample"),
+    Field("t_prev", 1, "s", 0.0, "time of the last usable sample"),
+    Field("has_prev", 1, "1", 0.0, "1 once a usable sample was seen"),
+    Field("last", "n", "rad/s^2", 0.0, "the last command"),
+    Field("rates", "n", "rad/s", 0.0, "joint rates dead-reckoned from the commands"),
+    Field("held", 1, "s", 0.0, "time since the last usable sample"),
+))
+CONTROLLER_DIAGNOSTICS = Layout((
+    Field("sigma_min", 1, "kg m^2", None, "smallest singular value of Hbmo_hat (NaN while holding)"),
+    Field("damped", 1, "1", None, "1: the pseudoinverse was damped"),
+    Field("hbo_indefinite", 1, "1", None, "1: Hbo_hat had a negative eigenvalue (Lambda_2 active)"),
+    Field("holding", 1, "1", None, "1: no usable sample; the command was held or braked"),
+))
+
+
+# The information law on the reduced form (codegen/estimation.py); sizes: x = 13 unknowns (hr, L_c), x2 = 13^2
+# (a matrix, column-major), ne = 12 + 2n measurement errors.
+ESTIMATOR_PARAMETERS = Layout((
+    Field("x0", "x", "kg | kg m | kg m^2 | N m s", None, "prior mean: the initial estimate (hr, L_c)"),
+    Field("prior", "x", "1/unit^2", None, "prior precision 1/sigma0^2 per unknown"),
+    Field("error_variance", "ne", "error units^2", None,
+          "diagonal of Sigma_e, the covariance of one sample's error e = (dr0, dphi, dtheta, dv_b, dw_b, ddtheta)"),
+    Field("error_cross", "n", "rad^2/s", None, "Sigma_e's covariance of the angle and rate errors of each joint "
+                                             "(differenced encoders); its only off-diagonal entries"),
+    Field("weight_variance", "ne", "error units^2", None,
+          "diagonal of Sigma_w: Sigma_e with time-correlated errors at their long-run variance (the weights)"),
+    Field("weight_cross", "n", "rad^2/s", None, "Sigma_w's angle-rate covariance of each joint"),
+    Field("decay", 1, "1", 1.0, "forgetting factor exp(-dt / forgetting_time); 1: no forgetting"),
+    Field("residual_floor", 1, "1", 1e-6, "relative floor of a row's noise (model and integration error)"),
+    Field("outlier_sigma", 1, "1", 8.0, "a residual beyond this many sigma is an outlier"),
+    Field("outlier_burst", 1, "samples", 10.0, "a longer run of outliers is a mismatch: used and counted"),
+    Field("bias_compensation", 1, "1", 1.0, "1: errors-in-variables compensation once well posed"),
+    Field("well_posed_ratio", 1, "1", 100.0, "well posed: Info - 2B outweighs this times the prior everywhere"),
+    Field("mu_floor", 1, "kg", None, "mu is mapped back to h with at least this (1e-9 x the known mass)"),
+    Field("inv_mass_floor", 1, "1/kg", 1e-4, "1/m of h_control is at least this"),
+    Field("inertia_margin", 1, "1", 1e-6, "eigenvalues of tr(I)/2 E - I at least this times the largest"),
+))
+ESTIMATOR_STATE = Layout((
+    Field("x", "x", "kg | kg m | kg m^2 | N m s", None, "the estimate (hr, L_c); starts at x0"),
+    Field("info", "x2", "1/unit^2", 0.0, "accumulated information sum (T A)^T (T A)"),
+    Field("rhs", "x", "1/unit", 0.0, "accumulated sum (T A)^T (T b)"),
+    Field("bias", "x2", "1/unit^2", 0.0, "errors-in-variables term B"),
+    Field("bias_rhs", "x", "1/unit", 0.0, "errors-in-variables term beta"),
+    Field("well_posed", 1, "1", 0.0, "1: the data outweigh the prior (compensation active)"),
+    Field("burst", 1, "samples", 0.0, "current run of samples beyond outlier_sigma"),
+    Field("alarms", 1, "samples", 0.0, "samples used although beyond outlier_sigma (runs longer than the burst)"),
+    Field("projections", 1, "samples", 0.0, "updates whose h needed the consistency projection"),
+))
+ESTIMATOR_DIAGNOSTICS = Layout((
+    Field("xi2", 1, "N m s", None, "||A x - b|| before the update"),
+    Field("distance", 1, "sigma", None, "Mahalanobis distance of the residual (NaN before well posed)"),
+    Field("outlier", 1, "1", None, "1: the sample was rejected as an outlier"),
+    Field("accepted", 1, "1", None, "1: the sample updated the estimate"),
+    Field("well_posed", 1, "1", None, "1: well posed after the step"),
+    Field("projected", 1, "1", None, "1: h_control is the projection of h"),
+    Field("failed", 1, "1", None, "1: the normal matrix lost positive definiteness (stop the run)"),
+))

@@ -1,0 +1,127 @@
+"""The generated estimator step (codegen/estimation.py, run as C through runtime/estimator.py) against the
+numpy information law (runtime/estimator.py InformationLaw + Identifier, the oracle): every step of recorded
+closed-loop runs with nominal sensors, faults, outlier bursts, forgetting and no compensation; and the
+consistency projection against the numpy one on non-physical estimates."""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from codegen import estimation
+from runtime import simulation
+from runtime.estimator import GeneratedEstimator, Identifier, consistent_parameters
+from runtime.scenario import Scenario
+
+# The two solve the same normal equations by different factorizations: they differ by round-off times the
+# condition number of the scaled normal matrix, up to 2e8 in the first samples; the weights depend on the
+# estimate, so that difference stays in the accumulated sums: the bound is the largest condition number so far
+# times the round-off (measured at most 0.11 of it).
+ROUND_OFF = np.finfo(float).eps
+# The outlier distance, in sigma: relative, and absolute for the noise-free run, where the residual is round-off
+# against a floor of 1e-6 |b| and its distance (~1e-3 sigma) carries the estimate's round-off (a 8-sigma test).
+DISTANCE_TOL, DISTANCE_ABS = 1e-6, 1e-3
+
+
+class _Recorder(GeneratedEstimator):
+    """The generated estimator, remembering what each screening was given and what the commit made."""
+
+    log: list = []
+    args: tuple = ()
+
+    def __init__(self, *args):
+        super().__init__(*args)
+        _Recorder.args = args
+
+    def screen(self, sample, accepted, usable):
+        out = super().screen(sample, accepted, usable)
+        _Recorder.log.append([sample, usable, out])
+        return out
+
+    def commit(self, dnu=None):
+        step = super().commit(dnu)
+        _Recorder.log[-1].append(self.x.copy())
+        return step
+
+
+def _recorded(model, scenario: Scenario, monkeypatch):
+    _Recorder.log = []
+    monkeypatch.setattr(simulation, "make_estimator", lambda *args: _Recorder(*args))
+    result = simulation.simulate(model, scenario)
+    return result, _Recorder.log
+
+
+def _oracle() -> Identifier:
+    """The numpy estimator, made with what the generated one was made with."""
+    return Identifier(*_Recorder.args)
+
+
+def _condition(law) -> float:
+    """Condition number of the oracle's Jacobi-scaled normal matrix M."""
+    compensated = law.config.bias_compensation and law.well_posed
+    M = law._prior_matrix + law.info - (law.bias if compensated else 0.0)
+    s = 1.0 / np.sqrt(M.diagonal())
+    return float(np.linalg.cond(M * np.outer(s, s)))
+
+
+BURST = [3.0 + 0.01 * k for k in range(15)]      # 15 consecutive outliers: 10 rejected, then alarms
+DEFAULT = Scenario()       # nominal sensors, the information law on the reduced form
+RUNS = {
+    "nominal": DEFAULT.replace(duration=4.0),
+    "high, faults": DEFAULT.replace(duration=5.0, sensors={"preset": "high"},
+                                    faults={"dropout": [[1.0, 1.2]], "nan_at": [2.0], "outlier_at": [2.5] + BURST}),
+    "forgetting": DEFAULT.replace(duration=4.0, sensors={"preset": "high"}, estimator={"forgetting_time": 1.0}),
+    "no compensation": DEFAULT.replace(duration=3.0, estimator={"bias_compensation": False}),
+    "noise-free": DEFAULT.replace(duration=3.0, sensors={"preset": "none"}),
+    "differenced encoders": DEFAULT.replace(duration=3.0, sensors={"joint_rate_source": "encoders"}),
+}
+
+
+@pytest.mark.parametrize("run", sorted(RUNS))
+def test_every_step_of_a_recorded_run_equals_the_oracle(paper_model, monkeypatch, run):
+    scenario = RUNS[run]
+    result, log = _recorded(paper_model, scenario, monkeypatch)
+    oracle = _oracle()
+    scale = np.sqrt(1.0 / oracle.law.prior)               # the prior's 1-sigma per unknown
+    counts = {"outlier": 0, "accepted": 0, "well_posed": 0}
+    condition = 1.0
+    for sample, usable, (outlier, distance), x in log:
+        if usable:
+            rows = oracle.rows(sample)
+            expected = oracle.outlier_distance(rows)
+            assert np.isnan(distance) == np.isnan(expected)
+            if not np.isnan(expected):
+                assert abs(distance - expected) <= DISTANCE_TOL * expected + DISTANCE_ABS
+            assert outlier == oracle.is_outlier(expected)
+            if not outlier:
+                oracle.update(rows)
+                counts["accepted"] += 1
+            counts["outlier"] += outlier
+            counts["well_posed"] += oracle.law.well_posed
+        condition = max(condition, _condition(oracle.law))
+        error = (np.abs(x - oracle.law.x) / scale).max()
+        assert error <= condition * ROUND_OFF, f"x differs by {error:.3g} prior sigmas"
+    assert counts["accepted"] > 100
+    if run == "high, faults":
+        assert counts["outlier"] >= 11 and counts["well_posed"] > 0     # the single outlier and 10 of the burst
+        assert result.summary["residual_alarms"] == oracle.residual_alarms >= 5
+
+
+def test_projection_equals_the_numpy_projection():
+    """1/m floor and the eigenvalue clip of tr(I)/2 E - I, on consistent and on non-physical estimates."""
+    h = ca.SX.sym("h", 10)
+    projected = ca.Function("p", [h], list(estimation.consistent_parameters(h, 1e-4, 1e-6)))
+    rng = np.random.default_rng(80)
+    truth = np.r_[1 / 50.0, 0.1, -0.2, 0.3, 10.0, 0.5, -0.3, 12.0, 0.2, 9.0]
+    cases = [truth, truth * [-1, 1, 1, 1, 1, 1, 1, 1, 1, 1], truth * [1, 1, 1, 1, 1, 1, 1, 1, 1, -1],
+             np.r_[0.02, 0, 0, 0, 1.0, 0, 0, 1.0, 0, 5.0]]             # violates the triangle inequality
+    cases += [truth + rng.normal(scale=4.0, size=10) * [0, 0, 0, 0, 1, 1, 1, 1, 1, 1] for _ in range(30)]
+    kinds = set()
+    for case in cases:
+        ours, flag = projected(case)
+        expected, expected_flag = consistent_parameters(case, 1e-4)
+        np.testing.assert_allclose(np.array(ours).ravel(), expected, rtol=1e-10, atol=1e-12)
+        assert bool(flag) == expected_flag
+        kinds.add(expected_flag)
+    assert kinds == {True, False}
