@@ -1,5 +1,6 @@
-"""Free-floating base + arm on CasADi SX: kinematics, H and c (Eq. 5), momentum (Eq. 1), base-attitude
-sub-dynamics (Eq. 21-24), the base response to joint accelerations and forward dynamics.
+"""Free-floating base + arm on CasADi SX: kinematics in the inertial frame (`Chain`: momentum, identification),
+H and c (Eq. 5) by CRBA and RNEA in body frames (`BodyFrames`), momentum (Eq. 1), base-attitude sub-dynamics
+(Eq. 21-24), the base response to joint accelerations and forward dynamics.
 
 Coordinates (MODEL.md): qb = (r0, eta, eps), theta (n), nu = (v_b, w_b, dtheta) with v_b and w_b in the
 inertial frame, [0; tau] = H dnu + c. The parameters of the last body enter through h (10, see
@@ -12,7 +13,7 @@ from dataclasses import dataclass
 
 import casadi as ca
 
-from codegen.spatial import axis_rotation, quaternion_rate, quaternion_to_rotation, skew
+from codegen.spatial import axis_rotation, joint_rotation, quaternion_rate, quaternion_to_rotation, skew
 from codegen.spec import INERTIA_ENTRIES, ModelSpec
 
 
@@ -96,82 +97,115 @@ class Chain:
         self.inertia = [ca.mtimes([R, I, R.T]) for R, I in zip(self.R, inertia_local)]
 
 
-def mass_matrix(chain: Chain) -> ca.SX:
-    """H of Eq. (5) by composite bodies (CRBA in the inertial frame).
+class BodyFrames:
+    """The chain in body-fixed frames, for H (composite bodies) and c (recursive Newton-Euler).
 
-    Subtree j (bodies j..n, reference point o_j = p_j, o_0 = r_0) has mass M_j, first moment
-    h_j = sum m_i (r_i - o_j) and inertia Ibar_j = sum I_i + m_i S(r_i - o_j), S(d) = (d.d) E - d d^T,
-    accumulated from the tip. A unit rate of joint j gives the subtree the linear momentum
-    f_j = k_j x h_j and the angular momentum g_j = Ibar_j k_j about p_j, hence
-    H_vv = M_0 E, H_vw = -[h_0 x], H_ww = Ibar_0, H_vtheta[:, j] = f_j,
-    H_wtheta[:, j] = g_j + (p_j - r_0) x f_j, H_thetatheta[i, j] = k_i . (g_j + (p_j - p_i) x f_j), i <= j.
+    Frame 0 sits at the base CoM r_0 with the base's axes; frame i (1..n) at joint i (p_i) with body i's axes.
+    Per joint i (list index i-1): rotation[i] = Rot(k_i, theta_i) maps frame-i vectors to frame i-1, and
+    offset[i] is the origin p_i in frame i-1 (b_0 for i = 1, a_{i-1} + b_{i-1} after). Per body i: mass m_i,
+    first moment m_i a_i and inertia J_i = I_i + m_i S(a_i) about the frame origin, in the frame (body 0:
+    m_0, 0, I_0); the unknown body's come from h. Only R_0 depends on the attitude: the recursions run in
+    the body frames, and R_0 maps the base's rows of H and c to the inertial frame at the end.
     """
-    n = chain.n
-    origins = [chain.r[0]] + chain.p
-    mass, first, inertia = [None] * (n + 1), [None] * (n + 1), [None] * (n + 1)
-    for j in range(n, -1, -1):
-        d = chain.r[j] - origins[j]
-        mass[j] = chain.mass[j]
-        first[j] = chain.mass[j] * d
-        inertia[j] = chain.inertia[j] + chain.mass[j] * _parallel_axis(d)
-        if j < n:
-            shift = origins[j + 1] - origins[j]
-            mass[j] = mass[j] + mass[j + 1]
-            first[j] = first[j] + first[j + 1] + mass[j + 1] * shift
-            cross_terms = 2 * ca.dot(first[j + 1], shift) * ca.SX.eye(3) \
-                - ca.mtimes(first[j + 1], shift.T) - ca.mtimes(shift, first[j + 1].T)
-            inertia[j] = inertia[j] + inertia[j + 1] + _symmetric(cross_terms) + mass[j + 1] * _parallel_axis(shift)
+
+    def __init__(self, spec: ModelSpec, sym: Symbols):
+        n = spec.n
+        self.n = n
+        self.R0 = quaternion_to_rotation(sym.qb[3], sym.qb[4:7])
+        self.axis = [None] + [ca.DM(body.axis) for body in spec.bodies[1:]]
+        self.rotation = [None] + [joint_rotation(spec.bodies[i].axis, sym.theta[i - 1]) for i in range(1, n + 1)]
+        self.offset = [None, ca.DM(spec.bodies[0].b)] + [
+            ca.DM(spec.bodies[i - 1].a) + ca.DM(spec.bodies[i - 1].b) for i in range(2, n + 1)]
+        self.mass, self.first, self.inertia = [ca.SX(spec.bodies[0].mass)], [ca.SX.zeros(3)], \
+            [ca.SX(ca.DM(spec.bodies[0].inertia))]
+        for i in range(1, n + 1):
+            body = spec.bodies[i]
+            if i == n:
+                mass, a, inertia = 1 / sym.h[0], sym.h[1:4], _tensor(sym.h[4:10])
+            else:
+                mass, a, inertia = ca.SX(body.mass), ca.SX(ca.DM(body.a)), ca.SX(ca.DM(body.inertia))
+            self.mass.append(mass)
+            self.first.append(mass * a)
+            self.inertia.append(_symmetric(inertia + mass * _parallel_axis(a)))
+
+    def to_parent(self, i: int, force: ca.SX, moment: ca.SX) -> tuple[ca.SX, ca.SX]:
+        """A wrench (force, moment about p_i) in frame i -> the same wrench in frame i-1, moment about its origin."""
+        force = ca.mtimes(self.rotation[i], force)
+        return force, ca.mtimes(self.rotation[i], moment) + ca.cross(self.offset[i], force)
+
+
+def mass_matrix(frames: BodyFrames) -> ca.SX:
+    """H of Eq. (5) by composite rigid bodies (CRBA) in the body frames.
+
+    Composite j (bodies j..n) about origin j in frame j: mass M_j, first moment c_j, inertia Jbar_j, accumulated
+    from the tip (a child's c and Jbar rotated into the parent and shifted by the offset d: c + M d and
+    Jbar + M S(d) + 2 (d.c) E - d c^T - c d^T). A unit rate of joint j gives the composite the momentum
+    (f_j, g_j) = (k_j x c_j, Jbar_j k_j) about p_j; carried down the chain as a wrench it gives H[i, j] = k_i . g
+    in frame i (i <= j) and, in frame 0, the base column (R_0 f, R_0 g). The base block is M_0 E,
+    -[R_0 c_0 x] and R_0 Jbar_0 R_0^T.
+    """
+    n, R0 = frames.n, frames.R0
+    mass, first, inertia = list(frames.mass), list(frames.first), list(frames.inertia)
+    for j in range(n, 0, -1):
+        rot, d = frames.rotation[j], frames.offset[j]
+        c = ca.mtimes(rot, first[j])
+        shift = 2 * ca.dot(d, c) * ca.SX.eye(3) - ca.mtimes(d, c.T) - ca.mtimes(c, d.T) + mass[j] * _parallel_axis(d)
+        inertia[j - 1] = _symmetric(inertia[j - 1] + ca.mtimes([rot, inertia[j], rot.T]) + shift)
+        first[j - 1] = first[j - 1] + c + mass[j] * d
+        mass[j - 1] = mass[j - 1] + mass[j]
     H = ca.SX(6 + n, 6 + n)
     H[0:3, 0:3] = mass[0] * ca.SX.eye(3)
-    H[0:3, 3:6] = -skew(first[0])
+    H[0:3, 3:6] = -skew(ca.mtimes(R0, first[0]))
     H[3:6, 0:3] = H[0:3, 3:6].T
-    H[3:6, 3:6] = _symmetric(inertia[0])
+    H[3:6, 3:6] = ca.mtimes([R0, inertia[0], R0.T])
     for j in range(1, n + 1):
-        f = ca.cross(chain.k[j - 1], first[j])
-        g = ca.mtimes(inertia[j], chain.k[j - 1])
-        col = 5 + j
-        H[0:3, col] = f
-        H[3:6, col] = g + ca.cross(origins[j] - chain.r[0], f)
-        for i in range(1, j + 1):
-            H[5 + i, col] = ca.dot(chain.k[i - 1], g + ca.cross(origins[j] - origins[i], f))
+        k = frames.axis[j]
+        force, moment = ca.cross(k, first[j]), ca.mtimes(inertia[j], k)
+        for i in range(j, 0, -1):
+            H[5 + i, 5 + j] = ca.dot(frames.axis[i], moment)
+            force, moment = frames.to_parent(i, force, moment)
+        H[0:3, 5 + j] = ca.mtimes(R0, force)
+        H[3:6, 5 + j] = ca.mtimes(R0, moment)
     return _symmetric(H)
 
 
-def _parallel_axis(d: ca.SX) -> ca.SX:
-    """S(d) = (d.d) E - d d^T, the inertia of a unit point mass at offset d."""
-    return _symmetric(ca.dot(d, d) * ca.SX.eye(3) - ca.mtimes(d, d.T))
+def bias_forces(frames: BodyFrames, sym: Symbols) -> ca.SX:
+    """c of Eq. (5): the generalized forces when dnu = 0, by the recursive Newton-Euler algorithm (RNEA).
 
-
-def bias_forces(chain: Chain, sym: Symbols) -> ca.SX:
-    """c of Eq. (5): the generalized forces when dnu = 0, by a Newton-Euler pass.
-
-    Outward: bias accelerations of every CoM and body (dnu = 0), using dk_j/dt = w_{j-1} x k_j.
-    Inward: body wrenches F_i = m_i a_i and N_i = I_i alpha_i + w_i x I_i w_i, summed from the tip;
-    joint j gets k_j . (moment about p_j), the base gets the force and the moment about r_0.
+    c does not depend on v_b (a uniform velocity added to every body changes neither H nor the forces), so
+    the pass runs with v_b = 0: base twist (w_0 = R_0^T w_b, 0) at the base CoM and zero acceleration there.
+    Outward, in frame i at p_i: w_i = Rot^T w_{i-1} + k_i dtheta_i, v_i = Rot^T (v_{i-1} + w_{i-1} x d_i), and
+    the bias accelerations alpha_i = Rot^T alpha_{i-1} + w_i x k_i dtheta_i, a_i = Rot^T (a_{i-1} +
+    alpha_{i-1} x d_i) + v_i x k_i dtheta_i (a_i: body derivative of the origin's velocity). Body wrench about
+    p_i, momentum l = m v + w x c, L = J w + c x v: force m a + alpha x c + w x l, moment J alpha + c x a +
+    w x L + v x l. Inward: joint i gets k_i . moment, the parent the wrench carried to its origin; the base's
+    sum, rotated by R_0, is the force and the moment about r_0 in the inertial frame.
     """
-    n = chain.n
+    n, R0 = frames.n, frames.R0
     dtheta = sym.nu[6:6 + n]
+    w, v = [ca.mtimes(R0.T, sym.nu[3:6])], [ca.SX.zeros(3)]
     alpha, acc = [ca.SX.zeros(3)], [ca.SX.zeros(3)]
     for i in range(1, n + 1):
-        w_prev = chain.w[i - 1]
-        lever_parent = chain.p[i - 1] - chain.r[i - 1]
-        acc_joint = acc[i - 1] + ca.cross(alpha[i - 1], lever_parent) + ca.cross(w_prev, ca.cross(w_prev, lever_parent))
-        alpha.append(alpha[i - 1] + ca.cross(w_prev, chain.k[i - 1] * dtheta[i - 1]))
-        lever = chain.r[i] - chain.p[i - 1]
-        acc.append(acc_joint + ca.cross(alpha[i], lever) + ca.cross(chain.w[i], ca.cross(chain.w[i], lever)))
-    force, moment = ca.SX.zeros(3), ca.SX.zeros(3)   # about the current joint, summed from the tip
+        rot, d = frames.rotation[i], frames.offset[i]
+        joint_rate = frames.axis[i] * dtheta[i - 1]
+        w_carried = ca.mtimes(rot.T, w[i - 1])
+        v.append(ca.mtimes(rot.T, v[i - 1] + ca.cross(w[i - 1], d)))
+        w.append(w_carried + joint_rate)
+        alpha.append(ca.mtimes(rot.T, alpha[i - 1]) + ca.cross(w_carried, joint_rate))
+        acc.append(ca.mtimes(rot.T, acc[i - 1] + ca.cross(alpha[i - 1], d)) + ca.cross(v[i], joint_rate))
+    force, moment = ca.SX.zeros(3), ca.SX.zeros(3)
     tau = [None] * n
     for i in range(n, -1, -1):
-        F_i = chain.mass[i] * acc[i]
-        N_i = ca.mtimes(chain.inertia[i], alpha[i]) + ca.cross(chain.w[i], ca.mtimes(chain.inertia[i], chain.w[i]))
-        origin = chain.p[i - 1] if i > 0 else chain.r[0]
-        if i < n:   # move the outer sum from joint i+1 to this body's reference point
-            moment = moment + ca.cross(chain.p[i] - origin, force)
-        force = force + F_i
-        moment = moment + N_i + ca.cross(chain.r[i] - origin, F_i)
+        m, c, J = frames.mass[i], frames.first[i], frames.inertia[i]
+        linear = m * v[i] + ca.cross(w[i], c)
+        angular = ca.mtimes(J, w[i]) + ca.cross(c, v[i])
+        force = force + m * acc[i] + ca.cross(alpha[i], c) + ca.cross(w[i], linear)
+        moment = moment + ca.mtimes(J, alpha[i]) + ca.cross(c, acc[i]) + ca.cross(w[i], angular) \
+            + ca.cross(v[i], linear)
         if i > 0:
-            tau[i - 1] = ca.dot(chain.k[i - 1], moment)
-    return ca.vertcat(force, moment, *tau)
+            tau[i - 1] = ca.dot(frames.axis[i], moment)
+            force, moment = frames.to_parent(i, force, moment)
+    return ca.vertcat(ca.mtimes(R0, force), ca.mtimes(R0, moment), *tau)
 
 
 def momentum(chain: Chain) -> tuple[ca.SX, ca.SX]:
@@ -228,6 +262,11 @@ def ldl_solve(A: ca.SX, b: ca.SX) -> ca.SX:
     for i in reversed(range(size)):  # L^T x = z
         x[i] = x[i] - sum((L[k][i] * x[k] for k in range(i + 1, size)), ca.SX(0))
     return ca.vertcat(*x)
+
+
+def _parallel_axis(d: ca.SX) -> ca.SX:
+    """S(d) = (d.d) E - d d^T, the inertia of a unit point mass at offset d."""
+    return _symmetric(ca.dot(d, d) * ca.SX.eye(3) - ca.mtimes(d, d.T))
 
 
 def _tensor(entries: ca.SX) -> ca.SX:

@@ -27,3 +27,14 @@ def axis_rotation(axis: tuple[float, float, float], theta) -> ca.SX:
     k = ca.DM(axis)
     c, s = ca.cos(theta), ca.sin(theta)
     return c * ca.SX.eye(3) + (1 - c) * ca.mtimes(k, k.T) + s * skew(k)
+
+
+def joint_rotation(axis: tuple[float, float, float], theta) -> ca.SX:
+    """Rot(k, theta) = k k^T + cos(theta) (E - k k^T) + sin(theta) [k x] with numeric coefficients.
+
+    The same rotation as `axis_rotation`, written so that about a coordinate axis every entry is exactly
+    0, 1, +-cos or +-sin (axis_rotation's diagonal entry on the axis is the expression c + (1 - c)).
+    """
+    k = ca.DM(axis)
+    kk = ca.mtimes(k, k.T)
+    return ca.SX(kk) + ca.cos(theta) * (ca.DM.eye(3) - kk) + ca.sin(theta) * ca.SX(skew(k))

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import casadi as ca
 
 from codegen import dynamics, identification
-from codegen.dynamics import Chain, Symbols
+from codegen.dynamics import BodyFrames, Chain, Symbols
 from codegen.spatial import quaternion_rate
 from codegen.spec import ModelSpec
 
@@ -89,8 +89,9 @@ def build(spec: ModelSpec) -> SymbolicModel:
     sym = Symbols.make(spec.n)
     ddtheta, tau = ca.SX.sym("ddtheta", spec.n), ca.SX.sym("tau", spec.n)
     chain = Chain(spec, sym)
-    H = dynamics.mass_matrix(chain)
-    c = dynamics.bias_forces(chain, sym)
+    frames = BodyFrames(spec, sym)
+    H = dynamics.mass_matrix(frames)
+    c = dynamics.bias_forces(frames, sym)
     hr = ca.SX.sym("hr", 10)
     known_mass = identification.known_mass(spec)
     inputs = {"qb": sym.qb, "theta": sym.theta, "nu": sym.nu, "dnu": sym.dnu, "h": sym.h, "hr": hr,

@@ -1,7 +1,8 @@
 """H, c, momentum and the derived dynamics of the CasADi model against independent derivations.
 
 References: Pinocchio (free-flyer mapped to MODEL.md coordinates), a sympy Lagrangian on small chains,
-and a plain numpy forward kinematics; all in tests/reference/, sharing no code with codegen/.
+the inertial-frame composite bodies and Newton-Euler in numpy (codegen's formulation before its body-frame
+CRBA/RNEA), and a plain numpy forward kinematics; all in tests/reference/, sharing no code with codegen/.
 """
 
 from __future__ import annotations
@@ -10,6 +11,7 @@ import numpy as np
 import pytest
 
 from conftest import chain_dict, random_state, spec_from_chain, symbolic_model
+from tests.reference.inertial_dynamics import inertial_dynamics
 from tests.reference.pinocchio_ref import PinocchioChain, numpy_kinetic_energy, numpy_momentum, paper6dof_chain
 from tests.reference.sympy_lagrange import LagrangianChain, small_chain
 
@@ -28,6 +30,14 @@ def mass_matrix_of(spec):
     return lambda qb, theta: call(spec, "dynamics", qb, theta, np.zeros(6 + spec.n), spec.h_true)[0]
 
 
+def random_dynamics(spec, seed):
+    """(qb, theta, nu, H, c) at STATES random states of the generator seeded with `seed`."""
+    rng = np.random.default_rng(seed)
+    for _ in range(STATES):
+        qb, theta, nu = random_state(rng, spec.n)
+        yield (qb, theta, nu, *call(spec, "dynamics", qb, theta, nu, spec.h_true))
+
+
 def assert_close(actual, reference, what, rel=REL_TOL):
     scale = max(np.abs(reference).max(), 1.0)
     err = np.abs(np.asarray(actual) - reference).max() / scale
@@ -44,21 +54,15 @@ def test_paper_model_file_matches_model_md(paper_spec):
 
 
 def test_mass_matrix_symmetric_positive_definite(any_spec):
-    rng = np.random.default_rng(1)
-    for _ in range(STATES):
-        qb, theta, nu = random_state(rng, any_spec.n)
-        H, _ = call(any_spec, "dynamics", qb, theta, nu, any_spec.h_true)
+    for _, _, _, H, _ in random_dynamics(any_spec, 1):
         np.testing.assert_array_equal(H, H.T)
         assert np.linalg.eigvalsh(H)[0] > 0.0
 
 
 def test_kinetic_energy_is_half_nu_H_nu(any_spec):
     """1/2 nu^T H nu against sum 1/2 (m |dr|^2 + w^T I w) from a plain numpy forward kinematics."""
-    rng = np.random.default_rng(2)
     chain = chain_dict(any_spec)
-    for _ in range(STATES):
-        qb, theta, nu = random_state(rng, any_spec.n)
-        H, _ = call(any_spec, "dynamics", qb, theta, nu, any_spec.h_true)
+    for qb, theta, nu, H, _ in random_dynamics(any_spec, 2):
         energy = numpy_kinetic_energy(chain, qb, theta, nu)
         assert abs(0.5 * nu @ H @ nu - energy) <= 1e-12 * energy
 
@@ -143,3 +147,13 @@ def test_attitude_dynamics_consistent_with_H_and_c(any_spec):
         np.testing.assert_array_equal(dnu[6:], ddtheta)
         assert_close(Hbo @ dnu[3:6] + Hbmo @ ddtheta + cbo, np.zeros(3), "Eq. (23)", rel=1e-11)
         assert_close(H @ dnu + c, np.concatenate([np.zeros(6), tau]), "Eq. (5) with the base response")
+
+
+def test_dynamics_match_inertial_formulation(any_spec):
+    """H and c against the inertial-frame composite bodies and Newton-Euler (the formulation codegen used
+    before its body-frame CRBA/RNEA), to round-off."""
+    chain = chain_dict(any_spec)
+    for qb, theta, nu, H, c in random_dynamics(any_spec, 7):
+        H_ref, c_ref = inertial_dynamics(chain, qb, theta, nu)
+        assert_close(H, H_ref, "H", rel=1e-14)
+        assert_close(c, c_ref, "c", rel=1e-14)

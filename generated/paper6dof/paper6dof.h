@@ -255,7 +255,7 @@ int paper6dof_plant_step_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casa
 #define paper6dof_plant_step_SZ_ARG 11
 #define paper6dof_plant_step_SZ_RES 6
 #define paper6dof_plant_step_SZ_IW 0
-#define paper6dof_plant_step_SZ_W 590
+#define paper6dof_plant_step_SZ_W 423
 int paper6dof_plant_step_torque(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
 int paper6dof_plant_step_torque_checkout(void);
 void paper6dof_plant_step_torque_release(int mem);
@@ -273,7 +273,7 @@ int paper6dof_plant_step_torque_work_bytes(casadi_int *sz_arg, casadi_int* sz_re
 #define paper6dof_plant_step_torque_SZ_ARG 11
 #define paper6dof_plant_step_torque_SZ_RES 5
 #define paper6dof_plant_step_torque_SZ_IW 0
-#define paper6dof_plant_step_torque_SZ_W 548
+#define paper6dof_plant_step_torque_SZ_W 365
 void paper6dof__casadi_version(int* major, int* minor, int* patch);
 int paper6dof__casadi_int_size(void);
 int paper6dof__casadi_real_size(void);
