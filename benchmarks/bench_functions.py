@@ -4,7 +4,8 @@ plus operation counts and the time to generate and to compile.
 
     python benchmarks/bench_functions.py [--model paper6dof] [--json out.json]
 
-Prints a Markdown table (the README's). Ratios are against the C loop of the same function.
+Prints a Markdown table (the README's). Ratios are against the C loop of the same function. Pinocchio's C++
+against the generated C in one interleaved run: benchmarks/bench_dynamics.py.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from benchmarks.bench_simulation import cpu_model  # noqa: E402
 from codegen import emit, symbolic  # noqa: E402
 from codegen.spec import load_model  # noqa: E402
 from runtime.library import build_library  # noqa: E402
@@ -54,18 +56,30 @@ int main(void) {
 """
 
 
-def c_loop(folder: Path, manifest: dict, reps: int, flags: list[str]) -> dict[str, float]:
-    """ns per call of each function, best of 5 runs of `reps` calls, compiled with `flags` against the folder alone."""
+def c_loops(folder: Path, manifest: dict, reps: int, builds: dict[str, list[str]], rounds: int) -> dict[str, dict]:
+    """ns per call of each function for every build (label -> compile flags), against the folder alone.
+
+    The executables run alternately, `rounds` times each, so that a slow phase of the machine hits every build
+    alike; each function's figure is its best over the rounds (each run: best of 5 runs of `reps` calls).
+    """
     model = manifest["model"]
     calls = "\n".join(f"  BENCH({f['name']}, {len(f['inputs'])}, {len(f['outputs'])});" for f in manifest["functions"])
+    best: dict[str, dict] = {label: {} for label in builds}
     with tempfile.TemporaryDirectory() as tmp:
         src = Path(tmp) / "bench.c"
         src.write_text(C_LOOP % {"model": model, "reps": reps, "calls": calls})
-        exe = Path(tmp) / "bench"
-        subprocess.run(["cc", "-std=c99", *flags, "-I", str(folder), str(src), str(folder / f"{model}.c"), "-o", str(exe),
-                        "-lm"], check=True)
-        out = subprocess.run([str(exe)], check=True, capture_output=True, text=True).stdout
-    return {line.split()[0]: float(line.split()[1]) for line in out.splitlines()}
+        exes = {}
+        for i, (label, flags) in enumerate(builds.items()):
+            exes[label] = Path(tmp) / f"bench{i}"
+            subprocess.run(["cc", "-std=c99", *flags, "-I", str(folder), str(src), str(folder / f"{model}.c"), "-o",
+                            str(exes[label]), "-lm"], check=True)
+        for _ in range(rounds):
+            for label, exe in exes.items():
+                out = subprocess.run([str(exe)], check=True, capture_output=True, text=True).stdout
+                for line in out.splitlines():
+                    name, ns = line.split()[0], float(line.split()[1])
+                    best[label][name] = min(best[label].get(name, ns), ns)
+    return best
 
 
 def per_call_us(fn, number: int) -> float:
@@ -103,6 +117,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--model", default="paper6dof")
     parser.add_argument("--reps", type=int, default=20000, help="calls per timing run")
+    parser.add_argument("--rounds", type=int, default=3, help="alternate runs of the -O2 and native C loops")
     parser.add_argument("--json", type=Path, help="also write the numbers as JSON")
     args = parser.parse_args()
 
@@ -121,8 +136,10 @@ def main() -> None:
         compile_s = time.perf_counter() - start
     model = Model.load(args.model)
     folder = emit.GENERATED_DIR / args.model
-    c_ns = c_loop(folder, model.manifest, args.reps, ["-O2"])
-    native_ns = c_loop(folder, model.manifest, args.reps, ["-O2", "-march=native", "-ffp-contract=off"])
+    loops = c_loops(folder, model.manifest, args.reps, {"-O2": ["-O2", "-ffp-contract=off"],
+                                                        "native": ["-O2", "-march=native", "-ffp-contract=off"]},
+                    args.rounds)
+    c_ns, native_ns = loops["-O2"], loops["native"]
     ws = model.workspace()
     rng = np.random.default_rng(0)
     rows = []
@@ -142,7 +159,7 @@ def main() -> None:
         })
     pin = pinocchio_us(spec, number)
 
-    print(f"model {args.model}: symbolic build {build_s:.2f} s, C generation {render_s:.2f} s, "
+    print(f"model {args.model} on {cpu_model()}: symbolic build {build_s:.2f} s, C generation {render_s:.2f} s, "
           f"compile (-O2, shared) {compile_s:.1f} s; C source {len((folder / (args.model + '.c')).read_bytes()) / 1e3:.0f} kB\n")
     print("| function | instructions | C loop -O2 (ns) | C loop native (ns) | runtime unchecked (us) | "
           "overhead over C (us) | runtime checked (us) | CasADi Function (us) | CasADi / unchecked |")
@@ -151,8 +168,9 @@ def main() -> None:
         print(f"| {r['function']} | {r['instructions']} | {r['c_ns']:.0f} | {r['native_ns']:.0f} | "
               f"{r['unchecked_us']:.2f} | {r['unchecked_us'] - r['native_ns'] / 1e3:.2f} | {r['checked_us']:.1f} | "
               f"{r['casadi_us']:.1f} | {r['casadi_us'] / r['unchecked_us']:.0f}x |")
-    print("\nC loop native: -O2 -march=native -ffp-contract=off, the flags the runtime builds with; "
-          "overhead = runtime unchecked - C loop native.")
+    print(f"\nC loop -O2: -O2 -ffp-contract=off; native: -O2 -march=native -ffp-contract=off, the flags the runtime "
+          f"builds with; the two alternate, {args.rounds} runs each, best kept. "
+          "Overhead = runtime unchecked - C loop native.")
     if pin:
         dyn = next(r for r in rows if r["function"] == "dynamics")
         print(f"\nPinocchio from Python: crba {pin[0]:.2f} us, crba + nonLinearEffects {pin[1]:.2f} us; "
