@@ -255,7 +255,7 @@ int paper6dof_plant_step_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casa
 #define paper6dof_plant_step_SZ_ARG 11
 #define paper6dof_plant_step_SZ_RES 6
 #define paper6dof_plant_step_SZ_IW 0
-#define paper6dof_plant_step_SZ_W 590
+#define paper6dof_plant_step_SZ_W 423
 int paper6dof_plant_step_torque(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
 int paper6dof_plant_step_torque_checkout(void);
 void paper6dof_plant_step_torque_release(int mem);
@@ -273,7 +273,7 @@ int paper6dof_plant_step_torque_work_bytes(casadi_int *sz_arg, casadi_int* sz_re
 #define paper6dof_plant_step_torque_SZ_ARG 11
 #define paper6dof_plant_step_torque_SZ_RES 5
 #define paper6dof_plant_step_torque_SZ_IW 0
-#define paper6dof_plant_step_torque_SZ_W 548
+#define paper6dof_plant_step_torque_SZ_W 365
 int paper6dof_controller_step(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
 int paper6dof_controller_step_checkout(void);
 void paper6dof_controller_step_release(int mem);
@@ -291,7 +291,7 @@ int paper6dof_controller_step_work_bytes(casadi_int *sz_arg, casadi_int* sz_res,
 #define paper6dof_controller_step_SZ_ARG 18
 #define paper6dof_controller_step_SZ_RES 12
 #define paper6dof_controller_step_SZ_IW 0
-#define paper6dof_controller_step_SZ_W 437
+#define paper6dof_controller_step_SZ_W 262
 int paper6dof_estimator_step(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
 int paper6dof_estimator_step_checkout(void);
 void paper6dof_estimator_step_release(int mem);
