@@ -129,7 +129,11 @@ def build_harness(model: str, real: str, board: Board, cases: dict, work_dir: Pa
                compile_object(main, board, work_dir / "harness.o", include=(src, EMBEDDED_DIR)),
                compile_object(EMBEDDED_DIR / "startup.c", board, work_dir / "startup.o", include=(EMBEDDED_DIR,)),
                compile_object(EMBEDDED_DIR / "semihost.c", board, work_dir / "semihost.o")]
-    elf = work_dir / "harness.elf"
+    return link(objects, board, work_dir / "harness.elf")
+
+
+def link(objects: list[Path], board: Board, elf: Path) -> Path:
+    """Link bare-metal objects (start-up and semihosting among them) into an ELF for the board."""
     _run([GCC, *board.flags, *LINK_FLAGS, "-T", str(EMBEDDED_DIR / "link.ld"), *map(str, objects), "-lm",
           "-o", str(elf)])
     return elf

@@ -23,7 +23,8 @@ Per usable sample (the caller has refused dropouts, NaN, non-unit quaternions an
    inertia a rigid body can have: the eigenvalues of Sigma = tr(I)/2 E - I clipped to at least inertia_margin
    times the largest (fixed-sweep Jacobi), I = tr(Sigma) E - Sigma.
 A sample that is not usable, or rejected, changes nothing but the counters. `failed` reports a normal matrix
-that lost positive definiteness (the caller stops the run).
+that lost positive definiteness: the sample is then dropped, the estimate kept (the Python runtime stops the
+run; in single precision, where this happens, the C loop goes on and counts it).
 """
 
 from __future__ import annotations
@@ -184,9 +185,10 @@ def _estimator_core(name: str, from_reduced: ca.Function, n: int) -> ca.Function
     M, v = _normal_matrix(P, info_new, rhs_new, bias_new, bias_rhs_new, posed)
     x_new, solvable, _, _, _ = _scaled_solve(M, v)
     failed = ca.logic_and(accept, ca.logic_not(solvable))
+    updated = ca.logic_and(accept, solvable)
 
     def keep(new, old):
-        return ca.if_else(accept, new, old)
+        return ca.if_else(updated, new, old)
 
     x_next = keep(x_new, x)
     # 4. parameters for the caller and the controller

@@ -65,6 +65,11 @@ def _parser() -> argparse.ArgumentParser:
     sim.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder (created)")
     sim.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     sim.add_argument("--quiet", action="store_true", help="no progress bar")
+    sim.add_argument("--engine", default="python", choices=("python", "c", "qemu-m7", "qemu-m4f"),
+                     help="who runs the loop: python (default; it calls the generated steps), c (the whole loop "
+                          "in C on this machine), qemu-m7 / qemu-m4f (cross-built, under QEMU: double on "
+                          "mps2-an500, float on mps2-an386; use a short duration). The C engines run noise-free "
+                          "scenarios without faults")
     sim.set_defaults(run=_simulate)
 
     rep = sub.add_parser("reproduce", help="run the paper's Section 5 set and write a report",
@@ -131,7 +136,11 @@ def _simulate(args) -> int:
     scenario = load_scenario(args.scenario)
     model = Model.load(scenario.model)
     try:
-        result = simulate(model, scenario, progress=not args.quiet)
+        if args.engine == "python":
+            result = simulate(model, scenario, progress=not args.quiet)
+        else:
+            from runtime.engine import simulate_engine
+            result = simulate_engine(model, scenario, args.engine)
     except SimulationDiverged as err:
         if err.result is not None:
             err.result.save(args.out)

@@ -50,6 +50,8 @@ class Model:
     parameter_names: tuple[str, ...]
     parameter_units: tuple[str, ...]
     limits: JointLimits
+    folder: Path                         # generated/<model>/ it was loaded from
+    library: Path                        # the compiled library (the same C a C-only loop links)
     manifest: dict = field(repr=False)
     _lib: object = field(repr=False)
     _checked: Workspace = field(repr=False)
@@ -64,6 +66,7 @@ class Model:
             raise ModelError(f"unknown model {name!r}: no folder {folder}; generated models: "
                              f"{known or 'none'} (run `spacecl codegen`)")
         lib, manifest = load_library(folder, build=build, cache_dir=cache_dir, path=library)
+        library = Path(lib._name)
         _check_model_file(manifest)
         limits = manifest["joint_limits"]
         params = manifest["parameters"]
@@ -71,7 +74,7 @@ class Model:
                                  *(_read_only(limits[k]) for k in ("position", "rate", "acceleration")))
         return Model(name=manifest["model"], n=manifest["dimensions"]["n"], h_true=h_true,
                      parameter_names=tuple(params["names"]), parameter_units=tuple(params["units"]),
-                     limits=JointLimits(*limit_arrays),
+                     limits=JointLimits(*limit_arrays), folder=folder, library=library,
                      manifest=manifest, _lib=lib, _checked=Workspace(lib, manifest))
 
     def workspace(self) -> Workspace:

@@ -309,7 +309,7 @@ int paper6dof_estimator_step_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, 
 #define paper6dof_estimator_step_SZ_ARG 13
 #define paper6dof_estimator_step_SZ_RES 14
 #define paper6dof_estimator_step_SZ_IW 0
-#define paper6dof_estimator_step_SZ_W 2672
+#define paper6dof_estimator_step_SZ_W 2713
 void paper6dof__casadi_version(int* major, int* minor, int* patch);
 int paper6dof__casadi_int_size(void);
 int paper6dof__casadi_real_size(void);

@@ -1,0 +1,117 @@
+/* The closed loop in C alone: plant step + estimator step + controller step of generated/<model>/, for a
+ * scenario that Python has written into loop_data.h / loop_data.c (`runtime/engine.py`).
+ *
+ * Step k, as runtime/simulation.py runs it: the sensors sample the state (noise-free: the state itself);
+ * the estimator step screens and updates with the sample; the controller step commands the joints with
+ * the estimate of before this sample; the plant advances by one RK4 step under that command. Each row
+ * written is (k, truth qb theta nu, h, L, h_control, then ddtheta, dnu, controller and estimator
+ * diagnostics of step k; the final row has NaN there), through loop_output() (loop_host.c: binary on
+ * stdout; loop_target.c: semihosting hex).
+ *
+ * An estimator update that fails (its normal matrix not positive definite: single precision) drops the
+ * sample and keeps the estimate; its diagnostics row says so and the loop goes on.
+ *
+ * No heap: every buffer is static, sized from the header's SZ macros and loop_data.h. */
+#include <math.h>
+
+#include "loop_data.h"
+
+#define CAT2(a, b) a##_##b
+#define CAT(a, b) CAT2(a, b)
+#define FN(name) CAT(LOOP_MODEL, name)
+#define MAX2(a, b) ((a) > (b) ? (a) : (b))
+#define WORK_W MAX2(MAX2(FN(plant_step_SZ_W), FN(estimator_step_SZ_W)), FN(controller_step_SZ_W))
+#define WORK_IW MAX2(MAX2(FN(plant_step_SZ_IW), FN(estimator_step_SZ_IW)), FN(controller_step_SZ_IW))
+
+void loop_output(const casadi_real *row, int count);
+void loop_finish(int status);
+
+static casadi_real w[WORK_W + 1];
+static casadi_int iw[WORK_IW + 1];
+
+static casadi_real qb[7], theta[LOOP_N], nu[6 + LOOP_N];
+static casadi_real est_state[LOOP_EST_STATE], est_next[LOOP_EST_STATE], est_diag[LOOP_EST_DIAG];
+static casadi_real ctl_state[LOOP_CTL_STATE], ctl_next[LOOP_CTL_STATE], ctl_diag[LOOP_CTL_DIAG];
+static casadi_real h[10], h_control[10], h_next[10], h_control_next[10], L[3], L_next[3];
+static casadi_real A[3 * 13], b[3], Hbmo[3 * LOOP_N], task_b[3], bound[LOOP_N];
+static casadi_real ddtheta[LOOP_N], qb_next[7], theta_next[LOOP_N], nu_next[6 + LOOP_N], dnu[6 + LOOP_N];
+static casadi_real row[LOOP_ROW];
+
+static void copy(casadi_real *to, const casadi_real *from, int count) {
+  int i;
+  for (i = 0; i < count; ++i) to[i] = from[i];
+}
+
+static int put(int at, const casadi_real *values, int count) {
+  copy(row + at, values, count);
+  return at + count;
+}
+
+static int put_nan(int at, int count) {
+  int i;
+  for (i = 0; i < count; ++i) row[at + i] = (casadi_real)NAN;
+  return at + count;
+}
+
+/* The estimator step with `usable` samples (its outputs wait in the *_next buffers until committed). */
+static void estimator(casadi_real usable) {
+  const casadi_real *arg[FN(estimator_step_SZ_ARG)];
+  casadi_real *res[FN(estimator_step_SZ_RES)];
+  arg[0] = est_state; arg[1] = qb; arg[2] = theta; arg[3] = nu; arg[4] = &usable; arg[5] = loop_est_p;
+  res[0] = est_next; res[1] = h_next; res[2] = h_control_next; res[3] = L_next; res[4] = est_diag;
+  res[5] = A; res[6] = b;
+  FN(estimator_step)(arg, res, iw, w, 0);
+}
+
+static void controller(casadi_real t, casadi_real usable) {
+  const casadi_real *arg[FN(controller_step_SZ_ARG)];
+  casadi_real *res[FN(controller_step_SZ_RES)];
+  arg[0] = ctl_state; arg[1] = &t; arg[2] = qb; arg[3] = theta; arg[4] = nu; arg[5] = h_control;
+  arg[6] = &usable; arg[7] = loop_ctl_p;
+  res[0] = ctl_next; res[1] = ddtheta; res[2] = ctl_diag; res[3] = Hbmo; res[4] = task_b; res[5] = bound;
+  FN(controller_step)(arg, res, iw, w, 0);
+  copy(ctl_state, ctl_next, LOOP_CTL_STATE);
+}
+
+static void plant(void) {
+  const casadi_real *arg[FN(plant_step_SZ_ARG)];
+  casadi_real *res[FN(plant_step_SZ_RES)];
+  arg[0] = qb; arg[1] = theta; arg[2] = nu; arg[3] = ddtheta; arg[4] = loop_h_true; arg[5] = &loop_dt;
+  res[0] = qb_next; res[1] = theta_next; res[2] = nu_next; res[3] = dnu;
+  FN(plant_step)(arg, res, iw, w, 0);
+  copy(qb, qb_next, 7); copy(theta, theta_next, LOOP_N); copy(nu, nu_next, 6 + LOOP_N);
+}
+
+static void commit_estimator(void) {
+  copy(est_state, est_next, LOOP_EST_STATE);
+  copy(h, h_next, 10); copy(h_control, h_control_next, 10); copy(L, L_next, 3);
+}
+
+int main(void) {
+  long k;
+  int at;
+  copy(qb, loop_qb0, 7); copy(theta, loop_theta0, LOOP_N); copy(nu, loop_nu0, 6 + LOOP_N);
+  copy(est_state, loop_est_state0, LOOP_EST_STATE); copy(ctl_state, loop_ctl_state0, LOOP_CTL_STATE);
+  estimator(0.0);                          /* no sample: the outputs of the initial state */
+  commit_estimator();
+  for (k = 0; k <= LOOP_STEPS; ++k) {
+    casadi_real t = (casadi_real)k * loop_dt, k_real = (casadi_real)k;
+    at = put(0, &k_real, 1);
+    at = put(at, qb, 7); at = put(at, theta, LOOP_N); at = put(at, nu, 6 + LOOP_N);
+    at = put(at, h, 10); at = put(at, L, 3); at = put(at, h_control, 10);
+    if (k == LOOP_STEPS) {
+      at = put_nan(at, LOOP_N + 6 + LOOP_N + LOOP_CTL_DIAG + LOOP_EST_DIAG);
+      loop_output(row, at);
+      break;
+    }
+    estimator(1.0);
+    controller(t, est_diag[LOOP_EST_OUTLIER] > 0 ? 0.0 : 1.0);
+    plant();
+    commit_estimator();
+    at = put(at, ddtheta, LOOP_N); at = put(at, dnu, 6 + LOOP_N);
+    at = put(at, ctl_diag, LOOP_CTL_DIAG); at = put(at, est_diag, LOOP_EST_DIAG);
+    loop_output(row, at);
+  }
+  loop_finish(0);
+  return 0;
+}

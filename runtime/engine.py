@@ -1,0 +1,232 @@
+"""The C engines: the whole closed loop in C (embedded/loop.c) on the host ("c") or under QEMU on the Cortex-M
+boards ("qemu-m7": mps2-an500, double; "qemu-m4f": mps2-an386, float).
+
+Python reads the scenario and packs what the loop starts from exactly as the default engine does (it builds
+the run's Controller and GeneratedEstimator and takes their state and parameter vectors), writes it into
+loop_data.h/.c, builds the loop (on the host against the very library the default engine loads), runs it
+and reads its rows back into the same SimulationResult, so `summary.json` is computed by the same code.
+
+What the loop covers today: noise-free sensors without faults, the acceleration drive, the information law
+on the reduced form, the pseudoinverse priority. Anything else is refused naming the key (ScenarioError).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import struct
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from runtime.controller import Controller
+from runtime.estimator import GeneratedEstimator
+from runtime.library import COMPILE_FLAGS, compiler
+from runtime.model import Model
+from runtime.plant import momentum_about_com
+from runtime.scenario import Scenario, truth_parameters
+from runtime.simulation import SimulationResult, _initial_velocity, _Log, _result
+from spacecl.errors import LibraryError, ScenarioError, SimulationDiverged
+from spacecl.paths import CACHE_DIR, EMBEDDED_DIR
+
+ENGINES = ("python", "c", "qemu-m7", "qemu-m4f")   # runtime/cli.py offers the same
+BOARDS = {"qemu-m7": ("mps2-an500", "double"), "qemu-m4f": ("mps2-an386", "float")}
+LOOP_SOURCES = ("loop.c",)
+
+
+def simulate_engine(model: Model, scenario: Scenario, engine: str) -> SimulationResult:
+    """Run `scenario` with the C loop of `engine` ("c", "qemu-m7", "qemu-m4f")."""
+    if engine not in ENGINES[1:]:
+        raise ScenarioError(f"engine {engine!r}: the C engines are {list(ENGINES[1:])}")
+    _check_supported(scenario)
+    n, dt, steps = model.n, scenario.dt, scenario.steps
+    h_true = truth_parameters(scenario, model.h_true)
+    nu0 = _initial_velocity(model, scenario, h_true)
+    qb0, theta0 = np.array([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0]), np.zeros(n)
+    controller = Controller(model, scenario.controller, qb0[3:7].copy(), dt)
+    estimator = GeneratedEstimator(model, scenario.estimator, np.zeros((12 + 2 * n, 12 + 2 * n)),
+                                   scenario.estimator.initial * h_true, dt, scenario.controller.inv_mass_floor)
+    real = BOARDS[engine][1] if engine in BOARDS else "double"
+    with tempfile.TemporaryDirectory(prefix="spacecl-loop-") as tmp:
+        work = Path(tmp)
+        _write_data(work, model, real, steps, dt, h_true, qb0, theta0, nu0, controller, estimator)
+        start = time.perf_counter()
+        rows = _run_host(work, model) if engine == "c" else _run_board(work, model, *BOARDS[engine])
+        wall = time.perf_counter() - start
+    log = _log(model, rows, steps)
+    failures = int(np.nansum(rows[:, -len(model.manifest["layouts"]["estimator_diagnostics"]):][:, _failed_index(model)]))
+    if failures and real == "double":
+        raise SimulationDiverged(f"{engine}: the information law's normal matrix lost positive definiteness "
+                                 f"({failures} updates)")
+    P0, L0 = momentum_about_com(model, h_true, qb0, theta0, nu0)
+    estimator.h = log.h[-1]
+    estimator.L = log.L[-1]
+    result = _result(model, scenario, h_true, log, steps + 1, qb0[3:7], wall, _Final(estimator, log, rows),
+                     _no_rejections(), L0, P0)
+    result.summary["engine"] = engine
+    result.summary["estimator_failures"] = failures     # dropped updates (single precision: expected)
+    return result
+
+
+def _failed_index(model: Model) -> int:
+    return next(f["offset"] for f in model.manifest["layouts"]["estimator_diagnostics"] if f["name"] == "failed")
+
+
+def _check_supported(scenario: Scenario) -> None:
+    where = "--engine c/qemu"
+    if not scenario.sensors.noise_free:
+        raise ScenarioError(f"{where}: sensors: the C loop runs noise-free sensors only (preset = \"none\")")
+    if scenario.faults != type(scenario.faults)():
+        raise ScenarioError(f"{where}: faults: the C loop runs without faults")
+    if scenario.drive != "acceleration":
+        raise ScenarioError(f"{where}: drive: the C loop drives the joints by acceleration")
+    if (scenario.estimator.law, scenario.estimator.form) != ("information", "reduced"):
+        raise ScenarioError(f"{where}: estimator: the C loop runs the information law on the reduced form, not "
+                            f"{scenario.estimator.law!r} on {scenario.estimator.form!r}")
+    if scenario.controller.prioritization != "pinv":
+        raise ScenarioError(f"{where}: controller.prioritization: the C loop runs \"pinv\"")
+
+
+def _layout(model: Model) -> dict[str, int]:
+    """Sizes of the loop's vectors and of one output row (embedded/loop.c writes the same)."""
+    layouts, n = model.manifest["layouts"], model.n
+    sizes = {name: sum(f["size"] for f in layouts[name]) for name in layouts}
+    sizes["row"] = 1 + 13 + 2 * n + 10 + 3 + 10 + n + 6 + n + sizes["controller_diagnostics"] + \
+        sizes["estimator_diagnostics"]
+    return sizes
+
+
+def _literal(value: float, real: str) -> str:
+    if real == "float":
+        return f"{np.float32(value)!r}".replace("np.float32(", "").rstrip(")") + "f"
+    return repr(float(value))
+
+
+def _write_data(work: Path, model: Model, real: str, steps: int, dt: float, h_true, qb0, theta0, nu0,
+                controller: Controller, estimator: GeneratedEstimator) -> None:
+    sizes, name = _layout(model), model.name
+    diag = {f["name"]: f["offset"] for f in model.manifest["layouts"]["estimator_diagnostics"]}
+    header = ["#ifndef LOOP_DATA_H", "#define LOOP_DATA_H", f'#include "{name}.h"', f"#define LOOP_MODEL {name}",
+              f"#define LOOP_N {model.n}", f"#define LOOP_STEPS {steps}L",
+              f"#define LOOP_EST_STATE {sizes['estimator_state']}", f"#define LOOP_EST_DIAG {sizes['estimator_diagnostics']}",
+              f"#define LOOP_CTL_STATE {sizes['controller_state']}", f"#define LOOP_CTL_DIAG {sizes['controller_diagnostics']}",
+              f"#define LOOP_EST_OUTLIER {diag['outlier']}",
+              f"#define LOOP_ROW {sizes['row']}"]
+    arrays = {"loop_h_true": h_true, "loop_qb0": qb0, "loop_theta0": theta0, "loop_nu0": nu0,
+              "loop_est_state0": estimator._fn.inputs[0], "loop_est_p": estimator._fn.inputs[5],
+              "loop_ctl_state0": controller._step.inputs[0], "loop_ctl_p": controller._step.inputs[7]}
+    header += ["extern const casadi_real loop_dt;"]
+    header += [f"extern const casadi_real {key}[{len(value)}];" for key, value in arrays.items()]
+    (work / "loop_data.h").write_text("\n".join(header + ["#endif", ""]))
+    body = ['#include "loop_data.h"', f"const casadi_real loop_dt = {_literal(dt, real)};"]
+    for key, value in arrays.items():
+        body.append(f"const casadi_real {key}[{len(value)}] = {{{', '.join(_literal(v, real) for v in value)}}};")
+    (work / "loop_data.c").write_text("\n".join(body + [""]))
+
+
+def _run_host(work: Path, model: Model) -> np.ndarray:
+    """Build the loop against the cached library the default engine runs, run it, return its rows."""
+    lib = model.library
+    exe = work / "loop"
+    flags = [f for f in COMPILE_FLAGS if f not in ("-fPIC", "-shared")]
+    cmd = [compiler(), *flags, "-I", str(lib.parent), "-I", str(work), "-I", str(model.folder),
+           str(EMBEDDED_DIR / "loop.c"), str(EMBEDDED_DIR / "loop_host.c"), str(work / "loop_data.c"), str(lib),
+           f"-Wl,-rpath,{lib.parent}", "-lm", "-o", str(exe)]
+    _check(subprocess.run(cmd, capture_output=True, text=True), "build the C loop")
+    run = subprocess.run([str(exe)], capture_output=True)
+    if run.returncode != 0:
+        raise LibraryError(f"the C loop exited with {run.returncode}: {run.stderr.decode()[-2000:]}")
+    return np.frombuffer(run.stdout, dtype=np.float64).reshape(-1, _layout(model)["row"])
+
+
+def _run_board(work: Path, model: Model, board_name: str, real: str) -> np.ndarray:
+    """Cross-build the loop for a board and precision, run it under QEMU, return its rows (as doubles)."""
+    from codegen import cross
+    board = cross.BOARDS[board_name]
+    src = cross.source_folder(model.name, real, model.folder.parent)
+    objects = [_cached_object(src / f"{model.name}.c", board, real),
+               cross.compile_object(EMBEDDED_DIR / "loop.c", board, work / "loop.o", include=(src, work)),
+               cross.compile_object(EMBEDDED_DIR / "loop_target.c", board, work / "loop_target.o",
+                                    include=(src, work, EMBEDDED_DIR)),
+               cross.compile_object(work / "loop_data.c", board, work / "loop_data.o", include=(src, work)),
+               cross.compile_object(EMBEDDED_DIR / "startup.c", board, work / "startup.o", include=(EMBEDDED_DIR,)),
+               cross.compile_object(EMBEDDED_DIR / "semihost.c", board, work / "semihost.o")]
+    elf = work / "loop.elf"
+    cross.link(objects, board, elf)
+    output = cross.run(elf, board, timeout=3600.0)
+    fmt, width = ("<f", 4) if real == "float" else ("<d", 8)
+    rows = [[struct.unpack(fmt, int(word, 16).to_bytes(width, "little"))[0] for word in line.split()]
+            for line in output.splitlines() if line and line != "END" and all(c in "0123456789abcdef " for c in line)]
+    return np.array(rows, dtype=float)
+
+
+def _cached_object(source: Path, board, real: str) -> Path:
+    """The model's object for a board, compiled once per source (it takes a minute) into the build cache."""
+    from codegen import cross
+    digest = hashlib.sha256(source.read_bytes() + " ".join(board.flags + cross.COMMON_FLAGS).encode()).hexdigest()
+    target = CACHE_DIR / "boards" / f"{source.stem}-{board.name}-{real}-{digest[:16]}.o"
+    if not target.is_file():
+        target.parent.mkdir(parents=True, exist_ok=True)
+        cross.compile_object(source, board, target)
+    return target
+
+
+def _check(result: subprocess.CompletedProcess, what: str) -> None:
+    if result.returncode != 0:
+        raise LibraryError(f"could not {what}:\n{result.stderr[-3000:]}")
+
+
+def _log(model: Model, rows: np.ndarray, steps: int) -> _Log:
+    """The default engine's raw logs from the loop's rows (embedded/loop.c's row layout)."""
+    if rows.shape[0] != steps + 1:
+        raise LibraryError(f"the C loop wrote {rows.shape[0]} rows, expected {steps + 1}")
+    n = model.n
+    layouts = model.manifest["layouts"]
+    ctl = [f["name"] for f in layouts["controller_diagnostics"]]
+    est = [f["name"] for f in layouts["estimator_diagnostics"]]
+    log = _Log(steps + 1, n)
+    at = 1
+    for name, size in (("x", 13 + 2 * n), ("h", 10), ("L", 3), ("h_control", 10), ("ddtheta", n), ("dnu", 6 + n),
+                       ("ctl", len(ctl)), ("est", len(est))):
+        block = rows[:, at:at + size]
+        at += size
+        if name in ("x", "h", "L", "ddtheta", "dnu"):
+            getattr(log, name)[:] = block
+        elif name == "ctl":
+            c = dict(zip(ctl, block.T))
+        elif name == "est":
+            e = dict(zip(est, block.T))
+    log.meas[:] = log.x                       # noise-free sensors report the state
+    log.applied[:] = log.ddtheta              # no actuator faults
+    accepted = e["accepted"] > 0
+    log.d[accepted] = 1.0
+    from runtime.simulation import _SCALARS
+    values = {"lambda_min": np.full(steps + 1, np.nan), "p_used": np.where(accepted, 0.0, np.nan),
+              "xi2": np.where(accepted, e["xi2"], np.nan), "sigma_min": c["sigma_min"], "damped": c["damped"],
+              "hbo_indefinite": c["hbo_indefinite"], "qp_slack": np.where(np.isnan(c["damped"]), np.nan, 0.0),
+              "qp_fallback": np.where(np.isnan(c["damped"]), np.nan, 0.0),
+              "qp_almost": np.where(np.isnan(c["damped"]), np.nan, 0.0),
+              "qp_bound_conflict": np.where(np.isnan(c["damped"]), np.nan, 0.0),
+              "rejected": np.where(np.isnan(c["damped"]), np.nan, -1.0), "outlier_distance": e["distance"],
+              "projected": e["projected"], "well_posed": np.where(accepted, e["well_posed"], np.nan)}
+    for j, name in enumerate(_SCALARS):
+        if name in values:
+            log.scalars[:, j] = values[name]
+    return log
+
+
+class _Final:
+    """What the summary reads of the estimator at the end of a C run (its last row)."""
+
+    def __init__(self, estimator: GeneratedEstimator, log: _Log, rows: np.ndarray):
+        self.h, self.L = log.h[-1], log.L[-1]
+        self.h_control = rows[-1, 1 + 13 + 2 * estimator.form.n + 13:][:10]
+        self.projections = int(np.nansum(log.scalars[:, 15]))
+        self.residual_alarms = 0
+
+
+def _no_rejections() -> dict:
+    from runtime.sensors import REJECTION_REASONS
+    return dict.fromkeys(REJECTION_REASONS, 0)

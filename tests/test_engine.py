@@ -1,0 +1,86 @@
+"""The C engines (runtime/engine.py, embedded/loop.c): the closed loop in C alone gives what the default engine
+gives, on the host and under QEMU; what it does not cover is refused by name."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from runtime.cli import main as cli
+from runtime.engine import simulate_engine
+from runtime.scenario import Scenario
+from runtime.simulation import simulate
+from spacecl.errors import ScenarioError
+from test_embedded import require_cross_tools
+
+NOISE_FREE = Scenario().replace(duration=3.0, sensors={"preset": "none"})
+AGREE = 1e-9        # relative, host C loop against the default engine (the issue's bound; they share every step)
+BOARD_ROUND_OFF = 1e-12   # relative to the channel, the first row where the board's libm shows (1 ulp there)
+ATTITUDE = ("base_attitude_max_deg", "base_attitude_median_deg", "base_attitude_frac_below_2e-4deg",
+            "base_attitude_max_after_10s_deg")
+
+
+def _close(a, b, tol):
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    return np.all(np.abs(a - b) <= tol * np.maximum(np.abs(b), 1e-300)) or np.array_equal(a, b)
+
+
+def test_the_host_loop_gives_what_the_default_engine_gives(paper_model):
+    ours, theirs = simulate_engine(paper_model, NOISE_FREE, "c"), simulate(paper_model, NOISE_FREE)
+    assert _close(ours.series["h"][-1], theirs.series["h"][-1], AGREE)
+    for key in ATTITUDE:
+        if theirs.summary[key] is not None:
+            assert _close(ours.summary[key], theirs.summary[key], AGREE), key
+    assert ours.summary["t_converge"] == theirs.summary["t_converge"]
+    np.testing.assert_allclose(ours.series["qb"], theirs.series["qb"], rtol=0, atol=1e-12)
+
+
+def test_the_m7_board_in_double_computes_what_the_host_computes(paper_model):
+    """The board's loop is the host's but for libm: newlib's cos and atan2 differ from glibc's by one ulp on
+    some arguments (5 and 25 of 120 tried; sin and sqrt agree), and the information law's first samples
+    (condition numbers up to 1e8) amplify that to 1e-3 in h. So: every row equal to the bit until the first
+    difference, and that difference at round-off level; later rows close, not equal."""
+    require_cross_tools()
+    short = NOISE_FREE.replace(duration=0.3)
+    board, host = simulate_engine(paper_model, short, "qemu-m7"), simulate_engine(paper_model, short, "c")
+    names = ("qb", "theta", "dtheta", "h", "ddtheta_cmd")
+    rows = len(host.series["t"]) - 1
+    differs = [k for k in range(rows) if any(not np.array_equal(board.series[m][k], host.series[m][k]) for m in names)]
+    assert differs, "expected libm to show somewhere; if the loops are now bitwise equal, tighten this test"
+    first = differs[0]
+    for name in names:
+        a, b = board.series[name][first], host.series[name][first]
+        assert np.abs(a - b).max() <= BOARD_ROUND_OFF * max(np.abs(b).max(), 1e-300), (name, first)
+    for name in ("qb", "theta"):
+        assert np.abs(board.series[name] - host.series[name]).max() <= 1e-6, name
+    assert abs(board.summary["base_attitude_max_deg"] - host.summary["base_attitude_max_deg"]) <= \
+        1e-3 * host.summary["base_attitude_max_deg"]
+
+
+def test_the_m4f_board_in_float_stays_finite_and_bounded(paper_model):
+    """Single precision: the estimator's normal equations lose their digits (docs/embedded.md); the loop must
+    still run, finite, with the controller's consistent estimate keeping the base near its attitude."""
+    require_cross_tools()
+    result = simulate_engine(paper_model, NOISE_FREE.replace(duration=0.3), "qemu-m4f")
+    for name in ("h", "qb", "theta", "dtheta"):
+        assert np.isfinite(result.series[name]).all(), name
+    assert result.summary["base_attitude_max_deg"] < 1.0
+
+
+@pytest.mark.parametrize("change, key", [
+    ({"sensors": {"preset": "nominal"}}, "sensors"), ({"faults": {"nan_at": [1.0]}}, "faults"),
+    ({"estimator": {"form": "momentum"}}, "estimator"), ({"controller": {"prioritization": "qp"}}, "prioritization"),
+])
+def test_what_the_loop_does_not_cover_is_refused_by_name(paper_model, change, key):
+    with pytest.raises(ScenarioError, match=key):
+        simulate_engine(paper_model, NOISE_FREE.replace(**change), "c")
+
+
+def test_simulate_cli_takes_the_engine(tmp_path, paper_model):
+    scenario = tmp_path / "s.toml"
+    scenario.write_text('duration = 0.5\n[sensors]\npreset = "none"\n')
+    assert cli(["simulate", str(scenario), "--out", str(tmp_path / "out"), "--engine", "c", "--no-plots"]) == 0
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())["summary"]
+    assert summary["engine"] == "c" and summary["h_final"]
