@@ -23,9 +23,10 @@ from runtime.scenario import Scenario  # noqa: E402
 from runtime.simulation import simulate  # noqa: E402
 
 
-def recorded_tasks(model: Model, steps: int):
-    """(Hbmo, b, target, theta, dtheta) at every step of a QP run of `steps` steps."""
-    scenario = Scenario(duration=steps * 0.01).replace(controller={"prioritization": "qp"})
+def recorded_tasks(model: Model, steps: int, scenario: Scenario | None = None):
+    """(Hbmo, b, target, theta, dtheta) at every step of a QP run of `steps` steps of `scenario` (default: the
+    default scenario, nominal sensors), its prioritization set to "qp"."""
+    scenario = (scenario or Scenario()).replace(duration=steps * 0.01, controller={"prioritization": "qp"})
     tasks = []
     original = ReactionlessController.command
 

@@ -66,8 +66,20 @@ def fixed_inputs(manifest: dict, h: np.ndarray, seed: int = 80) -> dict[str, lis
     pool = {"qb": f32(np.r_[0.1, -0.2, 0.3, quat]), "theta": f32(rng.uniform(-1, 1, n)),
             "nu": f32(rng.normal(scale=0.3, size=6 + n)), "dnu": f32(rng.normal(size=6 + n)), "h": f32(h),
             "hr": f32(_reduced(f32(h), manifest["parameters"]["known_mass"])),
-            "ddtheta": f32(rng.normal(size=n)), "tau": f32(rng.normal(size=n)), "dt": f32([0.01])}
+            "ddtheta": f32(rng.normal(size=n)), "tau": f32(rng.normal(size=n)), "dt": f32([0.01]),
+            **qp_inputs(rng, n, f32)}
     return {e["short"]: [pool[p["name"]] for p in e["inputs"]] for e in manifest["functions"]}
+
+
+def qp_inputs(rng: np.random.Generator, n: int, cast=np.asarray) -> dict[str, np.ndarray]:
+    """Inputs of `qp_step` by name: a random attitude task, joints mid-range (MODEL.md limits), the defaults of
+    runtime/scenario.py; rel_tol 1e-4, which single precision also reaches."""
+    return {"Hbmo": cast(rng.normal(scale=20.0, size=(3, n))), "b": cast(rng.normal(scale=0.5, size=3)),
+            "target": cast(rng.normal(scale=0.5, size=n)), "dtheta": cast(rng.uniform(-0.3, 0.3, n)),
+            "position": cast(np.full(n, np.pi / 3)), "rate": cast(np.full(n, 0.5)), "acceleration": cast(np.full(n, 2.0)),
+            "w": cast([1e5]), "braking": cast([0.5]), "rel_tol": cast([1e-4]),
+            "lo": cast(np.full(n, -2.0)), "hi": cast(np.full(n, 2.0)), "lam": cast(rng.normal(scale=0.01, size=3)),
+            "taken": cast([0.0])}
 
 
 def _reduced(h: np.ndarray, known_mass: float) -> np.ndarray:

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import casadi as ca
 
-from codegen import dynamics, identification
+from codegen import dynamics, identification, qp
 from codegen.dynamics import Chain, Symbols
 from codegen.spatial import quaternion_rate
 from codegen.spec import ModelSpec
@@ -63,6 +63,18 @@ FUNCTIONS = (
                 ("qb_next", "theta_next", "nu_next", "dnu"),
                 "One RK4 step of the plant under joint torques held over dt (quaternion renormalized); "
                 "dnu at the start of the step"),
+    FunctionDoc("qp_bounds", qp.BOUNDS_INPUTS, qp.BOUNDS_OUTPUTS,
+                "Bounds lo <= ddtheta <= hi of this step from the position (braking curve), rate and acceleration "
+                "limits, as runtime.qp.joint_bounds; bound_conflict 0/1 (lo > hi collapsed to braking)"),
+    FunctionDoc("qp_iteration", qp.ITERATION_INPUTS, qp.ITERATION_OUTPUTS,
+                "One dual Newton step of qp_step at the dual point lam (codegen/qp.py): ddtheta = u(lam), "
+                "slack = Hbmo ddtheta - b, converged 0/1 (then lam_next = lam, taken_next = taken)"),
+    FunctionDoc("qp_solve", qp.SOLVE_INPUTS, qp.SOLVE_OUTPUTS,
+                "qp_step's solver for given bounds lo, hi: qp_iteration from lam = 0, a fixed number of times"),
+    FunctionDoc("qp_step", qp.INPUTS, qp.OUTPUTS,
+                "The bounded QP of runtime/qp.py (joint bounds, then min 1/2 |ddtheta - target|^2 + w |Hbmo ddtheta - b|_1 "
+                "within them) by a fixed number of dual Newton steps (codegen/qp.py); slack = Hbmo ddtheta - b, "
+                "converged 0/1 (0: fall back), bound_conflict 0/1, iterations taken"),
 )
 
 # CasADi Function options: common-subexpression elimination shrinks the generated C.
@@ -118,6 +130,10 @@ def build(spec: ModelSpec) -> SymbolicModel:
         for doc in FUNCTIONS if doc.name in outputs}
     for doc, rate in (("plant_step", functions["base_response"]), ("plant_step_torque", functions["forward_dynamics"])):
         functions[doc] = _rk4_step(f"{spec.name}_{doc}", rate, spec.n, _doc(doc))
+    bounds, iteration = qp.qp_bounds(spec.n, f"{spec.name}_qp_bounds"), qp.qp_iteration(spec.n, f"{spec.name}_qp_iteration")
+    solve = qp.qp_solve(spec.n, f"{spec.name}_qp_solve", iteration)
+    functions.update(qp_bounds=bounds, qp_iteration=iteration, qp_solve=solve,
+                     qp_step=qp.qp_step(spec.n, f"{spec.name}_qp_step", bounds, solve))
     functions = tuple(functions[doc.name] for doc in FUNCTIONS)
     return SymbolicModel(spec, functions)
 

@@ -150,7 +150,8 @@ class CFunction:
         self.output_names = tuple(p["name"] for p in entry["outputs"])
         self.input_shapes = tuple(_shape(p) for p in entry["inputs"])
         self.output_shapes = tuple(_shape(p) for p in entry["outputs"])
-        self.inputs = tuple(np.zeros(shape) for shape in self.input_shapes)
+        # column-major like the C reads them (a matrix input, e.g. Hbmo, is copied in transposed otherwise)
+        self.inputs = tuple(np.zeros(shape, order="F") for shape in self.input_shapes)
         self.outputs = tuple(np.zeros(shape, order="F") for shape in self.output_shapes)
         work = entry["work"]
         self._arg = (ctypes.c_void_p * work["sz_arg"])(*(a.ctypes.data for a in self.inputs))

@@ -12,7 +12,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from codegen import emit
+from codegen import cross, emit
 from codegen.spec import load_model
 from conftest import ARM3_TOML, PAPER_TOML, random_state, runtime_model, symbolic_model
 from runtime.cli import main as cli
@@ -43,7 +43,8 @@ def random_inputs(rng, names, n, h, hr=None):
     """Inputs by name; `hr` is the reduced h (pass the map's value of h, so that it is physically plausible)."""
     qb, theta, nu = random_state(rng, n)
     pool = {"qb": qb, "theta": theta, "nu": nu, "dnu": rng.normal(size=6 + n), "h": h, "hr": hr,
-            "ddtheta": rng.normal(size=n), "tau": rng.normal(size=n), "dt": np.array([0.01])}
+            "ddtheta": rng.normal(size=n), "tau": rng.normal(size=n), "dt": np.array([0.01]),
+            **cross.qp_inputs(rng, n)}
     return [pool[name] for name in names]
 
 

@@ -274,6 +274,78 @@ int paper6dof_plant_step_torque_work_bytes(casadi_int *sz_arg, casadi_int* sz_re
 #define paper6dof_plant_step_torque_SZ_RES 5
 #define paper6dof_plant_step_torque_SZ_IW 0
 #define paper6dof_plant_step_torque_SZ_W 548
+int paper6dof_qp_bounds(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
+int paper6dof_qp_bounds_checkout(void);
+void paper6dof_qp_bounds_release(int mem);
+void paper6dof_qp_bounds_incref(void);
+void paper6dof_qp_bounds_decref(void);
+casadi_int paper6dof_qp_bounds_n_in(void);
+casadi_int paper6dof_qp_bounds_n_out(void);
+casadi_real paper6dof_qp_bounds_default_in(casadi_int i);
+const char* paper6dof_qp_bounds_name_in(casadi_int i);
+const char* paper6dof_qp_bounds_name_out(casadi_int i);
+const casadi_int* paper6dof_qp_bounds_sparsity_in(casadi_int i);
+const casadi_int* paper6dof_qp_bounds_sparsity_out(casadi_int i);
+int paper6dof_qp_bounds_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+int paper6dof_qp_bounds_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+#define paper6dof_qp_bounds_SZ_ARG 7
+#define paper6dof_qp_bounds_SZ_RES 3
+#define paper6dof_qp_bounds_SZ_IW 0
+#define paper6dof_qp_bounds_SZ_W 0
+int paper6dof_qp_iteration(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
+int paper6dof_qp_iteration_checkout(void);
+void paper6dof_qp_iteration_release(int mem);
+void paper6dof_qp_iteration_incref(void);
+void paper6dof_qp_iteration_decref(void);
+casadi_int paper6dof_qp_iteration_n_in(void);
+casadi_int paper6dof_qp_iteration_n_out(void);
+casadi_real paper6dof_qp_iteration_default_in(casadi_int i);
+const char* paper6dof_qp_iteration_name_in(casadi_int i);
+const char* paper6dof_qp_iteration_name_out(casadi_int i);
+const casadi_int* paper6dof_qp_iteration_sparsity_in(casadi_int i);
+const casadi_int* paper6dof_qp_iteration_sparsity_out(casadi_int i);
+int paper6dof_qp_iteration_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+int paper6dof_qp_iteration_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+#define paper6dof_qp_iteration_SZ_ARG 9
+#define paper6dof_qp_iteration_SZ_RES 5
+#define paper6dof_qp_iteration_SZ_IW 0
+#define paper6dof_qp_iteration_SZ_W 0
+int paper6dof_qp_solve(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
+int paper6dof_qp_solve_checkout(void);
+void paper6dof_qp_solve_release(int mem);
+void paper6dof_qp_solve_incref(void);
+void paper6dof_qp_solve_decref(void);
+casadi_int paper6dof_qp_solve_n_in(void);
+casadi_int paper6dof_qp_solve_n_out(void);
+casadi_real paper6dof_qp_solve_default_in(casadi_int i);
+const char* paper6dof_qp_solve_name_in(casadi_int i);
+const char* paper6dof_qp_solve_name_out(casadi_int i);
+const casadi_int* paper6dof_qp_solve_sparsity_in(casadi_int i);
+const casadi_int* paper6dof_qp_solve_sparsity_out(casadi_int i);
+int paper6dof_qp_solve_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+int paper6dof_qp_solve_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+#define paper6dof_qp_solve_SZ_ARG 16
+#define paper6dof_qp_solve_SZ_RES 9
+#define paper6dof_qp_solve_SZ_IW 0
+#define paper6dof_qp_solve_SZ_W 131
+int paper6dof_qp_step(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
+int paper6dof_qp_step_checkout(void);
+void paper6dof_qp_step_release(int mem);
+void paper6dof_qp_step_incref(void);
+void paper6dof_qp_step_decref(void);
+casadi_int paper6dof_qp_step_n_in(void);
+casadi_int paper6dof_qp_step_n_out(void);
+casadi_real paper6dof_qp_step_default_in(casadi_int i);
+const char* paper6dof_qp_step_name_in(casadi_int i);
+const char* paper6dof_qp_step_name_out(casadi_int i);
+const casadi_int* paper6dof_qp_step_sparsity_in(casadi_int i);
+const casadi_int* paper6dof_qp_step_sparsity_out(casadi_int i);
+int paper6dof_qp_step_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+int paper6dof_qp_step_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+#define paper6dof_qp_step_SZ_ARG 28
+#define paper6dof_qp_step_SZ_RES 14
+#define paper6dof_qp_step_SZ_IW 0
+#define paper6dof_qp_step_SZ_W 207
 void paper6dof__casadi_version(int* major, int* minor, int* patch);
 int paper6dof__casadi_int_size(void);
 int paper6dof__casadi_real_size(void);
