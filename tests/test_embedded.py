@@ -78,6 +78,10 @@ def test_qemu_parity_with_the_host(real, board, tol, manifest, cases, paper_mode
     for entry in manifest["functions"]:
         host = paper_model.evaluate(entry["short"], *cases[entry["short"]])
         for port, ours, theirs in zip(entry["outputs"], results[entry["short"]], host):
+            if real == "float" and port["name"] == "iterations":
+                # the QP's iteration count: single precision may meet its stopping test one step sooner or later
+                assert abs(ours[0] - theirs[0]) <= 1.0, f"{board} {real}: {entry['name']}.iterations {ours} {theirs}"
+                continue
             err = np.linalg.norm(ours - theirs) / max(np.linalg.norm(theirs), 1e-300)
             assert err <= tol, f"{board} {real}: {entry['name']}.{port['name']} relative error {err:.2e}"
 
