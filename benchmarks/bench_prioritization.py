@@ -23,9 +23,10 @@ from runtime.simulation import simulate  # noqa: E402
 from tests.reference.controller import damped_pinv  # noqa: E402
 
 
-def recorded_tasks(model: Model, steps: int):
-    """(Hbmo, b, target, theta, dtheta) at every step of a QP run of `steps` steps (what the QP was given)."""
-    scenario = Scenario(duration=steps * 0.01).replace(controller={"prioritization": "qp"})
+def recorded_tasks(model: Model, steps: int, scenario: Scenario | None = None):
+    """(Hbmo, b, target, theta, dtheta) at every step of a QP run of `steps` steps of `scenario` (default: the
+    default scenario, nominal sensors), its prioritization set to "qp"."""
+    scenario = (scenario or Scenario()).replace(duration=steps * 0.01, controller={"prioritization": "qp"})
     tasks = []
     original = BoundedQP.solve
 

@@ -7,6 +7,8 @@ hex; `run` builds it for a board and a precision, runs it in QEMU and parses wha
 
 from __future__ import annotations
 
+import hashlib
+import os
 import shutil
 import struct
 import subprocess
@@ -18,7 +20,7 @@ import numpy as np
 
 from codegen import identification
 from codegen.layout import example_inputs
-from spacecl.paths import EMBEDDED_DIR, GENERATED_DIR, read_manifest
+from spacecl.paths import CACHE_DIR, EMBEDDED_DIR, GENERATED_DIR, read_manifest
 
 GCC, QEMU = "arm-none-eabi-gcc", "qemu-system-arm"
 # -ffp-contract pinned: no FMA contraction, so the M7 double build computes what the host computes.
@@ -66,9 +68,22 @@ def fixed_inputs(manifest: dict, h: np.ndarray, seed: int = 80) -> dict[str, lis
     pool = {"qb": f32(np.r_[0.1, -0.2, 0.3, quat]), "theta": f32(rng.uniform(-1, 1, n)),
             "nu": f32(rng.normal(scale=0.3, size=6 + n)), "dnu": f32(rng.normal(size=6 + n)), "h": f32(h),
             "hr": f32(_reduced(f32(h), manifest["parameters"]["known_mass"])),
-            "ddtheta": f32(rng.normal(size=n)), "tau": f32(rng.normal(size=n)), "dt": f32([0.01]), "h_hat": f32(h)}
+            "ddtheta": f32(rng.normal(size=n)), "tau": f32(rng.normal(size=n)), "dt": f32([0.01]), "h_hat": f32(h),
+            **qp_inputs(rng, n, f32)}
     pool.update({name: f32(value) for name, value in example_inputs(manifest, quat[::-1]).items()})
     return {e["short"]: [pool[p["name"]] for p in e["inputs"]] for e in manifest["functions"]}
+
+
+def qp_inputs(rng: np.random.Generator, n: int, cast=np.asarray) -> dict[str, np.ndarray]:
+    """Inputs of the qp_ functions by name: an attitude task that the bounds cannot meet (slack weight 1, so the
+    slack is large and a relative comparison of it means something: a met task has a slack at round-off), joints
+    mid-range (MODEL.md limits); rel_tol 1e-3: single precision then stops at the same iteration as double."""
+    return {"Hbmo": cast(rng.normal(scale=20.0, size=(3, n))), "b": cast(rng.normal(scale=1000.0, size=3)),
+            "target": cast(rng.normal(scale=0.5, size=n)), "dtheta": cast(rng.uniform(-0.3, 0.3, n)),
+            "position": cast(np.full(n, np.pi / 3)), "rate": cast(np.full(n, 0.5)), "acceleration": cast(np.full(n, 2.0)),
+            "w": cast([1.0]), "braking": cast([0.5]), "rel_tol": cast([1e-3]),
+            "lo": cast(np.full(n, -2.0)), "hi": cast(np.full(n, 2.0)), "lam": cast(rng.normal(scale=0.01, size=3)),
+            "taken": cast([0.0])}
 
 
 def _reduced(h: np.ndarray, known_mass: float) -> np.ndarray:
@@ -84,6 +99,21 @@ def compile_object(source: Path, board: Board, out: Path, include: tuple[Path, .
     cmd = [GCC, *board.flags, *COMMON_FLAGS, *extra, *(f"-I{p}" for p in include), "-c", str(source), "-o", str(out)]
     _run(cmd)
     return out
+
+
+def model_object(model: str, real: str, board: Board, generated: Path = GENERATED_DIR,
+                 cache_dir: Path = CACHE_DIR) -> Path:
+    """The generated model's object for a board and precision, compiled once per source and flags into the build
+    cache (a compile takes a minute; the tests, the harness and the C engines share it)."""
+    source = source_folder(model, real, generated) / f"{model}.c"
+    key = source.read_bytes() + " ".join((GCC, *board.flags, *COMMON_FLAGS)).encode()
+    target = Path(cache_dir) / "boards" / f"{model}-{board.name}-{real}-{hashlib.sha256(key).hexdigest()[:16]}.o"
+    if not target.is_file():
+        target.parent.mkdir(parents=True, exist_ok=True)
+        partial = target.with_suffix(f".{os.getpid()}.o")
+        compile_object(source, board, partial)
+        os.replace(partial, target)
+    return target
 
 
 def harness_source(manifest: dict, cases: dict[str, list[np.ndarray]], real: str) -> str:
@@ -125,7 +155,7 @@ def build_harness(model: str, real: str, board: Board, cases: dict, work_dir: Pa
     work_dir.mkdir(parents=True, exist_ok=True)
     main = work_dir / "harness.c"
     main.write_text(harness_source(manifest, cases, real))
-    objects = [compile_object(src / f"{model}.c", board, work_dir / f"{model}.o"),
+    objects = [model_object(model, real, board, generated),
                compile_object(main, board, work_dir / "harness.o", include=(src, EMBEDDED_DIR)),
                compile_object(EMBEDDED_DIR / "startup.c", board, work_dir / "startup.o", include=(EMBEDDED_DIR,)),
                compile_object(EMBEDDED_DIR / "semihost.c", board, work_dir / "semihost.o")]

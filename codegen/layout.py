@@ -55,6 +55,12 @@ class Layout:
                  "default": f.default, "doc": f.doc} for f in self.fields]
 
 
+# s: a joint measured beyond its position limit is brought back at (excess / RETURN_TIME), not within one step.
+# Measured on encoders (sigma 3e-5 rad) a joint riding its limit is "beyond" every other sample; a one-step
+# return then demands ~0.6 rad/s^2 jerks that the attitude task has to absorb (the base took 0.3 deg).
+RETURN_TIME = 1.0
+
+
 def dimensions(n: int) -> dict[str, int]:
     """The sizes the layouts name: joints n, measurement errors ne = 12 + 2n, unknowns x = 13 of the reduced form
     (hr and L_c), and x2 = 13^2 (matrices stored column-major)."""

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import casadi as ca
 
-from codegen import control, dynamics, estimation, identification
+from codegen import control, dynamics, estimation, identification, qp
 from codegen.dynamics import BodyFrames, Chain, Symbols
 from codegen.spatial import quaternion_rate
 from codegen.spec import ModelSpec
@@ -69,6 +69,18 @@ FUNCTIONS = (
     FunctionDoc("estimator_step", estimation.INPUTS, estimation.OUTPUTS,
                 "One step of the information law on the reduced form (weights, outlier test, errors-in-variables "
                 "compensation, update, consistency projection); vectors laid out as manifest.layouts says"),
+    FunctionDoc("qp_bounds", qp.BOUNDS_INPUTS, qp.BOUNDS_OUTPUTS,
+                "Bounds lo <= ddtheta <= hi of this step from the position (braking curve), rate and acceleration "
+                "limits, as runtime.qp.joint_bounds; bound_conflict 0/1 (lo > hi collapsed to braking)"),
+    FunctionDoc("qp_iteration", qp.ITERATION_INPUTS, qp.ITERATION_OUTPUTS,
+                "One dual Newton step of qp_step at the dual point lam (codegen/qp.py): ddtheta = u(lam), "
+                "slack = Hbmo ddtheta - b, converged 0/1 (then lam_next = lam, taken_next = taken)"),
+    FunctionDoc("qp_solve", qp.SOLVE_INPUTS, qp.SOLVE_OUTPUTS,
+                "qp_step's solver for given bounds lo, hi: qp_iteration from lam = 0, a fixed number of times"),
+    FunctionDoc("qp_step", qp.INPUTS, qp.OUTPUTS,
+                "The bounded QP of runtime/qp.py (joint bounds, then min 1/2 |ddtheta - target|^2 + w |Hbmo ddtheta - b|_1 "
+                "within them) by a fixed number of dual Newton steps (codegen/qp.py); slack = Hbmo ddtheta - b, "
+                "converged 0/1 (0: fall back), bound_conflict 0/1, iterations taken"),
 )
 
 # CasADi Function options: common-subexpression elimination shrinks the generated C.
@@ -130,6 +142,10 @@ def build(spec: ModelSpec) -> SymbolicModel:
     functions["estimator_step"] = estimation.estimator_step(
         f"{spec.name}_estimator_step", functions["reduced_regressor"], functions["reduced_sensitivity"],
         functions["parameters_from_reduced"], spec.n)
+    bounds, iteration = qp.qp_bounds(spec.n, f"{spec.name}_qp_bounds"), qp.qp_iteration(spec.n, f"{spec.name}_qp_iteration")
+    solve = qp.qp_solve(spec.n, f"{spec.name}_qp_solve", iteration)
+    functions.update(qp_bounds=bounds, qp_iteration=iteration, qp_solve=solve,
+                     qp_step=qp.qp_step(spec.n, f"{spec.name}_qp_step", bounds, solve))
     functions = tuple(functions[doc.name] for doc in FUNCTIONS)
     return SymbolicModel(spec, functions)
 

@@ -12,7 +12,6 @@ on the reduced form, the pseudoinverse priority. Anything else is refused naming
 
 from __future__ import annotations
 
-import hashlib
 import struct
 import subprocess
 import tempfile
@@ -29,7 +28,7 @@ from runtime.plant import momentum_about_com
 from runtime.scenario import Scenario, truth_parameters
 from runtime.simulation import SimulationResult, _initial_velocity, _Log, _result
 from spacecl.errors import LibraryError, ScenarioError, SimulationDiverged
-from spacecl.paths import CACHE_DIR, EMBEDDED_DIR
+from spacecl.paths import EMBEDDED_DIR
 
 ENGINES = ("python", "c", "qemu-m7", "qemu-m4f")   # runtime/cli.py offers the same
 BOARDS = {"qemu-m7": ("mps2-an500", "double"), "qemu-m4f": ("mps2-an386", "float")}
@@ -146,7 +145,7 @@ def _run_board(work: Path, model: Model, board_name: str, real: str) -> np.ndarr
     from codegen import cross
     board = cross.BOARDS[board_name]
     src = cross.source_folder(model.name, real, model.folder.parent)
-    objects = [_cached_object(src / f"{model.name}.c", board, real),
+    objects = [cross.model_object(model.name, real, board, model.folder.parent),
                cross.compile_object(EMBEDDED_DIR / "loop.c", board, work / "loop.o", include=(src, work)),
                cross.compile_object(EMBEDDED_DIR / "loop_target.c", board, work / "loop_target.o",
                                     include=(src, work, EMBEDDED_DIR)),
@@ -160,17 +159,6 @@ def _run_board(work: Path, model: Model, board_name: str, real: str) -> np.ndarr
     rows = [[struct.unpack(fmt, int(word, 16).to_bytes(width, "little"))[0] for word in line.split()]
             for line in output.splitlines() if line and line != "END" and all(c in "0123456789abcdef " for c in line)]
     return np.array(rows, dtype=float)
-
-
-def _cached_object(source: Path, board, real: str) -> Path:
-    """The model's object for a board, compiled once per source (it takes a minute) into the build cache."""
-    from codegen import cross
-    digest = hashlib.sha256(source.read_bytes() + " ".join(board.flags + cross.COMMON_FLAGS).encode()).hexdigest()
-    target = CACHE_DIR / "boards" / f"{source.stem}-{board.name}-{real}-{digest[:16]}.o"
-    if not target.is_file():
-        target.parent.mkdir(parents=True, exist_ok=True)
-        cross.compile_object(source, board, target)
-    return target
 
 
 def _check(result: subprocess.CompletedProcess, what: str) -> None:

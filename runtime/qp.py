@@ -38,11 +38,9 @@ import clarabel
 import numpy as np
 import scipy.sparse as sp
 
+from codegen.layout import RETURN_TIME
+
 ACCEPTED = (clarabel.SolverStatus.Solved, clarabel.SolverStatus.AlmostSolved)
-# s: a joint measured beyond its position limit is brought back at (excess / RETURN_TIME), not within one step.
-# Measured on encoders (sigma 3e-5 rad) a joint riding its limit is "beyond" every other sample; a one-step
-# return then demands ~0.6 rad/s^2 jerks that the attitude task has to absorb (the base took 0.3 deg).
-RETURN_TIME = 1.0
 
 
 class QPStep(NamedTuple):

@@ -12,7 +12,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from codegen import emit
+from codegen import cross, emit
 from codegen.spec import load_model
 from codegen.layout import example_inputs
 from conftest import ARM3_TOML, PAPER_TOML, random_state, relative_error, runtime_model, symbolic_model
@@ -48,7 +48,7 @@ def random_inputs(rng, names, n, h, hr=None, manifest=None):
     qb, theta, nu = random_state(rng, n)
     pool = {"qb": qb, "theta": theta, "nu": nu, "dnu": rng.normal(size=6 + n), "h": h, "hr": hr, "h_hat": h,
             "ddtheta": rng.normal(size=n), "tau": rng.normal(size=n), "dt": np.array([0.01]),
-            **(example_inputs(manifest, rng.permutation(qb[3:7])) if manifest else {})}
+            **cross.qp_inputs(rng, n), **(example_inputs(manifest, rng.permutation(qb[3:7])) if manifest else {})}
     return [pool[name] for name in names]
 
 
@@ -145,13 +145,20 @@ def isolated_sources(tmp_path_factory) -> Path:
     return folder
 
 
+def _strict_object(folder: Path, real: str) -> Path:
+    """paper6dof.c compiled with the strict flags (once per module: a compile takes a minute)."""
+    obj = folder / f"paper6dof_{real}.o"
+    if not obj.is_file():
+        flags = STRICT + ([f"-Dcasadi_real={real}"] if real == "float" else [])
+        subprocess.run(["gcc", *flags, "-c", "paper6dof.c", "-o", obj.name], cwd=folder, check=True,
+                       capture_output=True, text=True)
+    return obj
+
+
 @pytest.mark.parametrize("real", ["double", "float"])
 def test_strict_c99_build_with_only_libm(isolated_sources, real):
     """gcc -std=c99 -Wall -Wextra -Werror -pedantic, in double and with casadi_real = float; links with -lm only."""
-    obj = isolated_sources / f"paper6dof_{real}.o"
-    flags = STRICT + ([f"-Dcasadi_real={real}"] if real == "float" else [])
-    subprocess.run(["gcc", *flags, "-c", "paper6dof.c", "-o", obj.name], cwd=isolated_sources, check=True,
-                   capture_output=True, text=True)
+    obj = _strict_object(isolated_sources, real)
     undefined = subprocess.run(["nm", "-u", obj.name], cwd=isolated_sources, check=True, capture_output=True,
                                text=True).stdout.split()
     undefined = {sym for sym in undefined if sym != "U"}
@@ -177,8 +184,8 @@ int main(void) {
   return 0;
 }
 """)
-    subprocess.run(["gcc", *STRICT, "main.c", "paper6dof.c", "-o", "main", "-lm"], cwd=isolated_sources,
-                   check=True, capture_output=True, text=True)
+    subprocess.run(["gcc", *STRICT, "main.c", _strict_object(isolated_sources, "double").name, "-o", "main", "-lm"],
+                   cwd=isolated_sources, check=True, capture_output=True, text=True)
     out = subprocess.run(["./main"], cwd=isolated_sources, check=True, capture_output=True, text=True).stdout
     total_mass, model_hash = out.split()
     assert float(total_mass) == 476.0

@@ -62,10 +62,10 @@ def test_float_variant_compiles_pure_single_precision_on_the_host(tmp_path):
 
 
 @pytest.mark.parametrize("board", ["mps2-an386", "mps2-an500"])
-def test_float_objects_have_no_double_arithmetic(board, tmp_path):
+def test_float_objects_have_no_double_arithmetic(board):
     require_cross_tools()
     b = cross.BOARDS[board]
-    obj = cross.compile_object(paths.GENERATED_DIR / MODEL / "float" / f"{MODEL}.c", b, tmp_path / "f.o")
+    obj = cross.model_object(MODEL, "float", b)
     symbols = subprocess.run(["arm-none-eabi-nm", "-u", str(obj)], check=True, capture_output=True,
                              text=True).stdout.split()
     assert not [s for s in symbols if DOUBLE_HELPERS.search(s)], symbols
@@ -86,6 +86,10 @@ def test_qemu_parity_with_the_host(real, board, tol, manifest, cases, paper_mode
         for port, ours, theirs in zip(entry["outputs"], results[entry["short"]], host):
             if real == "float" and entry["short"] in FLOAT_UNFIT:
                 assert np.array_equal(np.isfinite(ours), np.isfinite(theirs)), f"{entry['name']}.{port['name']}"
+                continue
+            if real == "float" and port["name"] == "iterations":
+                # the QP's iteration count: single precision may meet its stopping test one step sooner or later
+                assert abs(ours[0] - theirs[0]) <= 1.0, f"{board} {real}: {entry['name']}.iterations {ours} {theirs}"
                 continue
             err = relative_error(ours, theirs)
             assert err <= tol, f"{board} {real}: {entry['name']}.{port['name']} relative error {err:.2e}"
