@@ -41,7 +41,9 @@ _REAL_TYPEDEF = "#define casadi_real double\n"
 # The vectors of the generated steps (state, parameters, diagnostics), described in the manifest.
 LAYOUTS = {"controller_state": layout.CONTROLLER_STATE, "controller_parameters": layout.CONTROLLER_PARAMETERS,
            "controller_diagnostics": layout.CONTROLLER_DIAGNOSTICS, "estimator_state": layout.ESTIMATOR_STATE,
-           "estimator_parameters": layout.ESTIMATOR_PARAMETERS, "estimator_diagnostics": layout.ESTIMATOR_DIAGNOSTICS}
+           "estimator_parameters": layout.ESTIMATOR_PARAMETERS, "estimator_diagnostics": layout.ESTIMATOR_DIAGNOSTICS,
+           "concurrent_state": layout.CONCURRENT_STATE, "concurrent_parameters": layout.CONCURRENT_PARAMETERS,
+           "concurrent_diagnostics": layout.CONCURRENT_DIAGNOSTICS}
 
 
 def model_files() -> list[Path]:

@@ -57,8 +57,8 @@ class Layout:
 
 def dimensions(n: int) -> dict[str, int]:
     """The sizes the layouts name: joints n, measurement errors ne = 12 + 2n, unknowns x = 13 of the reduced form
-    (hr and L_c), and x2 = 13^2 (matrices stored column-major)."""
-    return {"n": n, "ne": 12 + 2 * n, "x": 13, "x2": 169}
+    (hr and L_c), x2 = 13^2 (matrices stored column-major) and nv = 6 + n velocities."""
+    return {"n": n, "ne": 12 + 2 * n, "x": 13, "x2": 169, "nv": 6 + n}
 
 
 def vector(entries: list[dict], values: dict) -> np.ndarray:
@@ -89,6 +89,8 @@ def example_inputs(manifest: dict, q_d: np.ndarray) -> dict[str, np.ndarray]:
             "controller_p": vector(layouts["controller_parameters"],
                                    {"q_d": q_d, "acceleration_limit": manifest["joint_limits"]["acceleration"]}),
             "estimator_state": vector(layouts["estimator_state"], {"x": x0}),
+            "concurrent_state": vector(layouts["concurrent_state"], {"h": x0[:10]}),
+            "concurrent_p": vector(layouts["concurrent_parameters"], {}),
             "estimator_p": vector(layouts["estimator_parameters"], {
                 "x0": x0, "prior": np.ones(13), "error_variance": np.full(ne, 1e-8), "error_cross": np.zeros(n),
                 "weight_variance": np.full(ne, 1e-8), "weight_cross": np.zeros(n), "mu_floor": 1e-6})}
@@ -172,4 +174,64 @@ ESTIMATOR_DIAGNOSTICS = Layout((
     Field("well_posed", 1, "1", None, "1: well posed after the step"),
     Field("projected", 1, "1", None, "1: h_control is the projection of h"),
     Field("failed", 1, "1", None, "1: the normal matrix lost positive definiteness (stop the run)"),
+))
+
+
+# Concurrent learning, Eq. (8)-(18), and the gradient law Eq. (7), on the derivative form z = Psi h
+# (codegen/concurrent.py). The history stack has CAPACITY slots, fixed at generation (the scenario default);
+# `capacity` below makes fewer of them active. Slot k's entries are at k * size within each stack field.
+CAPACITY = 20
+PARAMETER_COUNT = 10
+CONCURRENT_PARAMETERS = Layout((
+    Field("dt", 1, "s", 0.01, "estimation step (the data are held over it)"),
+    Field("gamma", 1, "1/s", 1.0, "Gamma = gamma E (Eq. 35)"),
+    Field("xi1", 1, "1", 0.01, "Eq. (13): a point is new if ||Psi - Psi_k||_F > xi1 ||Psi||_F"),
+    Field("xi2_threshold", 1, "units of z, or 1", 0.001, "Eq. (14): p = p_high if xi2 > this else p_low"),
+    Field("p_high", 1, "points", 20.0, "past points used while xi2 > xi2_threshold (Eq. 14)"),
+    Field("p_low", 1, "points", 1.0, "past points used once xi2 <= xi2_threshold (Eq. 14)"),
+    Field("scaling", 1, "1", 1.0, "1: the parameter scaling D(t) of Eq. (15)-(18); 0: D = E"),
+    Field("xi2_relative", 1, "1", 0.0, "1: xi2 = ||Psi h - z|| / ||z||; 0: ||Psi h - z|| (Eq. 14 as it reads)"),
+    Field("select_recent", 1, "1", 0.0, "1: use the p points recorded last; 0: the p farthest (Eq. 13 distance)"),
+    Field("max_min_eig", 1, "1", 0.0, "stack rule when full. 0: FIFO (overwrite the oldest). 1: replace the point "
+                                      "whose removal costs least along the stack's weakest direction, if that "
+                                      "raises lambda_min of the scaled stack (see codegen/concurrent.py)"),
+    Field("concurrent", 1, "1", 1.0, "1: concurrent learning (Eq. 8); 0: the gradient law (Eq. 7, no stack)"),
+    Field("differenced", 1, "1", 0.0, "1: dnu differenced from the last usable sample, the regressor at the "
+                                      "midpoint; 0: the dnu input (the plant's accelerations)"),
+    Field("capacity", 1, "points", float(CAPACITY), f"active stack slots (1 .. {CAPACITY}, fixed at generation)"),
+    Field("z_floor", 1, "units of z", 1e-12, "||z|| below this: no instantaneous data (the stack still acts)"),
+))
+CONCURRENT_STATE = Layout((
+    Field("h", PARAMETER_COUNT, "1/kg | m | kg m^2", None, "the estimate; starts at the initial guess"),
+    Field("gram", CAPACITY * PARAMETER_COUNT ** 2, "1", 0.0, "W_k^T W_k per slot (10x10, column-major)"),
+    Field("rhs", CAPACITY * PARAMETER_COUNT, "1", 0.0, "W_k^T zbar_k per slot"),
+    Field("psi", CAPACITY * 6 * PARAMETER_COUNT, "units of Psi", 0.0, "raw Psi_k per slot (6x10, column-major), "
+                                                                     "for Eq. (13)"),
+    Field("order", CAPACITY, "1", 0.0, "recording counter of each slot (0: empty)"),
+    Field("size", 1, "points", 0.0, "stored points"),
+    Field("count", 1, "points", 0.0, "points recorded so far"),
+    Field("last_psi", 6 * PARAMETER_COUNT, "units of Psi", 0.0, "Psi of the most recent recording"),
+    Field("has_last", 1, "1", 0.0, "1 once a point was recorded"),
+    Field("stack_vector", PARAMETER_COUNT, "1", 0.0, "warm start of the inverse iteration for the scaled "
+                                                     "stack's weakest direction (0: none yet)"),
+    Field("theta_vector", PARAMETER_COUNT, "1", 0.0, "warm start of the inverse iteration for lambda_min(Thetabar)"),
+    Field("t_prev", 1, "s", 0.0, "time of the last usable sample (differenced)"),
+    Field("qb_prev", 7, "m | 1", 0.0, "qb of the last usable sample (differenced)"),
+    Field("theta_prev", "n", "rad", 0.0, "theta of the last usable sample (differenced)"),
+    Field("nu_prev", "nv", "m/s | rad/s", 0.0, "nu of the last usable sample (differenced)"),
+    Field("has_prev", 1, "1", 0.0, "1 once a usable sample was seen"),
+))
+CONCURRENT_DIAGNOSTICS = Layout((
+    Field("updated", 1, "1", None, "1: the estimate was stepped (usable, and a previous sample when differenced)"),
+    Field("has_data", 1, "1", None, "1: ||z|| > z_floor (the instantaneous point enters)"),
+    Field("xi2", 1, "units of z, or 1", None, "Eq. (14) before the update"),
+    Field("p_used", 1, "points", None, "past points used"),
+    Field("selected", CAPACITY, "1", None, "1: the slot's point was used"),
+    Field("recorded", 1, "1", None, "1: the point entered the stack"),
+    Field("slot", 1, "1", None, "the slot it entered (-1: not recorded)"),
+    Field("lambda_min", 1, "1", None, "lambda_min(Thetabar) by inverse iteration (an upper bound)"),
+    Field("stack_lambda", 1, "1", None, "lambda_min of the scaled stack by inverse iteration (max_min_eig, full "
+                                        "stack; else NaN)"),
+    Field("d", PARAMETER_COUNT, "1", None, "the scaling D(t)"),
+    Field("failed", 1, "1", None, "1: E + gamma dt Thetabar was not positive definite (non-finite data)"),
 ))

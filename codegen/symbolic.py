@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import casadi as ca
 
-from codegen import control, dynamics, estimation, identification
+from codegen import concurrent, control, dynamics, estimation, identification
 from codegen.dynamics import BodyFrames, Chain, Symbols
 from codegen.spatial import quaternion_rate
 from codegen.spec import ModelSpec
@@ -69,6 +69,9 @@ FUNCTIONS = (
     FunctionDoc("estimator_step", estimation.INPUTS, estimation.OUTPUTS,
                 "One step of the information law on the reduced form (weights, outlier test, errors-in-variables "
                 "compensation, update, consistency projection); vectors laid out as manifest.layouts says"),
+    FunctionDoc("concurrent_step", concurrent.INPUTS, concurrent.OUTPUTS,
+                "One step of concurrent learning (Eq. 8-18) or the gradient law (Eq. 7) on the derivative form z = Psi h "
+                "(backward Euler, bounded history stack); vectors laid out as manifest.layouts says"),
 )
 
 # CasADi Function options: common-subexpression elimination shrinks the generated C.
@@ -130,6 +133,8 @@ def build(spec: ModelSpec) -> SymbolicModel:
     functions["estimator_step"] = estimation.estimator_step(
         f"{spec.name}_estimator_step", functions["reduced_regressor"], functions["reduced_sensitivity"],
         functions["parameters_from_reduced"], spec.n)
+    functions["concurrent_step"] = concurrent.concurrent_step(f"{spec.name}_concurrent_step", functions["regressor"],
+                                                              spec.n)
     functions = tuple(functions[doc.name] for doc in FUNCTIONS)
     return SymbolicModel(spec, functions)
 

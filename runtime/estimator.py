@@ -50,9 +50,10 @@ from scipy.linalg import lapack
 
 from codegen.spec import inertia_from_parameters
 from codegen.layout import field_slices, vector
-from runtime.forms import MU_FLOOR, DataForm, ReducedForm, Rows, make_form
+from runtime.forms import MU_FLOOR, DataForm, DerivativeForm, ReducedForm, Rows, make_form
 from runtime.model import Model
 from runtime.scenario import EstimatorConfig
+from spacecl.errors import ScenarioError
 
 Z_FLOOR = 1e-12
 WELL_POSED_RATIO = 100.0     # information: the data outweigh the prior by this in every direction
@@ -73,8 +74,10 @@ class EstimatorStep(NamedTuple):
 class HistoryStack:
     """Bounded store of past data points: W_k (6x10), zbar_k (6), their Gram terms and raw Psi_k."""
 
-    def __init__(self, capacity: int, rule: str, size: int = 10, rows: int = 6):
-        self.capacity, self.rule = capacity, rule
+    def __init__(self, capacity: int, rule: str, size: int = 10, rows: int = 6, bounded: bool = False):
+        self.capacity, self.rule, self.bounded = capacity, rule, bounded
+        self.vector = np.zeros(size)                     # bounded max_min_eig: warm start (the weakest direction)
+        self.last_selected = np.zeros(0, dtype=np.int64)  # slots used by the last past_terms
         self.gram = np.zeros((capacity, size, size))     # W_k^T W_k
         self.rhs = np.zeros((capacity, size))            # W_k^T zbar_k
         self.psi = np.zeros((capacity, rows * size))     # raw Psi_k, flattened, for Eq. (13)
@@ -97,7 +100,7 @@ class HistoryStack:
         elif self.rule == "fifo":
             slot = int(np.argmin(self.order))
         else:
-            slot = self._best_replacement(gram, d)
+            slot = self._bounded_replacement(gram, d) if self.bounded else self._best_replacement(gram, d)
             if slot < 0:
                 return False
         self.gram[slot], self.rhs[slot], self.psi[slot] = gram, rhs, psi.ravel()
@@ -118,6 +121,22 @@ class HistoryStack:
         slot = int(np.argmax(best))
         return slot if best[slot] > current else -1
 
+    def _bounded_replacement(self, gram: np.ndarray, d: np.ndarray) -> int:
+        """The generated step's rule (codegen/concurrent.py), in numpy: the weakest direction v of the scaled stack S
+        by inverse iteration (warm-started), the slot k of least u^T G_k u (u = D v: its contribution along v),
+        replaced if lambda_min of S - D (G_k - G) D (inverse iteration from v) beats lambda_min(S); -1 if not."""
+        scale = np.outer(d, d)
+        S = self.total_gram * scale
+        v, lam = inverse_iteration(S, self.vector)
+        u = d * v
+        slot = int(np.argmin(np.einsum("i,kij,j->k", u, self.gram, u)))
+        w, lam_new = inverse_iteration(S - (self.gram[slot] - gram) * scale, v)
+        if lam_new > lam:
+            self.vector = w
+            return slot
+        self.vector = v
+        return -1
+
     def past_terms(self, psi: np.ndarray, p: int, xi1: float, how: str) -> tuple[np.ndarray, np.ndarray, int]:
         """(sum W_k^T W_k, sum W_k^T zbar_k, count) over up to p stored points satisfying Eq. (13) against Psi.
 
@@ -127,6 +146,7 @@ class HistoryStack:
         distance2 = np.einsum("ij,ij->i", change, change)
         eligible = distance2 > xi1 * xi1 * np.vdot(psi, psi)
         count = int(eligible.sum())
+        self.last_selected = np.flatnonzero(eligible)
         if count == self.size and count <= p:
             return self.total_gram, self.total_rhs, count
         if count <= p:   # all but a few (the points recorded nearest to now): subtract those from the totals
@@ -135,18 +155,24 @@ class HistoryStack:
         key = np.where(eligible, distance2 if how == "farthest" else self.order[:self.size], -1.0)
         if p == 1:
             best = int(np.argmax(key))
+            self.last_selected = np.array([best])
             return self.gram[best], self.rhs[best], 1
         chosen = np.argpartition(-key, p - 1)[:p]
+        self.last_selected = np.sort(chosen)
         return self.gram[chosen].sum(axis=0), self.rhs[chosen].sum(axis=0), p
 
 
 class ConcurrentLaw:
     """Per-run concurrent-learning state (Eq. 8, or Eq. 7 without a stack): the estimate x and the stack."""
 
-    def __init__(self, config: EstimatorConfig, x0: np.ndarray, dt: float, rows: int):
-        self.config, self.dt = config, dt
+    def __init__(self, config: EstimatorConfig, x0: np.ndarray, dt: float, rows: int, implicit: bool = False,
+                 bounded: bool = False):
+        """implicit: backward Euler instead of the exact step; bounded: the generated step's max_min_eig rule
+        (both what codegen/concurrent.py computes; the defaults are the reference numerics)."""
+        self.config, self.dt, self.implicit = config, dt, implicit
         self.x = np.array(x0, dtype=float)
-        self.stack = HistoryStack(config.capacity, config.stack, len(x0), rows) if config.law == "concurrent" else None
+        self.stack = (HistoryStack(config.capacity, config.stack, len(x0), rows, bounded)
+                      if config.law == "concurrent" else None)
 
     def update(self, rows: Rows) -> EstimatorStep:
         """One exact step of Eq. (8) (or Eq. 7) over dt with the data (z, Psi) = (b, A) of this instant."""
@@ -173,6 +199,13 @@ class ConcurrentLaw:
                 rhs += past_rhs
             if has_data:
                 self.stack.offer(W, zbar, Psi, d, cfg.xi1)
+        self.terms = (gram, rhs, d)    # this step's Theta_w, its right-hand side and D (for the tests)
+        if self.implicit:      # backward Euler: (E + gamma dt Thetabar) hbar+ = hbar + gamma dt bbar
+            theta = gram * (d[:, None] * d)
+            gdt = cfg.gamma * self.dt
+            self.x = d * np.linalg.solve(np.eye(size) + gdt * theta, self.x / d + gdt * (d * rhs))
+            lam0 = np.linalg.eigvalsh(theta)[0]
+            return EstimatorStep(lambda_min=max(float(lam0), 0.0), p_used=used, xi2=xi2, d=d, well_posed=True)
         lam, V, info = lapack.dsyev(gram * (d[:, None] * d))     # Thetabar = D Theta_w D
         if info != 0:
             raise FloatingPointError(f"eigendecomposition of Thetabar failed (LAPACK dsyev info {info})")
@@ -188,6 +221,23 @@ class ConcurrentLaw:
     def outlier_distance(self, rows: Rows) -> float:
         """No residual model: the paper's law screens no outliers (NaN)."""
         return math.nan
+
+
+INVERSE_SHIFT, INVERSE_FLOOR, INVERSE_STEPS = 1e-12, 1e-30, 2
+
+
+def inverse_iteration(S: np.ndarray, start: np.ndarray, steps: int = INVERSE_STEPS) -> tuple[np.ndarray, float]:
+    """(v, v^T S v): `steps` inverse iterations on S + s E (s = INVERSE_SHIFT tr S + INVERSE_FLOOR: positive
+    definite for a positive semidefinite S) from `start` (all ones if it is zero); v has unit norm and the
+    Rayleigh quotient is an upper bound of lambda_min(S). What codegen/concurrent.py unrolls."""
+    size = len(start)
+    v = start if np.any(start != 0.0) else np.ones(size)
+    shifted = S + (INVERSE_SHIFT * np.trace(S) + INVERSE_FLOOR) * np.eye(size)
+    for _ in range(steps):
+        v = np.linalg.solve(shifted, v)
+        v = v / np.abs(v).max()
+        v = v / math.sqrt(v @ v)
+    return v, float(v @ S @ v)
 
 
 class InformationLaw:
@@ -488,6 +538,89 @@ class GeneratedEstimator:
         return int(self._fn.inputs[0][self._state["alarms"]][0])
 
 
+class GeneratedConcurrent:
+    """Per-run concurrent learning (Eq. 8) or the gradient law (Eq. 7) on the derivative form by the generated
+    step (codegen/concurrent.py): backward Euler and a bounded history stack.
+
+    The two-phase use of `Identifier`: the derivative form has no outlier test, so `screen` only keeps the sample
+    and `commit(dnu)` runs the step (with the plant's dnu for exact_plant accelerations; differenced, the step
+    keeps the previous usable sample in its state). The stack's slot count is fixed at generation: a scenario
+    asking for more is refused, fewer are run as the step's `capacity` parameter (active slots).
+    """
+
+    def __init__(self, model: Model, config: EstimatorConfig, covariance: np.ndarray, h0: np.ndarray, dt: float,
+                 inv_mass_floor: float, weight_covariance: np.ndarray | None = None):
+        if config.law not in ("concurrent", "gradient") or config.form != "derivative":
+            raise ValueError(f"the generated concurrent step is concurrent learning or the gradient law on the "
+                             f"derivative form, not {config.law!r} on {config.form!r}")
+        layouts = model.manifest["layouts"]
+        slots = next(e["size"] for e in layouts["concurrent_state"] if e["name"] == "order")
+        if config.law == "concurrent" and not 1 <= config.capacity <= slots:
+            raise ScenarioError(f"estimator.capacity = {config.capacity}: the generated concurrent step of "
+                                f"{model.name} has {slots} stack slots (fixed at generation); use 1 .. {slots}")
+        self.config, self.inv_mass_floor = config, inv_mass_floor
+        self.form = DerivativeForm(model, config.accelerations)
+        self._state = field_slices(layouts["concurrent_state"])
+        self._diag = field_slices(layouts["concurrent_diagnostics"])
+        self._fn = model.workspace().concurrent_step
+        inputs = self._fn.inputs
+        inputs[0][:] = vector(layouts["concurrent_state"], {"h": np.asarray(h0, dtype=float)})
+        inputs[7][:] = vector(layouts["concurrent_parameters"], {
+            "dt": dt, "gamma": config.gamma, "xi1": config.xi1, "xi2_threshold": config.xi2_threshold,
+            "p_high": config.p_high, "p_low": config.p_low, "scaling": float(config.scaling),
+            "xi2_relative": float(config.xi2_norm == "relative"), "select_recent": float(config.select == "recent"),
+            "max_min_eig": float(config.stack == "max_min_eig"), "concurrent": float(config.law == "concurrent"),
+            "differenced": float(config.accelerations == "differenced"),
+            "capacity": float(min(config.capacity, slots)), "z_floor": Z_FLOOR})
+        self.L = None
+        self.projections = self.residual_alarms = 0
+        self.rows_used: Rows | None = None
+        self._pending = (None, False)
+        self._set_h(np.array(h0, dtype=float))
+
+    def _set_h(self, h: np.ndarray) -> None:
+        self.h = h
+        self.h_control, self.projected = consistent_parameters(h, self.inv_mass_floor)
+
+    def screen(self, sample, accepted, usable: bool) -> tuple[bool, float]:
+        """No outlier test on the derivative form: keeps the sample for `commit`."""
+        self._pending = (sample, usable)
+        return False, math.nan
+
+    def commit(self, dnu=None) -> EstimatorStep | None:
+        """Run the step on the kept sample; the step's report when it updated the estimate."""
+        sample, usable = self._pending
+        state, t, qb, theta, nu, dnu_in, flag, _ = self._fn.inputs
+        flag[0] = usable
+        if usable:
+            t[0], qb[:], theta[:], nu[:] = sample.t, sample.qb, sample.theta, sample.nu
+            if self.form.needs_plant_accelerations:
+                dnu_in[:] = dnu
+        self._fn.call_unchecked()
+        state_next, h, diag, z, Psi = self._fn.outputs
+        d = self._diag
+        if diag[d["failed"]][0]:
+            raise FloatingPointError("concurrent step: E + gamma dt Thetabar lost positive definiteness")
+        state[:] = state_next
+        self.last_diagnostics = diag.copy()
+        if not diag[d["updated"]][0]:
+            self.rows_used = None
+            return None
+        self._set_h(h.copy())
+        self.projections += self.projected
+        self.rows_used = Rows(Psi.copy(order="K"), z.copy(), None, None)
+        return EstimatorStep(lambda_min=float(diag[d["lambda_min"]][0]), p_used=int(diag[d["p_used"]][0]),
+                             xi2=float(diag[d["xi2"]][0]), d=diag[d["d"]].copy(), well_posed=True)
+
+    @property
+    def x(self) -> np.ndarray:
+        return self._fn.inputs[0][self._state["h"]].copy()
+
+    def stack_field(self, name: str) -> np.ndarray:
+        """A field of the step's state (the stack's slots, counters, ...), as stored."""
+        return self._fn.inputs[0][self._state[name]].copy()
+
+
 def _covariance_parts(covariance: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
     """(diagonal, angle-rate covariance per joint) of a sensor error covariance; ValueError if it has any other
     off-diagonal entry (the generated step assumes that structure, runtime/sensors.py makes it)."""
@@ -504,7 +637,13 @@ def _covariance_parts(covariance: np.ndarray, n: int) -> tuple[np.ndarray, np.nd
 
 def make_estimator(model: Model, config: EstimatorConfig, covariance: np.ndarray, h0: np.ndarray, dt: float,
                    inv_mass_floor: float, weight_covariance: np.ndarray | None = None):
-    """The run's estimator: the generated step for the information law on the reduced form (the default), the
-    numpy laws (runtime/estimator.py) for the others until they are generated too."""
-    cls = GeneratedEstimator if (config.law, config.form) == ("information", "reduced") else Identifier
+    """The run's estimator: the generated steps for the information law on the reduced form (the default) and for
+    concurrent learning or the gradient law on the derivative form (the paper's runs), the numpy laws
+    (runtime/estimator.py) for the others until they are generated too."""
+    if (config.law, config.form) == ("information", "reduced"):
+        cls = GeneratedEstimator
+    elif config.law in ("concurrent", "gradient") and config.form == "derivative":
+        cls = GeneratedConcurrent
+    else:
+        cls = Identifier
     return cls(model, config, covariance, h0, dt, inv_mass_floor, weight_covariance)

@@ -310,6 +310,24 @@ int paper6dof_estimator_step_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, 
 #define paper6dof_estimator_step_SZ_RES 14
 #define paper6dof_estimator_step_SZ_IW 0
 #define paper6dof_estimator_step_SZ_W 2672
+int paper6dof_concurrent_step(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
+int paper6dof_concurrent_step_checkout(void);
+void paper6dof_concurrent_step_release(int mem);
+void paper6dof_concurrent_step_incref(void);
+void paper6dof_concurrent_step_decref(void);
+casadi_int paper6dof_concurrent_step_n_in(void);
+casadi_int paper6dof_concurrent_step_n_out(void);
+casadi_real paper6dof_concurrent_step_default_in(casadi_int i);
+const char* paper6dof_concurrent_step_name_in(casadi_int i);
+const char* paper6dof_concurrent_step_name_out(casadi_int i);
+const casadi_int* paper6dof_concurrent_step_sparsity_in(casadi_int i);
+const casadi_int* paper6dof_concurrent_step_sparsity_out(casadi_int i);
+int paper6dof_concurrent_step_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+int paper6dof_concurrent_step_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+#define paper6dof_concurrent_step_SZ_ARG 17
+#define paper6dof_concurrent_step_SZ_RES 10
+#define paper6dof_concurrent_step_SZ_IW 0
+#define paper6dof_concurrent_step_SZ_W 7989
 void paper6dof__casadi_version(int* major, int* minor, int* patch);
 int paper6dof__casadi_int_size(void);
 int paper6dof__casadi_real_size(void);

@@ -1,0 +1,200 @@
+"""The concurrent-learning step on CasADi SX: the paper's law Eq. (8)-(18), or the gradient law Eq. (7), on the
+derivative form z = Psi h, as one pure function that Python and the target both run.
+
+    concurrent_step(concurrent_state, t, qb, theta, nu, dnu, usable, concurrent_p)
+        -> (concurrent_state_next, h, concurrent_diagnostics, z, Psi)
+
+with the vectors of codegen/layout.py (CONCURRENT_STATE, CONCURRENT_PARAMETERS, CONCURRENT_DIAGNOSTICS). The
+numpy ConcurrentLaw + HistoryStack of runtime/estimator.py is the reference; this step differs from it by
+design in two places, both bounded and unrolled (no LAPACK, no data-dependent loop):
+
+- The update is backward Euler, (E + gamma dt Thetabar) hbar+ = hbar + gamma dt bbar, through an unrolled 10x10
+  LDL^T, instead of the exact exponential step (an eigendecomposition): A- and L-stable, which matters because
+  with the D(t) scaling the eigenvalues of Thetabar reach 1e5-1e7. lambda_min(Thetabar) (logged) is the
+  Rayleigh quotient after INVERSE_STEPS inverse iterations on Thetabar + s E, warm-started from the last
+  step's vector (an upper bound; s = 1e-12 tr + 1e-30 keeps the shifted matrix positive definite).
+- The "max_min_eig" stack rule: the weakest direction v of the scaled stack Gram matrix S (inverse iteration,
+  warm-started), the stored point k with the least u^T G_k u (u = D v: what it contributes along v) is the
+  candidate; it is replaced if lambda_min of S - D (G_k - G) D (inverse iteration from v) beats lambda_min(S).
+  Two extra 10x10 factorizations instead of 21 eigendecompositions.
+
+Per sample (usable, and with differenced accelerations a previous usable sample; else only the stored sample
+changes): W = Psi/||z||, zbar = z/||z|| (zero when ||z|| <= z_floor), d_j = 1/||W[:, j]|| (1 for a zero column or
+without scaling), xi2 = ||Psi h - z|| (divided by ||z|| if relative), p = p_high if xi2 > xi2_threshold else
+p_low; the past points used are the stored ones with ||Psi_k - Psi||_F > xi1 ||Psi||_F (Eq. 13), at most p of
+them, the farthest (or the most recent) first; then the update; then the point is offered to the stack (Eq. 13
+against the last recording; a free slot, else the oldest (FIFO) or the rule above).
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+
+from codegen import linalg
+from codegen.layout import (CAPACITY, CONCURRENT_DIAGNOSTICS, CONCURRENT_PARAMETERS, CONCURRENT_STATE,
+                            PARAMETER_COUNT, dimensions)
+
+INPUTS = ("concurrent_state", "t", "qb", "theta", "nu", "dnu", "usable", "concurrent_p")
+OUTPUTS = ("concurrent_state_next", "h", "concurrent_diagnostics", "z", "Psi")
+INVERSE_SHIFT, INVERSE_FLOOR, INVERSE_STEPS = 1e-12, 1e-30, 2     # runtime/estimator.py inverse_iteration
+ROWS = 6
+
+
+def concurrent_step(name: str, regressor: ca.Function, n: int) -> ca.Function:
+    """The Function `name` of the module docstring; regressor (qb, theta, nu, dnu) -> (z, Psi) is the model's
+    generated one, called (in MX) at the sample or, differenced, at the midpoint of the last two samples."""
+    dims = dimensions(n)
+    state, p = ca.MX.sym("state", CONCURRENT_STATE.size(dims)), ca.MX.sym("p", CONCURRENT_PARAMETERS.size(dims))
+    t, qb, theta, nu = ca.MX.sym("t"), ca.MX.sym("qb", 7), ca.MX.sym("theta", n), ca.MX.sym("nu", 6 + n)
+    dnu, usable = ca.MX.sym("dnu", 6 + n), ca.MX.sym("usable")
+    S_ = {k: state[v] for k, v in CONCURRENT_STATE.slices(dims).items()}
+    P = {k: p[v] for k, v in CONCURRENT_PARAMETERS.slices(dims).items()}
+    midpoint = ca.logic_and(P["differenced"] > 0, S_["has_prev"] > 0)
+    q_mid = 0.5 * (qb + S_["qb_prev"])
+    q_mid = ca.vertcat(q_mid[0:3], q_mid[3:7] / ca.norm_2(q_mid[3:7]))
+    dt = ca.if_else(midpoint, t - S_["t_prev"], 1)
+    args = [ca.if_else(midpoint, q_mid, qb), ca.if_else(midpoint, 0.5 * (theta + S_["theta_prev"]), theta),
+            ca.if_else(midpoint, 0.5 * (nu + S_["nu_prev"]), nu),
+            ca.if_else(P["differenced"] > 0, (nu - S_["nu_prev"]) / dt, dnu)]
+    z, Psi = regressor(*args)
+    core = _core(f"{name}_core", n)
+    return ca.Function(name, [state, t, qb, theta, nu, dnu, usable, p],
+                       core(state, t, qb, theta, nu, z, Psi, usable, p), list(INPUTS), list(OUTPUTS))
+
+
+def _unit(v: ca.SX) -> ca.SX:
+    """v / ||v||, scaled by its largest entry first (no overflow in float); e/sqrt(size) for a zero or NaN v."""
+    size = v.numel()
+    big = ca.fabs(v[0])
+    for i in range(1, size):
+        big = ca.fmax(big, ca.fabs(v[i]))
+    w = v / ca.fmax(big, 1e-30)
+    norm = ca.sqrt(ca.dot(w, w))
+    return ca.if_else(norm > 0, w / ca.fmax(norm, 1e-30), ca.SX.ones(size) / size ** 0.5)
+
+
+def inverse_iteration(S: ca.SX, start: ca.SX, steps: int = INVERSE_STEPS) -> tuple[ca.SX, ca.SX]:
+    """(v, v^T S v): `steps` inverse iterations on S + s E (s = INVERSE_SHIFT tr S + INVERSE_FLOOR) from `start`
+    (all ones if zero); S symmetric positive semidefinite. The Rayleigh quotient bounds lambda_min from above."""
+    size = S.shape[0]
+    zero = ca.dot(start, start) > 0
+    v = ca.if_else(zero, start, ca.SX.ones(size))
+    L, D, _ = linalg.ldl(S + (INVERSE_SHIFT * ca.trace(S) + INVERSE_FLOOR) * ca.SX.eye(size))
+    for _ in range(steps):
+        v = _unit(linalg.ldl_substitute(L, D, v))
+    return v, ca.dot(v, ca.mtimes(S, v))
+
+
+def _argmin(values: list, allowed: list) -> ca.SX:
+    """Index of the first smallest of `values` among the `allowed` (0 if none is)."""
+    best, index = values[0], ca.SX(0)
+    found = allowed[0]
+    for k in range(1, len(values)):
+        better = ca.logic_and(allowed[k], ca.logic_or(ca.logic_not(found), values[k] < best))
+        best, index = ca.if_else(better, values[k], best), ca.if_else(better, k, index)
+        found = ca.logic_or(found, allowed[k])
+    return index
+
+
+def _core(name: str, n: int) -> ca.Function:
+    """Everything of the step but the regressor, whose (z, Psi) come in."""
+    dims, m, cap = dimensions(n), PARAMETER_COUNT, CAPACITY
+    state, p = ca.SX.sym("state", CONCURRENT_STATE.size(dims)), ca.SX.sym("p", CONCURRENT_PARAMETERS.size(dims))
+    t, qb, theta, nu, usable = ca.SX.sym("t"), ca.SX.sym("qb", 7), ca.SX.sym("theta", n), ca.SX.sym("nu", 6 + n), \
+        ca.SX.sym("usable")
+    z, Psi = ca.SX.sym("z", ROWS), ca.SX.sym("Psi", ROWS, m)
+    S_ = {k: state[v] for k, v in CONCURRENT_STATE.slices(dims).items()}
+    P = {k: p[v] for k, v in CONCURRENT_PARAMETERS.slices(dims).items()}
+    h = S_["h"]
+    grams = [ca.reshape(S_["gram"][k * m * m:(k + 1) * m * m], m, m) for k in range(cap)]
+    rhss = [S_["rhs"][k * m:(k + 1) * m] for k in range(cap)]
+    psis = [S_["psi"][k * ROWS * m:(k + 1) * ROWS * m] for k in range(cap)]
+    orders = [S_["order"][k] for k in range(cap)]
+    size, count = S_["size"], S_["count"]
+    concurrent = P["concurrent"] > 0
+    active = [P["capacity"] > k for k in range(cap)]
+    filled = [size > k for k in range(cap)]
+
+    update = ca.logic_and(usable > 0, ca.logic_or(P["differenced"] <= 0, S_["has_prev"] > 0))
+    norm_z = ca.norm_2(z)
+    has_data = norm_z > P["z_floor"]
+    inv_z = ca.if_else(has_data, 1 / ca.fmax(norm_z, 1e-30), 0)
+    W, zbar = Psi * inv_z, z * inv_z
+    columns = ca.sqrt(ca.sum1(W * W)).T
+    d = ca.vertcat(*[ca.if_else(ca.logic_and(P["scaling"] > 0, columns[j] > 0), 1 / ca.fmax(columns[j], 1e-30), 1)
+                     for j in range(m)])
+    r = ca.mtimes(Psi, h) - z
+    xi2 = ca.norm_2(r) * ca.if_else(ca.logic_and(P["xi2_relative"] > 0, has_data), inv_z, 1)
+    gram, rhs = ca.mtimes(W.T, W), ca.mtimes(W.T, zbar)
+
+    # past points: Eq. (13) against the current Psi, at most p, the farthest or the most recent first
+    psi = ca.vec(Psi)
+    threshold = P["xi1"] * P["xi1"] * ca.dot(psi, psi)
+    change2 = [ca.dot(psis[k] - psi, psis[k] - psi) for k in range(cap)]
+    eligible = [ca.logic_and(concurrent, ca.logic_and(filled[k], change2[k] > threshold)) for k in range(cap)]
+    p_now = ca.if_else(xi2 > P["xi2_threshold"], P["p_high"], P["p_low"])
+    key = [ca.if_else(P["select_recent"] > 0, orders[k], change2[k]) for k in range(cap)]
+    selected = []
+    for k in range(cap):
+        ahead = sum((ca.logic_and(eligible[j], key[j] > key[k] if j > k else key[j] >= key[k])
+                     for j in range(cap) if j != k), ca.SX(0))
+        selected.append(ca.logic_and(eligible[k], ahead < p_now))
+    used = sum(selected, ca.SX(0))
+    total_gram = gram + sum((selected[k] * grams[k] for k in range(cap)), ca.SX.zeros(m, m))
+    total_rhs = rhs + sum((selected[k] * rhss[k] for k in range(cap)), ca.SX.zeros(m, 1))
+
+    # backward Euler on the scaled law
+    gdt = P["gamma"] * P["dt"]
+    Theta = total_gram * ca.mtimes(d, d.T)
+    L, D, solvable = linalg.ldl(ca.SX.eye(m) + gdt * Theta)
+    h_new = d * linalg.ldl_substitute(L, D, h / d + gdt * (d * total_rhs))
+    theta_vector, lambda_min = inverse_iteration(Theta, S_["theta_vector"])
+
+    # recording: Eq. (13) against the last recording; a free slot, the oldest, or the bounded max_min_eig rule
+    change_last = psi - S_["last_psi"]
+    novel = ca.logic_or(S_["has_last"] <= 0, ca.dot(change_last, change_last) > threshold)
+    want = ca.logic_and(ca.logic_and(update, has_data), ca.logic_and(concurrent, novel))
+    free = size < P["capacity"]
+    oldest = _argmin(orders, active)
+    scale = ca.mtimes(d, d.T)
+    stack = sum((filled[k] * grams[k] for k in range(cap)), ca.SX.zeros(m, m)) * scale
+    v, stack_lambda = inverse_iteration(stack, S_["stack_vector"])
+    u = d * v
+    uu = ca.vec(ca.mtimes(u, u.T))
+    along = [ca.dot(uu, ca.vec(grams[k])) for k in range(cap)]
+    weakest = _argmin(along, active)
+    removed = sum(((weakest == k) * grams[k] for k in range(cap)), ca.SX.zeros(m, m))
+    w, candidate_lambda = inverse_iteration(stack - (removed - gram) * scale, v)
+    replace = candidate_lambda > stack_lambda
+    ruled = ca.logic_and(want, ca.logic_and(ca.logic_not(free), P["max_min_eig"] > 0))
+    slot = ca.if_else(free, size, ca.if_else(P["max_min_eig"] > 0, ca.if_else(replace, weakest, -1), oldest))
+    recorded = ca.logic_and(want, slot >= 0)
+
+    def keep(flag, new, old):
+        return ca.if_else(flag, new, old)
+
+    into = [ca.logic_and(recorded, slot == k) for k in range(cap)]
+    usable_now = usable > 0
+    values = {
+        "h": keep(update, h_new, h),
+        "gram": ca.vertcat(*[ca.vec(keep(into[k], gram, grams[k])) for k in range(cap)]),
+        "rhs": ca.vertcat(*[keep(into[k], rhs, rhss[k]) for k in range(cap)]),
+        "psi": ca.vertcat(*[keep(into[k], psi, psis[k]) for k in range(cap)]),
+        "order": ca.vertcat(*[keep(into[k], count + 1, orders[k]) for k in range(cap)]),
+        "size": size + ca.logic_and(recorded, free), "count": count + recorded,
+        "last_psi": keep(recorded, psi, S_["last_psi"]), "has_last": ca.logic_or(S_["has_last"] > 0, recorded),
+        "stack_vector": keep(ruled, keep(replace, w, v), S_["stack_vector"]),
+        "theta_vector": keep(update, theta_vector, S_["theta_vector"]),
+        "t_prev": keep(usable_now, t, S_["t_prev"]), "qb_prev": keep(usable_now, qb, S_["qb_prev"]),
+        "theta_prev": keep(usable_now, theta, S_["theta_prev"]), "nu_prev": keep(usable_now, nu, S_["nu_prev"]),
+        "has_prev": ca.logic_or(S_["has_prev"] > 0, usable_now),
+    }
+    state_next = ca.vertcat(*[values[fld.name] for fld in CONCURRENT_STATE.fields])
+    diagnostics = {"updated": update, "has_data": has_data, "xi2": xi2, "p_used": used,
+                   "selected": ca.vertcat(*selected), "recorded": recorded, "slot": ca.if_else(recorded, slot, -1),
+                   "lambda_min": ca.fmax(lambda_min, 0),
+                   "stack_lambda": ca.if_else(ruled, stack_lambda, float("nan")), "d": d,
+                   "failed": ca.logic_and(update, ca.logic_not(solvable))}
+    diag = ca.vertcat(*[diagnostics[fld.name] for fld in CONCURRENT_DIAGNOSTICS.fields])
+    return ca.Function(name, [state, t, qb, theta, nu, z, Psi, usable, p],
+                       [ca.densify(out) for out in (state_next, keep(update, h_new, h), diag, z, Psi)], {"cse": True})
