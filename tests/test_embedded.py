@@ -25,8 +25,10 @@ FLOAT_TOL = 1e-5      # normwise relative, float32 on the M4F against the host's
 DOUBLE_TOL = 1e-13    # double on the M7 against the host (newlib's libm may differ from glibc's)
 # In single precision the information law's normal equations (weights of 1e12 against a unit prior, condition
 # numbers up to 1e8 on real data) lose every digit: its float build must stay finite, not accurate; run it in
-# double (docs/embedded.md).
-FLOAT_UNFIT = {"estimator_step"}
+# double (docs/embedded.md). The concurrent step likewise: with the D(t) scaling cond(E + gamma dt Thetabar) reaches
+# 1e5 (1e-2 relative error per step in float) and its inverse-iteration shift, 1e-12 tr(S), is below float's
+# resolution (a rank-deficient stack then factors with zero pivots).
+FLOAT_UNFIT = {"estimator_step", "concurrent_step"}
 DOUBLE_HELPERS = re.compile(r"__aeabi_(d\w+|f2d|i2d|ui2d|l2d|ul2d)|__(adddf3|muldf3|divdf3|extendsfdf2)")
 DOUBLE_LIBM = {"sin", "cos", "tan", "sqrt", "exp", "log", "pow", "atan2", "fabs", "fmin", "fmax"}
 

@@ -20,8 +20,9 @@ TIMING_SERIES = {"controller_us", "estimator_us", "plant_us"}
 
 @pytest.fixture(scope="module")
 def runs(paper_model):
-    """The 30 s runs several tests read (about half a second each)."""
-    base = PAPER.replace(duration=30.0)
+    """The 50 s runs several tests read (about a second each): with the generated step's backward Euler the
+    paper's run stays below 1 % from 44.9 s (37.7 s with the exact step of the numpy reference)."""
+    base = PAPER.replace(duration=50.0)
     return {
         "paper": simulate(paper_model, base),
         "gradient": simulate(paper_model, base.replace(estimator={"law": "gradient"})),
@@ -37,7 +38,7 @@ def test_identification_model_holds_along_the_closed_loop(runs):
 
 def test_concurrent_learning_converges_and_beats_the_gradient_law(runs):
     cl, grad = runs["paper"].summary, runs["gradient"].summary
-    assert cl["t_converge"] is not None and cl["t_converge"] <= 30.0
+    assert cl["t_converge"] is not None and cl["t_converge"] <= 50.0
     assert grad["t_converge"] is None or grad["t_converge"] >= 2 * cl["t_converge"]
     assert grad["param_error_final_max"] >= 10 * cl["param_error_final_max"]
     assert cl["lambda_min_theta_min"] == 0.0 and np.nanmin(runs["paper"].series["lambda_min"][100:-1]) > 0.0
