@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import casadi as ca
 
-from codegen import control, dynamics, estimation, identification, qp
+from codegen import concurrent, control, dynamics, estimation, identification, qp
 from codegen.dynamics import BodyFrames, Chain, Symbols
 from codegen.spatial import quaternion_rate
 from codegen.spec import ModelSpec
@@ -81,6 +81,9 @@ FUNCTIONS = (
                 "The bounded QP of runtime/qp.py (joint bounds, then min 1/2 |ddtheta - target|^2 + w |Hbmo ddtheta - b|_1 "
                 "within them) by a fixed number of dual Newton steps (codegen/qp.py); slack = Hbmo ddtheta - b, "
                 "converged 0/1 (0: fall back), bound_conflict 0/1, iterations taken"),
+    FunctionDoc("concurrent_step", concurrent.INPUTS, concurrent.OUTPUTS,
+                "One step of concurrent learning (Eq. 8-18) or the gradient law (Eq. 7) on the derivative form z = Psi h "
+                "(backward Euler, bounded history stack); vectors laid out as manifest.layouts says"),
 )
 
 # CasADi Function options: common-subexpression elimination shrinks the generated C.
@@ -146,6 +149,8 @@ def build(spec: ModelSpec) -> SymbolicModel:
     solve = qp.qp_solve(spec.n, f"{spec.name}_qp_solve", iteration)
     functions.update(qp_bounds=bounds, qp_iteration=iteration, qp_solve=solve,
                      qp_step=qp.qp_step(spec.n, f"{spec.name}_qp_step", bounds, solve))
+    functions["concurrent_step"] = concurrent.concurrent_step(f"{spec.name}_concurrent_step", functions["regressor"],
+                                                              spec.n)
     functions = tuple(functions[doc.name] for doc in FUNCTIONS)
     return SymbolicModel(spec, functions)
 
