@@ -198,7 +198,7 @@ def _estimator_core(name: str, from_reduced: ca.Function, n: int) -> ca.Function
               "well_posed": keep(posed, S_["well_posed"]), "burst": burst, "alarms": S_["alarms"] + alarm,
               "projections": S_["projections"] + ca.logic_and(accept, projected)}
     state_next = ca.vertcat(*[values[fld.name] for fld in ESTIMATOR_STATE.fields])
-    diagnostics = {"xi2": ca.norm_2(r), "distance": distance, "outlier": outlier, "accepted": accept,
+    diagnostics = {"xi2": ca.norm_2(r), "distance": distance, "outlier": outlier, "accepted": accept, "alarm": alarm,
                    "well_posed": keep(posed, S_["well_posed"]), "projected": projected, "failed": failed}
     diag = ca.vertcat(*[diagnostics[fld.name] for fld in ESTIMATOR_DIAGNOSTICS.fields])
     outputs = [state_next, h, h_control, x_next[10:13], diag, A, b]

@@ -198,6 +198,7 @@ ESTIMATOR_DIAGNOSTICS = Layout((
     Field("distance", 1, "sigma", None, "Mahalanobis distance of the residual (NaN before well posed)"),
     Field("outlier", 1, "1", None, "1: the sample was rejected as an outlier"),
     Field("accepted", 1, "1", None, "1: the sample updated the estimate"),
+    Field("alarm", 1, "1", None, "1: used although beyond outlier_sigma (the run is longer than the burst; counted)"),
     Field("well_posed", 1, "1", None, "1: well posed after the step"),
     Field("projected", 1, "1", None, "1: h_control is the projection of h"),
     Field("failed", 1, "1", None, "1: the normal matrix lost positive definiteness (stop the run)"),
