@@ -19,7 +19,9 @@ smallest singular value sigma_3 of Hbmo is at least sigma_min and rho^2 = (1 - (
 below (variable damping: ||Hbmo^+|| <= 1/sigma_min whatever the estimate).
 Without a usable sample (usable = 0: dropout, stale, NaN, outlier; the sample's values are then ignored) the
 last command is repeated for fault_hold s, then the joints brake to rest at braking x their acceleration
-limit, with the joint rates dead-reckoned from the commands.
+limit, with the joint rates dead-reckoned from the commands. A command that is not finite (NaN, or beyond
+COMMAND_CEILING: an estimate that overflows the arithmetic, as single precision's can) is not issued either: the
+step holds as without a usable sample and says so (non_finite).
 
     controller_qp_step(same inputs) -> (controller_state_next, ddtheta, controller_qp_diagnostics, Hbmo, b, bound)
 
@@ -44,6 +46,7 @@ from codegen.layout import (CONTROLLER_DIAGNOSTICS, CONTROLLER_PARAMETERS, CONTR
                             CONTROLLER_STATE)
 
 EIGEN_SWEEPS = 5     # Jacobi sweeps for the 3x3 eigenproblems (4 reach round-off in tests/test_linalg.py)
+COMMAND_CEILING = 1e30   # rad/s^2: a command beyond it (or NaN) is not issued (module docstring); a float's range
 
 INPUTS = ("controller_state", "t", "qb", "theta", "nu", "h_hat", "usable", "controller_p")
 OUTPUTS = ("controller_state_next", "ddtheta", "controller_diagnostics", "Hbmo", "b", "bound")
@@ -94,9 +97,9 @@ def controller_step(name: str, attitude_dynamics: ca.Function, law: ca.Function,
     (controller_law), issued through `commit` (controller_commit). `attitude_dynamics` is the model's
     (qb, theta, nu, h) -> (Hbo, Hbmo, cbo). Built in MX so that the C calls these functions instead of copies."""
     step = _Step(attitude_dynamics, law, n)
-    ok = step.usable > 0
-    state_next, ddtheta = commit(step.state, step.t, step.nu, step.command, step.usable, step.p)
-    diagnostics = step.pinv_diagnostics(ok)
+    issued = step.issued(step.command)
+    state_next, ddtheta = commit(step.state, step.t, step.nu, step.command, issued, step.p)
+    diagnostics = step.pinv_diagnostics(issued, issued)
     return ca.Function(name, step.inputs, [state_next, ddtheta, _vector(CONTROLLER_DIAGNOSTICS, diagnostics),
                                            step.Hbmo, step.b, step.bound], list(INPUTS), list(OUTPUTS))
 
@@ -114,9 +117,10 @@ def controller_qp_step(name: str, attitude_dynamics: ca.Function, law: ca.Functi
         P["acceleration_limit"], P["dt"], P["qp_slack_weight"], P["braking"], P["qp_rel_tol"])
     ok = step.usable > 0
     solved, fallback = ca.logic_and(ok, converged), ca.logic_and(ok, 1 - converged)
-    state_next, ddtheta = commit(step.state, step.t, step.nu, ca.if_else(solved, u, step.command), step.usable,
-                                 step.p)
-    diagnostics = step.pinv_diagnostics(fallback)
+    command = ca.if_else(solved, u, step.command)
+    issued = step.issued(command)
+    state_next, ddtheta = commit(step.state, step.t, step.nu, command, issued, step.p)
+    diagnostics = step.pinv_diagnostics(ca.logic_and(fallback, issued), issued)
     diagnostics.update(qp_slack=ca.if_else(solved, ca.mmax(ca.fabs(slack)), 0), qp_fallback=fallback,
                        qp_bound_conflict=ca.logic_and(ok, conflict), qp_iterations=ca.if_else(ok, iterations, 0))
     return ca.Function(name, step.inputs, [state_next, ddtheta, _vector(CONTROLLER_QP_DIAGNOSTICS, diagnostics),
@@ -140,11 +144,22 @@ class _Step:
         self.command, self.b, self.bound, self.sigma, self.damped, self.indefinite = law(
             self.state, self.t, self.qb, self.theta, self.nu, Hbo, self.Hbmo, cbo, self.p)
 
-    def pinv_diagnostics(self, issued) -> dict:
-        """CONTROLLER_DIAGNOSTICS' values when the pseudoinverse command was `issued` (0/1)."""
+    def issued(self, command) -> ca.MX:
+        """1 when `command` is issued: a usable sample and every entry finite, within COMMAND_CEILING (NaN compares
+        false)."""
+        finite = ca.MX(1)
+        for i in range(command.shape[0]):
+            finite = ca.logic_and(finite, ca.fabs(command[i]) < COMMAND_CEILING)
+        self.non_finite = ca.logic_and(self.usable > 0, ca.logic_not(finite))
+        return ca.logic_and(self.usable > 0, finite)
+
+    def pinv_diagnostics(self, pinv_issued, issued) -> dict:
+        """CONTROLLER_DIAGNOSTICS' values when the pseudoinverse command was `pinv_issued` and some command was
+        `issued` (0/1; `issued` called first)."""
         ok = self.usable > 0
-        return {"sigma_min": ca.if_else(issued, self.sigma, math.nan), "damped": ca.logic_and(issued, self.damped),
-                "hbo_indefinite": ca.logic_and(ok, self.indefinite), "holding": 1 - ok}
+        return {"sigma_min": ca.if_else(pinv_issued, self.sigma, math.nan),
+                "damped": ca.logic_and(pinv_issued, self.damped), "hbo_indefinite": ca.logic_and(ok, self.indefinite),
+                "holding": 1 - issued, "non_finite": self.non_finite}
 
 
 def _vector(layout, values: dict):

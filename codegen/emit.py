@@ -46,7 +46,8 @@ LAYOUTS = {"controller_state": layout.CONTROLLER_STATE, "controller_parameters":
            "controller_qp_diagnostics": layout.CONTROLLER_QP_DIAGNOSTICS, "estimator_state": layout.ESTIMATOR_STATE,
            "estimator_parameters": layout.ESTIMATOR_PARAMETERS, "estimator_diagnostics": layout.ESTIMATOR_DIAGNOSTICS,
            "concurrent_state": layout.CONCURRENT_STATE, "concurrent_parameters": layout.CONCURRENT_PARAMETERS,
-           "concurrent_diagnostics": layout.CONCURRENT_DIAGNOSTICS}
+           "concurrent_diagnostics": layout.CONCURRENT_DIAGNOSTICS, "sensor_errors": layout.SENSOR_ERRORS,
+           "sensor_parameters": layout.SENSOR_PARAMETERS}
 
 
 def model_files() -> list[Path]:

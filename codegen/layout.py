@@ -102,6 +102,8 @@ def example_inputs(manifest: dict, q_d: np.ndarray) -> dict[str, np.ndarray]:
             "estimator_state": vector(layouts["estimator_state"], {"x": x0}),
             "concurrent_state": vector(layouts["concurrent_state"], {"h": x0[:10]}),
             "concurrent_p": vector(layouts["concurrent_parameters"], {}),
+            "sensor_errors": 1e-4 * np.sin(np.arange(1.0, ne + 1.0)), "encoder": np.full(n, 0.01),
+            "sensor_p": vector(layouts["sensor_parameters"], {"differenced": 1.0}),
             "estimator_p": vector(layouts["estimator_parameters"], {
                 "x0": x0, "prior": np.ones(13), "error_variance": np.full(ne, 1e-8), "error_cross": np.zeros(n),
                 "weight_variance": np.full(ne, 1e-8), "weight_cross": np.zeros(n), "mu_floor": 1e-6})}
@@ -148,7 +150,8 @@ CONTROLLER_DIAGNOSTICS = Layout((
                                           "issued (NaN while holding, and when the QP's was)"),
     Field("damped", 1, "1", None, "1: the pseudoinverse command was issued, damped"),
     Field("hbo_indefinite", 1, "1", None, "1: Hbo_hat had a negative eigenvalue (Lambda_2 active)"),
-    Field("holding", 1, "1", None, "1: no usable sample; the command was held or braked"),
+    Field("holding", 1, "1", None, "1: no usable sample or a non-finite command; the command was held or braked"),
+    Field("non_finite", 1, "1", None, "1: the law's command was not finite (NaN, or beyond 1e30); held instead"),
 ))
 # controller_qp_step's: controller_step's fields (same offsets), then the QP's.
 CONTROLLER_QP_DIAGNOSTICS = Layout(CONTROLLER_DIAGNOSTICS.fields + (
@@ -266,4 +269,22 @@ CONCURRENT_DIAGNOSTICS = Layout((
     Field("d", PARAMETER_COUNT, "1", None, "the scaling D(t)"),
     Field("failed", 1, "1", None, "1: E + gamma dt Thetabar was not positive definite (non-finite data)"),
     Field("projected", 1, "1", None, "1: h_control is the projection of h"),
+))
+
+
+# The sensors' measurement model (codegen/measurement.py): one sample from the true state and its errors, which the
+# runtime draws (runtime/sensors.py) and a target takes from its own sensors' error model or from a recording.
+SENSOR_ERRORS = Layout((
+    Field("base_position", 3, "m", 0.0, "relative navigation's position error (inertial frame)"),
+    Field("attitude", 3, "rad", 0.0, "star tracker: the small rotation dphi of the base frame, q_m = q (x) (1, dphi/2)"),
+    Field("encoder", "n", "rad", 0.0, "encoder errors"),
+    Field("base_velocity", 3, "m/s", 0.0, "relative navigation's velocity error (the Gauss-Markov process's value)"),
+    Field("gyro", 3, "rad/s", 0.0, "gyro error b_g + n_g in the base frame"),
+    Field("joint_rate", "n", "rad/s", 0.0, "tachometer errors (unused with differenced encoders)"),
+))
+SENSOR_PARAMETERS = Layout((
+    Field("dt", 1, "s", 0.01, "sample period (the differenced encoders divide by it)"),
+    Field("attitude_noise", 1, "1", 1.0, "1: the star tracker turns q by its error; 0: q exact, the gyro error "
+                                         "added in the inertial frame"),
+    Field("differenced", 1, "1", 0.0, "1: joint rates are differenced encoder readings; 0: tachometers"),
 ))

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import casadi as ca
 
-from codegen import concurrent, control, dynamics, estimation, identification, qp
+from codegen import concurrent, control, dynamics, estimation, identification, measurement, qp
 from codegen.dynamics import BodyFrames, Chain, Symbols
 from codegen.spatial import quaternion_rate
 from codegen.spec import ModelSpec
@@ -89,6 +89,10 @@ FUNCTIONS = (
     FunctionDoc("concurrent_step", concurrent.INPUTS, concurrent.OUTPUTS,
                 "One step of concurrent learning (Eq. 8-18) or the gradient law (Eq. 7) on the derivative form z = Psi h "
                 "(backward Euler, bounded history stack, consistency projection); vectors laid out as manifest.layouts says"),
+    FunctionDoc("sensor_sample", measurement.INPUTS, measurement.OUTPUTS,
+                "One sample of the sensors (qb, theta, nu as measured) from the true state and the sample's errors "
+                "(star tracker, gyro, encoders, tachometers or differenced encoders, relative navigation); "
+                "encoder_next: this sample's encoder reading; vectors laid out as manifest.layouts says"),
 )
 
 # CasADi Function options: common-subexpression elimination shrinks the generated C.
@@ -160,6 +164,7 @@ def build(spec: ModelSpec) -> SymbolicModel:
         f"{spec.name}_controller_qp_step", functions["attitude_dynamics"], law, commit, functions["qp_step"], spec.n)
     functions["concurrent_step"] = concurrent.concurrent_step(f"{spec.name}_concurrent_step", functions["regressor"],
                                                               spec.n)
+    functions["sensor_sample"] = measurement.sensor_sample(f"{spec.name}_sensor_sample", spec.n)
     functions = tuple(functions[doc.name] for doc in FUNCTIONS)
     return SymbolicModel(spec, functions)
 

@@ -1,22 +1,24 @@
 /* The closed loop in C alone: plant step + estimator step + controller step of generated/<model>/, for a
- * scenario that Python has written into loop_data.h / loop_data.c (`runtime/engine.py`). The controller step
- * is LOOP_CONTROLLER of loop_data.h: controller_step (pseudoinverse) or controller_qp_step (bounded QP); both
- * take the same inputs and give the same outputs but for the size of their diagnostics (LOOP_CTL_DIAG).
+ * scenario that Python has written into loop_data.h / loop_data.c (`runtime/engine.py`). The controller step is
+ * LOOP_CONTROLLER of loop_data.h: controller_step (pseudoinverse) or controller_qp_step (bounded QP); both take
+ * the same inputs and give the same outputs but for the size of their diagnostics (LOOP_CTL_DIAG).
  *
  * The estimator is LOOP_ESTIMATOR: estimator_step (the information law on the reduced form) or concurrent_step
  * (concurrent learning or the gradient law on the derivative form; LOOP_CONCURRENT is 1).
  *
- * Step k, as runtime/simulation.py runs it: the sensors sample the state (noise-free: the state itself);
- * the information law screens and updates with the sample before the controller step (whose outlier verdict
- * it gives); the controller step commands the joints with the estimate of before this sample; the plant
- * advances by one RK4 step under that command; the concurrent step updates with the sample and the plant's
- * accelerations over the step (the information law's update is committed then too). Each row
- * written is (k, truth qb theta nu, h, L, h_control, then ddtheta, dnu, controller and estimator
- * diagnostics of step k; the final row has NaN there), through loop_output() (loop_host.c: binary on
- * stdout; loop_target.c: semihosting hex).
+ * Step k, as runtime/simulation.py runs it: the sensors sample the state (LOOP_NOISE 0: the state itself; 1: the
+ * generated sensor_sample on the sample's errors, which loop_input() reads from the file that Python wrote, the
+ * very errors the default engine draws); the information law screens and updates with the sample before the
+ * controller step (whose outlier verdict it gives: without a usable sample the controller holds); the controller
+ * step commands the joints with the estimate of before this sample; the plant advances by one RK4 step under
+ * that command; the concurrent step updates with the sample and the plant's accelerations over the step (the
+ * information law's update is committed then too). No sensor faults, so no other screening (runtime/engine.py
+ * refuses them). Each row written is (k, truth qb theta nu, the sample qb theta nu, h, L, h_control, then
+ * ddtheta, dnu, controller and estimator diagnostics of step k; the final row has NaN there), through
+ * loop_output() (loop_host.c: binary on stdout; loop_target.c: semihosting hex).
  *
- * An estimator update that fails (its normal matrix not positive definite: single precision) drops the
- * sample and keeps the estimate; its diagnostics row says so and the loop goes on.
+ * An estimator update that fails (its normal matrix not positive definite: single precision) drops the sample
+ * and keeps the estimate; its diagnostics row says so and the loop goes on.
  *
  * No heap: every buffer is static, sized from the header's SZ macros and loop_data.h. */
 #include <math.h>
@@ -29,11 +31,17 @@
 #define CONTROLLER FN(LOOP_CONTROLLER)
 #define ESTIMATOR FN(LOOP_ESTIMATOR)
 #define MAX2(a, b) ((a) > (b) ? (a) : (b))
-#define WORK_W MAX2(MAX2(FN(plant_step_SZ_W), CAT(ESTIMATOR, SZ_W)), CAT(CONTROLLER, SZ_W))
-#define WORK_IW MAX2(MAX2(FN(plant_step_SZ_IW), CAT(ESTIMATOR, SZ_IW)), CAT(CONTROLLER, SZ_IW))
+#define WORK_W MAX2(MAX2(MAX2(FN(plant_step_SZ_W), CAT(ESTIMATOR, SZ_W)), CAT(CONTROLLER, SZ_W)), \
+                    FN(sensor_sample_SZ_W))
+#define WORK_IW MAX2(MAX2(MAX2(FN(plant_step_SZ_IW), CAT(ESTIMATOR, SZ_IW)), CAT(CONTROLLER, SZ_IW)), \
+                     FN(sensor_sample_SZ_IW))
+#define S_QB (sample)
+#define S_THETA (sample + 7)
+#define S_NU (sample + 7 + LOOP_N)
 
 void loop_output(const casadi_real *row, int count);
 void loop_finish(int status);
+int loop_input(casadi_real *values, int count);     /* the next `count` sensor errors; how many were read */
 
 static casadi_real w[WORK_W + 1];
 static casadi_int iw[WORK_IW + 1];
@@ -44,6 +52,10 @@ static casadi_real ctl_state[LOOP_CTL_STATE], ctl_next[LOOP_CTL_STATE], ctl_diag
 static casadi_real h[10], h_control[10], h_next[10], h_control_next[10], L[3], L_next[3];
 static casadi_real A[6 * 13], b[6], Hbmo[3 * LOOP_N], task_b[3], bound[LOOP_N];   /* A, b: the rows used */
 static casadi_real ddtheta[LOOP_N], qb_next[7], theta_next[LOOP_N], nu_next[6 + LOOP_N], dnu[6 + LOOP_N];
+static casadi_real sample[13 + 2 * LOOP_N];
+#if LOOP_NOISE
+static casadi_real errors[LOOP_SENSOR_ERRORS], encoder[LOOP_N], encoder_next[LOOP_N];
+#endif
 static casadi_real row[LOOP_ROW];
 
 static void copy(casadi_real *to, const casadi_real *from, int count) {
@@ -68,26 +80,42 @@ static void estimator(casadi_real t, casadi_real usable) {
   const casadi_real *arg[CAT(ESTIMATOR, SZ_ARG)];
   casadi_real *res[CAT(ESTIMATOR, SZ_RES)];
 #if LOOP_CONCURRENT
-  arg[0] = est_state; arg[1] = &t; arg[2] = qb; arg[3] = theta; arg[4] = nu; arg[5] = dnu; arg[6] = &usable;
+  arg[0] = est_state; arg[1] = &t; arg[2] = S_QB; arg[3] = S_THETA; arg[4] = S_NU; arg[5] = dnu; arg[6] = &usable;
   arg[7] = loop_est_p;
   res[0] = est_next; res[1] = h_next; res[2] = h_control_next; res[3] = est_diag; res[4] = b; res[5] = A;
 #else
   (void)t;
-  arg[0] = est_state; arg[1] = qb; arg[2] = theta; arg[3] = nu; arg[4] = &usable; arg[5] = loop_est_p;
+  arg[0] = est_state; arg[1] = S_QB; arg[2] = S_THETA; arg[3] = S_NU; arg[4] = &usable; arg[5] = loop_est_p;
   res[0] = est_next; res[1] = h_next; res[2] = h_control_next; res[3] = L_next; res[4] = est_diag;
   res[5] = A; res[6] = b;
 #endif
   ESTIMATOR(arg, res, iw, w, 0);
 }
 
+/* The controller step on the sample; not `usable`, it holds (and ignores the sample's values). */
 static void controller(casadi_real t, casadi_real usable) {
   const casadi_real *arg[CAT(CONTROLLER, SZ_ARG)];
   casadi_real *res[CAT(CONTROLLER, SZ_RES)];
-  arg[0] = ctl_state; arg[1] = &t; arg[2] = qb; arg[3] = theta; arg[4] = nu; arg[5] = h_control;
+  arg[0] = ctl_state; arg[1] = &t; arg[2] = S_QB; arg[3] = S_THETA; arg[4] = S_NU; arg[5] = h_control;
   arg[6] = &usable; arg[7] = loop_ctl_p;
   res[0] = ctl_next; res[1] = ddtheta; res[2] = ctl_diag; res[3] = Hbmo; res[4] = task_b; res[5] = bound;
   CONTROLLER(arg, res, iw, w, 0);
   copy(ctl_state, ctl_next, LOOP_CTL_STATE);
+}
+
+/* The sensors' sample of the true state (qb, theta, nu) into `sample`. */
+static void measure(void) {
+#if LOOP_NOISE
+  const casadi_real *arg[FN(sensor_sample_SZ_ARG)];
+  casadi_real *res[FN(sensor_sample_SZ_RES)];
+  if (loop_input(errors, LOOP_SENSOR_ERRORS) != LOOP_SENSOR_ERRORS) loop_finish(3);   /* the errors ran out */
+  arg[0] = qb; arg[1] = theta; arg[2] = nu; arg[3] = errors; arg[4] = encoder; arg[5] = loop_sensor_p;
+  res[0] = sample; res[1] = encoder_next;
+  FN(sensor_sample)(arg, res, iw, w, 0);
+  copy(encoder, encoder_next, LOOP_N);
+#else
+  copy(S_QB, qb, 7); copy(S_THETA, theta, LOOP_N); copy(S_NU, nu, 6 + LOOP_N);
+#endif
 }
 
 static void plant(void) {
@@ -112,6 +140,9 @@ int main(void) {
   int at;
   copy(qb, loop_qb0, 7); copy(theta, loop_theta0, LOOP_N); copy(nu, loop_nu0, 6 + LOOP_N);
   copy(est_state, loop_est_state0, LOOP_EST_STATE); copy(ctl_state, loop_ctl_state0, LOOP_CTL_STATE);
+#if LOOP_NOISE
+  copy(encoder, loop_encoder0, LOOP_N);
+#endif
   for (at = 0; at < 3; ++at) L_next[at] = (casadi_real)NAN;   /* the derivative form has no L */
   estimator(0.0, 0.0);                     /* no sample: the outputs of the initial state */
   commit_estimator();
@@ -119,6 +150,8 @@ int main(void) {
     casadi_real t = (casadi_real)k * loop_dt, k_real = (casadi_real)k;
     at = put(0, &k_real, 1);
     at = put(at, qb, 7); at = put(at, theta, LOOP_N); at = put(at, nu, 6 + LOOP_N);
+    measure();
+    at = put(at, sample, 13 + 2 * LOOP_N);
     at = put(at, h, 10); at = put(at, L, 3); at = put(at, h_control, 10);
     if (k == LOOP_STEPS) {
       at = put_nan(at, LOOP_N + 6 + LOOP_N + LOOP_CTL_DIAG + LOOP_EST_DIAG);

@@ -32,3 +32,21 @@ void semihost_hex(const void *data, unsigned bytes) {
   text[n] = '\0';
   semihost_write(text);
 }
+
+int semihost_open(const char *path) {
+  static uint32_t block[3];
+  unsigned length = 0;
+  while (path[length] != '\0') ++length;
+  block[0] = (uint32_t)path;
+  block[1] = 1u;                       /* mode "rb" */
+  block[2] = length;
+  return (int)call(0x01u, block);      /* SYS_OPEN: a handle, or -1 */
+}
+
+unsigned semihost_read(int handle, void *data, unsigned bytes) {
+  static uint32_t block[3];
+  block[0] = (uint32_t)handle;
+  block[1] = (uint32_t)data;
+  block[2] = bytes;
+  return call(0x06u, block);           /* SYS_READ: the bytes NOT read (0: all of them) */
+}

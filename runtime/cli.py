@@ -69,8 +69,9 @@ def _parser() -> argparse.ArgumentParser:
     sim.add_argument("--engine", default="python", choices=("python", "c", "qemu-m7", "qemu-m4f"),
                      help="who runs the loop: python (default; it calls the generated steps), c (the whole loop "
                           "in C on this machine), qemu-m7 / qemu-m4f (cross-built, under QEMU: double on "
-                          "mps2-an500, float on mps2-an386; use a short duration). The C engines run noise-free "
-                          "scenarios without faults (the paper's runs among them)")
+                          "mps2-an500, float on mps2-an386; use a short duration). The C engines run scenarios "
+                          "with sensor noise (the same noise sequence as python) but without faults, the "
+                          "acceleration drive (the paper's runs among them)")
     sim.set_defaults(run=_simulate)
 
     rep = sub.add_parser("reproduce", help="run the paper's Section 5 set and write a report",

@@ -6,11 +6,14 @@ the run's Controller and GeneratedEstimator and takes their state and parameter 
 loop_data.h/.c, builds the loop (on the host against the very library the default engine loads), runs it
 and reads its rows back into the same SimulationResult, so `summary.json` is computed by the same code.
 
-What the loop covers today: noise-free sensors without faults, the acceleration drive, the information law
-on the reduced form or concurrent learning and the gradient law on the derivative form, the pseudoinverse
-priority and the generated bounded QP. The loop calls the steps the default engine calls (estimator_step or
-concurrent_step, controller_step or controller_qp_step, named in loop_data.h). Anything else (Clarabel among
-it: it is Python) is refused naming the key (ScenarioError).
+What the loop covers today: sensors with noise (any preset, tachometers or differenced encoders) but without
+faults, the acceleration drive, the information law on the reduced form or concurrent learning and the
+gradient law on the derivative form, the pseudoinverse priority and the generated bounded QP. The loop calls
+the steps the default engine calls (sensor_sample, estimator_step or concurrent_step, controller_step or
+controller_qp_step, named in loop_data.h); the sensor errors are drawn here by the default engine's
+SensorSuite, from the scenario's seed, and written to a file the loop reads a sample at a time, so both
+engines consume the same noise sequence. Anything else (Clarabel among it: it is Python) is refused naming the
+key (ScenarioError).
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ from runtime.library import COMPILE_FLAGS, compiler
 from runtime.model import Model
 from runtime.plant import momentum_about_com
 from runtime.scenario import Scenario, truth_parameters
+from runtime.sensors import REJECTION_REASONS, SensorSuite
 from runtime.simulation import SCALARS, EstimatorEnd, RawLog, SimulationResult, initial_velocity, make_result
 from spacecl.errors import LibraryError, ScenarioError, SimulationDiverged
 from spacecl.paths import EMBEDDED_DIR
@@ -47,12 +51,15 @@ def simulate_engine(model: Model, scenario: Scenario, engine: str) -> Simulation
     h_true = truth_parameters(scenario, model.h_true)
     nu0 = initial_velocity(model, scenario, h_true)
     qb0, theta0 = np.array([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0]), np.zeros(n)
+    sensors = SensorSuite(model, scenario.sensors, scenario.faults, dt, np.random.default_rng(scenario.seed),
+                          nu0[6:].copy())     # as the default engine makes it: the same draws
     controller = Controller(model, scenario.controller, qb0[3:7].copy(), dt)
-    estimator = _estimator(model, scenario, h_true)
+    estimator = _estimator(model, scenario, h_true, sensors)
     real = BOARDS[engine][1] if engine in BOARDS else "double"
     with tempfile.TemporaryDirectory(prefix="spacecl-loop-") as tmp:
         work = Path(tmp)
-        _write_data(work, model, real, steps, dt, h_true, qb0, theta0, nu0, controller, estimator)
+        encoder0 = _write_errors(work, sensors, steps, theta0, real)
+        _write_data(work, model, real, steps, dt, h_true, qb0, theta0, nu0, controller, estimator, sensors, encoder0)
         start = time.perf_counter()
         if engine == "c":
             rows = _run_host(work, model, controller, estimator)
@@ -60,28 +67,29 @@ def simulate_engine(model: Model, scenario: Scenario, engine: str) -> Simulation
             rows = _run_board(work, model, *BOARDS[engine])
         wall = time.perf_counter() - start
     log = _log(model, rows, steps, controller, estimator)
-    diagnostics = model.manifest["layouts"][_kind(estimator) + "_diagnostics"]
-    failed = next(f["offset"] for f in diagnostics if f["name"] == "failed")
-    failures = int(np.nansum(rows[:, -sum(f["size"] for f in diagnostics):][:, failed]))
+    failures = _count(rows, model, controller, estimator, "failed")
     if failures and real == "double":
         raise SimulationDiverged(f"{engine}: the estimator's update lost positive definiteness ({failures} updates)")
     P0, L0 = momentum_about_com(model, h_true, qb0, theta0, nu0)
-    end = EstimatorEnd(h_control=rows[-1, 1 + 13 + 2 * n + 13:][:10],
+    end = EstimatorEnd(h_control=rows[-1, 1 + 2 * (13 + 2 * n) + 13:][:10],
                        L=None if estimator.L is None else log.L[-1],
-                       projections=int(np.nansum(log.scalars[:, SCALARS.index("projected")])), residual_alarms=0)
-    result = make_result(model, scenario, h_true, log, steps + 1, qb0[3:7], wall, end, _no_rejections(), L0, P0)
+                       projections=_count(rows, model, controller, estimator, "projected",
+                                          "updated" if _kind(estimator) == "concurrent" else "accepted"),
+                       residual_alarms=_count(rows, model, controller, estimator, "alarm"))
+    rejected = dict.fromkeys(REJECTION_REASONS, 0)
+    rejected["outlier"] = _count(rows, model, controller, estimator, "outlier")
+    result = make_result(model, scenario, h_true, log, steps + 1, qb0[3:7], wall, end, rejected, L0, P0)
     result.summary["engine"] = engine
     result.summary["estimator_failures"] = failures     # dropped updates (single precision: expected)
     return result
 
 
-def _estimator(model: Model, scenario: Scenario, h_true: np.ndarray):
-    """The run's generated estimator, made as the default engine makes it (noise-free: no error covariance)."""
-    config, n = scenario.estimator, model.n
+def _estimator(model: Model, scenario: Scenario, h_true: np.ndarray, sensors: SensorSuite):
+    """The run's generated estimator, made as the default engine makes it (weighted by the sensors' covariance)."""
+    config = scenario.estimator
     h0, floor = config.initial * h_true, scenario.controller.inv_mass_floor
-    if config.form == "derivative":
-        return GeneratedConcurrent(model, config, None, h0, scenario.dt, floor)
-    return GeneratedEstimator(model, config, np.zeros((12 + 2 * n, 12 + 2 * n)), h0, scenario.dt, floor)
+    cls = GeneratedConcurrent if config.form == "derivative" else GeneratedEstimator
+    return cls(model, config, sensors.error_covariance(), h0, scenario.dt, floor, sensors.weight_covariance())
 
 
 def _kind(estimator) -> str:
@@ -91,8 +99,6 @@ def _kind(estimator) -> str:
 
 def _check_supported(scenario: Scenario) -> None:
     where = "--engine c/qemu"
-    if not scenario.sensors.noise_free:
-        raise ScenarioError(f"{where}: sensors: the C loop runs noise-free sensors only (preset = \"none\")")
     if scenario.faults != type(scenario.faults)():
         raise ScenarioError(f"{where}: faults: the C loop runs without faults")
     if scenario.drive != "acceleration":
@@ -113,7 +119,7 @@ def _layout(model: Model, controller: Controller, estimator) -> dict[str, int]:
     layouts, n, kind = model.manifest["layouts"], model.n, _kind(estimator)
     sizes = {name: sum(f["size"] for f in layouts[name]) for name in layouts}
     sizes["est_state"], sizes["est_diag"] = sizes[f"{kind}_state"], sizes[f"{kind}_diagnostics"]
-    sizes["row"] = 1 + 13 + 2 * n + 10 + 3 + 10 + n + 6 + n + sizes[controller.diagnostics] + sizes["est_diag"]
+    sizes["row"] = 1 + 2 * (13 + 2 * n) + 10 + 3 + 10 + n + 6 + n + sizes[controller.diagnostics] + sizes["est_diag"]
     return sizes
 
 
@@ -123,8 +129,19 @@ def _literal(value: float, real: str) -> str:
     return repr(float(value))
 
 
+def _write_errors(work: Path, sensors: SensorSuite, steps: int, theta0: np.ndarray, real: str) -> np.ndarray:
+    """The sensor errors of the run's steps + 1 samples, raw in the loop's precision, into loop_errors.bin (none
+    when the sensors report the state exactly); returns the encoder reading before the first sample (what
+    differenced rates need; zeros otherwise)."""
+    if sensors.exact:
+        return np.zeros(sensors.n)
+    errors = sensors.errors(steps + 1)
+    errors.astype(np.float32 if real == "float" else np.float64).tofile(work / "loop_errors.bin")
+    return sensors.initial_encoder(theta0) if sensors.differenced else np.zeros(sensors.n)
+
+
 def _write_data(work: Path, model: Model, real: str, steps: int, dt: float, h_true, qb0, theta0, nu0,
-                controller: Controller, estimator) -> None:
+                controller: Controller, estimator, sensors: SensorSuite, encoder0: np.ndarray) -> None:
     sizes, name, kind = _layout(model, controller, estimator), model.name, _kind(estimator)
     diag = {f["name"]: f["offset"] for f in model.manifest["layouts"][f"{kind}_diagnostics"]}
     header = ["#ifndef LOOP_DATA_H", "#define LOOP_DATA_H", f'#include "{name}.h"', f"#define LOOP_MODEL {name}",
@@ -135,14 +152,20 @@ def _write_data(work: Path, model: Model, real: str, steps: int, dt: float, h_tr
               f"#define LOOP_CTL_STATE {sizes['controller_state']}",
               f"#define LOOP_CTL_DIAG {sizes[controller.diagnostics]}",
               f"#define LOOP_EST_OUTLIER {diag.get('outlier', -1)}",
+              f"#define LOOP_NOISE {int(not sensors.exact)}", f"#define LOOP_SENSOR_ERRORS {sizes['sensor_errors']}",
               f"#define LOOP_ROW {sizes['row']}"]
     arrays = {"loop_h_true": h_true, "loop_qb0": qb0, "loop_theta0": theta0, "loop_nu0": nu0,
               "loop_est_state0": estimator._fn.inputs[0], "loop_est_p": estimator._fn.inputs[-1],
-              "loop_ctl_state0": controller._step.inputs[0], "loop_ctl_p": controller._step.inputs[7]}
-    header += ["extern const casadi_real loop_dt;"]
+              "loop_ctl_state0": controller._step.inputs[0], "loop_ctl_p": controller._step.inputs[7],
+              "loop_sensor_p": sensors.parameters, "loop_encoder0": encoder0}
+    header += ["extern const casadi_real loop_dt;", "extern const char loop_errors_path[];"]
     header += [f"extern const casadi_real {key}[{len(value)}];" for key, value in arrays.items()]
     (work / "loop_data.h").write_text("\n".join(header + ["#endif", ""]))
-    body = ['#include "loop_data.h"', f"const casadi_real loop_dt = {_literal(dt, real)};"]
+    path = str(work / "loop_errors.bin")
+    if '"' in path or "\\" in path:
+        raise LibraryError(f"the temporary folder {work} has a quote or a backslash in its name")
+    body = ['#include "loop_data.h"', f"const casadi_real loop_dt = {_literal(dt, real)};",
+            f'const char loop_errors_path[] = "{path}";']
     for key, value in arrays.items():
         body.append(f"const casadi_real {key}[{len(value)}] = {{{', '.join(_literal(v, real) for v in value)}}};")
     (work / "loop_data.c").write_text("\n".join(body + [""]))
@@ -199,17 +222,16 @@ def _log(model: Model, rows: np.ndarray, steps: int, controller: Controller, est
     est = layouts[_kind(estimator) + "_diagnostics"]
     log = RawLog(steps + 1, n)
     at = 1
-    for name, size in (("x", 13 + 2 * n), ("h", 10), ("L", 3), ("h_control", 10), ("ddtheta", n), ("dnu", 6 + n),
+    for name, size in (("x", 13 + 2 * n), ("meas", 13 + 2 * n), ("h", 10), ("L", 3), ("h_control", 10), ("ddtheta", n), ("dnu", 6 + n),
                        ("ctl", sum(f["size"] for f in ctl)), ("est", sum(f["size"] for f in est))):
         block = rows[:, at:at + size]
         at += size
-        if name in ("x", "h", "L", "ddtheta", "dnu"):
+        if name in ("x", "meas", "h", "L", "ddtheta", "dnu"):
             getattr(log, name)[:] = block
         elif name == "ctl":
             c = _fields(block, ctl)
         elif name == "est":
             e = _fields(block, est)
-    log.meas[:] = log.x                       # noise-free sensors report the state
     log.applied[:] = log.ddtheta              # no actuator faults
     zero = np.where(np.isnan(c["damped"]), np.nan, 0.0)      # NaN on the final row, as the default engine logs
     if _kind(estimator) == "concurrent":      # what GeneratedConcurrent's report gives the default engine's log
@@ -220,15 +242,17 @@ def _log(model: Model, rows: np.ndarray, steps: int, controller: Controller, est
                      "outlier_distance": np.full(steps + 1, np.nan),        # no outlier test on this form
                      "projected": np.where(np.isnan(c["damped"]), np.nan, e["projected"]),
                      "well_posed": np.where(updated, 1.0, np.nan)}
+        rejected = -1.0
     else:
         accepted = e["accepted"] > 0
+        rejected = np.where(e["outlier"] > 0, REJECTION_REASONS.index("outlier"), -1.0)
         log.d[accepted] = 1.0
         estimated = {"lambda_min": np.full(steps + 1, np.nan), "p_used": np.where(accepted, 0.0, np.nan),
                      "xi2": np.where(accepted, e["xi2"], np.nan), "outlier_distance": e["distance"],
                      "projected": e["projected"], "well_posed": np.where(accepted, e["well_posed"], np.nan)}
     values = {"sigma_min": c["sigma_min"], "damped": c["damped"], "hbo_indefinite": c["hbo_indefinite"],
               "qp_slack": c.get("qp_slack", zero), "qp_fallback": c.get("qp_fallback", zero), "qp_almost": zero,
-              "qp_bound_conflict": c.get("qp_bound_conflict", zero), "rejected": zero - 1.0, **estimated}
+              "qp_bound_conflict": c.get("qp_bound_conflict", zero), "rejected": zero + rejected, **estimated}
     for j, name in enumerate(SCALARS):
         if name in values:
             log.scalars[:, j] = values[name]
@@ -241,6 +265,10 @@ def _fields(block: np.ndarray, layout: list[dict]) -> dict[str, np.ndarray]:
             for f in layout}
 
 
-def _no_rejections() -> dict:
-    from runtime.sensors import REJECTION_REASONS
-    return dict.fromkeys(REJECTION_REASONS, 0)
+def _count(rows: np.ndarray, model: Model, controller: Controller, estimator, *names: str) -> int:
+    """Steps whose estimator diagnostics `names` are all set (0 when the step has no such field)."""
+    layout = model.manifest["layouts"][_kind(estimator) + "_diagnostics"]
+    fields = _fields(rows[:, -_layout(model, controller, estimator)["est_diag"]:], layout)
+    if any(name not in fields for name in names):
+        return 0
+    return int(np.sum(np.all([fields[name] > 0 for name in names], axis=0)))

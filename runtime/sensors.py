@@ -25,6 +25,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from codegen.layout import vector
 from runtime.scenario import Faults, Sensors
 
 NOISE_BLOCK = 1000       # samples whose noise is drawn at once (the same sequence as one draw per sample)
@@ -47,15 +48,6 @@ def quaternion_multiply(p, q) -> np.ndarray:
                      p0 * q2 + q0 * p2 + p3 * q1 - p1 * q3, p0 * q3 + q0 * p3 + p1 * q2 - p2 * q1])
 
 
-def rotation(quat) -> np.ndarray:
-    """R0 of a unit quaternion (MODEL.md): (eta^2 - eps.eps) E + 2 eps eps^T + 2 eta [eps x]."""
-    e0, e1, e2, e3 = quat
-    d = e0 * e0 - e1 * e1 - e2 * e2 - e3 * e3
-    return np.array([[d + 2 * e1 * e1, 2 * (e1 * e2 - e0 * e3), 2 * (e1 * e3 + e0 * e2)],
-                     [2 * (e1 * e2 + e0 * e3), d + 2 * e2 * e2, 2 * (e2 * e3 - e0 * e1)],
-                     [2 * (e1 * e3 - e0 * e2), 2 * (e2 * e3 + e0 * e1), d + 2 * e3 * e3]])
-
-
 def small_rotation(quat, phi) -> np.ndarray:
     """quat (x) (1, phi/2), normalized: quat turned by the small rotation phi of its own (base) frame."""
     turned = quaternion_multiply(quat, (1.0, 0.5 * phi[0], 0.5 * phi[1], 0.5 * phi[2]))
@@ -63,10 +55,13 @@ def small_rotation(quat, phi) -> np.ndarray:
 
 
 class SensorSuite:
-    """Per-run sensor state (gyro bias, Gauss-Markov velocity error, last encoder reading, faults)."""
+    """Per-run sensor state (gyro bias, Gauss-Markov velocity error, last encoder reading, faults). The sample of a
+    state and its errors is the model's generated `sensor_sample` (codegen/measurement.py), which the C loop runs
+    too; the errors are drawn here."""
 
-    def __init__(self, config: Sensors, faults: Faults, n: int, dt: float, rng: np.random.Generator,
+    def __init__(self, model, config: Sensors, faults: Faults, dt: float, rng: np.random.Generator,
                  initial_joint_rates: np.ndarray):
+        n = model.n
         self.config, self.faults, self.n, self.dt, self.rng = config, faults, n, dt, rng
         sigma = config.sigma
         self.s_att, self.s_gyro, self.s_enc = sigma("attitude"), sigma("gyro"), sigma("encoder")
@@ -79,10 +74,14 @@ class SensorSuite:
         self._previous_encoder = None
         self._initial_rates = np.asarray(initial_joint_rates, dtype=float)
         self._last: Sample | None = None
-        self._exact = config.noise_free and not self.differenced     # the sample is the state, nothing drawn
+        self.exact = config.noise_free and not self.differenced     # the sample is the state, nothing drawn
         self._faulty = bool(faults.dropout or faults.stale or faults.nan_at or faults.outlier_at)
-        self._table, self._row, self._blocks = np.empty((0, 19 + 2 * n)), 0, 0
+        self._table, self._row, self._blocks = np.empty((0, 12 + 2 * n)), 0, 0
         self._encoder_noise = None
+        self._fn = model.workspace().sensor_sample
+        self.parameters = vector(model.manifest["layouts"]["sensor_parameters"], {
+            "dt": dt, "attitude_noise": float(self.s_att > 0), "differenced": float(self.differenced)})
+        self._fn.inputs[5][:] = self.parameters
 
     def error_covariance(self) -> np.ndarray:
         """Covariance (12 + 2n square) of one sample's error e = (dr0, dphi, dtheta, dv_b, dw_b, ddtheta).
@@ -137,39 +136,52 @@ class SensorSuite:
         self._last = Sample(t, out[0:7], out[7:7 + n], out[7 + n:])
         return self._last
 
+    def errors(self, count: int) -> np.ndarray:
+        """The errors of the next `count` samples (rows laid out as manifest.layouts.sensor_errors), the ones measure()
+        would use: what the C loop is given so that both engines consume the same noise sequence."""
+        parts = []
+        while count > 0:
+            if self._row == len(self._table):
+                self._refill()
+            take = min(count, len(self._table) - self._row)
+            parts.append(self._table[self._row:self._row + take])
+            self._row, count = self._row + take, count - take
+        return np.concatenate(parts) if parts else np.empty((0, 12 + 2 * self.n))
+
+    def initial_encoder(self, theta: np.ndarray) -> np.ndarray:
+        """The encoder reading before the first sample (the joints moved at the capture rates), which differenced
+        rates need; call it after the first sample's errors are drawn (its noise is drawn with them)."""
+        return theta - self.dt * self._initial_rates + self._encoder_noise
+
     def _noisy(self, qb, theta, nu, out: np.ndarray) -> None:
-        """The measured (qb, theta, nu) of the true state into out, with the next sample's errors (`_refill`)."""
+        """The measured (qb, theta, nu) of the true state into out: the generated sensor_sample on the next sample's
+        errors (`_refill`)."""
         n = self.n
-        out[0:7], out[7:7 + n], out[7 + n:] = qb, theta, nu
-        if self._exact:     # noise-free sensors report the state to the last bit
+        if self.exact:     # noise-free sensors report the state to the last bit
+            out[0:7], out[7:7 + n], out[7 + n:] = qb, theta, nu
             return
         if self._row == len(self._table):
             self._refill()
-        errors = self._table[self._row]
+        fn = self._fn
+        qb_in, theta_in, nu_in, errors_in, encoder_in, _ = fn.inputs
+        qb_in[:], theta_in[:], nu_in[:] = qb, theta, nu
+        errors_in[:] = self._table[self._row]
         self._row += 1
-        out += errors[:13 + 2 * n]          # r0, theta, v_b and the tachometer; -0.0 elsewhere
-        quat = qb[3:7].tolist()             # plain floats: numpy's per-call cost dominates 4-vectors
-        R, omega_error = rotation(quat), errors[16 + 2 * n:]
-        if self.s_att:
-            quat_m = small_rotation(quat, errors[13 + 2 * n:16 + 2 * n].tolist())
-            out[10 + n:13 + n] = rotation(quat_m.tolist()) @ (R.T @ nu[3:6] + omega_error)
-            out[3:7] = quat_m
-        else:   # the quaternion exact
-            out[10 + n:13 + n] = nu[3:6] + R @ omega_error
         if self.differenced:
-            theta_m = out[7:7 + n]
-            if self._previous_encoder is None:   # the joints moved at the capture rates before the first sample
-                self._previous_encoder = theta - self.dt * self._initial_rates + self._encoder_noise
-            out[13 + n:] = (theta_m - self._previous_encoder) / self.dt
-            self._previous_encoder = theta_m.copy()
+            if self._previous_encoder is None:
+                self._previous_encoder = self.initial_encoder(theta)
+            encoder_in[:] = self._previous_encoder
+        fn.call_unchecked()
+        sample, encoder_next = fn.outputs
+        out[:] = sample
+        if self.differenced:
+            self._previous_encoder = encoder_next.copy()
 
     def _refill(self) -> None:
-        """The errors of the next NOISE_BLOCK samples that do not depend on the state, one row per sample: the additive
-        ones laid out as a sample (r0, theta, v_b, the tachometer's rates; -0.0 in the other channels, which adds
-        nothing to any value, -0.0 included), then the star tracker's small rotation phi (3) and the gyro's error
-        b_g + n_g (3). One standard-normal row of 12 + 2n per sample (r0, dphi, theta, rates, gyro, Gauss-Markov) in
-        the order of one draw per sample; with differenced encoders the reading before the first sample (n) follows
-        the first sample's row."""
+        """The errors of the next NOISE_BLOCK samples, one row per sample laid out as manifest.layouts.sensor_errors
+        (the Gauss-Markov recursion and the gyro bias applied). One standard-normal row of 12 + 2n per sample (r0,
+        dphi, theta, rates, gyro, Gauss-Markov) in the order of one draw per sample; with differenced encoders the
+        reading before the first sample (n) follows the first sample's row."""
         n, size = self.n, NOISE_BLOCK
         width = 12 + 2 * n
         extra = n if self.differenced and self._blocks == 0 else 0
@@ -178,20 +190,20 @@ class SensorSuite:
             self._encoder_noise = self.s_enc * flat[width:width + n]
             flat = np.concatenate([flat[:width], flat[width + n:]])
         w = flat.reshape(size, width)
-        table = np.full((size, 19 + 2 * n), -0.0)
+        table = np.zeros((size, width))
         table[:, 0:3] = self.s_pos * w[:, 0:3]
-        table[:, 7:7 + n] = self.s_enc * w[:, 6:6 + n]
-        if not self.differenced:
-            table[:, 13 + n:13 + 2 * n] = self.s_rate * w[:, 6 + n:6 + 2 * n]
+        table[:, 3:6] = self.s_att * w[:, 3:6]
+        table[:, 6:6 + n] = self.s_enc * w[:, 6:6 + n]
         phi, gain, velocity = self._phi, self._gm_gain, self._velocity_error.tolist()
         errors = []
         for drive in w[:, 9 + 2 * n:].tolist():   # Gauss-Markov: this sample's error, then the update
             errors.append(velocity)
             velocity = [phi * v + gain * d for v, d in zip(velocity, drive)]
         self._velocity_error = np.array(velocity)
-        table[:, 7 + n:10 + n] = errors
-        table[:, 13 + 2 * n:16 + 2 * n] = self.s_att * w[:, 3:6]
-        table[:, 16 + 2 * n:] = self.gyro_bias + self.s_gyro * w[:, 6 + 2 * n:9 + 2 * n]
+        table[:, 6 + n:9 + n] = errors
+        table[:, 9 + n:12 + n] = self.gyro_bias + self.s_gyro * w[:, 6 + 2 * n:9 + 2 * n]
+        if not self.differenced:
+            table[:, 12 + n:] = self.s_rate * w[:, 6 + n:6 + 2 * n]
         self._table, self._row, self._blocks = table, 0, self._blocks + 1
 
     def _outlier(self, out: np.ndarray) -> None:

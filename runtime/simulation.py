@@ -100,7 +100,7 @@ def simulate(model: Model, scenario: Scenario, progress: bool = False) -> Simula
     h_true = truth_parameters(scenario, model.h_true)
     rng = np.random.default_rng(scenario.seed)
     plant = Plant(model, h_true, dt, scenario.drive, nu0=initial_velocity(model, scenario, h_true))
-    sensors = SensorSuite(scenario.sensors, scenario.faults, n, dt, rng, plant.nu[6:].copy())
+    sensors = SensorSuite(model, scenario.sensors, scenario.faults, dt, rng, plant.nu[6:].copy())
     controller = Controller(model, scenario.controller, plant.qb[3:7].copy(), dt)
     estimator = make_estimator(model, scenario.estimator, sensors.error_covariance(),
                                scenario.estimator.initial * h_true, dt, scenario.controller.inv_mass_floor,

@@ -190,6 +190,26 @@ def test_without_samples_the_command_is_held_then_the_joints_brake(paper_model):
     assert np.abs(rates).max() < 1e-12        # braked to rest
 
 
+@pytest.mark.parametrize("prioritization", ["pinv", "qp"])
+def test_a_non_finite_command_is_not_issued_the_step_holds(paper_model, prioritization):
+    """An estimate the arithmetic cannot carry (NaN here; single precision's overflow on the boards) makes the
+    law's command NaN: the step holds the last command instead, as without a usable sample, and says so."""
+    model = paper_model
+    qb, theta, nu = at_rest_momentum_state(model, 68)
+    ctl = controller(model, prioritization=prioritization)
+    last = ctl.step(0.0, sample(qb, theta, nu), model.h_true).ddtheta
+    broken = model.h_true.copy()
+    broken[4] = np.nan
+    fn = ctl._step
+    cmd = ctl.step(DT, sample(qb, theta, nu, DT), broken)
+    diag = dict(zip([f["name"] for f in model.manifest["layouts"][ctl.diagnostics]], fn.outputs[2].tolist()))
+    np.testing.assert_array_equal(cmd.ddtheta, last)
+    assert diag["non_finite"] == 1.0 and diag["holding"] == 1.0
+    cmd = ctl.step(2 * DT, sample(qb, theta, nu, 2 * DT), model.h_true)
+    diag = dict(zip([f["name"] for f in model.manifest["layouts"][ctl.diagnostics]], fn.outputs[2].tolist()))
+    assert np.isfinite(cmd.ddtheta).all() and diag["non_finite"] == 0.0 and diag["holding"] == 0.0
+
+
 class _Recorder(Controller):
     """The generated controller, remembering every step's inputs and command."""
 

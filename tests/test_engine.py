@@ -1,5 +1,6 @@
 """The C engines (runtime/engine.py, embedded/loop.c): the closed loop in C alone gives what the default engine
-gives, on the host and under QEMU; what it does not cover is refused by name."""
+gives, on the host and under QEMU, noise-free and with sensor noise (both consume the same noise sequence);
+what it does not cover is refused by name."""
 
 from __future__ import annotations
 
@@ -59,6 +60,31 @@ def test_the_host_loop_runs_the_concurrent_step_as_the_default_engine_does(paper
         assert ours.summary[key] == theirs.summary[key], key
 
 
+NOISY_RUNS = {"nominal": Scenario().replace(duration=3.0),
+              "high, differenced encoders": Scenario().replace(duration=3.0, sensors={
+                  "preset": "high", "joint_rate_source": "encoders"}),
+              "noise-free, differenced encoders": NOISE_FREE.replace(sensors={"joint_rate_source": "encoders"}),
+              "concurrent, nominal": PAPER.replace(duration=2.0, sensors={"preset": "nominal"},
+                                                   estimator={"accelerations": "differenced"}),
+              "qp, low": QP.replace(sensors={"preset": "low"})}
+NOT_LOGGED = ("regressor_residual", "controller_us", "estimator_us", "plant_us")   # the loop keeps no rows, no clock
+
+
+@pytest.mark.parametrize("run", sorted(NOISY_RUNS))
+def test_with_sensor_noise_the_host_loop_gives_what_the_default_engine_gives(paper_model, run):
+    """The same errors (drawn once, from the scenario's seed), the same generated sensor_sample: every logged
+    channel equal to the last bit, the measured samples, outlier verdicts and alarms included."""
+    scenario = NOISY_RUNS[run]
+    ours, theirs = simulate_engine(paper_model, scenario, "c"), simulate(paper_model, scenario)
+    assert np.abs(theirs.series["measured_theta"] - theirs.series["theta"]).max() > 0 or run.startswith("noise-free")
+    for name in theirs.series:
+        if name not in NOT_LOGGED:
+            assert np.array_equal(ours.series[name], theirs.series[name], equal_nan=True), name
+    for key in ("h_final", "t_converge", "samples_rejected_by_reason", "residual_alarms", "projections",
+                "L_estimate", "P_estimate", *ATTITUDE):
+        assert ours.summary[key] == theirs.summary[key], key
+
+
 def test_the_host_loop_runs_the_generated_qp_as_the_default_engine_does(paper_model):
     """prioritization = "qp": the loop calls controller_qp_step, as the default engine does (qp_solver "generated")."""
     ours, theirs = simulate_engine(paper_model, QP, "c"), simulate(paper_model, QP)
@@ -73,28 +99,32 @@ def test_the_host_loop_runs_the_generated_qp_as_the_default_engine_does(paper_mo
 
 
 def test_the_m7_board_in_double_computes_what_the_host_computes(paper_model):
-    """The board's loop is the host's to the last bit: the generated double C uses its own sin and cos
-    (codegen/portable_trig.c) instead of newlib's and glibc's, which differ by an ulp on some arguments (an ulp
-    that the information law's first samples, condition numbers up to 1e8, amplified to 1e-3 in h)."""
+    """The board's loop is the host's to the last bit, with sensor noise (the errors read from the host's file by
+    semihosting): the generated double C uses its own sin and cos (codegen/portable_trig.c) instead of newlib's and
+    glibc's, which differ by an ulp on some arguments (an ulp that the information law's first samples, condition
+    numbers up to 1e8, amplified to 1e-3 in h)."""
     require_cross_tools()
-    short = NOISE_FREE.replace(duration=0.3)
+    short = NOISY_RUNS["high, differenced encoders"].replace(duration=0.3)
     board, host = simulate_engine(paper_model, short, "qemu-m7"), simulate_engine(paper_model, short, "c")
-    for name in ("qb", "theta", "dtheta", "h", "L_estimate", "ddtheta_cmd", "dw_b", "sigma_min"):
+    for name in ("qb", "theta", "dtheta", "measured_qb", "measured_nu", "h", "L_estimate", "ddtheta_cmd", "dw_b",
+                 "sigma_min"):
         assert np.array_equal(board.series[name], host.series[name], equal_nan=True), name
 
 
-def test_the_m4f_board_in_float_stays_finite_and_bounded(paper_model):
-    """Single precision: the estimator's normal equations lose their digits (docs/embedded.md); the loop must
-    still run, finite, with the controller's consistent estimate keeping the base near its attitude."""
+@pytest.mark.parametrize("preset", ["none", "nominal"])
+def test_the_m4f_board_in_float_stays_finite_and_bounded(paper_model, preset):
+    """Single precision: the estimator's normal equations lose their digits (docs/embedded.md; with noise its
+    estimate leaves the float range of a sane command within 0.1 s); the loop must still run, finite, the
+    controller holding where its command is not finite, the base near its attitude."""
     require_cross_tools()
-    result = simulate_engine(paper_model, NOISE_FREE.replace(duration=0.3), "qemu-m4f")
+    result = simulate_engine(paper_model, NOISE_FREE.replace(duration=0.3, sensors={"preset": preset}), "qemu-m4f")
     for name in ("h", "qb", "theta", "dtheta"):
         assert np.isfinite(result.series[name]).all(), name
     assert result.summary["base_attitude_max_deg"] < 1.0
 
 
 @pytest.mark.parametrize("change, key", [
-    ({"sensors": {"preset": "nominal"}}, "sensors"), ({"faults": {"nan_at": [1.0]}}, "faults"),
+    ({"faults": {"nan_at": [1.0]}}, "faults"), ({"drive": "torque"}, "drive"),
     ({"estimator": {"form": "momentum"}}, "estimator"), ({"controller": {"prioritization": "qp", "qp_solver": "clarabel"}}, "qp_solver"),
 ])
 def test_what_the_loop_does_not_cover_is_refused_by_name(paper_model, change, key):

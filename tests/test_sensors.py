@@ -6,9 +6,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from codegen.layout import vector
 from runtime import sensors
 from runtime.scenario import SENSOR_PRESETS, Faults, Sensors
-from runtime.sensors import Sample, SensorSuite, quaternion_multiply, rotation, screen, small_rotation
+from runtime.sensors import Sample, SensorSuite, quaternion_multiply, screen, small_rotation
+from tests.reference.sensors import rotation, sample as oracle_sample
 
 N, DT = 6, 0.01
 SAMPLES = 20000
@@ -39,21 +41,21 @@ def test_presets_are_the_issues_table():
     assert Sensors(preset="none").noise_free
 
 
-def test_noise_free_sensors_report_the_state():
+def test_noise_free_sensors_report_the_state(paper_model):
     rng = np.random.default_rng(1)
     qb, theta, nu = state(rng)
-    sample = SensorSuite(Sensors(preset="none"), Faults(), N, DT, rng, nu[6:]).measure(0.0, qb, theta, nu)
+    sample = SensorSuite(paper_model, Sensors(preset="none"), Faults(), DT, rng, nu[6:]).measure(0.0, qb, theta, nu)
     np.testing.assert_array_equal(np.concatenate([sample.qb, sample.theta, sample.nu]),
                                   np.concatenate([qb, theta, nu]))        # to the last bit: the paper's runs
 
 
 @pytest.mark.parametrize("source", ["tachometer", "encoders"])
-def test_error_covariance_is_the_empirical_one(source):
+def test_error_covariance_is_the_empirical_one(paper_model, source):
     """Sampling a fixed state many times: the covariance of e equals error_covariance() (per entry, relative
     to the diagonal), the gyro bias excepted (one draw per run: it shows as a constant offset)."""
     rng = np.random.default_rng(2)
     qb, theta, nu = state(rng)
-    suite = SensorSuite(Sensors(preset="high", joint_rate_source=source, base_velocity_tau=1e-3), Faults(), N, DT,
+    suite = SensorSuite(paper_model, Sensors(preset="high", joint_rate_source=source, base_velocity_tau=1e-3), Faults(), DT,
                         rng, np.zeros(N))
     e = np.array([errors(suite.measure(k * DT, qb, theta, nu), qb, theta, nu) for k in range(SAMPLES)])
     gyro = slice(9 + N, 12 + N)
@@ -68,12 +70,12 @@ def test_error_covariance_is_the_empirical_one(source):
         assert expected[6, 12 + N] == pytest.approx(suite.s_enc ** 2 / DT)
 
 
-def test_base_velocity_error_is_gauss_markov():
+def test_base_velocity_error_is_gauss_markov(paper_model):
     """Stationary sigma and lag-k correlation exp(-k dt / tau)."""
     rng = np.random.default_rng(3)
     qb, theta, nu = state(rng)
     tau = 0.2
-    suite = SensorSuite(Sensors(preset="nominal", base_velocity_tau=tau), Faults(), N, DT, rng, np.zeros(N))
+    suite = SensorSuite(paper_model, Sensors(preset="nominal", base_velocity_tau=tau), Faults(), DT, rng, np.zeros(N))
     v = np.array([suite.measure(k * DT, qb, theta, nu).nu[0] - nu[0] for k in range(4 * SAMPLES)])
     assert v.std() == pytest.approx(3e-4, rel=0.1)
     lag = 10
@@ -81,29 +83,63 @@ def test_base_velocity_error_is_gauss_markov():
     assert correlation == pytest.approx(np.exp(-lag * DT / tau), abs=0.05)
 
 
-def test_differenced_encoders_are_the_difference_of_the_readings():
+def test_differenced_encoders_are_the_difference_of_the_readings(paper_model):
     rng = np.random.default_rng(4)
     qb, theta, nu = state(rng)
-    suite = SensorSuite(Sensors(preset="nominal", joint_rate_source="encoders"), Faults(), N, DT, rng, nu[6:])
+    suite = SensorSuite(paper_model, Sensors(preset="nominal", joint_rate_source="encoders"), Faults(), DT, rng, nu[6:])
     first = suite.measure(0.0, qb, theta, nu)
     second = suite.measure(DT, qb, theta + DT * nu[6:], nu)
     np.testing.assert_allclose(second.nu[6:], (second.theta - first.theta) / DT, rtol=1e-12)
 
 
-def test_attitude_noise_is_a_small_rotation_of_the_base_frame():
+def _generated_sample(model, qb, theta, nu, errors, encoder, p):
+    fn = model.workspace().sensor_sample
+    sample, encoder_next = fn(qb, theta, nu, errors, encoder, p)
+    return sample, encoder_next
+
+
+def _sensor_parameters(model, attitude_noise: bool, differenced: bool) -> np.ndarray:
+    return vector(model.manifest["layouts"]["sensor_parameters"], {
+        "dt": DT, "attitude_noise": float(attitude_noise), "differenced": float(differenced)})
+
+
+@pytest.mark.parametrize("attitude_noise", [True, False])
+@pytest.mark.parametrize("differenced", [True, False])
+def test_the_generated_sample_is_the_oracles(paper_model, attitude_noise, differenced):
+    """sensor_sample (codegen/measurement.py, the C that both engines run) equals the numpy measurement of
+    tests/reference/sensors.py on random states and errors of every size, each option."""
+    rng = np.random.default_rng(11)
+    p = _sensor_parameters(paper_model, attitude_noise, differenced)
+    for scale in (1e-6, 1e-3, 0.3):
+        qb, theta, nu = state(rng)
+        errors, encoder = scale * rng.normal(size=12 + 2 * N), theta + rng.normal(scale=0.01, size=N)
+        got, reading = _generated_sample(paper_model, qb, theta, nu, errors, encoder, p)
+        want, want_reading = oracle_sample(qb, theta, nu, errors, encoder, DT, attitude_noise, differenced)
+        np.testing.assert_allclose(got, want, rtol=1e-14, atol=1e-15)
+        np.testing.assert_array_equal(reading, want_reading)
+
+
+def test_attitude_noise_is_a_small_rotation_of_the_base_frame(paper_model):
+    """q_m = q (x) (1, dphi/2): R(q_m) = R(q) (E + [dphi x]) to second order; the gyro's base-frame reading is kept,
+    so the measured inertial rate turns with the measured frame."""
     quat = np.array([0.8, 0.2, -0.4, 0.4]) / np.linalg.norm([0.8, 0.2, -0.4, 0.4])
     phi = np.array([1e-4, -2e-4, 3e-4])
-    turned = rotation(small_rotation(quat, phi))
+    qb, theta, nu = np.r_[0.0, 0.0, 0.0, quat], np.zeros(N), np.r_[0.0, 0.0, 0.0, 0.1, -0.2, 0.3, np.zeros(N)]
+    errors = np.zeros(12 + 2 * N)
+    errors[3:6] = phi
+    sample, _ = _generated_sample(paper_model, qb, theta, nu, errors, theta, _sensor_parameters(paper_model, True, False))
     skew = np.array([[0, -phi[2], phi[1]], [phi[2], 0, -phi[0]], [-phi[1], phi[0], 0]])
+    turned = rotation(sample[3:7])
     np.testing.assert_allclose(turned, rotation(quat) @ (np.eye(3) + skew), atol=1e-7)   # second order: ~1e-7
+    np.testing.assert_allclose(sample[10 + N:13 + N], turned @ rotation(quat).T @ nu[3:6], rtol=1e-14)
 
 
-def test_faults_dropout_stale_nan_outlier():
+def test_faults_dropout_stale_nan_outlier(paper_model):
     rng = np.random.default_rng(5)
     qb, theta, nu = state(rng)
     faults = Faults(nan_at=(0.05,), stale=((0.10, 0.13),), dropout=((0.20, 0.22),), outlier_at=(0.30,),
                     outlier_size=0.5)
-    suite = SensorSuite(Sensors(preset="none"), faults, N, DT, rng, nu[6:])
+    suite = SensorSuite(paper_model, Sensors(preset="none"), faults, DT, rng, nu[6:])
     out = {round(k * DT, 2): suite.measure(k * DT, qb, theta, nu) for k in range(35)}
     assert np.isnan(out[0.05].qb).all() and np.isfinite(out[0.06].qb).all()
     assert out[0.10] is out[0.09] and out[0.12] is out[0.09] and out[0.13] is not out[0.09]
@@ -128,26 +164,26 @@ def test_screen_names_the_reason():
     assert screen(frozen, good, True) == "stale" and screen(frozen, good, False) is None   # noise-free: legal
 
 
-def test_a_fault_does_not_shift_the_noise_sequence():
+def test_a_fault_does_not_shift_the_noise_sequence(paper_model):
     """The noise is drawn every step, so the samples after a dropout equal those of a run without it."""
     rng_a, rng_b = np.random.default_rng(6), np.random.default_rng(6)
     qb, theta, nu = state(np.random.default_rng(7))
-    a = SensorSuite(Sensors(), Faults(dropout=((0.02, 0.05),)), N, DT, rng_a, nu[6:])
-    b = SensorSuite(Sensors(), Faults(), N, DT, rng_b, nu[6:])
+    a = SensorSuite(paper_model, Sensors(), Faults(dropout=((0.02, 0.05),)), DT, rng_a, nu[6:])
+    b = SensorSuite(paper_model, Sensors(), Faults(), DT, rng_b, nu[6:])
     for k in range(8):
         sa, sb = a.measure(k * DT, qb, theta, nu), b.measure(k * DT, qb, theta, nu)
     np.testing.assert_array_equal(sa.nu, sb.nu)
 
 
 @pytest.mark.parametrize("source", ["tachometer", "encoders"])
-def test_the_noise_drawn_in_blocks_is_that_of_one_draw_per_sample(monkeypatch, source):
+def test_the_noise_drawn_in_blocks_is_that_of_one_draw_per_sample(paper_model, monkeypatch, source):
     """Samples along a moving state equal, to the last bit, those drawn one sample at a time (NOISE_BLOCK = 1: one
     row per sample, the reading before the first sample right after the first row), across block boundaries."""
     qb, theta, nu = state(np.random.default_rng(8))
     runs, count = [], 2 * sensors.NOISE_BLOCK + 3
     for block in (1, 7, sensors.NOISE_BLOCK):
         monkeypatch.setattr(sensors, "NOISE_BLOCK", block)
-        suite = SensorSuite(Sensors(preset="high", joint_rate_source=source), Faults(), N, DT,
+        suite = SensorSuite(paper_model, Sensors(preset="high", joint_rate_source=source), Faults(), DT,
                             np.random.default_rng(9), nu[6:])
         rows = np.empty((count, 13 + 2 * N))
         for k in range(count):
@@ -157,12 +193,12 @@ def test_the_noise_drawn_in_blocks_is_that_of_one_draw_per_sample(monkeypatch, s
     np.testing.assert_array_equal(runs[2], runs[0])
 
 
-def test_the_sample_is_written_into_the_row_it_is_given():
+def test_the_sample_is_written_into_the_row_it_is_given(paper_model):
     """measure(..., out): out holds the sample (qb, theta, nu) and the sample's arrays are views of it; a dropout
     leaves NaN and returns None; a stale sample repeats the last one in the new row."""
     rng = np.random.default_rng(10)
     qb, theta, nu = state(rng)
-    suite = SensorSuite(Sensors(), Faults(stale=((0.02, 0.03),), dropout=((0.03, 0.04),)), N, DT, rng, nu[6:])
+    suite = SensorSuite(paper_model, Sensors(), Faults(stale=((0.02, 0.03),), dropout=((0.03, 0.04),)), DT, rng, nu[6:])
     rows = np.zeros((4, 13 + 2 * N))
     samples = [suite.measure(k * DT, qb, theta, nu, out=rows[k]) for k in range(4)]
     first = samples[0]

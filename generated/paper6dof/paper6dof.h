@@ -418,6 +418,24 @@ int paper6dof_concurrent_step_work_bytes(casadi_int *sz_arg, casadi_int* sz_res,
 #define paper6dof_concurrent_step_SZ_RES 17
 #define paper6dof_concurrent_step_SZ_IW 0
 #define paper6dof_concurrent_step_SZ_W 7257
+int paper6dof_sensor_sample(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
+int paper6dof_sensor_sample_checkout(void);
+void paper6dof_sensor_sample_release(int mem);
+void paper6dof_sensor_sample_incref(void);
+void paper6dof_sensor_sample_decref(void);
+casadi_int paper6dof_sensor_sample_n_in(void);
+casadi_int paper6dof_sensor_sample_n_out(void);
+casadi_real paper6dof_sensor_sample_default_in(casadi_int i);
+const char* paper6dof_sensor_sample_name_in(casadi_int i);
+const char* paper6dof_sensor_sample_name_out(casadi_int i);
+const casadi_int* paper6dof_sensor_sample_sparsity_in(casadi_int i);
+const casadi_int* paper6dof_sensor_sample_sparsity_out(casadi_int i);
+int paper6dof_sensor_sample_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+int paper6dof_sensor_sample_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+#define paper6dof_sensor_sample_SZ_ARG 6
+#define paper6dof_sensor_sample_SZ_RES 2
+#define paper6dof_sensor_sample_SZ_IW 0
+#define paper6dof_sensor_sample_SZ_W 0
 void paper6dof__casadi_version(int* major, int* minor, int* patch);
 int paper6dof__casadi_int_size(void);
 int paper6dof__casadi_real_size(void);

@@ -65,6 +65,7 @@ extern "C" {
 #define casadi_f31 CASADI_PREFIX(f31)
 #define casadi_f32 CASADI_PREFIX(f32)
 #define casadi_f33 CASADI_PREFIX(f33)
+#define casadi_f34 CASADI_PREFIX(f34)
 #define casadi_f4 CASADI_PREFIX(f4)
 #define casadi_f5 CASADI_PREFIX(f5)
 #define casadi_f6 CASADI_PREFIX(f6)
@@ -94,6 +95,9 @@ extern "C" {
 #define casadi_s22 CASADI_PREFIX(s22)
 #define casadi_s23 CASADI_PREFIX(s23)
 #define casadi_s24 CASADI_PREFIX(s24)
+#define casadi_s25 CASADI_PREFIX(s25)
+#define casadi_s26 CASADI_PREFIX(s26)
+#define casadi_s27 CASADI_PREFIX(s27)
 #define casadi_s3 CASADI_PREFIX(s3)
 #define casadi_s4 CASADI_PREFIX(s4)
 #define casadi_s5 CASADI_PREFIX(s5)
@@ -226,14 +230,17 @@ static const casadi_int casadi_s13[3] = {3, 6, 1};
 static const casadi_int casadi_s14[3] = {1, 1, 1};
 static const casadi_int casadi_s15[3] = {21, 1, 1};
 static const casadi_int casadi_s16[3] = {38, 1, 1};
-static const casadi_int casadi_s17[3] = {4, 1, 1};
+static const casadi_int casadi_s17[3] = {5, 1, 1};
 static const casadi_int casadi_s18[3] = {225, 1, 1};
 static const casadi_int casadi_s19[3] = {95, 1, 1};
 static const casadi_int casadi_s20[3] = {8, 1, 1};
 static const casadi_int casadi_s21[3] = {3, 13, 1};
-static const casadi_int casadi_s22[3] = {2640, 1, 1};
-static const casadi_int casadi_s23[3] = {16, 1, 1};
-static const casadi_int casadi_s24[3] = {40, 1, 1};
+static const casadi_int casadi_s22[3] = {9, 1, 1};
+static const casadi_int casadi_s23[3] = {2640, 1, 1};
+static const casadi_int casadi_s24[3] = {16, 1, 1};
+static const casadi_int casadi_s25[3] = {40, 1, 1};
+static const casadi_int casadi_s26[3] = {24, 1, 1};
+static const casadi_int casadi_s27[3] = {25, 1, 1};
 
 static const casadi_real casadi_zeros[2640] = 
   {0.f};
@@ -43216,12 +43223,12 @@ static int casadi_f16(const casadi_real** arg, casadi_real** res, casadi_int* iw
   return 0;
 }
 
-/* paper6dof_controller_step:(controller_state[21],t,qb[7],theta[6],nu[12],h_hat[10],usable,controller_p[38])->(controller_state_next[21],ddtheta[6],controller_diagnostics[4],Hbmo[3x6],b[3],bound[6]) */
+/* paper6dof_controller_step:(controller_state[21],t,qb[7],theta[6],nu[12],h_hat[10],usable,controller_p[38])->(controller_state_next[21],ddtheta[6],controller_diagnostics[5],Hbmo[3x6],b[3],bound[6]) */
 static int casadi_f14(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_int i;
   casadi_real **res1=res+6, *rr, w01, *w03=w+151, *w04=w+158, *w05=w+164, w06, w08, *w09=w+174, *w10=w+183, *w11=w+201, *w12=w+204;
-  casadi_real *w13=w+210, *w14=w+213, w15, w16, *w17=w+219, w18, w19;
+  casadi_real *w13=w+210, *w14=w+213, w15, w16, w17, w18, w19, w20, *w21=w+219;
   const casadi_real **arg1=arg+8, *cs, *wr00, *wr02, *wr05, *wr07, *wr09;
   wr00 = arg[0] ? arg[0] : casadi_zeros;
   w01 = arg[1] ? arg[1][0] : 0;
@@ -43261,35 +43268,72 @@ static int casadi_f14(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[4]=(&w08);
   res1[5]=(&w15);
   if (casadi_f15(arg1, res1, iw, w, 0)) return 1;
-  w16 = arg[6] ? arg[6][0] : 0;
+  w16 = 0.f;
+  w17 = arg[6] ? arg[6][0] : 0;
+  w16  = (w16<w17);
+  w18 = 1.f;
+  for (rr=(&w19), cs=w12+0; cs!=w12+1; cs+=1) *rr++ = *cs;
+  w19 = casadi_fabs( w19 );
+  w20 = 1.0000000000000000e+30f;
+  w19  = (w19<w20);
+  w18  = (w18&&w19);
+  for (rr=(&w19), cs=w12+1; cs!=w12+2; cs+=1) *rr++ = *cs;
+  w19 = casadi_fabs( w19 );
+  w20 = 1.0000000000000000e+30f;
+  w19  = (w19<w20);
+  w18  = (w18&&w19);
+  for (rr=(&w19), cs=w12+2; cs!=w12+3; cs+=1) *rr++ = *cs;
+  w19 = casadi_fabs( w19 );
+  w20 = 1.0000000000000000e+30f;
+  w19  = (w19<w20);
+  w18  = (w18&&w19);
+  for (rr=(&w19), cs=w12+3; cs!=w12+4; cs+=1) *rr++ = *cs;
+  w19 = casadi_fabs( w19 );
+  w20 = 1.0000000000000000e+30f;
+  w19  = (w19<w20);
+  w18  = (w18&&w19);
+  for (rr=(&w19), cs=w12+4; cs!=w12+5; cs+=1) *rr++ = *cs;
+  w19 = casadi_fabs( w19 );
+  w20 = 1.0000000000000000e+30f;
+  w19  = (w19<w20);
+  w18  = (w18&&w19);
+  for (rr=(&w19), cs=w12+5; cs!=w12+6; cs+=1) *rr++ = *cs;
+  w19 = casadi_fabs( w19 );
+  w20 = 1.0000000000000000e+30f;
+  w19  = (w19<w20);
+  w18  = (w18&&w19);
+  w16  = (w16&&w18);
   arg1[0]=wr00;
   arg1[1]=(&w01);
   arg1[2]=wr02;
   arg1[3]=w12;
   arg1[4]=(&w16);
   arg1[5]=wr07;
-  res1[0]=w17;
+  res1[0]=w21;
   res1[1]=w04;
   if (casadi_f16(arg1, res1, iw, w, 0)) return 1;
-  casadi_copy(w17, 21, res[0]);
+  casadi_copy(w21, 21, res[0]);
   casadi_copy(w04, 6, res[1]);
-  w01 = 0.f;
-  w01  = (w01<w16);
-  w06  = (w01?w06:0);
-  w18 = (! w01 );
+  w06  = (w16?w06:0);
+  w01 = (! w16 );
   w19 = casadi_nan;
-  w18  = (w18?w19:0);
-  w06 += w18;
+  w01  = (w01?w19:0);
+  w06 += w01;
   if (res[2]) res[2][0] = w06;
-  w01  = (w01&&w08);
-  if (res[2]) res[2][1] = w01;
-  w01 = 0.f;
-  w01  = (w01<w16);
-  w15  = (w01&&w15);
-  if (res[2]) res[2][2] = w15;
-  w15 = 1.f;
-  w15 -= w01;
-  if (res[2]) res[2][3] = w15;
+  w08  = (w16&&w08);
+  if (res[2]) res[2][1] = w08;
+  w08 = 0.f;
+  w08  = (w08<w17);
+  w08  = (w08&&w15);
+  if (res[2]) res[2][2] = w08;
+  w08 = 1.f;
+  w08 -= w16;
+  if (res[2]) res[2][3] = w08;
+  w08 = 0.f;
+  w08  = (w08<w17);
+  w18 = (! w18 );
+  w08  = (w08&&w18);
+  if (res[2]) res[2][4] = w08;
   casadi_copy(w10, 18, res[3]);
   casadi_copy(w13, 3, res[4]);
   casadi_copy(w14, 6, res[5]);
@@ -72750,13 +72794,13 @@ CASADI_SYMBOL_EXPORT int paper6dof_qp_step_work_bytes(casadi_int *sz_arg, casadi
   return 0;
 }
 
-/* paper6dof_controller_qp_step:(controller_state[21],t,qb[7],theta[6],nu[12],h_hat[10],usable,controller_p[38])->(controller_state_next[21],ddtheta[6],controller_qp_diagnostics[8],Hbmo[3x6],b[3],bound[6]) */
+/* paper6dof_controller_qp_step:(controller_state[21],t,qb[7],theta[6],nu[12],h_hat[10],usable,controller_p[38])->(controller_state_next[21],ddtheta[6],controller_qp_diagnostics[9],Hbmo[3x6],b[3],bound[6]) */
 static int casadi_f26(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_int i;
   casadi_real **res1=res+6, *rr, w01, w03, w04, *w05=w+303, *w06=w+310, *w07=w+316, w08, w10, *w11=w+326, *w12=w+335;
   casadi_real *w13=w+353, *w14=w+356, *w15=w+362, *w16=w+365, w17, w22, w23, w24, w25, *w26=w+371, w27, w28;
-  casadi_real w29, *w30=w+377;
+  casadi_real w29, w30, *w31=w+377;
   const casadi_real **arg1=arg+8, *cs, *wr00, *wr02, *wr07, *wr09, *wr11, *wr18, *wr19, *wr20, *wr21;
   wr00 = arg[0] ? arg[0] : casadi_zeros;
   w01 = arg[1] ? arg[1][0] : 0;
@@ -72830,44 +72874,84 @@ static int casadi_f26(const casadi_real** arg, casadi_real** res, casadi_int* iw
   w23 = (! w22 );
   for (i=0, rr=w14, cs=w14; i<6; ++i) (*rr++)  = (w23?cs[i]:0);
   for (i=0, rr=w26, cs=w14; i<6; ++i) (*rr++) += (*cs++);
+  w23 = 0.f;
+  w23  = (w23<w04);
+  w24 = 1.f;
+  for (rr=(&w25), cs=w26+0; cs!=w26+1; cs+=1) *rr++ = *cs;
+  w25 = casadi_fabs( w25 );
+  w30 = 1.0000000000000000e+30f;
+  w25  = (w25<w30);
+  w24  = (w24&&w25);
+  for (rr=(&w25), cs=w26+1; cs!=w26+2; cs+=1) *rr++ = *cs;
+  w25 = casadi_fabs( w25 );
+  w30 = 1.0000000000000000e+30f;
+  w25  = (w25<w30);
+  w24  = (w24&&w25);
+  for (rr=(&w25), cs=w26+2; cs!=w26+3; cs+=1) *rr++ = *cs;
+  w25 = casadi_fabs( w25 );
+  w30 = 1.0000000000000000e+30f;
+  w25  = (w25<w30);
+  w24  = (w24&&w25);
+  for (rr=(&w25), cs=w26+3; cs!=w26+4; cs+=1) *rr++ = *cs;
+  w25 = casadi_fabs( w25 );
+  w30 = 1.0000000000000000e+30f;
+  w25  = (w25<w30);
+  w24  = (w24&&w25);
+  for (rr=(&w25), cs=w26+4; cs!=w26+5; cs+=1) *rr++ = *cs;
+  w25 = casadi_fabs( w25 );
+  w30 = 1.0000000000000000e+30f;
+  w25  = (w25<w30);
+  w24  = (w24&&w25);
+  for (rr=(&w25), cs=w26+5; cs!=w26+6; cs+=1) *rr++ = *cs;
+  w25 = casadi_fabs( w25 );
+  w30 = 1.0000000000000000e+30f;
+  w25  = (w25<w30);
+  w24  = (w24&&w25);
+  w23  = (w23&&w24);
   arg1[0]=wr00;
   arg1[1]=(&w01);
   arg1[2]=wr02;
   arg1[3]=w26;
-  arg1[4]=(&w04);
+  arg1[4]=(&w23);
   arg1[5]=wr09;
-  res1[0]=w30;
+  res1[0]=w31;
   res1[1]=w14;
   if (casadi_f16(arg1, res1, iw, w, 0)) return 1;
-  casadi_copy(w30, 21, res[0]);
+  casadi_copy(w31, 21, res[0]);
   casadi_copy(w14, 6, res[1]);
   w01 = 1.f;
   w01 -= w27;
   w01  = (w03&&w01);
-  w08  = (w01?w08:0);
-  w27 = (! w01 );
-  w23 = casadi_nan;
-  w27  = (w27?w23:0);
-  w08 += w27;
+  w27  = (w01&&w23);
+  w08  = (w27?w08:0);
+  w25 = (! w27 );
+  w30 = casadi_nan;
+  w25  = (w25?w30:0);
+  w08 += w25;
   if (res[2]) res[2][0] = w08;
-  w10  = (w01&&w10);
-  if (res[2]) res[2][1] = w10;
-  w10 = 0.f;
-  w10  = (w10<w04);
-  w17  = (w10&&w17);
-  if (res[2]) res[2][2] = w17;
-  w17 = 1.f;
-  w17 -= w10;
-  if (res[2]) res[2][3] = w17;
+  w27  = (w27&&w10);
+  if (res[2]) res[2][1] = w27;
+  w27 = 0.f;
+  w27  = (w27<w04);
+  w27  = (w27&&w17);
+  if (res[2]) res[2][2] = w27;
+  w27 = 1.f;
+  w27 -= w23;
+  if (res[2]) res[2][3] = w27;
+  w27 = 0.f;
+  w27  = (w27<w04);
+  w24 = (! w24 );
+  w27  = (w27&&w24);
+  if (res[2]) res[2][4] = w27;
   for (i=0, rr=w13, cs=w13; i<3; ++i) *rr++ = casadi_fabs( *cs++ );
-  w17 = casadi_mmax(w13, 3, 1);
-  w22  = (w22?w17:0);
-  if (res[2]) res[2][4] = w22;
-  if (res[2]) res[2][5] = w01;
+  w27 = casadi_mmax(w13, 3, 1);
+  w22  = (w22?w27:0);
+  if (res[2]) res[2][5] = w22;
+  if (res[2]) res[2][6] = w01;
   w28  = (w03&&w28);
-  if (res[2]) res[2][6] = w28;
+  if (res[2]) res[2][7] = w28;
   w03  = (w03?w29:0);
-  if (res[2]) res[2][7] = w03;
+  if (res[2]) res[2][8] = w03;
   casadi_copy(w12, 18, res[3]);
   casadi_copy(w15, 3, res[4]);
   casadi_copy(w16, 6, res[5]);
@@ -72946,7 +73030,7 @@ CASADI_SYMBOL_EXPORT const casadi_int* paper6dof_controller_qp_step_sparsity_out
   switch (i) {
     case 0: return casadi_s15;
     case 1: return casadi_s1;
-    case 2: return casadi_s20;
+    case 2: return casadi_s22;
     case 3: return casadi_s13;
     case 4: return casadi_s5;
     case 5: return casadi_s1;
@@ -111343,24 +111427,24 @@ CASADI_SYMBOL_EXPORT const char* paper6dof_concurrent_step_name_out(casadi_int i
 
 CASADI_SYMBOL_EXPORT const casadi_int* paper6dof_concurrent_step_sparsity_in(casadi_int i) {
   switch (i) {
-    case 0: return casadi_s22;
+    case 0: return casadi_s23;
     case 1: return casadi_s14;
     case 2: return casadi_s0;
     case 3: return casadi_s1;
     case 4: return casadi_s2;
     case 5: return casadi_s2;
     case 6: return casadi_s14;
-    case 7: return casadi_s23;
+    case 7: return casadi_s24;
     default: return 0;
   }
 }
 
 CASADI_SYMBOL_EXPORT const casadi_int* paper6dof_concurrent_step_sparsity_out(casadi_int i) {
   switch (i) {
-    case 0: return casadi_s22;
+    case 0: return casadi_s23;
     case 1: return casadi_s3;
     case 2: return casadi_s3;
-    case 3: return casadi_s24;
+    case 3: return casadi_s25;
     case 4: return casadi_s1;
     case 5: return casadi_s6;
     default: return 0;
@@ -111380,6 +111464,424 @@ CASADI_SYMBOL_EXPORT int paper6dof_concurrent_step_work_bytes(casadi_int *sz_arg
   if (sz_res) *sz_res = 17*sizeof(casadi_real*);
   if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
   if (sz_w) *sz_w = 7257*sizeof(casadi_real);
+  return 0;
+}
+
+/* paper6dof_sensor_sample:(qb[7],theta[6],nu[12],sensor_errors[24],encoder[6],sensor_p[3])->(sample[25],encoder_next[6]) */
+static int casadi_f34(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  (void)arg; (void)iw; (void)w; (void)mem;
+  casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
+  casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
+  casadi_real a24, a25, a26, a27, a28, a29, a30, a31, a32, a33, a34, a35;
+  casadi_real a36, a37, a38, a39;
+  a00=arg[0]? arg[0][0] : 0;
+  a01=arg[3]? arg[3][0] : 0;
+  a00=(a00+a01);
+  if (res[0]!=0) res[0][0]=a00;
+  a00=arg[0]? arg[0][1] : 0;
+  a01=arg[3]? arg[3][1] : 0;
+  a00=(a00+a01);
+  if (res[0]!=0) res[0][1]=a00;
+  a00=arg[0]? arg[0][2] : 0;
+  a01=arg[3]? arg[3][2] : 0;
+  a00=(a00+a01);
+  if (res[0]!=0) res[0][2]=a00;
+  a00=0.f;
+  a01=arg[5]? arg[5][1] : 0;
+  a01=(a00<a01);
+  a02=arg[0]? arg[0][3] : 0;
+  a03=arg[0]? arg[0][4] : 0;
+  a04=5.0000000000000000e-01f;
+  a05=arg[3]? arg[3][3] : 0;
+  a05=(a04*a05);
+  a06=(a03*a05);
+  a07=arg[0]? arg[0][5] : 0;
+  a08=arg[3]? arg[3][4] : 0;
+  a08=(a04*a08);
+  a09=(a07*a08);
+  a06=(a06+a09);
+  a09=arg[0]? arg[0][6] : 0;
+  a10=arg[3]? arg[3][5] : 0;
+  a04=(a04*a10);
+  a10=(a09*a04);
+  a06=(a06+a10);
+  a06=(a02-a06);
+  a10=casadi_sq(a06);
+  a11=(a02*a05);
+  a11=(a11+a03);
+  a12=(a07*a04);
+  a13=(a09*a08);
+  a12=(a12-a13);
+  a11=(a11+a12);
+  a12=casadi_sq(a11);
+  a10=(a10+a12);
+  a12=(a02*a08);
+  a12=(a12+a07);
+  a13=(a09*a05);
+  a14=(a03*a04);
+  a13=(a13-a14);
+  a12=(a12+a13);
+  a13=casadi_sq(a12);
+  a10=(a10+a13);
+  a04=(a02*a04);
+  a04=(a04+a09);
+  a08=(a03*a08);
+  a05=(a07*a05);
+  a08=(a08-a05);
+  a04=(a04+a08);
+  a08=casadi_sq(a04);
+  a10=(a10+a08);
+  a10=sqrtf(a10);
+  a06=(a06/a10);
+  a08=(a01?a06:0);
+  a05=(!a01);
+  a13=(a05?a02:0);
+  a08=(a08+a13);
+  if (res[0]!=0) res[0][3]=a08;
+  a11=(a11/a10);
+  a08=(a01?a11:0);
+  a13=(a05?a03:0);
+  a08=(a08+a13);
+  if (res[0]!=0) res[0][4]=a08;
+  a12=(a12/a10);
+  a08=(a01?a12:0);
+  a13=(a05?a07:0);
+  a08=(a08+a13);
+  if (res[0]!=0) res[0][5]=a08;
+  a04=(a04/a10);
+  a10=(a01?a04:0);
+  a08=(a05?a09:0);
+  a10=(a10+a08);
+  if (res[0]!=0) res[0][6]=a10;
+  a10=arg[1]? arg[1][0] : 0;
+  a08=arg[3]? arg[3][6] : 0;
+  a10=(a10+a08);
+  if (res[0]!=0) res[0][7]=a10;
+  a08=arg[1]? arg[1][1] : 0;
+  a13=arg[3]? arg[3][7] : 0;
+  a08=(a08+a13);
+  if (res[0]!=0) res[0][8]=a08;
+  a13=arg[1]? arg[1][2] : 0;
+  a14=arg[3]? arg[3][8] : 0;
+  a13=(a13+a14);
+  if (res[0]!=0) res[0][9]=a13;
+  a14=arg[1]? arg[1][3] : 0;
+  a15=arg[3]? arg[3][9] : 0;
+  a14=(a14+a15);
+  if (res[0]!=0) res[0][10]=a14;
+  a15=arg[1]? arg[1][4] : 0;
+  a16=arg[3]? arg[3][10] : 0;
+  a15=(a15+a16);
+  if (res[0]!=0) res[0][11]=a15;
+  a16=arg[1]? arg[1][5] : 0;
+  a17=arg[3]? arg[3][11] : 0;
+  a16=(a16+a17);
+  if (res[0]!=0) res[0][12]=a16;
+  a17=arg[2]? arg[2][0] : 0;
+  a18=arg[3]? arg[3][12] : 0;
+  a17=(a17+a18);
+  if (res[0]!=0) res[0][13]=a17;
+  a17=arg[2]? arg[2][1] : 0;
+  a18=arg[3]? arg[3][13] : 0;
+  a17=(a17+a18);
+  if (res[0]!=0) res[0][14]=a17;
+  a17=arg[2]? arg[2][2] : 0;
+  a18=arg[3]? arg[3][14] : 0;
+  a17=(a17+a18);
+  if (res[0]!=0) res[0][15]=a17;
+  a17=casadi_sq(a06);
+  a18=casadi_sq(a11);
+  a19=casadi_sq(a12);
+  a20=(a18+a19);
+  a21=casadi_sq(a04);
+  a20=(a20+a21);
+  a17=(a17-a20);
+  a18=(2.f*a18);
+  a18=(a17+a18);
+  a20=casadi_sq(a02);
+  a22=casadi_sq(a03);
+  a23=casadi_sq(a07);
+  a24=(a22+a23);
+  a25=casadi_sq(a09);
+  a24=(a24+a25);
+  a20=(a20-a24);
+  a22=(2.f*a22);
+  a22=(a20+a22);
+  a24=arg[2]? arg[2][3] : 0;
+  a26=(a22*a24);
+  a27=(a07*a03);
+  a27=(2.f*a27);
+  a02=(2.f*a02);
+  a28=(a02*a09);
+  a27=(a27+a28);
+  a29=arg[2]? arg[2][4] : 0;
+  a30=(a27*a29);
+  a26=(a26+a30);
+  a30=(a09*a03);
+  a30=(2.f*a30);
+  a31=(a02*a07);
+  a30=(a30-a31);
+  a32=arg[2]? arg[2][5] : 0;
+  a33=(a30*a32);
+  a26=(a26+a33);
+  a33=arg[3]? arg[3][15] : 0;
+  a26=(a26+a33);
+  a18=(a18*a26);
+  a34=(a11*a12);
+  a34=(2.f*a34);
+  a06=(2.f*a06);
+  a35=(a06*a04);
+  a34=(a34-a35);
+  a36=(a03*a07);
+  a36=(2.f*a36);
+  a36=(a36-a28);
+  a28=(a36*a24);
+  a23=(2.f*a23);
+  a23=(a20+a23);
+  a37=(a23*a29);
+  a28=(a28+a37);
+  a37=(a09*a07);
+  a37=(2.f*a37);
+  a02=(a02*a03);
+  a37=(a37+a02);
+  a38=(a37*a32);
+  a28=(a28+a38);
+  a38=arg[3]? arg[3][16] : 0;
+  a28=(a28+a38);
+  a34=(a34*a28);
+  a18=(a18+a34);
+  a34=(a11*a04);
+  a34=(2.f*a34);
+  a39=(a06*a12);
+  a34=(a34+a39);
+  a03=(a03*a09);
+  a03=(2.f*a03);
+  a03=(a03+a31);
+  a31=(a03*a24);
+  a07=(a07*a09);
+  a07=(2.f*a07);
+  a07=(a07-a02);
+  a02=(a07*a29);
+  a31=(a31+a02);
+  a25=(2.f*a25);
+  a20=(a20+a25);
+  a25=(a20*a32);
+  a31=(a31+a25);
+  a25=arg[3]? arg[3][17] : 0;
+  a31=(a31+a25);
+  a34=(a34*a31);
+  a18=(a18+a34);
+  a18=(a01?a18:0);
+  a22=(a22*a33);
+  a36=(a36*a38);
+  a22=(a22+a36);
+  a03=(a03*a25);
+  a22=(a22+a03);
+  a24=(a24+a22);
+  a24=(a05?a24:0);
+  a18=(a18+a24);
+  if (res[0]!=0) res[0][16]=a18;
+  a18=(a12*a11);
+  a18=(2.f*a18);
+  a18=(a18+a35);
+  a18=(a18*a26);
+  a19=(2.f*a19);
+  a19=(a17+a19);
+  a19=(a19*a28);
+  a18=(a18+a19);
+  a19=(a12*a04);
+  a19=(2.f*a19);
+  a06=(a06*a11);
+  a19=(a19-a06);
+  a19=(a19*a31);
+  a18=(a18+a19);
+  a18=(a01?a18:0);
+  a27=(a27*a33);
+  a23=(a23*a38);
+  a27=(a27+a23);
+  a07=(a07*a25);
+  a27=(a27+a07);
+  a29=(a29+a27);
+  a29=(a05?a29:0);
+  a18=(a18+a29);
+  if (res[0]!=0) res[0][17]=a18;
+  a11=(a04*a11);
+  a11=(2.f*a11);
+  a11=(a11-a39);
+  a11=(a11*a26);
+  a04=(a04*a12);
+  a04=(2.f*a04);
+  a04=(a04+a06);
+  a04=(a04*a28);
+  a11=(a11+a04);
+  a21=(2.f*a21);
+  a17=(a17+a21);
+  a17=(a17*a31);
+  a11=(a11+a17);
+  a01=(a01?a11:0);
+  a30=(a30*a33);
+  a37=(a37*a38);
+  a30=(a30+a37);
+  a20=(a20*a25);
+  a30=(a30+a20);
+  a32=(a32+a30);
+  a05=(a05?a32:0);
+  a01=(a01+a05);
+  if (res[0]!=0) res[0][18]=a01;
+  a01=arg[5]? arg[5][2] : 0;
+  a00=(a00<a01);
+  a01=arg[4]? arg[4][0] : 0;
+  a01=(a10-a01);
+  a05=arg[5]? arg[5][0] : 0;
+  a01=(a01/a05);
+  a01=(a00?a01:0);
+  a32=(!a00);
+  a30=arg[2]? arg[2][6] : 0;
+  a20=arg[3]? arg[3][18] : 0;
+  a30=(a30+a20);
+  a30=(a32?a30:0);
+  a01=(a01+a30);
+  if (res[0]!=0) res[0][19]=a01;
+  a01=arg[4]? arg[4][1] : 0;
+  a01=(a08-a01);
+  a01=(a01/a05);
+  a01=(a00?a01:0);
+  a30=arg[2]? arg[2][7] : 0;
+  a20=arg[3]? arg[3][19] : 0;
+  a30=(a30+a20);
+  a30=(a32?a30:0);
+  a01=(a01+a30);
+  if (res[0]!=0) res[0][20]=a01;
+  a01=arg[4]? arg[4][2] : 0;
+  a01=(a13-a01);
+  a01=(a01/a05);
+  a01=(a00?a01:0);
+  a30=arg[2]? arg[2][8] : 0;
+  a20=arg[3]? arg[3][20] : 0;
+  a30=(a30+a20);
+  a30=(a32?a30:0);
+  a01=(a01+a30);
+  if (res[0]!=0) res[0][21]=a01;
+  a01=arg[4]? arg[4][3] : 0;
+  a01=(a14-a01);
+  a01=(a01/a05);
+  a01=(a00?a01:0);
+  a30=arg[2]? arg[2][9] : 0;
+  a20=arg[3]? arg[3][21] : 0;
+  a30=(a30+a20);
+  a30=(a32?a30:0);
+  a01=(a01+a30);
+  if (res[0]!=0) res[0][22]=a01;
+  a01=arg[4]? arg[4][4] : 0;
+  a01=(a15-a01);
+  a01=(a01/a05);
+  a01=(a00?a01:0);
+  a30=arg[2]? arg[2][10] : 0;
+  a20=arg[3]? arg[3][22] : 0;
+  a30=(a30+a20);
+  a30=(a32?a30:0);
+  a01=(a01+a30);
+  if (res[0]!=0) res[0][23]=a01;
+  a01=arg[4]? arg[4][5] : 0;
+  a01=(a16-a01);
+  a01=(a01/a05);
+  a00=(a00?a01:0);
+  a01=arg[2]? arg[2][11] : 0;
+  a05=arg[3]? arg[3][23] : 0;
+  a01=(a01+a05);
+  a32=(a32?a01:0);
+  a00=(a00+a32);
+  if (res[0]!=0) res[0][24]=a00;
+  if (res[1]!=0) res[1][0]=a10;
+  if (res[1]!=0) res[1][1]=a08;
+  if (res[1]!=0) res[1][2]=a13;
+  if (res[1]!=0) res[1][3]=a14;
+  if (res[1]!=0) res[1][4]=a15;
+  if (res[1]!=0) res[1][5]=a16;
+  return 0;
+}
+
+CASADI_SYMBOL_EXPORT int paper6dof_sensor_sample(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
+  return casadi_f34(arg, res, iw, w, mem);
+}
+
+CASADI_SYMBOL_EXPORT int paper6dof_sensor_sample_checkout(void) {
+  return 0;
+}
+
+CASADI_SYMBOL_EXPORT void paper6dof_sensor_sample_release(int mem) {
+  (void)mem;
+}
+
+CASADI_SYMBOL_EXPORT void paper6dof_sensor_sample_incref(void) {
+}
+
+CASADI_SYMBOL_EXPORT void paper6dof_sensor_sample_decref(void) {
+}
+
+CASADI_SYMBOL_EXPORT casadi_int paper6dof_sensor_sample_n_in(void) { return 6;}
+
+CASADI_SYMBOL_EXPORT casadi_int paper6dof_sensor_sample_n_out(void) { return 2;}
+
+CASADI_SYMBOL_EXPORT casadi_real paper6dof_sensor_sample_default_in(casadi_int i) {
+  switch (i) {
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const char* paper6dof_sensor_sample_name_in(casadi_int i) {
+  switch (i) {
+    case 0: return "qb";
+    case 1: return "theta";
+    case 2: return "nu";
+    case 3: return "sensor_errors";
+    case 4: return "encoder";
+    case 5: return "sensor_p";
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const char* paper6dof_sensor_sample_name_out(casadi_int i) {
+  switch (i) {
+    case 0: return "sample";
+    case 1: return "encoder_next";
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const casadi_int* paper6dof_sensor_sample_sparsity_in(casadi_int i) {
+  switch (i) {
+    case 0: return casadi_s0;
+    case 1: return casadi_s1;
+    case 2: return casadi_s2;
+    case 3: return casadi_s26;
+    case 4: return casadi_s1;
+    case 5: return casadi_s5;
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const casadi_int* paper6dof_sensor_sample_sparsity_out(casadi_int i) {
+  switch (i) {
+    case 0: return casadi_s27;
+    case 1: return casadi_s1;
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT int paper6dof_sensor_sample_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 6;
+  if (sz_res) *sz_res = 2;
+  if (sz_iw) *sz_iw = 0;
+  if (sz_w) *sz_w = 0;
+  return 0;
+}
+
+CASADI_SYMBOL_EXPORT int paper6dof_sensor_sample_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 6*sizeof(const casadi_real*);
+  if (sz_res) *sz_res = 2*sizeof(casadi_real*);
+  if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
+  if (sz_w) *sz_w = 0*sizeof(casadi_real);
   return 0;
 }
 
