@@ -180,10 +180,13 @@ def _run_host(work: Path, model: Model, controller: Controller, estimator) -> np
            str(EMBEDDED_DIR / "loop.c"), str(EMBEDDED_DIR / "loop_host.c"), str(work / "loop_data.c"), str(lib),
            f"-Wl,-rpath,{lib.parent}", "-lm", "-o", str(exe)]
     _check(subprocess.run(cmd, capture_output=True, text=True), "build the C loop")
-    run = subprocess.run([str(exe)], capture_output=True)
+    rows = work / "loop_rows.bin"
+    with rows.open("wb") as out:      # a file, not a pipe: reading a pipe's 20 MB while it runs cost 0.17 s of 0.6
+        run = subprocess.run([str(exe)], stdout=out, stderr=subprocess.PIPE)
     if run.returncode != 0:
-        raise LibraryError(f"the C loop exited with {run.returncode}: {run.stderr.decode()[-2000:]}")
-    return np.frombuffer(run.stdout, dtype=np.float64).reshape(-1, _layout(model, controller, estimator)["row"])
+        why = " (it ran out of sensor errors: loop_errors.bin is shorter than the run)" if run.returncode == 3 else ""
+        raise LibraryError(f"the C loop exited with {run.returncode}{why}: {run.stderr.decode()[-2000:]}")
+    return np.fromfile(rows, dtype=np.float64).reshape(-1, _layout(model, controller, estimator)["row"])
 
 
 def _run_board(work: Path, model: Model, board_name: str, real: str) -> np.ndarray:
