@@ -19,6 +19,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import math
+from operator import itemgetter
 
 import numpy as np
 
@@ -75,7 +76,7 @@ class Controller:
         layouts = model.manifest["layouts"]
         self._step = getattr(model.workspace(), self.function)
         self._state = field_slices(layouts["controller_state"])
-        self._diag = field_slices(layouts[self.diagnostics])
+        self._report = _report_offsets(layouts[self.diagnostics], self._generated_qp)
         inputs = self._step.inputs
         inputs[0][:] = 0.0
         inputs[7][:] = controller_parameters(model, config, self.q_d, dt)
@@ -98,13 +99,12 @@ class Controller:
             qb[:], theta[:], nu[:] = sample.qb, sample.theta, sample.nu
         fn.call_unchecked()
         state_next, ddtheta, diag, Hbmo, b, bound = fn.outputs
-        d = self._diag
-        sigma, damped, indefinite = (float(diag[d["sigma_min"]][0]), bool(diag[d["damped"]][0]),
-                                     bool(diag[d["hbo_indefinite"]][0]))
         state[:] = state_next
+        report = self._report(diag.tolist())
+        sigma, damped, indefinite = report[0], bool(report[1]), bool(report[2])
         if self._generated_qp:
-            return Command(ddtheta.copy(), sigma, damped, indefinite, float(diag[d["qp_slack"]][0]),
-                           bool(diag[d["qp_fallback"]][0]), False, bool(diag[d["qp_bound_conflict"]][0]))
+            return Command(ddtheta.copy(), sigma, damped, indefinite, report[3], bool(report[4]), False,
+                           bool(report[5]))
         if self._qp is None or sample is None:
             return Command(ddtheta.copy(), sigma, damped, indefinite, 0.0, False, False, False)
         solved = self._qp.solve(Hbmo, b, bound, sample.theta, sample.nu[6:])
@@ -114,3 +114,14 @@ class Controller:
         state[self._state["rates"]] = sample.nu[6:] + self.dt * solved.ddtheta
         return Command(solved.ddtheta, math.nan, False, indefinite, solved.slack, False, solved.almost,
                        solved.bound_conflict)
+
+
+_REPORTED = ("sigma_min", "damped", "hbo_indefinite")          # the diagnostics every command reports
+_REPORTED_QP = ("qp_slack", "qp_fallback", "qp_bound_conflict")   # and those of the generated QP step
+
+
+def _report_offsets(layout: list[dict], qp: bool) -> itemgetter:
+    """What picks the fields a command reports (`_REPORTED`, then `_REPORTED_QP`) from the step's diagnostics as a
+    list."""
+    offsets = {e["name"]: e["offset"] for e in layout}
+    return itemgetter(*(offsets[name] for name in _REPORTED + (_REPORTED_QP if qp else ())))

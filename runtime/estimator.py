@@ -41,6 +41,7 @@ Open choices of the paper, each a scenario option ([estimator] in runtime/scenar
 
 from __future__ import annotations
 
+from operator import itemgetter
 from typing import NamedTuple
 
 import math
@@ -502,7 +503,9 @@ class GeneratedEstimator:
         weight_variance, weight_cross = _covariance_parts(weight, model.n)
         layouts = model.manifest["layouts"]
         self._state = field_slices(layouts["estimator_state"])
-        self._diag = _scalar_offsets(layouts["estimator_diagnostics"])
+        diag = _scalar_offsets(layouts["estimator_diagnostics"])
+        self._verdict = itemgetter(diag["accepted"], diag["outlier"], diag["distance"])     # what screen reads
+        self._report = itemgetter(diag["failed"], diag["projected"], diag["xi2"], diag["well_posed"])   # and commit
         self._fn = model.workspace().estimator_step
         inputs, outputs = self._fn.inputs, self._fn.outputs
         self._rows = Rows(outputs[5], outputs[6], None, None)     # views of the step's outputs
@@ -526,24 +529,24 @@ class GeneratedEstimator:
             qb[:], theta[:], nu[:] = sample.qb, sample.theta, sample.nu
         self._fn.call_unchecked()
         self._diagnostics = diag = self._fn.outputs[4].tolist()
-        d = self._diag
-        self._usable = bool(diag[d["accepted"]])
-        return bool(diag[d["outlier"]]), diag[d["distance"]]
+        accepted, outlier, distance = self._verdict(diag)
+        self._usable = bool(accepted)
+        return bool(outlier), distance
 
     def commit(self, dnu=None) -> EstimatorStep | None:
         """Make the screened step current; the step's report when the sample updated the estimate. `rows_used` are
         views of the step's outputs, valid until the next `screen`."""
-        state_next, h, h_control, L = self._fn.outputs[:4]
-        diag, d = self._diagnostics, self._diag
-        if diag[d["failed"]]:
+        _, h, h_control, L = self._fn.outputs[:4]
+        failed, projected, xi2, well_posed = self._report(self._diagnostics)
+        if failed:
             raise FloatingPointError("information law: the normal matrix lost positive definiteness")
-        self._fn.inputs[0][:] = state_next
+        self._fn.swap(0, 0)       # the next state becomes the state
         self.h, self.h_control, self.L = h.copy(), h_control.copy(), L.copy()
-        self.projected = bool(diag[d["projected"]])
+        self.projected = bool(projected)
         self.rows_used = self._rows if self._usable else None
         if not self._usable:
             return None
-        return EstimatorStep(math.nan, 0, diag[d["xi2"]], _UNIT_SCALING, bool(diag[d["well_posed"]]))
+        return EstimatorStep(math.nan, 0, xi2, _UNIT_SCALING, bool(well_posed))
 
     @property
     def x(self) -> np.ndarray:
@@ -582,7 +585,9 @@ class GeneratedConcurrent:
         self.config, self.inv_mass_floor = config, inv_mass_floor
         self.form = DerivativeForm(model, config.accelerations)
         self._state = field_slices(layouts["concurrent_state"])
-        self._diag = _scalar_offsets(layouts["concurrent_diagnostics"])
+        diag = _scalar_offsets(layouts["concurrent_diagnostics"])
+        self._report = itemgetter(*(diag[name] for name in ("failed", "updated", "projected", "lambda_min", "p_used",
+                                                           "xi2")))      # what commit reads
         self._scaling = field_slices(layouts["concurrent_diagnostics"])["d"]
         self._fn = model.workspace().concurrent_step
         inputs, outputs = self._fn.inputs, self._fn.outputs
@@ -603,7 +608,7 @@ class GeneratedConcurrent:
         inputs[6][0] = 0.0
         self._fn.call_unchecked()             # no sample: the step's h_control of h0, its state unchanged
         self.h, self.h_control = np.array(h0, dtype=float), outputs[2].copy()
-        self.projected = bool(outputs[3][self._diag["projected"]])
+        self.projected = bool(outputs[3][diag["projected"]])
 
     def screen(self, sample, accepted, usable: bool) -> tuple[bool, float]:
         """No outlier test on the derivative form: keeps the sample for `commit`."""
@@ -614,27 +619,26 @@ class GeneratedConcurrent:
         """Run the step on the kept sample; the step's report when it updated the estimate. `rows_used` are views of
         the step's outputs, valid until the next `commit`."""
         sample, usable = self._pending
-        state, t, qb, theta, nu, dnu_in, flag, _ = self._fn.inputs
+        _, t, qb, theta, nu, dnu_in, flag, _ = self._fn.inputs
         flag[0] = usable
         if usable:
             t[0], qb[:], theta[:], nu[:] = sample.t, sample.qb, sample.theta, sample.nu
             if self.form.needs_plant_accelerations:
                 dnu_in[:] = dnu
         self._fn.call_unchecked()
-        state_next, h, h_control, diag = self._fn.outputs[:4]
-        self.last_diagnostics = diag.copy()
-        values, d = self.last_diagnostics.tolist(), self._diag
-        if values[d["failed"]]:
+        _, h, h_control, diag = self._fn.outputs[:4]
+        self.last_diagnostics = diag = diag.copy()
+        failed, updated, projected, lambda_min, p_used, xi2 = self._report(diag.tolist())
+        if failed:
             raise FloatingPointError("concurrent step: E + gamma dt Thetabar lost positive definiteness")
-        state[:] = state_next
-        if not values[d["updated"]]:
+        self._fn.swap(0, 0)       # the next state (the history stack with it) becomes the state, not copied
+        if not updated:
             self.rows_used = None
             return None
-        self.h, self.h_control, self.projected = h.copy(), h_control.copy(), bool(values[d["projected"]])
+        self.h, self.h_control, self.projected = h.copy(), h_control.copy(), bool(projected)
         self.projections += self.projected
         self.rows_used = self._rows
-        return EstimatorStep(values[d["lambda_min"]], int(values[d["p_used"]]), values[d["xi2"]],
-                             self.last_diagnostics[self._scaling], True)
+        return EstimatorStep(lambda_min, int(p_used), xi2, diag[self._scaling], True)
 
     @property
     def x(self) -> np.ndarray:

@@ -24,9 +24,9 @@ from typing import NamedTuple
 
 import numpy as np
 
-from runtime.controller import Controller, attitude_error_deg
+from runtime.controller import Command, Controller, attitude_error_deg
 from spacecl.errors import ScenarioError, SimulationDiverged
-from runtime.estimator import make_estimator
+from runtime.estimator import EstimatorStep, make_estimator
 from runtime.model import Model
 from runtime.plant import Plant, capture_velocity, momentum_about_com
 from runtime.scenario import SENSOR_FIELDS, Scenario, truth_parameters
@@ -121,6 +121,8 @@ def simulate(model: Model, scenario: Scenario, progress: bool = False) -> Simula
     noisy = not scenario.sensors.noise_free
     torque = scenario.drive == "torque"
     state = plant.state       # (qb, theta, nu), a view of the plant's C inputs
+    qb, theta, nu, dtheta = plant.qb, plant.theta, plant.nu, plant.nu[6:]     # views of the same
+    measure = sensors.measure
 
     def finish(rows: int) -> SimulationResult:
         log.regressor_residual(rows, x_true)
@@ -134,7 +136,7 @@ def simulate(model: Model, scenario: Scenario, progress: bool = False) -> Simula
             log.h[k] = estimator.h
             if estimator.L is not None:
                 log.L[k] = estimator.L
-            sample = sensors.measure(t, plant.qb, plant.theta, plant.nu, out=log.meas[k])
+            sample = measure(t, qb, theta, nu, out=log.meas[k])
             if k == steps:
                 break
             reason = screen(sample, accepted, noisy)
@@ -147,7 +149,7 @@ def simulate(model: Model, scenario: Scenario, progress: bool = False) -> Simula
             if reason is not None:
                 rejected[reason] += 1
             c2 = clock()
-            u = log.applied[k] = actuators.apply(t, cmd.ddtheta, plant.nu[6:])
+            u = log.applied[k] = actuators.apply(t, cmd.ddtheta, dtheta)
             if torque:
                 last = sample if reason is None else accepted
                 u = _torque(inverse, last, u, estimator.h_control) if last is not None else np.zeros(n)
@@ -161,15 +163,14 @@ def simulate(model: Model, scenario: Scenario, progress: bool = False) -> Simula
             if reason is None:
                 accepted = sample
             log.ddtheta[k], log.dnu[k] = cmd.ddtheta, dnu
-            if info is not None:
+            if info is None:
+                update = _NO_UPDATE
+            else:
                 log.d[k] = info.d[:10]
-            log.scalars[k, :_RESIDUAL] = (
-                info.lambda_min if info else np.nan, info.p_used if info else np.nan, info.xi2 if info else np.nan,
-                cmd.sigma_min, cmd.damped, cmd.hbo_indefinite, cmd.slack, cmd.fallback, cmd.almost,
-                cmd.bound_conflict, c2 - c1, c1 - c0 + c4 - c3, c3 - c2,
-                REJECTION_REASONS.index(reason) if reason else -1, distance, estimator.projected,
-                info.well_posed if info else np.nan)
-            if not math.isfinite(sum(estimator.h.tolist()) + sum(plant.nu.tolist())):   # a NaN anywhere reaches nu
+                update = info[:3]
+            log.per_step[k] = (*update, *cmd[1:], c2 - c1, c1 - c0 + c4 - c3, c3 - c2, _REJECTED[reason], distance,
+                               estimator.projected, math.nan if info is None else info.well_posed)
+            if not math.isfinite(sum(estimator.h.tolist()) + sum(nu.tolist())):   # a NaN anywhere reaches nu
                 raise FloatingPointError(f"non-finite state or estimate at t = {(k + 1) * dt:.4g} s")
             if bar is not None and k % 100 == 0:
                 bar.update(min(100, steps - k))
@@ -230,6 +231,12 @@ SCALARS = ("lambda_min", "p_used", "xi2", "sigma_min", "damped", "hbo_indefinite
             "qp_almost", "qp_bound_conflict", "controller_us", "estimator_us", "plant_us", "rejected",
             "outlier_distance", "projected", "well_posed", "regressor_residual")
 _RESIDUAL = SCALARS.index("regressor_residual")    # the last: filled after the run from the logged rows
+_REJECTED = {None: -1, **{reason: j for j, reason in enumerate(REJECTION_REASONS)}}    # the "rejected" channel
+_NO_UPDATE = (np.nan, np.nan, np.nan)    # a step without an update: its report's lambda_min, p_used, xi2
+# One step's SCALARS up to the residual: the update's report (its first three fields), the command's (all but
+# ddtheta), the three times, the screening, the consistency projection, well_posed.
+assert EstimatorStep._fields[:3] == SCALARS[:3]
+assert Command._fields[1:] == tuple(name.removeprefix("qp_") for name in SCALARS[3:SCALARS.index("controller_us")])
 
 
 class RawLog:
@@ -246,6 +253,7 @@ class RawLog:
         self.dnu = np.full((rows, 6 + n), np.nan)
         self.d = np.full((rows, 10), np.nan)
         self.scalars = np.full((rows, len(SCALARS)), np.nan)
+        self.per_step = self.scalars[:, :_RESIDUAL]      # what the loop writes each step (a view)
         self.A = self.b = None
         if row_shape is not None:     # each A column-major, as the generated steps give it
             self.A = np.full((rows, row_shape[1], row_shape[0]), np.nan).transpose(0, 2, 1)
