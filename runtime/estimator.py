@@ -536,11 +536,11 @@ class GeneratedEstimator:
     def commit(self, dnu=None) -> EstimatorStep | None:
         """Make the screened step current; the step's report when the sample updated the estimate. `rows_used` are
         views of the step's outputs, valid until the next `screen`."""
-        _, h, h_control, L = self._fn.outputs[:4]
+        state_next, h, h_control, L = self._fn.outputs[:4]
         failed, projected, xi2, well_posed = self._report(self._diagnostics)
         if failed:
             raise FloatingPointError("information law: the normal matrix lost positive definiteness")
-        self._fn.swap(0, 0)       # the next state becomes the state
+        self._fn.inputs[0][:] = state_next
         self.h, self.h_control, self.L = h.copy(), h_control.copy(), L.copy()
         self.projected = bool(projected)
         self.rows_used = self._rows if self._usable else None
@@ -619,19 +619,19 @@ class GeneratedConcurrent:
         """Run the step on the kept sample; the step's report when it updated the estimate. `rows_used` are views of
         the step's outputs, valid until the next `commit`."""
         sample, usable = self._pending
-        _, t, qb, theta, nu, dnu_in, flag, _ = self._fn.inputs
+        state, t, qb, theta, nu, dnu_in, flag, _ = self._fn.inputs
         flag[0] = usable
         if usable:
             t[0], qb[:], theta[:], nu[:] = sample.t, sample.qb, sample.theta, sample.nu
             if self.form.needs_plant_accelerations:
                 dnu_in[:] = dnu
         self._fn.call_unchecked()
-        _, h, h_control, diag = self._fn.outputs[:4]
+        state_next, h, h_control, diag = self._fn.outputs[:4]
         self.last_diagnostics = diag = diag.copy()
         failed, updated, projected, lambda_min, p_used, xi2 = self._report(diag.tolist())
         if failed:
             raise FloatingPointError("concurrent step: E + gamma dt Thetabar lost positive definiteness")
-        self._fn.swap(0, 0)       # the next state (the history stack with it) becomes the state, not copied
+        state[:] = state_next
         if not updated:
             self.rows_used = None
             return None

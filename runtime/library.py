@@ -158,7 +158,7 @@ class CFunction:
         self.output_shapes = tuple(_shape(p) for p in entry["outputs"])
         # column-major like the C reads them (a matrix input, e.g. Hbmo, is copied in transposed otherwise), the
         # ports of each direction one after the other in one buffer, so that consecutive ports are one `span`
-        self._input_block, self.inputs = _packed(self.input_shapes)     # lists of views: `swap` exchanges entries
+        self._input_block, self.inputs = _packed(self.input_shapes)
         self._output_block, self.outputs = _packed(self.output_shapes)
         work = entry["work"]
         self._arg = (ctypes.c_void_p * work["sz_arg"])(*(a.ctypes.data for a in self.inputs))
@@ -173,14 +173,6 @@ class CFunction:
                                        ctypes.c_int(0))
         # The hot-loop path: evaluate on the current `inputs`, results in `outputs`; no checks, no method frame.
         self.call_unchecked = self._call
-
-    def swap(self, i: int, j: int) -> None:
-        """Input i and output j (a step's state and next state, of one size) trade buffers: the last call's output j
-        is the next call's input i, with no copy. `inputs[i]` and `outputs[j]` are the new views; a view of either
-        taken before (a span over it too) now shows the other buffer."""
-        arg, res, inputs, outputs = self._arg, self._res, self.inputs, self.outputs
-        arg[i], res[j] = res[j], arg[i]
-        inputs[i], outputs[j] = outputs[j], inputs[i]
 
     def input_span(self, first: str, last: str) -> np.ndarray:
         """The inputs `first` .. `last` (consecutive ports) as one flat view, e.g. a state qb, theta, nu."""
@@ -227,7 +219,7 @@ class CFunction:
         return array
 
 
-def _packed(shapes: tuple[tuple[int, ...], ...]) -> tuple[np.ndarray, list[np.ndarray]]:
+def _packed(shapes: tuple[tuple[int, ...], ...]) -> tuple[np.ndarray, tuple[np.ndarray, ...]]:
     """One zeroed buffer and, for each shape, a column-major view of the next part of it."""
     sizes = [math.prod(shape) for shape in shapes]
     block = np.zeros(sum(sizes))
@@ -235,7 +227,7 @@ def _packed(shapes: tuple[tuple[int, ...], ...]) -> tuple[np.ndarray, list[np.nd
     for shape, size in zip(shapes, sizes):
         views.append(block[start:start + size].reshape(shape, order="F"))
         start += size
-    return block, views
+    return block, tuple(views)
 
 
 def _shape(port: dict) -> tuple[int, ...]:
