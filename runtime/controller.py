@@ -41,6 +41,7 @@ class Command(NamedTuple):
     fallback: bool          # QP: the solver did not solve (converge), the pseudoinverse law was used
     almost: bool            # QP with Clarabel: it reported AlmostSolved (reduced accuracy)
     bound_conflict: bool    # QP: some joint's bounds crossed and were collapsed to braking
+    non_finite: bool = False    # the law's command was not finite: the step held instead (codegen/control.py)
 
 
 def attitude_error_deg(q: np.ndarray, q_d: np.ndarray) -> np.ndarray:
@@ -101,12 +102,12 @@ class Controller:
         state_next, ddtheta, diag, Hbmo, b, bound = fn.outputs
         state[:] = state_next
         report = self._report(diag.tolist())
-        sigma, damped, indefinite = report[0], bool(report[1]), bool(report[2])
+        sigma, damped, indefinite, non_finite = report[0], bool(report[1]), bool(report[2]), bool(report[3])
         if self._generated_qp:
-            return Command(ddtheta.copy(), sigma, damped, indefinite, report[3], bool(report[4]), False,
-                           bool(report[5]))
-        if self._qp is None or sample is None:
-            return Command(ddtheta.copy(), sigma, damped, indefinite, 0.0, False, False, False)
+            return Command(ddtheta.copy(), sigma, damped, indefinite, report[4], bool(report[5]), False,
+                           bool(report[6]), non_finite)
+        if self._qp is None or sample is None or non_finite:
+            return Command(ddtheta.copy(), sigma, damped, indefinite, 0.0, False, False, False, non_finite)
         solved = self._qp.solve(Hbmo, b, bound, sample.theta, sample.nu[6:])
         if solved is None:
             return Command(ddtheta.copy(), sigma, damped, indefinite, 0.0, True, False, False)
@@ -116,7 +117,7 @@ class Controller:
                        solved.bound_conflict)
 
 
-_REPORTED = ("sigma_min", "damped", "hbo_indefinite")          # the diagnostics every command reports
+_REPORTED = ("sigma_min", "damped", "hbo_indefinite", "non_finite")     # the diagnostics every command reports
 _REPORTED_QP = ("qp_slack", "qp_fallback", "qp_bound_conflict")   # and those of the generated QP step
 
 

@@ -254,6 +254,7 @@ def _log(model: Model, rows: np.ndarray, steps: int, controller: Controller, est
                      "xi2": np.where(accepted, e["xi2"], np.nan), "outlier_distance": e["distance"],
                      "projected": e["projected"], "well_posed": np.where(accepted, e["well_posed"], np.nan)}
     values = {"sigma_min": c["sigma_min"], "damped": c["damped"], "hbo_indefinite": c["hbo_indefinite"],
+              "non_finite": c["non_finite"],
               "qp_slack": c.get("qp_slack", zero), "qp_fallback": c.get("qp_fallback", zero), "qp_almost": zero,
               "qp_bound_conflict": c.get("qp_bound_conflict", zero), "rejected": zero + rejected, **estimated}
     for j, name in enumerate(SCALARS):

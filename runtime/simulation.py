@@ -43,7 +43,7 @@ UNITS = {
     "lambda_min": "1", "p_used": "1", "xi2": "units of z (absolute) or 1 (relative)", "attitude_deg": "deg", "qb": "m | 1", "theta": "rad",
     "dtheta": "rad/s", "ddtheta_cmd": "rad/s^2", "dw_b": "rad/s^2", "momentum": "N s | N m s",
     "regressor_residual": "1", "sigma_min": "kg m^2", "damped": "1", "hbo_indefinite": "1",
-    "qp_slack": "N m", "qp_fallback": "1", "qp_almost": "1", "qp_bound_conflict": "1",
+    "qp_slack": "N m", "qp_fallback": "1", "qp_almost": "1", "qp_bound_conflict": "1", "non_finite": "1",
     "controller_us": "us", "estimator_us": "us", "plant_us": "us",
 }
 
@@ -228,7 +228,7 @@ def _progress(steps: int, enabled: bool):
 
 
 SCALARS = ("lambda_min", "p_used", "xi2", "sigma_min", "damped", "hbo_indefinite", "qp_slack", "qp_fallback",
-            "qp_almost", "qp_bound_conflict", "controller_us", "estimator_us", "plant_us", "rejected",
+            "qp_almost", "qp_bound_conflict", "non_finite", "controller_us", "estimator_us", "plant_us", "rejected",
             "outlier_distance", "projected", "well_posed", "regressor_residual")
 _RESIDUAL = SCALARS.index("regressor_residual")    # the last: filled after the run from the logged rows
 _REJECTED = {None: -1, **{reason: j for j, reason in enumerate(REJECTION_REASONS)}}    # the "rejected" channel
@@ -430,6 +430,7 @@ def _summary(s: dict, model: Model, scenario: Scenario, wall: float) -> dict:
         "qp_almost_solved_steps": int(np.nansum(s["qp_almost"])),
         "qp_bound_conflict_steps": int(np.nansum(s["qp_bound_conflict"])),
         "hbo_indefinite_steps": int(np.nansum(s["hbo_indefinite"])),
+        "non_finite_commands": int(np.nansum(s["non_finite"])),
         "controller_step_us_median": float(np.nanmedian(s["controller_us"])) if step_rows.any() else None,
         "controller_step_us_p99": float(np.nanpercentile(s["controller_us"], 99)) if step_rows.any() else None,
         "time_share": _time_share(s),

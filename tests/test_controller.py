@@ -204,10 +204,11 @@ def test_a_non_finite_command_is_not_issued_the_step_holds(paper_model, prioriti
     cmd = ctl.step(DT, sample(qb, theta, nu, DT), broken)
     diag = dict(zip([f["name"] for f in model.manifest["layouts"][ctl.diagnostics]], fn.outputs[2].tolist()))
     np.testing.assert_array_equal(cmd.ddtheta, last)
-    assert diag["non_finite"] == 1.0 and diag["holding"] == 1.0
+    assert diag["non_finite"] == 1.0 and diag["holding"] == 1.0 and cmd.non_finite
     cmd = ctl.step(2 * DT, sample(qb, theta, nu, 2 * DT), model.h_true)
     diag = dict(zip([f["name"] for f in model.manifest["layouts"][ctl.diagnostics]], fn.outputs[2].tolist()))
     assert np.isfinite(cmd.ddtheta).all() and diag["non_finite"] == 0.0 and diag["holding"] == 0.0
+    assert not cmd.non_finite
 
 
 class _Recorder(Controller):
