@@ -7,7 +7,10 @@ vector in frame i) and optional per-joint `limits`. The top level names the `unk
 parameters h = [1/m, a_x, a_y, a_z, I_xx, I_xy, I_xz, I_yy, I_yz, I_zz] are identified; the values in
 the file are the truth h*.
 
-Every refusal raises `ModelError` naming the file, the body and the field.
+The file's keys, their units, ranges and defaults are declared once, in the schema below (`ModelFile`,
+`BodyFile`, `LimitsFile`; docs/inputs.md is generated from it); on top of it each body must be physically
+plausible for a spacecraft (`body_problem`: mass, inertia scaled to the mass, CoM near its joints) and the arm must have
+a length. Every refusal raises `ModelError` naming the file, the body and the field.
 """
 
 from __future__ import annotations
@@ -15,13 +18,14 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import re
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Annotated
 
 import numpy as np
+from pydantic import BeforeValidator, model_validator
 
+from codegen.schema import FieldError, Identifier, Real, Text, key, read_toml, table, validate, vector
 from spacecl.errors import ModelError
 
 PARAMETER_NAMES = ("inv_mass", "a_x", "a_y", "a_z", "I_xx", "I_xy", "I_xz", "I_yy", "I_yz", "I_zz")
@@ -29,10 +33,12 @@ PARAMETER_UNITS = ("1/kg", "m", "m", "m", "kg m^2", "kg m^2", "kg m^2", "kg m^2"
 # Upper-triangle order of the six inertia entries in h, as (row, column) of the tensor.
 INERTIA_ENTRIES = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
 
-_TOP_KEYS = {"name", "description", "unknown_body", "joint_limits", "bodies"}
-_BODY_KEYS = {"name", "mass", "a", "b", "inertia", "axis", "limits"}
-_LIMIT_KEYS = {"position", "rate", "acceleration"}
-_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]*\Z")
+# Physical plausibility (docs/inputs.md states these rules).
+MASS_RANGE = (1e-3, 1e6)    # kg: 1 g .. 1000 t (the ISS is 420 t)
+DENSITY_RANGE = (1e-4, 1e5)    # kg/m^3: m / r_g^3, r_g = sqrt(tr(I) / m) (a 5 kg, 20 m sail: 3e-3; a solid
+                               # sphere of osmium: 7e4)
+COM_FACTOR, COM_MARGIN = 10.0, 1.0   # m: a joint lies on its body, within COM_FACTOR r_g + COM_MARGIN of the CoM
+MIN_ARM_LENGTH = 1e-3       # m: the links' sum of |a| + |b|; below it the joints coincide and move no mass
 _AXIS_TOL = 1e-9          # |norm(axis) - 1|
 _SYMMETRY_TOL = 1e-12     # relative to the largest entry
 _EIGEN_TOL = 1e-12        # relative to the trace, for positive definiteness and the triangle inequality
@@ -117,15 +123,89 @@ def inertia_from_parameters(h) -> np.ndarray:
     return tensor
 
 
-def read_toml(path: str | Path, error: type[Exception], kind: str) -> dict:
-    """A TOML file as plain data; raises `error` naming the file when it is missing or not TOML."""
-    path = Path(path)
-    try:
-        return tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise error(f"{path}: no such {kind} file") from None
-    except tomllib.TOMLDecodeError as err:
-        raise error(f"{path}: not valid TOML: {err}") from None
+
+def _three_rows(value):
+    if not isinstance(value, (list, tuple)) or len(value) != 3:
+        raise ValueError(f"must be a 3x3 matrix (three rows of three numbers), got {value!r}")
+    return value
+
+
+Matrix3 = Annotated[tuple[vector(3), vector(3), vector(3)], BeforeValidator(_three_rows)]
+
+
+@table(ModelError)
+class LimitsFile:
+    """Symmetric joint limits ([joint_limits] for every joint, or a link's own `limits`)."""
+
+    position: Real = key(..., "rad", "|theta| <= position", gt=0, le=2 * math.pi)
+    rate: Real = key(..., "rad/s", "|dtheta| <= rate", gt=0, le=100.0)
+    acceleration: Real = key(..., "rad/s^2", "|ddtheta| <= acceleration", gt=0, le=1e4)
+
+
+@table(ModelError)
+class BodyFile:
+    """One [[bodies]] table: bodies[0] is the base, bodies[i] hangs from bodies[i-1] by revolute joint i."""
+
+    name: Identifier = key(..., "", "the body's name (a C identifier, unique in the model)")
+    mass: Real = key(..., "kg", "mass", ge=MASS_RANGE[0], le=MASS_RANGE[1])
+    a: vector(3) | None = key(None, "m", "joint i -> CoM i, in frame i (links: required; the base: none)")
+    b: vector(3) = key(..., "m", "CoM i -> joint i+1, in frame i (the last body's is unused)")
+    inertia: Matrix3 = key(..., "kg m^2", "3x3 inertia tensor about the CoM, in frame i: symmetric, positive "
+                                          "definite, triangle inequality")
+    axis: vector(3) | None = key(None, "", "joint i's axis, a unit vector in frame i (links: required)")
+    limits: LimitsFile | None = key(None, "", "joint i's own limits (else [joint_limits])")
+
+    @model_validator(mode="after")
+    def _physical(self):
+        problem = body_problem(self.mass, self.inertia, {"a": self.a or (0.0, 0.0, 0.0), "b": self.b})
+        if problem:
+            raise FieldError((problem[0],), problem[1])
+        if self.axis is not None and abs(math.hypot(*self.axis) - 1.0) > _AXIS_TOL:
+            raise FieldError(("axis",), f"must be a unit vector, got {list(self.axis)} "
+                                        f"(norm {math.hypot(*self.axis):.12g})")
+        return self
+
+
+@table(ModelError)
+class ModelFile:
+    """A model file: the base and the links of the arm; the last body's values are the truth h*."""
+
+    name: Identifier = key(..., "", "the model's name (a C identifier: generated/<name>/ and its C symbols)")
+    description: Text = key("", "", "free text (in the manifest and the generated README)")
+    unknown_body: Identifier = key(..., "", "the body whose parameters h are identified: the last one")
+    joint_limits: LimitsFile | None = key(None, "", "the limits of every joint without its own `limits`")
+    bodies: list[BodyFile] = key(..., "", "the base, then the links outwards ([[bodies]] tables)")
+
+    @model_validator(mode="after")
+    def _chain(self):
+        bodies = self.bodies
+        if len(bodies) < 2:
+            raise FieldError(("bodies",), "must list the base and at least one link ([[bodies]] tables)")
+        for name in ("a", "axis", "limits"):
+            if getattr(bodies[0], name) is not None:
+                raise FieldError(("bodies", 0, name), f"the base has no joint, so '{name}' does not apply "
+                                                      "(r_0 is its CoM)")
+        for i, body in enumerate(bodies[1:], 1):
+            for name in ("a", "axis"):
+                if getattr(body, name) is None:
+                    raise FieldError(("bodies", i, name), "missing key (every link has one)")
+            if body.limits is None and self.joint_limits is None:
+                raise FieldError(("bodies", i, "limits"), "no joint limits (give [joint_limits] or the body's own "
+                                                          "'limits')")
+        names = [b.name for b in bodies]
+        for i, name in enumerate(names):
+            if name in names[:i]:
+                raise FieldError(("bodies", i, "name"), f"{name!r} is bodies[{names.index(name)}]'s name too: "
+                                                        "body names must be unique")
+        if self.unknown_body != names[-1]:
+            raise FieldError(("unknown_body",), f"{self.unknown_body!r}, but only the last body ({names[-1]!r}) can "
+                             "carry the unknown parameters: a CoM change of an inner body would move every joint "
+                             "after it")
+        length = sum(math.hypot(*b.a) + math.hypot(*b.b) for b in bodies[1:])
+        if length < MIN_ARM_LENGTH:
+            raise FieldError(("bodies",), f"the arm has no length (the links' sum of |a| + |b| is {length:.3g} m, "
+                             f"under {MIN_ARM_LENGTH:g} m): its joints coincide, so moving them moves no mass")
+        return self
 
 
 def load_model(path: str | Path) -> ModelSpec:
@@ -134,128 +214,62 @@ def load_model(path: str | Path) -> ModelSpec:
 
 
 def model_from_dict(data: dict, where: str = "<model>") -> ModelSpec:
-    """Validate plain data with the layout of a model file (see the module docstring)."""
-    _check_keys(data, _TOP_KEYS, where)
-    for key in ("name", "unknown_body", "bodies"):
-        if key not in data:
-            raise ModelError(f"{where}: missing key '{key}'")
-    name = _identifier(data["name"], f"{where}: name")
-    description = data.get("description", "")
-    if not isinstance(description, str):
-        raise ModelError(f"{where}: description must be a string")
-    default_limits = data.get("joint_limits")
-    raw_bodies = data["bodies"]
-    if not isinstance(raw_bodies, list) or len(raw_bodies) < 2:
-        raise ModelError(f"{where}: bodies must list the base and at least one link ([[bodies]] tables)")
-    bodies = tuple(_body(raw, i, default_limits, where) for i, raw in enumerate(raw_bodies))
-    names = [b.name for b in bodies]
-    if len(set(names)) != len(names):
-        raise ModelError(f"{where}: body names must be unique, got {names}")
-    if data["unknown_body"] != names[-1]:
-        raise ModelError(
-            f"{where}: unknown_body = {data['unknown_body']!r}, but only the last body ({names[-1]!r}) can carry "
-            "the unknown parameters: a CoM change of an inner body would move every joint after it")
-    return ModelSpec(name=name, description=description, bodies=bodies)
+    """Validate plain data with the layout of a model file (the schema `ModelFile`)."""
+    spec = validate(ModelFile, data, ModelError, where)
+    bodies = []
+    for i, body in enumerate(spec.bodies):
+        limits = (body.limits or spec.joint_limits) if i else None
+        bodies.append(Body(body.name, body.mass, body.a or (0.0, 0.0, 0.0), body.b, body.inertia, body.axis,
+                           limits and JointLimits(limits.position, limits.rate, limits.acceleration)))
+    return ModelSpec(name=spec.name, description=spec.description, bodies=tuple(bodies))
 
 
-def check_inertia(inertia, where: str) -> tuple[tuple[float, float, float], ...]:
-    """Refuse a tensor that is not 3x3, not symmetric, not positive definite, or breaks the triangle inequality."""
-    tensor = _matrix(inertia, where)
+def body_problem(mass: float, inertia, offsets: dict) -> tuple[str, str] | None:
+    """The first reason a body (of a model, or a scenario's truth) is not physical, as (key, reason): its inertia
+    (`inertia_problem`); its mass against its size, m / r_g^3 outside DENSITY_RANGE, with r_g = sqrt(tr(I) / m)
+    the radius of gyration; or a joint (`offsets`: name -> vector between it and the CoM) farther from the CoM
+    than COM_FACTOR r_g + COM_MARGIN."""
+    tensor = np.asarray(inertia, dtype=float)
+    reason = inertia_problem(tensor)
+    if reason:
+        return "inertia", reason
+    gyration = math.sqrt(np.trace(tensor) / mass)
+    log_density = 2.5 * math.log10(mass) - 1.5 * math.log10(np.trace(tensor))    # m / r_g^3 without overflow
+    if not math.log10(DENSITY_RANGE[0]) <= log_density <= math.log10(DENSITY_RANGE[1]):
+        return "inertia", (f"not scaled to the mass: m / r_g^3 = 10^{log_density:.1f} kg/m^3 (radius of gyration r_g = "
+                           f"sqrt(tr(I) / m) = {gyration:.3g} m for {mass:g} kg), outside {DENSITY_RANGE[0]:g} .. "
+                           f"{DENSITY_RANGE[1]:g} kg/m^3 (kg m^2 about the CoM?)")
+    bound = COM_FACTOR * gyration + COM_MARGIN
+    for name, offset in offsets.items():
+        distance = math.hypot(*offset)
+        if distance > bound:
+            return name, (f"|{name}| = {distance:.3g} m: a joint that far from the CoM is not on a body whose "
+                          f"radius of gyration is {gyration:.3g} m (at most {COM_FACTOR:g} r_g + {COM_MARGIN:g} m "
+                          f"= {bound:.3g} m)")
+    return None
+
+
+def inertia_problem(tensor: np.ndarray) -> str | None:
+    """Why a 3x3 tensor is not a rigid body's inertia (not symmetric, not positive definite, or breaking the
+    triangle inequality), or None."""
     scale = max(np.abs(tensor).max(), 1e-300)
     if np.abs(tensor - tensor.T).max() > _SYMMETRY_TOL * scale:
-        raise ModelError(f"{where}: not symmetric: {tensor.tolist()}")
+        return f"not symmetric: {tensor.tolist()}"
     moments = np.linalg.eigvalsh(tensor)
     tol = _EIGEN_TOL * abs(np.trace(tensor))
     if moments[0] <= tol:
-        raise ModelError(f"{where}: not positive definite (principal moments {moments.tolist()})")
+        return f"not positive definite (principal moments {moments.tolist()})"
     if moments[2] > moments[0] + moments[1] + tol:
-        raise ModelError(
-            f"{where}: breaks the triangle inequality: principal moments {moments.tolist()}, "
-            f"largest {moments[2]:.6g} > sum of the other two {moments[0] + moments[1]:.6g}")
+        return (f"breaks the triangle inequality: principal moments {moments.tolist()}, largest {moments[2]:.6g} > "
+                f"sum of the other two {moments[0] + moments[1]:.6g}")
+    return None
+
+
+def check_inertia(inertia, where: str) -> tuple[tuple[float, float, float], ...]:
+    """A rigid body's inertia tensor as nested tuples; ModelError (naming `where`) for any other 3x3 tensor."""
+    tensor = np.asarray(inertia, dtype=float)
+    reason = "must be a finite 3x3 matrix" if tensor.shape != (3, 3) or not np.isfinite(tensor).all() \
+        else inertia_problem(tensor)
+    if reason:
+        raise ModelError(f"{where}: {reason}")
     return tuple(tuple(float(v) for v in row) for row in tensor)
-
-
-def check_mass(mass, where: str) -> float:
-    """A finite, positive mass in kg."""
-    value = _number(mass, where)
-    if not value > 0.0:
-        raise ModelError(f"{where}: must be positive, got {value}")
-    return value
-
-
-def _body(raw, index: int, default_limits, where: str) -> Body:
-    where = f"{where}: bodies[{index}]"
-    if not isinstance(raw, dict):
-        raise ModelError(f"{where}: must be a table")
-    _check_keys(raw, _BODY_KEYS, where)
-    if "name" not in raw:
-        raise ModelError(f"{where}: missing key 'name'")
-    name = _identifier(raw["name"], f"{where}.name")
-    where = f"{where} ({name})"
-    required = ("mass", "b", "inertia") if index == 0 else ("mass", "a", "b", "inertia", "axis")
-    for key in required:
-        if key not in raw:
-            raise ModelError(f"{where}: missing key '{key}'")
-    mass = check_mass(raw["mass"], f"{where}.mass")
-    inertia = check_inertia(raw["inertia"], f"{where}.inertia")
-    b = _vector(raw["b"], 3, f"{where}.b")
-    if index == 0:
-        for key in ("a", "axis", "limits"):
-            if key in raw:
-                raise ModelError(f"{where}: the base has no joint, so '{key}' does not apply (r_0 is its CoM)")
-        return Body(name, mass, (0.0, 0.0, 0.0), b, inertia, None, None)
-    a = _vector(raw["a"], 3, f"{where}.a")
-    axis = _vector(raw["axis"], 3, f"{where}.axis")
-    norm = math.sqrt(sum(v * v for v in axis))
-    if abs(norm - 1.0) > _AXIS_TOL:
-        raise ModelError(f"{where}.axis: must be a unit vector, got {list(axis)} (norm {norm:.12g})")
-    limits = _limits(raw.get("limits", default_limits), f"{where}.limits")
-    return Body(name, mass, a, b, inertia, axis, limits)
-
-
-def _limits(raw, where: str) -> JointLimits:
-    if raw is None:
-        raise ModelError(f"{where}: no joint limits (give [joint_limits] or the body's own 'limits')")
-    if not isinstance(raw, dict):
-        raise ModelError(f"{where}: must be a table with keys {sorted(_LIMIT_KEYS)}")
-    _check_keys(raw, _LIMIT_KEYS, where)
-    values = {}
-    for key in sorted(_LIMIT_KEYS):
-        if key not in raw:
-            raise ModelError(f"{where}: missing key '{key}'")
-        values[key] = _number(raw[key], f"{where}.{key}")
-        if not values[key] > 0.0:
-            raise ModelError(f"{where}.{key}: must be positive, got {values[key]}")
-    return JointLimits(**values)
-
-
-def _check_keys(table: dict, allowed: set[str], where: str) -> None:
-    unknown = sorted(set(table) - allowed)
-    if unknown:
-        raise ModelError(f"{where}: unknown key(s) {unknown}; allowed: {sorted(allowed)}")
-
-
-def _identifier(value, where: str) -> str:
-    if not isinstance(value, str) or not _NAME.match(value):
-        raise ModelError(f"{where}: must be a C identifier (letters, digits, '_'), got {value!r}")
-    return value
-
-
-def _number(value, where: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ModelError(f"{where}: must be a number, got {value!r}")
-    if not math.isfinite(value):
-        raise ModelError(f"{where}: must be finite, got {value}")
-    return float(value)
-
-
-def _vector(value, length: int, where: str) -> tuple[float, ...]:
-    if not isinstance(value, (list, tuple)) or len(value) != length:
-        raise ModelError(f"{where}: must be a list of {length} numbers, got {value!r}")
-    return tuple(_number(v, f"{where}[{i}]") for i, v in enumerate(value))
-
-
-def _matrix(value, where: str) -> np.ndarray:
-    if not isinstance(value, (list, tuple)) or len(value) != 3:
-        raise ModelError(f"{where}: must be a 3x3 matrix (three rows of three numbers), got {value!r}")
-    return np.array([_vector(row, 3, f"{where}[{i}]") for i, row in enumerate(value)])

@@ -5,10 +5,11 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+import warnings
 from pathlib import Path
 
 from codegen import command as codegen_command
-from spacecl.errors import SpaceclError
+from spacecl.errors import InputWarning, SpaceclError
 
 DESCRIPTION = """\
 spacecl: identification and reactionless control of a space manipulator after it captured an unknown
@@ -34,10 +35,22 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     try:
-        return args.run(args)
+        with warnings.catch_warnings():
+            warnings.showwarning = _show_warning(args.command, warnings.showwarning)
+            return args.run(args)
     except SpaceclError as err:
         print(f"spacecl {args.command}: error: {err}", file=sys.stderr)
         return 1
+
+
+def _show_warning(command: str, default):
+    """warnings.showwarning printing an InputWarning (a suspicious input file) as one line, others as before."""
+    def show(message, category, filename, lineno, file=None, line=None):
+        if issubclass(category, InputWarning):
+            print(f"spacecl {command}: warning: {message}", file=sys.stderr)
+        else:
+            default(message, category, filename, lineno, file, line)
+    return show
 
 
 def _version() -> str:
@@ -68,7 +81,7 @@ def _parser() -> argparse.ArgumentParser:
     build.set_defaults(run=_build)
 
     sim = sub.add_parser("simulate", help="run one scenario: summary, time series and plots",
-                         description="Run the closed loop of a scenario file (keys and defaults: scenarios/paper_80pct.toml) "
+                         description="Run the closed loop of a scenario file (every key: docs/inputs.md) "
                                      "and write DIR/summary.json, DIR/series.npz, DIR/series.csv ('name [unit]' headers) "
                                      "and PNG plots.")
     sim.add_argument("scenario", type=Path, metavar="SCENARIO.toml")

@@ -38,6 +38,10 @@ class ScenarioError(SpaceclError, ValueError):
     """A scenario file that cannot be run (names the file and the key)."""
 
 
+class InputWarning(UserWarning):
+    """A model or scenario file that is legal but suspicious (names the file and the key, says why)."""
+
+
 class SimulationDiverged(SpaceclError, RuntimeError):
     """A run that produced a non-finite state or estimate; `result` holds what was logged up to then."""
 

@@ -1,4 +1,5 @@
-"""Scenario files: defaults are the paper's, and bad files are refused naming the key (CLI: exit 1, no traceback)."""
+"""Scenario files: defaults are the paper's, and bad files are refused naming the key (CLI: exit 1, no traceback;
+every kind of bad scenario file is a case of runtime/input_cases.py, run by tests/test_inputs.py)."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ from runtime.cli import main as cli
 from spacecl.errors import ModelError, ScenarioError
 from runtime.model import Model
 from spacecl.paths import SCENARIOS_DIR
-from runtime.scenario import (ControllerConfig, EstimatorConfig, Scenario, load_scenario, scenario_from_dict,
+from runtime.scenario import (ControllerConfig, EstimatorConfig, Scenario, load_scenario,
                               truth_parameters)
 
 
@@ -43,55 +44,12 @@ def test_shipped_scenarios_load():
         load_scenario(path)
 
 
-@pytest.mark.parametrize("data, message", [
-    ({"dt": 0.0}, r"dt: must be positive, got 0"),
-    ({"dt": -0.01}, r"dt: must be positive"),
-    ({"duration": "long"}, r"duration: must be a finite number"),
-    ({"seed": 1.5}, r"seed: must be an integer"),
-    ({"colour": 1}, r"unknown key\(s\) \['colour'\]"),
-    ({"estimator": {"law": "kalman"}}, r"estimator.law: must be one of \['information', 'concurrent', 'gradient'\]"),
-    ({"estimator": {"form": "integral"}}, r"estimator.form: must be one of \['reduced', 'momentum', 'derivative'\]"),
-    ({"estimator": {"accelerations": "exact_plant"}}, r"estimator.accelerations: only the derivative form"),
-    ({"estimator": {"outlier_sigma": 0}}, r"estimator.outlier_sigma: must be positive"),
-    ({"sensors": {"preset": "perfect"}}, r"sensors.preset: must be one of \['none', 'low', 'nominal', 'high'\]"),
-    ({"sensors": {"gyro": -1e-5}}, r"sensors.gyro: must not be negative"),
-    ({"sensors": {"joint_rate_source": "gps"}}, r"sensors.joint_rate_source: must be one of"),
-    ({"sensors": {"base_velocity_tau": 0.0}}, r"sensors.base_velocity_tau: must be positive"),
-    ({"sensors": {"magnetometer": 1.0}}, r"unknown key\(s\) \['sensors.magnetometer'\]"),
-    ({"capture": {"base_angular_velocity": [0.1, 0.0]}}, r"capture.base_angular_velocity: must be a list of 3"),
-    ({"capture": {"linear_momentum": [0.0, float("nan"), 0.0]}}, r"capture.linear_momentum: must be a list of 3"),
-    ({"capture": {"joint_rates": "fast"}}, r"capture.joint_rates: must be a list of finite numbers"),
-    ({"faults": {"stale": [[5.0, 2.0]]}}, r"faults.stale: must be a list of \[t0, t1\] intervals"),
-    ({"faults": {"dropout": [3.0, 4.0]}}, r"faults.dropout: must be a list of \[t0, t1\] intervals"),
-    ({"faults": {"nan_at": [-1.0]}}, r"faults.nan_at: times must not be negative"),
-    ({"faults": {"joint_lock": [0, 5.0]}}, r"faults.joint_lock: must be \[joint \(1..n\), t"),
-    ({"faults": {"joint_lock": [2.5, 5.0]}}, r"faults.joint_lock: must be \[joint"),
-    ({"faults": {"accel_limit": 0.0}}, r"faults.accel_limit: must be positive"),
-    ({"drive": "torque", "faults": {"accel_limit": 1.0}}, r"faults.accel_limit: needs drive = \"acceleration\""),
-    ({"estimator": {"stack": "lifo"}}, r"estimator.stack: must be one of"),
-    ({"estimator": {"rate": 1}}, r"unknown key\(s\) \['estimator.rate'\]"),
-    ({"estimator": {"capacity": 0}}, r"estimator.capacity: must be positive"),
-    ({"estimator": 3}, r"estimator must be a table"),
-    ({"controller": {"joint_feedback": "yes"}}, r"controller.joint_feedback: must be true or false"),
-    ({"controller": {"prioritization": "magic"}}, r"controller.prioritization: must be one of"),
-    ({"controller": {"qp_solver": "osqp"}}, r"controller.qp_solver: must be one of \['generated', 'clarabel'\], "
-                                           r"got 'osqp'"),
-    ({"controller": {"qp_rel_tol": 0.0}}, r"controller.qp_rel_tol: must be positive"),
-    ({"truth": {"com": [0.1, 0.2]}}, r"truth.com: must be a list of 3 numbers"),
-    ({"truth": {"inertia": [1, 2, 3]}}, r"truth.inertia: must be a list of 6 numbers"),
-    ({"truth": {"mass": -30.0}}, r"truth.mass: must be positive"),
-    ({"measurement": {"state_noise": 1e-4}}, r"measurement: the \[measurement\] table \(state_noise, accel_noise\) "
-                                              r"is gone: describe the sensors in \[sensors\]"),
-])
-def test_refusals_name_the_key(data, message):
-    with pytest.raises(ScenarioError, match=message):
-        scenario_from_dict(data, where="s.toml")
-
-
-def test_non_physical_truth_inertia_is_refused():
-    scenario = scenario_from_dict({"truth": {"inertia": [1.0, 0, 0, 1.0, 0, 5.0]}}, where="s.toml")
-    with pytest.raises(ScenarioError, match=r"truth.inertia: breaks the triangle inequality"):
-        truth_parameters(scenario, Model.load().h_true)
+def test_the_truth_is_checked_against_the_model_at_run_time_too():
+    """A scenario made in code (no file, or a model outside codegen/models) meets the same rules when it starts."""
+    with pytest.raises(ScenarioError, match=r"^scenario: truth.com: \|com\| = 100 m"):
+        truth_parameters(Scenario().replace(truth={"com": (100.0, 0.0, 0.0)}), Model.load().h_true)
+    with pytest.raises(ScenarioError, match=r"^scenario: truth.mass: not scaled to the mass"):
+        truth_parameters(Scenario().replace(truth={"mass": 1e6}), Model.load().h_true)
 
 
 def test_cli_refuses_bad_files_without_traceback(tmp_path, capsys):
@@ -107,6 +65,20 @@ def test_cli_refuses_bad_files_without_traceback(tmp_path, capsys):
     assert "estimator.law" in capsys.readouterr().err
     assert cli(["simulate", str(tmp_path / "missing.toml"), "--out", str(tmp_path / "o")]) == 1
     assert "no such scenario file" in capsys.readouterr().err
+    assert cli(["simulate", str(tmp_path), "--out", str(tmp_path / "o")]) == 1
+    assert f"{tmp_path}: is a directory" in capsys.readouterr().err
+    bad.write_bytes(b"\x1f\x8b\x08\x00\x00")
+    assert cli(["simulate", str(bad), "--out", str(tmp_path / "o")]) == 1
+    assert f"{bad}: a binary file" in capsys.readouterr().err
+
+
+def test_cli_prints_a_warning_as_one_line_and_runs(tmp_path, capsys):
+    unusual = tmp_path / "unusual.toml"
+    unusual.write_text("duration = 0.05\n[estimator]\ninitial = 5.0\n")
+    assert cli(["simulate", str(unusual), "--out", str(tmp_path / "o"), "--no-plots", "--quiet"]) == 0
+    err = capsys.readouterr().err
+    assert f"spacecl simulate: warning: {unusual}: estimator.initial: 5 is legal but outside" in err
+    assert "InputWarning" not in err and (tmp_path / "o" / "summary.json").is_file()
 
 
 def test_unknown_model_is_a_model_error():
@@ -116,12 +88,14 @@ def test_unknown_model_is_a_model_error():
 
 @pytest.mark.parametrize("changes, message", [
     ({"estimator": {"law": "Concurrent"}}, r"estimator.law: must be one of"),
-    ({"controller": {"prioritization": "QP"}}, r"controller.prioritization: must be one of \['pinv', 'qp'\]"),
-    ({"duration": -5.0}, r"duration: must be positive"),
+    ({"controller": {"prioritization": "QP"}}, r"controller.prioritization: must be one of 'pinv', 'qp', got 'QP'"),
+    ({"duration": -5.0}, r"duration: must be > 0 s"),
     ({"duration": 1.005}, r"duration: must be a whole number \(>= 1\) of steps dt = 0.01"),
     ({"duration": 0.004}, r"duration: must be a whole number"),
-    ({"controller": {"qp_braking": 1.5}}, r"controller.qp_braking: must be at most 1"),
-    ({"seed": -1}, r"seed: must not be negative"),
+    ({"controller": {"qp_braking": 1.5}}, r"controller.qp_braking: must be <= 1"),
+    ({"seed": -1}, r"seed: must be >= 0"),
+    ({"truth": {"com": (float("nan"), 0.0, 0.0)}}, r"truth.com\[0\]: must be finite"),
+    ({"colour": "red"}, r"colour: unknown key"),
     ({"estimator": {"p_low": 30}}, r"estimator.p_low: must not exceed estimator.p_high"),
 ])
 def test_scenarios_made_in_code_are_validated_too(changes, message):
