@@ -123,9 +123,15 @@ def validate(cls, data, error: type[Exception], where: str):
         raise error("\n".join(messages(err, where, cls, data))) from None
 
 
+@functools.cache
+def json_schema(cls) -> dict:
+    """The JSON schema of a table (where messages, warnings and the reference find units, ranges, keys)."""
+    return TypeAdapter(cls).json_schema()
+
+
 def messages(err: ValidationError, where: str, cls, data, prefix: tuple = ()) -> list[str]:
     """One `where: key: reason` line per problem of a ValidationError of `cls` validating `data`."""
-    schema = TypeAdapter(cls).json_schema()
+    schema = json_schema(cls)
     lines = []
     for problem in err.errors(include_url=False):
         loc, reason = tuple(problem["loc"]), _reason(problem, schema)
@@ -133,7 +139,7 @@ def messages(err: ValidationError, where: str, cls, data, prefix: tuple = ()) ->
         if isinstance(cause, FieldError):
             loc, reason = loc + cause.loc, cause.reason
         if problem["type"] in ("unexpected_keyword_argument", "extra_forbidden"):
-            allowed = ", ".join(node(schema, loc[:-1]).get("properties", {}))
+            allowed = ", ".join(_node(schema, loc[:-1]).get("properties", {}))
             reason = f"unknown key; allowed in {_path(prefix + loc[:-1], data, len(prefix)) or 'the top level'}: " \
                      f"{allowed}"
         elif problem["type"] == "missing":
@@ -147,8 +153,7 @@ def messages(err: ValidationError, where: str, cls, data, prefix: tuple = ()) ->
 def _reason(problem: dict, schema: dict) -> str:
     kind, ctx, value = problem["type"], problem.get("ctx") or {}, problem.get("input")
     got = f", got {_show(value)}"
-    unit = node(schema, tuple(problem["loc"])).get("unit", "")
-    unit = "" if unit in ("", "1") else f" ({unit})" if unit[0].isdigit() else f" {unit}"
+    unit = _unit(_node(schema, tuple(problem["loc"])).get("unit", ""))
     bounds = {"greater_than": ">", "greater_than_equal": ">=", "less_than": "<", "less_than_equal": "<="}
     if kind in bounds:
         limit = next(iter(ctx.values()))
@@ -161,6 +166,11 @@ def _reason(problem: dict, schema: dict) -> str:
             "string_type": "must be a string", "finite_number": "must be finite",
             "dataclass_type": "must be a table", "tuple_type": "must be a list", "list_type": "must be a list",
             }.get(kind, problem["msg"]) + got
+
+
+def _unit(unit: str) -> str:
+    """A unit to follow a number: " kg", " (1/s)"; nothing for none or "1"."""
+    return "" if unit in ("", "1") else f" ({unit})" if unit[0].isdigit() else f" {unit}"
 
 
 def _show(value) -> str:
@@ -191,7 +201,7 @@ def _child(item, part):
     return getattr(item, part, None) if isinstance(part, str) else None
 
 
-def node(schema: dict, loc: tuple) -> dict:
+def _node(schema: dict, loc: tuple) -> dict:
     """The JSON-schema node of the key at `loc` (list indices step into the items; {} if there is none)."""
     current = _resolve(schema, schema)
     for part in loc:
@@ -215,7 +225,7 @@ def _resolve(schema: dict, item: dict) -> dict:
 def unusual(value, cls, prefix: str = "") -> list[str]:
     """`key: reason` for every number of a validated table outside its key's `usual` range."""
     out = []
-    schema = TypeAdapter(cls).json_schema()
+    schema = json_schema(cls)
     for name, spec in _resolve(schema, schema).get("properties", {}).items():
         item = getattr(value, name)
         if dataclasses.is_dataclass(item):
@@ -223,13 +233,13 @@ def unusual(value, cls, prefix: str = "") -> list[str]:
         elif "usual" in spec and isinstance(item, (int, float)) and not spec["usual"][0] <= item <= spec["usual"][1]:
             low, high = spec["usual"]
             out.append(f"{prefix}{name}: {item:g} is legal but outside the usual {low:g} .. {high:g}"
-                       f"{' ' + spec['unit'] if spec.get('unit') not in ('', '1') else ''}: {spec['description']}")
+                       f"{_unit(spec.get('unit', ''))}: {spec['description']}")
     return out
 
 
-def reference(cls, title_prefix: str = "") -> list[tuple[str, str, str, str, str, str]]:
+def reference(cls) -> list[tuple[str, str, str, str, str, str]]:
     """(key, type, unit, range, default, meaning) of every key of `cls` and of its tables, in declaration order."""
-    schema = TypeAdapter(cls).json_schema()
+    schema = json_schema(cls)
     rows = []
 
     def walk(item: dict, path: str):
@@ -244,7 +254,7 @@ def reference(cls, title_prefix: str = "") -> list[tuple[str, str, str, str, str
                 continue
             rows.append((key_name, _type(schema, spec), spec.get("unit", ""), _range(spec, element),
                          _default(spec), spec.get("description", "")))
-    walk(_resolve(schema, schema), title_prefix)
+    walk(_resolve(schema, schema), "")
     return rows
 
 
@@ -262,13 +272,14 @@ def _type(schema: dict, spec: dict) -> str:
 
 
 def _range(spec: dict, element: dict) -> str:
+    """The key's limits (a list's: its items'), and its usual range."""
+    usual = f" (usual {spec['usual'][0]:g} .. {spec['usual'][1]:g})" if "usual" in spec else ""
     spec = spec if any(k in spec for k in ("minimum", "exclusiveMinimum", "maximum", "exclusiveMaximum")) \
         else element
     low = (f"> {spec['exclusiveMinimum']:g}" if "exclusiveMinimum" in spec else
            f">= {spec['minimum']:g}" if "minimum" in spec else "")
     high = (f"< {spec['exclusiveMaximum']:g}" if "exclusiveMaximum" in spec else
             f"<= {spec['maximum']:g}" if "maximum" in spec else "")
-    usual = f" (usual {spec['usual'][0]:g} .. {spec['usual'][1]:g})" if "usual" in spec else ""
     return ", ".join(p for p in (low, high) if p) + usual
 
 
@@ -284,4 +295,4 @@ def _default(spec: dict) -> str:
         return f"{value:g}" if math.isfinite(value) else str(value)
     if isinstance(value, str):
         return f'"{value}"'
-    return str(value).replace("(", "[").replace(")", "]")
+    return str(value)

@@ -8,9 +8,9 @@ parameters h = [1/m, a_x, a_y, a_z, I_xx, I_xy, I_xz, I_yy, I_yz, I_zz] are iden
 the file are the truth h*.
 
 The file's keys, their units, ranges and defaults are declared once, in the schema below (`ModelFile`,
-`BodyFile`, `LimitsFile`; docs/inputs.md is generated from it); on top of it each body must be physically
-plausible for a spacecraft (`body_problem`: mass, inertia scaled to the mass, CoM near its joints) and the arm must have
-a length. Every refusal raises `ModelError` naming the file, the body and the field.
+`BodyFile`, `LimitsFile`; docs/inputs.md is generated from it). On top of it each body must be physically
+plausible for a spacecraft (`body_problem`: its mass, an inertia scaled to the mass, joints near the CoM)
+and the arm must have a length. Every refusal raises `ModelError` naming the file, the body and the field.
 """
 
 from __future__ import annotations
@@ -34,11 +34,11 @@ PARAMETER_UNITS = ("1/kg", "m", "m", "m", "kg m^2", "kg m^2", "kg m^2", "kg m^2"
 INERTIA_ENTRIES = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
 
 # Physical plausibility (docs/inputs.md states these rules).
-MASS_RANGE = (1e-3, 1e6)    # kg: 1 g .. 1000 t (the ISS is 420 t)
-DENSITY_RANGE = (1e-4, 1e5)    # kg/m^3: m / r_g^3, r_g = sqrt(tr(I) / m) (a 5 kg, 20 m sail: 3e-3; a solid
-                               # sphere of osmium: 7e4)
-COM_FACTOR, COM_MARGIN = 10.0, 1.0   # m: a joint lies on its body, within COM_FACTOR r_g + COM_MARGIN of the CoM
-MIN_ARM_LENGTH = 1e-3       # m: the links' sum of |a| + |b|; below it the joints coincide and move no mass
+MASS_RANGE = (1e-3, 1e6)            # kg: 1 g .. 1000 t (the ISS is 420 t)
+DENSITY_RANGE = (1e-4, 1e5)         # kg/m^3: m / r_g^3 with r_g = sqrt(tr(I) / m) (a 5 kg, 20 m sail: 3e-3; a
+                                    # solid sphere of osmium: 7e4)
+COM_FACTOR, COM_MARGIN = 10.0, 1.0  # a joint lies on its body: within COM_FACTOR r_g + COM_MARGIN (m) of the CoM
+MIN_ARM_LENGTH = 1e-3               # m: the links' sum of |a| + |b|; below it the joints coincide, move no mass
 _AXIS_TOL = 1e-9          # |norm(axis) - 1|
 _SYMMETRY_TOL = 1e-12     # relative to the largest entry
 _EIGEN_TOL = 1e-12        # relative to the trace, for positive definiteness and the triangle inequality

@@ -202,6 +202,7 @@ CASES = [
     Case("qp_braking 1.5", S, "[controller]\nqp_braking = 1.5", "controller.qp_braking"),
     Case("qp_max_iter 0", S, "[controller]\nqp_max_iter = 0", "controller.qp_max_iter"),
     Case("k_o1 negative", S, "[controller]\nk_o1 = -5.0", "controller.k_o1"),
+    Case("k_theta2 = 1e8 (legal, unusual: it diverges)", S, "[controller]\nk_theta2 = 1e8", "controller.k_theta2"),
     Case("amplitude 10 rad", S, "[controller]\namplitude = 10.0", "controller.amplitude"),
     # [truth]
     Case("truth.com of two numbers", S, "[truth]\ncom = [0.1, 0.2]", "truth.com"),

@@ -29,9 +29,10 @@ from codegen.spec import parameters_from_body
 from spacecl.errors import InputWarning, ScenarioError
 from spacecl.paths import MODELS_DIR
 
-MAX_DURATION = 1e6      # s (11.6 days); the memory a run needs is checked before it starts, not here
+MAX_DURATION = 1e6      # s (11.6 days); whether a run fits in memory is not checked here
 MAX_STEPS = 10**8       # duration / dt
 MAX_RATE = 10.0         # rad/s: a capture tumbling faster is not a post-capture state
+GAINS = (0.01, 1e3)     # 1/s, 1/s^2: the usual range of the controller's gains (the paper's: 5 and 10)
 SIGMA_MAX = 1.0         # sensor 1-sigma, in its SI unit: beyond it a sensor measures nothing
 
 
@@ -115,7 +116,7 @@ class Capture:
                                                                       "base angular velocity, inertial frame")
     joint_rates: tuple[Annotated[Real, Field(ge=-MAX_RATE, le=MAX_RATE)], ...] | None = key(
         None, "rad/s", "one per joint (none: zeros)")
-    linear_momentum: vector(3, ge=-1e6, le=1e6) = key((0.0, 0.0, 0.0), "N s",
+    linear_momentum: vector(3, ge=-1e6) = key((0.0, 0.0, 0.0), "N s",
                                                       "total linear momentum P (v_b is solved for it)")
 
 
@@ -128,10 +129,9 @@ class Faults:
     dropout: tuple[vector(2), ...] = key((), "s", "[t0, t1) intervals: no sample arrives")
     outlier_at: tuple[Time, ...] = key((), "s", "times of samples with outlier_size added to every channel")
     outlier_size: Real = key(0.05, "rad | rad/s | m | m/s", "outlier added to every channel (attitude: a "
-                                                            "rotation about x)", ge=0, le=1e3)
+                                                            "rotation about x)", ge=0)
     joint_lock: vector(2) | None = key(None, "1, s", "[joint (1..n), t]: that joint stops at t and stays locked")
-    accel_limit: Real | None = key(None, "rad/s^2", "the actuators saturate the applied accelerations",
-                                   gt=0, le=1e4)
+    accel_limit: Real | None = key(None, "rad/s^2", "the actuators saturate the applied accelerations", gt=0)
 
     @model_validator(mode="after")
     def _times(self):
@@ -162,23 +162,23 @@ class EstimatorConfig:
     initial: Real = key(0.8, "1", "initial estimate = initial x truth, elementwise (h)", gt=0, le=10.0,
                         usual=(0.1, 2.0))
     prior_scale: Real = key(10.0, "1", "information law: prior 1-sigma = prior_scale x |initial estimate| (per "
-                                       "parameter group)", gt=0, le=1e6)
+                                       "parameter group)", gt=0)
     prior_momentum: Real = key(10.0, "N m s", "information law: prior 1-sigma of the unknown angular momentum L",
-                               gt=0, le=1e6)
+                               gt=0)
     bias_compensation: Bool = _layout(ESTIMATOR_PARAMETERS, "bias_compensation", bool,
                                       "information law: errors-in-variables compensation once well posed")
     forgetting_time: Real = key(0.0, "s", "information law: exponential forgetting (0: none)", ge=0,
                                 le=MAX_DURATION)
     residual_floor: Real = _layout(ESTIMATOR_PARAMETERS, "residual_floor", gt=0, le=1.0)
-    outlier_sigma: Real = _layout(ESTIMATOR_PARAMETERS, "outlier_sigma", gt=0, le=1e6)
+    outlier_sigma: Real = _layout(ESTIMATOR_PARAMETERS, "outlier_sigma", gt=0)
     stack: Literal["fifo", "max_min_eig"] = key("fifo", "", "concurrent: history-stack rule when full")
     capacity: Int = key(int(CONCURRENT_PARAMETERS.default("capacity")), "points",
                         f"concurrent: history-stack size (the generated step has {CAPACITY} slots)", ge=1, le=1000)
     select: Literal["farthest", "recent"] = key(
         "farthest", "", "concurrent: which p points, the farthest (Eq. 13 distance) or the recent")
-    gamma: Real = _layout(CONCURRENT_PARAMETERS, "gamma", gt=0, le=1e6)
-    xi1: Real = _layout(CONCURRENT_PARAMETERS, "xi1", ge=0, le=1e3)
-    xi2_threshold: Real = _layout(CONCURRENT_PARAMETERS, "xi2_threshold", ge=0, le=1e6)
+    gamma: Real = _layout(CONCURRENT_PARAMETERS, "gamma", gt=0)
+    xi1: Real = _layout(CONCURRENT_PARAMETERS, "xi1", ge=0)
+    xi2_threshold: Real = _layout(CONCURRENT_PARAMETERS, "xi2_threshold", ge=0)
     xi2_norm: Literal["absolute", "relative"] = key(
         "absolute", "", "xi2 = ||Psi h - z|| as Eq. (14) reads, or divided by ||z||")
     p_high: Int = _layout(CONCURRENT_PARAMETERS, "p_high", int, ge=1, le=1000)
@@ -203,17 +203,17 @@ class ControllerConfig:
         "generated", "", "the QP by controller_qp_step (codegen/qp.py) or by Clarabel")
     joint_feedback: Bool = _layout(CONTROLLER_PARAMETERS, "joint_feedback", bool,
                                    "false: the null-space task is the reference acceleration alone (Figs. 9-10)")
-    k_o1: Real = _layout(CONTROLLER_PARAMETERS, "k_o1", gt=0, le=1e6)
-    k_o2: Real = _layout(CONTROLLER_PARAMETERS, "k_o2", gt=0, le=1e6)
-    k_theta1: Real = _layout(CONTROLLER_PARAMETERS, "k_theta1", gt=0, le=1e6)
-    k_theta2: Real = _layout(CONTROLLER_PARAMETERS, "k_theta2", gt=0, le=1e6)
-    xi3: Real = _layout(CONTROLLER_PARAMETERS, "xi3", gt=0, le=1e6)
-    xi4: Real = _layout(CONTROLLER_PARAMETERS, "xi4", gt=0, le=1e6)
+    k_o1: Real = _layout(CONTROLLER_PARAMETERS, "k_o1", gt=0, usual=GAINS)
+    k_o2: Real = _layout(CONTROLLER_PARAMETERS, "k_o2", gt=0, usual=GAINS)
+    k_theta1: Real = _layout(CONTROLLER_PARAMETERS, "k_theta1", gt=0, usual=GAINS)
+    k_theta2: Real = _layout(CONTROLLER_PARAMETERS, "k_theta2", gt=0, usual=GAINS)
+    xi3: Real = _layout(CONTROLLER_PARAMETERS, "xi3", gt=0)
+    xi4: Real = _layout(CONTROLLER_PARAMETERS, "xi4", gt=0)
     amplitude: Real = _layout(CONTROLLER_PARAMETERS, "amplitude", ge=0, le=2 * math.pi)
     period: Real = _layout(CONTROLLER_PARAMETERS, "period", gt=0, le=MAX_DURATION)
-    sigma_min: Real = _layout(CONTROLLER_PARAMETERS, "sigma_min", gt=0, le=1e6)
+    sigma_min: Real = _layout(CONTROLLER_PARAMETERS, "sigma_min", gt=0)
     inv_mass_floor: Real = _layout(CONTROLLER_PARAMETERS, "inv_mass_floor", gt=0, le=1.0 / MASS_RANGE[0])
-    qp_slack_weight: Real = _layout(CONTROLLER_PARAMETERS, "qp_slack_weight", gt=0, le=1e12)
+    qp_slack_weight: Real = _layout(CONTROLLER_PARAMETERS, "qp_slack_weight", gt=0)
     qp_max_iter: Int = key(50, "", "Clarabel's iteration limit; beyond it the step falls back to pinv", ge=1, le=10**4)
     qp_rel_tol: Real = _layout(CONTROLLER_PARAMETERS, "qp_rel_tol", gt=0, lt=1.0)
     qp_braking: Real = _layout(CONTROLLER_PARAMETERS, "braking", doc="braking deceleration, as a fraction of the "
@@ -270,7 +270,7 @@ class Scenario:
         return dataclasses.asdict(self)
 
 
-REMOVED = {"measurement": "the [measurement] table (state_noise, accel_noise) is gone: describe the sensors "
+_REMOVED = {"measurement": "the [measurement] table (state_noise, accel_noise) is gone: describe the sensors "
                           "in [sensors] (preset = \"none\" | \"low\" | \"nominal\" | \"high\", and per-sensor "
                           "sigmas attitude, gyro, gyro_bias, encoder, joint_rate, base_position, base_velocity)"}
 
@@ -291,8 +291,8 @@ def load_scenario(path: str | Path) -> Scenario:
 
 def scenario_from_dict(data: dict, where: str = "<scenario>") -> Scenario:
     """Validate plain data with the layout of a scenario file."""
-    for name in REMOVED.keys() & (data if isinstance(data, dict) else {}):
-        raise ScenarioError(f"{where}: {name}: {REMOVED[name]}")
+    for name in _REMOVED.keys() & (data if isinstance(data, dict) else {}):
+        raise ScenarioError(f"{where}: {name}: {_REMOVED[name]}")
     return validate(Scenario, data, ScenarioError, where)
 
 
