@@ -162,6 +162,8 @@ def _reason(problem: dict, schema: dict) -> str:
         return f"must be one of {ctx['expected'].replace(' or ', ', ')}{got}"
     if kind == "value_error":
         return str(ctx["error"])
+    if kind == "float_type" and type(value) is int:
+        return f"must be a number a double can hold, got an integer of {len(str(abs(value)))} digits"
     return {"float_type": "must be a number", "int_type": "must be an integer", "bool_type": "must be true or false",
             "string_type": "must be a string", "finite_number": "must be finite",
             "dataclass_type": "must be a table", "tuple_type": "must be a list", "list_type": "must be a list",

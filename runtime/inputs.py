@@ -118,7 +118,8 @@ def _shown(case: Case) -> str:
     """The input of a case, short: the edits, or the file's text."""
     given = case.given
     if isinstance(given, dict):
-        return "; ".join(f"{path} = {_toml(value)}" for path, value in given.items())
+        text = "; ".join(f"{path} = {_toml(value)}" for path, value in given.items())
+        return text if len(text) <= 160 else f"{text[:150]}... ({len(text):,} characters)"
     if isinstance(given, bytes):
         return f"{file_name(case)}: bytes {given[:16]!r}"
     if not given.strip():
