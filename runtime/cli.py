@@ -159,8 +159,10 @@ def _simulate(args) -> int:
     from spacecl.errors import SimulationDiverged
     from runtime.model import Model
     from runtime.scenario import load_scenario
+    from runtime.preflight import check_output
     from runtime.simulation import simulate
     scenario = load_scenario(args.scenario)
+    check_output(args.out)
     model = Model.load(scenario.model)
     try:
         if args.engine == "python":
@@ -188,6 +190,8 @@ def _simulate(args) -> int:
 
 
 def _reproduce(args) -> int:
+    from runtime.preflight import check_output
+    check_output(args.out)
     from runtime.reproduce import reproduce
     claims = reproduce(args.out, write_series=not args.no_series, duration=args.duration)
     for claim in claims:
@@ -197,6 +201,8 @@ def _reproduce(args) -> int:
 
 
 def _compare(args) -> int:
+    from runtime.preflight import check_output
+    check_output(args.out)
     from runtime.reproduce import compare
     from runtime.scenario import load_scenario
     compare(load_scenario(args.scenario), args.out, progress=not args.quiet, label=args.scenario.stem,
@@ -206,6 +212,8 @@ def _compare(args) -> int:
 
 
 def _noise_study(args) -> int:
+    from runtime.preflight import check_output
+    check_output(args.out)
     from runtime.study import noise_study
     if args.seeds < 1 or args.duration <= 0:
         print("spacecl noise-study: error: --seeds must be >= 1 and --duration positive", file=sys.stderr)

@@ -31,6 +31,7 @@ from runtime.estimator import GeneratedConcurrent, GeneratedEstimator
 from runtime.library import COMPILE_FLAGS, compiler
 from runtime.model import Model
 from runtime.plant import momentum_about_com
+from runtime.preflight import check_run
 from runtime.scenario import Scenario, truth_parameters
 from runtime.sensors import REJECTION_REASONS, SensorSuite
 from runtime.simulation import SCALARS, EstimatorEnd, RawLog, SimulationResult, initial_velocity, make_result
@@ -47,6 +48,7 @@ def simulate_engine(model: Model, scenario: Scenario, engine: str) -> Simulation
     if engine not in ENGINES[1:]:
         raise ScenarioError(f"engine {engine!r}: the C engines are {list(ENGINES[1:])}")
     _check_supported(scenario)
+    check_run(scenario, model.n)
     n, dt, steps = model.n, scenario.dt, scenario.steps
     h_true = truth_parameters(scenario, model.h_true)
     nu0 = initial_velocity(model, scenario, h_true)

@@ -29,6 +29,7 @@ from spacecl.errors import ScenarioError, SimulationDiverged
 from runtime.estimator import EstimatorStep, make_estimator
 from runtime.model import Model
 from runtime.plant import Plant, capture_velocity, momentum_about_com
+from runtime.preflight import check_run
 from runtime.scenario import SENSOR_FIELDS, Scenario, truth_parameters
 from runtime.sensors import REJECTION_REASONS, SensorSuite, screen
 
@@ -96,6 +97,7 @@ def simulate(model: Model, scenario: Scenario, progress: bool = False) -> Simula
     """Run `scenario` on `model`; raises SimulationDiverged (with the partial result) on a non-finite state."""
     if scenario.model != model.name:
         raise ScenarioError(f"scenario is for model {scenario.model!r}, but model {model.name!r} was given")
+    check_run(scenario, model.n)
     n, dt, steps = model.n, scenario.dt, scenario.steps
     h_true = truth_parameters(scenario, model.h_true)
     rng = np.random.default_rng(scenario.seed)

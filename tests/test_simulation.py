@@ -129,18 +129,38 @@ def test_same_scenario_and_seed_give_identical_results(paper_model, preset):
         assert s3["h_final"] != s1["h_final"]
 
 
-def test_divergence_stops_with_a_clear_error_and_keeps_the_log(paper_model, tmp_path, capsys):
-    unstable = PAPER.replace(duration=20.0, controller={"k_theta1": 1e4, "k_theta2": 1e8})
-    with pytest.raises(SimulationDiverged, match=r"paper6dof: the run diverged \(non-finite state or estimate at t = ") as err:
-        simulate(paper_model, unstable)
+_PLANT_STEP = simulation.Plant.step
+
+
+def _diverging_plant(monkeypatch, after: int = 150) -> None:
+    """The plant's velocities become NaN after `after` steps (what a diverging run looks like to the loop; a dt that
+    makes the sampled loop unstable is refused before the run, runtime/preflight.py)."""
+    step, calls = _PLANT_STEP, {"n": 0}
+
+    def failing(self, u):
+        dnu = step(self, u)
+        calls["n"] += 1
+        if calls["n"] > after:
+            self.nu[0] = np.nan
+        return dnu
+    monkeypatch.setattr(simulation.Plant, "step", failing)
+
+
+def test_divergence_stops_with_a_clear_error_and_keeps_the_log(paper_model, tmp_path, capsys, monkeypatch):
+    _diverging_plant(monkeypatch)
+    scenario = PAPER.replace(duration=20.0)
+    with pytest.raises(SimulationDiverged, match=r"paper6dof: the run diverged \(non-finite state or estimate at t = 1.51 s"
+                       ) as err:
+        simulate(paper_model, scenario)
     partial = err.value.result
-    assert 1 < len(partial.series["t"]) < unstable.steps
+    assert len(partial.series["t"]) == 151
     assert np.isfinite(partial.series["theta"][:-1]).all()
-    path = tmp_path / "unstable.toml"
-    path.write_text("duration = 20.0\n[controller]\nk_theta1 = 1e4\nk_theta2 = 1e8\n")
+    path = tmp_path / "diverging.toml"
+    path.write_text("duration = 20.0\n")
+    _diverging_plant(monkeypatch)
     assert cli(["simulate", str(path), "--out", str(tmp_path / "out"), "--quiet"]) == 1
     assert "the run diverged" in capsys.readouterr().err
-    assert SimulationResult.load(tmp_path / "out").series["t"].size == len(partial.series["t"])
+    assert SimulationResult.load(tmp_path / "out").series["t"].size == 151
 
 
 def test_save_load_and_cli_outputs(paper_model, tmp_path):
