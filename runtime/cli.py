@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 import time
 import warnings
@@ -34,13 +35,22 @@ def main(argv: list[str] | None = None) -> int:
     if not hasattr(args, "run"):
         parser.print_help()
         return 2
+    previous = signal.signal(signal.SIGTERM, _terminated)     # SIGTERM stops a run as Ctrl-C does
     try:
         with warnings.catch_warnings():
             warnings.showwarning = _show_warning(args.command, warnings.showwarning)
             return args.run(args)
     except SpaceclError as err:
         print(f"spacecl {args.command}: error: {err}", file=sys.stderr)
-        return 1
+        return INTERRUPTED if isinstance(err, KeyboardInterrupt) else 1
+    except KeyboardInterrupt:
+        print(f"spacecl {args.command}: interrupted", file=sys.stderr)
+        return INTERRUPTED
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+INTERRUPTED = 130     # the shell's exit status of a command stopped by SIGINT
 
 
 def _show_warning(command: str, default):
@@ -51,6 +61,10 @@ def _show_warning(command: str, default):
         else:
             default(message, category, filename, lineno, file, line)
     return show
+
+
+def _terminated(signum, frame):
+    raise KeyboardInterrupt
 
 
 def _version() -> str:
@@ -156,7 +170,7 @@ def _build(args) -> int:
 
 
 def _simulate(args) -> int:
-    from spacecl.errors import SimulationDiverged
+    from spacecl.errors import SimulationDiverged, SimulationInterrupted
     from runtime.model import Model
     from runtime.scenario import load_scenario
     from runtime.preflight import check_output
@@ -170,7 +184,7 @@ def _simulate(args) -> int:
         else:
             from runtime.engine import simulate_engine
             result = simulate_engine(model, scenario, args.engine)
-    except SimulationDiverged as err:
+    except (SimulationDiverged, SimulationInterrupted) as err:
         if err.result is not None:
             err.result.save(args.out)
             print(f"spacecl simulate: what was logged until then is in {args.out}", file=sys.stderr)

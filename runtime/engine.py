@@ -82,6 +82,7 @@ def simulate_engine(model: Model, scenario: Scenario, engine: str) -> Simulation
     rejected["outlier"] = _count(rows, model, controller, estimator, "outlier")
     result = make_result(model, scenario, h_true, log, steps + 1, qb0[3:7], wall, end, rejected, L0, P0)
     result.summary["engine"] = engine
+    result.summary["stopped"] = None
     result.summary["estimator_failures"] = failures     # dropped updates (single precision: expected)
     return result
 

@@ -7,6 +7,8 @@ sample; the actuators apply it (saturation and joint lock faults); the plant adv
 estimator turns the accepted sample into rows and updates h_k -> h_{k+1} (with `exact_plant` accelerations,
 the plant's dnu_k too). Row k of the result holds the true x_k, the measured x_k, h_k and what step k
 produced; the last row (t = duration) holds the final state and estimate and NaN for the per-step channels.
+A run that diverges (SimulationDiverged) or is interrupted (Ctrl-C: SimulationInterrupted) hands on what it
+logged, with summary["stopped"] = "diverged" or "interrupted" (None for a complete run).
 
 `SimulationResult` is the only thing the run hands on: named arrays with units, the summary, and
 save/load as NPZ + CSV (`name [unit]` headers) + summary.json. Plotting takes a result (runtime/report.py);
@@ -25,7 +27,7 @@ from typing import NamedTuple
 import numpy as np
 
 from runtime.controller import Command, Controller, attitude_error_deg
-from spacecl.errors import ScenarioError, SimulationDiverged
+from spacecl.errors import ScenarioError, SimulationDiverged, SimulationInterrupted
 from runtime.estimator import EstimatorStep, make_estimator
 from runtime.model import Model
 from runtime.plant import Plant, capture_velocity, momentum_about_com
@@ -126,10 +128,12 @@ def simulate(model: Model, scenario: Scenario, progress: bool = False) -> Simula
     qb, theta, nu, dtheta = plant.qb, plant.theta, plant.nu, plant.nu[6:]     # views of the same
     measure = sensors.measure
 
-    def finish(rows: int) -> SimulationResult:
+    def finish(rows: int, stopped: str | None = None) -> SimulationResult:
         log.regressor_residual(rows, x_true)
-        return make_result(model, scenario, h_true, log, rows, controller.q_d, clock() - t0, estimator_end(estimator),
-                           rejected, L0, P0)
+        result = make_result(model, scenario, h_true, log, rows, controller.q_d, clock() - t0,
+                             estimator_end(estimator), rejected, L0, P0)
+        result.summary["stopped"] = stopped
+        return result
 
     try:
         for k in range(steps + 1):
@@ -177,8 +181,12 @@ def simulate(model: Model, scenario: Scenario, progress: bool = False) -> Simula
             if bar is not None and k % 100 == 0:
                 bar.update(min(100, steps - k))
     except (FloatingPointError, np.linalg.LinAlgError) as err:
-        result = finish(k + 1)
+        result = finish(k + 1, "diverged")
         raise SimulationDiverged(f"{scenario.model}: the run diverged ({err}); {k + 1} rows kept", result) from None
+    except KeyboardInterrupt:     # the steps before k are complete; step k may be half done
+        result = finish(max(k, 1), "interrupted")
+        raise SimulationInterrupted(f"{scenario.model}: interrupted at t = {k * dt:.4g} s; {max(k, 1)} rows kept",
+                                    result) from None
     finally:
         if bar is not None:
             bar.close()

@@ -48,3 +48,11 @@ class SimulationDiverged(SpaceclError, RuntimeError):
     def __init__(self, message: str, result=None):
         super().__init__(message)
         self.result = result
+
+
+class SimulationInterrupted(SpaceclError, KeyboardInterrupt):
+    """A run stopped by Ctrl-C (or SIGTERM, which the CLI turns into one); `result` holds the complete steps."""
+
+    def __init__(self, message: str, result=None):
+        super().__init__(message)
+        self.result = result

@@ -10,7 +10,7 @@ import pytest
 
 from runtime import simulation
 from runtime.cli import main as cli
-from spacecl.errors import SimulationDiverged
+from spacecl.errors import SimulationDiverged, SimulationInterrupted
 from conftest import PAPER
 from runtime.scenario import Scenario
 from runtime.simulation import SimulationResult, simulate
@@ -212,3 +212,50 @@ def test_noise_reaches_the_loop_but_not_the_momentum_monitor(paper_model):
 def test_zero_com_truth_keeps_errors_finite(paper_model):
     result = simulate(paper_model, PAPER.replace(duration=2.0, truth={"com": (0.0, 0.0, 0.0)}))
     assert np.isfinite(result.series["param_error"]).all()
+
+
+def test_an_interrupted_run_keeps_its_complete_steps(paper_model, tmp_path, capsys, monkeypatch):
+    """Ctrl-C in the loop: the steps before it are kept, summary.stopped says so, the CLI saves them and exits 130."""
+    calls = {"n": 0}
+
+    def interrupted(self, u):
+        calls["n"] += 1
+        if calls["n"] > 100:
+            raise KeyboardInterrupt
+        return _PLANT_STEP(self, u)
+    monkeypatch.setattr(simulation.Plant, "step", interrupted)
+    with pytest.raises(SimulationInterrupted, match=r"interrupted at t = 1 s; 100 rows kept") as err:
+        simulate(paper_model, PAPER.replace(duration=20.0))
+    result = err.value.result
+    assert len(result.series["t"]) == 100 and result.summary["stopped"] == "interrupted"
+    assert np.isfinite(result.series["ddtheta_cmd"]).all()      # every kept step complete
+    path = tmp_path / "s.toml"
+    path.write_text("duration = 20.0\n")
+    calls["n"] = 0
+    assert cli(["simulate", str(path), "--out", str(tmp_path / "out"), "--quiet", "--no-plots"]) == 130
+    assert "interrupted at t = 1 s" in capsys.readouterr().err
+    loaded = SimulationResult.load(tmp_path / "out")
+    assert loaded.summary["stopped"] == "interrupted" and len(loaded.series["t"]) == 100
+
+
+def test_sigterm_stops_a_run_and_leaves_a_readable_result(tmp_path):
+    """A real SIGTERM to `spacecl simulate` once its loop runs (its progress bar has started; the 2000 s run takes
+    ~15 s here): exit 130, the folder loads."""
+    import signal
+    import subprocess
+    import sys
+    import time
+    path = tmp_path / "long.toml"
+    path.write_text("duration = 2000.0\n[sensors]\npreset = \"none\"\n")
+    out = tmp_path / "out"
+    process = subprocess.Popen([sys.executable, "-m", "runtime.cli", "simulate", str(path), "--out", str(out),
+                                "--no-plots"], stderr=subprocess.PIPE, text=True)
+    seen = ""
+    while "step" not in seen and process.poll() is None:     # tqdm's first line: the loop has started
+        seen += process.stderr.read(1)
+    time.sleep(0.5)
+    process.send_signal(signal.SIGTERM)
+    _, err = process.communicate(timeout=120)
+    assert process.returncode == 130, err
+    loaded = SimulationResult.load(out)
+    assert loaded.summary["stopped"] == "interrupted" and 1 < len(loaded.series["t"]) < 200001
