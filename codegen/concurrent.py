@@ -34,7 +34,7 @@ from __future__ import annotations
 import casadi as ca
 
 from codegen import linalg
-from codegen.estimation import consistent_parameters
+from codegen.estimation import consistent_parameters_switch
 from codegen.layout import (CAPACITY, CONCURRENT_DIAGNOSTICS, CONCURRENT_PARAMETERS, CONCURRENT_STATE,
                             PARAMETER_COUNT, dimensions)
 
@@ -49,10 +49,15 @@ def concurrent_step(name: str, regressor: ca.Function, n: int) -> ca.Function:
     generated one, called (in MX) at the sample or, differenced, at the midpoint of the last two samples.
 
     Three SX functions do the work: `_point` (the sample's data and whether it wants into a full stack under the
-    max_min_eig rule), `_rule` (that rule) and `_core` (past points, the update, the recording). The rule runs
-    only when it is needed (an MX short-circuit: an `if` in the C), so FIFO and the gradient law never pay for it;
-    its cost is the worst case of a step."""
+    max_min_eig rule), `_rule` (that rule) and `_core` (past points, the update, which slot records). The rule
+    runs only when it is needed (an MX short-circuit: an `if` in the C), so FIFO and the gradient law never pay
+    for it; its cost is the worst case of a step. The recording itself is an MX write of the one slot (a
+    parametric index: the C copies the stack and writes slot `slot` alone, nothing for slot -1), not a select
+    over every entry of every slot. The entries of Psi that the regressor never makes nonzero (its structural
+    zeros, and the Gram entries they zero) are left out of every sum and difference (they are 0 in every
+    stored point too: the step stores the dense Psi it computed)."""
     dims = dimensions(n)
+    structure = _Structure.of(regressor)
     state, p = ca.MX.sym("state", CONCURRENT_STATE.size(dims)), ca.MX.sym("p", CONCURRENT_PARAMETERS.size(dims))
     t, qb, theta, nu = ca.MX.sym("t"), ca.MX.sym("qb", 7), ca.MX.sym("theta", n), ca.MX.sym("nu", 6 + n)
     dnu, usable = ca.MX.sym("dnu", 6 + n), ca.MX.sym("usable")
@@ -66,14 +71,64 @@ def concurrent_step(name: str, regressor: ca.Function, n: int) -> ca.Function:
             ca.if_else(midpoint, 0.5 * (nu + S_["nu_prev"]), nu),
             ca.if_else(P["differenced"] > 0, (nu - S_["nu_prev"]) / dt, dnu)]
     z, Psi = regressor(*args)
-    point = _point(f"{name}_point", n)(state, z, Psi, usable, p)
+    point = _point(f"{name}_point", n, structure)(state, z, Psi, usable, p)
     ruled = point[-1]
-    rule = _rule(f"{name}_rule", n)
-    decision = ca.if_else(ruled, ca.vertcat(*rule(state, p, point[1], point[0])), ca.DM.zeros(RULE_SIZE), True)
-    state_next, h, h_control, diag = _core(f"{name}_core", n)(state, t, qb, theta, nu, Psi, usable, p, *point,
-                                                               decision)
-    return ca.Function(name, [state, t, qb, theta, nu, dnu, usable, p], [state_next, h, h_control, diag, z, Psi],
+    decision = ca.if_else(ruled, _rule(f"{name}_rule", n, structure, state, p, point[1], point[0]),
+                          ca.DM.zeros(RULE_SIZE), True)
+    rest, h, diag, slot = _core(f"{name}_core", n, structure)(state, t, qb, theta, nu, Psi, usable, p, *point,
+                                                              decision)
+    h_control, projected = consistent_parameters_switch(f"{name}_projection", h, P["inv_mass_floor"],
+                                                        P["inertia_margin"])
+    at = CONCURRENT_DIAGNOSTICS.slices(dims)["projected"].start
+    diag = ca.vertcat(diag[:at], projected, diag[at + 1:])
+    recorded = {"gram": point[1], "rhs": point[2], "psi": ca.vec(Psi), "order": S_["count"] + 1}
+    pieces, offset = [], 0
+    for fld in CONCURRENT_STATE.fields:
+        if fld.name in recorded:
+            pieces.append(_write(S_[fld.name], slot, recorded[fld.name]))
+        else:
+            size = fld.length(dims)
+            pieces.append(rest[offset:offset + size])
+            offset += size
+    return ca.Function(name, [state, t, qb, theta, nu, dnu, usable, p], [ca.vertcat(*pieces), h, h_control, diag, z, Psi],
                        list(INPUTS), list(OUTPUTS))
+
+
+def _write(stack: ca.MX, slot: ca.MX, value: ca.MX) -> ca.MX:
+    """The stack field with slot `slot`'s entries set to `value` (parametric: no write for a slot out of range,
+    -1 when nothing is recorded)."""
+    size = value.numel()
+    out = ca.MX(stack)
+    out.nz[slot * size + ca.DM(list(range(size)))] = value
+    return out
+
+
+class _Structure:
+    """Which entries of Psi (column-major) and of a packed W^T W can be nonzero: the regressor's structural
+    nonzeros (all of them for a regressor that is not an SX Function)."""
+
+    def __init__(self, psi: list[int]):
+        self.psi = psi
+        W = ca.SX(ca.Sparsity.triplet(ROWS, PARAMETER_COUNT, [i % ROWS for i in psi], [i // ROWS for i in psi]),
+                  ca.SX.sym("w", len(psi)))
+        self.gram = ca.sparsify(linalg.packed_gram(W)).sparsity().row()
+
+    @staticmethod
+    def of(regressor: ca.Function) -> "_Structure":
+        if not regressor.is_a("SXFunction"):
+            return _Structure(list(range(ROWS * PARAMETER_COUNT)))
+        Psi = regressor(*regressor.sx_in())[1]        # its expressions: constant zeros where structural
+        return _Structure(ca.sparsify(ca.vec(Psi)).sparsity().row())
+
+    def psi_matrix(self, Psi: ca.SX) -> ca.SX:
+        """Psi with its structural zeros as constant zeros."""
+        return ca.reshape(_masked(ca.vec(Psi), self.psi), ROWS, PARAMETER_COUNT)
+
+
+def _masked(v: ca.SX, keep: list[int]) -> ca.SX:
+    """v with the entries not in `keep` replaced by constant zeros (never read; CasADi drops what they touch)."""
+    kept = set(keep)
+    return ca.vertcat(*[v[i] if i in kept else ca.SX(0) for i in range(v.numel())])
 
 
 def _unit(v: ca.SX) -> ca.SX:
@@ -123,17 +178,19 @@ def _symbols(n: int) -> tuple[ca.SX, ca.SX, dict, dict]:
             {k: p[v] for k, v in CONCURRENT_PARAMETERS.slices(dims).items()})
 
 
-def _slots(S_: dict, field: str, size: int) -> list:
-    return [S_[field][k * size:(k + 1) * size] for k in range(CAPACITY)]
+def _slots(S_: dict, field: str, size: int, keep: list[int] | None = None) -> list:
+    slots = [S_[field][k * size:(k + 1) * size] for k in range(CAPACITY)]
+    return slots if keep is None else [_masked(slot, keep) for slot in slots]
 
 
-def _point(name: str, n: int) -> ca.Function:
+def _point(name: str, n: int, structure: _Structure) -> ca.Function:
     """(state, z, Psi, usable, p) -> POINT: the sample's scaling D, W^T W (packed), W^T zbar, whether it is data
     and updates the estimate, whether it wants into the stack (Eq. 13 against the last recording), the Eq. (13)
     threshold, xi2 (Eq. 14) at the current estimate, and whether the max_min_eig rule must decide."""
     m = PARAMETER_COUNT
     state, p, S_, P = _symbols(n)
-    z, Psi, usable = ca.SX.sym("z", ROWS), ca.SX.sym("Psi", ROWS, m), ca.SX.sym("usable")
+    z, Psi_in, usable = ca.SX.sym("z", ROWS), ca.SX.sym("Psi", ROWS, m), ca.SX.sym("usable")
+    Psi = structure.psi_matrix(Psi_in)
     update = ca.logic_and(usable > 0, ca.logic_or(P["differenced"] <= 0, S_["has_prev"] > 0))
     norm_z = ca.norm_2(z)
     has_data = norm_z > P["z_floor"]
@@ -143,51 +200,83 @@ def _point(name: str, n: int) -> ca.Function:
     d = ca.vertcat(*[ca.if_else(ca.logic_and(P["scaling"] > 0, columns[j] > 0), 1 / ca.fmax(columns[j], 1e-30), 1)
                      for j in range(m)])
     xi2 = ca.norm_2(ca.mtimes(Psi, S_["h"]) - z) * ca.if_else(ca.logic_and(P["xi2_relative"] > 0, has_data), inv_z, 1)
-    psi = ca.vec(Psi)
+    psi = ca.vec(Psi)[structure.psi]
     threshold = P["xi1"] * P["xi1"] * ca.dot(psi, psi)
-    change_last = psi - S_["last_psi"]
+    change_last = psi - S_["last_psi"][structure.psi]
     novel = ca.logic_or(S_["has_last"] <= 0, ca.dot(change_last, change_last) > threshold)
     want = ca.logic_and(ca.logic_and(update, has_data), ca.logic_and(P["concurrent"] > 0, novel))
     ruled = ca.logic_and(want, ca.logic_and(S_["size"] >= P["capacity"], P["max_min_eig"] > 0))
     outputs = [d, linalg.packed_gram(W), ca.mtimes(W.T, zbar), has_data, update, want, threshold, xi2, ruled]
-    return ca.Function(name, [state, z, Psi, usable, p], outputs, ["state", "z", "Psi", "usable", "p"], list(POINT),
-                       {"cse": True})
+    return ca.Function(name, [state, z, Psi_in, usable, p], [ca.densify(out) for out in outputs],
+                       ["state", "z", "Psi", "usable", "p"], list(POINT), {"cse": True})
 
 
-def _rule(name: str, n: int) -> ca.Function:
-    """(state, p, gram, d) -> (weakest, replace, v, w, stack_lambda): the bounded max_min_eig rule of the module
-    docstring, for a full stack and the point's packed gram and scaling d."""
+def _rule(name: str, n: int, structure: _Structure, state: ca.MX, p: ca.MX, gram: ca.MX, d: ca.MX) -> ca.MX:
+    """(weakest, replace, v, w, stack_lambda): the bounded max_min_eig rule of the module docstring, for a full
+    stack and the point's packed gram and scaling d. Two SX functions, the weakest slot's gram read in between
+    (a parametric index: one slot, not a sum over all of them)."""
+    m = PARAMETER_COUNT
+    stack, v, stack_lambda, weakest = _rule_weakest(f"{name}_weakest", n, structure)(state, p, d)
+    removed = ca.vec(state[CONCURRENT_STATE.slices(dimensions(n))["gram"]]).nz[weakest * GRAM + ca.DM(list(range(GRAM)))]
+    replace, w = _rule_candidate(f"{name}_candidate", structure)(stack, removed, gram, d, v, stack_lambda)
+    return ca.vertcat(weakest, replace, v, w, stack_lambda)
+
+
+def _rule_weakest(name: str, n: int, structure: _Structure) -> ca.Function:
+    """(state, p, d) -> (stack, v, stack_lambda, weakest): the stack's packed sum (unscaled), its weakest direction
+    after scaling and the Rayleigh quotient, the slot that contributes least along it."""
     m = PARAMETER_COUNT
     state, p, S_, P = _symbols(n)
-    gram, d = ca.SX.sym("gram", GRAM), ca.SX.sym("d", m)
-    grams = _slots(S_, "gram", GRAM)
+    d = ca.SX.sym("d", m)
+    grams = _slots(S_, "gram", GRAM, structure.gram)
     active = [P["capacity"] > k for k in range(CAPACITY)]
-    scale = ca.mtimes(d, d.T)
-    stack = linalg.unpack_symmetric(sum((active[k] * grams[k] for k in range(CAPACITY)), ca.SX.zeros(GRAM)), m) * scale
-    v, stack_lambda = inverse_iteration(stack, S_["stack_vector"])
+    total = sum((active[k] * grams[k] for k in range(CAPACITY)), ca.SX.zeros(GRAM))
+    v, stack_lambda = inverse_iteration(linalg.unpack_symmetric(total, m) * _outer(d), S_["stack_vector"])
     u = d * v
     along = ca.vertcat(*[u[i] * u[j] * (1 if i == j else 2) for j in range(m) for i in range(j + 1)])  # u^T G u
     weakest = _argmin([ca.dot(along, grams[k]) for k in range(CAPACITY)], active)
-    removed = sum(((weakest == k) * grams[k] for k in range(CAPACITY)), ca.SX.zeros(GRAM))
+    return ca.Function(name, [state, p, d], [ca.densify(total), v, stack_lambda, weakest],
+                       ["state", "p", "d"], ["stack", "v", "stack_lambda", "weakest"], {"cse": True})
+
+
+def _rule_candidate(name: str, structure: _Structure) -> ca.Function:
+    """(stack, removed, gram, d, v, stack_lambda) -> (replace, w): lambda_min of the scaled stack with the weakest
+    slot's gram `removed` replaced by the point's, by inverse iteration from v, and whether it beats stack_lambda."""
+    m = PARAMETER_COUNT
+    inputs = [ca.SX.sym(key, GRAM) for key in ("stack", "removed", "gram")]
+    total, removed, gram = (_masked(x, structure.gram) for x in inputs)
+    d, v, stack_lambda = ca.SX.sym("d", m), ca.SX.sym("v", m), ca.SX.sym("stack_lambda")
+    scale = _outer(d)
+    stack = linalg.unpack_symmetric(total, m) * scale
     w, candidate_lambda = inverse_iteration(stack - linalg.unpack_symmetric(removed - gram, m) * scale, v)
-    return ca.Function(name, [state, p, gram, d], [weakest, candidate_lambda > stack_lambda, v, w, stack_lambda],
-                       ["state", "p", "gram", "d"], ["weakest", "replace", "v", "w", "stack_lambda"], {"cse": True})
+    return ca.Function(name, [*inputs, d, v, stack_lambda], [candidate_lambda > stack_lambda, w],
+                       ["stack", "removed", "gram", "d", "v", "stack_lambda"], ["replace", "w"], {"cse": True})
 
 
-def _core(name: str, n: int) -> ca.Function:
-    """Past points, the update and the recording, from the sample's POINT and the rule's decision."""
+def _outer(d: ca.SX) -> ca.SX:
+    """d d^T, each product d_i d_j computed once."""
+    m = d.numel()
+    products = {(i, j): d[i] * d[j] for j in range(m) for i in range(j + 1)}
+    return ca.vertcat(*[ca.horzcat(*[products[min(i, j), max(i, j)] for j in range(m)]) for i in range(m)])
+
+
+def _core(name: str, n: int, structure: _Structure) -> ca.Function:
+    """Past points, the update and which slot records (-1: none), from the sample's POINT and the rule's decision;
+    the state's fields but the stack's (gram, rhs, psi, order), which the caller writes."""
     m, cap = PARAMETER_COUNT, CAPACITY
     state, p, S_, P = _symbols(n)
     t, qb, theta, nu, usable = ca.SX.sym("t"), ca.SX.sym("qb", 7), ca.SX.sym("theta", n), ca.SX.sym("nu", 6 + n), \
         ca.SX.sym("usable")
-    Psi = ca.SX.sym("Psi", ROWS, m)
+    Psi_in = ca.SX.sym("Psi", ROWS, m)
     point = [ca.SX.sym(key, size) for key, size in zip(POINT, (m, GRAM, m, 1, 1, 1, 1, 1, 1))]
     d, gram, rhs, has_data, update, want, threshold, xi2, ruled = point
+    gram = _masked(gram, structure.gram)
     decision = ca.SX.sym("decision", RULE_SIZE)
     weakest, replace = decision[0], decision[1] > 0
     v, w, stack_lambda = decision[2:2 + m], decision[2 + m:2 + 2 * m], decision[2 + 2 * m]
     h = S_["h"]
-    grams, rhss, psis = _slots(S_, "gram", GRAM), _slots(S_, "rhs", m), _slots(S_, "psi", ROWS * m)
+    grams, rhss = _slots(S_, "gram", GRAM, structure.gram), _slots(S_, "rhs", m)
+    psis = [slot[structure.psi] for slot in _slots(S_, "psi", ROWS * m)]
     orders = [S_["order"][k] for k in range(cap)]
     size, count = S_["size"], S_["count"]
     concurrent = P["concurrent"] > 0
@@ -195,23 +284,28 @@ def _core(name: str, n: int) -> ca.Function:
     filled = [size > k for k in range(cap)]
 
     # past points: Eq. (13) against the current Psi, at most p, the farthest or the most recent first
-    psi = ca.vec(Psi)
+    psi = ca.vec(structure.psi_matrix(Psi_in))[structure.psi]
     change2 = [ca.dot(psis[k] - psi, psis[k] - psi) for k in range(cap)]
     eligible = [ca.logic_and(concurrent, ca.logic_and(filled[k], change2[k] > threshold)) for k in range(cap)]
     p_now = ca.if_else(xi2 > P["xi2_threshold"], P["p_high"], P["p_low"])
     key = [ca.if_else(P["select_recent"] > 0, orders[k], change2[k]) for k in range(cap)]
-    selected = []
-    for k in range(cap):
-        ahead = sum((ca.logic_and(eligible[j], key[j] > key[k] if j > k else key[j] >= key[k])
-                     for j in range(cap) if j != k), ca.SX(0))
-        selected.append(ca.logic_and(eligible[k], ahead < p_now))
+    # ahead[k]: the eligible points that come before k (a larger key; of equal keys the lower slot). The keys of
+    # eligible points are >= 0 (a distance, or the order of a filled slot), so an ineligible point, at -1, is
+    # never ahead of one; one comparison per pair: a before b (a < b) unless b's key is larger.
+    rank = [ca.if_else(eligible[k], key[k], -1) for k in range(cap)]
+    ahead = [ca.SX(k) for k in range(cap)]
+    for a in range(cap):
+        for b in range(a + 1, cap):
+            later = rank[b] > rank[a]
+            ahead[a], ahead[b] = ahead[a] + later, ahead[b] - later
+    selected = [ca.logic_and(eligible[k], ahead[k] < p_now) for k in range(cap)]
     used = sum(selected, ca.SX(0))
     total_gram = gram + sum((selected[k] * grams[k] for k in range(cap)), ca.SX.zeros(GRAM))
     total_rhs = rhs + sum((selected[k] * rhss[k] for k in range(cap)), ca.SX.zeros(m, 1))
 
     # backward Euler on the scaled law
     gdt = P["gamma"] * P["dt"]
-    Theta = linalg.unpack_symmetric(total_gram, m) * ca.mtimes(d, d.T)
+    Theta = linalg.unpack_symmetric(total_gram, m) * _outer(d)
     L, D, solvable = linalg.ldl(ca.SX.eye(m) + gdt * Theta)
     h_new = d * linalg.ldl_substitute(L, D, h / d + gdt * (d * total_rhs))
     theta_vector, lambda_min = inverse_iteration(Theta, S_["theta_vector"])
@@ -225,30 +319,26 @@ def _core(name: str, n: int) -> ca.Function:
     def keep(flag, new, old):
         return ca.if_else(flag, new, old)
 
-    into = [ca.logic_and(recorded, slot == k) for k in range(cap)]
     usable_now = usable > 0
     values = {
         "h": keep(update, h_new, h),
-        "gram": ca.vertcat(*[keep(into[k], gram, grams[k]) for k in range(cap)]),
-        "rhs": ca.vertcat(*[keep(into[k], rhs, rhss[k]) for k in range(cap)]),
-        "psi": ca.vertcat(*[keep(into[k], psi, psis[k]) for k in range(cap)]),
-        "order": ca.vertcat(*[keep(into[k], count + 1, orders[k]) for k in range(cap)]),
         "size": size + ca.logic_and(recorded, free), "count": count + recorded,
-        "last_psi": keep(recorded, psi, S_["last_psi"]), "has_last": ca.logic_or(S_["has_last"] > 0, recorded),
+        "last_psi": keep(recorded, ca.vec(Psi_in), S_["last_psi"]),
+        "has_last": ca.logic_or(S_["has_last"] > 0, recorded),
         "stack_vector": keep(ruled, keep(replace, w, v), S_["stack_vector"]),
         "theta_vector": keep(update, theta_vector, S_["theta_vector"]),
         "t_prev": keep(usable_now, t, S_["t_prev"]), "qb_prev": keep(usable_now, qb, S_["qb_prev"]),
         "theta_prev": keep(usable_now, theta, S_["theta_prev"]), "nu_prev": keep(usable_now, nu, S_["nu_prev"]),
         "has_prev": ca.logic_or(S_["has_prev"] > 0, usable_now),
     }
-    state_next = ca.vertcat(*[values[fld.name] for fld in CONCURRENT_STATE.fields])
+    rest = ca.vertcat(*[values[fld.name] for fld in CONCURRENT_STATE.fields if fld.name in values])
     h_next = values["h"]
-    h_control, projected = consistent_parameters(h_next, P["inv_mass_floor"], P["inertia_margin"])
+    slot_used = ca.if_else(recorded, slot, -1)
     diagnostics = {"updated": update, "has_data": has_data, "xi2": xi2, "p_used": used,
-                   "selected": ca.vertcat(*selected), "recorded": recorded, "slot": ca.if_else(recorded, slot, -1),
+                   "selected": ca.vertcat(*selected), "recorded": recorded, "slot": slot_used,
                    "lambda_min": ca.fmax(lambda_min, 0),
                    "stack_lambda": ca.if_else(ruled, stack_lambda, float("nan")), "d": d,
-                   "failed": ca.logic_and(update, ca.logic_not(solvable)), "projected": projected}
+                   "failed": ca.logic_and(update, ca.logic_not(solvable)), "projected": 0}   # the caller's
     diag = ca.vertcat(*[diagnostics[fld.name] for fld in CONCURRENT_DIAGNOSTICS.fields])
-    return ca.Function(name, [state, t, qb, theta, nu, Psi, usable, p, *point, decision],
-                       [ca.densify(out) for out in (state_next, h_next, h_control, diag)], {"cse": True})
+    return ca.Function(name, [state, t, qb, theta, nu, Psi_in, usable, p, *point, decision],
+                       [ca.densify(out) for out in (rest, h_next, diag, slot_used)], {"cse": True})

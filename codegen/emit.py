@@ -3,7 +3,8 @@
 Generation happens in memory (`render`), so writing (`write`) and the stale check (`check`) compare the
 very same bytes. CasADi's output is post-processed in these places, each asserted to match: the unused
 `arg`, `iw`, `w`, `mem` of every internal function (a switch's constant branch reads no input) and the `mem` of every `_release` are cast to void (stock output fails
--Wextra -Werror), a banner is put on top, `<model>_model_hash()` is appended so that a compiled library can
+-Wextra -Werror), casadi_copy copies four entries at a time (GCC keeps its element loop scalar at -O2; the
+steps' MX parts copy thousands of entries, the stack of the concurrent step among them), a banner is put on top, `<model>_model_hash()` is appended so that a compiled library can
 be checked against the manifest it was built from, the double variant calls the portable sin and cos of
 codegen/portable_trig.c (the same bits on every target), and the single-precision variant in float/ rewrites
 the typedef, the libm calls and the literals.
@@ -33,6 +34,17 @@ CODEGEN_OPTIONS = {"with_header": True, "casadi_int": "long long int", "casadi_r
 _WRAPPER = re.compile(r"(static int casadi_f\d+\(const casadi_real\*\* arg, casadi_real\*\* res, "
                       r"casadi_int\* iw, casadi_real\* w, int mem\) \{\n)")
 _RELEASE = re.compile(r"(CASADI_SYMBOL_EXPORT void \w+_release\(int mem\) \{\n)")
+# casadi_copy's element loop, and the loop that replaces it: four loads, then four stores (the same values; GCC
+# vectorizes it, and keeps it a loop: no memcpy, whose `rep movsb` was slower than the scalar loop on this host).
+# CasADi never copies between overlapping ranges.
+_COPY_LOOP = "    if (x) {\n      for (i=0; i<n; ++i) *y++ = *x++;\n    } else {\n"
+_COPY_UNROLLED = ("    if (x) {\n"
+                  "      for (i=0; i+4<=n; i+=4) {\n"
+                  "        casadi_real x0=x[i], x1=x[i+1], x2=x[i+2], x3=x[i+3];\n"
+                  "        y[i]=x0; y[i+1]=x1; y[i+2]=x2; y[i+3]=x3;\n"
+                  "      }\n"
+                  "      for (; i<n; ++i) y[i] = x[i];\n"
+                  "    } else {\n")
 _CLOSING = '#ifdef __cplusplus\n} /* extern "C" */\n#endif\n'
 # The single-precision variant: every libm call to its f form, every floating literal to a float literal.
 _LIBM_CALL = re.compile(r"\b(sin|cos|tan|asin|acos|atan|atan2|sinh|cosh|tanh|exp|log|log10|pow|sqrt|fabs|fmin|fmax|"
@@ -126,11 +138,19 @@ def _casadi_sources(model: symbolic.SymbolicModel) -> tuple[str, str]:
         generator.generate(tmp + "/")
         c_text = Path(tmp, f"{name}.c").read_text()
         h_text = Path(tmp, f"{name}.h").read_text()
-    internal = {f.name() for fn in model.functions for f in fn.find_functions()} - {fn.name() for fn in model.functions}
+    # by identity, not name: the steps' Switches all have branches named f_true and f_false
+    internal = {hash(f) for fn in model.functions for f in fn.find_functions()} - {hash(fn) for fn in model.functions}
     c_text = _substitute(_WRAPPER, r"\1  (void)arg; (void)iw; (void)w; (void)mem;\n", c_text,
                          len(model.functions) + len(internal))       # the steps' cores are internal functions
     c_text = _substitute(_RELEASE, r"\1  (void)mem;\n", c_text, len(model.functions))
-    return c_text, h_text
+    return _unrolled_copy(c_text), h_text
+
+
+def _unrolled_copy(text: str) -> str:
+    """casadi_copy four entries at a time instead of one (see _COPY_UNROLLED)."""
+    if text.count(_COPY_LOOP) != 1:
+        raise RuntimeError(f"CasADi {ca.__version__} output has no single casadi_copy loop; update codegen/emit.py")
+    return text.replace(_COPY_LOOP, _COPY_UNROLLED)
 
 
 def _single_precision(text: str) -> str:

@@ -94,20 +94,47 @@ def _normal_matrix(P: dict, info, rhs, bias, bias_rhs, well_posed) -> tuple[ca.S
 
 def consistent_parameters(h: ca.SX, inv_mass_floor, margin) -> tuple[ca.SX, ca.SX]:
     """(h_control, projected) of step 4."""
-    inv_mass = ca.fmax(h[0], inv_mass_floor)
+    base, fine, mass_projected = _projection_check(h, inv_mass_floor, margin)
+    inertia, clip = _clipped_inertia(h, margin)
+    clip = ca.logic_and(ca.logic_not(fine), clip)
+    return ca.vertcat(base[0:4], ca.if_else(clip, inertia, h[4:10])), ca.logic_or(mass_projected, clip)
+
+
+def _sigma(h):
     I = ca.vertcat(ca.horzcat(h[4], h[5], h[6]), ca.horzcat(h[5], h[7], h[8]), ca.horzcat(h[6], h[8], h[9]))
-    sigma = 0.5 * ca.trace(I) * ca.SX.eye(3) - I
+    return 0.5 * ca.trace(I) * ca.SX.eye(3) - I
+
+
+def _projection_check(h, inv_mass_floor, margin) -> tuple[ca.SX, ca.SX, ca.SX]:
+    """(h with 1/m at least inv_mass_floor, whether the inertia is within the margin, whether 1/m was raised)."""
+    sigma = _sigma(h)
     _, _, fine = linalg.ldl(sigma - margin * ca.trace(sigma) * ca.SX.eye(3))
+    return ca.vertcat(ca.fmax(h[0], inv_mass_floor), h[1:10]), fine, ca.logic_not(h[0] >= inv_mass_floor)
+
+
+def _clipped_inertia(h, margin) -> tuple[ca.SX, ca.SX]:
+    """(the inertia entries with the eigenvalues of Sigma clipped, whether some was below the floor)."""
+    sigma = _sigma(h)
     values, V = linalg.jacobi_eigen(sigma, EIGEN_SWEEPS)
     largest = ca.fmax(ca.fmax(ca.fabs(values[0]), ca.fabs(values[1])), ca.fabs(values[2]))
     floor = margin * ca.fmax(largest, 1e-12)
-    clip = ca.logic_and(ca.logic_not(fine), linalg.smallest(values) < floor)
+    clip = linalg.smallest(values) < floor
     clipped = ca.mtimes([V, ca.diag(ca.fmax(values, floor)), V.T])
     J = ca.trace(clipped) * ca.SX.eye(3) - clipped
     entries = ca.vertcat(J[0, 0], J[0, 1], J[0, 2], J[1, 1], J[1, 2], J[2, 2])
-    inertia = ca.if_else(clip, entries, h[4:10])
-    projected = ca.logic_or(ca.logic_not(h[0] >= inv_mass_floor), clip)
-    return ca.vertcat(inv_mass, h[1:4], inertia), projected
+    return ca.if_else(clip, entries, h[4:10]), clip
+
+
+def consistent_parameters_switch(name: str, h: ca.MX, inv_mass_floor: ca.MX, margin: ca.MX) -> tuple[ca.MX, ca.MX]:
+    """consistent_parameters in MX: the Jacobi eigensolver only when the inertia is not within the margin (an
+    MX short-circuit: an `if` in the C). Within the margin, consistent_parameters keeps h's inertia whatever
+    the eigenvalues are, so the result is the same."""
+    hs, floor, m = ca.SX.sym("h", 10), ca.SX.sym("inv_mass_floor"), ca.SX.sym("margin")
+    check = ca.Function(f"{name}_check", [hs, floor, m], list(_projection_check(hs, floor, m)), {"cse": True})
+    clip = ca.Function(f"{name}_clip", [hs, m], [ca.vertcat(*_clipped_inertia(hs, m))], {"cse": True})
+    base, fine, mass_projected = check(h, inv_mass_floor, margin)
+    inertia = ca.if_else(fine, ca.vertcat(h[4:10], 0), clip(h, margin), True)
+    return ca.vertcat(base[0:4], inertia[0:6]), ca.logic_or(mass_projected, inertia[6])
 
 
 def estimator_step(name: str, regressor: ca.Function, sensitivity: ca.Function, from_reduced: ca.Function,
