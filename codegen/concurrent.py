@@ -73,8 +73,7 @@ def concurrent_step(name: str, regressor: ca.Function, n: int) -> ca.Function:
     z, Psi = regressor(*args)
     point = _point(f"{name}_point", n, structure)(state, z, Psi, usable, p)
     ruled = point[-1]
-    decision = ca.if_else(ruled, _rule(f"{name}_rule", n, structure, state, p, point[1], point[0]),
-                          ca.DM.zeros(RULE_SIZE), True)
+    decision = _rule_switch(f"{name}_rule", n, structure)(ruled, state, p, point[1], point[0])
     rest, h, diag, slot = _core(f"{name}_core", n, structure)(state, t, qb, theta, nu, Psi, usable, p, *point,
                                                               decision)
     h_control, projected = consistent_parameters_switch(f"{name}_projection", h, P["inv_mass_floor"],
@@ -122,13 +121,7 @@ class _Structure:
 
     def psi_matrix(self, Psi: ca.SX) -> ca.SX:
         """Psi with its structural zeros as constant zeros."""
-        return ca.reshape(_masked(ca.vec(Psi), self.psi), ROWS, PARAMETER_COUNT)
-
-
-def _masked(v: ca.SX, keep: list[int]) -> ca.SX:
-    """v with the entries not in `keep` replaced by constant zeros (never read; CasADi drops what they touch)."""
-    kept = set(keep)
-    return ca.vertcat(*[v[i] if i in kept else ca.SX(0) for i in range(v.numel())])
+        return ca.reshape(linalg.masked(ca.vec(Psi), self.psi), ROWS, PARAMETER_COUNT)
 
 
 def _unit(v: ca.SX) -> ca.SX:
@@ -180,7 +173,7 @@ def _symbols(n: int) -> tuple[ca.SX, ca.SX, dict, dict]:
 
 def _slots(S_: dict, field: str, size: int, keep: list[int] | None = None) -> list:
     slots = [S_[field][k * size:(k + 1) * size] for k in range(CAPACITY)]
-    return slots if keep is None else [_masked(slot, keep) for slot in slots]
+    return slots if keep is None else [linalg.masked(slot, keep) for slot in slots]
 
 
 def _point(name: str, n: int, structure: _Structure) -> ca.Function:
@@ -209,6 +202,18 @@ def _point(name: str, n: int, structure: _Structure) -> ca.Function:
     outputs = [d, linalg.packed_gram(W), ca.mtimes(W.T, zbar), has_data, update, want, threshold, xi2, ruled]
     return ca.Function(name, [state, z, Psi_in, usable, p], [ca.densify(out) for out in outputs],
                        ["state", "z", "Psi", "usable", "p"], list(POINT), {"cse": True})
+
+
+def _rule_switch(name: str, n: int, structure: _Structure) -> ca.Function:
+    """(ruled, state, p, gram, d) -> decision: the rule when ruled, else zeros (a Switch of Functions of these
+    inputs alone: ca.if_else(c, a, b, True) would make its branches functions of the step's inputs, which
+    recompute the regressor and the point)."""
+    dims = dimensions(n)
+    state, p = ca.MX.sym("state", CONCURRENT_STATE.size(dims)), ca.MX.sym("p", CONCURRENT_PARAMETERS.size(dims))
+    gram, d = ca.MX.sym("gram", GRAM), ca.MX.sym("d", PARAMETER_COUNT)
+    rule = ca.Function(name, [state, p, gram, d], [_rule(name, n, structure, state, p, gram, d)])
+    skip = ca.Function(f"{name}_skip", [state, p, gram, d], [ca.DM.zeros(RULE_SIZE)])
+    return ca.Function.if_else(f"{name}_switch", rule, skip)
 
 
 def _rule(name: str, n: int, structure: _Structure, state: ca.MX, p: ca.MX, gram: ca.MX, d: ca.MX) -> ca.MX:
@@ -244,7 +249,7 @@ def _rule_candidate(name: str, structure: _Structure) -> ca.Function:
     slot's gram `removed` replaced by the point's, by inverse iteration from v, and whether it beats stack_lambda."""
     m = PARAMETER_COUNT
     inputs = [ca.SX.sym(key, GRAM) for key in ("stack", "removed", "gram")]
-    total, removed, gram = (_masked(x, structure.gram) for x in inputs)
+    total, removed, gram = (linalg.masked(x, structure.gram) for x in inputs)
     d, v, stack_lambda = ca.SX.sym("d", m), ca.SX.sym("v", m), ca.SX.sym("stack_lambda")
     scale = _outer(d)
     stack = linalg.unpack_symmetric(total, m) * scale
@@ -270,7 +275,7 @@ def _core(name: str, n: int, structure: _Structure) -> ca.Function:
     Psi_in = ca.SX.sym("Psi", ROWS, m)
     point = [ca.SX.sym(key, size) for key, size in zip(POINT, (m, GRAM, m, 1, 1, 1, 1, 1, 1))]
     d, gram, rhs, has_data, update, want, threshold, xi2, ruled = point
-    gram = _masked(gram, structure.gram)
+    gram = linalg.masked(gram, structure.gram)
     decision = ca.SX.sym("decision", RULE_SIZE)
     weakest, replace = decision[0], decision[1] > 0
     v, w, stack_lambda = decision[2:2 + m], decision[2 + m:2 + 2 * m], decision[2 + 2 * m]

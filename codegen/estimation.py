@@ -132,8 +132,12 @@ def consistent_parameters_switch(name: str, h: ca.MX, inv_mass_floor: ca.MX, mar
     hs, floor, m = ca.SX.sym("h", 10), ca.SX.sym("inv_mass_floor"), ca.SX.sym("margin")
     check = ca.Function(f"{name}_check", [hs, floor, m], list(_projection_check(hs, floor, m)), {"cse": True})
     clip = ca.Function(f"{name}_clip", [hs, m], [ca.vertcat(*_clipped_inertia(hs, m))], {"cse": True})
+    keep = ca.Function(f"{name}_keep", [hs, m], [ca.vertcat(hs[4:10], 0)])
+    # a Switch of Functions of (h, margin) alone: ca.if_else(c, a, b, True) would make its branches functions
+    # of the step's inputs, which recompute the whole step before the projection
+    switch = ca.Function.if_else(f"{name}_switch", clip, keep)
     base, fine, mass_projected = check(h, inv_mass_floor, margin)
-    inertia = ca.if_else(fine, ca.vertcat(h[4:10], 0), clip(h, margin), True)
+    inertia = switch(ca.logic_not(fine), h, margin)
     return ca.vertcat(base[0:4], inertia[0:6]), ca.logic_or(mass_projected, inertia[6])
 
 
@@ -145,21 +149,51 @@ def estimator_step(name: str, regressor: ca.Function, sensitivity: ca.Function, 
     dims = dimensions(n)
     state, p = ca.MX.sym("state", ESTIMATOR_STATE.size(dims)), ca.MX.sym("p", ESTIMATOR_PARAMETERS.size(dims))
     qb, theta, nu, usable = ca.MX.sym("qb", 7), ca.MX.sym("theta", n), ca.MX.sym("nu", 6 + n), ca.MX.sym("usable")
+    S_ = {k: state[v] for k, v in ESTIMATOR_STATE.slices(dims).items()}
+    P = {k: p[v] for k, v in ESTIMATOR_PARAMETERS.slices(dims).items()}
     yr, Psir = regressor(qb, theta, nu)
     dyr, dPsir = sensitivity(qb, theta, nu)
-    core = _estimator_core(f"{name}_core", from_reduced, n)
-    return ca.Function(name, [state, qb, theta, nu, usable, p], core(state, yr, Psir, dyr, dPsir, usable, p),
+    core = _estimator_core(f"{name}_core", from_reduced, n, _structural_nonzeros(sensitivity))
+    state_next, h, h_fast, L, diag, A, b = core(state, yr, Psir, dyr, dPsir, usable, p)
+    h_control, projected = consistent_parameters_switch(f"{name}_projection", h, P["inv_mass_floor"],
+                                                        P["inertia_margin"])
+    # the core's h_control, projections and projected are those of the projection without its eigensolver
+    # (consistent_parameters_switch runs it when needed): the counter and the flag are redone here
+    at, count = ESTIMATOR_DIAGNOSTICS.slices(dims), ESTIMATOR_STATE.slices(dims)["projections"].start
+    accepted = diag[at["accepted"].start]
+    state_next = ca.vertcat(state_next[:count], S_["projections"] + ca.logic_and(accepted, projected),
+                            state_next[count + 1:])
+    diag = ca.vertcat(diag[:at["projected"].start], projected, diag[at["projected"].start + 1:])
+    return ca.Function(name, [state, qb, theta, nu, usable, p], [state_next, h, h_control, L, diag, A, b],
                        list(INPUTS), list(OUTPUTS))
 
 
-def _estimator_core(name: str, from_reduced: ca.Function, n: int) -> ca.Function:
-    """Everything of the step but the regressor and its sensitivity, which come in as (yr, Psir, dyr, dPsir)."""
+def _structural_nonzeros(sensitivity: ca.Function) -> tuple[list[int], list[int]]:
+    """The entries of (dyr, dPsir), column-major, that the model's sensitivity can make nonzero (all of them for a
+    sensitivity that is not an SX Function): the dr0 and dv_b columns are zero, and more entries for a model."""
+    if not sensitivity.is_a("SXFunction"):
+        return tuple(list(range(sensitivity.nnz_out(i))) for i in range(2))
+    outputs = sensitivity(*sensitivity.sx_in())     # its expressions: constant zeros where structural
+    return tuple(ca.sparsify(ca.vec(out)).sparsity().row() for out in outputs)
+
+
+def _estimator_core(name: str, from_reduced: ca.Function, n: int, nonzeros=None) -> ca.Function:
+    """Everything of the step but the regressor and its sensitivity, which come in as (yr, Psir, dyr, dPsir);
+    `nonzeros`: which entries of (dyr, dPsir) can be nonzero (the others are left out of every sum, and the
+    columns of e that are zero altogether out of the errors-in-variables loop). The projection's eigensolver
+    is left out: h_control, the projections counter and the projected flag are those of consistent_parameters
+    without it (the step redoes them with consistent_parameters_switch)."""
     dims = dimensions(n)
     ne, size = dims["ne"], dims["x"]
     state = ca.SX.sym("state", ESTIMATOR_STATE.size(dims))
     p = ca.SX.sym("p", ESTIMATOR_PARAMETERS.size(dims))
     usable = ca.SX.sym("usable")
-    yr, Psir, dyr, dPsir = ca.SX.sym("yr", 3), ca.SX.sym("Psir", 3, 10), ca.SX.sym("dyr", 3, ne), ca.SX.sym("dPsir", 30, ne)
+    yr, Psir, dyr_in, dPsir_in = ca.SX.sym("yr", 3), ca.SX.sym("Psir", 3, 10), ca.SX.sym("dyr", 3, ne), \
+        ca.SX.sym("dPsir", 30, ne)
+    dyr, dPsir = dyr_in, dPsir_in
+    if nonzeros is not None:
+        dyr, dPsir = (ca.reshape(linalg.masked(ca.vec(x), keep), *x.shape) for x, keep in zip((dyr_in, dPsir_in), nonzeros))
+    zero = [all(ca.vertcat(dyr[:, j], dPsir[:, j])[i].is_zero() for i in range(33)) for j in range(ne)]
     S_ = {k: state[v] for k, v in ESTIMATOR_STATE.slices(dims).items()}
     P = {k: p[v] for k, v in ESTIMATOR_PARAMETERS.slices(dims).items()}
     x, info, rhs = S_["x"], linalg.unpack_symmetric(S_["info"], size), S_["rhs"]
@@ -196,7 +230,9 @@ def _estimator_core(name: str, from_reduced: ca.Function, n: int) -> ca.Function
     rhs_new = f * rhs + ca.mtimes(Aw.T, bw)
     bias_packed, bias_rhs_new = f * S_["bias"], f * bias_rhs
     for l in range(ne):
-        terms = [j for j in range(ne) if not C[j, l].is_zero()]     # column l of C: one or two entries
+        terms = [j for j in range(ne) if not C[j, l].is_zero() and not zero[j]]   # column l of C: one or two
+        if not terms:
+            continue
         dA_l = sum((C[j, l] * dA[j] for j in terms), ca.SX.zeros(rows, size))
         db_l = sum((C[j, l] * db[j] for j in terms), ca.SX.zeros(rows, 1))
         dAw_l = _whiten(S_w, dA_l)
@@ -219,7 +255,7 @@ def _estimator_core(name: str, from_reduced: ca.Function, n: int) -> ca.Function
     # 4. parameters for the caller and the controller
     hr = ca.vertcat(ca.fmax(x_next[0], P["mu_floor"]), x_next[1:10])
     h = from_reduced(hr)
-    h_control, projected = consistent_parameters(h, P["inv_mass_floor"], P["inertia_margin"])
+    h_control, projected = _fast_projection(h, P["inv_mass_floor"], P["inertia_margin"])
     values = {"x": x_next, "info": keep(info_packed, S_["info"]), "rhs": keep(rhs_new, rhs),
               "bias": keep(bias_packed, S_["bias"]), "bias_rhs": keep(bias_rhs_new, bias_rhs),
               "well_posed": keep(posed, S_["well_posed"]), "burst": burst, "alarms": S_["alarms"] + alarm,
@@ -229,5 +265,11 @@ def _estimator_core(name: str, from_reduced: ca.Function, n: int) -> ca.Function
                    "well_posed": keep(posed, S_["well_posed"]), "projected": projected, "failed": failed}
     diag = ca.vertcat(*[diagnostics[fld.name] for fld in ESTIMATOR_DIAGNOSTICS.fields])
     outputs = [state_next, h, h_control, x_next[10:13], diag, A, b]
-    return ca.Function(name, [state, yr, Psir, dyr, dPsir, usable, p], [ca.densify(out) for out in outputs],
+    return ca.Function(name, [state, yr, Psir, dyr_in, dPsir_in, usable, p], [ca.densify(out) for out in outputs],
                        {"cse": True})
+
+
+def _fast_projection(h, inv_mass_floor, margin):
+    """consistent_parameters without the eigensolver (the inertia kept)."""
+    base, _, mass_projected = _projection_check(h, inv_mass_floor, margin)
+    return base, mass_projected

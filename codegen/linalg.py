@@ -111,3 +111,10 @@ def packed_gram(W: ca.SX) -> ca.SX:
     """W^T W, packed (pack_symmetric's layout), computing each of its entries once."""
     m = W.shape[1]
     return ca.vertcat(*[ca.dot(W[:, i], W[:, j]) for j in range(m) for i in range(j + 1)])
+
+
+def masked(v: ca.SX, keep: list[int]) -> ca.SX:
+    """v with the entries not in `keep` replaced by constant zeros: structural zeros of the data (an input's
+    entries that its producer never makes nonzero), never read, and CasADi drops every operation they touch."""
+    kept = set(keep)
+    return ca.vertcat(*[v[i] if i in kept else ca.SX(0) for i in range(v.numel())])

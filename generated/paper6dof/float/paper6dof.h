@@ -309,7 +309,7 @@ int paper6dof_estimator_step_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, 
 #define paper6dof_estimator_step_SZ_ARG 13
 #define paper6dof_estimator_step_SZ_RES 14
 #define paper6dof_estimator_step_SZ_IW 0
-#define paper6dof_estimator_step_SZ_W 2560
+#define paper6dof_estimator_step_SZ_W 2513
 int paper6dof_qp_bounds(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
 int paper6dof_qp_bounds_checkout(void);
 void paper6dof_qp_bounds_release(int mem);
@@ -414,10 +414,10 @@ const casadi_int* paper6dof_concurrent_step_sparsity_in(casadi_int i);
 const casadi_int* paper6dof_concurrent_step_sparsity_out(casadi_int i);
 int paper6dof_concurrent_step_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
 int paper6dof_concurrent_step_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
-#define paper6dof_concurrent_step_SZ_ARG 48
-#define paper6dof_concurrent_step_SZ_RES 19
+#define paper6dof_concurrent_step_SZ_ARG 26
+#define paper6dof_concurrent_step_SZ_RES 15
 #define paper6dof_concurrent_step_SZ_IW 0
-#define paper6dof_concurrent_step_SZ_W 11407
+#define paper6dof_concurrent_step_SZ_W 8264
 void paper6dof__casadi_version(int* major, int* minor, int* patch);
 int paper6dof__casadi_int_size(void);
 int paper6dof__casadi_real_size(void);
