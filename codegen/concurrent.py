@@ -27,6 +27,15 @@ without scaling), xi2 = ||Psi h - z|| (divided by ||z|| if relative), p = p_high
 p_low; the past points used are the stored ones with ||Psi_k - Psi||_F > xi1 ||Psi||_F (Eq. 13), at most p of
 them, the farthest (or the most recent) first; then the update; then the point is offered to the stack (Eq. 13
 against the last recording; a free slot, else the oldest (FIFO) or the rule above).
+
+Cost (the C runs every step): SX does the arithmetic, MX what SX would unroll over every slot. The recording
+writes its one slot by a parametric index (the C copies the stack and stores 126 entries; an SX select over the
+20 slots' 2,520 entries took 7,500 instructions), the rule reads the weakest slot's gram the same way, and the
+Jacobi eigensolver of the projection runs only when h's inertia is outside the margin. The structural zeros of
+the model's Psi (21 of 60 entries for paper6dof, and the 6 of 55 Gram entries they make) are left out of every
+sum and difference. Each Switch is made from Functions of its own inputs (Function.if_else):
+ca.if_else(c, a, b, True) makes the branches functions of the step's inputs, so that they recompute all that
+leads to a and b.
 """
 
 from __future__ import annotations

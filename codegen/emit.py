@@ -2,12 +2,13 @@
 
 Generation happens in memory (`render`), so writing (`write`) and the stale check (`check`) compare the
 very same bytes. CasADi's output is post-processed in these places, each asserted to match: the unused
-`arg`, `iw`, `w`, `mem` of every internal function (a switch's constant branch reads no input) and the `mem` of every `_release` are cast to void (stock output fails
--Wextra -Werror), casadi_copy copies four entries at a time (GCC keeps its element loop scalar at -O2; the
-steps' MX parts copy thousands of entries, the stack of the concurrent step among them), a banner is put on top, `<model>_model_hash()` is appended so that a compiled library can
-be checked against the manifest it was built from, the double variant calls the portable sin and cos of
-codegen/portable_trig.c (the same bits on every target), and the single-precision variant in float/ rewrites
-the typedef, the libm calls and the literals.
+`arg`, `iw`, `w`, `mem` of every internal function (a switch's constant branch reads no input) and the `mem`
+of every `_release` are cast to void (stock output fails -Wextra -Werror), casadi_nan is cast to casadi_real,
+casadi_copy copies four entries at a time (GCC keeps its element loop scalar at -O2; the steps' MX parts copy
+thousands of entries, the stack of the concurrent step among them), a banner is put on top,
+`<model>_model_hash()` is appended so that a compiled library can be checked against the manifest it was built
+from, the double variant calls the portable sin and cos of codegen/portable_trig.c (the same bits on every
+target), and the single-precision variant in float/ rewrites the typedef, the libm calls and the literals.
 """
 
 from __future__ import annotations
@@ -37,6 +38,10 @@ _RELEASE = re.compile(r"(CASADI_SYMBOL_EXPORT void \w+_release\(int mem\) \{\n)"
 # casadi_copy's element loop, and the loop that replaces it: four loads, then four stores (the same values; GCC
 # vectorizes it, and keeps it a loop: no memcpy, whose `rep movsb` was slower than the scalar loop on this host).
 # CasADi never copies between overlapping ranges.
+# casadi_nan in the type of casadi_real: a parametric read (the max_min_eig rule's) yields it for an index out of
+# range, `c ? w[i] : casadi_nan`, and NAN is a float: in the double build -Wdouble-promotion refuses the mix.
+_NAN_DEFINE = "  #define casadi_nan NAN\n"
+_NAN_TYPED = "  #define casadi_nan ((casadi_real)NAN)\n"
 _COPY_LOOP = "    if (x) {\n      for (i=0; i<n; ++i) *y++ = *x++;\n    } else {\n"
 _COPY_UNROLLED = ("    if (x) {\n"
                   "      for (i=0; i+4<=n; i+=4) {\n"
@@ -143,7 +148,9 @@ def _casadi_sources(model: symbolic.SymbolicModel) -> tuple[str, str]:
     c_text = _substitute(_WRAPPER, r"\1  (void)arg; (void)iw; (void)w; (void)mem;\n", c_text,
                          len(model.functions) + len(internal))       # the steps' cores are internal functions
     c_text = _substitute(_RELEASE, r"\1  (void)mem;\n", c_text, len(model.functions))
-    return _unrolled_copy(c_text), h_text
+    if c_text.count(_NAN_DEFINE) > 1:
+        raise RuntimeError(f"CasADi {ca.__version__} output defines casadi_nan more than once; update codegen/emit.py")
+    return _unrolled_copy(c_text.replace(_NAN_DEFINE, _NAN_TYPED)), h_text
 
 
 def _unrolled_copy(text: str) -> str:

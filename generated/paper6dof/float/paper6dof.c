@@ -188,7 +188,7 @@ casadi_real casadi_fmin(casadi_real x, casadi_real y) {
 }
 
 #ifndef casadi_nan
-  #define casadi_nan NAN
+  #define casadi_nan ((casadi_real)NAN)
 #endif
 
 #define casadi_to_int(x) ((casadi_int) x)
