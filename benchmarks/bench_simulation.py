@@ -187,7 +187,7 @@ def main() -> None:
           "reading its rows back); loop: the summary's wall_time_s (the C engine: its executable alone, writing its "
           "rows to a pipe). "
           "Per step: means of the logs' channels (median over the rounds); estimator = the screen (the information "
-          "law's step runs there) and the commit; controller includes the QP (the generated solver, qp_solver = "generated"); rest = loop / steps minus "
+          "law's step runs there) and the commit; controller includes the QP (the generated solver, qp_solver = 'generated'); rest = loop / steps minus "
           "the three: sensors, screening, logging, the loop itself.\n")
     print("| C function | bare call (us), median | min |")
     print("|---|---|---|")
