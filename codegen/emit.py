@@ -3,7 +3,8 @@
 Generation happens in memory (`render`), so writing (`write`) and the stale check (`check`) compare the
 very same bytes. CasADi's output is post-processed in these places, each asserted to match: the unused
 `arg`, `iw`, `w`, `mem` of every internal function (a switch's constant branch reads no input) and the `mem`
-of every `_release` are cast to void (stock output fails -Wextra -Werror), casadi_nan is cast to casadi_real,
+of every `_release` are cast to void (stock output fails -Wextra -Werror), CasADi's helpers are made static
+(in a shared library GCC called each casadi_sq through the PLT), casadi_nan is cast to casadi_real,
 casadi_copy copies four entries at a time (GCC keeps its element loop scalar at -O2; the steps' MX parts copy
 thousands of entries, the stack of the concurrent step among them), a banner is put on top,
 `<model>_model_hash()` is appended so that a compiled library can be checked against the manifest it was built
@@ -42,6 +43,11 @@ _RELEASE = re.compile(r"(CASADI_SYMBOL_EXPORT void \w+_release\(int mem\) \{\n)"
 # range, `c ? w[i] : casadi_nan`, and NAN is a float: in the double build -Wdouble-promotion refuses the mix.
 _NAN_DEFINE = "  #define casadi_nan NAN\n"
 _NAN_TYPED = "  #define casadi_nan ((casadi_real)NAN)\n"
+# CasADi's helpers (casadi_sq, casadi_copy, casadi_fmax, ...) are defined at file scope without `static`: in a
+# shared library (-fPIC) GCC may then neither inline them nor call them directly (another library could
+# interpose them), and every x*x became a call through the PLT (2,519 of them in the paper model's library).
+# They are file-local: the header declares none of them.
+_HELPER = re.compile(r"^((?:casadi_real|casadi_int|void|int) casadi_\w+\()", re.MULTILINE)
 _COPY_LOOP = "    if (x) {\n      for (i=0; i<n; ++i) *y++ = *x++;\n    } else {\n"
 _COPY_UNROLLED = ("    if (x) {\n"
                   "      for (i=0; i+4<=n; i+=4) {\n"
@@ -150,6 +156,9 @@ def _casadi_sources(model: symbolic.SymbolicModel) -> tuple[str, str]:
     c_text = _substitute(_RELEASE, r"\1  (void)mem;\n", c_text, len(model.functions))
     if c_text.count(_NAN_DEFINE) > 1:
         raise RuntimeError(f"CasADi {ca.__version__} output defines casadi_nan more than once; update codegen/emit.py")
+    c_text, helpers = _HELPER.subn(r"static \1", c_text)
+    if not helpers:
+        raise RuntimeError(f"CasADi {ca.__version__} output has no helper definitions; update codegen/emit.py")
     return _unrolled_copy(c_text.replace(_NAN_DEFINE, _NAN_TYPED)), h_text
 
 

@@ -191,9 +191,9 @@ static double spacecl_cos(double x) {
   #endif
 #endif
 
-casadi_real casadi_sq(casadi_real x) { return x*x;}
+static casadi_real casadi_sq(casadi_real x) { return x*x;}
 
-void casadi_copy(const casadi_real* x, casadi_int n, casadi_real* y) {
+static void casadi_copy(const casadi_real* x, casadi_int n, casadi_real* y) {
   casadi_int i;
   if (y) {
     if (x) {
@@ -208,18 +208,18 @@ void casadi_copy(const casadi_real* x, casadi_int n, casadi_real* y) {
   }
 }
 
-casadi_real casadi_dot(casadi_int n, const casadi_real* x, const casadi_real* y) {
+static casadi_real casadi_dot(casadi_int n, const casadi_real* x, const casadi_real* y) {
   casadi_int i;
   casadi_real r = 0;
   for (i=0; i<n; ++i) r += *x++ * *y++;
   return r;
 }
 
-casadi_real casadi_norm_2(casadi_int n, const casadi_real* x) {
+static casadi_real casadi_norm_2(casadi_int n, const casadi_real* x) {
   return sqrt(casadi_dot(n, x, x));
 }
 
-casadi_real casadi_fabs(casadi_real x) {
+static casadi_real casadi_fabs(casadi_real x) {
 /* Pre-c99 compatibility */
 #if __STDC_VERSION__ < 199901L
   return x>0 ? x : -x;
@@ -228,7 +228,7 @@ casadi_real casadi_fabs(casadi_real x) {
 #endif
 }
 
-casadi_real casadi_fmax(casadi_real x, casadi_real y) {
+static casadi_real casadi_fmax(casadi_real x, casadi_real y) {
 /* Pre-c99 compatibility */
 #if __STDC_VERSION__ < 199901L
   return x>y ? x : y;
@@ -237,7 +237,7 @@ casadi_real casadi_fmax(casadi_real x, casadi_real y) {
 #endif
 }
 
-casadi_real casadi_fmin(casadi_real x, casadi_real y) {
+static casadi_real casadi_fmin(casadi_real x, casadi_real y) {
 /* Pre-c99 compatibility */
 #if __STDC_VERSION__ < 199901L
   return x<y ? x : y;
@@ -252,14 +252,14 @@ casadi_real casadi_fmin(casadi_real x, casadi_real y) {
 
 #define casadi_to_int(x) ((casadi_int) x)
 
-void casadi_clear(casadi_real* x, casadi_int n) {
+static void casadi_clear(casadi_real* x, casadi_int n) {
   casadi_int i;
   if (x) {
     for (i=0; i<n; ++i) *x++ = 0;
   }
 }
 
-casadi_real casadi_vfmax(const casadi_real* x, casadi_int n, casadi_real r) {
+static casadi_real casadi_vfmax(const casadi_real* x, casadi_int n, casadi_real r) {
   casadi_int i;
   for (i=0; i<n; ++i) r = casadi_fmax(r, x[i]);
   return r;
@@ -269,7 +269,7 @@ casadi_real casadi_vfmax(const casadi_real* x, casadi_int n, casadi_real r) {
   #define casadi_inf INFINITY
 #endif
 
-casadi_real casadi_mmax(const casadi_real* x, casadi_int n, casadi_int is_dense) {
+static casadi_real casadi_mmax(const casadi_real* x, casadi_int n, casadi_int is_dense) {
   casadi_real r = is_dense ? -casadi_inf : 0;
   if (!x) return r;
   return casadi_vfmax(x, n, r);
