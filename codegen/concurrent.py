@@ -98,8 +98,8 @@ def concurrent_step(name: str, regressor: ca.Function, n: int) -> ca.Function:
             size = fld.length(dims)
             pieces.append(rest[offset:offset + size])
             offset += size
-    return ca.Function(name, [state, t, qb, theta, nu, dnu, usable, p], [ca.vertcat(*pieces), h, h_control, diag, z, Psi],
-                       list(INPUTS), list(OUTPUTS))
+    return ca.Function(name, [state, t, qb, theta, nu, dnu, usable, p],
+                       [ca.vertcat(*pieces), h, h_control, diag, z, Psi], list(INPUTS), list(OUTPUTS))
 
 
 def _write(stack: ca.MX, slot: ca.MX, value: ca.MX) -> ca.MX:
@@ -229,9 +229,9 @@ def _rule(name: str, n: int, structure: _Structure, state: ca.MX, p: ca.MX, gram
     """(weakest, replace, v, w, stack_lambda): the bounded max_min_eig rule of the module docstring, for a full
     stack and the point's packed gram and scaling d. Two SX functions, the weakest slot's gram read in between
     (a parametric index: one slot, not a sum over all of them)."""
-    m = PARAMETER_COUNT
     stack, v, stack_lambda, weakest = _rule_weakest(f"{name}_weakest", n, structure)(state, p, d)
-    removed = ca.vec(state[CONCURRENT_STATE.slices(dimensions(n))["gram"]]).nz[weakest * GRAM + ca.DM(list(range(GRAM)))]
+    grams = state[CONCURRENT_STATE.slices(dimensions(n))["gram"]]
+    removed = grams.nz[weakest * GRAM + ca.DM(list(range(GRAM)))]
     replace, w = _rule_candidate(f"{name}_candidate", structure)(stack, removed, gram, d, v, stack_lambda)
     return ca.vertcat(weakest, replace, v, w, stack_lambda)
 

@@ -192,7 +192,8 @@ def _estimator_core(name: str, from_reduced: ca.Function, n: int, nonzeros=None)
         ca.SX.sym("dPsir", 30, ne)
     dyr, dPsir = dyr_in, dPsir_in
     if nonzeros is not None:
-        dyr, dPsir = (ca.reshape(linalg.masked(ca.vec(x), keep), *x.shape) for x, keep in zip((dyr_in, dPsir_in), nonzeros))
+        dyr, dPsir = (ca.reshape(linalg.masked(ca.vec(x), keep), *x.shape)
+                      for x, keep in zip((dyr_in, dPsir_in), nonzeros))
     zero = [all(ca.vertcat(dyr[:, j], dPsir[:, j])[i].is_zero() for i in range(33)) for j in range(ne)]
     S_ = {k: state[v] for k, v in ESTIMATOR_STATE.slices(dims).items()}
     P = {k: p[v] for k, v in ESTIMATOR_PARAMETERS.slices(dims).items()}
