@@ -234,7 +234,7 @@ def _progress(steps: int, enabled: bool):
     if not enabled:
         return None
     from tqdm import tqdm
-    return tqdm(total=steps, unit="step", unit_scale=True, desc="simulate", leave=False)
+    return tqdm(total=steps, unit="step", unit_scale=True, desc="simulate", leave=False, disable=None)   # None: off unless a terminal
 
 
 SCALARS = ("lambda_min", "p_used", "xi2", "sigma_min", "damped", "hbo_indefinite", "qp_slack", "qp_fallback",

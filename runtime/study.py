@@ -226,7 +226,7 @@ def _progress(total: int, enabled: bool):
     if not enabled:
         return None
     from tqdm import tqdm
-    return tqdm(total=total, unit="run", desc="noise-study")
+    return tqdm(total=total, unit="run", desc="noise-study", disable=None)      # None: off unless a terminal
 
 
 def _finite(value: float):

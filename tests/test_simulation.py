@@ -239,8 +239,8 @@ def test_an_interrupted_run_keeps_its_complete_steps(paper_model, tmp_path, caps
 
 
 def test_sigterm_stops_a_run_and_leaves_a_readable_result(tmp_path):
-    """A real SIGTERM to `spacecl simulate` once its loop runs (its progress bar has started; the 2000 s run takes
-    ~15 s here): exit 130, the folder loads."""
+    """A real SIGTERM to `spacecl simulate` in its loop (3 s after it made its --out folder, just before the model
+    loads; the 2000 s run takes ~15 s here): exit 130, the folder loads."""
     import signal
     import subprocess
     import sys
@@ -250,12 +250,16 @@ def test_sigterm_stops_a_run_and_leaves_a_readable_result(tmp_path):
     out = tmp_path / "out"
     process = subprocess.Popen([sys.executable, "-m", "runtime.cli", "simulate", str(path), "--out", str(out),
                                 "--no-plots"], stderr=subprocess.PIPE, text=True)
-    seen = ""
-    while "step" not in seen and process.poll() is None:     # tqdm's first line: the loop has started
-        seen += process.stderr.read(1)
-    time.sleep(0.5)
+    while not out.is_dir() and process.poll() is None:
+        time.sleep(0.05)
+    time.sleep(3.0)
     process.send_signal(signal.SIGTERM)
     _, err = process.communicate(timeout=120)
     assert process.returncode == 130, err
     loaded = SimulationResult.load(out)
     assert loaded.summary["stopped"] == "interrupted" and 1 < len(loaded.series["t"]) < 200001
+
+
+def test_no_progress_redraws_when_stderr_is_not_a_terminal(paper_model, capsys):
+    simulate(paper_model, PAPER.replace(duration=2.0), progress=True)
+    assert capsys.readouterr().err == ""
