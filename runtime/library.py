@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from spacecl.errors import LibraryError, NonFiniteError, ShapeError, StaleLibraryError
-from spacecl.paths import CACHE_DIR, cache_lock, read_manifest
+from spacecl.paths import CACHE_DIR, cache_lock, read_manifest, regenerate_command
 # -march=native (x86-64): the library is built on the machine that runs it, and the step functions took
 # 0.79-0.94x the time of plain -O2 (AMD EPYC, 15 interleaved rounds, paired medians: the README's speed notes). -mno-fma with it: GCC 12's SLP
 # vectorizer emits fused vfmaddsub instructions even under -ffp-contract=off, and a fused multiply-add rounds
@@ -100,11 +100,11 @@ def check_sources(folder: Path, manifest: dict) -> None:
     """Refuse generated sources that differ from the sha256 recorded in their manifest."""
     for name, expected in sorted(manifest["files"].items()):
         path = Path(folder) / name
+        fix = f"run {regenerate_command(manifest['source'], folder)} to regenerate {manifest['model']}"
         if not path.is_file():
-            raise StaleLibraryError(f"{path}: missing; run `spacecl codegen` to regenerate {manifest['model']}")
+            raise StaleLibraryError(f"{path}: missing; {fix}")
         if hashlib.sha256(path.read_bytes()).hexdigest() != expected:
-            raise StaleLibraryError(f"{path}: does not match its manifest (edited by hand?); "
-                                    f"run `spacecl codegen` to regenerate {manifest['model']}")
+            raise StaleLibraryError(f"{path}: does not match its manifest (edited by hand?); {fix}")
 
 
 def load_library(folder: Path, build: bool = True, cache_dir: Path = CACHE_DIR,

@@ -18,7 +18,7 @@ import numpy as np
 
 from spacecl.errors import ModelError, StaleLibraryError
 from runtime.library import CFunction, load_library
-from spacecl.paths import CACHE_DIR, GENERATED_DIR, PACKAGE_ROOT, read_manifest
+from spacecl.paths import CACHE_DIR, GENERATED_DIR, MODELS_DIR, PACKAGE_ROOT, read_manifest, regenerate_command
 
 QUATERNION_TOL = 1e-6   # |norm(q) - 1| accepted by the checked calls
 
@@ -72,9 +72,11 @@ class Model:
         folder = Path(generated_dir) / name
         if not folder.is_dir():
             known = sorted(p.parent.name for p in Path(generated_dir).glob("*/manifest.json"))
-            raise ModelError(f"unknown model {name!r}: no folder {folder}; generated models: "
-                             f"{known or 'none'} (run `spacecl codegen`)")
-        _check_model_file(read_manifest(folder))      # before a compile of a minute, not after it
+            model = MODELS_DIR / f"{name}.toml"
+            how = (f"run {regenerate_command(model.relative_to(PACKAGE_ROOT).as_posix(), folder)}" if model.is_file()
+                   else f"nor a model file {model.relative_to(PACKAGE_ROOT)}: write one, then `spacecl codegen FILE`")
+            raise ModelError(f"unknown model {name!r}: no folder {folder}; generated models: {known or 'none'} ({how})")
+        _check_model_file(read_manifest(folder), folder)      # before a compile of a minute, not after it
         lib, manifest = load_library(folder, build=build, cache_dir=cache_dir, path=library)
         library = Path(lib._name)
         limits = manifest["joint_limits"]
@@ -136,7 +138,7 @@ def _result_type(name: str, fields: tuple[str, ...]):
 _RESULT_TYPES: dict = {}
 
 
-def _check_model_file(manifest: dict) -> None:
+def _check_model_file(manifest: dict, folder: Path) -> None:
     """Refuse a generated folder whose model file has changed since generation (when that file is here)."""
     source = PACKAGE_ROOT / manifest["source"]
     if not source.is_file():
@@ -145,4 +147,4 @@ def _check_model_file(manifest: dict) -> None:
     current = load_model(source).model_hash
     if current != manifest["model_hash"]:
         raise StaleLibraryError(f"generated/{manifest['model']} was generated from an older {manifest['source']}; "
-                                "run `spacecl codegen`")
+                                f"run {regenerate_command(manifest['source'], folder)}")

@@ -23,10 +23,27 @@ CACHE_DIR = Path(os.environ.get("SPACECL_CACHE", Path.home() / ".cache" / "space
 
 def read_manifest(folder: Path) -> dict:
     """The manifest of a generated folder; LibraryError says how to create it when it is missing."""
-    path = Path(folder) / "manifest.json"
+    folder = Path(folder)
+    path = folder / "manifest.json"
     if not path.is_file():
-        raise LibraryError(f"{path}: missing; run `spacecl codegen` to generate {Path(folder).name}")
+        model = MODELS_DIR / f"{folder.name}.toml"
+        how = (f"run {regenerate_command(model.relative_to(PACKAGE_ROOT).as_posix(), folder)}" if model.is_file()
+               else f"regenerate it with `spacecl codegen MODEL.toml{_out_option(folder)}` from the model file that "
+                    f"makes it (no {model.relative_to(PACKAGE_ROOT)} here)")
+        raise LibraryError(f"{path}: missing; {how}")
     return json.loads(path.read_text())
+
+
+def regenerate_command(source: str, folder: Path) -> str:
+    """The command that regenerates the generated folder `folder` from its model file `source` (a manifest's
+    "source": relative to the project, or the file's name when it was outside)."""
+    return f"`spacecl codegen {source}{_out_option(folder)}`"
+
+
+def _out_option(folder: Path) -> str:
+    """`--out DIR` when the folder is not in the generated/ that `spacecl codegen` writes by default."""
+    out = Path(folder).resolve().parent
+    return "" if out == GENERATED_DIR.resolve() else f" --out {out}"
 
 
 @contextlib.contextmanager

@@ -3,6 +3,7 @@ no heap, a manifest that describes it, and `casadi.external` loading it."""
 
 from __future__ import annotations
 
+import json
 import re
 import shutil
 import subprocess
@@ -239,6 +240,30 @@ def test_other_model_generates_and_checks(arm3_generated, arm3_spec):
     manifest = read_manifest(arm3_generated / "arm3")
     assert manifest["dimensions"]["n"] == 3
     emit.check(arm3_spec, emit.source_label(ARM3_TOML), arm3_generated)
+
+
+def test_check_covers_every_generated_folder(tmp_path, arm3_generated, capsys, monkeypatch):
+    """`codegen --check` without model files checks the folders of codegen/models/ and every other one: against its
+    model file when it is in the project, else its files against the manifest's hashes; the messages name the
+    command that regenerates the folder (its model file, and --out)."""
+    out = tmp_path / "generated"
+    shutil.copytree(paths.GENERATED_DIR / "paper6dof", out / "paper6dof")
+    shutil.copytree(arm3_generated / "arm3", out / "arm3")          # tests/models/arm3.toml: in the project
+    assert cli(["codegen", "--check", "--out", str(out)]) == 0
+    assert "arm3: " in capsys.readouterr().out
+    c_file = out / "arm3" / "arm3.c"
+    c_file.write_text(c_file.read_text() + "/* corrupt */\n")
+    assert cli(["codegen", "--check", "--out", str(out)]) == 1
+    assert "arm3.c: stale" in capsys.readouterr().err
+    manifest = json.loads((out / "arm3" / "manifest.json").read_text())   # a model file outside the project
+    manifest["source"] = "arm7.toml"
+    (out / "arm3" / "manifest.json").write_text(json.dumps(manifest))
+    assert cli(["codegen", "--check", "--out", str(out)]) == 1
+    assert f"arm3.c: does not match its manifest; run `spacecl codegen arm7.toml --out {out.resolve()}`" in \
+        capsys.readouterr().err
+    shutil.copy(arm3_generated / "arm3" / "arm3.c", c_file)
+    assert cli(["codegen", "--check", "--out", str(out)]) == 0
+    assert "matches its manifest (arm7.toml is not here" in capsys.readouterr().out
 
 
 def test_portable_sine_and_cosine_are_within_one_ulp(tmp_path):

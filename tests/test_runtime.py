@@ -104,20 +104,23 @@ def test_missing_build_says_how_to_fix(generated_copy):
         Model.load(generated_dir=generated_copy / "generated", cache_dir=generated_copy / "cache", build=False)
     with pytest.raises(LibraryError, match=r"no such library; run `spacecl build paper6dof`"):
         Model.load(generated_dir=generated_copy / "generated", library=generated_copy / "nothing.so")
-    with pytest.raises(ModelError, match=r"unknown model 'paper7dof'.*generated models: \['paper6dof'\]"):
+    with pytest.raises(ModelError, match=r"unknown model 'paper7dof'.*generated models: \['paper6dof'\] \(nor a model "
+                                         r"file codegen/models/paper7dof.toml: write one, then `spacecl codegen FILE`\)"):
         Model.load("paper7dof", generated_dir=generated_copy / "generated")
 
 
 def test_missing_manifest_says_how_to_fix(generated_copy):
     (generated_copy / "generated" / "paper6dof" / "manifest.json").unlink()
-    with pytest.raises(LibraryError, match=r"manifest.json: missing; run `spacecl codegen`"):
+    with pytest.raises(LibraryError, match=r"manifest.json: missing; run `spacecl codegen codegen/models/paper6dof.toml "
+                                           r"--out "):
         Model.load(generated_dir=generated_copy / "generated", cache_dir=generated_copy / "cache")
 
 
 def test_edited_sources_are_refused(generated_copy):
     c_file = generated_copy / "generated" / "paper6dof" / "paper6dof.c"
     c_file.write_text(c_file.read_text() + "\n/* local edit */\n")
-    with pytest.raises(StaleLibraryError, match=r"paper6dof.c: does not match its manifest.*spacecl codegen"):
+    with pytest.raises(StaleLibraryError, match=r"paper6dof.c: does not match its manifest.*`spacecl codegen "
+                                                r"codegen/models/paper6dof.toml --out "):
         Model.load(generated_dir=generated_copy / "generated", cache_dir=generated_copy / "cache")
 
 
@@ -151,7 +154,7 @@ def test_generated_folder_older_than_model_file_is_refused(tmp_path, arm3_genera
     (root / "tests" / "models").mkdir(parents=True)
     (root / "tests" / "models" / "arm3.toml").write_text(ARM3_TOML.read_text().replace("mass = 150.0", "mass = 151.0"))
     monkeypatch.setattr("runtime.model.PACKAGE_ROOT", root)
-    with pytest.raises(StaleLibraryError, match=r"generated from an older tests/models/arm3.toml; run `spacecl codegen`"):
+    with pytest.raises(StaleLibraryError, match=r"generated from an older tests/models/arm3.toml; run `spacecl codegen tests/models/arm3.toml --out "):
         Model.load("arm3", generated_dir=arm3_generated, cache_dir=tmp_path / "cache")
     assert not (tmp_path / "cache").exists(), "refused after compiling"
 
