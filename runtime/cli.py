@@ -189,10 +189,7 @@ def _simulate(args) -> int:
             err.result.save(args.out)
             print(f"spacecl simulate: what was logged until then is in {args.out}", file=sys.stderr)
         raise
-    result.save(args.out)
-    if not args.no_plots:
-        from runtime.report import plot_result
-        plot_result(result, args.out, title=args.scenario.stem)
+    _save_and_plot(result, args.out, None if args.no_plots else args.scenario.stem, args.quiet)
     s = result.summary
     momentum = f", L error {s['L_error']:.1e} N m s" if s["L_error"] is not None else ""
     print(f"{args.scenario.stem} ({s['estimator']['form']}/{s['estimator']['law']}, sensors "
@@ -201,6 +198,19 @@ def _simulate(args) -> int:
           f"max |theta| {max(s['joint_abs_max_rad']):.2f} rad, {s['samples_rejected']} samples rejected, "
           f"{s['wall_time_s']:.1f} s; results in {args.out}")
     return 0
+
+
+def _save_and_plot(result, out: Path, title: str | None, quiet: bool) -> None:
+    """result.save(out), then its plots unless `title` is None, with a progress bar (on a terminal only)."""
+    from tqdm import tqdm
+    with tqdm(total=2 if title is not None else 1, desc="saving", disable=True if quiet else None, leave=False) as bar:
+        result.save(out)
+        bar.update()
+        if title is not None:
+            from runtime.report import plot_result
+            bar.set_description("plotting")
+            plot_result(result, out, title=title)
+            bar.update()
 
 
 def _reproduce(args) -> int:

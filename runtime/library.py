@@ -23,6 +23,7 @@ import os
 import platform
 import shlex
 import subprocess
+import sys
 import tempfile
 from pathlib import Path
 
@@ -82,6 +83,9 @@ def build_library(folder: Path, cache_dir: Path = CACHE_DIR) -> Path:
     with cache_lock(target.parent):
         if target.is_file():
             return target
+        if sys.stderr.isatty():      # the first build of a model version sits silent otherwise
+            print(f"spacecl: compiling {manifest['model']} into {target.parent} (once per model version, up to a "
+                  "minute)", file=sys.stderr)
         with tempfile.TemporaryDirectory(dir=target.parent) as tmp:
             out = Path(tmp) / target.name
             cmd = [compiler(), *COMPILE_FLAGS, "-o", str(out), str(folder / f"{manifest['model']}.c"), "-lm"]
