@@ -26,6 +26,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from codegen.spec import PARAMETER_UNITS
 from runtime.controller import Command, Controller, attitude_error_deg
 from spacecl.errors import ScenarioError, SimulationDiverged, SimulationInterrupted
 from runtime.estimator import EstimatorStep, make_estimator
@@ -39,7 +40,7 @@ ATTITUDE_THRESHOLD_DEG = 2e-4     # the paper's "less than 0.0002 deg most of th
 LIMIT_TOL = {"position": 1e-4, "rate": 1e-6, "acceleration": 1e-6}   # "outside a limit" means beyond it by more
 
 UNITS = {
-    "t": "s", "h": "mixed (see parameter_units)", "h_bar": "1", "d": "mixed", "param_error": "1",
+    "t": "s", "h": "parameter_units", "h_bar": "1", "d": "parameter_units", "param_error": "1",
     "L_estimate": "N m s", "measured_qb": "m | 1", "measured_theta": "rad", "measured_nu": "m/s | rad/s",
     "ddtheta_applied": "rad/s^2", "rejected": "index in rejection_reasons (-1: accepted)", "outlier_distance": "sigma",
     "projected": "1", "well_posed": "1",
@@ -72,15 +73,22 @@ class SimulationResult:
             for name, array in self.series.items():
                 flat = array.reshape(len(array), -1)
                 single = array.ndim == 1
-                headers += [f"{name if single else f'{name}[{self._label(name, j)}]'} [{UNITS.get(name, '')}]"
+                headers += [f"{name if single else f'{name}[{self._label(name, j)}]'} [{self._unit(name, j)}]"
                             for j in range(flat.shape[1])]
                 columns.append(flat)
             np.savetxt(out / "series.csv", np.hstack(columns), fmt="%.10g", delimiter=",",
                        header=",".join(headers), comments="")
         meta = {"summary": self.summary, "scenario": self.scenario, "h_true": self.h_true.tolist(),
+                "parameter_units": dict(zip(self.parameter_names, PARAMETER_UNITS)),
                 "parameter_names": list(self.parameter_names), "limits": self.limits, "units": UNITS}
         (out / "summary.json").write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
         return out
+
+    @staticmethod
+    def _unit(name: str, j: int) -> str:
+        """The unit of column j of a series: h and d (h = D h_bar) per parameter, the others from UNITS."""
+        unit = UNITS.get(name, "")
+        return PARAMETER_UNITS[j] if unit == "parameter_units" else unit
 
     def _label(self, name: str, j: int) -> str:
         return self.parameter_names[j] if name in ("h", "h_bar", "d", "param_error") else str(j)

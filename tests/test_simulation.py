@@ -172,7 +172,9 @@ def test_save_load_and_cli_outputs(paper_model, tmp_path):
                  "momentum.png", "screening.png", "base_attitude.png", "joints.png"):   # the default law's plots
         assert (out / name).is_file(), name
     header = (out / "series.csv").read_text().splitlines()[0].split(",")
-    assert header[0] == "t [s]" and "h[inv_mass] [mixed (see parameter_units)]" in header
+    assert header[0] == "t [s]" and "h[inv_mass] [1/kg]" in header and "h[I_xy] [kg m^2]" in header
+    assert "d[a_x] [m]" in header and "h_bar[a_x] [1]" in header
+    assert json.loads((out / "summary.json").read_text())["parameter_units"]["a_x"] == "m"
     assert "attitude_deg [deg]" in header and "theta[5] [rad]" in header
     loaded = SimulationResult.load(out)
     rows = np.loadtxt(out / "series.csv", delimiter=",", skiprows=1)
