@@ -7,7 +7,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
+from spacecl.errors import MissingDependency
+
+try:
+    import matplotlib
+except ImportError:      # an optional dependency: the core installs without it
+    raise MissingDependency("the plots need matplotlib: pip install 'spacecl[plots]' (or run with --no-plots)") \
+        from None
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402

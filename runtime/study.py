@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from spacecl.errors import SimulationDiverged
+from spacecl.errors import MissingDependency, SimulationDiverged
 
 LEVELS = {   # label -> [sensors] of the scenario
     "none": {"preset": "none"}, "low": {"preset": "low"}, "nominal": {"preset": "nominal"}, "high": {"preset": "high"},
@@ -201,7 +201,10 @@ def render(study: dict) -> str:
 
 
 def _plot(rows, path: Path, levels, estimators, prioritizations) -> None:
-    import matplotlib
+    try:
+        import matplotlib
+    except ImportError:
+        raise MissingDependency("the study's plot needs matplotlib: pip install 'spacecl[plots]'") from None
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     fig, axes = plt.subplots(1, len(prioritizations), figsize=(6 * len(prioritizations), 4.5), sharey=True,

@@ -38,6 +38,10 @@ class ScenarioError(SpaceclError, ValueError):
     """A scenario file that cannot be run (names the file and the key)."""
 
 
+class MissingDependency(SpaceclError, ImportError):
+    """An optional dependency that a command needs is not installed (says which extra installs it)."""
+
+
 class InputWarning(UserWarning):
     """A model or scenario file that is legal but suspicious (names the file and the key, says why)."""
 

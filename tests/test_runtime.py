@@ -194,3 +194,14 @@ def test_concurrent_builds_compile_once(generated_copy, monkeypatch):
     assert len(built) == 1 and Path(built.pop()).read_text() == "lib\n"
     assert calls.read_text().count("x") == 1, "the library was compiled more than once"
     assert (cache / next(p.name for p in cache.iterdir()) / BUILD_LOG).is_file()
+
+
+def test_the_plots_without_matplotlib_name_the_extra(monkeypatch):
+    """matplotlib is an optional dependency (extra `plots`): without it the plotting module says what to install."""
+    import importlib
+    import sys
+    from spacecl.errors import MissingDependency
+    monkeypatch.setitem(sys.modules, "matplotlib", None)       # as if not installed
+    monkeypatch.delitem(sys.modules, "runtime.report", raising=False)
+    with pytest.raises(MissingDependency, match=r"pip install 'spacecl\[plots\]' \(or run with --no-plots\)"):
+        importlib.import_module("runtime.report")
