@@ -26,6 +26,7 @@ typical use:
   spacecl compare scenarios/paper_80pct.toml --out out/compare   pseudoinverse against bounded QP
                                (--solvers generated clarabel: the QP by both solvers)
   spacecl noise-study --out out/noise                            identification per sensor level (long)
+  spacecl campaign campaigns/pinv_vs_qp.toml --out out/campaign  Monte Carlo over drawn targets (resumable)
 """
 
 
@@ -151,6 +152,22 @@ def _parser() -> argparse.ArgumentParser:
     noise.add_argument("--jobs", type=int, default=None, metavar="N", help="worker processes (default: all cores)")
     noise.add_argument("--quiet", action="store_true", help="no progress bar")
     noise.set_defaults(run=_noise_study)
+
+    camp = sub.add_parser("campaign", help="Monte Carlo runs over drawn targets, guesses, sensors, crossed factors",
+                          description="Run a campaign file (runtime/campaign.py): N draws of target, initial guess, "
+                                      "sensors, capture rate and noise seed, each crossed with the factor levels "
+                                      "(a process pool). Writes DIR/runs.csv (one row per run, appended as each "
+                                      "finishes), DIR/runs/<run>.json, DIR/report.md, DIR/campaign.json, DIR/cdf.png "
+                                      "and DIR/replay/<run>.toml for the worst runs. Rerunning skips the runs "
+                                      "recorded in DIR (resume after Ctrl-C). No --scheduler (Dask) in this version.")
+    camp.add_argument("campaign", type=Path, metavar="CAMPAIGN.toml")
+    camp.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder (created; resumed)")
+    camp.add_argument("--jobs", type=int, default=None, metavar="N", help="worker processes (default: all cores)")
+    camp.add_argument("--runs", type=int, default=None, metavar="N", help="draws instead of the file's `runs`")
+    camp.add_argument("--duration", type=float, default=None, metavar="S",
+                      help="seconds per run instead of the file's (a quick look)")
+    camp.add_argument("--quiet", action="store_true", help="no progress bar")
+    camp.set_defaults(run=_campaign)
     return parser
 
 
@@ -238,6 +255,26 @@ def _noise_study(args) -> int:
     for check in study["threshold_checks"]:
         print(f"[{'holds' if check['holds'] else 'does not hold'}] {check['level']}: {check['what']} "
               f"{check['worst']} (bound {check['bound']:g})")
+    print(f"report: {args.out / 'report.md'}")
+    return 0
+
+
+def _campaign(args) -> int:
+    from runtime.campaign import load_campaign, run_campaign
+    from runtime.preflight import check_output
+    campaign = load_campaign(args.campaign, runs=args.runs, duration=args.duration)
+    check_output(args.out)
+    try:
+        report = run_campaign(campaign, args.out, jobs=args.jobs, progress=not args.quiet)
+    except KeyboardInterrupt:
+        print(f"spacecl campaign: interrupted; the finished runs are in {args.out / 'runs.csv'}: rerun the same "
+              "command to resume", file=sys.stderr)
+        return INTERRUPTED
+    for cell in report["cells"]:
+        rates = {k: f"{100 * v:.0f} %" for k, v in cell["rates"].items()}
+        print(f"{cell['label']}: {cell['runs']} runs, success {rates['success']} (1 % reached {rates['converged']}, "
+              f"limits held: position {rates['position']}, rate {rates['rate']}, acceleration {rates['acceleration']}; "
+              f"attitude bound {rates['attitude']}), {len(cell['failures'])} failed")
     print(f"report: {args.out / 'report.md'}")
     return 0
 
