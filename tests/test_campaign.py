@@ -225,5 +225,6 @@ def test_cli_campaign_writes_the_report_and_resumes(tmp_path, capsys):
     report = (out / "report.md").read_text()
     assert "| prioritization=qp | 1 |" in report and "pinv -> qp" in report and "spacecl simulate" in report
     assert json.loads((out / "campaign.json").read_text())["duration_s"] == 1.0
-    assert cli(args) == 0                        # resumed: nothing left to run, the same report
+    assert cli(args[:-1]) == 0                   # resumed: nothing left to run, the same report
     assert (out / "report.md").read_text() == report
+    assert "campaign:" not in capsys.readouterr().err     # the progress bar: silent when stderr is no terminal
