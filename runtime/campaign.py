@@ -334,6 +334,7 @@ def _quiet_worker() -> None:
 
 
 def header(factors) -> list[str]:
+    """The header of runs.csv: `name [unit]`."""
     return ["index", *factors, *(f"{c} [{u}]" if u else c for c, u in COLUMNS.items())]
 
 
@@ -380,8 +381,7 @@ def run_campaign(campaign: Campaign, out_dir: str | Path, jobs: int | None = Non
     path = out / "runs.csv"
     rows = read_runs(path, factors)
     done = {(r["index"], tuple(r[f] for f in factors)) for r in rows}
-    if rows or not path.is_file():
-        write_runs(path, rows, factors)            # drops a truncated line; the header for a new table
+    write_runs(path, rows, factors)                # drops a truncated line; the header of a new table
     todo = [(campaign.scenario(i, lv).to_dict(), i, lv, factors, campaign.draw(i))
             for i, lv in campaign.runs() if (i, lv) not in done]
     _model(Model, campaign.base.model)             # build and load the library once; forked workers inherit it
@@ -414,7 +414,8 @@ def run_campaign(campaign: Campaign, out_dir: str | Path, jobs: int | None = Non
                 bar.close()
     rows.sort(key=lambda r: (r["index"], [campaign.factors[f].index(r[f]) for f in factors]))
     write_runs(path, rows, factors)
-    return write_report(campaign, rows, out)
+    wanted = set(campaign.runs())      # a table of more draws (an earlier, larger --runs) keeps them; not reported
+    return write_report(campaign, [r for r in rows if (r["index"], tuple(r[f] for f in factors)) in wanted], out)
 
 
 def _check_same(campaign: Campaign, path: Path) -> None:

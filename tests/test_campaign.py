@@ -134,6 +134,9 @@ def test_more_draws_extend_a_campaign(tmp_path, monkeypatch):
     calls = _counting(monkeypatch)
     run_campaign(campaign, tmp_path / "out", jobs=1, progress=False)
     assert sorted(calls) == sorted(campaign.draw(i).seed for i in (1, 1, 2, 2))
+    fewer = run_campaign(load_campaign(tmp_path / "one.toml"), tmp_path / "out", jobs=1, progress=False)
+    assert [c["runs"] for c in fewer["cells"]] == [1, 1]          # reported: the draws asked for
+    assert len(read_runs(tmp_path / "out" / "runs.csv", ("prioritization",))) == 6     # kept: every run
 
 
 def test_failing_runs_recorded_not_fatal(tmp_path, monkeypatch):
