@@ -31,7 +31,7 @@ from codegen.schema import FieldError, Int, Real, Text, key, read_toml, table, v
 from codegen.spec import MASS_RANGE, body_problem, load_model
 from runtime.scenario import (MAX_RATE, SENSOR_PRESETS, ControllerConfig, EstimatorConfig, Scenario, check_model,
                               load_scenario, scenario_from_dict)
-from spacecl.errors import ScenarioError, SimulationDiverged
+from spacecl.errors import MissingDependency, ScenarioError, SimulationDiverged
 from spacecl.paths import MODELS_DIR
 
 MAX_RUNS = 10**6
@@ -663,7 +663,10 @@ def _ci(entry: dict) -> str:
 
 def _plot_cdf(campaign: Campaign, rows: list[dict], path: Path) -> None:
     """Empirical CDFs per cell of the METRICS (a run that never reached 1 % keeps its CDF below 1)."""
-    import matplotlib
+    try:
+        import matplotlib
+    except ImportError:
+        raise MissingDependency("the campaign's plot needs matplotlib: pip install 'spacecl[plots]'") from None
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     factors = tuple(campaign.factors)

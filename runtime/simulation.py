@@ -38,6 +38,20 @@ from runtime.sensors import REJECTION_REASONS, SensorSuite, screen
 
 ATTITUDE_THRESHOLD_DEG = 2e-4     # the paper's "less than 0.0002 deg most of the time"
 LIMIT_TOL = {"position": 1e-4, "rate": 1e-6, "acceleration": 1e-6}   # "outside a limit" means beyond it by more
+LIMIT_NOISE_SIGMAS = 5.0   # and, under sensor noise, by more than this many sigma of the joint's measurement
+
+
+def limit_tolerance(scenario: Scenario) -> dict[str, float]:
+    """How far beyond a joint limit counts as outside it: LIMIT_TOL, plus LIMIT_NOISE_SIGMAS sigma of what the
+    controller measures of that joint (its bounds act on the measured state, so the true joint passes a limit by
+    the measurement's noise: encoders for the angle; tachometers, or differenced encoders sqrt(2) sigma_e / dt,
+    for the rate). Commanded accelerations are not measured: round-off only."""
+    sensors = scenario.sensors
+    encoder = sensors.sigma("encoder")
+    rate = (math.sqrt(2.0) * encoder / scenario.dt if sensors.joint_rate_source == "encoders"
+            else sensors.sigma("joint_rate"))
+    return {"position": LIMIT_TOL["position"] + LIMIT_NOISE_SIGMAS * encoder,
+            "rate": LIMIT_TOL["rate"] + LIMIT_NOISE_SIGMAS * rate, "acceleration": LIMIT_TOL["acceleration"]}
 
 UNITS = {
     "t": "s", "h": "parameter_units", "h_bar": "1", "d": "parameter_units", "param_error": "1",
@@ -421,6 +435,7 @@ def _summary(s: dict, model: Model, scenario: Scenario, wall: float) -> dict:
         return float(np.sum((np.abs(values) > limit + tol).any(axis=1)) * scenario.dt)
 
     step_rows = ~np.isnan(s["controller_us"])
+    tol = limit_tolerance(scenario)
     return {
         "t_converge": time_within(t, err, 0.01),
         "t_converge_5pct": time_within(t, err, 0.05),
@@ -436,9 +451,10 @@ def _summary(s: dict, model: Model, scenario: Scenario, wall: float) -> dict:
         "joint_limit_violation_max_rad": excess(s["theta"], lim.position),
         "joint_rate_violation_max": excess(s["dtheta"], lim.rate),
         "joint_accel_violation_max": excess(s["ddtheta_cmd"][step_rows], lim.acceleration),
-        "joint_time_outside_position_s": outside(s["theta"], lim.position, LIMIT_TOL["position"]),
-        "joint_time_outside_rate_s": outside(s["dtheta"], lim.rate, LIMIT_TOL["rate"]),
-        "joint_time_outside_accel_s": outside(s["ddtheta_cmd"][step_rows], lim.acceleration, LIMIT_TOL["acceleration"]),
+        "joint_time_outside_position_s": outside(s["theta"], lim.position, tol["position"]),
+        "joint_time_outside_rate_s": outside(s["dtheta"], lim.rate, tol["rate"]),
+        "joint_time_outside_accel_s": outside(s["ddtheta_cmd"][step_rows], lim.acceleration, tol["acceleration"]),
+        "limit_tolerance": tol,
         "lambda_min_theta_min": _nan_reduce(np.nanmin, s["lambda_min"]),
         "momentum_drift_max": float(np.abs(s["momentum"] - s["momentum"][0]).max()),
         "regressor_residual_max": _nan_reduce(np.nanmax, s["regressor_residual"]),

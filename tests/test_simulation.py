@@ -12,7 +12,8 @@ from runtime import simulation
 from runtime.cli import main as cli
 from spacecl.errors import SimulationDiverged, SimulationInterrupted
 from conftest import PAPER
-from runtime.scenario import Scenario
+from runtime.scenario import Scenario, load_scenario
+from spacecl import paths
 from runtime.simulation import SimulationResult, simulate
 
 TIMING_KEYS = {"wall_time_s", "controller_step_us_median", "controller_step_us_p99", "time_share"}
@@ -265,3 +266,16 @@ def test_sigterm_stops_a_run_and_leaves_a_readable_result(tmp_path):
 def test_no_progress_redraws_when_stderr_is_not_a_terminal(paper_model, capsys):
     simulate(paper_model, PAPER.replace(duration=2.0), progress=True)
     assert capsys.readouterr().err == ""
+
+
+def test_limits_held_within_what_the_sensors_resolve(paper_model):
+    """The QP's bounds act on the measured joints: under nominal encoder noise (3e-5 rad) a joint riding its limit
+    passes it by about 4 sigma; that counts as held (within LIMIT_TOL + 5 sigma), the raw excess is still reported.
+    Noise-free, the tolerance is round-off only."""
+    tumbling = load_scenario(paths.SCENARIOS_DIR / "tumbling_capture.toml")
+    s = simulate(paper_model, tumbling.replace(duration=30.0, controller={"prioritization": "qp"})).summary
+    assert simulation.LIMIT_TOL["position"] < s["joint_limit_violation_max_rad"] < s["limit_tolerance"]["position"]
+    assert s["joint_time_outside_position_s"] == 0.0 and s["joint_time_outside_rate_s"] == 0.0
+    assert s["limit_tolerance"]["position"] == pytest.approx(1e-4 + 5 * 3e-5)
+    quiet = simulation.limit_tolerance(Scenario().replace(sensors={"preset": "none"}))
+    assert quiet == simulation.LIMIT_TOL
