@@ -62,12 +62,10 @@ def simulate_engine(model: Model, scenario: Scenario, engine: str) -> Simulation
         work = Path(tmp)
         encoder0 = _write_errors(work, sensors, steps, theta0, real)
         _write_data(work, model, real, steps, dt, h_true, qb0, theta0, nu0, controller, estimator, sensors, encoder0)
-        start = time.perf_counter()
         if engine == "c":
-            rows = _run_host(work, model, controller, estimator)
+            rows, wall = _run_host(work, model, controller, estimator)
         else:
-            rows = _run_board(work, model, *BOARDS[engine])
-        wall = time.perf_counter() - start
+            rows, wall = _run_board(work, model, *BOARDS[engine])
     log = _log(model, rows, steps, controller, estimator)
     failures = _count(rows, model, controller, estimator, "failed")
     if failures and real == "double":
@@ -174,8 +172,9 @@ def _write_data(work: Path, model: Model, real: str, steps: int, dt: float, h_tr
     (work / "loop_data.c").write_text("\n".join(body + [""]))
 
 
-def _run_host(work: Path, model: Model, controller: Controller, estimator) -> np.ndarray:
-    """Build the loop against the cached library the default engine runs, run it, return its rows."""
+def _run_host(work: Path, model: Model, controller: Controller, estimator) -> tuple[np.ndarray, float]:
+    """Build the loop against the cached library the default engine runs, run it; its rows and the run's wall time
+    (the executable's, the build not included)."""
     lib = model.library
     exe = work / "loop"
     flags = [f for f in COMPILE_FLAGS if f not in ("-fPIC", "-shared")]
@@ -184,16 +183,19 @@ def _run_host(work: Path, model: Model, controller: Controller, estimator) -> np
            f"-Wl,-rpath,{lib.parent}", "-lm", "-o", str(exe)]
     _check(subprocess.run(cmd, capture_output=True, text=True), "build the C loop")
     rows = work / "loop_rows.bin"
+    start = time.perf_counter()
     with rows.open("wb") as out:      # a file, not a pipe: reading a pipe's 20 MB while it runs cost 0.17 s of 0.6
         run = subprocess.run([str(exe)], stdout=out, stderr=subprocess.PIPE)
+    wall = time.perf_counter() - start
     if run.returncode != 0:
         why = " (it ran out of sensor errors: loop_errors.bin is shorter than the run)" if run.returncode == 3 else ""
         raise LibraryError(f"the C loop exited with {run.returncode}{why}: {run.stderr.decode()[-2000:]}")
-    return np.fromfile(rows, dtype=np.float64).reshape(-1, _layout(model, controller, estimator)["row"])
+    return np.fromfile(rows, dtype=np.float64).reshape(-1, _layout(model, controller, estimator)["row"]), wall
 
 
-def _run_board(work: Path, model: Model, board_name: str, real: str) -> np.ndarray:
-    """Cross-build the loop for a board and precision, run it under QEMU, return its rows (as doubles)."""
+def _run_board(work: Path, model: Model, board_name: str, real: str) -> tuple[np.ndarray, float]:
+    """Cross-build the loop for a board and precision, run it under QEMU; its rows (as doubles) and QEMU's wall
+    time (the build not included)."""
     from codegen import cross
     board = cross.BOARDS[board_name]
     src = cross.source_folder(model.name, real, model.folder.parent)
@@ -206,11 +208,13 @@ def _run_board(work: Path, model: Model, board_name: str, real: str) -> np.ndarr
                cross.compile_object(EMBEDDED_DIR / "semihost.c", board, work / "semihost.o")]
     elf = work / "loop.elf"
     cross.link(objects, board, elf)
+    start = time.perf_counter()
     output = cross.run(elf, board, timeout=3600.0)
+    wall = time.perf_counter() - start
     fmt, width = ("<f", 4) if real == "float" else ("<d", 8)
     rows = [[struct.unpack(fmt, int(word, 16).to_bytes(width, "little"))[0] for word in line.split()]
             for line in output.splitlines() if line and line != "END" and all(c in "0123456789abcdef " for c in line)]
-    return np.array(rows, dtype=float)
+    return np.array(rows, dtype=float), wall
 
 
 def _check(result: subprocess.CompletedProcess, what: str) -> None:
