@@ -4,7 +4,7 @@ and capture rates, crossed with factors (prioritization, QP solver, stack rule, 
 Run i's draw comes from (campaign seed, i) alone: numpy SeedSequence(seed, spawn_key=(i, k)), stream k (noise
 seed, target, ...) of the i-th child of the campaign's sequence. Every combination of factor levels of run i
 shares that draw (target, initial guess, sensors, capture rate and noise seed), so comparisons between levels
-are paired. Runs go to a process pool;
+are paired. Runs go to a process pool or to a dask.distributed cluster (the same per-run function);
 each finished run appends its row to DIR/runs.csv (flushed) and writes DIR/runs/<run>.json, so a rerun skips
 what is recorded and an interrupted campaign resumes; a run that diverges or raises is recorded with its status
 and reason. At the end DIR/runs.csv is rewritten sorted by run, and DIR/report.md, DIR/campaign.json, DIR/cdf.png
@@ -13,10 +13,12 @@ and DIR/replay/<run>.toml (the worst runs, each a full scenario file) are writte
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import itertools
 import json
+import logging
 import math
 import os
 import signal
@@ -370,10 +372,15 @@ def write_runs(path: Path, rows: list[dict], factors) -> None:
     tmp.replace(path)
 
 
-def run_campaign(campaign: Campaign, out_dir: str | Path, jobs: int | None = None, progress: bool = True) -> dict:
+def run_campaign(campaign: Campaign, out_dir: str | Path, jobs: int | None = None, progress: bool = True,
+                 scheduler: str | None = None) -> dict:
     """Run what DIR/runs.csv does not hold yet, then write the sorted table and the report; returns the content
-    of DIR/campaign.json. Ctrl-C stops the pool and raises KeyboardInterrupt; the finished runs are kept."""
+    of DIR/campaign.json. `scheduler`: None (a process pool of `jobs` workers), "local" (a Dask LocalCluster of
+    `jobs` workers) or a dask.distributed scheduler's address. Ctrl-C stops the workers and raises
+    KeyboardInterrupt; the finished runs are kept."""
     from runtime.model import Model
+    if scheduler is not None:
+        _distributed()                             # a missing dask: said before anything is written
     out = Path(out_dir)
     (out / "runs").mkdir(parents=True, exist_ok=True)
     _check_same(campaign, out / "spec.json")
@@ -384,20 +391,13 @@ def run_campaign(campaign: Campaign, out_dir: str | Path, jobs: int | None = Non
     write_runs(path, rows, factors)                # drops a truncated line; the header of a new table
     todo = [(campaign.scenario(i, lv).to_dict(), i, lv, factors, campaign.draw(i))
             for i, lv in campaign.runs() if (i, lv) not in done]
-    _model(Model, campaign.base.model)             # build and load the library once; forked workers inherit it
+    _model(Model, campaign.base.model)   # build and load the library once: pool workers inherit it, Dask's load it
     jobs = max(1, jobs or os.cpu_count() or 1)
     bar = _progress(len(campaign.runs()), len(done), sum(r["status"] != "ok" for r in rows), progress)
-    pool = None
-    with open(path, "a", newline="") as table_file:
+    with open(path, "a", newline="") as table_file, contextlib.ExitStack() as workers:
         writer = csv.writer(table_file)
         try:
-            if jobs > 1 and len(todo) > 1:
-                import multiprocessing
-                pool = multiprocessing.Pool(min(jobs, len(todo)), initializer=_quiet_worker)
-                results = pool.imap_unordered(_task, todo)
-            else:
-                results = map(_task, todo)
-            for row, scenario in results:
+            for row, scenario in _results(todo, jobs, scheduler, workers):
                 writer.writerow([_cell(row[n]) for n in ("index", *factors, *COLUMNS)])
                 table_file.flush()
                 name = run_name(row["index"], tuple(row[f] for f in factors))
@@ -408,14 +408,55 @@ def run_campaign(campaign: Campaign, out_dir: str | Path, jobs: int | None = Non
                     bar.set_postfix(failures=sum(r["status"] != "ok" for r in rows), refresh=False)
                     bar.update(1)
         finally:
-            if pool is not None:
-                pool.terminate()
             if bar is not None:
                 bar.close()
     rows.sort(key=lambda r: (r["index"], [campaign.factors[f].index(r[f]) for f in factors]))
     write_runs(path, rows, factors)
     wanted = set(campaign.runs())      # a table of more draws (an earlier, larger --runs) keeps them; not reported
     return write_report(campaign, [r for r in rows if (r["index"], tuple(r[f] for f in factors)) in wanted], out)
+
+
+def _results(todo: list, jobs: int, scheduler: str | None, workers: contextlib.ExitStack):
+    """The finished runs of `todo` as (row, scenario), in the order they finish: on a Dask cluster, a process
+    pool or (one job) in this process. `workers` stops the pool or cancels the tasks and closes the client."""
+    if scheduler is not None and todo:            # nothing to run: no cluster
+        client = workers.enter_context(dask_client(scheduler, jobs))
+        futures = client.map(_task, todo, pure=False)
+        workers.callback(client.cancel, futures)
+        return (future.result() for future in _distributed().as_completed(futures))
+    if jobs > 1 and len(todo) > 1:
+        import multiprocessing
+        pool = multiprocessing.Pool(min(jobs, len(todo)), initializer=_quiet_worker)
+        workers.callback(pool.terminate)
+        return pool.imap_unordered(_task, todo)
+    return map(_task, todo)
+
+
+@contextlib.contextmanager
+def dask_client(scheduler: str, jobs: int):
+    """A dask.distributed Client of the scheduler at `scheduler`, or for "local" of a silent LocalCluster of
+    `jobs` worker processes with one thread each (no dashboard, quiet logs, SIGINT ignored: Ctrl-C stops the
+    campaign, which closes the cluster); closed on exit (the LocalCluster too)."""
+    distributed = _distributed()
+    with contextlib.ExitStack() as stack:
+        if scheduler == "local":
+            previous = signal.signal(signal.SIGINT, signal.SIG_IGN)     # inherited by the workers: Ctrl-C is ours
+            try:
+                scheduler = stack.enter_context(distributed.LocalCluster(
+                    n_workers=jobs, threads_per_worker=1, processes=True, dashboard_address=None,
+                    silence_logs=logging.ERROR))
+            finally:
+                signal.signal(signal.SIGINT, previous)
+        yield stack.enter_context(distributed.Client(scheduler))
+
+
+def _distributed():
+    """The dask.distributed module, or MissingDependency naming the extra that installs it."""
+    try:
+        import distributed
+    except ImportError:
+        raise MissingDependency("--scheduler needs dask.distributed: pip install 'spacecl[campaign]'") from None
+    return distributed
 
 
 def _check_same(campaign: Campaign, path: Path) -> None:

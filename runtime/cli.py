@@ -156,13 +156,17 @@ def _parser() -> argparse.ArgumentParser:
     camp = sub.add_parser("campaign", help="Monte Carlo runs over drawn targets, guesses, sensors, crossed factors",
                           description="Run a campaign file (runtime/campaign.py): N draws of target, initial guess, "
                                       "sensors, capture rate and noise seed, each crossed with the factor levels "
-                                      "(a process pool). Writes DIR/runs.csv (one row per run, appended as each "
-                                      "finishes), DIR/runs/<run>.json, DIR/report.md, DIR/campaign.json, DIR/cdf.png "
+                                      "(a process pool, or a Dask cluster with --scheduler). Writes DIR/runs.csv "
+                                      "(one row per run, appended as each finishes), DIR/runs/<run>.json, DIR/report.md, DIR/campaign.json, DIR/cdf.png "
                                       "and DIR/replay/<run>.toml for the worst runs. Rerunning skips the runs "
-                                      "recorded in DIR (resume after Ctrl-C). No --scheduler (Dask) in this version.")
+                                      "recorded in DIR (resume after Ctrl-C).")
     camp.add_argument("campaign", type=Path, metavar="CAMPAIGN.toml")
     camp.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder (created; resumed)")
-    camp.add_argument("--jobs", type=int, default=None, metavar="N", help="worker processes (default: all cores)")
+    camp.add_argument("--jobs", type=int, default=None, metavar="N",
+                      help="worker processes of the pool or of --scheduler local (default: all cores)")
+    camp.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                      help="run on the dask.distributed scheduler at ADDRESS (e.g. tcp://host:8786), or `local`: a "
+                           "LocalCluster of --jobs workers (needs the extra: pip install 'spacecl[campaign]')")
     camp.add_argument("--runs", type=int, default=None, metavar="N", help="draws instead of the file's `runs`")
     camp.add_argument("--duration", type=float, default=None, metavar="S",
                       help="seconds per run instead of the file's (a quick look)")
@@ -275,7 +279,8 @@ def _campaign(args) -> int:
     campaign = load_campaign(args.campaign, runs=args.runs, duration=args.duration)
     check_output(args.out)
     try:
-        report = run_campaign(campaign, args.out, jobs=args.jobs, progress=not args.quiet)
+        report = run_campaign(campaign, args.out, jobs=args.jobs, progress=not args.quiet,
+                              scheduler=args.scheduler)
     except KeyboardInterrupt:
         print(f"spacecl campaign: interrupted; the finished runs are in {args.out / 'runs.csv'}: rerun the same "
               "command to resume", file=sys.stderr)

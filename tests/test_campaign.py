@@ -1,10 +1,14 @@
-"""`spacecl campaign` on short campaigns: reproducible and paired draws, identical runs for any worker count,
-resume after an interrupt, failures recorded, physically valid targets, refused campaign files, replays."""
+"""`spacecl campaign` on short campaigns: reproducible and paired draws, identical runs for any worker count and
+on Dask (LocalCluster), resume after an interrupt (pool and Dask), failures recorded, physically valid targets,
+refused campaign files, replays, the missing dask named."""
 
 from __future__ import annotations
 
 import json
+import logging
+import sys
 
+import distributed
 import numpy as np
 import pytest
 
@@ -231,3 +235,52 @@ def test_cli_campaign_writes_the_report_and_resumes(tmp_path, capsys):
     assert cli(args[:-1]) == 0                   # resumed: nothing left to run, the same report
     assert (out / "report.md").read_text() == report
     assert "campaign:" not in capsys.readouterr().err     # the progress bar: silent when stderr is no terminal
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    """One silent LocalCluster of 2 workers for the module's tests that name a scheduler's address."""
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, dashboard_address=None,
+                                  silence_logs=logging.ERROR) as local:
+        yield local
+
+
+def test_dask_local_cluster_gives_the_pool_s_runs(tmp_path):
+    campaign = load_campaign(_file(tmp_path))
+    run_campaign(campaign, tmp_path / "pool", jobs=2, progress=False)
+    run_campaign(campaign, tmp_path / "dask", jobs=2, progress=False, scheduler="local")
+    rows = read_runs(tmp_path / "pool" / "runs.csv", ("prioritization",))
+    assert len(rows) == 6 and _results(rows) == _results(read_runs(tmp_path / "dask" / "runs.csv", ("prioritization",)))
+    saved = [json.loads((tmp_path / engine / "runs" / "0002-qp.json").read_text()) for engine in ("pool", "dask")]
+    assert saved[0]["scenario"] == saved[1]["scenario"] and _results([saved[0]["run"]]) == _results([saved[1]["run"]])
+
+
+def test_dask_campaign_resumes_after_interrupt(tmp_path, monkeypatch, cluster):
+    campaign = load_campaign(_file(tmp_path))
+    submitted, real = [], distributed.as_completed
+
+    def interrupted(futures):                  # Ctrl-C while waiting, after two runs have come back
+        submitted.append(len(futures))
+        for n, future in enumerate(real(futures)):
+            if n == 2:
+                raise KeyboardInterrupt
+            yield future
+    monkeypatch.setattr(distributed, "as_completed", interrupted)
+    out = tmp_path / "out"
+    with pytest.raises(KeyboardInterrupt):
+        run_campaign(campaign, out, progress=False, scheduler=cluster.scheduler_address)
+    assert len(read_runs(out / "runs.csv", ("prioritization",))) == 2
+    monkeypatch.setattr(distributed, "as_completed", lambda futures: submitted.append(len(futures)) or real(futures))
+    run_campaign(campaign, out, progress=False, scheduler=cluster.scheduler_address)
+    assert submitted == [6, 4] and len(list((out / "runs").glob("*.json"))) == 6      # the 4 missing runs only
+    pool = run_campaign(campaign, tmp_path / "pool", jobs=2, progress=False)
+    assert _results(read_runs(out / "runs.csv", ("prioritization",))) == \
+        _results(read_runs(tmp_path / "pool" / "runs.csv", ("prioritization",))) and pool["runs"] == 6
+
+
+def test_scheduler_without_dask_names_the_extra(tmp_path, monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "distributed", None)          # import distributed: ImportError
+    out = tmp_path / "out"
+    assert cli(["campaign", str(_file(tmp_path)), "--out", str(out), "--scheduler", "local", "--quiet"]) == 1
+    assert "--scheduler needs dask.distributed: pip install 'spacecl[campaign]'" in capsys.readouterr().err
+    assert not (out / "runs.csv").exists()
