@@ -432,6 +432,11 @@ def _results(todo: list, jobs: int, scheduler: str | None, workers: contextlib.E
     return map(_task, todo)
 
 
+# A LocalCluster without a dashboard, its HTTP server (health checks) on a free local port, not 8787 (which
+# another cluster may hold: a warning).
+QUIET_CLUSTER = {"dashboard_address": None, "scheduler_kwargs": {"dashboard_address": "127.0.0.1:0"}}
+
+
 @contextlib.contextmanager
 def dask_client(scheduler: str, jobs: int):
     """A dask.distributed Client of the scheduler at `scheduler`, or for "local" of a silent LocalCluster of
@@ -443,8 +448,8 @@ def dask_client(scheduler: str, jobs: int):
             previous = signal.signal(signal.SIGINT, signal.SIG_IGN)     # inherited by the workers: Ctrl-C is ours
             try:
                 scheduler = stack.enter_context(distributed.LocalCluster(
-                    n_workers=jobs, threads_per_worker=1, processes=True, dashboard_address=None,
-                    silence_logs=logging.ERROR))
+                    n_workers=jobs, threads_per_worker=1, processes=True, silence_logs=logging.ERROR,
+                    **QUIET_CLUSTER))
             finally:
                 signal.signal(signal.SIGINT, previous)
         yield stack.enter_context(distributed.Client(scheduler))

@@ -14,7 +14,7 @@ import pytest
 
 import runtime.simulation
 from codegen.spec import body_problem
-from runtime.campaign import TIMING, load_campaign, read_runs, run_campaign
+from runtime.campaign import QUIET_CLUSTER, TIMING, load_campaign, read_runs, run_campaign
 from runtime.cli import main as cli
 from runtime.scenario import load_scenario
 from spacecl.errors import ScenarioError, SimulationDiverged
@@ -240,7 +240,7 @@ def test_cli_campaign_writes_the_report_and_resumes(tmp_path, capsys):
 @pytest.fixture(scope="module")
 def cluster():
     """One silent LocalCluster of 2 workers for the module's tests that name a scheduler's address."""
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, dashboard_address=None,
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, **QUIET_CLUSTER,
                                   silence_logs=logging.ERROR) as local:
         yield local
 
