@@ -44,7 +44,8 @@ CRITERIA = ("finished", "converged", *LIMITS, "attitude", "success")
 _LEVELS = {name: cls.__pydantic_fields__[name].annotation for cls, names in
            ((ControllerConfig, ("prioritization", "qp_solver")), (EstimatorConfig, ("stack", "form", "law")))
            for name in names}
-STREAMS = ("noise", "target", "initial", "sensors", "base_rate")     # a draw's random streams, in this order
+STREAMS = ("noise", "target", "initial", "sensors", "base_rate", "linear_momentum")   # a draw's streams, in order
+MAX_MOMENTUM = 1e3      # N s: the largest linear momentum a campaign draws (a scenario takes up to 1e6)
 FACTOR_KEYS = {"prioritization": "controller", "qp_solver": "controller", "stack": "estimator",
                "form": "estimator", "law": "estimator"}    # factor -> its scenario section
 
@@ -91,11 +92,14 @@ class Draws:
         None, "", "sensor presets, one chosen uniformly per run")
     base_rate: vector(2, ge=0, le=MAX_RATE) | None = key(
         None, "rad/s", "[low, high]: capture base angular rate, magnitude uniform, direction uniform on the sphere")
+    linear_momentum: vector(2, ge=0, le=MAX_MOMENTUM) | None = key(
+        None, "N s", "[low, high]: capture linear momentum P, magnitude uniform, direction uniform on the sphere")
 
     @model_validator(mode="after")
     def _consistent(self):
         _ordered(("initial",), self.initial)
         _ordered(("base_rate",), self.base_rate)
+        _ordered(("linear_momentum",), self.linear_momentum)
         if self.sensors is not None and not self.sensors:
             raise FieldError(("sensors",), "must name at least one preset")
         return self
@@ -153,6 +157,7 @@ class Draw:
     initial: float | None = None
     sensors: str | None = None
     base_rate: tuple | None = None
+    linear_momentum: tuple | None = None
 
 
 @dataclass(frozen=True)
@@ -196,6 +201,10 @@ class Campaign:
         if draws.base_rate is not None:
             rate = rng("base_rate")
             values["base_rate"] = tuple(float(v) for v in rate.uniform(*draws.base_rate) * _unit_vector(rate))
+        if draws.linear_momentum is not None:
+            momentum = rng("linear_momentum")
+            values["linear_momentum"] = tuple(float(v) for v in
+                                              momentum.uniform(*draws.linear_momentum) * _unit_vector(momentum))
         return Draw(**values)
 
     def scenario(self, index: int, levels: tuple) -> Scenario:
@@ -208,8 +217,10 @@ class Campaign:
             changes["estimator"]["initial"] = d.initial
         if d.sensors is not None:
             changes["sensors"] = {"preset": d.sensors}
-        if d.base_rate is not None:
-            changes["capture"] = {"base_angular_velocity": d.base_rate}
+        capture = {key: value for key, value in (("base_angular_velocity", d.base_rate),
+                                                  ("linear_momentum", d.linear_momentum)) if value is not None}
+        if capture:
+            changes["capture"] = capture
         for (name, _), level in zip(self.factors.items(), levels):
             changes[FACTOR_KEYS[name]][name] = level
         return self.base.replace(**changes)
@@ -273,7 +284,7 @@ def load_campaign(path: str | Path, runs: int | None = None, duration: float | N
 # The columns of DIR/runs.csv after the index and the factors, with their units (the header: "name [unit]").
 COLUMNS = {"status": "", "reason": "", "seed": "", "mass": "kg", "com_x": "m", "com_y": "m", "com_z": "m",
            "moment_1": "kg m^2", "moment_2": "kg m^2", "moment_3": "kg m^2", "initial": "1", "sensors": "",
-           "base_rate": "rad/s", "t_1pct": "s", "t_5pct": "s", "error_final_max": "1",
+           "base_rate": "rad/s", "linear_momentum": "N s", "t_1pct": "s", "t_5pct": "s", "error_final_max": "1",
            "attitude_max_after_10s_deg": "deg", "attitude_median_deg": "deg", "joint_limit_excess_rad": "rad",
            **{name: "s" for name in LIMIT_KEYS}, "qp_fallbacks": "", "controller_step_us_median": "us",
            "wall_time_s": "s"}
@@ -293,7 +304,8 @@ def run_one(scenario: dict, index: int, levels: tuple, factors: tuple, draw: Dra
     from runtime.simulation import simulate
     row = {"index": index, **dict(zip(factors, levels)), "status": "ok", "reason": "", "seed": scenario["seed"],
            "mass": draw.mass, "initial": draw.initial, "sensors": draw.sensors,
-           "base_rate": None if draw.base_rate is None else float(np.linalg.norm(draw.base_rate))}
+           "base_rate": None if draw.base_rate is None else float(np.linalg.norm(draw.base_rate)),
+           "linear_momentum": None if draw.linear_momentum is None else float(np.linalg.norm(draw.linear_momentum))}
     row.update(zip(("com_x", "com_y", "com_z"), draw.com or (None,) * 3))
     row.update(zip(("moment_1", "moment_2", "moment_3"), draw.moments or (None,) * 3))
     s: dict = {}
@@ -633,7 +645,9 @@ def render(report: dict) -> str:
               f"initial estimate x [{d['initial'][0]:g}, {d['initial'][1]:g}]" if d["initial"] else None,
               f"sensors in {{{', '.join(d['sensors'])}}}" if d["sensors"] else None,
               f"capture base rate [{d['base_rate'][0]:g}, {d['base_rate'][1]:g}] rad/s, random direction"
-              if d["base_rate"] else None, "sensor-noise seed"]
+              if d["base_rate"] else None,
+              f"capture linear momentum [{d['linear_momentum'][0]:g}, {d['linear_momentum'][1]:g}] N s, random "
+              "direction" if d.get("linear_momentum") else None, "sensor-noise seed"]
     lines = [f"# Campaign `{report['source']}`", "",
              f"Generated by `spacecl campaign`: {c['runs']} draws (campaign seed {c['seed']}) x "
              f"{len(report['cells'])} cell(s), {report['runs']} runs of {report['duration_s']:g} s. Each draw: "

@@ -4,6 +4,7 @@ refused campaign files, replays, the missing dask named."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import sys
@@ -100,6 +101,13 @@ def test_draw_depends_on_seed_and_index_alone(tmp_path):
     assert small.scenario(2, ("qp",)).truth == small.scenario(2, ("pinv",)).truth
     other = load_campaign(_file(tmp_path, CAMPAIGN.replace("seed = 7", "seed = 8"), "other.toml"))
     assert other.draw(2) != small.draw(2)
+    moving = load_campaign(_file(tmp_path, CAMPAIGN.replace("base_rate = [0.0, 0.01]\n", "base_rate = [0.0, 0.01]\n"
+                                                            "linear_momentum = [1.0, 5.0]\n"), "moving.toml"))
+    assert dataclasses.replace(moving.draw(2), linear_momentum=None) == small.draw(2)   # the other streams unchanged
+    momentum = np.array(moving.draw(2).linear_momentum)
+    assert 1.0 <= np.linalg.norm(momentum) <= 5.0
+    capture = moving.scenario(2, ("qp",)).capture
+    assert capture.linear_momentum == tuple(momentum) and capture.base_angular_velocity == small.draw(2).base_rate
 
 
 def test_resume_after_interrupt_runs_only_the_missing(tmp_path, monkeypatch):
