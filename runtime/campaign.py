@@ -300,7 +300,7 @@ def run_name(index: int, levels: tuple) -> str:
 def run_one(scenario: dict, index: int, levels: tuple, factors: tuple, draw: Draw) -> dict:
     """One run as a row: the draw, then the summary's subset; a run that diverges or raises is a row with its
     status ("diverged", "error") and reason."""
-    from runtime.model import Model
+    from runtime.model import load_cached
     from runtime.simulation import simulate
     row = {"index": index, **dict(zip(factors, levels)), "status": "ok", "reason": "", "seed": scenario["seed"],
            "mass": draw.mass, "initial": draw.initial, "sensors": draw.sensors,
@@ -311,7 +311,7 @@ def run_one(scenario: dict, index: int, levels: tuple, factors: tuple, draw: Dra
     s: dict = {}
     try:
         sc = scenario_from_dict(scenario)
-        s = simulate(_model(Model, sc.model), sc).summary
+        s = simulate(load_cached(sc.model), sc).summary
     except SimulationDiverged as err:
         s = err.result.summary if err.result is not None else {}
         row.update(status="diverged", reason=str(err))
@@ -325,16 +325,6 @@ def run_one(scenario: dict, index: int, levels: tuple, factors: tuple, draw: Dra
                **{name: s.get(name) for name in LIMIT_KEYS}, qp_fallbacks=s.get("qp_fallbacks"),
                controller_step_us_median=s.get("controller_step_us_median"), wall_time_s=s.get("wall_time_s"))
     return row
-
-
-_MODELS: dict = {}
-
-
-def _model(loader, name: str):
-    """One loaded model per worker process."""
-    if name not in _MODELS:
-        _MODELS[name] = loader.load(name)
-    return _MODELS[name]
 
 
 def _task(args) -> tuple[dict, dict]:
@@ -390,7 +380,7 @@ def run_campaign(campaign: Campaign, out_dir: str | Path, jobs: int | None = Non
     of DIR/campaign.json. `scheduler`: None (a process pool of `jobs` workers), "local" (a Dask LocalCluster of
     `jobs` workers) or a dask.distributed scheduler's address. Ctrl-C stops the workers and raises
     KeyboardInterrupt; the finished runs are kept."""
-    from runtime.model import Model
+    from runtime.model import load_cached
     if scheduler is not None:
         _distributed()                             # a missing dask: said before anything is written
     out = Path(out_dir)
@@ -403,7 +393,7 @@ def run_campaign(campaign: Campaign, out_dir: str | Path, jobs: int | None = Non
     write_runs(path, rows, factors)                # drops a truncated line; the header of a new table
     todo = [(campaign.scenario(i, lv).to_dict(), i, lv, factors, campaign.draw(i))
             for i, lv in campaign.runs() if (i, lv) not in done]
-    _model(Model, campaign.base.model)   # build and load the library once: pool workers inherit it, Dask's load it
+    load_cached(campaign.base.model)   # build and load the library once: pool workers inherit it, Dask's load it
     jobs = max(1, jobs or os.cpu_count() or 1)
     bar = _progress(len(campaign.runs()), len(done), sum(r["status"] != "ok" for r in rows), progress)
     with open(path, "a", newline="") as table_file, contextlib.ExitStack() as workers:

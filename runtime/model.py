@@ -138,6 +138,16 @@ def _result_type(name: str, fields: tuple[str, ...]):
 _RESULT_TYPES: dict = {}
 
 
+_LOADED: dict[str, "Model"] = {}
+
+
+def load_cached(name: str) -> "Model":
+    """Model.load(name), once per process (a worker of a study or campaign pool runs many scenarios)."""
+    if name not in _LOADED:
+        _LOADED[name] = Model.load(name)
+    return _LOADED[name]
+
+
 def _check_model_file(manifest: dict, folder: Path) -> None:
     """Refuse a generated folder whose model file has changed since generation (when that file is here)."""
     source = PACKAGE_ROOT / manifest["source"]

@@ -54,7 +54,7 @@ def cases(levels=MAIN_LEVELS, estimators=MAIN_ESTIMATORS, prioritizations=PRIORI
 
 def run_case(case: tuple, duration: float) -> dict:
     """One run of the study as a row of COLUMNS."""
-    from runtime.model import Model
+    from runtime.model import load_cached
     from runtime.scenario import Scenario
     from runtime.simulation import simulate
     level, estimator, prioritization, seed = case
@@ -62,7 +62,7 @@ def run_case(case: tuple, duration: float) -> dict:
         sensors=LEVELS[level], estimator=ESTIMATORS[estimator], controller={"prioritization": prioritization})
     row = {"level": level, "estimator": estimator, "prioritization": prioritization, "seed": seed}
     try:
-        s = simulate(_model(Model, scenario.model), scenario).summary
+        s = simulate(load_cached(scenario.model), scenario).summary
         row["status"] = "ok"
     except SimulationDiverged as err:
         s = err.result.summary if err.result is not None else {}
@@ -75,16 +75,6 @@ def run_case(case: tuple, duration: float) -> dict:
                samples_rejected=s.get("samples_rejected"), projections=s.get("projections"),
                wall_time_s=s.get("wall_time_s"))
     return row
-
-
-_MODELS: dict = {}
-
-
-def _model(loader, name: str):
-    """One loaded model per worker process."""
-    if name not in _MODELS:
-        _MODELS[name] = loader.load(name)
-    return _MODELS[name]
 
 
 def _run_case(args):
