@@ -71,7 +71,7 @@ def simulate_engine(model: Model, scenario: Scenario, engine: str) -> Simulation
     if failures and real == "double":
         raise SimulationDiverged(f"{engine}: the estimator's update lost positive definiteness ({failures} updates)")
     P0, L0 = momentum_about_com(model, h_true, qb0, theta0, nu0)
-    end = EstimatorEnd(h_control=rows[-1, 1 + 2 * (13 + 2 * n) + 13:][:10],
+    end = EstimatorEnd(h_control=_split(rows, model, controller, estimator)["h_control"][-1],
                        L=None if estimator.L is None else log.L[-1],
                        projections=_count(rows, model, controller, estimator, "projected",
                                           "updated" if _kind(estimator) == "concurrent" else "accepted"),
@@ -117,11 +117,27 @@ def _check_supported(scenario: Scenario) -> None:
 
 def _layout(model: Model, controller: Controller, estimator) -> dict[str, int]:
     """Sizes of the loop's vectors and of one output row (embedded/loop.c writes the same)."""
-    layouts, n, kind = model.manifest["layouts"], model.n, _kind(estimator)
+    layouts, kind = model.manifest["layouts"], _kind(estimator)
     sizes = {name: sum(f["size"] for f in layouts[name]) for name in layouts}
     sizes["est_state"], sizes["est_diag"] = sizes[f"{kind}_state"], sizes[f"{kind}_diagnostics"]
-    sizes["row"] = 1 + 2 * (13 + 2 * n) + 10 + 3 + 10 + n + 6 + n + sizes[controller.diagnostics] + sizes["est_diag"]
+    sizes["row"] = 1 + sum(size for _, size in _row_blocks(model, controller, estimator))
     return sizes
+
+
+def _row_blocks(model: Model, controller: Controller, estimator) -> list[tuple[str, int]]:
+    """The blocks of an output row after its step index, in embedded/loop.c's order: (name, size)."""
+    layouts, n = model.manifest["layouts"], model.n
+    return [("x", 13 + 2 * n), ("meas", 13 + 2 * n), ("h", 10), ("L", 3), ("h_control", 10), ("ddtheta", n),
+            ("dnu", 6 + n), ("ctl", sum(f["size"] for f in layouts[controller.diagnostics])),
+            ("est", sum(f["size"] for f in layouts[_kind(estimator) + "_diagnostics"]))]
+
+
+def _split(rows: np.ndarray, model: Model, controller: Controller, estimator) -> dict[str, np.ndarray]:
+    """The rows' blocks by name (`_row_blocks`)."""
+    blocks, at = {}, 1
+    for name, size in _row_blocks(model, controller, estimator):
+        blocks[name], at = rows[:, at:at + size], at + size
+    return blocks
 
 
 def _literal(value: float, real: str) -> str:
@@ -226,22 +242,13 @@ def _log(model: Model, rows: np.ndarray, steps: int, controller: Controller, est
     """The default engine's raw logs from the loop's rows (embedded/loop.c's row layout)."""
     if rows.shape[0] != steps + 1:
         raise LibraryError(f"the C loop wrote {rows.shape[0]} rows, expected {steps + 1}")
-    n = model.n
     layouts = model.manifest["layouts"]
-    ctl = layouts[controller.diagnostics]
-    est = layouts[_kind(estimator) + "_diagnostics"]
-    log = RawLog(steps + 1, n)
-    at = 1
-    for name, size in (("x", 13 + 2 * n), ("meas", 13 + 2 * n), ("h", 10), ("L", 3), ("h_control", 10), ("ddtheta", n), ("dnu", 6 + n),
-                       ("ctl", sum(f["size"] for f in ctl)), ("est", sum(f["size"] for f in est))):
-        block = rows[:, at:at + size]
-        at += size
-        if name in ("x", "meas", "h", "L", "ddtheta", "dnu"):
-            getattr(log, name)[:] = block
-        elif name == "ctl":
-            c = _fields(block, ctl)
-        elif name == "est":
-            e = _fields(block, est)
+    log = RawLog(steps + 1, model.n)
+    blocks = _split(rows, model, controller, estimator)
+    for name in ("x", "meas", "h", "L", "ddtheta", "dnu"):
+        getattr(log, name)[:] = blocks[name]
+    c = _fields(blocks["ctl"], layouts[controller.diagnostics])
+    e = _fields(blocks["est"], layouts[_kind(estimator) + "_diagnostics"])
     log.applied[:] = log.ddtheta              # no actuator faults
     zero = np.where(np.isnan(c["damped"]), np.nan, 0.0)      # NaN on the final row, as the default engine logs
     if _kind(estimator) == "concurrent":      # what GeneratedConcurrent's report gives the default engine's log
@@ -279,7 +286,7 @@ def _fields(block: np.ndarray, layout: list[dict]) -> dict[str, np.ndarray]:
 def _count(rows: np.ndarray, model: Model, controller: Controller, estimator, *names: str) -> int:
     """Steps whose estimator diagnostics `names` are all set (0 when the step has no such field)."""
     layout = model.manifest["layouts"][_kind(estimator) + "_diagnostics"]
-    fields = _fields(rows[:, -_layout(model, controller, estimator)["est_diag"]:], layout)
+    fields = _fields(_split(rows, model, controller, estimator)["est"], layout)
     if any(name not in fields for name in names):
         return 0
     return int(np.sum(np.all([fields[name] > 0 for name in names], axis=0)))
