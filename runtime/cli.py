@@ -97,12 +97,16 @@ def _parser() -> argparse.ArgumentParser:
 
     sim = sub.add_parser("simulate", help="run one scenario: summary, time series and plots",
                          description="Run the closed loop of a scenario file (every key: docs/inputs.md) "
-                                     "and write DIR/summary.json, DIR/series.npz, DIR/series.csv ('name [unit]' headers) "
-                                     "and PNG plots.")
+                                     "and write DIR/summary.json, the time series as DIR/series/part-*.npz (streamed "
+                                     "while the run goes: its memory does not grow with the duration) and "
+                                     "DIR/series.csv ('name [unit]' headers), and PNG plots.")
     sim.add_argument("scenario", type=Path, metavar="SCENARIO.toml")
     sim.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder (created)")
     sim.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     sim.add_argument("--quiet", action="store_true", help="no progress bar")
+    sim.add_argument("--every", type=int, default=1, metavar="N",
+                     help="keep every N-th step of the time series (and the last); the summary counts every step")
+    sim.add_argument("--no-csv", action="store_true", help="write the time series as NPZ parts only")
     sim.add_argument("--engine", default="python", choices=("python", "c", "qemu-m7", "qemu-m4f"),
                      help="who runs the loop: python (default; it calls the generated steps), c (the whole loop "
                           "in C on this machine), qemu-m7 / qemu-m4f (cross-built, under QEMU: double on "
@@ -201,16 +205,18 @@ def _simulate(args) -> int:
     model = Model.load(scenario.model)
     try:
         if args.engine == "python":
-            result = simulate(model, scenario, progress=not args.quiet)
+            result = simulate(model, scenario, progress=not args.quiet, out=args.out, every=args.every,
+                              csv=not args.no_csv)
         else:
             from runtime.engine import simulate_engine
             result = simulate_engine(model, scenario, args.engine)
     except (SimulationDiverged, SimulationInterrupted) as err:
         if err.result is not None:
-            err.result.save(args.out)
+            err.result.save(args.out, csv=not args.no_csv, every=args.every)
             print(f"spacecl simulate: what was logged until then is in {args.out}", file=sys.stderr)
         raise
-    _save_and_plot(result, args.out, None if args.no_plots else args.scenario.stem, args.quiet)
+    _save_and_plot(result, args.out, None if args.no_plots else args.scenario.stem, args.quiet, not args.no_csv,
+                   args.every)
     s = result.summary
     momentum = f", L error {s['L_error']:.1e} N m s" if s["L_error"] is not None else ""
     print(f"{args.scenario.stem} ({s['estimator']['form']}/{s['estimator']['law']}, sensors "
@@ -221,16 +227,21 @@ def _simulate(args) -> int:
     return 0
 
 
-def _save_and_plot(result, out: Path, title: str | None, quiet: bool) -> None:
+PLOT_ROWS = 50_000   # the plots of a longer run read every k-th row of its series
+
+
+def _save_and_plot(result, out: Path, title: str | None, quiet: bool, csv: bool = True, every: int = 1) -> None:
     """result.save(out), then its plots unless `title` is None, with a progress bar (on a terminal only)."""
     from tqdm import tqdm
+    from runtime.results import SimulationResult
     with tqdm(total=2 if title is not None else 1, desc="saving", disable=True if quiet else None, leave=False) as bar:
-        result.save(out)
+        result.save(out, csv=csv, every=every)
         bar.update()
         if title is not None:
             from runtime.report import plot_result
             bar.set_description("plotting")
-            plot_result(result, out, title=title)
+            rows = SimulationResult.load(out).series.rows
+            plot_result(SimulationResult.load(out, every=-(-rows // PLOT_ROWS)), out, title=title)
             bar.update()
 
 

@@ -34,7 +34,8 @@ from runtime.plant import momentum_about_com
 from runtime.preflight import check_run
 from runtime.scenario import Scenario, truth_parameters
 from runtime.sensors import REJECTION_REASONS, SensorSuite
-from runtime.simulation import SCALARS, EstimatorEnd, RawLog, SimulationResult, initial_velocity, make_result
+from runtime.results import MemorySink, SimulationResult
+from runtime.simulation import SCALARS, EstimatorEnd, RawLog, Recorder, initial_velocity, make_result
 from spacecl.errors import LibraryError, ScenarioError, SimulationDiverged
 from spacecl.paths import EMBEDDED_DIR
 
@@ -66,7 +67,8 @@ def simulate_engine(model: Model, scenario: Scenario, engine: str) -> Simulation
             rows, wall = _run_host(work, model, controller, estimator)
         else:
             rows, wall = _run_board(work, model, *BOARDS[engine])
-    log = _log(model, rows, steps, controller, estimator)
+    recorder = Recorder(model, scenario, h_true, qb0[3:7], MemorySink(), steps + 1)
+    log = _fill(recorder.log, model, rows, steps, controller, estimator)
     failures = _count(rows, model, controller, estimator, "failed")
     if failures and real == "double":
         raise SimulationDiverged(f"{engine}: the estimator's update lost positive definiteness ({failures} updates)")
@@ -78,7 +80,8 @@ def simulate_engine(model: Model, scenario: Scenario, engine: str) -> Simulation
                        residual_alarms=_count(rows, model, controller, estimator, "alarm"))
     rejected = dict.fromkeys(REJECTION_REASONS, 0)
     rejected["outlier"] = _count(rows, model, controller, estimator, "outlier")
-    result = make_result(model, scenario, h_true, log, steps + 1, qb0[3:7], wall, end, rejected, L0, P0)
+    recorder.flush(steps + 1, last=True)
+    result = make_result(model, scenario, h_true, recorder, recorder.sink.series(), wall, end, rejected, L0, P0)
     result.summary["engine"] = engine
     result.summary["stopped"] = None
     result.summary["estimator_failures"] = failures     # dropped updates (single precision: expected)
@@ -238,12 +241,12 @@ def _check(result: subprocess.CompletedProcess, what: str) -> None:
         raise LibraryError(f"could not {what}:\n{result.stderr[-3000:]}")
 
 
-def _log(model: Model, rows: np.ndarray, steps: int, controller: Controller, estimator) -> RawLog:
-    """The default engine's raw logs from the loop's rows (embedded/loop.c's row layout)."""
+def _fill(log: RawLog, model: Model, rows: np.ndarray, steps: int, controller: Controller, estimator) -> RawLog:
+    """`log` (steps + 1 rows) filled as the default engine fills it, from the loop's rows (embedded/loop.c's
+    row layout)."""
     if rows.shape[0] != steps + 1:
         raise LibraryError(f"the C loop wrote {rows.shape[0]} rows, expected {steps + 1}")
     layouts = model.manifest["layouts"]
-    log = RawLog(steps + 1, model.n)
     blocks = _split(rows, model, controller, estimator)
     for name in ("x", "meas", "h", "L", "ddtheta", "dnu"):
         getattr(log, name)[:] = blocks[name]

@@ -2,8 +2,10 @@
 logs will take, and the control step dt against the sampled closed loop's stability.
 
 - Output (`check_output`): --out must be a folder that can be created and written (not an existing file).
-- Memory (`check_memory`): the logs are preallocated (runtime/simulation.py RawLog), one row per step; a run whose
-  logs and result would take more than MEMORY_SHARE of the memory available now is refused, naming the steps.
+- Memory (`check_memory`): a run kept in memory preallocates its logs (runtime/simulation.py RawLog), one row per
+  step; a run streamed to --out holds one chunk of them and the summary's quantile columns (STREAMED_BYTES a
+  step). A run that would take more than MEMORY_SHARE of the memory available now is refused, naming the steps.
+  (Its disk is checked once the first chunk is written, from that chunk's size: runtime/results.py.)
 - Sampling (`check_sampling`): the commands are held over dt (zero-order hold), and both tasks make an error a
   double integrator under PD feedback, e'' = -k_1 e' - k_2 e, held over dt: the map [e, e']_{k+1} = A [e, e']_k,
   A = [[1 - k_2 dt^2/2, dt - k_1 dt^2/2], [-k_2 dt, 1 - k_1 dt]]. The joint task (Eq. 30): k_1 = k_theta1,
@@ -27,6 +29,7 @@ from spacecl.errors import InputWarning, ScenarioError
 
 MEMORY_SHARE = 0.5      # of MemAvailable that one run's logs and result may take
 RESULT_FACTOR = 3.0     # the result's series, the CSV's stacked columns and the logs, against the logs alone
+STREAMED_BYTES = 16     # a streamed run's memory per step: the attitude and controller-time columns of the summary
 SAMPLING_WARN = 0.5     # rate x dt above which the sampled loop is warned about
 
 
@@ -52,12 +55,12 @@ def log_bytes_per_step(n: int) -> int:
         log.A.base.nbytes
 
 
-def check_memory(scenario: Scenario, n: int, available: int | None = None) -> None:
+def check_memory(scenario: Scenario, n: int, available: int | None = None, streamed: bool = False) -> None:
     """Refuse a run whose logs and result would not fit in MEMORY_SHARE of the available memory."""
     available = _available_memory() if available is None else available
     if available is None:
         return
-    need = RESULT_FACTOR * log_bytes_per_step(n) * (scenario.steps + 1)
+    need = (STREAMED_BYTES if streamed else RESULT_FACTOR * log_bytes_per_step(n)) * (scenario.steps + 1)
     if need > MEMORY_SHARE * available:
         raise ScenarioError(
             f"duration = {scenario.duration:g} s at dt = {scenario.dt:g} s is {scenario.steps:,} steps, whose logs and "
@@ -101,10 +104,15 @@ def check_sampling(scenario: Scenario) -> None:
                                    f"sampled loop behaves unlike its continuous design"), stacklevel=2)
 
 
-def check_run(scenario: Scenario, n: int) -> None:
-    """Everything a run needs that can be checked before its first step (memory, sampling)."""
+def check_run(scenario: Scenario, n: int, out: Path | None = None, every: int = 1) -> None:
+    """Everything a run needs that can be checked before its first step (sampling, memory; with `out`, a run
+    streamed there: the folder and the row stride `every`)."""
     check_sampling(scenario)
-    check_memory(scenario, n)
+    check_memory(scenario, n, streamed=out is not None)
+    if out is not None:
+        check_output(out)
+        if not (isinstance(every, int) and every >= 1):
+            raise ScenarioError(f"--every {every}: keep every N-th step, N a whole number of at least 1")
 
 
 def _fastest_root(k1: float, k2: float) -> float:

@@ -18,7 +18,8 @@ import numpy as np
 from runtime.model import Model
 from runtime.report import LABELS, comparison, plot_comparison, plot_result
 from runtime.scenario import Scenario, load_scenario
-from runtime.simulation import SimulationResult, simulate
+from runtime.results import SimulationResult
+from runtime.simulation import simulate
 from spacecl.paths import SCENARIOS_DIR
 
 LAMBDA_FLOOR = 1e-10   # below this Thetabar is singular to working accuracy (its largest eigenvalues: ~1 to 1e7)

@@ -10,29 +10,29 @@ produced; the last row (t = duration) holds the final state and estimate and NaN
 A run that diverges (SimulationDiverged) or is interrupted (Ctrl-C: SimulationInterrupted) hands on what it
 logged, with summary["stopped"] = "diverged" or "interrupted" (None for a complete run).
 
-`SimulationResult` is the only thing the run hands on: named arrays with units, the summary, and
-save/load as NPZ + CSV (`name [unit]` headers) + summary.json. Plotting takes a result (runtime/report.py);
-nothing here imports matplotlib.
+The loop logs into a `Recorder`, a chunk of rows at a time: each full chunk becomes named series (the derived
+channels computed), feeds the summary's statistics and goes to its sink, memory or a result folder
+(runtime/results.py), so a run streamed to disk needs memory independent of its duration. `SimulationResult`
+(runtime/results.py) is the only thing the run hands on: named series with units, the summary, save and load.
+Plotting takes a result (runtime/report.py); nothing here imports matplotlib.
 """
 
 from __future__ import annotations
 
-import json
 import math
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
 
-from codegen.spec import PARAMETER_UNITS
 from runtime.controller import Command, Controller, attitude_error_deg
 from spacecl.errors import ScenarioError, SimulationDiverged, SimulationInterrupted
 from runtime.estimator import EstimatorStep, make_estimator
 from runtime.model import Model
 from runtime.plant import Plant, capture_velocity, momentum_about_com
 from runtime.preflight import check_run
+from runtime.results import MemorySink, SeriesWriter, SimulationResult
 from runtime.scenario import SENSOR_FIELDS, Scenario, truth_parameters
 from runtime.sensors import REJECTION_REASONS, SensorSuite, screen
 
@@ -53,75 +53,16 @@ def limit_tolerance(scenario: Scenario) -> dict[str, float]:
     return {"position": LIMIT_TOL["position"] + LIMIT_NOISE_SIGMAS * encoder,
             "rate": LIMIT_TOL["rate"] + LIMIT_NOISE_SIGMAS * rate, "acceleration": LIMIT_TOL["acceleration"]}
 
-UNITS = {
-    "t": "s", "h": "parameter_units", "h_bar": "1", "d": "parameter_units", "param_error": "1",
-    "L_estimate": "N m s", "measured_qb": "m | 1", "measured_theta": "rad", "measured_nu": "m/s | rad/s",
-    "ddtheta_applied": "rad/s^2", "rejected": "index in rejection_reasons (-1: accepted)", "outlier_distance": "sigma",
-    "projected": "1", "well_posed": "1",
-    "lambda_min": "1", "p_used": "1", "xi2": "units of z (absolute) or 1 (relative)", "attitude_deg": "deg", "qb": "m | 1", "theta": "rad",
-    "dtheta": "rad/s", "ddtheta_cmd": "rad/s^2", "dw_b": "rad/s^2", "momentum": "N s | N m s",
-    "regressor_residual": "1", "sigma_min": "kg m^2", "damped": "1", "hbo_indefinite": "1",
-    "qp_slack": "N m", "qp_fallback": "1", "qp_almost": "1", "qp_bound_conflict": "1", "non_finite": "1",
-    "controller_us": "us", "estimator_us": "us", "plant_us": "us",
-}
+def simulate(model: Model, scenario: Scenario, progress: bool = False, out: str | Path | None = None,
+             every: int = 1, csv: bool = True) -> SimulationResult:
+    """Run `scenario` on `model`; raises SimulationDiverged (with the partial result) on a non-finite state.
 
-
-@dataclass
-class SimulationResult:
-    """Time series (name -> array, first axis time), their units, the summary and the run's inputs."""
-
-    series: dict[str, np.ndarray]
-    summary: dict
-    scenario: dict
-    h_true: np.ndarray
-    parameter_names: tuple[str, ...]
-    limits: dict = field(default_factory=dict)
-
-    def save(self, out_dir: str | Path, series: bool = True) -> Path:
-        """Write summary.json (with the scenario and units) and, with `series`, series.npz and series.csv."""
-        out = Path(out_dir)
-        out.mkdir(parents=True, exist_ok=True)
-        if series:
-            np.savez_compressed(out / "series.npz", h_true=self.h_true, **self.series)
-            headers, columns = [], []
-            for name, array in self.series.items():
-                flat = array.reshape(len(array), -1)
-                single = array.ndim == 1
-                headers += [f"{name if single else f'{name}[{self._label(name, j)}]'} [{self._unit(name, j)}]"
-                            for j in range(flat.shape[1])]
-                columns.append(flat)
-            np.savetxt(out / "series.csv", np.hstack(columns), fmt="%.10g", delimiter=",",
-                       header=",".join(headers), comments="")
-        meta = {"summary": self.summary, "scenario": self.scenario, "h_true": self.h_true.tolist(),
-                "parameter_units": dict(zip(self.parameter_names, PARAMETER_UNITS)),
-                "parameter_names": list(self.parameter_names), "limits": self.limits, "units": UNITS}
-        (out / "summary.json").write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
-        return out
-
-    @staticmethod
-    def _unit(name: str, j: int) -> str:
-        """The unit of column j of a series: h and d (h = D h_bar) per parameter, the others from UNITS."""
-        unit = UNITS.get(name, "")
-        return PARAMETER_UNITS[j] if unit == "parameter_units" else unit
-
-    def _label(self, name: str, j: int) -> str:
-        return self.parameter_names[j] if name in ("h", "h_bar", "d", "param_error") else str(j)
-
-    @staticmethod
-    def load(out_dir: str | Path) -> "SimulationResult":
-        out = Path(out_dir)
-        meta = json.loads((out / "summary.json").read_text())
-        with np.load(out / "series.npz") as data:
-            series = {k: data[k] for k in data.files if k != "h_true"}
-        return SimulationResult(series, meta["summary"], meta["scenario"], np.array(meta["h_true"]),
-                                tuple(meta["parameter_names"]), meta.get("limits", {}))
-
-
-def simulate(model: Model, scenario: Scenario, progress: bool = False) -> SimulationResult:
-    """Run `scenario` on `model`; raises SimulationDiverged (with the partial result) on a non-finite state."""
+    Without `out` the series stay in memory. With `out` they stream into that result folder (runtime/results.py)
+    in chunks of CHUNK_ROWS steps, every every-th row and the last (and series.csv with `csv`), so the run's
+    memory does not grow with its duration; the summary is computed from every step all the same."""
     if scenario.model != model.name:
         raise ScenarioError(f"scenario is for model {scenario.model!r}, but model {model.name!r} was given")
-    check_run(scenario, model.n)
+    check_run(scenario, model.n, out, every)
     n, dt, steps = model.n, scenario.dt, scenario.steps
     h_true = truth_parameters(scenario, model.h_true)
     rng = np.random.default_rng(scenario.seed)
@@ -137,7 +78,10 @@ def simulate(model: Model, scenario: Scenario, progress: bool = False) -> Simula
     x_true[10:] = L0[:len(x_true) - 10]      # the constants of the form: L about the system CoM
     inverse = model.workspace().base_response
     actuators = _Actuators(scenario, n, dt)
-    log = RawLog(steps + 1, n, (form.row_count, form.size))
+    sink = MemorySink() if out is None else SeriesWriter(out, model.parameter_names, every, csv, steps + 1)
+    recorder = Recorder(model, scenario, h_true, controller.q_d, sink, steps + 1 if out is None else CHUNK_ROWS,
+                        (form.row_count, form.size), x_true)
+    log, j = recorder.log, 0      # row j of the current chunk is step k
     bar = _progress(steps, progress)
     clock = time.perf_counter
     t0 = clock()
@@ -151,20 +95,22 @@ def simulate(model: Model, scenario: Scenario, progress: bool = False) -> Simula
     measure = sensors.measure
 
     def finish(rows: int, stopped: str | None = None) -> SimulationResult:
-        log.regressor_residual(rows, x_true)
-        result = make_result(model, scenario, h_true, log, rows, controller.q_d, clock() - t0,
+        recorder.flush(rows - recorder.start, last=True)
+        result = make_result(model, scenario, h_true, recorder, sink.series(), clock() - t0,
                              estimator_end(estimator), rejected, L0, P0)
         result.summary["stopped"] = stopped
         return result
 
     try:
         for k in range(steps + 1):
+            if j == recorder.capacity:
+                log, j = recorder.flush(j), 0
             t = k * dt
-            log.x[k] = state      # the truth
-            log.h[k] = estimator.h
+            log.x[j] = state      # the truth
+            log.h[j] = estimator.h
             if estimator.L is not None:
-                log.L[k] = estimator.L
-            sample = measure(t, qb, theta, nu, out=log.meas[k])
+                log.L[j] = estimator.L
+            sample = measure(t, qb, theta, nu, out=log.meas[j])
             if k == steps:
                 break
             reason = screen(sample, accepted, noisy)
@@ -177,7 +123,7 @@ def simulate(model: Model, scenario: Scenario, progress: bool = False) -> Simula
             if reason is not None:
                 rejected[reason] += 1
             c2 = clock()
-            u = log.applied[k] = actuators.apply(t, cmd.ddtheta, dtheta)
+            u = log.applied[j] = actuators.apply(t, cmd.ddtheta, dtheta)
             if torque:
                 last = sample if reason is None else accepted
                 u = _torque(inverse, last, u, estimator.h_control) if last is not None else np.zeros(n)
@@ -186,18 +132,19 @@ def simulate(model: Model, scenario: Scenario, progress: bool = False) -> Simula
             info = estimator.commit(dnu)
             c4 = clock()
             rows = estimator.rows_used
-            if rows is not None:      # kept for the regressor residual, computed after the run
-                log.A[k], log.b[k] = rows.A, rows.b
+            if rows is not None:      # kept for the regressor residual, computed per chunk
+                log.A[j], log.b[j] = rows.A, rows.b
             if reason is None:
                 accepted = sample
-            log.ddtheta[k], log.dnu[k] = cmd.ddtheta, dnu
+            log.ddtheta[j], log.dnu[j] = cmd.ddtheta, dnu
             if info is None:
                 update = _NO_UPDATE
             else:
-                log.d[k] = info.d[:10]
+                log.d[j] = info.d[:10]
                 update = info[:3]
-            log.per_step[k] = (*update, *cmd[1:], c2 - c1, c1 - c0 + c4 - c3, c3 - c2, _REJECTED[reason], distance,
+            log.per_step[j] = (*update, *cmd[1:], c2 - c1, c1 - c0 + c4 - c3, c3 - c2, _REJECTED[reason], distance,
                                estimator.projected, math.nan if info is None else info.well_posed)
+            j += 1
             if not math.isfinite(sum(estimator.h.tolist()) + sum(nu.tolist())):   # a NaN anywhere reaches nu
                 raise FloatingPointError(f"non-finite state or estimate at t = {(k + 1) * dt:.4g} s")
             if bar is not None and k % 100 == 0:
@@ -271,6 +218,35 @@ assert EstimatorStep._fields[:3] == SCALARS[:3]
 assert Command._fields[1:] == tuple(name.removeprefix("qp_") for name in SCALARS[3:SCALARS.index("controller_us")])
 
 
+CHUNK_ROWS = 5000    # steps per chunk of a streamed run: about 12 MB of raw logs with the momentum form's rows
+
+
+class Recorder:
+    """A run's raw logs, a chunk of `capacity` rows at a time. `flush(rows)` turns the chunk's first `rows` rows
+    into named series (the derived channels computed), feeds them to the summary's statistics (RunStatistics:
+    every step counts, whatever the sink keeps), hands them to the sink (in memory, or a SeriesWriter) and starts
+    the next chunk. With `x_true` (the truth in the form's unknowns) the chunk's regressor residual is computed."""
+
+    def __init__(self, model: Model, scenario: Scenario, h_true: np.ndarray, q_d: np.ndarray, sink, capacity: int,
+                 row_shape: tuple[int, int] | None = None, x_true: np.ndarray | None = None):
+        self.model, self.h_true, self.q_d, self.dt = model, h_true, q_d, scenario.dt
+        self.sink, self.capacity, self.row_shape, self.x_true = sink, capacity, row_shape, x_true
+        self.stats = RunStatistics(model, scenario)
+        self.start = 0           # the run's index of the chunk's first row
+        self.log = RawLog(capacity, model.n, row_shape)
+
+    def flush(self, rows: int, last: bool = False) -> "RawLog":
+        if self.x_true is not None:
+            self.log.regressor_residual(rows, self.x_true)
+        chunk = self.log.series(self.model, rows, self.h_true, self.q_d, self.dt, self.start)
+        self.stats.add(chunk)
+        self.sink.append(chunk, last)
+        self.start += rows
+        if not last:
+            self.log = RawLog(self.capacity, self.model.n, self.row_shape)
+        return self.log
+
+
 class RawLog:
     """Preallocated raw logs; the per-step channels start as NaN so that the final row stays NaN. With `row_shape`
     (rows, unknowns of the form) it keeps each step's identification rows A x = b (NaN: no rows that step)."""
@@ -299,14 +275,15 @@ class RawLog:
         residual = A @ x_true - b
         self.scalars[:rows, _RESIDUAL] = np.sqrt(_dots(residual) / np.maximum(_dots(b), 1e-300))
 
-    def series(self, model: Model, rows: int, h_true: np.ndarray, q_d: np.ndarray, dt: float) -> dict:
-        """The named time series of the first `rows` rows, with the derived channels computed at once."""
+    def series(self, model: Model, rows: int, h_true: np.ndarray, q_d: np.ndarray, dt: float, start: int = 0) -> dict:
+        """The named time series of the first `rows` rows (the run's rows start.. start + rows - 1), with the
+        derived channels computed at once."""
         n = model.n
         x = self.x[:rows]
         qb, nu = x[:, 0:7], x[:, 7 + n:]
         meas = self.meas[:rows]
         series = {
-            "t": np.arange(rows) * dt, "h": self.h[:rows], "h_bar": self.h[:rows] / self.d[:rows], "d": self.d[:rows],
+            "t": np.arange(start, start + rows) * dt, "h": self.h[:rows], "h_bar": self.h[:rows] / self.d[:rows], "d": self.d[:rows],
             "param_error": np.abs(self.h[:rows] - h_true) / parameter_scale(h_true),
             "attitude_deg": attitude_error_deg(qb[:, 3:7], q_d), "qb": qb, "theta": x[:, 7:7 + n], "dtheta": nu[:, 6:],
             "ddtheta_cmd": self.ddtheta[:rows], "ddtheta_applied": self.applied[:rows], "dw_b": self.dnu[:rows, 3:6],
@@ -346,14 +323,6 @@ def parameter_scale(h_true: np.ndarray) -> np.ndarray:
     return np.array([abs(h_true[0])] + [max(np.linalg.norm(h_true[1:4]), COM_SCALE_FLOOR)] * 3 + [trace / 3] * 6)
 
 
-def time_within(t: np.ndarray, error: np.ndarray, threshold: float) -> float | None:
-    """The first time after which every parameter error stays below threshold (None if it never does)."""
-    above = np.flatnonzero(~(error.max(axis=1) < threshold))    # a NaN error counts as not converged
-    if above.size == 0:
-        return float(t[0])
-    return None if above[-1] == len(t) - 1 else float(t[above[-1] + 1])
-
-
 class EstimatorEnd(NamedTuple):
     """What the summary reads of an estimator at the end of a run."""
 
@@ -367,23 +336,23 @@ def estimator_end(estimator) -> EstimatorEnd:
     return EstimatorEnd(estimator.h_control, estimator.L, int(estimator.projections), int(estimator.residual_alarms))
 
 
-def make_result(model: Model, scenario: Scenario, h_true, log: RawLog, rows: int, q_d, wall: float,
+def make_result(model: Model, scenario: Scenario, h_true, recorder: Recorder, series, wall: float,
                 estimator: EstimatorEnd, rejected: dict, L0: np.ndarray, P0: np.ndarray) -> SimulationResult:
-    """The SimulationResult of the first `rows` rows of a run's raw logs (this module's loop or a C engine's)."""
-    s = log.series(model, rows, h_true, q_d, scenario.dt)
+    """The SimulationResult of a run whose rows have all passed through `recorder` (this module's loop or a C
+    engine's), its series kept by the recorder's sink."""
     limits = {"position": model.limits.position.tolist(), "rate": model.limits.rate.tolist(),
               "acceleration": model.limits.acceleration.tolist()}
-    summary = _summary(s, model, scenario, wall)
-    summary.update(_identification_summary(s, model, scenario, estimator, rejected, L0, P0))
-    return SimulationResult(s, summary, scenario.to_dict(), h_true, model.parameter_names, limits)
+    summary = recorder.stats.summary(wall)
+    summary.update(_identification_summary(series, model, scenario, estimator, rejected, L0, P0, recorder.sink.every))
+    return SimulationResult(series, summary, scenario.to_dict(), h_true, model.parameter_names, limits)
 
 
-def _identification_summary(s: dict, model: Model, scenario: Scenario, estimator: EstimatorEnd, rejected: dict,
-                            L0: np.ndarray, P0: np.ndarray) -> dict:
+def _identification_summary(series, model: Model, scenario: Scenario, estimator: EstimatorEnd, rejected: dict,
+                            L0: np.ndarray, P0: np.ndarray, every: int) -> dict:
     """Sensors, screening, the momentum constants and the linear-momentum residual test."""
     sensors = scenario.sensors
     L_est = estimator.L
-    P_est, P_sigma = _linear_momentum_test(s, model, scenario, estimator.h_control)
+    P_est, P_sigma = _linear_momentum_test(series, model, scenario, estimator.h_control, every)
     return {
         "estimator": {"form": scenario.estimator.form, "law": scenario.estimator.law,
                       "accelerations": scenario.estimator.accelerations if scenario.estimator.form == "derivative"
@@ -405,80 +374,132 @@ def _identification_summary(s: dict, model: Model, scenario: Scenario, estimator
     }
 
 
-def _linear_momentum_test(s: dict, model: Model, scenario: Scenario, h_hat: np.ndarray) -> tuple[np.ndarray, float]:
-    """P from the measured states of the second half of the run at the final estimate (Eq. 1), averaged, and
-    its 1-sigma: the base-velocity error (Gauss-Markov, sigma_v, tau) averaged over the window, times the
-    total mass, plus 1e-6 N s for round-off. The identification forms assume P = 0 (the reduced one holds
-    for any P); this says whether it was."""
-    t = s["t"]
-    measured = np.hstack([s["measured_qb"], s["measured_theta"], s["measured_nu"]])
-    ok = np.isfinite(measured).all(axis=1) & (t >= t[-1] / 2)
-    count = max(int(ok.sum()), 1)
-    total = _momentum(model, measured[ok], h_hat)[:, :3].sum(axis=0)
+def _linear_momentum_test(series, model: Model, scenario: Scenario, h_hat: np.ndarray,
+                          every: int) -> tuple[np.ndarray, float]:
+    """P from the measured states of the second half of the run at the final estimate (Eq. 1), averaged over the
+    kept rows (every every-th step), and its 1-sigma: the base-velocity error (Gauss-Markov, sigma_v, tau) averaged over the window,
+    times the total mass, plus 1e-6 N s for round-off. The identification forms assume P = 0 (the reduced one
+    holds for any P); this says whether it was."""
+    t_end = max(chunk["t"][-1] for chunk in series.chunks(["t"]) if len(chunk["t"]))
+    total, count = np.zeros(3), 0
+    for chunk in series.chunks(["t", "measured_qb", "measured_theta", "measured_nu"]):
+        measured = np.hstack([chunk["measured_qb"], chunk["measured_theta"], chunk["measured_nu"]])
+        ok = np.isfinite(measured).all(axis=1) & (chunk["t"] >= t_end / 2)
+        total += _momentum(model, measured[ok], h_hat)[:, :3].sum(axis=0)
+        count += int(ok.sum())
+    count = max(count, 1)
     mass = 1.0 / h_hat[0] + model.manifest["parameters"]["known_mass"]
-    window = max(count * scenario.dt, scenario.dt)
+    window = max(count * every * scenario.dt, scenario.dt)
     sensors = scenario.sensors
     sigma_v = sensors.sigma("base_velocity") * math.sqrt(min(1.0, 2.0 * sensors.sigma("base_velocity_tau") / window))
     return total / count, mass * sigma_v + 1e-6
 
 
-def _summary(s: dict, model: Model, scenario: Scenario, wall: float) -> dict:
-    t, err, att = s["t"], s["param_error"], s["attitude_deg"]
-    lim = model.limits
-    after = att[t >= 10.0]
+class RunStatistics:
+    """The run's summary statistics, gathered a chunk of rows at a time (`add`), so that a streamed run needs no
+    row kept but the columns of its three quantiles (attitude median, controller median and p99: 16 bytes a
+    step). `summary(wall)` gives what the rows say."""
 
-    def excess(values, limit):
-        return float(np.nanmax(np.maximum(np.abs(values) - limit, 0.0))) if len(values) else 0.0
+    THRESHOLDS = {"t_converge": 0.01, "t_converge_5pct": 0.05, "t_converge_01pct": 0.001}
+    COUNTS = {"pinv_damped_steps": "damped", "qp_fallbacks": "qp_fallback", "qp_almost_solved_steps": "qp_almost",
+              "qp_bound_conflict_steps": "qp_bound_conflict", "hbo_indefinite_steps": "hbo_indefinite",
+              "non_finite_commands": "non_finite"}
 
-    def outside(values, limit, tol):
-        """Seconds during which some joint is beyond its limit by more than tol."""
-        return float(np.sum((np.abs(values) > limit + tol).any(axis=1)) * scenario.dt)
+    def __init__(self, model: Model, scenario: Scenario):
+        lim = model.limits
+        self.limits = (lim.position, lim.rate, lim.acceleration)
+        self.tol, self.dt = limit_tolerance(scenario), scenario.dt
+        self.rows = 0
+        self.last_above = dict.fromkeys(self.THRESHOLDS, -1)   # the last row with an error above the threshold
+        self.last = None                                       # the last row's (param_error, h)
+        self.maxima = {}                                       # name -> running maximum (NaN ignored)
+        self.sums = dict.fromkeys(list(self.COUNTS) + ["outside_position", "outside_rate", "outside_accel", "below",
+                                                       "steps", "plant", "estimator", "controller"], 0.0)
+        self.momentum0 = None
+        self.attitude, self.controller_us = [], []
 
-    step_rows = ~np.isnan(s["controller_us"])
-    tol = limit_tolerance(scenario)
-    return {
-        "t_converge": time_within(t, err, 0.01),
-        "t_converge_5pct": time_within(t, err, 0.05),
-        "t_converge_01pct": time_within(t, err, 0.001),
-        "param_error_final": err[-1].tolist(),
-        "param_error_final_max": float(err[-1].max()),
-        "h_final": s["h"][-1].tolist(),
-        "base_attitude_max_deg": float(att.max()),
-        "base_attitude_max_after_10s_deg": float(after.max()) if after.size else None,
-        "base_attitude_median_deg": float(np.median(att)),
-        "base_attitude_frac_below_2e-4deg": float(np.mean(att < ATTITUDE_THRESHOLD_DEG)),
-        "joint_abs_max_rad": np.abs(s["theta"]).max(axis=0).tolist(),
-        "joint_limit_violation_max_rad": excess(s["theta"], lim.position),
-        "joint_rate_violation_max": excess(s["dtheta"], lim.rate),
-        "joint_accel_violation_max": excess(s["ddtheta_cmd"][step_rows], lim.acceleration),
-        "joint_time_outside_position_s": outside(s["theta"], lim.position, tol["position"]),
-        "joint_time_outside_rate_s": outside(s["dtheta"], lim.rate, tol["rate"]),
-        "joint_time_outside_accel_s": outside(s["ddtheta_cmd"][step_rows], lim.acceleration, tol["acceleration"]),
-        "limit_tolerance": tol,
-        "lambda_min_theta_min": _nan_reduce(np.nanmin, s["lambda_min"]),
-        "momentum_drift_max": float(np.abs(s["momentum"] - s["momentum"][0]).max()),
-        "regressor_residual_max": _nan_reduce(np.nanmax, s["regressor_residual"]),
-        "pinv_damped_steps": int(np.nansum(s["damped"])),
-        "qp_slack_max": float(np.nanmax(s["qp_slack"])) if step_rows.any() else None,
-        "qp_fallbacks": int(np.nansum(s["qp_fallback"])),
-        "qp_almost_solved_steps": int(np.nansum(s["qp_almost"])),
-        "qp_bound_conflict_steps": int(np.nansum(s["qp_bound_conflict"])),
-        "hbo_indefinite_steps": int(np.nansum(s["hbo_indefinite"])),
-        "non_finite_commands": int(np.nansum(s["non_finite"])),
-        "controller_step_us_median": float(np.nanmedian(s["controller_us"])) if step_rows.any() else None,
-        "controller_step_us_p99": float(np.nanpercentile(s["controller_us"], 99)) if step_rows.any() else None,
-        "time_share": _time_share(s),
-        "steps": int(step_rows.sum()),
-        "wall_time_s": wall,
-    }
+    def _max(self, name: str, values: np.ndarray) -> None:
+        """Running maximum of the finite `values` (none: the entry stays absent)."""
+        finite = values[np.isfinite(values)]
+        if finite.size:
+            self.maxima[name] = max(self.maxima.get(name, -math.inf), float(finite.max()))
 
+    def add(self, s: dict) -> None:
+        rows = len(s["t"])
+        if rows == 0:
+            return
+        err, att, step = s["param_error"], s["attitude_deg"], ~np.isnan(s["controller_us"])
+        worst = err.max(axis=1)
+        for name, threshold in self.THRESHOLDS.items():
+            above = np.flatnonzero(~(worst < threshold))       # a NaN error counts as not converged
+            if above.size:
+                self.last_above[name] = self.rows + int(above[-1])
+        self.last = (err[-1], s["h"][-1])
+        position, rate, accel = self.limits
+        cmd = s["ddtheta_cmd"][step]
+        self._max("attitude", att)
+        self._max("attitude_after_10s", att[s["t"] >= 10.0])
+        self.maxima["theta_abs"] = np.fmax(self.maxima.get("theta_abs", 0.0), np.abs(s["theta"]).max(axis=0))
+        for name, values, limit in (("excess_position", s["theta"], position), ("excess_rate", s["dtheta"], rate),
+                                    ("excess_accel", cmd, accel)):
+            self._max(name, np.maximum(np.abs(values) - limit, 0.0).ravel())
+        self._max("minus_lambda_min", -s["lambda_min"])
+        self._max("regressor_residual", s["regressor_residual"])
+        self._max("qp_slack", s["qp_slack"])
+        if self.momentum0 is None:
+            self.momentum0 = s["momentum"][0]
+        self._max("momentum_drift", np.abs(s["momentum"] - self.momentum0).ravel())
+        sums = self.sums
+        for key, name in self.COUNTS.items():
+            sums[key] += float(np.nansum(s[name]))
+        sums["outside_position"] += int(np.sum((np.abs(s["theta"]) > position + self.tol["position"]).any(axis=1)))
+        sums["outside_rate"] += int(np.sum((np.abs(s["dtheta"]) > rate + self.tol["rate"]).any(axis=1)))
+        sums["outside_accel"] += int(np.sum((np.abs(cmd) > accel + self.tol["acceleration"]).any(axis=1)))
+        sums["below"] += int(np.sum(att < ATTITUDE_THRESHOLD_DEG))
+        sums["steps"] += int(step.sum())
+        for name in ("plant", "estimator", "controller"):
+            sums[name] += float(np.nansum(s[f"{name}_us"]))
+        self.attitude.append(np.array(att))
+        self.controller_us.append(np.array(s["controller_us"][step]))
+        self.rows += rows
 
-def _nan_reduce(reduce, values: np.ndarray) -> float | None:
-    """reduce over the finite entries, None when there is none (e.g. lambda_min of the information law)."""
-    finite = values[np.isfinite(values)]
-    return float(reduce(finite)) if finite.size else None
+    def _time_within(self, name: str) -> float | None:
+        """The first time after which every parameter error stays below the threshold (None if it never does)."""
+        last = self.last_above[name]
+        return 0.0 if last < 0 else None if last == self.rows - 1 else (last + 1) * self.dt
 
-
-def _time_share(s: dict) -> dict:
-    totals = {name: float(np.nansum(s[f"{name}_us"])) for name in ("plant", "estimator", "controller")}
-    return {name: {"total_s": value / 1e6} for name, value in totals.items()}
+    def summary(self, wall: float) -> dict:
+        if self.rows == 0:
+            raise ValueError("RunStatistics.summary: no rows were added")
+        m, sums, dt = self.maxima, self.sums, self.dt
+        err, h = self.last
+        att, cus = np.concatenate(self.attitude), np.concatenate(self.controller_us)
+        steps = bool(sums["steps"])
+        return {
+            **{name: self._time_within(name) for name in self.THRESHOLDS},
+            "param_error_final": err.tolist(),
+            "param_error_final_max": float(err.max()),
+            "h_final": h.tolist(),
+            "base_attitude_max_deg": m.get("attitude", math.nan),
+            "base_attitude_max_after_10s_deg": m.get("attitude_after_10s"),
+            "base_attitude_median_deg": float(np.median(att, overwrite_input=True)),   # att is our copy
+            "base_attitude_frac_below_2e-4deg": sums["below"] / self.rows,
+            "joint_abs_max_rad": np.asarray(m["theta_abs"]).tolist(),
+            "joint_limit_violation_max_rad": m.get("excess_position", 0.0),
+            "joint_rate_violation_max": m.get("excess_rate", 0.0),
+            "joint_accel_violation_max": m.get("excess_accel", 0.0),
+            "joint_time_outside_position_s": sums["outside_position"] * dt,
+            "joint_time_outside_rate_s": sums["outside_rate"] * dt,
+            "joint_time_outside_accel_s": sums["outside_accel"] * dt,
+            "limit_tolerance": self.tol,
+            "lambda_min_theta_min": -m["minus_lambda_min"] if "minus_lambda_min" in m else None,
+            "momentum_drift_max": m.get("momentum_drift", math.nan),
+            "regressor_residual_max": m.get("regressor_residual"),
+            **{key: int(sums[key]) for key in self.COUNTS},
+            "qp_slack_max": m.get("qp_slack", math.nan) if steps else None,
+            "controller_step_us_median": float(np.median(cus, overwrite_input=True)) if steps else None,
+            "controller_step_us_p99": float(np.percentile(cus, 99, overwrite_input=True)) if steps else None,
+            "time_share": {name: {"total_s": sums[name] / 1e6} for name in ("plant", "estimator", "controller")},
+            "steps": int(sums["steps"]),
+            "wall_time_s": wall,
+        }

@@ -38,6 +38,10 @@ class ScenarioError(SpaceclError, ValueError):
     """A scenario file that cannot be run (names the file and the key)."""
 
 
+class OutputError(SpaceclError, OSError):
+    """A result that could not be written or read (names the file; says what was written before)."""
+
+
 class MissingDependency(SpaceclError, ImportError):
     """An optional dependency that a command needs is not installed (says which extra installs it)."""
 

@@ -118,3 +118,18 @@ def relative_error(ours: np.ndarray, theirs: np.ndarray) -> float:
         return math.inf
     ours, theirs = ours[~nan], theirs[~nan]
     return float(np.linalg.norm(ours - theirs) / max(np.linalg.norm(theirs), 1e-300))
+
+
+def interrupt_plant(monkeypatch, after: int) -> dict:
+    """Ctrl-C (KeyboardInterrupt) in the plant's step after `after` steps; the returned counter can be reset
+    (`calls["n"] = 0`) to interrupt a second run."""
+    from runtime import plant
+    step, calls = plant.Plant.step, {"n": 0}
+
+    def interrupted(self, u):
+        calls["n"] += 1
+        if calls["n"] > after:
+            raise KeyboardInterrupt
+        return step(self, u)
+    monkeypatch.setattr(plant.Plant, "step", interrupted)
+    return calls

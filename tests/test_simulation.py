@@ -11,10 +11,11 @@ import pytest
 from runtime import simulation
 from runtime.cli import main as cli
 from spacecl.errors import SimulationDiverged, SimulationInterrupted
-from conftest import PAPER
+from conftest import PAPER, interrupt_plant
 from runtime.scenario import Scenario, load_scenario
 from spacecl import paths
-from runtime.simulation import SimulationResult, simulate
+from runtime.results import SimulationResult
+from runtime.simulation import simulate
 
 TIMING_KEYS = {"wall_time_s", "controller_step_us_median", "controller_step_us_p99", "time_share"}
 TIMING_SERIES = {"controller_us", "estimator_us", "plant_us"}
@@ -169,7 +170,7 @@ def test_save_load_and_cli_outputs(paper_model, tmp_path):
     path.write_text("duration = 2.0\n")
     assert cli(["simulate", str(path), "--out", str(tmp_path / "run"), "--quiet"]) == 0
     out = tmp_path / "run"
-    for name in ("summary.json", "series.npz", "series.csv", "parameters.png", "parameter_errors.png",
+    for name in ("summary.json", "series/part-00000.npz", "series.csv", "parameters.png", "parameter_errors.png",
                  "momentum.png", "screening.png", "base_attitude.png", "joints.png"):   # the default law's plots
         assert (out / name).is_file(), name
     header = (out / "series.csv").read_text().splitlines()[0].split(",")
@@ -219,14 +220,7 @@ def test_zero_com_truth_keeps_errors_finite(paper_model):
 
 def test_an_interrupted_run_keeps_its_complete_steps(paper_model, tmp_path, capsys, monkeypatch):
     """Ctrl-C in the loop: the steps before it are kept, summary.stopped says so, the CLI saves them and exits 130."""
-    calls = {"n": 0}
-
-    def interrupted(self, u):
-        calls["n"] += 1
-        if calls["n"] > 100:
-            raise KeyboardInterrupt
-        return _PLANT_STEP(self, u)
-    monkeypatch.setattr(simulation.Plant, "step", interrupted)
+    calls = interrupt_plant(monkeypatch, 100)
     with pytest.raises(SimulationInterrupted, match=r"interrupted at t = 1 s; 100 rows kept") as err:
         simulate(paper_model, PAPER.replace(duration=20.0))
     result = err.value.result

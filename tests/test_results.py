@@ -1,0 +1,165 @@
+"""Streamed results: a run written to --out chunk by chunk equals the run kept in memory, keeps every N-th row
+with --every while its summary still counts every step, loads back, refuses a full disk after its first part,
+names the file it could not write, and needs memory that does not grow with its duration."""
+
+from __future__ import annotations
+
+import errno
+import json
+import tracemalloc
+
+import numpy as np
+import pytest
+
+from conftest import PAPER, interrupt_plant
+from runtime import results, simulation
+from runtime.results import SimulationResult
+from runtime.cli import main as cli
+from runtime.simulation import simulate
+from spacecl.errors import OutputError, SimulationInterrupted
+
+NOISY = PAPER.replace(duration=12.0, sensors={"preset": "nominal"})
+TIMING = ("wall_time_s", "time_share", "controller_step_us_median", "controller_step_us_p99")
+
+
+def _untimed(summary: dict) -> dict:
+    return {k: v for k, v in summary.items() if k not in TIMING and k != "P_estimate"}
+
+
+@pytest.fixture(scope="module")
+def in_memory(paper_model):
+    return simulate(paper_model, NOISY)
+
+
+def test_a_streamed_run_equals_the_run_in_memory(paper_model, in_memory, tmp_path, monkeypatch):
+    monkeypatch.setattr(simulation, "CHUNK_ROWS", 257)        # 1201 rows: 5 parts, the last one short
+    streamed = simulate(paper_model, NOISY, out=tmp_path)
+    assert len(list((tmp_path / "series").glob("part-*.npz"))) == 5
+    assert _untimed(streamed.summary) == _untimed(in_memory.summary)
+    # the linear-momentum test sums its rows chunk by chunk: the same to round-off
+    np.testing.assert_allclose(streamed.summary["P_estimate"], in_memory.summary["P_estimate"], rtol=1e-12)
+    streamed.save(tmp_path)
+    loaded = SimulationResult.load(tmp_path)
+    assert set(loaded.series) == set(in_memory.series)
+    for name in (name for name in in_memory.series if not name.endswith("_us")):     # not the step times
+        np.testing.assert_array_equal(loaded.series[name], in_memory.series[name], err_msg=name)
+    csv = np.loadtxt(tmp_path / "series.csv", delimiter=",", skiprows=1)
+    np.testing.assert_allclose(csv[:, 0], in_memory.series["t"])
+    assert json.loads((tmp_path / "summary.json").read_text())["summary"]["t_converge"] == \
+        in_memory.summary["t_converge"]
+
+
+def test_every_keeps_the_multiples_and_the_last_row_and_the_summary_counts_every_step(paper_model, in_memory,
+                                                                                       tmp_path, monkeypatch):
+    monkeypatch.setattr(simulation, "CHUNK_ROWS", 100)        # strides across chunk boundaries
+    thinned = simulate(paper_model, NOISY, out=tmp_path, every=7, csv=False)
+    t = thinned.series["t"]
+    expected = np.append(np.arange(0, 1201, 7), 1200) * NOISY.dt
+    np.testing.assert_allclose(t, expected, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(thinned.series["h"], in_memory.series["h"][np.round(expected / NOISY.dt).astype(int)])
+    momentum_test = ("P_estimate_sigma", "linear_momentum_detected")
+    assert {k: v for k, v in _untimed(thinned.summary).items() if k not in momentum_test} == \
+        {k: v for k, v in _untimed(in_memory.summary).items() if k not in momentum_test}
+    assert not (tmp_path / "series.csv").exists()
+    # the momentum test averages the kept rows: an estimate of the same mean, within its own sigma
+    assert thinned.summary["P_estimate_sigma"] == pytest.approx(in_memory.summary["P_estimate_sigma"], rel=0.02)
+    assert np.all(np.abs(np.subtract(thinned.summary["P_estimate"], in_memory.summary["P_estimate"]))
+                  < in_memory.summary["P_estimate_sigma"])
+
+
+def test_saving_a_result_in_memory_with_every(in_memory, tmp_path):
+    in_memory.save(tmp_path, every=500, csv=False)
+    np.testing.assert_allclose(SimulationResult.load(tmp_path).series["t"], [0.0, 5.0, 10.0, 12.0])
+    np.testing.assert_array_equal(SimulationResult.load(tmp_path, every=2).series["t"], [0.0, 10.0])
+
+
+def test_an_interrupted_streamed_run_keeps_its_parts(paper_model, tmp_path, monkeypatch):
+    monkeypatch.setattr(simulation, "CHUNK_ROWS", 40)
+    interrupt_plant(monkeypatch, 100)
+    with pytest.raises(SimulationInterrupted) as err:
+        simulate(paper_model, PAPER.replace(duration=20.0), out=tmp_path)
+    err.value.result.save(tmp_path)
+    loaded = SimulationResult.load(tmp_path)
+    assert loaded.summary["stopped"] == "interrupted" and len(loaded.series["t"]) == 100
+    assert np.isfinite(loaded.series["ddtheta_cmd"]).all()
+
+
+def test_a_disk_too_small_for_the_run_is_refused_after_the_first_part(paper_model, tmp_path, monkeypatch):
+    monkeypatch.setattr(simulation, "CHUNK_ROWS", 100)
+    free = type("Usage", (), {"free": 200_000})
+    monkeypatch.setattr(results.shutil, "disk_usage", lambda path: free)
+    with pytest.raises(OutputError, match=r"series need about .* GiB more at \d+ bytes a row.*--every N"):
+        simulate(paper_model, PAPER.replace(duration=20.0), out=tmp_path)
+    assert [p.name for p in (tmp_path / "series").iterdir()] == ["part-00000.npz"]
+
+
+def test_a_failed_write_names_the_file_and_the_complete_parts(paper_model, tmp_path, monkeypatch):
+    monkeypatch.setattr(simulation, "CHUNK_ROWS", 50)
+    writes = {"n": 0}
+    save = np.savez_compressed
+
+    def full_disk(f, **arrays):
+        writes["n"] += 1
+        if writes["n"] == 3:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        save(f, **arrays)
+    monkeypatch.setattr(results.np, "savez_compressed", full_disk)
+    with pytest.raises(OutputError, match=r"could not write .*part-00002.npz or series.csv \(No space left on device\)"
+                                          r"; parts 0..1 in .*series are complete"):
+        simulate(paper_model, PAPER.replace(duration=5.0), out=tmp_path)
+    assert sorted(p.name for p in (tmp_path / "series").glob("*.npz")) == ["part-00000.npz", "part-00001.npz"]
+
+
+def _peak_bytes(paper_model, duration: float, out) -> int:
+    tracemalloc.start()
+    try:
+        simulate(paper_model, PAPER.replace(duration=duration), out=out, csv=False)
+        return tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+
+
+def test_a_streamed_runs_memory_does_not_grow_with_its_duration(paper_model, tmp_path, monkeypatch):
+    """Peak Python-heap memory (numpy's buffers included) of a 3 s and a 30 s streamed run with 100-step chunks:
+    the longer run holds ten times the rows but only its summary's quantile columns more (16 bytes a step). In
+    memory, the same 30 s run needs ~10x the 3 s one's."""
+    monkeypatch.setattr(simulation, "CHUNK_ROWS", 100)
+    short, long = _peak_bytes(paper_model, 3.0, tmp_path / "a"), _peak_bytes(paper_model, 30.0, tmp_path / "b")
+    assert long - short < 3000 * 16 * 2 + 200_000, (short, long)
+    tracemalloc.start()
+    simulate(paper_model, PAPER.replace(duration=30.0))
+    in_memory = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert in_memory > 3 * long, (in_memory, long)
+
+
+def test_the_statistics_of_chunks_are_those_of_the_whole_run(paper_model, in_memory):
+    """RunStatistics fed the rows in three uneven chunks gives the one-chunk summary, on rows made to exercise
+    every reduction: a drifting momentum, a limit passed late, an error that settles in the last chunk."""
+    s = {name: np.array(values) for name, values in in_memory.series.items()}
+    rows = len(s["t"])
+    s["momentum"] += np.linspace(0.0, 3.0, rows)[:, None]
+    s["theta"][900:950, 2] = 2.0
+    s["param_error"][:1100], s["param_error"][1100:] = 0.5, 0.002
+
+    def summary(cuts):
+        stats = simulation.RunStatistics(paper_model, NOISY)
+        for a, b in zip([0, *cuts], [*cuts, rows]):
+            stats.add({name: values[a:b] for name, values in s.items()})
+        return stats.summary(0.0)
+    whole = summary([])
+    assert summary([1, 950, 1150]) == whole
+    assert whole["momentum_drift_max"] == pytest.approx(3.0)
+    assert whole["t_converge"] == pytest.approx(11.0) and whole["joint_time_outside_position_s"] == pytest.approx(0.5)
+
+
+def test_the_cli_streams_thins_and_refuses_a_bad_every(paper_model, tmp_path, capsys):
+    path = tmp_path / "s.toml"
+    path.write_text("duration = 3.0\n")
+    assert cli(["simulate", str(path), "--out", str(tmp_path / "bad"), "--every", "0", "--quiet"]) == 1
+    assert "--every 0: keep every N-th step" in capsys.readouterr().err
+    out = tmp_path / "run"
+    assert cli(["simulate", str(path), "--out", str(out), "--every", "10", "--no-csv", "--quiet", "--no-plots"]) == 0
+    loaded = SimulationResult.load(out)
+    np.testing.assert_allclose(loaded.series["t"], np.arange(0, 301, 10) * 0.01)
+    assert not (out / "series.csv").exists() and loaded.summary["steps"] == 300
