@@ -65,9 +65,10 @@ def reference_velocity(q, w, q_d, k_o1, k_o2) -> tuple[ca.SX, ca.SX]:
     return k_o1 * attitude_error(dq, q_d) + k_o2 * s, s
 
 
-def joint_reference(t, n: int, amplitude, period) -> tuple[ca.SX, ca.SX, ca.SX]:
-    """theta_d, dtheta_d, ddtheta_d of Eq. (30) at time t."""
-    w = 2 * math.pi * ca.DM(range(1, n + 1)) / period
+def joint_reference(t, amplitude, period, harmonic) -> tuple[ca.SX, ca.SX, ca.SX]:
+    """theta_d, dtheta_d, ddtheta_d of Eq. (30) at time t: A_i sin(w_i t), w_i = 2 pi harmonic_i / period (the
+    paper: harmonic_i = i, each joint's period T / i)."""
+    w = 2 * math.pi * harmonic / period
     phase = w * t
     s, c = ca.sin(phase), ca.cos(phase)
     return amplitude * s, amplitude * w * c, -amplitude * w * w * s
@@ -183,7 +184,7 @@ def controller_law(name: str, n: int) -> ca.Function:
     deta_ref, s = reference_velocity(qb[3:7], w_b, P["q_d"], P["k_o1"], P["k_o2"])
     Lambda2, indefinite = negative_part(Hbo, P["xi3"])
     b = -(ca.mtimes(Hbo, deta_ref + 0.5 * s) + cbo + P["xi4"] * s + ca.mtimes(Lambda2, deta_ref - S["dw_prev"]))
-    theta_d, dtheta_d, ddtheta_d = joint_reference(t, n, P["amplitude"], P["period"])
+    theta_d, dtheta_d, ddtheta_d = joint_reference(t, P["amplitude"], P["period"], P["harmonic"])
     bound = ddtheta_d + P["joint_feedback"] * (P["k_theta1"] * (dtheta_d - dtheta) + P["k_theta2"] * (theta_d - theta))
     command, sigma, damped = damped_priority(Hbmo, b, bound, P["sigma_min"])
     return ca.Function(name, [state, t, qb, theta, nu, Hbo, Hbmo, cbo, p],

@@ -96,7 +96,7 @@ def example_inputs(manifest: dict, q_d: np.ndarray) -> dict[str, np.ndarray]:
     return {"controller_state": vector(layouts["controller_state"], {}), "t": np.array([1.25]),
             "usable": np.array([1.0]),
             "controller_p": vector(layouts["controller_parameters"], {
-                "q_d": q_d, "acceleration_limit": manifest["joint_limits"]["acceleration"],
+                "harmonic": np.arange(1.0, n + 1.0), "q_d": q_d, "acceleration_limit": manifest["joint_limits"]["acceleration"],
                 "position_limit": manifest["joint_limits"]["position"], "rate_limit": manifest["joint_limits"]["rate"],
                 "qp_slack_weight": 1.0, "qp_rel_tol": 1e-3}),    # as codegen.cross.qp_inputs (see there)
             "estimator_state": vector(layouts["estimator_state"], {"x": x0}),
@@ -119,8 +119,10 @@ CONTROLLER_PARAMETERS = Layout((
     Field("xi4", 1, "kg m^2/s", 0.1, "xi_4 of Lambda_1 = Hbo/2 + xi_4 E (Eq. 26)"),
     Field("k_theta1", 1, "1/s", 5.0, "k_1 of the joint task (Eq. 30)"),
     Field("k_theta2", 1, "1/s^2", 10.0, "k_2 of the joint task (Eq. 30)"),
-    Field("amplitude", 1, "rad", math.pi / 4, "theta_d,i = amplitude sin(2 pi t i / period) (Eq. 30)"),
-    Field("period", 1, "s", 100.0, "T of T_i = T / i (Eq. 30)"),
+    Field("amplitude", "n", "rad", math.pi / 4, "A_i of theta_d,i = A_i sin(w_i t), w_i = 2 pi harmonic_i / period "
+                                               "(Eq. 30)"),
+    Field("period", 1, "s", 100.0, "T of w_i = 2 pi harmonic_i / T (Eq. 30: harmonic_i = i, T_i = T / i)"),
+    Field("harmonic", "n", "1", None, "harmonic_i of w_i (the run sets them; the paper's: 1, 2, ..., n)"),
     Field("joint_feedback", 1, "1", 1.0, "1: Eq. (30) with feedback; 0: the reference acceleration alone"),
     Field("sigma_min", 1, "kg m^2", 1e-2, "Hbmo singular value below which the pseudoinverse is damped"),
     Field("inv_mass_floor", 1, "1/kg", 1e-4, "1/m of the estimate is used at least at this value"),

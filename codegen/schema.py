@@ -185,6 +185,8 @@ def _path(loc: tuple, data, skip: int = 0) -> str:
     `data` has one (the first `skip` parts of loc are not in data)."""
     out, item = "", data
     for i, part in enumerate(loc):
+        if isinstance(part, int) and i >= skip and isinstance(item, (int, float)):
+            continue       # one number that stands for a list (a value per joint): no index to name
         if i >= skip:
             item = _child(item, part)
         if isinstance(part, int):

@@ -19,6 +19,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import math
+import warnings
 from operator import itemgetter
 
 import numpy as np
@@ -28,6 +29,7 @@ from runtime.model import Model
 from runtime.qp import BoundedQP
 from runtime.scenario import ControllerConfig
 from runtime.sensors import Sample
+from spacecl.errors import InputWarning, ScenarioError
 
 
 class Command(NamedTuple):
@@ -53,13 +55,46 @@ def attitude_error_deg(q: np.ndarray, q_d: np.ndarray) -> np.ndarray:
     return np.degrees(2.0 * np.arctan2(np.linalg.norm(vector, axis=1), np.abs(scalar)))
 
 
+REFERENCE_SHARE = 0.8    # the automatic amplitude keeps each joint's reference within this share of its limits
+
+
+def joint_reference(model: Model, config: ControllerConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(A_i, harmonic_i) of the joint reference theta_d,i = A_i sin(w_i t), w_i = 2 pi harmonic_i / period (Eq.
+    30), for the model's joints. The automatic amplitude (`amplitude` none) is pi/4, less where a joint's limits
+    need it: at most REFERENCE_SHARE of its position limit, of its rate limit / w_i and of its acceleration limit
+    / w_i^2. A given amplitude whose reference passes a limit is legal (the QP bounds the joints, the
+    pseudoinverse does not) and warned about, naming the joint."""
+    n, lim = model.n, model.limits
+    harmonic = np.arange(1.0, n + 1.0) if config.harmonics is None else _per_joint(config.harmonics, n, "harmonics")
+    w = 2 * math.pi * harmonic / config.period
+    reach = np.minimum(lim.position, np.minimum(lim.rate / w, lim.acceleration / w**2))   # A_i at the first limit
+    if config.amplitude is None:
+        return np.minimum(math.pi / 4, REFERENCE_SHARE * reach), harmonic
+    amplitude = _per_joint(config.amplitude, n, "amplitude")
+    beyond = np.flatnonzero(amplitude > reach)
+    if beyond.size:
+        warnings.warn("controller.amplitude: the joint reference passes the model's limits (position, rate or "
+                      "acceleration) at " + "; ".join(f"joint {i + 1}: {amplitude[i]:.3g} rad at w = {w[i]:.3g} "
+                                                      f"rad/s, within them up to {reach[i]:.3g} rad" for i in beyond),
+                      InputWarning, stacklevel=3)
+    return amplitude, harmonic
+
+
+def _per_joint(values: tuple[float, ...], n: int, name: str) -> np.ndarray:
+    """One number for every joint, or one per joint; ScenarioError for another count."""
+    if len(values) not in (1, n):
+        raise ScenarioError(f"controller.{name}: one number or {n} (one per joint of the model), got {len(values)}")
+    return np.broadcast_to(np.asarray(values, dtype=float), n).copy()
+
+
 def controller_parameters(model: Model, config: ControllerConfig, q_desired: np.ndarray, dt: float) -> np.ndarray:
     """The parameter vector p of the generated controller step for a scenario's controller section."""
     entries = model.manifest["layouts"]["controller_parameters"]
     values = {e["name"]: getattr(config, e["name"]) for e in entries if hasattr(config, e["name"])}
+    amplitude, harmonic = joint_reference(model, config)
     values.update(dt=dt, q_d=q_desired, joint_feedback=float(config.joint_feedback), braking=config.qp_braking,
                   acceleration_limit=model.limits.acceleration, position_limit=model.limits.position,
-                  rate_limit=model.limits.rate)
+                  rate_limit=model.limits.rate, amplitude=amplitude, harmonic=harmonic)
     return vector(entries, values)
 
 

@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import Field, model_validator
+from pydantic import BeforeValidator, Field, model_validator
 
 from codegen.layout import CAPACITY, CONCURRENT_PARAMETERS, CONTROLLER_PARAMETERS, ESTIMATOR_PARAMETERS, Layout
 from codegen.schema import (Bool, FieldError, Identifier, Int, Real, key, read_toml, table, unusual, validate,
@@ -47,6 +47,15 @@ def _sigma(unit: str, doc: str):
 
 
 Time = Annotated[Real, Field(ge=0)]
+Harmonic = Annotated[Real, Field(gt=0, le=1e4)]
+
+
+def _one_or_list(value):
+    """A number stands for the same value at every joint: a list of one (broadcast by the run)."""
+    return (value,) if isinstance(value, (int, float)) and not isinstance(value, bool) else value
+
+
+Amplitudes = Annotated[tuple[Annotated[Real, Field(ge=0, le=2 * math.pi)], ...], BeforeValidator(_one_or_list)]
 
 
 @table(ScenarioError, "truth")
@@ -209,8 +218,13 @@ class ControllerConfig:
     k_theta2: Real = _layout(CONTROLLER_PARAMETERS, "k_theta2", gt=0, usual=GAINS)
     xi3: Real = _layout(CONTROLLER_PARAMETERS, "xi3", gt=0)
     xi4: Real = _layout(CONTROLLER_PARAMETERS, "xi4", gt=0)
-    amplitude: Real = _layout(CONTROLLER_PARAMETERS, "amplitude", ge=0, le=2 * math.pi)
+    amplitude: Amplitudes | None = key(
+        None, "rad", "A_i of the joint reference theta_d,i = A_i sin(w_i t) (Eq. 30): one number for every joint or "
+        "a list, one per joint; none: pi/4, less where a joint's limits need it (at most REFERENCE_SHARE = 0.8 of "
+        "its position limit, of its rate limit / w_i and of its acceleration limit / w_i^2)")
     period: Real = _layout(CONTROLLER_PARAMETERS, "period", gt=0, le=MAX_DURATION)
+    harmonics: tuple[Harmonic, ...] | None = key(
+        None, "1", "harmonic_i of w_i = 2 pi harmonic_i / period, one per joint; none: 1, 2, ..., n (the paper)")
     sigma_min: Real = _layout(CONTROLLER_PARAMETERS, "sigma_min", gt=0)
     inv_mass_floor: Real = _layout(CONTROLLER_PARAMETERS, "inv_mass_floor", gt=0, le=1.0 / MASS_RANGE[0])
     qp_slack_weight: Real = _layout(CONTROLLER_PARAMETERS, "qp_slack_weight", gt=0)

@@ -10,6 +10,7 @@ sensor noise, faults, joint feedback, and with estimates that make Hbo indefinit
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import casadi as ca
 import numpy as np
@@ -19,9 +20,10 @@ from codegen import control
 from conftest import PAPER, random_state
 from tests.reference.controller import ReactionlessController, damped_pinv
 from runtime import simulation
-from runtime.controller import Command, Controller, attitude_error_deg
+from runtime.controller import REFERENCE_SHARE, Command, Controller, attitude_error_deg, joint_reference
 from runtime.scenario import ControllerConfig
 from runtime.sensors import Sample
+from spacecl.errors import InputWarning, ScenarioError
 
 DT = 0.01
 Q_D = np.array([1.0, 0.0, 0.0, 0.0])
@@ -66,11 +68,13 @@ def test_attitude_error_is_minus_the_vector_part_of_the_error_quaternion():
 
 
 def test_reference_trajectories():
-    """theta_d,i = pi/4 sin(2 pi t / T_i), T_i = 100 / i (Eq. 30 and Section 5)."""
-    theta_d, dtheta_d, ddtheta_d = sx(lambda t: control.joint_reference(t, 6, np.pi / 4, 100.0), (1, 1))(12.5)
+    """theta_d,i = A_i sin(2 pi t / T_i), T_i = 100 / i (Eq. 30 and Section 5; per-joint amplitudes here)."""
+    A = np.pi / 4 * np.array([1.0, 0.5, 0.25, 1.0, 0.5, 0.25])
+    theta_d, dtheta_d, ddtheta_d = sx(lambda t: control.joint_reference(t, ca.DM(A), 100.0, ca.DM(range(1, 7))),
+                                      (1, 1))(12.5)
     w = 2 * np.pi * np.arange(1, 7) / 100
-    np.testing.assert_allclose(theta_d.ravel(), np.pi / 4 * np.sin(w * 12.5), rtol=1e-14)
-    np.testing.assert_allclose(dtheta_d.ravel(), np.pi / 4 * w * np.cos(w * 12.5), rtol=1e-14)
+    np.testing.assert_allclose(theta_d.ravel(), A * np.sin(w * 12.5), rtol=1e-14)
+    np.testing.assert_allclose(dtheta_d.ravel(), A * w * np.cos(w * 12.5), rtol=1e-14)
     np.testing.assert_allclose(ddtheta_d.ravel(), -w ** 2 * theta_d.ravel(), rtol=1e-12)
 
 
@@ -243,6 +247,8 @@ RUNS = {
         faults={"dropout": [[1.0, 1.5]], "stale": [[2.0, 2.05]], "nan_at": [3.0], "outlier_at": [3.5]}),
     "gains changed": PAPER.replace(duration=3.0, controller={"k_o1": 2.0, "xi4": 0.5, "sigma_min": 0.5,
                                                              "amplitude": 0.3, "period": 40.0}),
+    "reference per joint": PAPER.replace(duration=3.0, controller={
+        "amplitude": [0.3, 0.2, 0.1, 0.3, 0.2, 0.1], "harmonics": [1.0, 1.5, 2.0, 3.0, 0.5, 1.0], "period": 20.0}),
 }
 
 
@@ -283,3 +289,24 @@ def test_estimates_that_make_hbo_indefinite_give_the_oracle_command(paper_model)
         cmd = ours.step(t, smp, h_hat)
         assert cmd.hbo_indefinite and ref.hbo_indefinite
         assert np.linalg.norm(cmd.ddtheta - ref.ddtheta) <= COMMAND_TOL * np.linalg.norm(ref.ddtheta), f"t = {t}"
+
+
+def test_the_joint_reference_keeps_within_each_joints_limits(paper_model):
+    """The automatic amplitude: pi/4 on the paper's model (its limits allow it), less on a joint whose rate or
+    acceleration limit binds first (a fast reference), each joint within REFERENCE_SHARE of its three limits; a
+    given amplitude beyond them is warned about naming the joint; a count other than 1 or n refused."""
+    lim = paper_model.limits
+    amplitude, harmonic = joint_reference(paper_model, PAPER.controller)
+    assert np.array_equal(amplitude, np.full(6, math.pi / 4)) and np.array_equal(harmonic, np.arange(1.0, 7.0))
+    fast = PAPER.replace(controller={"period": 20.0}).controller
+    amplitude, harmonic = joint_reference(paper_model, fast)
+    w = 2 * math.pi * harmonic / 20.0
+    share = REFERENCE_SHARE * (1 + 1e-12)
+    assert np.all(amplitude <= share * lim.position) and np.all(amplitude * w <= share * lim.rate)
+    assert np.all(amplitude * w**2 <= share * lim.acceleration) and np.all(amplitude <= math.pi / 4)
+    assert amplitude[0] == math.pi / 4 and amplitude[5] == pytest.approx(REFERENCE_SHARE * lim.rate[5] / w[5])
+    with pytest.warns(InputWarning, match=r"passes the model's limits .* at joint 1: 1.2 rad at w = 0.0628 rad/s, "
+                                          r"within them up to 1.05 rad; joint 2: .*; joint 6: 1.2 rad at w = 0.377"):
+        joint_reference(paper_model, PAPER.replace(controller={"amplitude": 1.2}).controller)
+    with pytest.raises(ScenarioError, match=r"controller.harmonics: one number or 6 .* got 2"):
+        joint_reference(paper_model, PAPER.replace(controller={"harmonics": [1.0, 2.0]}).controller)

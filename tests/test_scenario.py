@@ -25,7 +25,7 @@ def test_defaults_are_the_papers_gains_with_the_robust_estimator_and_nominal_sen
     assert (e.initial, e.stack, e.gamma, e.xi1, e.xi2_threshold, e.p_high, e.p_low) == \
         (0.8, "fifo", 1.0, 0.01, 0.001, 20, 1)                      # Eq. (35)-(36), for the concurrent law
     assert (c.k_o1, c.k_o2, c.k_theta1, c.k_theta2, c.xi3, c.xi4) == (5.0, 10.0, 5.0, 10.0, 1e-5, 0.1)  # Eq. (35), (37)
-    assert c.amplitude == math.pi / 4 and c.period == 100.0 and c.prioritization == "pinv" and c.joint_feedback
+    assert c.amplitude is None and c.harmonics is None and c.period == 100.0 and c.prioritization == "pinv" and c.joint_feedback
     assert c.qp_solver == "generated"
     for name in ("qp_slack_weight", "qp_rel_tol", "k_o1", "xi3", "sigma_min", "fault_hold"):   # p's defaults
         assert getattr(c, name) == CONTROLLER_PARAMETERS.default(name), name

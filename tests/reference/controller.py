@@ -33,7 +33,7 @@ import math
 import numpy as np
 from scipy.linalg import lapack
 
-from runtime.controller import Command
+from runtime.controller import Command, joint_reference
 from runtime.model import Model
 from runtime.qp import BoundedQP
 from runtime.scenario import ControllerConfig
@@ -80,6 +80,7 @@ class ReactionlessController:
         self._qp = BoundedQP(model.n, model.limits, dt, config.qp_slack_weight, config.qp_max_iter,
                              config.qp_braking) \
             if config.prioritization == "qp" else None
+        self.amplitude, self.harmonic = joint_reference(model, config)     # the run's choice (tested apart)
         theta_d, dtheta_d, ddtheta_d = self.reference(np.arange(steps + 1) * dt)   # on the run's time grid
         # Eq. (30) split into what depends on time only and the feedback: bound = feedforward - k1 dtheta - k2 theta
         self._feedforward = ddtheta_d + (config.k_theta1 * dtheta_d + config.k_theta2 * theta_d
@@ -87,8 +88,8 @@ class ReactionlessController:
 
     def reference(self, t) -> np.ndarray:
         """theta_d, dtheta_d, ddtheta_d of Eq. (30) at the time(s) t, stacked on the first axis."""
-        A = self.config.amplitude
-        w = 2 * np.pi * np.arange(1, self.n + 1) / self.config.period      # 2 pi / T_i
+        A, harmonic = self.amplitude, self.harmonic
+        w = 2 * np.pi * harmonic / self.config.period      # 2 pi / T_i
         phase = np.multiply.outer(t, w)
         s, c = np.sin(phase), np.cos(phase)
         return np.stack([A * s, A * w * c, -A * w * w * s])
