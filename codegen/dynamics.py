@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import casadi as ca
 
 from codegen.linalg import ldl_solve
-from codegen.spatial import axis_rotation, joint_rotation, quaternion_rate, quaternion_to_rotation, skew
+from codegen.spatial import axis_rotation, in_parent, joint_rotation, quaternion_rate, quaternion_to_rotation, skew
 from codegen.spec import INERTIA_ENTRIES, ModelSpec
 
 
@@ -56,6 +56,7 @@ def time_derivative(expr: ca.SX, sym: Symbols) -> ca.SX:
 class Chain:
     """Kinematics of every body in the inertial frame, with the unknown body's parameters taken from h.
 
+    R_i = R_{i-1} R_fixed,i Rot(k_i, theta_i) (R_fixed,i: joint i's fixed rotation, `Body.rotation`, often E).
     Attributes, one entry per body i = 0..n: R (3x3), r (CoM), w (angular velocity), dr (CoM velocity),
     mass, inertia (about the CoM, inertial frame); per joint j = 1..n (list index j-1): p (position), dp
     (its velocity) and k (axis, inertial frame).
@@ -84,8 +85,9 @@ class Chain:
             lever = ca.mtimes(self.R[i - 1], ca.DM(parent.b))
             p_i = self.r[i - 1] + lever
             dp_i = self.dr[i - 1] + ca.cross(self.w[i - 1], lever)
-            k_i = ca.mtimes(self.R[i - 1], ca.DM(spec.bodies[i].axis))
-            R_i = ca.mtimes(self.R[i - 1], axis_rotation(spec.bodies[i].axis, sym.theta[i - 1]))
+            body = spec.bodies[i]
+            k_i = ca.mtimes(self.R[i - 1], in_parent(body.rotation, ca.DM(body.axis)))
+            R_i = ca.mtimes(self.R[i - 1], in_parent(body.rotation, axis_rotation(body.axis, sym.theta[i - 1])))
             w_i = self.w[i - 1] + k_i * dtheta[i - 1]
             offset = ca.mtimes(R_i, a[i])
             self.p.append(p_i)
@@ -102,7 +104,7 @@ class BodyFrames:
     """The chain in body-fixed frames, for H (composite bodies) and c (recursive Newton-Euler).
 
     Frame 0 sits at the base CoM r_0 with the base's axes; frame i (1..n) at joint i (p_i) with body i's axes.
-    Per joint i (list index i-1): rotation[i] = Rot(k_i, theta_i) maps frame-i vectors to frame i-1, and
+    Per joint i (list index i-1): rotation[i] = R_fixed,i Rot(k_i, theta_i) maps frame-i vectors to frame i-1, and
     offset[i] is the origin p_i in frame i-1 (b_0 for i = 1, a_{i-1} + b_{i-1} after). Per body i: mass m_i,
     first moment m_i a_i and inertia J_i = I_i + m_i S(a_i) about the frame origin, in the frame (body 0:
     m_0, 0, I_0); the unknown body's come from h. Only R_0 depends on the attitude: the recursions run in
@@ -114,7 +116,8 @@ class BodyFrames:
         self.n = n
         self.R0 = quaternion_to_rotation(sym.qb[3], sym.qb[4:7])
         self.axis = [None] + [ca.DM(body.axis) for body in spec.bodies[1:]]
-        self.rotation = [None] + [joint_rotation(spec.bodies[i].axis, sym.theta[i - 1]) for i in range(1, n + 1)]
+        self.rotation = [None] + [in_parent(body.rotation, joint_rotation(body.axis, theta))
+                                  for body, theta in zip(spec.bodies[1:], ca.vertsplit(sym.theta))]
         self.offset = [None, ca.DM(spec.bodies[0].b)] + [
             ca.DM(spec.bodies[i - 1].a) + ca.DM(spec.bodies[i - 1].b) for i in range(2, n + 1)]
         self.mass, self.first, self.inertia = [ca.SX(spec.bodies[0].mass)], [ca.SX.zeros(3)], \

@@ -38,3 +38,10 @@ def joint_rotation(axis: tuple[float, float, float], theta) -> ca.SX:
     k = ca.DM(axis)
     kk = ca.mtimes(k, k.T)
     return ca.SX(kk) + ca.cos(theta) * (ca.DM.eye(3) - kk) + ca.sin(theta) * ca.SX(skew(k))
+
+
+def in_parent(fixed, value):
+    """R_fixed value: a joint-frame vector or matrix expressed in the parent body's frame, R_fixed being the joint
+    frame's fixed rotation at theta = 0 (`Body.rotation`). With None (an aligned joint frame) `value` itself, so
+    that an aligned model's expressions gain no SX operation."""
+    return value if fixed is None else ca.mtimes(ca.DM(fixed), value)

@@ -3,7 +3,9 @@
 The file format mirrors the shared MODEL.md: body 0 is the free-floating base, body i (1..n) hangs from
 body i-1 by revolute joint i. Per body: `mass` (kg), `a` (joint i -> CoM i, frame i, m), `b` (CoM i ->
 joint i+1, frame i, m), `inertia` (3x3, kg m^2, about the CoM, frame i) and, for links, `axis` (unit
-vector in frame i) and optional per-joint `limits`. The top level names the `unknown_body` whose
+vector in frame i), optional per-joint `limits` and an optional fixed rotation of joint i's frame in the parent's
+frame at theta_i = 0 (`rpy`, URDF's Rz(yaw) Ry(pitch) Rx(roll), or `rotation`, the matrix itself): R_i = R_{i-1}
+R_fixed,i Rot(axis_i, theta_i) (docs/conventions.md). The top level names the `unknown_body` whose
 parameters h = [1/m, a_x, a_y, a_z, I_xx, I_xy, I_xz, I_yy, I_yz, I_zz] are identified; the values in
 the file are the truth h*.
 
@@ -40,6 +42,7 @@ DENSITY_RANGE = (1e-4, 1e5)         # kg/m^3: m / r_g^3 with r_g = sqrt(tr(I) / 
 COM_FACTOR, COM_MARGIN = 10.0, 1.0  # a joint lies on its body: within COM_FACTOR r_g + COM_MARGIN (m) of the CoM
 MIN_ARM_LENGTH = 1e-3               # m: the links' sum of |a| + |b|; below it the joints coincide, move no mass
 _AXIS_TOL = 1e-9          # |norm(axis) - 1|
+_ROTATION_TOL = 1e-9      # |R^T R - E| entries of a `rotation`
 _SYMMETRY_TOL = 1e-12     # relative to the largest entry
 _EIGEN_TOL = 1e-12        # relative to the trace, for positive definiteness and the triangle inequality
 
@@ -55,7 +58,8 @@ class JointLimits:
 
 @dataclass(frozen=True)
 class Body:
-    """One rigid body; `axis` and `limits` are None for the base."""
+    """One rigid body; `axis` and `limits` are None for the base; `rotation` (R_fixed of the joint frame in the
+    parent's frame, 3x3) is None when the joint frame is aligned with the parent's (always for the base)."""
 
     name: str
     mass: float
@@ -64,6 +68,7 @@ class Body:
     inertia: tuple[tuple[float, float, float], ...]
     axis: tuple[float, float, float] | None
     limits: JointLimits | None
+    rotation: tuple[tuple[float, float, float], ...] | None = None
 
 
 @dataclass(frozen=True)
@@ -98,6 +103,8 @@ class ModelSpec:
             if body.axis is not None:
                 out["axis"] = list(body.axis)
                 out["limits"] = vars(body.limits).copy()
+            if body.rotation is not None:       # absent when aligned: the hash of such a model is unchanged
+                out["rotation"] = [list(row) for row in body.rotation]
             return out
         return {"name": self.name, "description": self.description, "unknown_body": self.unknown.name,
                 "bodies": [body_dict(b) for b in self.bodies]}
@@ -107,6 +114,14 @@ class ModelSpec:
         """sha256 of the canonical JSON of `to_dict()` (comments and layout of the file do not count)."""
         text = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
         return hashlib.sha256(text.encode()).hexdigest()
+
+
+def rpy_matrix(rpy) -> np.ndarray:
+    """R = Rz(yaw) Ry(pitch) Rx(roll) of rpy = [roll, pitch, yaw] (rad): URDF's fixed-axis convention."""
+    (cr, cp, cy), (sr, sp, sy) = np.cos(rpy), np.sin(rpy)
+    return np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+                     [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+                     [-sp, cp * sr, cp * cr]])
 
 
 def parameters_from_body(mass: float, com, inertia) -> np.ndarray:
@@ -154,6 +169,11 @@ class BodyFile:
                                           "definite, triangle inequality")
     axis: vector(3) | None = key(None, "", "joint i's axis, a unit vector in frame i (links: required)")
     limits: LimitsFile | None = key(None, "", "joint i's own limits (else [joint_limits])")
+    rpy: vector(3) | None = key(None, "rad", "joint i's frame in frame i-1 at theta_i = 0: R_fixed = Rz(yaw) "
+                                             "Ry(pitch) Rx(roll) of [roll, pitch, yaw], as URDF (links only; "
+                                             "default: aligned)")
+    rotation: Matrix3 | None = key(None, "", "R_fixed as a matrix (its columns: joint i's axes in frame i-1), "
+                                             "instead of rpy; orthonormal, det +1")
 
     @model_validator(mode="after")
     def _physical(self):
@@ -163,7 +183,18 @@ class BodyFile:
         if self.axis is not None and abs(math.hypot(*self.axis) - 1.0) > _AXIS_TOL:
             raise FieldError(("axis",), f"must be a unit vector, got {list(self.axis)} "
                                         f"(norm {math.hypot(*self.axis):.12g})")
+        if self.rpy is not None and self.rotation is not None:
+            raise FieldError(("rotation",), "give rpy or rotation, not both")
+        if self.rotation is not None and (np.abs(np.array(self.rotation).T @ self.rotation - np.eye(3)).max() >
+                                          _ROTATION_TOL or np.linalg.det(self.rotation) < 0):
+            raise FieldError(("rotation",), f"must be a rotation (orthonormal, det +1), got {list(self.rotation)}")
         return self
+
+    @property
+    def fixed_rotation(self) -> tuple[tuple[float, float, float], ...] | None:
+        """R_fixed as nested tuples, or None when it is the identity (no key, rpy = 0)."""
+        matrix = rpy_matrix(self.rpy) if self.rpy is not None else np.array(self.rotation or np.eye(3))
+        return None if np.array_equal(matrix, np.eye(3)) else tuple(tuple(float(v) for v in row) for row in matrix)
 
 
 @table(ModelError)
@@ -181,7 +212,7 @@ class ModelFile:
         bodies = self.bodies
         if len(bodies) < 2:
             raise FieldError(("bodies",), "must list the base and at least one link ([[bodies]] tables)")
-        for name in ("a", "axis", "limits"):
+        for name in ("a", "axis", "limits", "rpy", "rotation"):
             if getattr(bodies[0], name) is not None:
                 raise FieldError(("bodies", 0, name), f"the base has no joint, so '{name}' does not apply "
                                                       "(r_0 is its CoM)")
@@ -209,8 +240,13 @@ class ModelFile:
 
 
 def load_model(path: str | Path) -> ModelSpec:
-    """Read and validate a model file; raises ModelError naming the file, body and field."""
-    return model_from_dict(read_toml(path, ModelError, "model"), where=str(path))
+    """Read and validate a model file; raises ModelError naming the file, body and field. A file naming a `urdf`
+    has its bodies made from the URDF (codegen.urdf) and then the same checks."""
+    data = read_toml(path, ModelError, "model")
+    if "urdf" not in data:
+        return model_from_dict(data, where=str(path))
+    from codegen.urdf import model_data     # here: codegen.urdf builds on this module's schema
+    return model_from_dict(model_data(data, Path(path)), where=f"{path} (bodies made from {data['urdf']})")
 
 
 def model_from_dict(data: dict, where: str = "<model>") -> ModelSpec:
@@ -220,7 +256,8 @@ def model_from_dict(data: dict, where: str = "<model>") -> ModelSpec:
     for i, body in enumerate(spec.bodies):
         limits = (body.limits or spec.joint_limits) if i else None
         bodies.append(Body(body.name, body.mass, body.a or (0.0, 0.0, 0.0), body.b, body.inertia, body.axis,
-                           limits and JointLimits(limits.position, limits.rate, limits.acceleration)))
+                           limits and JointLimits(limits.position, limits.rate, limits.acceleration),
+                           body.fixed_rotation))
     return ModelSpec(name=spec.name, description=spec.description, bodies=tuple(bodies))
 
 

@@ -92,9 +92,12 @@ def random_state(rng: np.random.Generator, n: int, zero_momentum_mass_matrix=Non
 def chain_dict(spec: ModelSpec) -> dict:
     """A spec as the plain chain dict the independent references take."""
     bodies = spec.bodies
-    return {"mass": np.array([b.mass for b in bodies]), "a": np.array([b.a for b in bodies]),
-            "b": np.array([b.b if i < spec.n else (0.0, 0.0, 0.0) for i, b in enumerate(bodies)]),
-            "inertia": np.array([b.inertia for b in bodies]), "axis": np.array([b.axis for b in bodies[1:]])}
+    chain = {"mass": np.array([b.mass for b in bodies]), "a": np.array([b.a for b in bodies]),
+             "b": np.array([b.b if i < spec.n else (0.0, 0.0, 0.0) for i, b in enumerate(bodies)]),
+             "inertia": np.array([b.inertia for b in bodies]), "axis": np.array([b.axis for b in bodies[1:]])}
+    if any(b.rotation is not None for b in bodies):
+        chain["rotation"] = np.array([np.eye(3) if b.rotation is None else b.rotation for b in bodies[1:]])
+    return chain
 
 
 def spec_from_chain(chain: dict, name: str, limits=(1.0, 1.0, 1.0)) -> ModelSpec:

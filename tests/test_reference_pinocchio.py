@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from tests.reference.pinocchio_ref import (
-    PinocchioChain, numpy_kinematics, numpy_kinetic_energy, numpy_momentum, paper6dof_chain,
+    PinocchioChain, axis_rot, numpy_kinematics, numpy_kinetic_energy, numpy_momentum, paper6dof_chain,
 )
 
 N_STATES = 5  # random states per check
@@ -38,7 +38,16 @@ def three_joint_chain():
     }
 
 
-CHAINS = {"paper6dof": paper6dof_chain(), "three_joint": three_joint_chain()}
+def rotated_chain():
+    """three_joint_chain with fixed joint-frame rotations (R_fixed,i of three rpy offsets)."""
+    def rpy(roll, pitch, yaw):
+        return axis_rot([0, 0, 1], yaw) @ axis_rot([0, 1, 0], pitch) @ axis_rot([1, 0, 0], roll)
+
+    return {**three_joint_chain(), "rotation": np.array([rpy(0.3, -1.2, 0.5), rpy(1.5707963, 0.0, 0.0),
+                                                          rpy(-0.4, 0.2, 2.9)])}
+
+
+CHAINS = {"paper6dof": paper6dof_chain(), "three_joint": three_joint_chain(), "rotated": rotated_chain()}
 
 
 @pytest.fixture(params=sorted(CHAINS), scope="module")

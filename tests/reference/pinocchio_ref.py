@@ -12,7 +12,8 @@ with v_b, w_b in the inertial frame, [0; tau] = H dnu/dt + c, momentum about the
 
 A chain is a dict of numpy arrays: "mass" (n+1,), "a" (n+1,3) (row 0 unused), "b" (n+1,3)
 (row n unused), "inertia" (n+1,3,3) about the CoM in the body frame, "axis" (n,3) unit joint
-axes in frame i.
+axes in frame i and optionally "rotation" (n,3,3), joint i's fixed rotation R_fixed,i in frame i-1
+at theta = 0 (absent: identities), so that R_i = R_{i-1} R_fixed,i Rot(axis_i, theta_i).
 
 Mapping to Pinocchio: its free-flyer velocity is the body-frame twist of the base CoM,
 nu_pin = T nu with T = blkdiag(R0^T, R0^T, I_n), and its free-flyer acceleration is d(nu_pin)/dt
@@ -50,6 +51,11 @@ def paper6dof_chain():
     }
 
 
+def fixed_rotations(chain):
+    """R_fixed,i of every joint, (n,3,3): the chain's "rotation", else identities."""
+    return chain.get("rotation", np.broadcast_to(np.eye(3), (len(chain["axis"]), 3, 3)))
+
+
 def quat_to_rot(quat):
     """R0 from the scalar-first quaternion (eta, eps), formula of MODEL.md."""
     eta, eps = quat[0], np.asarray(quat[1:])
@@ -71,25 +77,37 @@ class PinocchioChain:
     """Pinocchio model of a chain dict; all methods take and return MODEL.md coordinates."""
 
     def __init__(self, chain):
-        self.n = len(chain["axis"])
         model = pin.Model()
         model.gravity = pin.Motion.Zero()
         parent = model.addJoint(0, pin.JointModelFreeFlyer(), pin.SE3.Identity(), "base")
         model.appendBodyToJoint(parent, pin.Inertia(chain["mass"][0], np.zeros(3),
                                                     chain["inertia"][0]), pin.SE3.Identity())
         offset = chain["b"][0]  # from the CoM of the parent body to the next joint
-        for i in range(1, self.n + 1):
+        for i in range(1, len(chain["axis"]) + 1):
             parent = model.addJoint(parent, pin.JointModelRevoluteUnaligned(chain["axis"][i - 1]),
-                                    pin.SE3(np.eye(3), offset), f"joint{i}")
+                                    pin.SE3(fixed_rotations(chain)[i - 1], offset), f"joint{i}")
             model.appendBodyToJoint(parent, pin.Inertia(chain["mass"][i], chain["a"][i],
                                                         chain["inertia"][i]), pin.SE3.Identity())
             offset = chain["a"][i] + chain["b"][i]
-        self.model = model
-        self.data = model.createData()
+        self.set_model(model)
+
+    @classmethod
+    def from_model(cls, model):
+        """A Pinocchio model whose root joint is a free flyer at the base CoM with the base's axes, followed by
+        revolute joints only (built elsewhere, e.g. from a URDF)."""
+        ref = cls.__new__(cls)
+        ref.set_model(model)
+        return ref
+
+    def set_model(self, model):
+        self.model, self.data, self.n = model, model.createData(), model.nv - 6
 
     def _q(self, qb, theta):
-        """Pinocchio configuration [r0, eps, eta, theta] (scalar-last quaternion)."""
-        return np.concatenate([qb[:3], qb[4:7], qb[3:4], theta])
+        """Pinocchio configuration [r0, eps, eta, theta] (scalar-last quaternion; an unbounded revolute joint, a
+        URDF `continuous` one, takes (cos, sin) of its angle)."""
+        joints = [np.array([angle]) if joint.nq == 1 else np.array([np.cos(angle), np.sin(angle)])
+                  for joint, angle in zip(self.model.joints[2:], theta)]
+        return np.concatenate([qb[:3], qb[4:7], qb[3:4], *joints])
 
     def _T(self, qb):
         """T(qb) with nu_pin = T nu (orthogonal)."""
@@ -154,7 +172,7 @@ def numpy_kinematics(chain, qb, theta, nu):
         k = chain["axis"][i - 1]
         lb = R[i - 1] @ chain["b"][i - 1]
         p, dp = r[i - 1] + lb, dr[i - 1] + np.cross(w[i - 1], lb)
-        R[i] = R[i - 1] @ axis_rot(k, theta[i - 1])
+        R[i] = R[i - 1] @ fixed_rotations(chain)[i - 1] @ axis_rot(k, theta[i - 1])
         w[i] = w[i - 1] + R[i] @ k * nu[5 + i]
         la = R[i] @ chain["a"][i]
         r[i], dr[i] = p + la, dp + np.cross(w[i], la)
@@ -181,3 +199,4 @@ def numpy_momentum(chain, qb, theta, nu):
     p = chain["mass"][:, None] * kin["dr"]
     return p.sum(axis=0), (np.einsum("kij,kj->i", I, kin["w"])
                            + np.cross(kin["r"], p).sum(axis=0))
+
