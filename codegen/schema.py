@@ -91,28 +91,34 @@ def read_toml(path: str | Path, error: type[Exception], kind: str) -> dict:
     """A TOML file as plain data; `error` names the file when it is missing, a directory, too large, binary,
     not UTF-8 or not TOML (never a traceback)."""
     path = Path(path)
+    text = read_text(path, error, kind, "TOML")
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise error(f"{path}: not valid TOML: {err}") from None
+
+
+def read_text(path: Path, error: type[Exception], kind: str, syntax: str, max_bytes: int = MAX_FILE_BYTES) -> str:
+    """A text file's contents; `error` names the file when it is missing, a directory, larger than max_bytes,
+    binary or not UTF-8 (`kind`: what the file is, `syntax`: its language, for the messages)."""
     try:
         with path.open("rb") as stream:
-            raw = stream.read(MAX_FILE_BYTES + 1)
+            raw = stream.read(max_bytes + 1)
     except FileNotFoundError:
         raise error(f"{path}: no such {kind} file") from None
     except IsADirectoryError:
         raise error(f"{path}: is a directory, not a {kind} file") from None
     except OSError as err:
         raise error(f"{path}: cannot read the {kind} file: {err.strerror or err}") from None
-    if len(raw) > MAX_FILE_BYTES:
-        raise error(f"{path}: larger than {MAX_FILE_BYTES} bytes: not a {kind} file")
+    if len(raw) > max_bytes:
+        raise error(f"{path}: larger than {max_bytes} bytes: not a {kind} file")
     if b"\0" in raw:
-        raise error(f"{path}: a binary file (NUL byte at offset {raw.index(0)}), not a {kind} file (TOML text)")
+        raise error(f"{path}: a binary file (NUL byte at offset {raw.index(0)}), not a {kind} file ({syntax} text)")
     try:
-        text = raw.decode("utf-8")
+        return raw.decode("utf-8")
     except UnicodeDecodeError as err:
         raise error(f"{path}: not UTF-8 text (byte 0x{raw[err.start]:02x} at offset {err.start}); a {kind} file "
-                    "is TOML, which is UTF-8") from None
-    try:
-        return tomllib.loads(text)
-    except tomllib.TOMLDecodeError as err:
-        raise error(f"{path}: not valid TOML: {err}") from None
+                    f"is {syntax} in UTF-8") from None
 
 
 def validate(cls, data, error: type[Exception], where: str):
@@ -250,6 +256,10 @@ def reference(cls) -> list[tuple[str, str, str, str, str, str]]:
             key_name = f"{path}{name}"
             element = _resolve(schema, spec.get("items") or (spec.get("prefixItems") or [{}])[0]) \
                 if spec.get("type") == "array" else {}
+            entry = spec.get("additionalProperties")
+            if isinstance(entry, dict):          # a table of tables by name: [joints.<name>]
+                walk(_resolve(schema, entry), f"{key_name}.<name>.")
+                continue
             if spec.get("type") == "object" or element.get("type") == "object":
                 walk(spec if spec.get("type") == "object" else element,
                      f"{key_name}." if spec.get("type") == "object" else f"{key_name}[].")

@@ -2,7 +2,8 @@
 of tests/test_inputs.py (one list, so that the table cannot drift from what the loaders do).
 
 A model case edits codegen/models/paper6dof.toml's data (`{"bodies[3].mass": 0.0}`; DELETE drops a key) or
-gives a whole file (text or bytes); a scenario case is a scenario file's text (or bytes). `field` is the key
+gives a whole file (text or bytes); a scenario case is a scenario file's text (or bytes); a URDF case is the text
+(or bytes) of the URDF that a model file naming it (URDF_MODEL, or the case's own `model` text) imports. `field` is the key
 the message must name after the file ("" when the file itself is wrong).
 """
 
@@ -32,6 +33,8 @@ class Case:
     kind: str                 # "model" or "scenario"
     given: dict | str | bytes  # model data edits, or the file's text or bytes (or DIRECTORY, MISSING)
     field: str                # the key named after the file ("" for the file itself)
+    file: str = ""            # the file the message names, when not the one given (a URDF case's model file)
+    model: str = ""           # a URDF case's model file (default URDF_MODEL)
 
 
 def _links(**values) -> dict:
@@ -40,7 +43,37 @@ def _links(**values) -> dict:
 
 
 _LINK6_INERTIA = [[13.98, -0.69, 0.13], [-0.69, 16.78, 0.51], [0.13, 0.51, 14.05]]
-M, S = "model", "scenario"
+M, S, U = "model", "scenario", "urdf"
+URDF_FILE, URDF_MODEL_FILE = "arm.urdf", "urdf_model.toml"
+URDF_MODEL = f"""name = "urdf_case"
+urdf = "{URDF_FILE}"
+tip = "hand"
+joint_limits = {{ acceleration = 2.0 }}
+[base]
+mass = 100.0
+inertia = [[10.0, 0.0, 0.0], [0.0, 12.0, 0.0], [0.0, 0.0, 14.0]]
+[target]
+mass = 5.0
+com = [0.0, 0.0, 0.1]
+inertia = [[0.05, 0.0, 0.0], [0.0, 0.06, 0.0], [0.0, 0.0, 0.04]]
+"""
+_LINK = '<link name="{}"><inertial><mass value="2.0"/><inertia ixx="0.01" iyy="0.01" izz="0.01"/></inertial></link>'
+_REVOLUTE = ('<joint name="{}" type="revolute"><parent link="{}"/><child link="{}"/><origin xyz="0 0 0.2"/>'
+             '<axis xyz="0 0 1"/><limit lower="-2" upper="2" velocity="1"/></joint>')
+
+
+def _urdf(*changes) -> str:
+    """A valid two-joint URDF (base_link -j1- upper -j2- hand) with each (old, new) of `changes` applied."""
+    text = "\n".join(['<?xml version="1.0"?>', '<robot name="arm">', *(_LINK.format(n) for n in
+                      ("base_link", "upper", "hand")), _REVOLUTE.format("j1", "base_link", "upper"),
+                      _REVOLUTE.format("j2", "upper", "hand"), "</robot>"])
+    for old, new in changes:
+        text = text.replace(old, new, 1)
+    return text
+
+
+_J2 = '<joint name="j2" type="revolute">'
+_UPPER = _LINK.format("upper")
 CASES = [
     # the model file: masses
     Case("zero mass", M, {"bodies[3].mass": 0.0}, "bodies[3] (link3).mass"),
@@ -239,6 +272,29 @@ CASES = [
     Case("not UTF-8 (Latin-1 text)", S, "# caf\xe9\ndt = 0.01\n".encode("latin-1"), ""),
     Case("not TOML", S, "duration = [\n", ""),
     Case("2 MB file", S, "# padding\n" * 200_000, ""),
+    # a model file naming a URDF: the URDF file, its chain, the limits
+    Case("no such URDF file", U, MISSING, ""),
+    Case("a binary URDF file (gzip)", U, b"\x1f\x8b\x08\x00\x00\x00\x00\x00\x00\x03", ""),
+    Case("URDF not XML", U, '<robot name="arm"><link name="a">', ""),
+    Case("URDF of another format (SDF)", U, '<sdf version="1.6"><model name="arm"/></sdf>', ""),
+    Case("tip not a link of the URDF", U, _urdf(), "tip", file=URDF_MODEL_FILE,
+         model=URDF_MODEL.replace('tip = "hand"', 'tip = "gripper"')),
+    Case("prismatic joint on the chain", U, _urdf((_J2, '<joint name="j2" type="prismatic">')), "joint 'j2'"),
+    Case("mimic joint on the chain", U, _urdf(("</joint>\n</robot>", '<mimic joint="j1"/></joint>\n</robot>')),
+         "joint 'j2'"),
+    Case("a xacro expression, not a number", U, _urdf(('<origin xyz="0 0 0.2"/>', '<origin xyz="0 0 ${l}"/>')),
+         "joint 'j1'"),
+    Case("zero joint axis", U, _urdf(('<axis xyz="0 0 1"/>', '<axis xyz="0 0 0"/>')), "joint 'j1'"),
+    Case("joint range without theta = 0 (as the Panda's joint 4)", U,
+         _urdf(('lower="-2" upper="2"', 'lower="-3.07" upper="-0.07"')), "joint 'j1'"),
+    Case("no acceleration limit (a URDF has none)", U, _urdf(), "joint 'j1'", model=URDF_MODEL.replace(
+        "joint_limits = { acceleration = 2.0 }\n", "")),
+    Case("a joint override naming no joint of the chain", U, _urdf(), "joints.elbow", file=URDF_MODEL_FILE,
+         model=URDF_MODEL + "[joints.elbow]\nposition = 1.0\n"),
+    Case("a joint's child link not defined", U, _urdf((_UPPER, "")), "joint 'j1'"),
+    Case("two root links", U, _urdf(("</robot>", _LINK.format("spare") + "</robot>")), ""),
+    Case("a massless moving link (no <inertial>)", U, _urdf((_UPPER, '<link name="upper"/>')),
+         "bodies[1] (upper).mass", file=f"{URDF_MODEL_FILE} (bodies made from {URDF_FILE})"),
 ]
 
 
@@ -257,6 +313,8 @@ def run(case: Case, folder: Path) -> tuple[str, str]:
 
 def file_name(case: Case) -> str:
     """The file a case's message must name."""
+    if case.kind == U:
+        return case.file or URDF_FILE
     return MODEL_FILE if isinstance(case.given, dict) else f"{case.kind}.toml"
 
 
@@ -264,12 +322,16 @@ def _load(case: Case, folder: Path) -> None:
     if isinstance(case.given, dict):
         model_from_dict(edited(tomllib.loads((MODELS_DIR / MODEL_FILE).read_text()), case.given), where=MODEL_FILE)
         return
-    path = folder / file_name(case)
+    if case.kind == U:
+        (folder / URDF_MODEL_FILE).write_text(case.model or URDF_MODEL)
+    path = folder / (URDF_FILE if case.kind == U else file_name(case))
     if case.given == DIRECTORY:
         path.mkdir()
     elif case.given != MISSING:
         path.write_bytes(case.given if isinstance(case.given, bytes) else case.given.encode())
-    (load_model if case.kind == M else load_scenario)(path)
+    if case.kind == U:
+        path = folder / URDF_MODEL_FILE
+    (load_scenario if case.kind == S else load_model)(path)
 
 
 def edited(data: dict, edits: dict) -> dict:

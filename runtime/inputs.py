@@ -14,7 +14,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from codegen import spec
+from codegen import spec, urdf
 from codegen.schema import MAX_FILE_BYTES, reference
 from runtime import campaign, scenario
 from runtime.input_cases import CASES, DELETE, Case, file_name, run
@@ -82,6 +82,10 @@ def key_table(rows) -> list[str]:
 def keys_section() -> list[str]:
     out = ["## Model file (`codegen/models/*.toml`)", spec.ModelFile.__doc__.strip(), ""]
     out += key_table(reference(spec.ModelFile)) + [""]
+    out += ["### Model file naming a URDF (instead of `[[bodies]]`)", " ".join(urdf.UrdfModelFile.__doc__.split()) +
+            " The rules of the import are in [conventions.md](conventions.md#urdf-arms); the bodies it makes are "
+            "checked as above.", ""]
+    out += key_table(reference(urdf.UrdfModelFile)) + [""]
     out += ["## Scenario file (`scenarios/*.toml`)", ""]
     rows = reference(scenario.Scenario)
     sections = [f.name for f in dataclasses.fields(scenario.Scenario)
@@ -102,7 +106,8 @@ def keys_section() -> list[str]:
 def cases_section() -> list[str]:
     out = [f"## Every bad input tried ({len(CASES)} cases)",
            "What the loaders print for each (`refused`: the error; `warned`: the warning, the file still loads). "
-           "A model case edits `codegen/models/paper6dof.toml`'s data; a scenario case is the whole file.", "",
+           "A model case edits `codegen/models/paper6dof.toml`'s data; a scenario case is the whole file; a URDF case is "
+           "the URDF (a two-joint arm, with the change said) that a model file naming it imports.", "",
            "| # | file | what | input | outcome | message |", "|---|---|---|---|---|---|"]
     with tempfile.TemporaryDirectory() as folder:
         for i, case in enumerate(CASES, 1):

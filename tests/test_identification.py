@@ -62,13 +62,15 @@ def simulate(model, qb, theta, nu, torque):
     return np.array(states), np.array(accels)
 
 
-def free_motion(model, P=np.zeros(3)):
-    """A torque-driven free motion from a random state whose total linear momentum is P."""
+def free_motion(model, P=np.zeros(3), torque=5.0, speed=1.0):
+    """A torque-driven free motion from a random state whose total linear momentum is P (joint torques of
+    amplitudes drawn with scale `torque`, N m; the random state's velocities times `speed`)."""
     rng = np.random.default_rng(7)
     at_rest = lambda q, t: model.dynamics(q, t, np.zeros(6 + model.n), model.h_true).H
     qb, theta, nu = random_state(rng, model.n, at_rest)
+    nu *= speed
     nu[0:3] += P / at_rest(qb, theta)[0, 0]
-    amplitude, omega = rng.normal(scale=5.0, size=model.n), rng.uniform(2.0, 8.0, size=model.n)
+    amplitude, omega = rng.normal(scale=torque, size=model.n), rng.uniform(2.0, 8.0, size=model.n)
     states, accels = simulate(model, qb, theta, nu, lambda t: amplitude * np.sin(omega * t))
     return model, states, accels
 

@@ -200,3 +200,33 @@ def numpy_momentum(chain, qb, theta, nu):
     return p.sum(axis=0), (np.einsum("kij,kj->i", I, kin["w"])
                            + np.cross(kin["r"], p).sum(axis=0))
 
+
+def urdf_model(path, tip, base, target):
+    """The free-floating Pinocchio model of a URDF arm mounted on a spacecraft, in our coordinates.
+
+    Pinocchio reads the URDF (its own parser) with a free-flyer root; every joint off the chain from the root to
+    `tip` is locked at its neutral position (buildReducedModel merges those bodies); the target (mass, com and
+    inertia in the tip frame) is appended to the tip frame's joint and the spacecraft (mass, inertia about its CoM;
+    the URDF root's pose `mount` = (xyz, rpy) in its frame) to the free flyer. Then the free flyer's frame is moved
+    to the composite CoM with the spacecraft's axes: the PinocchioChain coordinate map holds as it does for a chain.
+    """
+    model = pin.buildModelFromUrdf(str(path), pin.JointModelFreeFlyer())
+    model.gravity = pin.Motion.Zero()
+    tip_frame = model.frames[model.getFrameId(tip)]
+    chain, joint = set(), tip_frame.parentJoint
+    while joint > 0:
+        chain.add(joint)
+        joint = model.parents[joint]
+    locked = [j for j in range(2, model.njoints) if j not in chain]
+    model = pin.buildReducedModel(model, locked, pin.neutral(model))
+    tip_frame = model.frames[model.getFrameId(tip)]
+    model.appendBodyToJoint(tip_frame.parentJoint, pin.Inertia(target["mass"], np.array(target["com"]),
+                                                               np.array(target["inertia"])), tip_frame.placement)
+    mount = pin.SE3(pin.rpy.rpyToMatrix(*base["mount"]["rpy"]), np.array(base["mount"]["xyz"]))
+    model.appendBodyToJoint(1, pin.Inertia(base["mass"], np.zeros(3), np.array(base["inertia"])), mount.inverse())
+    new_frame = pin.SE3(mount.rotation.T, model.inertias[1].lever)     # in the root link's frame
+    model.inertias[1] = model.inertias[1].se3Action(new_frame.inverse())
+    for j in range(2, model.njoints):
+        if model.parents[j] == 1:
+            model.jointPlacements[j] = new_frame.inverse() * model.jointPlacements[j]
+    return model

@@ -1,0 +1,197 @@
+"""URDF arms on a spacecraft base (codegen/urdf.py) and fixed joint-frame rotations (`rpy`/`rotation`), against
+Pinocchio built from the same URDF by its own parser (tests/reference/pinocchio_ref.py: urdf_model).
+
+Models: tests/models/arm7_sat.toml (a 7-joint test arm with rpy offsets, fixed joints on and off the chain,
+unaligned and default axes, a continuous joint, massless links, inertial origins with rpy, a hand beyond the tip
+with prismatic and mimic fingers) and public arms of the `example-robot-data` package (a test extra: skipped,
+saying so, when it is not installed). The generated functions are evaluated by CasADi (no C build): H, c, the
+momentum and forward dynamics to 1e-10 against Pinocchio, and along a free motion the identification identities
+of tests/test_identification.py.
+"""
+
+from __future__ import annotations
+
+import importlib.metadata
+import tomllib
+from collections import namedtuple
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from codegen.spec import load_model, model_from_dict
+from conftest import TESTS, chain_dict, random_state, symbolic_model
+from test_identification import free_motion, split, test_momentum_conserved as momentum_conserved
+from tests.reference.pinocchio_ref import PinocchioChain, urdf_model
+
+TOL = 1e-10            # relative to the largest entry of Pinocchio's value (and at least 1)
+ARM7 = TESTS / "models" / "arm7_sat.toml"
+SPACECRAFT = {"mass": 500.0, "inertia": [[40.0, 0.5, -0.3], [0.5, 36.0, 0.4], [-0.3, 0.4, 44.0]],
+              "mount": {"xyz": [0.3, -0.05, 0.7], "rpy": [0.2, -0.1, 0.6]}}
+TARGET = {"mass": 30.0, "com": [0.01, 0.02, 0.2], "inertia": [[1.1, 0.04, -0.02], [0.04, 1.3, 0.03],
+                                                              [-0.02, 0.03, 0.8]]}
+# example-robot-data arms: (URDF inside the package, tip link, joint overrides). The Panda's joint 4 range
+# [-3.07, -0.07] and joint 6 range [-0.02, 3.75] do not hold theta = 0 inside: our limits are symmetric about it.
+PUBLIC = {"ur5": ("ur_description/urdf/ur5_robot.urdf", "tool0", {}),
+          "panda": ("panda_description/urdf/panda.urdf", "panda_hand",
+                    {"panda_joint4": {"position": 1.5}, "panda_joint6": {"position": 1.5}})}
+
+
+def robot_urdf(relative: str) -> Path:
+    """A URDF of the example-robot-data package; skips when the package (a test extra) is absent."""
+    try:
+        files = importlib.metadata.distribution("example-robot-data").files or []
+    except importlib.metadata.PackageNotFoundError:
+        pytest.skip("example-robot-data is not installed (pip install -e '.[test]' installs it): no public arms")
+    return Path(next(f for f in files if str(f).endswith(relative)).locate())
+
+
+def public_model(name: str, folder: Path):
+    """A model file for a public arm on SPACECRAFT holding TARGET, written into `folder`, and its Pinocchio twin."""
+    relative, tip, joints = PUBLIC[name]
+    urdf = robot_urdf(relative)
+    lines = [f'name = "{name}_sat"', f'urdf = "{urdf}"', f'tip = "{tip}"', "[joint_limits]", "acceleration = 2.0",
+             "[base]", f"mass = {SPACECRAFT['mass']}", f"inertia = {SPACECRAFT['inertia']}",
+             f"mount = {{ xyz = {SPACECRAFT['mount']['xyz']}, rpy = {SPACECRAFT['mount']['rpy']} }}", "[target]",
+             *(f"{k} = {v}" for k, v in TARGET.items())]
+    lines += [f"[joints.{joint}]\n" + "\n".join(f"{k} = {v}" for k, v in values.items())
+              for joint, values in joints.items()]
+    path = folder / f"{name}_sat.toml"
+    path.write_text("\n".join(lines) + "\n")
+    return load_model(path), urdf_model(urdf, tip, SPACECRAFT, TARGET)
+
+
+def arm7_model():
+    data = tomllib.loads(ARM7.read_text())
+    return load_model(ARM7), urdf_model(ARM7.parent / data["urdf"], data["tip"], data["base"], data["target"])
+
+
+@pytest.fixture(scope="module", params=["arm7", "ur5", "panda"])
+def robot(request, tmp_path_factory):
+    """(name, spec, Pinocchio twin) of each arm."""
+    if request.param == "arm7":
+        return ("arm7", *arm7_model())
+    return (request.param, *public_model(request.param, tmp_path_factory.mktemp(request.param)))
+
+
+class SymbolicRuntime:
+    """The generated functions of a spec evaluated by CasADi, called as runtime.model.Model's checked calls are
+    (vectors 1-D, results named by the outputs): the identification tests run on it without a C build."""
+
+    def __init__(self, spec):
+        self.spec, self.n, self.h_true = spec, spec.n, spec.h_true
+        self._symbolic = symbolic_model(spec)
+
+    def __getattr__(self, name: str):
+        if name.startswith("_"):
+            raise AttributeError(name)
+        fn = self._symbolic.function(name)
+        result = namedtuple(name, fn.name_out())
+
+        def call(*args):
+            outputs = [np.array(out) for out in fn(*args)] if fn.n_out() > 1 else [np.array(fn(*args))]
+            return result(*(out.ravel() if out.shape[1] == 1 else out for out in outputs))
+        return call
+
+
+def error(ours, theirs) -> float:
+    """max |ours - theirs| / max(1, max |theirs|)."""
+    return float(np.abs(np.asarray(ours) - theirs).max() / max(1.0, np.abs(theirs).max()))
+
+
+def test_dynamics_and_momentum_match_pinocchio_from_the_urdf(robot):
+    """H, c, P, L and forward dynamics of the imported model against Pinocchio's reading of the same URDF."""
+    name, spec, pin_model = robot
+    ours, ref = SymbolicRuntime(spec), PinocchioChain.from_model(pin_model)
+    assert ref.n == spec.n
+    rng = np.random.default_rng(11)
+    worst = 0.0
+    for _ in range(5):
+        qb, theta, nu = random_state(rng, spec.n)
+        tau = rng.normal(scale=3.0, size=spec.n)
+        H, c = ours.dynamics(qb, theta, nu, spec.h_true)
+        P, L = ours.momentum(qb, theta, nu, spec.h_true)
+        (dnu,) = ours.forward_dynamics(qb, theta, nu, tau, spec.h_true)
+        P_ref, L_ref = ref.momentum(qb, theta, nu)
+        errors = [error(H, ref.mass_matrix(qb, theta)), error(c, ref.bias(qb, theta, nu)), error(P, P_ref),
+                  error(L, L_ref), error(dnu, ref.forward_dynamics(qb, theta, nu, tau))]
+        assert max(errors) <= TOL, f"{name}: H, c, P, L, dnu errors {errors}"
+        worst = max(worst, *errors)
+    print(f"{name}: max error against Pinocchio {worst:.2e}")
+
+
+def test_fixed_rotations_match_pinocchio_from_the_spec(robot):
+    """The spec's bodies (with their `rotation`s) as a chain dict, built into Pinocchio joint by joint: the format
+    itself against an oracle that never saw the URDF."""
+    _, spec, pin_model = robot
+    ours, ref = SymbolicRuntime(spec), PinocchioChain(chain_dict(spec))
+    rng = np.random.default_rng(12)
+    for _ in range(3):
+        qb, theta, nu = random_state(rng, spec.n)
+        H, c = ours.dynamics(qb, theta, nu, spec.h_true)
+        assert error(H, ref.mass_matrix(qb, theta)) <= TOL
+        assert error(c, ref.bias(qb, theta, nu)) <= TOL
+
+
+# An identity's residual, relative to the size of its terms (|Phi| |h*| + |y|, |Psi| |h*| + |z|). Psi's entries are
+# themselves sums that cancel (the known bodies' momentum rate, of a 500 kg base, against the last body's), so its
+# round-off is larger: measured 2.5e-12 (arm7), 5.7e-13 (panda), 8.4e-15 (ur5); Phi's at most 7.1e-14.
+PHI_ROUNDOFF, PSI_ROUNDOFF = 1e-13, 1e-11
+LSQ_TOL = 1e-8          # h* by least squares over the stacked Psi, relative
+
+
+@pytest.fixture(scope="module")
+def motion(robot):
+    """A gentle free motion (torques of 0.05 N m, 0.3 times the random state's rates): the wrists of these arms
+    are light, and the paper's 5 N m would spin them up so fast that RK4 at 1 ms drifts P above round-off."""
+    return free_motion(SymbolicRuntime(robot[1]), torque=0.05, speed=0.3)
+
+
+def test_identification_identities_along_a_free_motion(motion):
+    """P = 0 and L constant along the motion (tests/test_identification.py's check); at every step
+    Phi h* - y = [0; L] and z = Psi h* to round-off of their terms; h* back from least squares over Psi."""
+    model, states, accels = motion
+    momentum_conserved(motion)
+    h = model.h_true
+    _, L0 = model.momentum(*split(model, states[0]), h)
+    constant = np.concatenate([np.zeros(3), L0])
+    worst, rows, rhs = [0.0, 0.0], [], []
+    for x, dnu in zip(states, accels):
+        y, Phi = model.momentum_regressor(*split(model, x))
+        z, Psi = model.regressor(*split(model, x), dnu)
+        worst[0] = max(worst[0], np.abs(Phi @ h - y - constant).max() / (np.abs(Phi) @ np.abs(h) + np.abs(y)).max())
+        worst[1] = max(worst[1], np.abs(Psi @ h - z).max() / (np.abs(Psi) @ np.abs(h) + np.abs(z)).max())
+        rows.append(Psi)
+        rhs.append(z)
+    assert worst[0] <= PHI_ROUNDOFF and worst[1] <= PSI_ROUNDOFF, f"Phi h* - y - [0; L], Psi h* - z: {worst}"
+    h_ls = np.linalg.lstsq(np.concatenate(rows[::10]), np.concatenate(rhs[::10]), rcond=None)[0]
+    assert np.abs(h_ls - h).max() <= LSQ_TOL * np.abs(h).max()
+    print(f"{model.spec.name}: identities {worst[0]:.1e}, {worst[1]:.1e} of their terms; h* by least squares "
+          f"{np.abs(h_ls - h).max() / np.abs(h).max():.1e}")
+
+
+def test_arm7_import():
+    """The rules, on the test arm: the composite base, massless and merged links, the last body with the target."""
+    spec = load_model(ARM7)
+    names = [b.name for b in spec.bodies]
+    assert names == ["base", "shoulder", "upper_arm", "forearm", "wrist1", "wrist2", "wrist3", "tool_plate"]
+    masses = [b.mass for b in spec.bodies]
+    # base: spacecraft + arm_base + mount_plate (camera_frame: no <inertial>); forearm + its cover; wrist2 + its
+    # housing; tool_plate + flange (massless) + gripper + both fingers + tcp (massless) + the target
+    np.testing.assert_allclose(masses, [505.5, 3.5, 4.0, 2.9, 1.8, 1.8, 0.9, 0.5 + 0.8 + 0.2 + 30.0], rtol=1e-15)
+    assert spec.unknown.name == "tool_plate" and spec.h_true[0] == 1 / 31.5
+    np.testing.assert_allclose(spec.bodies[3].axis, [0.0, 0.6, 0.8], rtol=0, atol=1e-16)   # "0 3 4" normalised
+    assert spec.bodies[5].axis == (1.0, 0.0, 0.0)                                           # no <axis>: x
+    limits = [(b.limits.position, b.limits.rate, b.limits.acceleration) for b in spec.bodies[1:]]
+    assert limits[1] == (2.0, 1.5, 2.0)      # [-2.0, 2.2]: the symmetric part
+    assert limits[2] == (3.0, 2.0, 2.0)      # continuous, overridden by [joints.joint3]
+
+
+def test_a_model_without_rotations_keeps_its_hash(paper_spec):
+    """rpy = [0, 0, 0] given explicitly is the aligned frame: the same bodies, the same hash, no `rotation`."""
+    data = tomllib.loads((Path(__file__).parents[1] / "codegen" / "models" / "paper6dof.toml").read_text())
+    for body in data["bodies"][1:]:
+        body["rpy"] = [0.0, 0.0, 0.0]
+    spec = model_from_dict(data)
+    assert spec.model_hash == paper_spec.model_hash
+    assert all(b.rotation is None for b in spec.bodies)
