@@ -17,10 +17,10 @@ URDF rules: an origin is `xyz` and `rpy` with R = Rz(yaw) Ry(pitch) Rx(roll); an
 default (1, 0, 0), normalised; an inertial origin places the CoM and rotates the inertia (I_link = R I R^T); a
 link without <inertial> has no mass; numbers are literal (no xacro). Visuals, collisions, meshes, transmissions
 and every other element are ignored. Position limits are symmetric about theta = 0: a revolute joint's
-min(-lower, upper), at most FULL_TURN (2 pi, the largest the format takes), a continuous
-joint's FULL_TURN; rates are the URDF's `velocity` (effort is not
-used: the toolchain has no torque limit); the model file's `[joint_limits]` fills what the URDF lacks
-(acceleration always) and `[joints.<name>]` overrides a joint.
+min(-lower, upper), at most FULL_TURN (2 pi, the largest the format takes); rates are the URDF's `velocity`
+(effort is not used: the toolchain has no torque limit); the model file's `[joint_limits]` fills what the URDF
+lacks (acceleration always; a continuous joint's position, else FULL_TURN) and `[joints.<name>]` overrides a
+joint.
 
 The XML is read with the standard library's `xml.etree.ElementTree`: a URDF's kinematic and inertial subset is a
 few elements, and a parser package would add dependencies (yourdfpy: lxml and trimesh; urdf-parser-py: lxml and
@@ -238,24 +238,23 @@ def _segment(urdf: Urdf, link: str, stops: set[str]) -> tuple[MassProperties, di
 
 
 def _limits(joint: Joint, spec: UrdfModelFile, path: Path) -> dict:
-    """position, rate, acceleration of a moving joint: [joints.<name>], else the URDF, else [joint_limits]."""
+    """position, rate, acceleration of a moving joint: [joints.<name>], else the URDF, else [joint_limits], else
+    (a continuous joint's position) FULL_TURN."""
     own = spec.joints.get(joint.name, LimitsOverride())
-    from_urdf = {"position": _position(joint, path) if own.position is None else None, "rate": joint.velocity or None}
+    revolute = joint.kind == "revolute" and own.position is None
+    sources = (vars(own), {"position": _position(joint, path) if revolute else None, "rate": joint.velocity or None},
+               vars(spec.joint_limits), {"position": FULL_TURN if joint.kind == "continuous" else None})
     out = {}
     for name in ("position", "rate", "acceleration"):
-        value = next((v for v in (getattr(own, name), from_urdf.get(name), getattr(spec.joint_limits, name))
-                      if v is not None), None)
-        if value is None:
+        out[name] = next((source[name] for source in sources if source.get(name) is not None), None)
+        if out[name] is None:
             raise ModelError(f"{path}: joint {joint.name!r}: no {name} limit (give joint_limits.{name} or "
                              f"joints.{joint.name}.{name} in the model file)")
-        out[name] = value
     return out
 
 
 def _position(joint: Joint, path: Path) -> float:
-    """The symmetric position limit of a joint's URDF range."""
-    if joint.kind == "continuous":
-        return FULL_TURN
+    """The symmetric position limit of a revolute joint's URDF range."""
     if joint.lower is None or joint.upper is None or not joint.lower < 0.0 < joint.upper:
         raise ModelError(f"{path}: joint {joint.name!r}: its range [{joint.lower}, {joint.upper}] rad does not "
                          "contain theta = 0 inside, and the limits are symmetric about it; give "

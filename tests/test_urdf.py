@@ -11,6 +11,7 @@ of tests/test_identification.py.
 
 from __future__ import annotations
 
+import argparse
 import importlib.metadata
 import tomllib
 from collections import namedtuple
@@ -19,9 +20,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from codegen import command, emit
 from codegen.spec import load_model, model_from_dict
+from codegen.urdf import model_data
 from conftest import TESTS, chain_dict, random_state, symbolic_model
 from test_identification import free_motion, split, test_momentum_conserved as momentum_conserved
+from spacecl.errors import StaleGeneratedError
+from spacecl.paths import MODELS_DIR
 from tests.reference.pinocchio_ref import PinocchioChain, urdf_model
 
 TOL = 1e-10            # relative to the largest entry of Pinocchio's value (and at least 1)
@@ -185,13 +190,31 @@ def test_arm7_import():
     limits = [(b.limits.position, b.limits.rate, b.limits.acceleration) for b in spec.bodies[1:]]
     assert limits[1] == (2.0, 1.5, 2.0)      # [-2.0, 2.2]: the symmetric part
     assert limits[2] == (3.0, 2.0, 2.0)      # continuous, overridden by [joints.joint3]
+    data = tomllib.loads(ARM7.read_text())
+    del data["joints"]
+    assert model_data(data, ARM7)["bodies"][3]["limits"]["position"] == 2 * np.pi     # continuous: a full turn
+    data["joint_limits"]["position"] = 1.0                                              # ... or [joint_limits]'s
+    assert [b["limits"]["position"] for b in model_data(data, ARM7)["bodies"][1:]] == [2.9, 2.0, 1.0, 2.5, 2.5,
+                                                                                      2.5, 2.9]
 
 
 def test_a_model_without_rotations_keeps_its_hash(paper_spec):
     """rpy = [0, 0, 0] given explicitly is the aligned frame: the same bodies, the same hash, no `rotation`."""
-    data = tomllib.loads((Path(__file__).parents[1] / "codegen" / "models" / "paper6dof.toml").read_text())
+    data = tomllib.loads((MODELS_DIR / "paper6dof.toml").read_text())
     for body in data["bodies"][1:]:
         body["rpy"] = [0.0, 0.0, 0.0]
     spec = model_from_dict(data)
     assert spec.model_hash == paper_spec.model_hash
     assert all(b.rotation is None for b in spec.bodies)
+
+
+def test_codegen_check_covers_a_urdf_model_outside_codegen_models(tmp_path, capsys):
+    """`spacecl codegen --check` (no files) checks every generated folder, a URDF model's from its model file."""
+    for path in (MODELS_DIR / "paper6dof.toml", ARM7):
+        emit.write(load_model(path), emit.source_label(path), tmp_path)
+    args = argparse.Namespace(models=[], out=tmp_path, check=True)
+    assert command.run(args) == 0
+    assert "arm7_sat: " in capsys.readouterr().out
+    (tmp_path / "arm7_sat" / "arm7_sat.h").write_text("/* edited */\n")
+    with pytest.raises(StaleGeneratedError, match=r"arm7_sat\.h: stale"):
+        command.run(args)
