@@ -27,6 +27,7 @@ typical use:
                                (--solvers generated clarabel: the QP by both solvers)
   spacecl noise-study --out out/noise                            identification per sensor level (long)
   spacecl campaign campaigns/pinv_vs_qp.toml --out out/campaign  Monte Carlo over drawn targets (resumable)
+  spacecl keys                 every key of the input files: type, unit, range, default
 """
 
 
@@ -172,7 +173,19 @@ def _parser() -> argparse.ArgumentParser:
                       help="seconds per run instead of the file's (a quick look)")
     camp.add_argument("--quiet", action="store_true", help="no progress bar")
     camp.set_defaults(run=_campaign)
+
+    keys = sub.add_parser("keys", help="print every key of the model, scenario and campaign files",
+                          description="Print the key reference of docs/inputs.md (every key of the model file, of a "
+                                      "model file naming a URDF, of the scenario and campaign files: type, unit, "
+                                      "range, default, meaning), made from the schemas in the code.")
+    keys.set_defaults(run=_keys)
     return parser
+
+
+def _keys(args) -> int:
+    from runtime.inputs import keys_section
+    print("\n".join(keys_section()))
+    return 0
 
 
 def _build(args) -> int:

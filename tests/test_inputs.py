@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 
-from runtime import inputs
+from runtime import cli, inputs
 from runtime.input_cases import CASES, file_name, run
 
 
@@ -19,3 +19,11 @@ def test_bad_input_is_refused_or_warned_naming_file_and_key(case, tmp_path):
 
 def test_docs_inputs_md_is_current(capsys):
     assert inputs.main(["--check"]) == 0, capsys.readouterr().err
+
+
+def test_spacecl_keys_prints_the_key_reference(capsys):
+    assert cli.main(["keys"]) == 0
+    printed = capsys.readouterr().out
+    assert printed == "\n".join(inputs.keys_section()) + "\n"
+    for key in ("`bodies[].rpy`", "`tip`", "`joints.<name>.position`", "### `[estimator]`", "`runs`"):
+        assert key in printed
