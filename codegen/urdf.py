@@ -302,7 +302,29 @@ def read_urdf(path: Path) -> Urdf:
     joints = tuple(_joint(element, links, path) for element in robot.findall("joint"))
     if not links:
         raise ModelError(f"{path}: no <link>: not a URDF robot")
+    _check_tree(joints, path)
     return Urdf(path, links, joints)
+
+
+def _check_tree(joints: tuple[Joint, ...], path: Path) -> None:
+    """Unique joint names, one parent joint per link and no loop (walking up from any link ends)."""
+    parents, names = {}, set()
+    for joint in joints:
+        if joint.name in names:
+            raise ModelError(f"{path}: joint {joint.name!r} is defined twice")
+        if joint.child in parents:
+            raise ModelError(f"{path}: joint {joint.name!r}: link {joint.child!r} is already the child of joint "
+                             f"{parents[joint.child].name!r}: a URDF is a tree")
+        names.add(joint.name)
+        parents[joint.child] = joint
+    for link in parents:
+        seen = {link}
+        while link in parents:
+            joint = parents[link]
+            link = joint.parent
+            if link in seen:
+                raise ModelError(f"{path}: joint {joint.name!r}: closes a loop: a URDF is a tree")
+            seen.add(link)
 
 
 def _inertial(element, where: str) -> MassProperties:
@@ -335,7 +357,9 @@ def _joint(element, links: dict, path: Path) -> Joint:
         ends.append(link)
     axis = np.array(_numbers(element.find("axis"), "xyz", 3, (1.0, 0.0, 0.0), where))
     norm = float(np.linalg.norm(axis))
-    kind = element.get("type", "")
+    kind = element.get("type")
+    if not kind:
+        raise ModelError(f"{where}: no type")
     if norm == 0.0 and kind in MOVING:
         raise ModelError(f"{where}: <axis xyz> is zero")
     limit = element.find("limit")

@@ -293,6 +293,11 @@ CASES = [
          model=URDF_MODEL + "[joints.elbow]\nposition = 1.0\n"),
     Case("a joint's child link not defined", U, _urdf((_UPPER, "")), "joint 'j1'"),
     Case("two root links", U, _urdf(("</robot>", _LINK.format("spare") + "</robot>")), ""),
+    Case("a link child of two joints", U, _urdf(("</robot>", _REVOLUTE.format("j3", "base_link", "hand") +
+                                                  "</robot>")), "joint 'j3'"),
+    Case("a kinematic loop", U, _urdf(("</robot>", _LINK.format("a") + _LINK.format("b") + _REVOLUTE.format(
+        "ab", "a", "b") + _REVOLUTE.format("ba", "b", "a") + "</robot>")), "joint 'ba'"),
+    Case("a joint without a type", U, _urdf(('name="j1" type="revolute"', 'name="j1"')), "joint 'j1'"),
     Case("a massless moving link (no <inertial>)", U, _urdf((_UPPER, '<link name="upper"/>')),
          "bodies[1] (upper).mass", file=f"{URDF_MODEL_FILE} (bodies made from {URDF_FILE})"),
 ]
