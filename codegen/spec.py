@@ -187,7 +187,8 @@ class BodyFile:
             raise FieldError(("rotation",), "give rpy or rotation, not both")
         if self.rotation is not None and (np.abs(np.array(self.rotation).T @ self.rotation - np.eye(3)).max() >
                                           _ROTATION_TOL or np.linalg.det(self.rotation) < 0):
-            raise FieldError(("rotation",), f"must be a rotation (orthonormal, det +1), got {list(self.rotation)}")
+            raise FieldError(("rotation",), "must be a rotation (orthonormal, det +1), got "
+                                            f"{[list(row) for row in self.rotation]}")
         return self
 
     @property

@@ -3,8 +3,8 @@ of tests/test_inputs.py (one list, so that the table cannot drift from what the 
 
 A model case edits codegen/models/paper6dof.toml's data (`{"bodies[3].mass": 0.0}`; DELETE drops a key) or
 gives a whole file (text or bytes); a scenario case is a scenario file's text (or bytes); a URDF case is the text
-(or bytes) of the URDF that a model file naming it (URDF_MODEL, or the case's own `model` text) imports. `field` is the key
-the message must name after the file ("" when the file itself is wrong).
+(or bytes) of the URDF that a model file naming it (URDF_MODEL, or the case's own `model` text) imports. `field`
+is the key the message must name after the file ("" when the file itself is wrong).
 """
 
 from __future__ import annotations
@@ -121,6 +121,16 @@ CASES = [
     Case("CoM 100 m from its joint", M, {"bodies[6].a": [100.0, 0.0, 0.0]}, "bodies[6] (link6).a"),
     Case("next joint 50 m from the base's CoM", M, {"bodies[0].b": [50.0, 0.0, 0.0]}, "bodies[0] (base).b"),
     Case("every a = b = 0 (no arm)", M, {"bodies[0].b": [0.0] * 3, **_links(a=[0.0] * 3, b=[0.0] * 3)}, "bodies"),
+    Case("rpy of two numbers", M, {"bodies[3].rpy": [0.1, 0.2]}, "bodies[3] (link3).rpy"),
+    Case("rpy with inf", M, {"bodies[3].rpy": [math.inf, 0, 0]}, "bodies[3] (link3).rpy[0]"),
+    Case("rotation not orthonormal", M, {"bodies[2].rotation": [[1, 0, 0], [0, 1, 0.1], [0, 0, 1]]},
+         "bodies[2] (link2).rotation"),
+    Case("rotation a reflection (det -1)", M, {"bodies[2].rotation": [[1, 0, 0], [0, 1, 0], [0, 0, -1]]},
+         "bodies[2] (link2).rotation"),
+    Case("rpy and rotation both", M, {"bodies[2].rpy": [0, 0, 0.1], "bodies[2].rotation": [[1, 0, 0], [0, 1, 0],
+                                                                                         [0, 0, 1]]},
+         "bodies[2] (link2).rotation"),
+    Case("rpy on the base", M, {"bodies[0].rpy": [0.0, 0.0, 0.5]}, "bodies[0] (base).rpy"),
     # keys and structure
     Case("unknown body key", M, {"bodies[1].colour": "red"}, "bodies[1] (link1).colour"),
     Case("unknown top-level key", M, {"gravity": 9.81}, "gravity"),
