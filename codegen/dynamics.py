@@ -2,8 +2,8 @@
 H and c (Eq. 5) by CRBA and RNEA in body frames (`BodyFrames`), momentum (Eq. 1), base-attitude sub-dynamics
 (Eq. 21-24), the base response to joint accelerations and forward dynamics.
 
-Coordinates (MODEL.md): qb = (r0, eta, eps), theta (n), nu = (v_b, w_b, dtheta) with v_b and w_b in the
-inertial frame, [0; tau] = H dnu + c. The parameters of the last body enter through h (10, see
+Coordinates (docs/conventions.md): qb = (r0, eta, eps), theta (n), nu = (v_b, w_b, dtheta) with v_b and w_b in
+the inertial frame, [0; tau] = H dnu + c. The parameters of the last body enter through h (10, see
 `codegen.spec.PARAMETER_NAMES`); every other body is a constant of the model.
 """
 

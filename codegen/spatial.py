@@ -1,4 +1,4 @@
-"""Rotations and cross products on CasADi SX, in the conventions of MODEL.md."""
+"""Rotations and cross products on CasADi SX, in the conventions of docs/conventions.md."""
 
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """Model file (TOML) -> frozen, physically validated `ModelSpec`.
 
-The file format mirrors the shared MODEL.md: body 0 is the free-floating base, body i (1..n) hangs from
+The file format follows docs/conventions.md: body 0 is the free-floating base, body i (1..n) hangs from
 body i-1 by revolute joint i. Per body: `mass` (kg), `a` (joint i -> CoM i, frame i, m), `b` (CoM i ->
 joint i+1, frame i, m), `inertia` (3x3, kg m^2, about the CoM, frame i) and, for links, `axis` (unit
 vector in frame i), optional per-joint `limits` and an optional fixed rotation of joint i's frame in the parent's

@@ -1,4 +1,4 @@
-"""Independent reference dynamics for the free-floating chain of /work/shared/MODEL.md.
+"""Independent reference dynamics for the free-floating chain of docs/conventions.md (MODEL.md below).
 
 Two routes, used only by tests:
 
@@ -6,6 +6,8 @@ Two routes, used only by tests:
   with every result mapped to MODEL.md coordinates.
 * ``numpy_kinematics`` / ``numpy_kinetic_energy`` / ``numpy_momentum``: the MODEL.md recursion
   written out in numpy.
+* ``urdf_model``: the Pinocchio model of a URDF arm on a spacecraft base, read by Pinocchio's own URDF
+  parser, for ``PinocchioChain.from_model``.
 
 Coordinates (MODEL.md): qb = (r0, eta, eps) with a scalar-first quaternion, nu = (v_b, w_b, dtheta)
 with v_b, w_b in the inertial frame, [0; tau] = H dnu/dt + c, momentum about the inertial origin.
