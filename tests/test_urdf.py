@@ -45,10 +45,13 @@ PUBLIC = {"ur5": ("ur_description/urdf/ur5_robot.urdf", "tool0", {}),
 def robot_urdf(relative: str) -> Path:
     """A URDF of the example-robot-data package; skips when the package (a test extra) is absent."""
     try:
-        files = importlib.metadata.distribution("example-robot-data").files or []
+        package = importlib.metadata.distribution("example-robot-data")
     except importlib.metadata.PackageNotFoundError:
         pytest.skip("example-robot-data is not installed (pip install -e '.[test]' installs it): no public arms")
-    return Path(next(f for f in files if str(f).endswith(relative)).locate())
+    found = next((f for f in package.files or () if str(f).endswith(relative)), None)
+    if found is None:
+        pytest.skip(f"example-robot-data {package.version} has no {relative}")
+    return Path(found.locate())
 
 
 def public_model(name: str, folder: Path):
