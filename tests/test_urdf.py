@@ -3,7 +3,7 @@ Pinocchio built from the same URDF by its own parser (tests/reference/pinocchio_
 
 Models: tests/models/arm7_sat.toml (a 7-joint test arm with rpy offsets, fixed joints on and off the chain,
 unaligned and default axes, a continuous joint, massless links, inertial origins with rpy, a hand beyond the tip
-with prismatic and mimic fingers) and public arms of the `example-robot-data` package (a test extra: skipped,
+with prismatic and mimic fingers), tests/models/arm4_sat.toml (LOCAL says what it adds) and public arms of the `example-robot-data` package (a test extra: skipped,
 saying so, when it is not installed). The generated functions are evaluated by CasADi (no C build): H, c, the
 momentum and forward dynamics to 1e-10 against Pinocchio, and along a free motion the identification identities
 of tests/test_identification.py.
@@ -31,6 +31,9 @@ from tests.reference.pinocchio_ref import PinocchioChain, urdf_model
 
 TOL = 1e-10            # relative to the largest entry of Pinocchio's value (and at least 1)
 ARM7 = TESTS / "models" / "arm7_sat.toml"
+# arm4: a massless root with a massive fixed child, a continuous joint without limits, an origin at pitch = pi/2,
+# a negative axis, a prismatic side branch on the chain, the tip the last joint's child, a revolute joint beyond it
+LOCAL = {"arm7": ARM7, "arm4": TESTS / "models" / "arm4_sat.toml"}
 SPACECRAFT = {"mass": 500.0, "inertia": [[40.0, 0.5, -0.3], [0.5, 36.0, 0.4], [-0.3, 0.4, 44.0]],
               "mount": {"xyz": [0.3, -0.05, 0.7], "rpy": [0.2, -0.1, 0.6]}}
 TARGET = {"mass": 30.0, "com": [0.01, 0.02, 0.2], "inertia": [[1.1, 0.04, -0.02], [0.04, 1.3, 0.03],
@@ -69,16 +72,17 @@ def public_model(name: str, folder: Path):
     return load_model(path), urdf_model(urdf, tip, SPACECRAFT, TARGET)
 
 
-def arm7_model():
-    data = tomllib.loads(ARM7.read_text())
-    return load_model(ARM7), urdf_model(ARM7.parent / data["urdf"], data["tip"], data["base"], data["target"])
+def local_model(path: Path):
+    """A model file of tests/models naming a URDF, and its Pinocchio twin."""
+    data = tomllib.loads(path.read_text())
+    return load_model(path), urdf_model(path.parent / data["urdf"], data["tip"], data["base"], data["target"])
 
 
-@pytest.fixture(scope="module", params=["arm7", "ur5", "panda"])
+@pytest.fixture(scope="module", params=["arm7", "arm4", "ur5", "panda"])
 def robot(request, tmp_path_factory):
     """(name, spec, Pinocchio twin) of each arm."""
-    if request.param == "arm7":
-        return ("arm7", *arm7_model())
+    if request.param in LOCAL:
+        return (request.param, *local_model(LOCAL[request.param]))
     return (request.param, *public_model(request.param, tmp_path_factory.mktemp(request.param)))
 
 
