@@ -13,7 +13,7 @@ other ("H and c apart"), the same two ways; with --baseline REV the generated C 
 same two ways; Pinocchio's crba + nonLinearEffects (the free flyer and the model of tests/reference/pinocchio_ref.py,
 with RX/RY/RZ joints for coordinate axes, Pinocchio's fastest), header-only at -O3 (-DNDEBUG). Pinocchio
 fills only the upper triangle of its mass matrix and returns its own coordinates; the driver checks, for one
-state, that both give the same H and c once mapped to MODEL.md coordinates.
+state, that both give the same H and c once mapped to the coordinates of docs/conventions.md.
 """
 
 from __future__ import annotations
@@ -239,7 +239,7 @@ def states(spec, ref: PinocchioChain):
 
 
 def check_equal(dumps: dict, spec, ref: PinocchioChain, state) -> float:
-    """Largest relative difference between every contestant's H, c and Pinocchio's, mapped to MODEL.md coordinates."""
+    """Largest relative difference between every contestant's H, c and Pinocchio's, mapped to the coordinates of docs/conventions.md."""
     nv = 6 + spec.n
     qb, _, nu = state
     T = ref._T(qb)

@@ -306,7 +306,7 @@ points to input i and `res[i]` to output i, dense and column-major; `arg` and `r
 0; the return value is 0. `casadi_int` is `long long int` (8 bytes, what `casadi.external` expects).
 `{name}_model_hash()` returns the model hash of the manifest.
 
-Coordinates (the project's MODEL.md): `qb = (r0, eta, eps)` with a scalar-first unit quaternion, `nu = (v_b,
+Coordinates (the project's docs/conventions.md): `qb = (r0, eta, eps)` with a scalar-first unit quaternion, `nu = (v_b,
 w_b, dtheta)` with `v_b` and `w_b` in the inertial frame, `h = [1/m, a_x, a_y, a_z, I_xx, I_xy, I_xz, I_yy,
 I_yz, I_zz]` of the last body (CoM offset and inertia in its frame, inertia about its CoM). `hr = [mu, c_x,
 c_y, c_z, J_xx, J_xy, J_xz, J_yy, J_yz, J_zz]` (kg, kg m, kg m^2) are the reduced parameters: mu = M_k m/(M_k + m)

@@ -134,7 +134,7 @@ def assess(results: dict[str, SimulationResult]) -> list[Claim]:
         f"(after 10 s {_f(main['base_attitude_max_after_10s_deg'], '.3f')} deg)", main["base_attitude_frac_below_2e-4deg"] > 0.5)
     joints = main["joint_abs_max_rad"]
     add("Sec. 4.2, 5, Fig. 8", "Joint motions are restricted to the limited ranges",
-        f"max |theta| {max(joints):.2f} rad (joint {int(np.argmax(joints)) + 1}); beyond MODEL.md's limits by "
+        f"max |theta| {max(joints):.2f} rad (joint {int(np.argmax(joints)) + 1}); beyond the model's limits by "
         f"{main['joint_limit_violation_max_rad']:.2f} rad in position, {main['joint_rate_violation_max']:.2f} rad/s in "
         f"rate, {main['joint_accel_violation_max']:.2f} rad/s^2 in acceleration",
         main["joint_limit_violation_max_rad"] <= 1e-4)

@@ -1,6 +1,6 @@
 """H, c, momentum and the derived dynamics of the CasADi model against independent derivations.
 
-References: Pinocchio (free-flyer mapped to MODEL.md coordinates), a sympy Lagrangian on small chains,
+References: Pinocchio (free-flyer mapped to the coordinates of docs/conventions.md), a sympy Lagrangian on small chains,
 the inertial-frame composite bodies and Newton-Euler in numpy (codegen's formulation before its body-frame
 CRBA/RNEA), and a plain numpy forward kinematics; all in tests/reference/, sharing no code with codegen/.
 """
@@ -45,7 +45,7 @@ def assert_close(actual, reference, what, rel=REL_TOL):
 
 
 def test_paper_model_file_matches_model_md(paper_spec):
-    """The TOML against an independent transcription of MODEL.md Table 1 (in the Pinocchio reference)."""
+    """The TOML against an independent transcription of Table 1 of the paper (in the Pinocchio reference)."""
     ours, theirs = chain_dict(paper_spec), paper6dof_chain()
     for key in ours:
         np.testing.assert_array_equal(ours[key], theirs[key], err_msg=key)
@@ -85,7 +85,7 @@ def test_dynamics_and_momentum_match_pinocchio(any_spec):
 
 
 def test_momentum_matches_numpy_and_base_rows_of_H(any_spec):
-    """P, L against plain numpy sums; rows 1-6 of H nu are P and the angular momentum about r0 (MODEL.md)."""
+    """P, L against plain numpy sums; rows 1-6 of H nu are P and the angular momentum about r0 (docs/conventions.md)."""
     rng = np.random.default_rng(4)
     chain = chain_dict(any_spec)
     for _ in range(STATES):
@@ -101,7 +101,7 @@ def test_momentum_matches_numpy_and_base_rows_of_H(any_spec):
 
 @pytest.mark.parametrize("n", [1, 2])
 def test_dynamics_match_sympy_lagrangian(n):
-    """A Lagrangian in Euler angles, mapped to MODEL.md coordinates, on small asymmetric chains."""
+    """A Lagrangian in Euler angles, mapped to the coordinates of docs/conventions.md, on small asymmetric chains."""
     chain = small_chain(n)
     spec = spec_from_chain(chain, f"lagrange{n}")
     reference = LagrangianChain(chain)

@@ -19,7 +19,7 @@ from runtime.simulation import simulate
 from test_controller import at_rest_momentum_state
 
 DT = 0.01
-LIMITS = (np.full(6, np.pi / 3), np.full(6, 0.5), np.full(6, 2.0))    # MODEL.md
+LIMITS = (np.full(6, np.pi / 3), np.full(6, 0.5), np.full(6, 2.0))    # paper6dof's limits
 LIMITS_LISTS = tuple(a.tolist() for a in LIMITS)
 
 

@@ -1,6 +1,6 @@
 """Self-checks of the Pinocchio reference (tests/reference/pinocchio_ref.py) by independent routes.
 
-Routes: the numpy MODEL.md recursion (no Pinocchio), the quadratic form of the kinetic energy,
+Routes: the numpy recursion of docs/conventions.md (no Pinocchio), the quadratic form of the kinetic energy,
 the momentum interpretation of the base rows of H nu, Newton-Euler / Lagrange finite differences
 for c, and conservation laws along an RK4 integration of the forward dynamics.
 """
@@ -57,7 +57,7 @@ def setup(request):
 
 
 def random_state(rng, n):
-    """(qb, theta, nu) with a unit quaternion, joints inside the MODEL.md limits, r0 off the origin."""
+    """(qb, theta, nu) with a unit quaternion, joints inside the model's limits, r0 off the origin."""
     quat = rng.normal(size=4)
     qb = np.concatenate([rng.uniform(-1, 1, 3), quat / np.linalg.norm(quat)])
     theta = rng.uniform(-np.pi / 3, np.pi / 3, n)

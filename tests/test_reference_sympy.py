@@ -47,7 +47,7 @@ def _random_state(rng, n):
 
 
 def _momenta(chain, qb, theta, nu):
-    """(P, L about the origin, T) from a plain numpy forward kinematics (MODEL.md)."""
+    """(P, L about the origin, T) from a plain numpy forward kinematics (docs/conventions.md)."""
     rot = _attitude(qb[3:] / np.linalg.norm(qb[3:]))
     r, dr, w = qb[:3], nu[:3], nu[3:6]
     P, L, T = np.zeros(3), np.zeros(3), 0.0
@@ -86,7 +86,7 @@ def test_mass_matrix_and_energy(model):
 
 
 def test_momentum_rows(model):
-    """Rows 1-3 of H nu are P, rows 4-6 the angular momentum about r_0 (MODEL.md)."""
+    """Rows 1-3 of H nu are P, rows 4-6 the angular momentum about r_0 (docs/conventions.md)."""
     chain, lag = model
     for qb, theta, nu in _states(lag.n, seed=2):
         H, _ = lag.dynamics(qb, theta, nu)

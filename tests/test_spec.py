@@ -1,4 +1,4 @@
-"""Model files: the reference model loads as MODEL.md says; a refusal names the file, the body and the field
+"""Model files: the reference model loads as docs/conventions.md says; a refusal names the file, the body and the field
 (every kind of bad model file is a case of runtime/input_cases.py, run by tests/test_inputs.py)."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""H and c of MODEL.md in the inertial frame: the formulation codegen used before its body-frame CRBA/RNEA,
+"""H and c of docs/conventions.md in the inertial frame: the formulation codegen used before its body-frame CRBA/RNEA,
 kept in numpy as one more independent oracle (it shares no code with codegen/).
 
 A chain is the dict of tests/reference/pinocchio_ref.py; the kinematics are its `numpy_kinematics`.
@@ -24,7 +24,7 @@ def _point_inertia(d):
 
 
 def inertial_dynamics(chain, qb, theta, nu):
-    """(H, c) of [0; tau] = H dnu + c in MODEL.md coordinates."""
+    """(H, c) of [0; tau] = H dnu + c in the coordinates of docs/conventions.md."""
     n = len(chain["axis"])
     kin = numpy_kinematics(chain, qb, theta, nu)
     R, r, w = kin["R"], kin["r"], kin["w"]

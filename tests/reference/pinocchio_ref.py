@@ -1,15 +1,15 @@
-"""Independent reference dynamics for the free-floating chain of docs/conventions.md (MODEL.md below).
+"""Independent reference dynamics for the free-floating chain of docs/conventions.md.
 
 Two routes, used only by tests:
 
 * ``PinocchioChain``: a Pinocchio model (free-flyer root at the base CoM, revolute joints),
-  with every result mapped to MODEL.md coordinates.
-* ``numpy_kinematics`` / ``numpy_kinetic_energy`` / ``numpy_momentum``: the MODEL.md recursion
+  with every result mapped to the coordinates of docs/conventions.md.
+* ``numpy_kinematics`` / ``numpy_kinetic_energy`` / ``numpy_momentum``: the recursion of docs/conventions.md
   written out in numpy.
 * ``urdf_model``: the Pinocchio model of a URDF arm on a spacecraft base, read by Pinocchio's own URDF
   parser, for ``PinocchioChain.from_model``.
 
-Coordinates (MODEL.md): qb = (r0, eta, eps) with a scalar-first quaternion, nu = (v_b, w_b, dtheta)
+Coordinates (docs/conventions.md): qb = (r0, eta, eps) with a scalar-first quaternion, nu = (v_b, w_b, dtheta)
 with v_b, w_b in the inertial frame, [0; tau] = H dnu/dt + c, momentum about the inertial origin.
 
 A chain is a dict of numpy arrays: "mass" (n+1,), "a" (n+1,3) (row 0 unused), "b" (n+1,3)
@@ -29,7 +29,7 @@ import pinocchio as pin
 
 
 def paper6dof_chain():
-    """The MODEL.md Table 1 model ``paper6dof`` (joint axes z, y, y, z, x, y)."""
+    """The Table 1 model ``paper6dof`` (joint axes z, y, y, z, x, y)."""
 
     def tensor(ixx, iyy, izz, ixy, ixz, iyz):
         return [[ixx, ixy, ixz], [ixy, iyy, iyz], [ixz, iyz, izz]]
@@ -59,7 +59,7 @@ def fixed_rotations(chain):
 
 
 def quat_to_rot(quat):
-    """R0 from the scalar-first quaternion (eta, eps), formula of MODEL.md."""
+    """R0 from the scalar-first quaternion (eta, eps), formula of docs/conventions.md."""
     eta, eps = quat[0], np.asarray(quat[1:])
     return (eta**2 - eps @ eps) * np.eye(3) + 2 * np.outer(eps, eps) + 2 * eta * skew(eps)
 
@@ -76,7 +76,7 @@ def axis_rot(k, angle):
 
 
 class PinocchioChain:
-    """Pinocchio model of a chain dict; all methods take and return MODEL.md coordinates."""
+    """Pinocchio model of a chain dict; all methods take and return the coordinates of docs/conventions.md."""
 
     def __init__(self, chain):
         model = pin.Model()
@@ -164,7 +164,7 @@ class PinocchioChain:
 
 
 def numpy_kinematics(chain, qb, theta, nu):
-    """MODEL.md recursion: CoM positions r, CoM velocities dr, angular velocities w and
+    """The recursion of docs/conventions.md: CoM positions r, CoM velocities dr, angular velocities w and
     attitudes R of all bodies, in the inertial frame."""
     n = len(chain["axis"])
     R = np.empty((n + 1, 3, 3))

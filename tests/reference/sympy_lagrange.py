@@ -1,6 +1,6 @@
 """Independent reference: Lagrangian equations of motion of a free-floating chain (sympy).
 
-Used only by tests. Conventions follow /work/shared/MODEL.md: body 0 is the free-floating
+Used only by tests. Conventions follow docs/conventions.md: body 0 is the free-floating
 base, bodies 1..n hang by revolute joints; R_i = R_{i-1} Rot(k_i, theta_i),
 r_i = p_i + R_i a_i, p_{i+1} = r_i + R_i b_i, p_1 = r_0 + R_0 b_0; nu = (v_b, w_b, dtheta)
 with v_b, w_b in the inertial frame; [0; tau] = H dnu/dt + c. No gravity.
@@ -18,7 +18,7 @@ sin(phi_k), cos(phi_k) are replaced by their second-order Taylor polynomials (ve
 to first order) and v, w, T are truncated to first order in phi: the result at phi = 0 is exact.
 T is a polynomial in (qdot, phi, sin theta, cos theta) handled in a sympy polynomial ring.
 
-Mapping to MODEL.md. qdot = A nu with A = blkdiag(R_ref^T, K(phi) R_ref^T, E_n), where
+Mapping to the conventions. qdot = A nu with A = blkdiag(R_ref^T, K(phi) R_ref^T, E_n), where
 K = E_B^{-1} Reul^T and w^B = E_B(phi) phidot is the base-frame angular velocity; so
 qddot = A dnu + dA nu and power equivalence Q.qdot = F.nu gives F = A^T Q, hence
 H = A^T M_L A, c = A^T (M_L dA nu + b_L). At phi = 0, K = E_3 and
@@ -59,7 +59,7 @@ def small_chain(n):
 
 
 def quat_to_rot(quat):
-    """R_0 of MODEL.md from the unit quaternion (eta, eps) (scalar first)."""
+    """R_0 of docs/conventions.md from the unit quaternion (eta, eps) (scalar first)."""
     eta, eps = quat[0], np.asarray(quat[1:4])
     eps_x = np.array([[0.0, -eps[2], eps[1]], [eps[2], 0.0, -eps[0]], [-eps[1], eps[0], 0.0]])
     return (eta**2 - eps @ eps) * np.eye(3) + 2.0 * np.outer(eps, eps) + 2.0 * eta * eps_x
@@ -167,7 +167,7 @@ class LagrangianChain:
         return a_map, a_map @ np.asarray(nu, dtype=float)
 
     def dynamics(self, qb, theta, nu):
-        """(H, c) in MODEL.md coordinates for qb = (r0, eta, eps), theta (n,), nu (6+n,)."""
+        """(H, c) in the coordinates of docs/conventions.md for qb = (r0, eta, eps), theta (n,), nu (6+n,)."""
         a_map, qd = self._velocities(qb, theta, nu)
         m_l, b_l = self._f(_sin_cos(theta), list(qd))
         m_l, b_l = np.array(m_l, dtype=float), np.array(b_l, dtype=float)
