@@ -1,13 +1,13 @@
-"""Memory of a run against its duration: `spacecl simulate` (the default engine, series streamed to --out) for
-200 s and a long run (default 10,000 s), each in a fresh process whose resident set (VmRSS) is sampled while it
-runs; then the result folder is loaded back and checked against its summary.
+"""Memory of a run against its duration: `spacecl simulate` (series streamed to --out; the default engine, or
+`--engine c`) for 200 s and a long run (default 10,000 s), each in a fresh process whose resident set (VmRSS)
+is sampled while it runs; then the result folder is loaded back and checked against its summary.
 
 Printed per case: steps, the peak RSS, the RSS when a tenth and nine tenths of the run were done (constant
 memory: the two are equal to within the allocator's noise), wall time, the bytes on disk, and whether the
 result loads (every row present, the last h equal to the summary's h_final). The peak of the long run against
 the 200 s run's is the ratio that issue 9 asks to be below 2.
 
-    python benchmarks/bench_memory.py [--long 10000] [--csv] [--every 1]
+    python benchmarks/bench_memory.py [--long 10000] [--csv] [--every 1] [--engine python|c]
 """
 
 from __future__ import annotations
@@ -39,14 +39,14 @@ def _rss_kib(pid: int) -> int | None:
     return None
 
 
-def run(duration: float, out: Path, csv: bool, every: int) -> dict:
+def run(duration: float, out: Path, csv: bool, every: int, engine: str) -> dict:
     """One `spacecl simulate` in its own process, its RSS sampled every 50 ms against its progress."""
     scenario = out.with_suffix(".toml")
     paper = (ROOT / "scenarios" / "paper_80pct.toml").read_text()
     assert "\nduration = 200.0" in paper
     scenario.write_text(paper.replace("\nduration = 200.0", f"\nduration = {duration}"))
     command = [sys.executable, "-m", "runtime.cli", "simulate", str(scenario), "--out", str(out), "--no-plots",
-               "--quiet", "--every", str(every)] + ([] if csv else ["--no-csv"])
+               "--quiet", "--every", str(every), "--engine", engine] + ([] if csv else ["--no-csv"])
     start = time.perf_counter()
     process = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     samples = []          # (seconds since start, RSS KiB)
@@ -80,10 +80,11 @@ def main() -> None:
     parser.add_argument("--long", type=float, default=10_000.0, help="the long run's duration (s)")
     parser.add_argument("--csv", action="store_true", help="write series.csv too (1.6 kB a step)")
     parser.add_argument("--every", type=int, default=1, help="keep every N-th row")
+    parser.add_argument("--engine", default="python", choices=("python", "c"), help="the loop's engine")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="spacecl-bench-memory-") as tmp:
-        rows = [run(d, Path(tmp) / f"run{int(d)}", args.csv, args.every) for d in (200.0, args.long)]
-    print(f"CPU: {cpu_model()}; csv: {args.csv}; every: {args.every}\n")
+        rows = [run(d, Path(tmp) / f"run{int(d)}", args.csv, args.every, args.engine) for d in (200.0, args.long)]
+    print(f"CPU: {cpu_model()}; engine: {args.engine}; csv: {args.csv}; every: {args.every}\n")
     print("| duration (s) | steps | peak RSS (MiB) | RSS at 10 % / 90 % of the loop (MiB) | wall (s) | on disk (MiB) "
           "| loads back |")
     print("|---|---|---|---|---|---|---|")

@@ -222,7 +222,8 @@ def _simulate(args) -> int:
                               csv=not args.no_csv)
         else:
             from runtime.engine import simulate_engine
-            result = simulate_engine(model, scenario, args.engine)
+            result = simulate_engine(model, scenario, args.engine, out=args.out, every=args.every,
+                                     csv=not args.no_csv)
     except (SimulationDiverged, SimulationInterrupted) as err:
         if err.result is not None:
             err.result.save(args.out, csv=not args.no_csv, every=args.every)

@@ -34,8 +34,8 @@ from runtime.plant import momentum_about_com
 from runtime.preflight import check_run
 from runtime.scenario import Scenario, truth_parameters
 from runtime.sensors import REJECTION_REASONS, SensorSuite
-from runtime.results import MemorySink, SimulationResult
-from runtime.simulation import SCALARS, EstimatorEnd, RawLog, Recorder, initial_velocity, make_result
+from runtime.results import MemorySink, SeriesWriter, SimulationResult
+from runtime.simulation import CHUNK_ROWS, SCALARS, EstimatorEnd, RawLog, Recorder, initial_velocity, make_result
 from spacecl.errors import LibraryError, ScenarioError, SimulationDiverged
 from spacecl.paths import EMBEDDED_DIR
 
@@ -44,12 +44,14 @@ BOARDS = {"qemu-m7": ("mps2-an500", "double"), "qemu-m4f": ("mps2-an386", "float
 LOOP_SOURCES = ("loop.c",)
 
 
-def simulate_engine(model: Model, scenario: Scenario, engine: str) -> SimulationResult:
-    """Run `scenario` with the C loop of `engine` ("c", "qemu-m7", "qemu-m4f")."""
+def simulate_engine(model: Model, scenario: Scenario, engine: str, out: str | Path | None = None, every: int = 1,
+                    csv: bool = True) -> SimulationResult:
+    """Run `scenario` with the C loop of `engine` ("c", "qemu-m7", "qemu-m4f"); `out`, `every` and `csv` as for
+    runtime.simulation.simulate: with `out` the loop's rows are read back a chunk at a time and streamed there."""
     if engine not in ENGINES[1:]:
         raise ScenarioError(f"engine {engine!r}: the C engines are {list(ENGINES[1:])}")
     _check_supported(scenario)
-    check_run(scenario, model.n)
+    check_run(scenario, model.n, out, every)
     n, dt, steps = model.n, scenario.dt, scenario.steps
     h_true = truth_parameters(scenario, model.h_true)
     nu0 = initial_velocity(model, scenario, h_true)
@@ -59,33 +61,49 @@ def simulate_engine(model: Model, scenario: Scenario, engine: str) -> Simulation
     controller = Controller(model, scenario.controller, qb0[3:7].copy(), dt)
     estimator = _estimator(model, scenario, h_true, sensors)
     real = BOARDS[engine][1] if engine in BOARDS else "double"
+    sink = MemorySink() if out is None else SeriesWriter(out, model.parameter_names, every, csv, steps + 1)
+    recorder = Recorder(model, scenario, h_true, qb0[3:7], sink, steps + 1 if out is None else CHUNK_ROWS)
     with tempfile.TemporaryDirectory(prefix="spacecl-loop-") as tmp:
         work = Path(tmp)
         encoder0 = _write_errors(work, sensors, steps, theta0, real)
         _write_data(work, model, real, steps, dt, h_true, qb0, theta0, nu0, controller, estimator, sensors, encoder0)
-        if engine == "c":
-            rows, wall = _run_host(work, model, controller, estimator)
-        else:
-            rows, wall = _run_board(work, model, *BOARDS[engine])
-    recorder = Recorder(model, scenario, h_true, qb0[3:7], MemorySink(), steps + 1)
-    log = _fill(recorder.log, model, rows, steps, controller, estimator)
-    failures = _count(rows, model, controller, estimator, "failed")
+        run = _run_host if engine == "c" else lambda *args: _run_board(*args, *BOARDS[engine])
+        chunks, wall = run(work, model, controller, estimator, recorder.capacity)
+        counts = _read(chunks, recorder, model, steps, controller, estimator)
+    failures = counts["failed"]
     if failures and real == "double":
         raise SimulationDiverged(f"{engine}: the estimator's update lost positive definiteness ({failures} updates)")
     P0, L0 = momentum_about_com(model, h_true, qb0, theta0, nu0)
-    end = EstimatorEnd(h_control=_split(rows, model, controller, estimator)["h_control"][-1],
-                       L=None if estimator.L is None else log.L[-1],
-                       projections=_count(rows, model, controller, estimator, "projected",
-                                          "updated" if _kind(estimator) == "concurrent" else "accepted"),
-                       residual_alarms=_count(rows, model, controller, estimator, "alarm"))
+    end = EstimatorEnd(h_control=counts["h_control"], L=None if estimator.L is None else counts["L"],
+                       projections=counts["projected"], residual_alarms=counts["alarm"])
     rejected = dict.fromkeys(REJECTION_REASONS, 0)
-    rejected["outlier"] = _count(rows, model, controller, estimator, "outlier")
-    recorder.flush(steps + 1, last=True)
-    result = make_result(model, scenario, h_true, recorder, recorder.sink.series(), wall, end, rejected, L0, P0)
+    rejected["outlier"] = counts["outlier"]
+    result = make_result(model, scenario, h_true, recorder, sink.series(), wall, end, rejected, L0, P0)
     result.summary["engine"] = engine
     result.summary["stopped"] = None
     result.summary["estimator_failures"] = failures     # dropped updates (single precision: expected)
     return result
+
+
+def _read(chunks, recorder: Recorder, model: Model, steps: int, controller: Controller, estimator) -> dict:
+    """Pass the loop's rows, chunk by chunk, through the recorder as the default engine's logs (`_fill`); the
+    counts the summary needs of the estimator's diagnostics, the last h_control and L."""
+    counted = {"failed": ("failed",), "alarm": ("alarm",), "outlier": ("outlier",),
+               "projected": ("projected", "updated" if _kind(estimator) == "concurrent" else "accepted")}
+    counts, seen, last = dict.fromkeys(counted, 0), 0, None
+    for rows in chunks:
+        seen += len(rows)
+        if seen > steps + 1:
+            break
+        _fill(recorder.log, model, rows, controller, estimator)
+        recorder.flush(len(rows), last=seen == steps + 1)
+        for key, names in counted.items():
+            counts[key] += _count(rows, model, controller, estimator, *names)
+        last = _split(rows[-1:], model, controller, estimator)
+    if seen != steps + 1:
+        raise LibraryError(f"the C loop wrote {seen if seen <= steps + 1 else 'more than ' + str(steps + 1)} rows, "
+                           f"expected {steps + 1}")
+    return {**counts, "h_control": last["h_control"][0].copy(), "L": last["L"][0].copy()}
 
 
 def _estimator(model: Model, scenario: Scenario, h_true: np.ndarray, sensors: SensorSuite):
@@ -155,8 +173,10 @@ def _write_errors(work: Path, sensors: SensorSuite, steps: int, theta0: np.ndarr
     differenced rates need; zeros otherwise)."""
     if sensors.exact:
         return np.zeros(sensors.n)
-    errors = sensors.errors(steps + 1)
-    errors.astype(np.float32 if real == "float" else np.float64).tofile(work / "loop_errors.bin")
+    with open(work / "loop_errors.bin", "wb") as f:      # a chunk at a time: the draws are the same
+        for start in range(0, steps + 1, CHUNK_ROWS):
+            sensors.errors(min(CHUNK_ROWS, steps + 1 - start)).astype(
+                np.float32 if real == "float" else np.float64).tofile(f)
     return sensors.initial_encoder(theta0) if sensors.differenced else np.zeros(sensors.n)
 
 
@@ -191,9 +211,10 @@ def _write_data(work: Path, model: Model, real: str, steps: int, dt: float, h_tr
     (work / "loop_data.c").write_text("\n".join(body + [""]))
 
 
-def _run_host(work: Path, model: Model, controller: Controller, estimator) -> tuple[np.ndarray, float]:
-    """Build the loop against the cached library the default engine runs, run it; its rows and the run's wall time
-    (the executable's, the build not included)."""
+def _run_host(work: Path, model: Model, controller: Controller, estimator, chunk: int):
+    """Build the loop against the cached library the default engine runs, run it; its rows (an iterator of
+    arrays of `chunk` rows, read from its file) and the run's wall time (the executable's, the build not
+    included)."""
     lib = model.library
     exe = work / "loop"
     flags = [f for f in COMPILE_FLAGS if f not in ("-fPIC", "-shared")]
@@ -209,12 +230,22 @@ def _run_host(work: Path, model: Model, controller: Controller, estimator) -> tu
     if run.returncode != 0:
         why = " (it ran out of sensor errors: loop_errors.bin is shorter than the run)" if run.returncode == 3 else ""
         raise LibraryError(f"the C loop exited with {run.returncode}{why}: {run.stderr.decode()[-2000:]}")
-    return np.fromfile(rows, dtype=np.float64).reshape(-1, _layout(model, controller, estimator)["row"]), wall
+    return _row_chunks(rows, _layout(model, controller, estimator)["row"], chunk), wall
 
 
-def _run_board(work: Path, model: Model, board_name: str, real: str) -> tuple[np.ndarray, float]:
-    """Cross-build the loop for a board and precision, run it under QEMU; its rows (as doubles) and QEMU's wall
-    time (the build not included)."""
+def _row_chunks(path: Path, width: int, chunk: int):
+    """The rows of a file of doubles, `chunk` rows at a time."""
+    with path.open("rb") as f:
+        while (rows := np.fromfile(f, dtype=np.float64, count=chunk * width)).size:
+            if rows.size % width:
+                raise LibraryError(f"{path}: a partial row at its end ({rows.size % width} of {width} values)")
+            yield rows.reshape(-1, width)
+
+
+def _run_board(work: Path, model: Model, controller: Controller, estimator, chunk: int, board_name: str,
+               real: str):
+    """Cross-build the loop for a board and precision, run it under QEMU; its rows (as doubles, one chunk: a
+    board's run is short) and QEMU's wall time (the build not included)."""
     from codegen import cross
     board = cross.BOARDS[board_name]
     src = cross.source_folder(model.name, real, model.folder.parent)
@@ -233,7 +264,7 @@ def _run_board(work: Path, model: Model, board_name: str, real: str) -> tuple[np
     fmt, width = ("<f", 4) if real == "float" else ("<d", 8)
     rows = [[struct.unpack(fmt, int(word, 16).to_bytes(width, "little"))[0] for word in line.split()]
             for line in output.splitlines() if line and line != "END" and all(c in "0123456789abcdef " for c in line)]
-    return np.array(rows, dtype=float), wall
+    return iter([np.array(rows, dtype=float)]), wall
 
 
 def _check(result: subprocess.CompletedProcess, what: str) -> None:
@@ -241,12 +272,11 @@ def _check(result: subprocess.CompletedProcess, what: str) -> None:
         raise LibraryError(f"could not {what}:\n{result.stderr[-3000:]}")
 
 
-def _fill(log: RawLog, model: Model, rows: np.ndarray, steps: int, controller: Controller, estimator) -> RawLog:
-    """`log` (steps + 1 rows) filled as the default engine fills it, from the loop's rows (embedded/loop.c's
-    row layout)."""
-    if rows.shape[0] != steps + 1:
-        raise LibraryError(f"the C loop wrote {rows.shape[0]} rows, expected {steps + 1}")
-    layouts = model.manifest["layouts"]
+def _fill(log: RawLog, model: Model, rows: np.ndarray, controller: Controller, estimator) -> None:
+    """The first len(rows) rows of `log` filled as the default engine fills them, from the loop's rows
+    (embedded/loop.c's row layout)."""
+    layouts, k = model.manifest["layouts"], len(rows)
+    log = log.view(k)
     blocks = _split(rows, model, controller, estimator)
     for name in ("x", "meas", "h", "L", "ddtheta", "dnu"):
         getattr(log, name)[:] = blocks[name]
@@ -259,7 +289,7 @@ def _fill(log: RawLog, model: Model, rows: np.ndarray, steps: int, controller: C
         log.d[updated] = e["d"][updated]
         estimated = {"lambda_min": np.where(updated, e["lambda_min"], np.nan),
                      "p_used": np.where(updated, e["p_used"], np.nan), "xi2": np.where(updated, e["xi2"], np.nan),
-                     "outlier_distance": np.full(steps + 1, np.nan),        # no outlier test on this form
+                     "outlier_distance": np.full(k, np.nan),        # no outlier test on this form
                      "projected": np.where(np.isnan(c["damped"]), np.nan, e["projected"]),
                      "well_posed": np.where(updated, 1.0, np.nan)}
         rejected = -1.0
@@ -267,7 +297,7 @@ def _fill(log: RawLog, model: Model, rows: np.ndarray, steps: int, controller: C
         accepted = e["accepted"] > 0
         rejected = np.where(e["outlier"] > 0, REJECTION_REASONS.index("outlier"), -1.0)
         log.d[accepted] = 1.0
-        estimated = {"lambda_min": np.full(steps + 1, np.nan), "p_used": np.where(accepted, 0.0, np.nan),
+        estimated = {"lambda_min": np.full(k, np.nan), "p_used": np.where(accepted, 0.0, np.nan),
                      "xi2": np.where(accepted, e["xi2"], np.nan), "outlier_distance": e["distance"],
                      "projected": e["projected"], "well_posed": np.where(accepted, e["well_posed"], np.nan)}
     values = {"sigma_min": c["sigma_min"], "damped": c["damped"], "hbo_indefinite": c["hbo_indefinite"],
@@ -277,7 +307,6 @@ def _fill(log: RawLog, model: Model, rows: np.ndarray, steps: int, controller: C
     for j, name in enumerate(SCALARS):
         if name in values:
             log.scalars[:, j] = values[name]
-    return log
 
 
 def _fields(block: np.ndarray, layout: list[dict]) -> dict[str, np.ndarray]:

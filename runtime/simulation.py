@@ -267,6 +267,13 @@ class RawLog:
             self.A = np.full((rows, row_shape[1], row_shape[0]), np.nan).transpose(0, 2, 1)
             self.b = np.full((rows, row_shape[0]), np.nan)
 
+    def view(self, rows: int) -> "RawLog":
+        """The first `rows` rows of this log, as views (writing them writes this log)."""
+        view = object.__new__(RawLog)
+        for name, value in vars(self).items():
+            setattr(view, name, None if value is None else value[:rows])
+        return view
+
     def regressor_residual(self, rows: int, x_true: np.ndarray) -> None:
         """The regressor_residual channel of the first `rows` rows: ||A x* - b|| / ||b|| of the identification rows
         each step used (x* the truth in the form's unknowns), NaN where it used none; every step's product and dot

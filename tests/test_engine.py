@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from runtime.cli import main as cli
+from runtime import engine
 from runtime.engine import simulate_engine
 from runtime.scenario import Scenario
 from runtime.simulation import simulate
@@ -83,6 +84,25 @@ def test_with_sensor_noise_the_host_loop_gives_what_the_default_engine_gives(pap
     for key in ("h_final", "t_converge", "samples_rejected_by_reason", "residual_alarms", "projections",
                 "L_estimate", "P_estimate", *ATTITUDE):
         assert ours.summary[key] == theirs.summary[key], key
+
+
+@pytest.mark.parametrize("run", ["noise-free, differenced encoders", "concurrent, nominal"])
+def test_a_c_run_streamed_to_its_folder_equals_the_c_run_in_memory(paper_model, tmp_path, monkeypatch, run):
+    """--engine c with --out: the loop's rows read back and streamed 77 at a time, every 7th kept (its estimator's counts summed
+    over the chunks: the noise-free differenced run has outliers and alarms) give the in-memory run's result."""
+    scenario = NOISY_RUNS[run]
+    whole = simulate_engine(paper_model, scenario, "c")
+    monkeypatch.setattr(engine, "CHUNK_ROWS", 77)
+    streamed = simulate_engine(paper_model, scenario, "c", out=tmp_path, every=7)
+    assert len(list((tmp_path / "series").glob("part-*.npz"))) == -(-(scenario.steps + 1) // 77)
+    kept = np.r_[np.arange(0, scenario.steps + 1, 7), scenario.steps][:-1 if scenario.steps % 7 == 0 else None]
+    # the linear-momentum test averages the kept rows, chunk by chunk; every other entry counts every step
+    momentum_test = ("wall_time_s", "time_share", "P_estimate", "P_estimate_sigma", "linear_momentum_detected")
+    assert {k: v for k, v in streamed.summary.items() if k not in momentum_test} == \
+        {k: v for k, v in whole.summary.items() if k not in momentum_test}
+    assert run.startswith("concurrent") or whole.summary["residual_alarms"] > 0
+    for name in whole.series:
+        assert np.array_equal(streamed.series[name], whole.series[name][kept], equal_nan=True), name
 
 
 def test_the_host_loop_runs_the_generated_qp_as_the_default_engine_does(paper_model):
