@@ -90,7 +90,7 @@ def keys_section() -> list[str]:
     rows = reference(scenario.Scenario)
     sections = [f.name for f in dataclasses.fields(scenario.Scenario)
                 if dataclasses.is_dataclass(getattr(scenario.Scenario(), f.name))]
-    out += [f"### Top level", scenario.Scenario.__doc__.strip(), ""]
+    out += ["### Top level", scenario.Scenario.__doc__.strip(), ""]
     out += key_table([r for r in rows if r[0].split(".")[0] not in sections]) + [""]
     for name in sections:
         section = type(getattr(scenario.Scenario(), name))

@@ -6,7 +6,6 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
-import pytest
 
 from codegen.spec import inertia_from_parameters
 from scipy.linalg import lapack

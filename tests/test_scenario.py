@@ -3,7 +3,6 @@ every kind of bad scenario file is a case of runtime/input_cases.py, run by test
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 import pytest

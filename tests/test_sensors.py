@@ -9,7 +9,7 @@ import pytest
 from codegen.layout import vector
 from runtime import sensors
 from runtime.scenario import SENSOR_PRESETS, Faults, Sensors
-from runtime.sensors import Sample, SensorSuite, quaternion_multiply, screen, small_rotation
+from runtime.sensors import Sample, SensorSuite, quaternion_multiply, screen
 from tests.reference.sensors import rotation, sample as oracle_sample
 
 N, DT = 6, 0.01
