@@ -244,8 +244,9 @@ def _row_chunks(path: Path, width: int, chunk: int):
 
 def _run_board(work: Path, model: Model, controller: Controller, estimator, chunk: int, board_name: str,
                real: str):
-    """Cross-build the loop for a board and precision, run it under QEMU; its rows (as doubles, one chunk: a
-    board's run is short) and QEMU's wall time (the build not included)."""
+    """Cross-build the loop for a board and precision, run it under QEMU; its rows (as doubles, in chunks of
+    `chunk` rows of QEMU's output, which is read whole: a board's run is short) and QEMU's wall time (the build
+    not included)."""
     from codegen import cross
     board = cross.BOARDS[board_name]
     src = cross.source_folder(model.name, real, model.folder.parent)
@@ -264,7 +265,8 @@ def _run_board(work: Path, model: Model, controller: Controller, estimator, chun
     fmt, width = ("<f", 4) if real == "float" else ("<d", 8)
     rows = [[struct.unpack(fmt, int(word, 16).to_bytes(width, "little"))[0] for word in line.split()]
             for line in output.splitlines() if line and line != "END" and all(c in "0123456789abcdef " for c in line)]
-    return iter([np.array(rows, dtype=float)]), wall
+    rows = np.array(rows, dtype=float)
+    return (rows[i:i + chunk] for i in range(0, len(rows), chunk)), wall
 
 
 def _check(result: subprocess.CompletedProcess, what: str) -> None:

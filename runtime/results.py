@@ -15,9 +15,12 @@ readable only once closed, or needs a journal), and because numpy alone reads th
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
+import signal
+import threading
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -39,6 +42,26 @@ UNITS = {
     "controller_us": "us", "estimator_us": "us", "plant_us": "us",
 }
 _PER_PARAMETER = ("h", "h_bar", "d", "param_error")    # series whose columns are the entries of h
+
+
+@contextlib.contextmanager
+def deferred_interrupts():
+    """SIGINT and SIGTERM held back while the block runs and delivered again when it ends (their handlers swapped
+    for one that notes them: masking the signal would not do, since any thread of the process may take it). Only
+    the main thread can set handlers; elsewhere the block runs as it is."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    noted = []
+    previous = {number: signal.signal(number, lambda signum, frame: noted.append(signum))
+                for number in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for number, handler in previous.items():
+            signal.signal(number, handler)
+        for number in dict.fromkeys(noted):
+            os.kill(os.getpid(), number)
 
 
 class MemorySeries(Mapping):
@@ -84,10 +107,12 @@ class FileSeries(Mapping):
     def __init__(self, folder: str | Path, every: int = 1):
         self.folder, self.every = Path(folder), int(every)
         self.parts = sorted((self.folder / "series").glob("part-*.npz"))
+        if not self.parts and (self.folder / "series.npz").is_file():
+            self.parts = [self.folder / "series.npz"]      # a folder of the layout before the parts (one file)
         if not self.parts:
             raise OutputError(f"{self.folder}: no series/part-*.npz (was the run saved without its series?)")
         with np.load(self.parts[0]) as first:
-            self._names = list(first.files)
+            self._names = [name for name in first.files if name != "h_true"]   # h_true: in the old series.npz
 
     @property
     def rows(self) -> int:
@@ -129,11 +154,9 @@ class SeriesWriter:
         self.parameter_names = parameter_names
         self.start = 0          # the run's index of the next row handed in
         self.parts = 0
+        self._unkept = None     # the last row handed in, when `every` did not keep it (the run may end there)
         (self.folder / "series").mkdir(parents=True, exist_ok=True)
-        for old in (self.folder / "series").glob("part-*.npz"):    # a previous run's parts in the same folder
-            old.unlink()
-        if csv:
-            (self.folder / "series.csv").unlink(missing_ok=True)
+        _remove_previous(self.folder)
 
     def append(self, chunk: dict[str, np.ndarray], last: bool = False) -> None:
         rows = len(chunk["t"])
@@ -141,23 +164,33 @@ class SeriesWriter:
         if last and rows and (keep.size == 0 or keep[-1] != rows - 1):
             keep = np.append(keep, rows - 1)
         self.start += rows
-        if keep.size == 0:
-            return
-        chunk = {name: array[keep] for name, array in chunk.items()}
+        if last and rows == 0 and self._unkept is not None:     # the run ended at the previous chunk's last row
+            chunk, keep = self._unkept, np.array([0])
+        if rows:
+            self._unkept = None if keep.size and keep[-1] == rows - 1 else \
+                {name: array[-1:] for name, array in chunk.items()}
+        if keep.size:
+            self._write({name: array[keep] for name, array in chunk.items()})
+
+    def _write(self, chunk: dict[str, np.ndarray]) -> None:
         path = self.folder / "series" / f"part-{self.parts:05d}.npz"
         try:
             with open(path.with_suffix(".tmp"), "wb") as f:
                 np.savez_compressed(f, **chunk)
             os.replace(path.with_suffix(".tmp"), path)
+        except OSError as err:
+            path.with_suffix(".tmp").unlink(missing_ok=True)
+            raise OutputError(f"could not write {path} ({err.strerror or err}); parts 0..{self.parts - 1} in "
+                              f"{path.parent} are complete") from None
+        try:
             if self.csv:
                 self._csv(chunk)
         except OSError as err:
-            raise OutputError(f"could not write {path if not self.csv else f'{path} or series.csv'} "
-                              f"({err.strerror or err}); parts 0..{self.parts - 1} in {path.parent} are complete") \
-                from None
+            raise OutputError(f"could not write {self.folder / 'series.csv'} ({err.strerror or err}); parts "
+                              f"0..{self.parts} in {path.parent} are complete, the CSV is not") from None
         self.parts += 1
         if self.parts == 1 and self.rows is not None:
-            self._check_disk(path, keep.size)
+            self._check_disk(path, len(chunk["t"]))
 
     def _check_disk(self, first: Path, kept: int) -> None:
         """Refuse (OutputError) a run whose parts and CSV, at the first part's bytes per row, exceed the free disk."""
@@ -191,6 +224,13 @@ class SeriesWriter:
         return headers
 
 
+def _remove_previous(folder: Path) -> None:
+    """A previous run's summary and series in `folder` removed: none may pass for the run written now."""
+    for old in [*(folder / "series").glob("part-*"), folder / "series.npz", folder / "series.csv",
+                folder / "summary.json"]:
+        old.unlink(missing_ok=True)
+
+
 @dataclass
 class SimulationResult:
     """Time series (name -> array, first axis time: MemorySeries or FileSeries), their units, the summary and
@@ -210,6 +250,8 @@ class SimulationResult:
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
         streamed = isinstance(self.series, FileSeries) and self.series.folder.resolve() == out.resolve()
+        if not series and not streamed:
+            _remove_previous(out)
         if series and not streamed:
             writer = SeriesWriter(out, self.parameter_names, every, csv)
             chunks = self.series.chunks()
@@ -228,6 +270,10 @@ class SimulationResult:
     def load(out_dir: str | Path, every: int = 1) -> "SimulationResult":
         """The result in `out_dir`, its series read from the parts on demand (every every-th row)."""
         out = Path(out_dir)
-        meta = json.loads((out / "summary.json").read_text())
+        try:
+            meta = json.loads((out / "summary.json").read_text())
+        except (OSError, ValueError) as err:
+            raise OutputError(f"{out}: cannot read summary.json ({getattr(err, 'strerror', None) or err}); a run "
+                              "that did not finish writes none") from None
         return SimulationResult(FileSeries(out, every), meta["summary"], meta["scenario"], np.array(meta["h_true"]),
                                 tuple(meta["parameter_names"]), meta.get("limits", {}))

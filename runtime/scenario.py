@@ -56,6 +56,7 @@ def _one_or_list(value):
 
 
 Amplitudes = Annotated[tuple[Annotated[Real, Field(ge=0, le=2 * math.pi)], ...], BeforeValidator(_one_or_list)]
+Harmonics = Annotated[tuple[Harmonic, ...], BeforeValidator(_one_or_list)]
 
 
 @table(ScenarioError, "truth")
@@ -223,8 +224,9 @@ class ControllerConfig:
         "a list, one per joint; none: pi/4, less where a joint's limits need it (at most REFERENCE_SHARE = 0.8 of "
         "its position limit, of its rate limit / w_i and of its acceleration limit / w_i^2)")
     period: Real = _layout(CONTROLLER_PARAMETERS, "period", gt=0, le=MAX_DURATION)
-    harmonics: tuple[Harmonic, ...] | None = key(
-        None, "1", "harmonic_i of w_i = 2 pi harmonic_i / period, one per joint; none: 1, 2, ..., n (the paper)")
+    harmonics: Harmonics | None = key(
+        None, "1", "harmonic_i of w_i = 2 pi harmonic_i / period: one number for every joint or a list, one per "
+        "joint; none: 1, 2, ..., n (the paper)")
     sigma_min: Real = _layout(CONTROLLER_PARAMETERS, "sigma_min", gt=0)
     inv_mass_floor: Real = _layout(CONTROLLER_PARAMETERS, "inv_mass_floor", gt=0, le=1.0 / MASS_RANGE[0])
     qp_slack_weight: Real = _layout(CONTROLLER_PARAMETERS, "qp_slack_weight", gt=0)

@@ -32,7 +32,7 @@ from runtime.estimator import EstimatorStep, make_estimator
 from runtime.model import Model
 from runtime.plant import Plant, capture_velocity, momentum_about_com
 from runtime.preflight import check_run
-from runtime.results import MemorySink, SeriesWriter, SimulationResult
+from runtime.results import MemorySink, SeriesWriter, SimulationResult, deferred_interrupts
 from runtime.scenario import SENSOR_FIELDS, Scenario, truth_parameters
 from runtime.sensors import REJECTION_REASONS, SensorSuite, screen
 
@@ -236,14 +236,17 @@ class Recorder:
         self.log = RawLog(capacity, model.n, row_shape)
 
     def flush(self, rows: int, last: bool = False) -> "RawLog":
-        if self.x_true is not None:
-            self.log.regressor_residual(rows, self.x_true)
-        chunk = self.log.series(self.model, rows, self.h_true, self.q_d, self.dt, self.start)
-        self.stats.add(chunk)
-        self.sink.append(chunk, last)
-        self.start += rows
-        if not last:
-            self.log = RawLog(self.capacity, self.model.n, self.row_shape)
+        """Hand on the chunk's first `rows` rows; Ctrl-C and SIGTERM wait until it is done (a flush interrupted
+        half way would count its rows twice, or write half a CSV chunk)."""
+        with deferred_interrupts():
+            if self.x_true is not None:
+                self.log.regressor_residual(rows, self.x_true)
+            chunk = self.log.series(self.model, rows, self.h_true, self.q_d, self.dt, self.start)
+            self.stats.add(chunk)
+            self.sink.append(chunk, last)
+            self.start += rows
+            if not last:
+                self.log = RawLog(self.capacity, self.model.n, self.row_shape)
         return self.log
 
 
@@ -396,7 +399,7 @@ def _linear_momentum_test(series, model: Model, scenario: Scenario, h_hat: np.nd
         count += int(ok.sum())
     count = max(count, 1)
     mass = 1.0 / h_hat[0] + model.manifest["parameters"]["known_mass"]
-    window = max(count * every * scenario.dt, scenario.dt)
+    window = max(min(count * every, t_end / 2 / scenario.dt + 1) * scenario.dt, scenario.dt)   # <= the half run
     sensors = scenario.sensors
     sigma_v = sensors.sigma("base_velocity") * math.sqrt(min(1.0, 2.0 * sensors.sigma("base_velocity_tau") / window))
     return total / count, mass * sigma_v + 1e-6
@@ -425,8 +428,12 @@ class RunStatistics:
         self.momentum0 = None
         self.attitude, self.controller_us = [], []
 
-    def _max(self, name: str, values: np.ndarray) -> None:
-        """Running maximum of the finite `values` (none: the entry stays absent)."""
+    def _max(self, name: str, values: np.ndarray, nan: bool = False) -> None:
+        """Running maximum of the finite `values` (none: the entry stays absent); with `nan`, a NaN among them
+        makes it NaN for good (a state that went NaN has no maximum)."""
+        if nan and np.isnan(values).any():
+            self.maxima[name] = math.nan
+            return
         finite = values[np.isfinite(values)]
         if finite.size:
             self.maxima[name] = max(self.maxima.get(name, -math.inf), float(finite.max()))
@@ -444,9 +451,10 @@ class RunStatistics:
         self.last = (err[-1], s["h"][-1])
         position, rate, accel = self.limits
         cmd = s["ddtheta_cmd"][step]
-        self._max("attitude", att)
-        self._max("attitude_after_10s", att[s["t"] >= 10.0])
-        self.maxima["theta_abs"] = np.fmax(self.maxima.get("theta_abs", 0.0), np.abs(s["theta"]).max(axis=0))
+        self._max("attitude", att, nan=True)
+        self._max("attitude_after_10s", att[s["t"] >= 10.0], nan=True)
+        theta_abs = np.abs(s["theta"]).max(axis=0)             # NaN for a joint that went NaN, as np.max gives
+        self.maxima["theta_abs"] = np.maximum(self.maxima.get("theta_abs", theta_abs), theta_abs)
         for name, values, limit in (("excess_position", s["theta"], position), ("excess_rate", s["dtheta"], rate),
                                     ("excess_accel", cmd, accel)):
             self._max(name, np.maximum(np.abs(values) - limit, 0.0).ravel())
@@ -455,7 +463,7 @@ class RunStatistics:
         self._max("qp_slack", s["qp_slack"])
         if self.momentum0 is None:
             self.momentum0 = s["momentum"][0]
-        self._max("momentum_drift", np.abs(s["momentum"] - self.momentum0).ravel())
+        self._max("momentum_drift", np.abs(s["momentum"] - self.momentum0).ravel(), nan=True)
         sums = self.sums
         for key, name in self.COUNTS.items():
             sums[key] += float(np.nansum(s[name]))
@@ -481,6 +489,7 @@ class RunStatistics:
         m, sums, dt = self.maxima, self.sums, self.dt
         err, h = self.last
         att, cus = np.concatenate(self.attitude), np.concatenate(self.controller_us)
+        self.attitude, self.controller_us = [att], [cus]   # the chunks' copies freed (the quantiles reorder these)
         steps = bool(sums["steps"])
         return {
             **{name: self._time_within(name) for name in self.THRESHOLDS},

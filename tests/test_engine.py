@@ -118,14 +118,17 @@ def test_the_host_loop_runs_the_generated_qp_as_the_default_engine_does(paper_mo
         assert ours.summary[key] == (expected if expected is None else pytest.approx(expected, rel=AGREE, abs=0)), key
 
 
-def test_the_m7_board_in_double_computes_what_the_host_computes(paper_model):
+def test_the_m7_board_in_double_computes_what_the_host_computes(paper_model, tmp_path, monkeypatch):
     """The board's loop is the host's to the last bit, with sensor noise (the errors read from the host's file by
     semihosting): the generated double C uses its own sin and cos (codegen/portable_trig.c) instead of newlib's and
     glibc's, which differ by an ulp on some arguments (an ulp that the information law's first samples, condition
-    numbers up to 1e8, amplified to 1e-3 in h)."""
+    numbers up to 1e8, amplified to 1e-3 in h). The board's run streamed to a folder in 7-row chunks (as
+    `spacecl simulate --engine qemu-m7 --out` streams it in 5000-row ones)."""
     require_cross_tools()
     short = NOISY_RUNS["high, differenced encoders"].replace(duration=0.3)
-    board, host = simulate_engine(paper_model, short, "qemu-m7"), simulate_engine(paper_model, short, "c")
+    host = simulate_engine(paper_model, short, "c")
+    monkeypatch.setattr(engine, "CHUNK_ROWS", 7)
+    board = simulate_engine(paper_model, short, "qemu-m7", out=tmp_path)
     for name in ("qb", "theta", "dtheta", "measured_qb", "measured_nu", "h", "L_estimate", "ddtheta_cmd", "dw_b",
                  "sigma_min"):
         assert np.array_equal(board.series[name], host.series[name], equal_nan=True), name

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import errno
 import json
+import math
 import tracemalloc
 
 import numpy as np
@@ -104,7 +105,7 @@ def test_a_failed_write_names_the_file_and_the_complete_parts(paper_model, tmp_p
             raise OSError(errno.ENOSPC, "No space left on device")
         save(f, **arrays)
     monkeypatch.setattr(results.np, "savez_compressed", full_disk)
-    with pytest.raises(OutputError, match=r"could not write .*part-00002.npz or series.csv \(No space left on device\)"
+    with pytest.raises(OutputError, match=r"could not write .*part-00002.npz \(No space left on device\)"
                                           r"; parts 0..1 in .*series are complete"):
         simulate(paper_model, PAPER.replace(duration=5.0), out=tmp_path)
     assert sorted(p.name for p in (tmp_path / "series").glob("*.npz")) == ["part-00000.npz", "part-00001.npz"]
@@ -163,3 +164,88 @@ def test_the_cli_streams_thins_and_refuses_a_bad_every(paper_model, tmp_path, ca
     loaded = SimulationResult.load(out)
     np.testing.assert_allclose(loaded.series["t"], np.arange(0, 301, 10) * 0.01)
     assert not (out / "series.csv").exists() and loaded.summary["steps"] == 300
+
+
+def test_ctrl_c_during_a_chunks_write_waits_for_it(paper_model, tmp_path, monkeypatch):
+    """A real SIGINT that arrives while a chunk is written is held until the chunk is done: its rows are counted
+    once and the CSV has one header (an interrupt half way through the write counted the chunk twice)."""
+    import os
+    import signal
+    monkeypatch.setattr(simulation, "CHUNK_ROWS", 50)
+    save, sent = np.savez_compressed, {"n": 0}
+
+    def interrupting(f, **arrays):
+        sent["n"] += 1
+        if sent["n"] == 2:
+            os.kill(os.getpid(), signal.SIGINT)
+        save(f, **arrays)
+    monkeypatch.setattr(results.np, "savez_compressed", interrupting)
+    with pytest.raises(SimulationInterrupted) as err:
+        simulate(paper_model, PAPER.replace(duration=5.0), out=tmp_path)
+    err.value.result.save(tmp_path)
+    loaded = SimulationResult.load(tmp_path)
+    rows = len(loaded.series["t"])
+    assert rows == 100 and loaded.summary["steps"] == int(np.sum(~np.isnan(loaded.series["controller_us"])))
+    lines = (tmp_path / "series.csv").read_text().splitlines()
+    assert len(lines) == rows + 1 and sum(line.startswith("t [s]") for line in lines) == 1
+
+
+def test_an_interrupt_at_a_chunk_boundary_keeps_the_last_row(paper_model, tmp_path, monkeypatch):
+    monkeypatch.setattr(simulation, "CHUNK_ROWS", 50)
+    interrupt_plant(monkeypatch, 100)                 # rows 0..99 kept: the run ends on the second chunk's last row
+    with pytest.raises(SimulationInterrupted) as err:
+        simulate(paper_model, PAPER.replace(duration=5.0), out=tmp_path, every=7)
+    assert err.value.result.series["t"][-1] == pytest.approx(0.99)
+
+
+def test_a_second_run_into_a_folder_leaves_nothing_of_the_first(paper_model, tmp_path, monkeypatch):
+    simulate(paper_model, PAPER.replace(duration=1.0), out=tmp_path).save(tmp_path)
+    simulate(paper_model, PAPER.replace(duration=1.0), out=tmp_path, every=10, csv=False).save(tmp_path)
+    assert not (tmp_path / "series.csv").exists() and len(SimulationResult.load(tmp_path).series["t"]) == 11
+    monkeypatch.setattr(simulation, "CHUNK_ROWS", 20)
+    save, writes = np.savez_compressed, {"n": 0}
+
+    def failing(f, **arrays):
+        writes["n"] += 1
+        if writes["n"] == 2:
+            raise OSError(errno.EIO, "Input/output error")
+        save(f, **arrays)
+    monkeypatch.setattr(results.np, "savez_compressed", failing)
+    with pytest.raises(OutputError):
+        simulate(paper_model, PAPER.replace(duration=1.0), out=tmp_path)
+    with pytest.raises(OutputError, match="cannot read summary.json"):     # not the first run's summary
+        SimulationResult.load(tmp_path)
+    assert not list((tmp_path / "series").glob("*.tmp"))
+
+
+def test_every_beyond_the_run_keeps_the_momentum_tests_window(paper_model, tmp_path):
+    short = NOISY.replace(duration=0.5)
+    whole, thinned = simulate(paper_model, short), simulate(paper_model, short, out=tmp_path, every=1000)
+    assert len(thinned.series["t"]) == 2
+    assert thinned.summary["P_estimate_sigma"] == pytest.approx(whole.summary["P_estimate_sigma"], rel=1e-12)
+    assert thinned.summary["linear_momentum_detected"] == whole.summary["linear_momentum_detected"]
+
+
+def test_a_state_that_went_nan_has_nan_maxima_in_any_chunking(paper_model, in_memory):
+    s = {name: np.array(values) for name, values in in_memory.series.items()}
+    s["theta"][-3:, 2] = np.nan
+    s["attitude_deg"][-3:] = np.nan
+    s["momentum"][-3:] = np.nan
+    for cuts in ([], [600]):
+        stats = simulation.RunStatistics(paper_model, NOISY)
+        for a, b in zip([0, *cuts], [*cuts, len(s["t"])]):
+            stats.add({name: values[a:b] for name, values in s.items()})
+        summary = stats.summary(0.0)
+        assert np.isnan(summary["joint_abs_max_rad"][2]) and np.isfinite(summary["joint_abs_max_rad"][1])
+        assert math.isnan(summary["base_attitude_max_deg"]) and math.isnan(summary["momentum_drift_max"])
+
+
+def test_a_folder_of_the_earlier_layout_loads(in_memory, tmp_path):
+    """Before the parts, a result folder held one series.npz (with h_true in it)."""
+    in_memory.save(tmp_path / "new", csv=False)
+    (tmp_path / "old").mkdir()
+    (tmp_path / "old" / "summary.json").write_text((tmp_path / "new" / "summary.json").read_text())
+    np.savez_compressed(tmp_path / "old" / "series.npz", h_true=in_memory.h_true, **dict(in_memory.series))
+    old = SimulationResult.load(tmp_path / "old")
+    assert set(old.series) == set(in_memory.series)
+    np.testing.assert_array_equal(old.series["h"], in_memory.series["h"])
