@@ -94,17 +94,21 @@ def test_a_disk_too_small_for_the_run_is_refused_after_the_first_part(paper_mode
     assert [p.name for p in (tmp_path / "series").iterdir()] == ["part-00000.npz"]
 
 
+def _failing_write(monkeypatch, call: int, error: OSError) -> None:
+    """The `call`-th part written raises `error` (a disk that filled up, an I/O error)."""
+    save, writes = np.savez_compressed, {"n": 0}
+
+    def failing(f, **arrays):
+        writes["n"] += 1
+        if writes["n"] == call:
+            raise error
+        save(f, **arrays)
+    monkeypatch.setattr(results.np, "savez_compressed", failing)
+
+
 def test_a_failed_write_names_the_file_and_the_complete_parts(paper_model, tmp_path, monkeypatch):
     monkeypatch.setattr(simulation, "CHUNK_ROWS", 50)
-    writes = {"n": 0}
-    save = np.savez_compressed
-
-    def full_disk(f, **arrays):
-        writes["n"] += 1
-        if writes["n"] == 3:
-            raise OSError(errno.ENOSPC, "No space left on device")
-        save(f, **arrays)
-    monkeypatch.setattr(results.np, "savez_compressed", full_disk)
+    _failing_write(monkeypatch, 3, OSError(errno.ENOSPC, "No space left on device"))
     with pytest.raises(OutputError, match=r"could not write .*part-00002.npz \(No space left on device\)"
                                           r"; parts 0..1 in .*series are complete"):
         simulate(paper_model, PAPER.replace(duration=5.0), out=tmp_path)
@@ -203,14 +207,7 @@ def test_a_second_run_into_a_folder_leaves_nothing_of_the_first(paper_model, tmp
     simulate(paper_model, PAPER.replace(duration=1.0), out=tmp_path, every=10, csv=False).save(tmp_path)
     assert not (tmp_path / "series.csv").exists() and len(SimulationResult.load(tmp_path).series["t"]) == 11
     monkeypatch.setattr(simulation, "CHUNK_ROWS", 20)
-    save, writes = np.savez_compressed, {"n": 0}
-
-    def failing(f, **arrays):
-        writes["n"] += 1
-        if writes["n"] == 2:
-            raise OSError(errno.EIO, "Input/output error")
-        save(f, **arrays)
-    monkeypatch.setattr(results.np, "savez_compressed", failing)
+    _failing_write(monkeypatch, 2, OSError(errno.EIO, "Input/output error"))
     with pytest.raises(OutputError):
         simulate(paper_model, PAPER.replace(duration=1.0), out=tmp_path)
     with pytest.raises(OutputError, match="cannot read summary.json"):     # not the first run's summary
