@@ -11,7 +11,9 @@ Attitude task (Eq. 19-28), with Hbo, Hbmo, cbo at h_hat (1/m clipped to at least
     b = -(Hbo (deta_ref + s/2) + cbo + xi_4 s + Lambda_2 ds),  Lambda_2 = sum_{zeta_i < 0} (xi_3 - zeta_i) mu_i mu_i^T,
 with ds = deta_ref - dw_prev (the base angular acceleration differenced from the last two usable samples:
 the current one depends on the command being computed). Lambda_2 comes from a fixed-sweep Jacobi
-eigendecomposition of Hbo (codegen/linalg.py).
+eigendecomposition of Hbo (codegen/linalg.py), run only when Hbo is not certainly positive definite (its Gershgorin
+discs, `certainly_definite`); otherwise Lambda_2 = 0, as the sweeps would find (a Switch: the sweeps were half the
+law's time: 1.8 us with them, 0.9 us without; no closed-loop run makes Hbo indefinite).
 Joint task (Eq. 30): bound = ddtheta_d + f (k_1 (dtheta_d - dtheta) + k_2 (theta_d - theta)), theta_d,i =
 A sin(2 pi i t / T), f = joint_feedback.
 Priority (Eq. 32-33): ddtheta = bound + Hbmo^T (Hbmo Hbmo^T + rho^2 E)^-1 (b - Hbmo bound), rho = 0 while the
@@ -47,6 +49,7 @@ from codegen.layout import (CONTROLLER_DIAGNOSTICS, CONTROLLER_PARAMETERS, CONTR
 
 EIGEN_SWEEPS = 5     # Jacobi sweeps for the 3x3 eigenproblems (4 reach round-off in tests/test_linalg.py)
 COMMAND_CEILING = 1e30   # rad/s^2: a command beyond it (or NaN) is not issued (module docstring); a float's range
+DEFINITE_MARGIN = 1e-3   # certainly_definite: how far right of 0 (relative) Hbo's Gershgorin discs must lie
 
 INPUTS = ("controller_state", "t", "qb", "theta", "nu", "h_hat", "usable", "controller_p")
 OUTPUTS = ("controller_state_next", "ddtheta", "controller_diagnostics", "Hbmo", "b", "bound")
@@ -78,6 +81,29 @@ def negative_part(Hbo: ca.SX, xi3) -> tuple[ca.SX, ca.SX]:
     zeta, mu = linalg.jacobi_eigen(Hbo, EIGEN_SWEEPS)
     weight = ca.vertcat(*[ca.if_else(zeta[i] < 0, xi3 - zeta[i], 0) for i in range(3)])
     return ca.mtimes([mu, ca.diag(weight), mu.T]), linalg.smallest(zeta) < 0
+
+
+def certainly_definite(Hbo: ca.SX) -> ca.SX:
+    """1 when every Gershgorin disc of Hbo (radius from both halves) lies right of DEFINITE_MARGIN times
+    |Hbo_00| + |Hbo_11| + |Hbo_22|: then every eigenvalue is at least that far above 0, farther than the Jacobi
+    sweeps of `negative_part` err (round-off of the arithmetic, 1e-7 relative in single precision), which therefore
+    finds no negative eigenvalue. 0 otherwise (and for NaN)."""
+    scale = ca.fabs(Hbo[0, 0]) + ca.fabs(Hbo[1, 1]) + ca.fabs(Hbo[2, 2])
+    clear = ca.SX(1)
+    for i in range(3):
+        radius = sum((ca.fmax(ca.fabs(Hbo[i, j]), ca.fabs(Hbo[j, i])) for j in range(3) if j != i), ca.SX(0))
+        clear = ca.logic_and(clear, Hbo[i, i] - radius > DEFINITE_MARGIN * scale)
+    return clear
+
+
+def negative_part_switch(name: str) -> ca.Function:
+    """(definite, Hbo, xi3) -> (Lambda_2, indefinite): `negative_part`, or zeros when `definite` (certainly_definite
+    of Hbo: the Jacobi sweeps would find no negative eigenvalue, Lambda_2 = sum of nothing). A Switch of Functions
+    of these inputs alone, so that the C runs the sweeps only when Hbo is not certainly positive definite."""
+    Hbo, xi3 = ca.SX.sym("Hbo", 3, 3), ca.SX.sym("xi3")
+    jacobi = ca.Function(f"{name}_jacobi", [Hbo, xi3], [ca.densify(out) for out in negative_part(Hbo, xi3)])
+    definite = ca.Function(f"{name}_definite", [Hbo, xi3], [ca.DM.zeros(3, 3), ca.DM(0)])
+    return ca.Function.if_else(name, definite, jacobi)
 
 
 def damped_priority(Hbmo: ca.SX, b: ca.SX, bound: ca.SX, sigma_min) -> tuple[ca.SX, ca.SX, ca.SX]:
@@ -167,29 +193,48 @@ def _vector(layout, values: dict):
 
 
 def controller_law(name: str, n: int) -> ca.Function:
-    """Eq. (19)-(33) on the attitude dynamics Hbo, Hbmo, cbo (at the clipped h_hat), SX:
+    """Eq. (19)-(33) on the attitude dynamics Hbo, Hbmo, cbo (at the clipped h_hat):
     (state, t, qb, theta, nu, Hbo, Hbmo, cbo, p) -> (command, b, bound, sigma_3, damped, hbo_indefinite),
-    the pseudoinverse command of Eq. (32)-(33) and the tasks of Eq. (28) (b) and Eq. (30) (bound)."""
+    the pseudoinverse command of Eq. (32)-(33) and the tasks of Eq. (28) (b) and Eq. (30) (bound). MX: Lambda_2
+    from `negative_part_switch` (the Jacobi sweeps only for an Hbo not certainly positive definite), the rest
+    the SX function <name>_core."""
+    dims = {"n": n}
+    inputs = [ca.MX.sym("state", CONTROLLER_STATE.size(dims)), ca.MX.sym("t"), ca.MX.sym("qb", 7),
+              ca.MX.sym("theta", n), ca.MX.sym("nu", 6 + n), ca.MX.sym("Hbo", 3, 3), ca.MX.sym("Hbmo", 3, n),
+              ca.MX.sym("cbo", 3), ca.MX.sym("p", CONTROLLER_PARAMETERS.size(dims))]
+    Hbo, p = inputs[5], inputs[8]
+    H = ca.SX.sym("Hbo", 3, 3)
+    check = ca.Function(f"{name}_definite", [H], [certainly_definite(H)], ["Hbo"], ["definite"])
+    Lambda2, indefinite = negative_part_switch(f"{name}_lambda2")(
+        check(Hbo), Hbo, p[CONTROLLER_PARAMETERS.slices(dims)["xi3"]])
+    command, b, bound, sigma, damped = _law_core(f"{name}_core", n)(*inputs[:8], Lambda2, p)
+    return ca.Function(name, inputs, [command, b, bound, sigma, damped, indefinite],
+                       ["state", "t", "qb", "theta", "nu", "Hbo", "Hbmo", "cbo", "p"],
+                       ["command", "b", "bound", "sigma", "damped", "hbo_indefinite"])
+
+
+def _law_core(name: str, n: int) -> ca.Function:
+    """controller_law given Lambda_2, SX: (state, t, qb, theta, nu, Hbo, Hbmo, cbo, Lambda2, p) -> (command, b,
+    bound, sigma_3, damped)."""
     dims = {"n": n}
     state = ca.SX.sym("state", CONTROLLER_STATE.size(dims))
     p = ca.SX.sym("p", CONTROLLER_PARAMETERS.size(dims))
     t = ca.SX.sym("t")
     qb, theta, nu = ca.SX.sym("qb", 7), ca.SX.sym("theta", n), ca.SX.sym("nu", 6 + n)
     Hbo, Hbmo, cbo = ca.SX.sym("Hbo", 3, 3), ca.SX.sym("Hbmo", 3, n), ca.SX.sym("cbo", 3)
+    Lambda2 = ca.SX.sym("Lambda2", 3, 3)
     S = {k: state[v] for k, v in CONTROLLER_STATE.slices(dims).items()}
     P = {k: p[v] for k, v in CONTROLLER_PARAMETERS.slices(dims).items()}
     w_b, dtheta = nu[3:6], nu[6:]
 
     deta_ref, s = reference_velocity(qb[3:7], w_b, P["q_d"], P["k_o1"], P["k_o2"])
-    Lambda2, indefinite = negative_part(Hbo, P["xi3"])
     b = -(ca.mtimes(Hbo, deta_ref + 0.5 * s) + cbo + P["xi4"] * s + ca.mtimes(Lambda2, deta_ref - S["dw_prev"]))
     theta_d, dtheta_d, ddtheta_d = joint_reference(t, n, P["amplitude"], P["period"])
     bound = ddtheta_d + P["joint_feedback"] * (P["k_theta1"] * (dtheta_d - dtheta) + P["k_theta2"] * (theta_d - theta))
     command, sigma, damped = damped_priority(Hbmo, b, bound, P["sigma_min"])
-    return ca.Function(name, [state, t, qb, theta, nu, Hbo, Hbmo, cbo, p],
-                       [command, b, bound, sigma, damped, indefinite],
-                       ["state", "t", "qb", "theta", "nu", "Hbo", "Hbmo", "cbo", "p"],
-                       ["command", "b", "bound", "sigma", "damped", "hbo_indefinite"], {"cse": True})
+    return ca.Function(name, [state, t, qb, theta, nu, Hbo, Hbmo, cbo, Lambda2, p], [command, b, bound, sigma, damped],
+                       ["state", "t", "qb", "theta", "nu", "Hbo", "Hbmo", "cbo", "Lambda2", "p"],
+                       ["command", "b", "bound", "sigma", "damped"], {"cse": True})
 
 
 def controller_commit(name: str, n: int) -> ca.Function:

@@ -154,6 +154,44 @@ def test_lambda_2_is_the_negative_part_of_hbo():
         assert bool(indefinite) == bool(neg.any())
 
 
+def test_lambda_2_switch_skips_the_sweeps_only_where_they_find_no_negative_eigenvalue():
+    """certainly_definite (Gershgorin discs DEFINITE_MARGIN right of 0) holds for a diagonally dominant Hbo and not
+    for an indefinite, a barely definite or a NaN one; where it holds, the Jacobi sweeps find no negative
+    eigenvalue (Lambda_2 = 0, the switch's zeros); elsewhere the switch gives the sweeps' Lambda_2 to the bit."""
+    rng = np.random.default_rng(67)
+    xi3 = 1e-5
+    definite = sx(control.certainly_definite, (3, 3))
+    part = sx(lambda H: control.negative_part(H, xi3), (3, 3))
+    switch = control.negative_part_switch("lambda2")
+    margin = control.DEFINITE_MARGIN
+    dominant = np.array([[60.0, -4.3, -16.4], [-4.3, 129.5, -0.5], [-16.4, -0.5, 119.3]])   # a paper-run Hbo
+    cases = {"dominant": dominant, "diagonal": np.diag([1.0, 2.0, 3.0])}
+    for zeta in ([2.0, -0.5, 1.0], [1.0, 2.0, 3.0], [1e-6, 1.0, 2.0], [-1e-9, 1.0, 1.0]):
+        Q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+        cases[f"eig {zeta}"] = Q @ np.diag(zeta) @ Q.T
+    edge = np.diag([1.0, 1.0, 1.0])
+    edge[0, 1] = edge[1, 0] = 1.0 - 3.0 * margin * 1.001     # rows 0, 1: 1 - radius just above margin * 3 ...
+    cases["edge in"] = edge
+    edge = edge.copy()
+    edge[0, 1] = edge[1, 0] = 1.0 - 3.0 * margin * 0.999     # ... and just below
+    cases["edge out"] = edge
+    cases["nan"] = np.full((3, 3), np.nan)
+    expected = {"dominant": 1, "diagonal": 1, "eig [2.0, -0.5, 1.0]": 0, "eig [1e-06, 1.0, 2.0]": 0,
+                "eig [-1e-09, 1.0, 1.0]": 0, "edge in": 1, "edge out": 0, "nan": 0}
+    for name, Hbo in cases.items():
+        certified = definite(Hbo).item()
+        if name in expected:
+            assert certified == expected[name], name
+        Lambda2, indefinite = part(Hbo)
+        out = switch(certified, Hbo, xi3)
+        if certified:
+            assert not indefinite and np.all(Lambda2 == 0) and np.linalg.eigvalsh(Hbo)[0] > 0, name
+            assert np.all(np.array(out[0]) == 0) and np.array(out[1]).item() == 0, name
+        else:
+            np.testing.assert_array_equal(np.array(out[0]), Lambda2, err_msg=name)
+            assert np.array(out[1]).item() == indefinite.item(), name
+
+
 def test_indefinite_or_non_physical_estimates_keep_the_command_finite(paper_model):
     model = paper_model
     qb, theta, nu = at_rest_momentum_state(model, 66)

@@ -288,10 +288,10 @@ const casadi_int* paper6dof_controller_step_sparsity_in(casadi_int i);
 const casadi_int* paper6dof_controller_step_sparsity_out(casadi_int i);
 int paper6dof_controller_step_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
 int paper6dof_controller_step_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
-#define paper6dof_controller_step_SZ_ARG 17
-#define paper6dof_controller_step_SZ_RES 12
+#define paper6dof_controller_step_SZ_ARG 27
+#define paper6dof_controller_step_SZ_RES 17
 #define paper6dof_controller_step_SZ_IW 0
-#define paper6dof_controller_step_SZ_W 240
+#define paper6dof_controller_step_SZ_W 291
 int paper6dof_estimator_step(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
 int paper6dof_estimator_step_checkout(void);
 void paper6dof_estimator_step_release(int mem);
