@@ -31,7 +31,10 @@ against the last recording; a free slot, else the oldest (FIFO) or the rule abov
 Cost (the C runs every step): SX does the arithmetic, MX what SX would unroll over every slot. The recording
 writes its one slot by a parametric index (the C copies the stack and stores 126 entries; an SX select over the
 20 slots' 2,520 entries took 7,500 instructions), the rule reads the weakest slot's gram the same way, and the
-Jacobi eigensolver of the projection runs only when h's inertia is outside the margin. The structural zeros of
+Jacobi eigensolver of the projection runs only when h's inertia is outside the margin. The sums of the selected
+past points' grams and rhs over the 20 slots (3,600 instructions, a third of the step's SX) run only when more
+than one point is selected; with one (p_low = 1: most steps of a converged run) its gram and rhs are read by its
+index, with none the sums are zeros (`_sums_switch`: the same values). The structural zeros of
 the model's Psi (21 of 60 entries for paper6dof, and the 6 of 55 Gram entries they make) are left out of every
 sum and difference. Each Switch is made from Functions of its own inputs (Function.if_else):
 ca.if_else(c, a, b, True) makes the branches functions of the step's inputs, so that they recompute all that
@@ -57,8 +60,9 @@ def concurrent_step(name: str, regressor: ca.Function, n: int) -> ca.Function:
     """The Function `name` of the module docstring; regressor (qb, theta, nu, dnu) -> (z, Psi) is the model's
     generated one, called (in MX) at the sample or, differenced, at the midpoint of the last two samples.
 
-    Three SX functions do the work: `_point` (the sample's data and whether it wants into a full stack under the
-    max_min_eig rule), `_rule` (that rule) and `_core` (past points, the update, which slot records). The rule
+    SX functions do the work: `_point` (the sample's data and whether it wants into a full stack under the
+    max_min_eig rule), `_rule` (that rule), `_select` (the past points used), `_sums_switch` (the sums of their
+    grams and rhs) and `_core` (the update, which slot records). The rule
     runs only when it is needed (an MX short-circuit: an `if` in the C), so FIFO and the gradient law never pay
     for it; its cost is the worst case of a step. The recording itself is an MX write of the one slot (a
     parametric index: the C copies the stack and writes slot `slot` alone, nothing for slot -1), not a select
@@ -83,8 +87,10 @@ def concurrent_step(name: str, regressor: ca.Function, n: int) -> ca.Function:
     point = _point(f"{name}_point", n, structure)(state, z, Psi, usable, p)
     ruled = point[-1]
     decision = _rule_switch(f"{name}_rule", n, structure)(ruled, state, p, point[1], point[0])
+    selected, used, few, one = _select(f"{name}_select", n, structure)(state, p, Psi, point[6], point[7])
+    sums = _sums_switch(f"{name}_sums", n, structure)(few, state, selected, one, used)
     rest, h, diag, slot = _core(f"{name}_core", n, structure)(state, t, qb, theta, nu, Psi, usable, p, *point,
-                                                              decision)
+                                                              decision, selected, used, sums)
     h_control, projected = consistent_parameters_switch(f"{name}_projection", h, P["inv_mass_floor"],
                                                         P["inertia_margin"])
     at = CONCURRENT_DIAGNOSTICS.slices(dims)["projected"].start
@@ -274,30 +280,17 @@ def _outer(d: ca.SX) -> ca.SX:
     return ca.vertcat(*[ca.horzcat(*[products[min(i, j), max(i, j)] for j in range(m)]) for i in range(m)])
 
 
-def _core(name: str, n: int, structure: _Structure) -> ca.Function:
-    """Past points, the update and which slot records (-1: none), from the sample's POINT and the rule's decision;
-    the state's fields but the stack's (gram, rhs, psi, order), which the caller writes."""
+def _select(name: str, n: int, structure: _Structure) -> ca.Function:
+    """(state, p, Psi, threshold, xi2) -> (selected, used, few, one): the past points of Eq. (13) against the
+    current Psi, at most p of them, the farthest or the most recent first; few: at most one is (used <= 1); one:
+    the selected slot's index when one is (0 when none)."""
     m, cap = PARAMETER_COUNT, CAPACITY
     state, p, S_, P = _symbols(n)
-    t, qb, theta, nu, usable = ca.SX.sym("t"), ca.SX.sym("qb", 7), ca.SX.sym("theta", n), ca.SX.sym("nu", 6 + n), \
-        ca.SX.sym("usable")
-    Psi_in = ca.SX.sym("Psi", ROWS, m)
-    point = [ca.SX.sym(key, size) for key, size in zip(POINT, (m, GRAM, m, 1, 1, 1, 1, 1, 1))]
-    d, gram, rhs, has_data, update, want, threshold, xi2, ruled = point
-    gram = linalg.masked(gram, structure.gram)
-    decision = ca.SX.sym("decision", RULE_SIZE)
-    weakest, replace = decision[0], decision[1] > 0
-    v, w, stack_lambda = decision[2:2 + m], decision[2 + m:2 + 2 * m], decision[2 + 2 * m]
-    h = S_["h"]
-    grams, rhss = _slots(S_, "gram", GRAM, structure.gram), _slots(S_, "rhs", m)
+    Psi_in, threshold, xi2 = ca.SX.sym("Psi", ROWS, m), ca.SX.sym("threshold"), ca.SX.sym("xi2")
     psis = [slot[structure.psi] for slot in _slots(S_, "psi", ROWS * m)]
     orders = [S_["order"][k] for k in range(cap)]
-    size, count = S_["size"], S_["count"]
     concurrent = P["concurrent"] > 0
-    active = [P["capacity"] > k for k in range(cap)]
-    filled = [size > k for k in range(cap)]
-
-    # past points: Eq. (13) against the current Psi, at most p, the farthest or the most recent first
+    filled = [S_["size"] > k for k in range(cap)]
     psi = ca.vec(structure.psi_matrix(Psi_in))[structure.psi]
     change2 = [ca.dot(psis[k] - psi, psis[k] - psi) for k in range(cap)]
     eligible = [ca.logic_and(concurrent, ca.logic_and(filled[k], change2[k] > threshold)) for k in range(cap)]
@@ -314,8 +307,59 @@ def _core(name: str, n: int, structure: _Structure) -> ca.Function:
             ahead[a], ahead[b] = ahead[a] + later, ahead[b] - later
     selected = [ca.logic_and(eligible[k], ahead[k] < p_now) for k in range(cap)]
     used = sum(selected, ca.SX(0))
-    total_gram = gram + sum((selected[k] * grams[k] for k in range(cap)), ca.SX.zeros(GRAM))
-    total_rhs = rhs + sum((selected[k] * rhss[k] for k in range(cap)), ca.SX.zeros(m, 1))
+    one = sum((k * selected[k] for k in range(1, cap)), ca.SX(0))
+    return ca.Function(name, [state, p, Psi_in, threshold, xi2],
+                       [ca.densify(out) for out in (ca.vertcat(*selected), used, used <= 1, one)],
+                       ["state", "p", "Psi", "threshold", "xi2"], ["selected", "used", "few", "one"], {"cse": True})
+
+
+def _sums_switch(name: str, n: int, structure: _Structure) -> ca.Function:
+    """(few, state, selected, one, used) -> sums: the sums over the slots of selected_k gram_k (packed) and of
+    selected_k rhs_k, in one vector (gram's, then rhs'). A Switch of Functions of these inputs alone: with at most
+    one slot selected (few), that slot's gram and rhs read by its index (times used: 0 or 1), else the sum over
+    every slot in slot order. The same values: a term of an unselected slot is a zero, which changes no sum but
+    for the sign of an exactly zero one (a zero entry of both sums and of the sample's own gram or rhs)."""
+    m, cap = PARAMETER_COUNT, CAPACITY
+    dims = dimensions(n)
+    state, p, S_, _ = _symbols(n)
+    selected = ca.SX.sym("selected", cap)
+    one, used = ca.SX.sym("one"), ca.SX.sym("used")
+    grams, rhss = _slots(S_, "gram", GRAM, structure.gram), _slots(S_, "rhs", m)
+    every = ca.Function(f"{name}_every", [state, selected, one, used], [ca.densify(ca.vertcat(
+        sum((selected[k] * grams[k] for k in range(cap)), ca.SX.zeros(GRAM)),
+        sum((selected[k] * rhss[k] for k in range(cap)), ca.SX.zeros(m, 1))))], {"cse": True})
+    state_mx, selected_mx = ca.MX.sym("state", CONCURRENT_STATE.size(dims)), ca.MX.sym("selected", cap)
+    one_mx, used_mx = ca.MX.sym("one"), ca.MX.sym("used")
+    fields = CONCURRENT_STATE.slices(dims)
+    gram = state_mx[fields["gram"]].nz[one_mx * GRAM + ca.DM(list(range(GRAM)))]
+    rhs = state_mx[fields["rhs"]].nz[one_mx * m + ca.DM(list(range(m)))]
+    single = ca.Function(f"{name}_one", [state_mx, selected_mx, one_mx, used_mx], [used_mx * ca.vertcat(gram, rhs)])
+    return ca.Function.if_else(name, single, every)
+
+
+def _core(name: str, n: int, structure: _Structure) -> ca.Function:
+    """The update and which slot records (-1: none), from the sample's POINT, the rule's decision, the selected
+    past points (`_select`) and the sums of their grams and rhs (`_sums_switch`); the state's fields but the
+    stack's (gram, rhs, psi, order), which the caller writes."""
+    m, cap = PARAMETER_COUNT, CAPACITY
+    state, p, S_, P = _symbols(n)
+    t, qb, theta, nu, usable = ca.SX.sym("t"), ca.SX.sym("qb", 7), ca.SX.sym("theta", n), ca.SX.sym("nu", 6 + n), \
+        ca.SX.sym("usable")
+    Psi_in = ca.SX.sym("Psi", ROWS, m)
+    point = [ca.SX.sym(key, size) for key, size in zip(POINT, (m, GRAM, m, 1, 1, 1, 1, 1, 1))]
+    d, gram, rhs, has_data, update, want, threshold, xi2, ruled = point
+    gram = linalg.masked(gram, structure.gram)
+    decision = ca.SX.sym("decision", RULE_SIZE)
+    selected_in, used, sums = ca.SX.sym("selected", cap), ca.SX.sym("used"), ca.SX.sym("sums", GRAM + m)
+    selected = [selected_in[k] for k in range(cap)]
+    weakest, replace = decision[0], decision[1] > 0
+    v, w, stack_lambda = decision[2:2 + m], decision[2 + m:2 + 2 * m], decision[2 + 2 * m]
+    h = S_["h"]
+    orders = [S_["order"][k] for k in range(cap)]
+    size, count = S_["size"], S_["count"]
+    active = [P["capacity"] > k for k in range(cap)]
+    total_gram = gram + linalg.masked(sums[:GRAM], structure.gram)
+    total_rhs = rhs + sums[GRAM:]
 
     # backward Euler on the scaled law
     gdt = P["gamma"] * P["dt"]
@@ -354,5 +398,5 @@ def _core(name: str, n: int, structure: _Structure) -> ca.Function:
                    "stack_lambda": ca.if_else(ruled, stack_lambda, float("nan")), "d": d,
                    "failed": ca.logic_and(update, ca.logic_not(solvable)), "projected": 0}   # the caller's
     diag = ca.vertcat(*[diagnostics[fld.name] for fld in CONCURRENT_DIAGNOSTICS.fields])
-    return ca.Function(name, [state, t, qb, theta, nu, Psi_in, usable, p, *point, decision],
+    return ca.Function(name, [state, t, qb, theta, nu, Psi_in, usable, p, *point, decision, selected_in, used, sums],
                        [ca.densify(out) for out in (rest, h_next, diag, slot_used)], {"cse": True})
