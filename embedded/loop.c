@@ -47,7 +47,10 @@ static casadi_real w[WORK_W + 1];
 static casadi_int iw[WORK_IW + 1];
 
 static casadi_real qb[7], theta[LOOP_N], nu[6 + LOOP_N];
-static casadi_real est_state[LOOP_EST_STATE], est_next[LOOP_EST_STATE], est_diag[LOOP_EST_DIAG];
+/* the estimator's state and the next one: two buffers whose roles swap at each commit instead of a copy back (the
+ * concurrent step's state is 2,640 values, its history stack: 21 kB a step) */
+static casadi_real est_a[LOOP_EST_STATE], est_b[LOOP_EST_STATE], *est_state = est_a, *est_next = est_b;
+static casadi_real est_diag[LOOP_EST_DIAG];
 static casadi_real ctl_state[LOOP_CTL_STATE], ctl_next[LOOP_CTL_STATE], ctl_diag[LOOP_CTL_DIAG];
 static casadi_real h[10], h_control[10], h_next[10], h_control_next[10], L[3], L_next[3];
 static casadi_real A[6 * 13], b[6], Hbmo[3 * LOOP_N], task_b[3], bound[LOOP_N];   /* A, b: the rows used */
@@ -131,7 +134,9 @@ static void advance(void) {
 }
 
 static void commit_estimator(void) {
-  copy(est_state, est_next, LOOP_EST_STATE);
+  casadi_real *committed = est_next;
+  est_next = est_state;
+  est_state = committed;
   copy(h, h_next, 10); copy(h_control, h_control_next, 10); copy(L, L_next, 3);
 }
 
