@@ -176,25 +176,38 @@ def _doc(name: str) -> FunctionDoc:
 def _rk4_step(name: str, rate: ca.Function, n: int, doc: FunctionDoc) -> ca.Function:
     """x_next = RK4 over dt of dx/dt = (v_b, dq/dt, dtheta, dnu(x, u)) with u held; the quaternion renormalized.
 
-    Built in MX so that the C calls the generated `rate` function four times instead of inlining it.
+    Built in MX so that the C calls the generated `rate` function four times instead of inlining it; the
+    arithmetic between the calls is in three small SX functions (<name>_slope: dx/dt from x and dnu;
+    <name>_stage: x + c k; <name>_combine: the RK4 sum and the renormalized quaternion), the expressions the
+    MX of the step computed before (elementwise MX operations, each a loop in the C, took 0.5 of its 3.1 us).
     """
+    size = 13 + 2 * n
+    xs, dnus, ks, c, dts = ca.SX.sym("x", size), ca.SX.sym("dnu", 6 + n), ca.SX.sym("k", size), ca.SX.sym("c"), \
+        ca.SX.sym("dt")
+    v = xs[7 + n:]
+    deta, deps = quaternion_rate(xs[3], xs[4:7], v[3:6])
+    slope = ca.Function(f"{name}_slope", [xs, dnus], [ca.vertcat(v[0:3], deta, deps, v[6:], dnus)], ["x", "dnu"],
+                        ["k"], FUNCTION_OPTIONS)
+    stage = ca.Function(f"{name}_stage", [xs, ks, c], [xs + c * ks], ["x", "k", "c"], ["x_stage"], FUNCTION_OPTIONS)
+    k1s, k2s, k3s, k4s = (ca.SX.sym(f"k{i}", size) for i in range(1, 5))
+    x_next = xs + dts / 6 * (k1s + 2 * k2s + 2 * k3s + k4s)
+    quat = x_next[3:7] / ca.norm_2(x_next[3:7])
+    combine = ca.Function(f"{name}_combine", [xs, k1s, k2s, k3s, k4s, dts],
+                          [ca.vertcat(x_next[0:3], quat), x_next[7:7 + n], x_next[7 + n:]],
+                          ["x", "k1", "k2", "k3", "k4", "dt"], list(doc.outputs[:3]), FUNCTION_OPTIONS)
+
     qb, theta, nu = ca.MX.sym("qb", 7), ca.MX.sym("theta", n), ca.MX.sym("nu", 6 + n)
     u, h, dt = ca.MX.sym(doc.inputs[3], n), ca.MX.sym("h", 10), ca.MX.sym("dt")
 
     def derivative(x):
-        q, th, v = x[0:7], x[7:7 + n], x[7 + n:]
-        dnu = rate(q, th, v, u, h)
+        dnu = rate(x[0:7], x[7:7 + n], x[7 + n:], u, h)
         dnu = dnu[0] if isinstance(dnu, (list, tuple)) else dnu
-        deta, deps = quaternion_rate(q[3], q[4:7], v[3:6])
-        return ca.vertcat(v[0:3], deta, deps, v[6:], dnu), dnu
+        return slope(x, dnu), dnu
 
     x = ca.vertcat(qb, theta, nu)
     k1, dnu0 = derivative(x)
-    k2, _ = derivative(x + dt / 2 * k1)
-    k3, _ = derivative(x + dt / 2 * k2)
-    k4, _ = derivative(x + dt * k3)
-    x_next = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-    quat = x_next[3:7] / ca.norm_2(x_next[3:7])
-    return ca.Function(name, [qb, theta, nu, u, h, dt],
-                       [ca.vertcat(x_next[0:3], quat), x_next[7:7 + n], x_next[7 + n:], dnu0],
+    k2, _ = derivative(stage(x, k1, dt / 2))
+    k3, _ = derivative(stage(x, k2, dt / 2))
+    k4, _ = derivative(stage(x, k3, dt))
+    return ca.Function(name, [qb, theta, nu, u, h, dt], [*combine(x, k1, k2, k3, k4, dt), dnu0],
                        list(doc.inputs), list(doc.outputs))

@@ -252,10 +252,10 @@ const casadi_int* paper6dof_plant_step_sparsity_in(casadi_int i);
 const casadi_int* paper6dof_plant_step_sparsity_out(casadi_int i);
 int paper6dof_plant_step_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
 int paper6dof_plant_step_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
-#define paper6dof_plant_step_SZ_ARG 11
-#define paper6dof_plant_step_SZ_RES 6
+#define paper6dof_plant_step_SZ_ARG 12
+#define paper6dof_plant_step_SZ_RES 7
 #define paper6dof_plant_step_SZ_IW 0
-#define paper6dof_plant_step_SZ_W 423
+#define paper6dof_plant_step_SZ_W 450
 int paper6dof_plant_step_torque(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
 int paper6dof_plant_step_torque_checkout(void);
 void paper6dof_plant_step_torque_release(int mem);
@@ -270,10 +270,10 @@ const casadi_int* paper6dof_plant_step_torque_sparsity_in(casadi_int i);
 const casadi_int* paper6dof_plant_step_torque_sparsity_out(casadi_int i);
 int paper6dof_plant_step_torque_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
 int paper6dof_plant_step_torque_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
-#define paper6dof_plant_step_torque_SZ_ARG 11
-#define paper6dof_plant_step_torque_SZ_RES 5
+#define paper6dof_plant_step_torque_SZ_ARG 12
+#define paper6dof_plant_step_torque_SZ_RES 7
 #define paper6dof_plant_step_torque_SZ_IW 0
-#define paper6dof_plant_step_torque_SZ_W 365
+#define paper6dof_plant_step_torque_SZ_W 392
 int paper6dof_controller_step(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
 int paper6dof_controller_step_checkout(void);
 void paper6dof_controller_step_release(int mem);

@@ -89,6 +89,12 @@ extern "C" {
 #define casadi_f50 CASADI_PREFIX(f50)
 #define casadi_f51 CASADI_PREFIX(f51)
 #define casadi_f52 CASADI_PREFIX(f52)
+#define casadi_f53 CASADI_PREFIX(f53)
+#define casadi_f54 CASADI_PREFIX(f54)
+#define casadi_f55 CASADI_PREFIX(f55)
+#define casadi_f56 CASADI_PREFIX(f56)
+#define casadi_f57 CASADI_PREFIX(f57)
+#define casadi_f58 CASADI_PREFIX(f58)
 #define casadi_f6 CASADI_PREFIX(f6)
 #define casadi_f7 CASADI_PREFIX(f7)
 #define casadi_f8 CASADI_PREFIX(f8)
@@ -162,17 +168,6 @@ static void casadi_copy(const casadi_real* x, casadi_int n, casadi_real* y) {
   }
 }
 
-static casadi_real casadi_dot(casadi_int n, const casadi_real* x, const casadi_real* y) {
-  casadi_int i;
-  casadi_real r = 0;
-  for (i=0; i<n; ++i) r += *x++ * *y++;
-  return r;
-}
-
-static casadi_real casadi_norm_2(casadi_int n, const casadi_real* x) {
-  return sqrtf(casadi_dot(n, x, x));
-}
-
 static casadi_real casadi_fabs(casadi_real x) {
 /* Pre-c99 compatibility */
 #if __STDC_VERSION__ < 199901L
@@ -227,6 +222,17 @@ static casadi_real casadi_mmax(const casadi_real* x, casadi_int n, casadi_int is
   casadi_real r = is_dense ? -casadi_inf : 0;
   if (!x) return r;
   return casadi_vfmax(x, n, r);
+}
+
+static casadi_real casadi_dot(casadi_int n, const casadi_real* x, const casadi_real* y) {
+  casadi_int i;
+  casadi_real r = 0;
+  for (i=0; i<n; ++i) r += *x++ * *y++;
+  return r;
+}
+
+static casadi_real casadi_norm_2(casadi_int n, const casadi_real* x) {
+  return sqrtf(casadi_dot(n, x, x));
 }
 
 /* Configuration this file was compiled with */
@@ -40211,14 +40217,579 @@ CASADI_SYMBOL_EXPORT int paper6dof_forward_dynamics_work_bytes(casadi_int *sz_ar
   return 0;
 }
 
+/* paper6dof_plant_step_slope:(x[25],dnu[12])->(k[25]) */
+static int casadi_f13(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  (void)arg; (void)iw; (void)w; (void)mem;
+  casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10;
+  a00=arg[0]? arg[0][13] : 0;
+  if (res[0]!=0) res[0][0]=a00;
+  a00=arg[0]? arg[0][14] : 0;
+  if (res[0]!=0) res[0][1]=a00;
+  a00=arg[0]? arg[0][15] : 0;
+  if (res[0]!=0) res[0][2]=a00;
+  a00=-5.0000000000000000e-01f;
+  a01=arg[0]? arg[0][16] : 0;
+  a02=arg[0]? arg[0][4] : 0;
+  a03=(a01*a02);
+  a04=arg[0]? arg[0][17] : 0;
+  a05=arg[0]? arg[0][5] : 0;
+  a06=(a04*a05);
+  a03=(a03+a06);
+  a06=arg[0]? arg[0][18] : 0;
+  a07=arg[0]? arg[0][6] : 0;
+  a08=(a06*a07);
+  a03=(a03+a08);
+  a00=(a00*a03);
+  if (res[0]!=0) res[0][3]=a00;
+  a00=5.0000000000000000e-01f;
+  a03=arg[0]? arg[0][3] : 0;
+  a08=(a03*a01);
+  a09=(a04*a07);
+  a10=(a06*a05);
+  a09=(a09-a10);
+  a08=(a08+a09);
+  a08=(a00*a08);
+  if (res[0]!=0) res[0][4]=a08;
+  a08=(a03*a04);
+  a09=(a06*a02);
+  a07=(a01*a07);
+  a09=(a09-a07);
+  a08=(a08+a09);
+  a08=(a00*a08);
+  if (res[0]!=0) res[0][5]=a08;
+  a03=(a03*a06);
+  a01=(a01*a05);
+  a04=(a04*a02);
+  a01=(a01-a04);
+  a03=(a03+a01);
+  a00=(a00*a03);
+  if (res[0]!=0) res[0][6]=a00;
+  a00=arg[0]? arg[0][19] : 0;
+  if (res[0]!=0) res[0][7]=a00;
+  a00=arg[0]? arg[0][20] : 0;
+  if (res[0]!=0) res[0][8]=a00;
+  a00=arg[0]? arg[0][21] : 0;
+  if (res[0]!=0) res[0][9]=a00;
+  a00=arg[0]? arg[0][22] : 0;
+  if (res[0]!=0) res[0][10]=a00;
+  a00=arg[0]? arg[0][23] : 0;
+  if (res[0]!=0) res[0][11]=a00;
+  a00=arg[0]? arg[0][24] : 0;
+  if (res[0]!=0) res[0][12]=a00;
+  a00=arg[1]? arg[1][0] : 0;
+  if (res[0]!=0) res[0][13]=a00;
+  a00=arg[1]? arg[1][1] : 0;
+  if (res[0]!=0) res[0][14]=a00;
+  a00=arg[1]? arg[1][2] : 0;
+  if (res[0]!=0) res[0][15]=a00;
+  a00=arg[1]? arg[1][3] : 0;
+  if (res[0]!=0) res[0][16]=a00;
+  a00=arg[1]? arg[1][4] : 0;
+  if (res[0]!=0) res[0][17]=a00;
+  a00=arg[1]? arg[1][5] : 0;
+  if (res[0]!=0) res[0][18]=a00;
+  a00=arg[1]? arg[1][6] : 0;
+  if (res[0]!=0) res[0][19]=a00;
+  a00=arg[1]? arg[1][7] : 0;
+  if (res[0]!=0) res[0][20]=a00;
+  a00=arg[1]? arg[1][8] : 0;
+  if (res[0]!=0) res[0][21]=a00;
+  a00=arg[1]? arg[1][9] : 0;
+  if (res[0]!=0) res[0][22]=a00;
+  a00=arg[1]? arg[1][10] : 0;
+  if (res[0]!=0) res[0][23]=a00;
+  a00=arg[1]? arg[1][11] : 0;
+  if (res[0]!=0) res[0][24]=a00;
+  return 0;
+}
+
+/* paper6dof_plant_step_stage:(x[25],k[25],c)->(x_stage[25]) */
+static int casadi_f14(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  (void)arg; (void)iw; (void)w; (void)mem;
+  casadi_real a0, a1, a2;
+  a0=arg[0]? arg[0][0] : 0;
+  a1=arg[2]? arg[2][0] : 0;
+  a2=arg[1]? arg[1][0] : 0;
+  a2=(a1*a2);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][0]=a0;
+  a0=arg[0]? arg[0][1] : 0;
+  a2=arg[1]? arg[1][1] : 0;
+  a2=(a1*a2);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][1]=a0;
+  a0=arg[0]? arg[0][2] : 0;
+  a2=arg[1]? arg[1][2] : 0;
+  a2=(a1*a2);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][2]=a0;
+  a0=arg[0]? arg[0][3] : 0;
+  a2=arg[1]? arg[1][3] : 0;
+  a2=(a1*a2);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][3]=a0;
+  a0=arg[0]? arg[0][4] : 0;
+  a2=arg[1]? arg[1][4] : 0;
+  a2=(a1*a2);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][4]=a0;
+  a0=arg[0]? arg[0][5] : 0;
+  a2=arg[1]? arg[1][5] : 0;
+  a2=(a1*a2);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][5]=a0;
+  a0=arg[0]? arg[0][6] : 0;
+  a2=arg[1]? arg[1][6] : 0;
+  a2=(a1*a2);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][6]=a0;
+  a0=arg[0]? arg[0][7] : 0;
+  a2=arg[1]? arg[1][7] : 0;
+  a2=(a1*a2);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][7]=a0;
+  a0=arg[0]? arg[0][8] : 0;
+  a2=arg[1]? arg[1][8] : 0;
+  a2=(a1*a2);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][8]=a0;
+  a0=arg[0]? arg[0][9] : 0;
+  a2=arg[1]? arg[1][9] : 0;
+  a2=(a1*a2);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][9]=a0;
+  a0=arg[0]? arg[0][10] : 0;
+  a2=arg[1]? arg[1][10] : 0;
+  a2=(a1*a2);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][10]=a0;
+  a0=arg[0]? arg[0][11] : 0;
+  a2=arg[1]? arg[1][11] : 0;
+  a2=(a1*a2);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][11]=a0;
+  a0=arg[0]? arg[0][12] : 0;
+  a2=arg[1]? arg[1][12] : 0;
+  a2=(a1*a2);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][12]=a0;
+  a0=arg[0]? arg[0][13] : 0;
+  a2=arg[1]? arg[1][13] : 0;
+  a2=(a1*a2);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][13]=a0;
+  a0=arg[0]? arg[0][14] : 0;
+  a2=arg[1]? arg[1][14] : 0;
+  a2=(a1*a2);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][14]=a0;
+  a0=arg[0]? arg[0][15] : 0;
+  a2=arg[1]? arg[1][15] : 0;
+  a2=(a1*a2);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][15]=a0;
+  a0=arg[0]? arg[0][16] : 0;
+  a2=arg[1]? arg[1][16] : 0;
+  a2=(a1*a2);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][16]=a0;
+  a0=arg[0]? arg[0][17] : 0;
+  a2=arg[1]? arg[1][17] : 0;
+  a2=(a1*a2);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][17]=a0;
+  a0=arg[0]? arg[0][18] : 0;
+  a2=arg[1]? arg[1][18] : 0;
+  a2=(a1*a2);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][18]=a0;
+  a0=arg[0]? arg[0][19] : 0;
+  a2=arg[1]? arg[1][19] : 0;
+  a2=(a1*a2);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][19]=a0;
+  a0=arg[0]? arg[0][20] : 0;
+  a2=arg[1]? arg[1][20] : 0;
+  a2=(a1*a2);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][20]=a0;
+  a0=arg[0]? arg[0][21] : 0;
+  a2=arg[1]? arg[1][21] : 0;
+  a2=(a1*a2);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][21]=a0;
+  a0=arg[0]? arg[0][22] : 0;
+  a2=arg[1]? arg[1][22] : 0;
+  a2=(a1*a2);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][22]=a0;
+  a0=arg[0]? arg[0][23] : 0;
+  a2=arg[1]? arg[1][23] : 0;
+  a2=(a1*a2);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][23]=a0;
+  a0=arg[0]? arg[0][24] : 0;
+  a2=arg[1]? arg[1][24] : 0;
+  a1=(a1*a2);
+  a0=(a0+a1);
+  if (res[0]!=0) res[0][24]=a0;
+  return 0;
+}
+
+/* paper6dof_plant_step_combine:(x[25],k1[25],k2[25],k3[25],k4[25],dt)->(qb_next[7],theta_next[6],nu_next[12]) */
+static int casadi_f15(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  (void)arg; (void)iw; (void)w; (void)mem;
+  casadi_real a0, a1, a2, a3, a4, a5, a6, a7;
+  a0=arg[0]? arg[0][0] : 0;
+  a1=arg[5]? arg[5][0] : 0;
+  a2=6.f;
+  a1=(a1/a2);
+  a2=arg[1]? arg[1][0] : 0;
+  a3=arg[2]? arg[2][0] : 0;
+  a3=(2.f*a3);
+  a2=(a2+a3);
+  a3=arg[3]? arg[3][0] : 0;
+  a3=(2.f*a3);
+  a2=(a2+a3);
+  a3=arg[4]? arg[4][0] : 0;
+  a2=(a2+a3);
+  a2=(a1*a2);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][0]=a0;
+  a0=arg[0]? arg[0][1] : 0;
+  a2=arg[1]? arg[1][1] : 0;
+  a3=arg[2]? arg[2][1] : 0;
+  a3=(2.f*a3);
+  a2=(a2+a3);
+  a3=arg[3]? arg[3][1] : 0;
+  a3=(2.f*a3);
+  a2=(a2+a3);
+  a3=arg[4]? arg[4][1] : 0;
+  a2=(a2+a3);
+  a2=(a1*a2);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][1]=a0;
+  a0=arg[0]? arg[0][2] : 0;
+  a2=arg[1]? arg[1][2] : 0;
+  a3=arg[2]? arg[2][2] : 0;
+  a3=(2.f*a3);
+  a2=(a2+a3);
+  a3=arg[3]? arg[3][2] : 0;
+  a3=(2.f*a3);
+  a2=(a2+a3);
+  a3=arg[4]? arg[4][2] : 0;
+  a2=(a2+a3);
+  a2=(a1*a2);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][2]=a0;
+  a0=arg[0]? arg[0][3] : 0;
+  a2=arg[1]? arg[1][3] : 0;
+  a3=arg[2]? arg[2][3] : 0;
+  a3=(2.f*a3);
+  a2=(a2+a3);
+  a3=arg[3]? arg[3][3] : 0;
+  a3=(2.f*a3);
+  a2=(a2+a3);
+  a3=arg[4]? arg[4][3] : 0;
+  a2=(a2+a3);
+  a2=(a1*a2);
+  a0=(a0+a2);
+  a2=casadi_sq(a0);
+  a3=arg[0]? arg[0][4] : 0;
+  a4=arg[1]? arg[1][4] : 0;
+  a5=arg[2]? arg[2][4] : 0;
+  a5=(2.f*a5);
+  a4=(a4+a5);
+  a5=arg[3]? arg[3][4] : 0;
+  a5=(2.f*a5);
+  a4=(a4+a5);
+  a5=arg[4]? arg[4][4] : 0;
+  a4=(a4+a5);
+  a4=(a1*a4);
+  a3=(a3+a4);
+  a4=casadi_sq(a3);
+  a2=(a2+a4);
+  a4=arg[0]? arg[0][5] : 0;
+  a5=arg[1]? arg[1][5] : 0;
+  a6=arg[2]? arg[2][5] : 0;
+  a6=(2.f*a6);
+  a5=(a5+a6);
+  a6=arg[3]? arg[3][5] : 0;
+  a6=(2.f*a6);
+  a5=(a5+a6);
+  a6=arg[4]? arg[4][5] : 0;
+  a5=(a5+a6);
+  a5=(a1*a5);
+  a4=(a4+a5);
+  a5=casadi_sq(a4);
+  a2=(a2+a5);
+  a5=arg[0]? arg[0][6] : 0;
+  a6=arg[1]? arg[1][6] : 0;
+  a7=arg[2]? arg[2][6] : 0;
+  a7=(2.f*a7);
+  a6=(a6+a7);
+  a7=arg[3]? arg[3][6] : 0;
+  a7=(2.f*a7);
+  a6=(a6+a7);
+  a7=arg[4]? arg[4][6] : 0;
+  a6=(a6+a7);
+  a6=(a1*a6);
+  a5=(a5+a6);
+  a6=casadi_sq(a5);
+  a2=(a2+a6);
+  a2=sqrtf(a2);
+  a0=(a0/a2);
+  if (res[0]!=0) res[0][3]=a0;
+  a3=(a3/a2);
+  if (res[0]!=0) res[0][4]=a3;
+  a4=(a4/a2);
+  if (res[0]!=0) res[0][5]=a4;
+  a5=(a5/a2);
+  if (res[0]!=0) res[0][6]=a5;
+  a5=arg[0]? arg[0][7] : 0;
+  a2=arg[1]? arg[1][7] : 0;
+  a4=arg[2]? arg[2][7] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[3]? arg[3][7] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[4]? arg[4][7] : 0;
+  a2=(a2+a4);
+  a2=(a1*a2);
+  a5=(a5+a2);
+  if (res[1]!=0) res[1][0]=a5;
+  a5=arg[0]? arg[0][8] : 0;
+  a2=arg[1]? arg[1][8] : 0;
+  a4=arg[2]? arg[2][8] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[3]? arg[3][8] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[4]? arg[4][8] : 0;
+  a2=(a2+a4);
+  a2=(a1*a2);
+  a5=(a5+a2);
+  if (res[1]!=0) res[1][1]=a5;
+  a5=arg[0]? arg[0][9] : 0;
+  a2=arg[1]? arg[1][9] : 0;
+  a4=arg[2]? arg[2][9] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[3]? arg[3][9] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[4]? arg[4][9] : 0;
+  a2=(a2+a4);
+  a2=(a1*a2);
+  a5=(a5+a2);
+  if (res[1]!=0) res[1][2]=a5;
+  a5=arg[0]? arg[0][10] : 0;
+  a2=arg[1]? arg[1][10] : 0;
+  a4=arg[2]? arg[2][10] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[3]? arg[3][10] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[4]? arg[4][10] : 0;
+  a2=(a2+a4);
+  a2=(a1*a2);
+  a5=(a5+a2);
+  if (res[1]!=0) res[1][3]=a5;
+  a5=arg[0]? arg[0][11] : 0;
+  a2=arg[1]? arg[1][11] : 0;
+  a4=arg[2]? arg[2][11] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[3]? arg[3][11] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[4]? arg[4][11] : 0;
+  a2=(a2+a4);
+  a2=(a1*a2);
+  a5=(a5+a2);
+  if (res[1]!=0) res[1][4]=a5;
+  a5=arg[0]? arg[0][12] : 0;
+  a2=arg[1]? arg[1][12] : 0;
+  a4=arg[2]? arg[2][12] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[3]? arg[3][12] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[4]? arg[4][12] : 0;
+  a2=(a2+a4);
+  a2=(a1*a2);
+  a5=(a5+a2);
+  if (res[1]!=0) res[1][5]=a5;
+  a5=arg[0]? arg[0][13] : 0;
+  a2=arg[1]? arg[1][13] : 0;
+  a4=arg[2]? arg[2][13] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[3]? arg[3][13] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[4]? arg[4][13] : 0;
+  a2=(a2+a4);
+  a2=(a1*a2);
+  a5=(a5+a2);
+  if (res[2]!=0) res[2][0]=a5;
+  a5=arg[0]? arg[0][14] : 0;
+  a2=arg[1]? arg[1][14] : 0;
+  a4=arg[2]? arg[2][14] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[3]? arg[3][14] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[4]? arg[4][14] : 0;
+  a2=(a2+a4);
+  a2=(a1*a2);
+  a5=(a5+a2);
+  if (res[2]!=0) res[2][1]=a5;
+  a5=arg[0]? arg[0][15] : 0;
+  a2=arg[1]? arg[1][15] : 0;
+  a4=arg[2]? arg[2][15] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[3]? arg[3][15] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[4]? arg[4][15] : 0;
+  a2=(a2+a4);
+  a2=(a1*a2);
+  a5=(a5+a2);
+  if (res[2]!=0) res[2][2]=a5;
+  a5=arg[0]? arg[0][16] : 0;
+  a2=arg[1]? arg[1][16] : 0;
+  a4=arg[2]? arg[2][16] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[3]? arg[3][16] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[4]? arg[4][16] : 0;
+  a2=(a2+a4);
+  a2=(a1*a2);
+  a5=(a5+a2);
+  if (res[2]!=0) res[2][3]=a5;
+  a5=arg[0]? arg[0][17] : 0;
+  a2=arg[1]? arg[1][17] : 0;
+  a4=arg[2]? arg[2][17] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[3]? arg[3][17] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[4]? arg[4][17] : 0;
+  a2=(a2+a4);
+  a2=(a1*a2);
+  a5=(a5+a2);
+  if (res[2]!=0) res[2][4]=a5;
+  a5=arg[0]? arg[0][18] : 0;
+  a2=arg[1]? arg[1][18] : 0;
+  a4=arg[2]? arg[2][18] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[3]? arg[3][18] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[4]? arg[4][18] : 0;
+  a2=(a2+a4);
+  a2=(a1*a2);
+  a5=(a5+a2);
+  if (res[2]!=0) res[2][5]=a5;
+  a5=arg[0]? arg[0][19] : 0;
+  a2=arg[1]? arg[1][19] : 0;
+  a4=arg[2]? arg[2][19] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[3]? arg[3][19] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[4]? arg[4][19] : 0;
+  a2=(a2+a4);
+  a2=(a1*a2);
+  a5=(a5+a2);
+  if (res[2]!=0) res[2][6]=a5;
+  a5=arg[0]? arg[0][20] : 0;
+  a2=arg[1]? arg[1][20] : 0;
+  a4=arg[2]? arg[2][20] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[3]? arg[3][20] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[4]? arg[4][20] : 0;
+  a2=(a2+a4);
+  a2=(a1*a2);
+  a5=(a5+a2);
+  if (res[2]!=0) res[2][7]=a5;
+  a5=arg[0]? arg[0][21] : 0;
+  a2=arg[1]? arg[1][21] : 0;
+  a4=arg[2]? arg[2][21] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[3]? arg[3][21] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[4]? arg[4][21] : 0;
+  a2=(a2+a4);
+  a2=(a1*a2);
+  a5=(a5+a2);
+  if (res[2]!=0) res[2][8]=a5;
+  a5=arg[0]? arg[0][22] : 0;
+  a2=arg[1]? arg[1][22] : 0;
+  a4=arg[2]? arg[2][22] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[3]? arg[3][22] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[4]? arg[4][22] : 0;
+  a2=(a2+a4);
+  a2=(a1*a2);
+  a5=(a5+a2);
+  if (res[2]!=0) res[2][9]=a5;
+  a5=arg[0]? arg[0][23] : 0;
+  a2=arg[1]? arg[1][23] : 0;
+  a4=arg[2]? arg[2][23] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[3]? arg[3][23] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[4]? arg[4][23] : 0;
+  a2=(a2+a4);
+  a2=(a1*a2);
+  a5=(a5+a2);
+  if (res[2]!=0) res[2][10]=a5;
+  a5=arg[0]? arg[0][24] : 0;
+  a2=arg[1]? arg[1][24] : 0;
+  a4=arg[2]? arg[2][24] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[3]? arg[3][24] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[4]? arg[4][24] : 0;
+  a2=(a2+a4);
+  a1=(a1*a2);
+  a5=(a5+a1);
+  if (res[2]!=0) res[2][11]=a5;
+  return 0;
+}
+
 /* paper6dof_plant_step:(qb[7],theta[6],nu[12],ddtheta[6],h[10],dt)->(qb_next[7],theta_next[6],nu_next[12],dnu[12]) */
 static int casadi_f12(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_int i;
-  casadi_real **res1=res+4, *rr, *w00=w+245, *w01=w+252, *w02=w+258, *w03=w+270, w04, w05, *w06=w+295, w07, *w08=w+298, *w09=w+301;
-  casadi_real w10, w11, w12, w13, w14, w15, w16, w17, *w18=w+304, *w19=w+310, *w21=w+316, *w22=w+328;
-  casadi_real *w23=w+353, *w24=w+378, *w25=w+390, *w26=w+415, *w27=w+419;
-  const casadi_real **arg1=arg+6, *cr, *cs, *wr02, *wr06, *wr08, *wr18, *wr20;
+  casadi_real **res1=res+4, *rr, *w00=w+245, *w01=w+252, *w02=w+258, *w03=w+270, *w04=w+295, *w06=w+301, *w07=w+313, w08, w09, *w10=w+338;
+  casadi_real *w11=w+363, *w12=w+375, *w13=w+400, *w14=w+425;
+  const casadi_real **arg1=arg+6, *cs, *wr02, *wr05;
   casadi_copy(arg[0], 7, w00);
   casadi_copy(arg[1], 6, w01);
   wr02 = arg[2] ? arg[2] : casadi_zeros;
@@ -40226,229 +40797,99 @@ static int casadi_f12(const casadi_real** arg, casadi_real** res, casadi_int* iw
   for (i=0, cs=w00; i<7; ++i) *rr++ = *cs++;
   for (i=0, cs=w01; i<6; ++i) *rr++ = *cs++;
   for (i=0, cs=wr02; i<12; ++i) *rr++ = *cs++;
-  w04 = arg[5] ? arg[5][0] : 0;
-  w05 = 6.f;
-  w05  = (w04/w05);
-  wr06 = wr02+0;
-  w07 = -5.0000000000000000e-01f;
-  wr08 = wr02+3;
-  for (rr=w09, cs=w00+4; cs!=w00+7; cs+=1) *rr++ = *cs;
-  w10 = casadi_dot(3, wr08, w09);
-  w07 *= w10;
-  w10 = 5.0000000000000000e-01f;
-  for (rr=(&w11), cs=w00+3; cs!=w00+4; cs+=1) *rr++ = *cs;
-  for (i=0, rr=w08, cs=wr08; i<3; ++i) (*rr++)  = (w11*(*cs++));
-  w11 = wr02[4];
-  for (rr=(&w12), cs=w00+6; cs!=w00+7; cs+=1) *rr++ = *cs;
-  w13  = (w11*w12);
-  w14 = wr02[5];
-  for (rr=(&w15), cs=w00+5; cs!=w00+6; cs+=1) *rr++ = *cs;
-  w16  = (w14*w15);
-  w13 -= w16;
-  for (rr=(&w16), cs=w00+4; cs!=w00+5; cs+=1) *rr++ = *cs;
-  w14 *= w16;
-  w17 = wr02[3];
-  w12  = (w17*w12);
-  w14 -= w12;
-  w17 *= w15;
-  w11 *= w16;
-  w17 -= w11;
-  rr=w09;
-  *rr++ = w13;
-  *rr++ = w14;
-  *rr++ = w17;
-  for (i=0, rr=w08, cs=w09; i<3; ++i) (*rr++) += (*cs++);
-  for (i=0, rr=w08, cs=w08; i<3; ++i) (*rr++)  = (w10*(*cs++));
-  wr18 = wr02+6;
-  casadi_copy(arg[3], 6, w19);
-  wr20 = arg[4] ? arg[4] : casadi_zeros;
+  casadi_copy(arg[3], 6, w04);
+  wr05 = arg[4] ? arg[4] : casadi_zeros;
   arg1[0]=w00;
   arg1[1]=w01;
   arg1[2]=wr02;
-  arg1[3]=w19;
-  arg1[4]=wr20;
-  res1[0]=w21;
+  arg1[3]=w04;
+  arg1[4]=wr05;
+  res1[0]=w06;
   res1[1]=0;
   if (casadi_f10(arg1, res1, iw, w, 0)) return 1;
-  rr=w22;
-  for (i=0, cs=wr06; i<3; ++i) *rr++ = *cs++;
-  *rr++ = w07;
-  for (i=0, cs=w08; i<3; ++i) *rr++ = *cs++;
-  for (i=0, cs=wr18; i<6; ++i) *rr++ = *cs++;
-  for (i=0, cs=w21; i<12; ++i) *rr++ = *cs++;
-  w07 = 2.f;
-  w07  = (w04/w07);
-  for (i=0, rr=w23, cs=w22; i<25; ++i) (*rr++)  = (w07*(*cs++));
-  for (i=0, rr=w23, cr=w03, cs=w23; i<25; ++i) (*rr++)  = ((*cr++)+(*cs++));
-  for (rr=w06, cs=w23+13; cs!=w23+16; cs+=1) *rr++ = *cs;
-  w07 = -5.0000000000000000e-01f;
-  for (rr=w08, cs=w23+16; cs!=w23+19; cs+=1) *rr++ = *cs;
-  for (rr=w09, cs=w23+4; cs!=w23+7; cs+=1) *rr++ = *cs;
-  w10 = casadi_dot(3, w08, w09);
-  w07 *= w10;
-  w10 = 5.0000000000000000e-01f;
-  for (rr=(&w13), cs=w23+3; cs!=w23+4; cs+=1) *rr++ = *cs;
-  for (i=0, rr=w08, cs=w08; i<3; ++i) (*rr++)  = (w13*(*cs++));
-  for (rr=(&w13), cs=w23+17; cs!=w23+18; cs+=1) *rr++ = *cs;
-  for (rr=(&w14), cs=w23+6; cs!=w23+7; cs+=1) *rr++ = *cs;
-  w17  = (w13*w14);
-  for (rr=(&w11), cs=w23+18; cs!=w23+19; cs+=1) *rr++ = *cs;
-  for (rr=(&w16), cs=w23+5; cs!=w23+6; cs+=1) *rr++ = *cs;
-  w15  = (w11*w16);
-  w17 -= w15;
-  for (rr=(&w15), cs=w23+4; cs!=w23+5; cs+=1) *rr++ = *cs;
-  w11 *= w15;
-  for (rr=(&w12), cs=w23+16; cs!=w23+17; cs+=1) *rr++ = *cs;
-  w14  = (w12*w14);
-  w11 -= w14;
-  w12 *= w16;
-  w13 *= w15;
-  w12 -= w13;
-  rr=w09;
-  *rr++ = w17;
-  *rr++ = w11;
-  *rr++ = w12;
-  for (i=0, rr=w08, cs=w09; i<3; ++i) (*rr++) += (*cs++);
-  for (i=0, rr=w08, cs=w08; i<3; ++i) (*rr++)  = (w10*(*cs++));
-  for (rr=w18, cs=w23+19; cs!=w23+25; cs+=1) *rr++ = *cs;
-  for (rr=w00, cs=w23+0; cs!=w23+7; cs+=1) *rr++ = *cs;
-  for (rr=w01, cs=w23+7; cs!=w23+13; cs+=1) *rr++ = *cs;
-  for (rr=w02, cs=w23+13; cs!=w23+25; cs+=1) *rr++ = *cs;
+  arg1[0]=w03;
+  arg1[1]=w06;
+  res1[0]=w07;
+  if (casadi_f13(arg1, res1, iw, w, 0)) return 1;
+  w08 = arg[5] ? arg[5][0] : 0;
+  w09 = 2.f;
+  w09  = (w08/w09);
+  arg1[0]=w03;
+  arg1[1]=w07;
+  arg1[2]=(&w09);
+  res1[0]=w10;
+  if (casadi_f14(arg1, res1, iw, w, 0)) return 1;
+  for (rr=w00, cs=w10+0; cs!=w10+7; cs+=1) *rr++ = *cs;
+  for (rr=w01, cs=w10+7; cs!=w10+13; cs+=1) *rr++ = *cs;
+  for (rr=w02, cs=w10+13; cs!=w10+25; cs+=1) *rr++ = *cs;
   arg1[0]=w00;
   arg1[1]=w01;
   arg1[2]=w02;
-  arg1[3]=w19;
-  arg1[4]=wr20;
-  res1[0]=w24;
+  arg1[3]=w04;
+  arg1[4]=wr05;
+  res1[0]=w11;
   res1[1]=0;
   if (casadi_f10(arg1, res1, iw, w, 0)) return 1;
-  rr=w23;
-  for (i=0, cs=w06; i<3; ++i) *rr++ = *cs++;
-  *rr++ = w07;
-  for (i=0, cs=w08; i<3; ++i) *rr++ = *cs++;
-  for (i=0, cs=w18; i<6; ++i) *rr++ = *cs++;
-  for (i=0, cs=w24; i<12; ++i) *rr++ = *cs++;
-  for (i=0, rr=w25, cs=w23; i<25; ++i) *rr++ = (2.f* *cs++ );
-  for (i=0, rr=w22, cs=w25; i<25; ++i) (*rr++) += (*cs++);
-  w07 = 2.f;
-  w07  = (w04/w07);
-  for (i=0, rr=w23, cs=w23; i<25; ++i) (*rr++)  = (w07*(*cs++));
-  for (i=0, rr=w23, cr=w03, cs=w23; i<25; ++i) (*rr++)  = ((*cr++)+(*cs++));
-  for (rr=w06, cs=w23+13; cs!=w23+16; cs+=1) *rr++ = *cs;
-  w07 = -5.0000000000000000e-01f;
-  for (rr=w08, cs=w23+16; cs!=w23+19; cs+=1) *rr++ = *cs;
-  for (rr=w09, cs=w23+4; cs!=w23+7; cs+=1) *rr++ = *cs;
-  w10 = casadi_dot(3, w08, w09);
-  w07 *= w10;
-  w10 = 5.0000000000000000e-01f;
-  for (rr=(&w17), cs=w23+3; cs!=w23+4; cs+=1) *rr++ = *cs;
-  for (i=0, rr=w08, cs=w08; i<3; ++i) (*rr++)  = (w17*(*cs++));
-  for (rr=(&w17), cs=w23+17; cs!=w23+18; cs+=1) *rr++ = *cs;
-  for (rr=(&w11), cs=w23+6; cs!=w23+7; cs+=1) *rr++ = *cs;
-  w12  = (w17*w11);
-  for (rr=(&w13), cs=w23+18; cs!=w23+19; cs+=1) *rr++ = *cs;
-  for (rr=(&w15), cs=w23+5; cs!=w23+6; cs+=1) *rr++ = *cs;
-  w16  = (w13*w15);
-  w12 -= w16;
-  for (rr=(&w16), cs=w23+4; cs!=w23+5; cs+=1) *rr++ = *cs;
-  w13 *= w16;
-  for (rr=(&w14), cs=w23+16; cs!=w23+17; cs+=1) *rr++ = *cs;
-  w11  = (w14*w11);
-  w13 -= w11;
-  w14 *= w15;
-  w17 *= w16;
-  w14 -= w17;
-  rr=w09;
-  *rr++ = w12;
-  *rr++ = w13;
-  *rr++ = w14;
-  for (i=0, rr=w08, cs=w09; i<3; ++i) (*rr++) += (*cs++);
-  for (i=0, rr=w08, cs=w08; i<3; ++i) (*rr++)  = (w10*(*cs++));
-  for (rr=w18, cs=w23+19; cs!=w23+25; cs+=1) *rr++ = *cs;
-  for (rr=w00, cs=w23+0; cs!=w23+7; cs+=1) *rr++ = *cs;
-  for (rr=w01, cs=w23+7; cs!=w23+13; cs+=1) *rr++ = *cs;
-  for (rr=w24, cs=w23+13; cs!=w23+25; cs+=1) *rr++ = *cs;
+  arg1[0]=w10;
+  arg1[1]=w11;
+  res1[0]=w12;
+  if (casadi_f13(arg1, res1, iw, w, 0)) return 1;
+  w09 = 2.f;
+  w09  = (w08/w09);
+  arg1[0]=w03;
+  arg1[1]=w12;
+  arg1[2]=(&w09);
+  res1[0]=w10;
+  if (casadi_f14(arg1, res1, iw, w, 0)) return 1;
+  for (rr=w00, cs=w10+0; cs!=w10+7; cs+=1) *rr++ = *cs;
+  for (rr=w01, cs=w10+7; cs!=w10+13; cs+=1) *rr++ = *cs;
+  for (rr=w11, cs=w10+13; cs!=w10+25; cs+=1) *rr++ = *cs;
   arg1[0]=w00;
   arg1[1]=w01;
-  arg1[2]=w24;
-  arg1[3]=w19;
-  arg1[4]=wr20;
+  arg1[2]=w11;
+  arg1[3]=w04;
+  arg1[4]=wr05;
   res1[0]=w02;
   res1[1]=0;
   if (casadi_f10(arg1, res1, iw, w, 0)) return 1;
-  rr=w23;
-  for (i=0, cs=w06; i<3; ++i) *rr++ = *cs++;
-  *rr++ = w07;
-  for (i=0, cs=w08; i<3; ++i) *rr++ = *cs++;
-  for (i=0, cs=w18; i<6; ++i) *rr++ = *cs++;
-  for (i=0, cs=w02; i<12; ++i) *rr++ = *cs++;
-  for (i=0, rr=w25, cs=w23; i<25; ++i) *rr++ = (2.f* *cs++ );
-  for (i=0, rr=w22, cs=w25; i<25; ++i) (*rr++) += (*cs++);
-  for (i=0, rr=w23, cs=w23; i<25; ++i) (*rr++)  = (w04*(*cs++));
-  for (i=0, rr=w23, cr=w03, cs=w23; i<25; ++i) (*rr++)  = ((*cr++)+(*cs++));
-  for (rr=w06, cs=w23+13; cs!=w23+16; cs+=1) *rr++ = *cs;
-  w04 = -5.0000000000000000e-01f;
-  for (rr=w08, cs=w23+16; cs!=w23+19; cs+=1) *rr++ = *cs;
-  for (rr=w09, cs=w23+4; cs!=w23+7; cs+=1) *rr++ = *cs;
-  w07 = casadi_dot(3, w08, w09);
-  w04 *= w07;
-  w07 = 5.0000000000000000e-01f;
-  for (rr=(&w10), cs=w23+3; cs!=w23+4; cs+=1) *rr++ = *cs;
-  for (i=0, rr=w08, cs=w08; i<3; ++i) (*rr++)  = (w10*(*cs++));
-  for (rr=(&w10), cs=w23+17; cs!=w23+18; cs+=1) *rr++ = *cs;
-  for (rr=(&w12), cs=w23+6; cs!=w23+7; cs+=1) *rr++ = *cs;
-  w13  = (w10*w12);
-  for (rr=(&w14), cs=w23+18; cs!=w23+19; cs+=1) *rr++ = *cs;
-  for (rr=(&w17), cs=w23+5; cs!=w23+6; cs+=1) *rr++ = *cs;
-  w16  = (w14*w17);
-  w13 -= w16;
-  for (rr=(&w16), cs=w23+4; cs!=w23+5; cs+=1) *rr++ = *cs;
-  w14 *= w16;
-  for (rr=(&w15), cs=w23+16; cs!=w23+17; cs+=1) *rr++ = *cs;
-  w12  = (w15*w12);
-  w14 -= w12;
-  w15 *= w17;
-  w10 *= w16;
-  w15 -= w10;
-  rr=w09;
-  *rr++ = w13;
-  *rr++ = w14;
-  *rr++ = w15;
-  for (i=0, rr=w08, cs=w09; i<3; ++i) (*rr++) += (*cs++);
-  for (i=0, rr=w08, cs=w08; i<3; ++i) (*rr++)  = (w07*(*cs++));
-  for (rr=w18, cs=w23+19; cs!=w23+25; cs+=1) *rr++ = *cs;
-  for (rr=w00, cs=w23+0; cs!=w23+7; cs+=1) *rr++ = *cs;
-  for (rr=w01, cs=w23+7; cs!=w23+13; cs+=1) *rr++ = *cs;
-  for (rr=w02, cs=w23+13; cs!=w23+25; cs+=1) *rr++ = *cs;
+  arg1[0]=w10;
+  arg1[1]=w02;
+  res1[0]=w13;
+  if (casadi_f13(arg1, res1, iw, w, 0)) return 1;
+  arg1[0]=w03;
+  arg1[1]=w13;
+  arg1[2]=(&w08);
+  res1[0]=w10;
+  if (casadi_f14(arg1, res1, iw, w, 0)) return 1;
+  for (rr=w00, cs=w10+0; cs!=w10+7; cs+=1) *rr++ = *cs;
+  for (rr=w01, cs=w10+7; cs!=w10+13; cs+=1) *rr++ = *cs;
+  for (rr=w02, cs=w10+13; cs!=w10+25; cs+=1) *rr++ = *cs;
   arg1[0]=w00;
   arg1[1]=w01;
   arg1[2]=w02;
-  arg1[3]=w19;
-  arg1[4]=wr20;
-  res1[0]=w24;
+  arg1[3]=w04;
+  arg1[4]=wr05;
+  res1[0]=w11;
   res1[1]=0;
   if (casadi_f10(arg1, res1, iw, w, 0)) return 1;
-  rr=w23;
-  for (i=0, cs=w06; i<3; ++i) *rr++ = *cs++;
-  *rr++ = w04;
-  for (i=0, cs=w08; i<3; ++i) *rr++ = *cs++;
-  for (i=0, cs=w18; i<6; ++i) *rr++ = *cs++;
-  for (i=0, cs=w24; i<12; ++i) *rr++ = *cs++;
-  for (i=0, rr=w22, cs=w23; i<25; ++i) (*rr++) += (*cs++);
-  for (i=0, rr=w22, cs=w22; i<25; ++i) (*rr++)  = (w05*(*cs++));
-  for (i=0, rr=w03, cs=w22; i<25; ++i) (*rr++) += (*cs++);
-  for (rr=w06, cs=w03+0; cs!=w03+3; cs+=1) *rr++ = *cs;
-  casadi_copy(w06, 3, res[0]);
-  for (rr=w26, cs=w03+3; cs!=w03+7; cs+=1) *rr++ = *cs;
-  for (rr=w27, cs=w03+3; cs!=w03+7; cs+=1) *rr++ = *cs;
-  w05 = casadi_norm_2(4, w27);
-  for (i=0, rr=w26; i<4; ++i) (*rr++) /= w05;
-  if (res[0]) casadi_copy(w26, 4, res[0]+3);
-  for (rr=w18, cs=w03+7; cs!=w03+13; cs+=1) *rr++ = *cs;
-  casadi_copy(w18, 6, res[1]);
-  for (rr=w24, cs=w03+13; cs!=w03+25; cs+=1) *rr++ = *cs;
-  casadi_copy(w24, 12, res[2]);
-  casadi_copy(w21, 12, res[3]);
+  arg1[0]=w10;
+  arg1[1]=w11;
+  res1[0]=w14;
+  if (casadi_f13(arg1, res1, iw, w, 0)) return 1;
+  arg1[0]=w03;
+  arg1[1]=w07;
+  arg1[2]=w12;
+  arg1[3]=w13;
+  arg1[4]=w14;
+  arg1[5]=(&w08);
+  res1[0]=w00;
+  res1[1]=w01;
+  res1[2]=w11;
+  if (casadi_f15(arg1, res1, iw, w, 0)) return 1;
+  casadi_copy(w00, 7, res[0]);
+  casadi_copy(w01, 6, res[1]);
+  casadi_copy(w11, 12, res[2]);
+  casadi_copy(w06, 12, res[3]);
   return 0;
 }
 
@@ -40525,29 +40966,594 @@ CASADI_SYMBOL_EXPORT const casadi_int* paper6dof_plant_step_sparsity_out(casadi_
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_plant_step_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
-  if (sz_arg) *sz_arg = 11;
-  if (sz_res) *sz_res = 6;
+  if (sz_arg) *sz_arg = 12;
+  if (sz_res) *sz_res = 7;
   if (sz_iw) *sz_iw = 0;
-  if (sz_w) *sz_w = 423;
+  if (sz_w) *sz_w = 450;
   return 0;
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_plant_step_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
-  if (sz_arg) *sz_arg = 11*sizeof(const casadi_real*);
-  if (sz_res) *sz_res = 6*sizeof(casadi_real*);
+  if (sz_arg) *sz_arg = 12*sizeof(const casadi_real*);
+  if (sz_res) *sz_res = 7*sizeof(casadi_real*);
   if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
-  if (sz_w) *sz_w = 423*sizeof(casadi_real);
+  if (sz_w) *sz_w = 450*sizeof(casadi_real);
+  return 0;
+}
+
+/* paper6dof_plant_step_torque_slope:(x[25],dnu[12])->(k[25]) */
+static int casadi_f17(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  (void)arg; (void)iw; (void)w; (void)mem;
+  casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10;
+  a00=arg[0]? arg[0][13] : 0;
+  if (res[0]!=0) res[0][0]=a00;
+  a00=arg[0]? arg[0][14] : 0;
+  if (res[0]!=0) res[0][1]=a00;
+  a00=arg[0]? arg[0][15] : 0;
+  if (res[0]!=0) res[0][2]=a00;
+  a00=-5.0000000000000000e-01f;
+  a01=arg[0]? arg[0][16] : 0;
+  a02=arg[0]? arg[0][4] : 0;
+  a03=(a01*a02);
+  a04=arg[0]? arg[0][17] : 0;
+  a05=arg[0]? arg[0][5] : 0;
+  a06=(a04*a05);
+  a03=(a03+a06);
+  a06=arg[0]? arg[0][18] : 0;
+  a07=arg[0]? arg[0][6] : 0;
+  a08=(a06*a07);
+  a03=(a03+a08);
+  a00=(a00*a03);
+  if (res[0]!=0) res[0][3]=a00;
+  a00=5.0000000000000000e-01f;
+  a03=arg[0]? arg[0][3] : 0;
+  a08=(a03*a01);
+  a09=(a04*a07);
+  a10=(a06*a05);
+  a09=(a09-a10);
+  a08=(a08+a09);
+  a08=(a00*a08);
+  if (res[0]!=0) res[0][4]=a08;
+  a08=(a03*a04);
+  a09=(a06*a02);
+  a07=(a01*a07);
+  a09=(a09-a07);
+  a08=(a08+a09);
+  a08=(a00*a08);
+  if (res[0]!=0) res[0][5]=a08;
+  a03=(a03*a06);
+  a01=(a01*a05);
+  a04=(a04*a02);
+  a01=(a01-a04);
+  a03=(a03+a01);
+  a00=(a00*a03);
+  if (res[0]!=0) res[0][6]=a00;
+  a00=arg[0]? arg[0][19] : 0;
+  if (res[0]!=0) res[0][7]=a00;
+  a00=arg[0]? arg[0][20] : 0;
+  if (res[0]!=0) res[0][8]=a00;
+  a00=arg[0]? arg[0][21] : 0;
+  if (res[0]!=0) res[0][9]=a00;
+  a00=arg[0]? arg[0][22] : 0;
+  if (res[0]!=0) res[0][10]=a00;
+  a00=arg[0]? arg[0][23] : 0;
+  if (res[0]!=0) res[0][11]=a00;
+  a00=arg[0]? arg[0][24] : 0;
+  if (res[0]!=0) res[0][12]=a00;
+  a00=arg[1]? arg[1][0] : 0;
+  if (res[0]!=0) res[0][13]=a00;
+  a00=arg[1]? arg[1][1] : 0;
+  if (res[0]!=0) res[0][14]=a00;
+  a00=arg[1]? arg[1][2] : 0;
+  if (res[0]!=0) res[0][15]=a00;
+  a00=arg[1]? arg[1][3] : 0;
+  if (res[0]!=0) res[0][16]=a00;
+  a00=arg[1]? arg[1][4] : 0;
+  if (res[0]!=0) res[0][17]=a00;
+  a00=arg[1]? arg[1][5] : 0;
+  if (res[0]!=0) res[0][18]=a00;
+  a00=arg[1]? arg[1][6] : 0;
+  if (res[0]!=0) res[0][19]=a00;
+  a00=arg[1]? arg[1][7] : 0;
+  if (res[0]!=0) res[0][20]=a00;
+  a00=arg[1]? arg[1][8] : 0;
+  if (res[0]!=0) res[0][21]=a00;
+  a00=arg[1]? arg[1][9] : 0;
+  if (res[0]!=0) res[0][22]=a00;
+  a00=arg[1]? arg[1][10] : 0;
+  if (res[0]!=0) res[0][23]=a00;
+  a00=arg[1]? arg[1][11] : 0;
+  if (res[0]!=0) res[0][24]=a00;
+  return 0;
+}
+
+/* paper6dof_plant_step_torque_stage:(x[25],k[25],c)->(x_stage[25]) */
+static int casadi_f18(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  (void)arg; (void)iw; (void)w; (void)mem;
+  casadi_real a0, a1, a2;
+  a0=arg[0]? arg[0][0] : 0;
+  a1=arg[2]? arg[2][0] : 0;
+  a2=arg[1]? arg[1][0] : 0;
+  a2=(a1*a2);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][0]=a0;
+  a0=arg[0]? arg[0][1] : 0;
+  a2=arg[1]? arg[1][1] : 0;
+  a2=(a1*a2);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][1]=a0;
+  a0=arg[0]? arg[0][2] : 0;
+  a2=arg[1]? arg[1][2] : 0;
+  a2=(a1*a2);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][2]=a0;
+  a0=arg[0]? arg[0][3] : 0;
+  a2=arg[1]? arg[1][3] : 0;
+  a2=(a1*a2);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][3]=a0;
+  a0=arg[0]? arg[0][4] : 0;
+  a2=arg[1]? arg[1][4] : 0;
+  a2=(a1*a2);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][4]=a0;
+  a0=arg[0]? arg[0][5] : 0;
+  a2=arg[1]? arg[1][5] : 0;
+  a2=(a1*a2);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][5]=a0;
+  a0=arg[0]? arg[0][6] : 0;
+  a2=arg[1]? arg[1][6] : 0;
+  a2=(a1*a2);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][6]=a0;
+  a0=arg[0]? arg[0][7] : 0;
+  a2=arg[1]? arg[1][7] : 0;
+  a2=(a1*a2);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][7]=a0;
+  a0=arg[0]? arg[0][8] : 0;
+  a2=arg[1]? arg[1][8] : 0;
+  a2=(a1*a2);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][8]=a0;
+  a0=arg[0]? arg[0][9] : 0;
+  a2=arg[1]? arg[1][9] : 0;
+  a2=(a1*a2);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][9]=a0;
+  a0=arg[0]? arg[0][10] : 0;
+  a2=arg[1]? arg[1][10] : 0;
+  a2=(a1*a2);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][10]=a0;
+  a0=arg[0]? arg[0][11] : 0;
+  a2=arg[1]? arg[1][11] : 0;
+  a2=(a1*a2);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][11]=a0;
+  a0=arg[0]? arg[0][12] : 0;
+  a2=arg[1]? arg[1][12] : 0;
+  a2=(a1*a2);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][12]=a0;
+  a0=arg[0]? arg[0][13] : 0;
+  a2=arg[1]? arg[1][13] : 0;
+  a2=(a1*a2);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][13]=a0;
+  a0=arg[0]? arg[0][14] : 0;
+  a2=arg[1]? arg[1][14] : 0;
+  a2=(a1*a2);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][14]=a0;
+  a0=arg[0]? arg[0][15] : 0;
+  a2=arg[1]? arg[1][15] : 0;
+  a2=(a1*a2);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][15]=a0;
+  a0=arg[0]? arg[0][16] : 0;
+  a2=arg[1]? arg[1][16] : 0;
+  a2=(a1*a2);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][16]=a0;
+  a0=arg[0]? arg[0][17] : 0;
+  a2=arg[1]? arg[1][17] : 0;
+  a2=(a1*a2);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][17]=a0;
+  a0=arg[0]? arg[0][18] : 0;
+  a2=arg[1]? arg[1][18] : 0;
+  a2=(a1*a2);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][18]=a0;
+  a0=arg[0]? arg[0][19] : 0;
+  a2=arg[1]? arg[1][19] : 0;
+  a2=(a1*a2);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][19]=a0;
+  a0=arg[0]? arg[0][20] : 0;
+  a2=arg[1]? arg[1][20] : 0;
+  a2=(a1*a2);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][20]=a0;
+  a0=arg[0]? arg[0][21] : 0;
+  a2=arg[1]? arg[1][21] : 0;
+  a2=(a1*a2);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][21]=a0;
+  a0=arg[0]? arg[0][22] : 0;
+  a2=arg[1]? arg[1][22] : 0;
+  a2=(a1*a2);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][22]=a0;
+  a0=arg[0]? arg[0][23] : 0;
+  a2=arg[1]? arg[1][23] : 0;
+  a2=(a1*a2);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][23]=a0;
+  a0=arg[0]? arg[0][24] : 0;
+  a2=arg[1]? arg[1][24] : 0;
+  a1=(a1*a2);
+  a0=(a0+a1);
+  if (res[0]!=0) res[0][24]=a0;
+  return 0;
+}
+
+/* paper6dof_plant_step_torque_combine:(x[25],k1[25],k2[25],k3[25],k4[25],dt)->(qb_next[7],theta_next[6],nu_next[12]) */
+static int casadi_f19(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  (void)arg; (void)iw; (void)w; (void)mem;
+  casadi_real a0, a1, a2, a3, a4, a5, a6, a7;
+  a0=arg[0]? arg[0][0] : 0;
+  a1=arg[5]? arg[5][0] : 0;
+  a2=6.f;
+  a1=(a1/a2);
+  a2=arg[1]? arg[1][0] : 0;
+  a3=arg[2]? arg[2][0] : 0;
+  a3=(2.f*a3);
+  a2=(a2+a3);
+  a3=arg[3]? arg[3][0] : 0;
+  a3=(2.f*a3);
+  a2=(a2+a3);
+  a3=arg[4]? arg[4][0] : 0;
+  a2=(a2+a3);
+  a2=(a1*a2);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][0]=a0;
+  a0=arg[0]? arg[0][1] : 0;
+  a2=arg[1]? arg[1][1] : 0;
+  a3=arg[2]? arg[2][1] : 0;
+  a3=(2.f*a3);
+  a2=(a2+a3);
+  a3=arg[3]? arg[3][1] : 0;
+  a3=(2.f*a3);
+  a2=(a2+a3);
+  a3=arg[4]? arg[4][1] : 0;
+  a2=(a2+a3);
+  a2=(a1*a2);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][1]=a0;
+  a0=arg[0]? arg[0][2] : 0;
+  a2=arg[1]? arg[1][2] : 0;
+  a3=arg[2]? arg[2][2] : 0;
+  a3=(2.f*a3);
+  a2=(a2+a3);
+  a3=arg[3]? arg[3][2] : 0;
+  a3=(2.f*a3);
+  a2=(a2+a3);
+  a3=arg[4]? arg[4][2] : 0;
+  a2=(a2+a3);
+  a2=(a1*a2);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][2]=a0;
+  a0=arg[0]? arg[0][3] : 0;
+  a2=arg[1]? arg[1][3] : 0;
+  a3=arg[2]? arg[2][3] : 0;
+  a3=(2.f*a3);
+  a2=(a2+a3);
+  a3=arg[3]? arg[3][3] : 0;
+  a3=(2.f*a3);
+  a2=(a2+a3);
+  a3=arg[4]? arg[4][3] : 0;
+  a2=(a2+a3);
+  a2=(a1*a2);
+  a0=(a0+a2);
+  a2=casadi_sq(a0);
+  a3=arg[0]? arg[0][4] : 0;
+  a4=arg[1]? arg[1][4] : 0;
+  a5=arg[2]? arg[2][4] : 0;
+  a5=(2.f*a5);
+  a4=(a4+a5);
+  a5=arg[3]? arg[3][4] : 0;
+  a5=(2.f*a5);
+  a4=(a4+a5);
+  a5=arg[4]? arg[4][4] : 0;
+  a4=(a4+a5);
+  a4=(a1*a4);
+  a3=(a3+a4);
+  a4=casadi_sq(a3);
+  a2=(a2+a4);
+  a4=arg[0]? arg[0][5] : 0;
+  a5=arg[1]? arg[1][5] : 0;
+  a6=arg[2]? arg[2][5] : 0;
+  a6=(2.f*a6);
+  a5=(a5+a6);
+  a6=arg[3]? arg[3][5] : 0;
+  a6=(2.f*a6);
+  a5=(a5+a6);
+  a6=arg[4]? arg[4][5] : 0;
+  a5=(a5+a6);
+  a5=(a1*a5);
+  a4=(a4+a5);
+  a5=casadi_sq(a4);
+  a2=(a2+a5);
+  a5=arg[0]? arg[0][6] : 0;
+  a6=arg[1]? arg[1][6] : 0;
+  a7=arg[2]? arg[2][6] : 0;
+  a7=(2.f*a7);
+  a6=(a6+a7);
+  a7=arg[3]? arg[3][6] : 0;
+  a7=(2.f*a7);
+  a6=(a6+a7);
+  a7=arg[4]? arg[4][6] : 0;
+  a6=(a6+a7);
+  a6=(a1*a6);
+  a5=(a5+a6);
+  a6=casadi_sq(a5);
+  a2=(a2+a6);
+  a2=sqrtf(a2);
+  a0=(a0/a2);
+  if (res[0]!=0) res[0][3]=a0;
+  a3=(a3/a2);
+  if (res[0]!=0) res[0][4]=a3;
+  a4=(a4/a2);
+  if (res[0]!=0) res[0][5]=a4;
+  a5=(a5/a2);
+  if (res[0]!=0) res[0][6]=a5;
+  a5=arg[0]? arg[0][7] : 0;
+  a2=arg[1]? arg[1][7] : 0;
+  a4=arg[2]? arg[2][7] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[3]? arg[3][7] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[4]? arg[4][7] : 0;
+  a2=(a2+a4);
+  a2=(a1*a2);
+  a5=(a5+a2);
+  if (res[1]!=0) res[1][0]=a5;
+  a5=arg[0]? arg[0][8] : 0;
+  a2=arg[1]? arg[1][8] : 0;
+  a4=arg[2]? arg[2][8] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[3]? arg[3][8] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[4]? arg[4][8] : 0;
+  a2=(a2+a4);
+  a2=(a1*a2);
+  a5=(a5+a2);
+  if (res[1]!=0) res[1][1]=a5;
+  a5=arg[0]? arg[0][9] : 0;
+  a2=arg[1]? arg[1][9] : 0;
+  a4=arg[2]? arg[2][9] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[3]? arg[3][9] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[4]? arg[4][9] : 0;
+  a2=(a2+a4);
+  a2=(a1*a2);
+  a5=(a5+a2);
+  if (res[1]!=0) res[1][2]=a5;
+  a5=arg[0]? arg[0][10] : 0;
+  a2=arg[1]? arg[1][10] : 0;
+  a4=arg[2]? arg[2][10] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[3]? arg[3][10] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[4]? arg[4][10] : 0;
+  a2=(a2+a4);
+  a2=(a1*a2);
+  a5=(a5+a2);
+  if (res[1]!=0) res[1][3]=a5;
+  a5=arg[0]? arg[0][11] : 0;
+  a2=arg[1]? arg[1][11] : 0;
+  a4=arg[2]? arg[2][11] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[3]? arg[3][11] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[4]? arg[4][11] : 0;
+  a2=(a2+a4);
+  a2=(a1*a2);
+  a5=(a5+a2);
+  if (res[1]!=0) res[1][4]=a5;
+  a5=arg[0]? arg[0][12] : 0;
+  a2=arg[1]? arg[1][12] : 0;
+  a4=arg[2]? arg[2][12] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[3]? arg[3][12] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[4]? arg[4][12] : 0;
+  a2=(a2+a4);
+  a2=(a1*a2);
+  a5=(a5+a2);
+  if (res[1]!=0) res[1][5]=a5;
+  a5=arg[0]? arg[0][13] : 0;
+  a2=arg[1]? arg[1][13] : 0;
+  a4=arg[2]? arg[2][13] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[3]? arg[3][13] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[4]? arg[4][13] : 0;
+  a2=(a2+a4);
+  a2=(a1*a2);
+  a5=(a5+a2);
+  if (res[2]!=0) res[2][0]=a5;
+  a5=arg[0]? arg[0][14] : 0;
+  a2=arg[1]? arg[1][14] : 0;
+  a4=arg[2]? arg[2][14] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[3]? arg[3][14] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[4]? arg[4][14] : 0;
+  a2=(a2+a4);
+  a2=(a1*a2);
+  a5=(a5+a2);
+  if (res[2]!=0) res[2][1]=a5;
+  a5=arg[0]? arg[0][15] : 0;
+  a2=arg[1]? arg[1][15] : 0;
+  a4=arg[2]? arg[2][15] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[3]? arg[3][15] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[4]? arg[4][15] : 0;
+  a2=(a2+a4);
+  a2=(a1*a2);
+  a5=(a5+a2);
+  if (res[2]!=0) res[2][2]=a5;
+  a5=arg[0]? arg[0][16] : 0;
+  a2=arg[1]? arg[1][16] : 0;
+  a4=arg[2]? arg[2][16] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[3]? arg[3][16] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[4]? arg[4][16] : 0;
+  a2=(a2+a4);
+  a2=(a1*a2);
+  a5=(a5+a2);
+  if (res[2]!=0) res[2][3]=a5;
+  a5=arg[0]? arg[0][17] : 0;
+  a2=arg[1]? arg[1][17] : 0;
+  a4=arg[2]? arg[2][17] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[3]? arg[3][17] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[4]? arg[4][17] : 0;
+  a2=(a2+a4);
+  a2=(a1*a2);
+  a5=(a5+a2);
+  if (res[2]!=0) res[2][4]=a5;
+  a5=arg[0]? arg[0][18] : 0;
+  a2=arg[1]? arg[1][18] : 0;
+  a4=arg[2]? arg[2][18] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[3]? arg[3][18] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[4]? arg[4][18] : 0;
+  a2=(a2+a4);
+  a2=(a1*a2);
+  a5=(a5+a2);
+  if (res[2]!=0) res[2][5]=a5;
+  a5=arg[0]? arg[0][19] : 0;
+  a2=arg[1]? arg[1][19] : 0;
+  a4=arg[2]? arg[2][19] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[3]? arg[3][19] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[4]? arg[4][19] : 0;
+  a2=(a2+a4);
+  a2=(a1*a2);
+  a5=(a5+a2);
+  if (res[2]!=0) res[2][6]=a5;
+  a5=arg[0]? arg[0][20] : 0;
+  a2=arg[1]? arg[1][20] : 0;
+  a4=arg[2]? arg[2][20] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[3]? arg[3][20] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[4]? arg[4][20] : 0;
+  a2=(a2+a4);
+  a2=(a1*a2);
+  a5=(a5+a2);
+  if (res[2]!=0) res[2][7]=a5;
+  a5=arg[0]? arg[0][21] : 0;
+  a2=arg[1]? arg[1][21] : 0;
+  a4=arg[2]? arg[2][21] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[3]? arg[3][21] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[4]? arg[4][21] : 0;
+  a2=(a2+a4);
+  a2=(a1*a2);
+  a5=(a5+a2);
+  if (res[2]!=0) res[2][8]=a5;
+  a5=arg[0]? arg[0][22] : 0;
+  a2=arg[1]? arg[1][22] : 0;
+  a4=arg[2]? arg[2][22] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[3]? arg[3][22] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[4]? arg[4][22] : 0;
+  a2=(a2+a4);
+  a2=(a1*a2);
+  a5=(a5+a2);
+  if (res[2]!=0) res[2][9]=a5;
+  a5=arg[0]? arg[0][23] : 0;
+  a2=arg[1]? arg[1][23] : 0;
+  a4=arg[2]? arg[2][23] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[3]? arg[3][23] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[4]? arg[4][23] : 0;
+  a2=(a2+a4);
+  a2=(a1*a2);
+  a5=(a5+a2);
+  if (res[2]!=0) res[2][10]=a5;
+  a5=arg[0]? arg[0][24] : 0;
+  a2=arg[1]? arg[1][24] : 0;
+  a4=arg[2]? arg[2][24] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[3]? arg[3][24] : 0;
+  a4=(2.f*a4);
+  a2=(a2+a4);
+  a4=arg[4]? arg[4][24] : 0;
+  a2=(a2+a4);
+  a1=(a1*a2);
+  a5=(a5+a1);
+  if (res[2]!=0) res[2][11]=a5;
   return 0;
 }
 
 /* paper6dof_plant_step_torque:(qb[7],theta[6],nu[12],tau[6],h[10],dt)->(qb_next[7],theta_next[6],nu_next[12],dnu[12]) */
-static int casadi_f13(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f16(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_int i;
-  casadi_real **res1=res+4, *rr, *w00=w+187, *w01=w+194, *w02=w+200, *w03=w+212, w04, w05, *w06=w+237, w07, *w08=w+240, *w09=w+243;
-  casadi_real w10, w11, w12, w13, w14, w15, w16, w17, *w18=w+246, *w19=w+252, *w21=w+258, *w22=w+270;
-  casadi_real *w23=w+295, *w24=w+320, *w25=w+332, *w26=w+357, *w27=w+361;
-  const casadi_real **arg1=arg+6, *cr, *cs, *wr02, *wr06, *wr08, *wr18, *wr20;
+  casadi_real **res1=res+4, *rr, *w00=w+187, *w01=w+194, *w02=w+200, *w03=w+212, *w04=w+237, *w06=w+243, *w07=w+255, w08, w09, *w10=w+280;
+  casadi_real *w11=w+305, *w12=w+317, *w13=w+342, *w14=w+367;
+  const casadi_real **arg1=arg+6, *cs, *wr02, *wr05;
   casadi_copy(arg[0], 7, w00);
   casadi_copy(arg[1], 6, w01);
   wr02 = arg[2] ? arg[2] : casadi_zeros;
@@ -40555,230 +41561,100 @@ static int casadi_f13(const casadi_real** arg, casadi_real** res, casadi_int* iw
   for (i=0, cs=w00; i<7; ++i) *rr++ = *cs++;
   for (i=0, cs=w01; i<6; ++i) *rr++ = *cs++;
   for (i=0, cs=wr02; i<12; ++i) *rr++ = *cs++;
-  w04 = arg[5] ? arg[5][0] : 0;
-  w05 = 6.f;
-  w05  = (w04/w05);
-  wr06 = wr02+0;
-  w07 = -5.0000000000000000e-01f;
-  wr08 = wr02+3;
-  for (rr=w09, cs=w00+4; cs!=w00+7; cs+=1) *rr++ = *cs;
-  w10 = casadi_dot(3, wr08, w09);
-  w07 *= w10;
-  w10 = 5.0000000000000000e-01f;
-  for (rr=(&w11), cs=w00+3; cs!=w00+4; cs+=1) *rr++ = *cs;
-  for (i=0, rr=w08, cs=wr08; i<3; ++i) (*rr++)  = (w11*(*cs++));
-  w11 = wr02[4];
-  for (rr=(&w12), cs=w00+6; cs!=w00+7; cs+=1) *rr++ = *cs;
-  w13  = (w11*w12);
-  w14 = wr02[5];
-  for (rr=(&w15), cs=w00+5; cs!=w00+6; cs+=1) *rr++ = *cs;
-  w16  = (w14*w15);
-  w13 -= w16;
-  for (rr=(&w16), cs=w00+4; cs!=w00+5; cs+=1) *rr++ = *cs;
-  w14 *= w16;
-  w17 = wr02[3];
-  w12  = (w17*w12);
-  w14 -= w12;
-  w17 *= w15;
-  w11 *= w16;
-  w17 -= w11;
-  rr=w09;
-  *rr++ = w13;
-  *rr++ = w14;
-  *rr++ = w17;
-  for (i=0, rr=w08, cs=w09; i<3; ++i) (*rr++) += (*cs++);
-  for (i=0, rr=w08, cs=w08; i<3; ++i) (*rr++)  = (w10*(*cs++));
-  wr18 = wr02+6;
-  casadi_copy(arg[3], 6, w19);
-  wr20 = arg[4] ? arg[4] : casadi_zeros;
+  casadi_copy(arg[3], 6, w04);
+  wr05 = arg[4] ? arg[4] : casadi_zeros;
   arg1[0]=w00;
   arg1[1]=w01;
   arg1[2]=wr02;
-  arg1[3]=w19;
-  arg1[4]=wr20;
-  res1[0]=w21;
+  arg1[3]=w04;
+  arg1[4]=wr05;
+  res1[0]=w06;
   if (casadi_f11(arg1, res1, iw, w, 0)) return 1;
-  rr=w22;
-  for (i=0, cs=wr06; i<3; ++i) *rr++ = *cs++;
-  *rr++ = w07;
-  for (i=0, cs=w08; i<3; ++i) *rr++ = *cs++;
-  for (i=0, cs=wr18; i<6; ++i) *rr++ = *cs++;
-  for (i=0, cs=w21; i<12; ++i) *rr++ = *cs++;
-  w07 = 2.f;
-  w07  = (w04/w07);
-  for (i=0, rr=w23, cs=w22; i<25; ++i) (*rr++)  = (w07*(*cs++));
-  for (i=0, rr=w23, cr=w03, cs=w23; i<25; ++i) (*rr++)  = ((*cr++)+(*cs++));
-  for (rr=w06, cs=w23+13; cs!=w23+16; cs+=1) *rr++ = *cs;
-  w07 = -5.0000000000000000e-01f;
-  for (rr=w08, cs=w23+16; cs!=w23+19; cs+=1) *rr++ = *cs;
-  for (rr=w09, cs=w23+4; cs!=w23+7; cs+=1) *rr++ = *cs;
-  w10 = casadi_dot(3, w08, w09);
-  w07 *= w10;
-  w10 = 5.0000000000000000e-01f;
-  for (rr=(&w13), cs=w23+3; cs!=w23+4; cs+=1) *rr++ = *cs;
-  for (i=0, rr=w08, cs=w08; i<3; ++i) (*rr++)  = (w13*(*cs++));
-  for (rr=(&w13), cs=w23+17; cs!=w23+18; cs+=1) *rr++ = *cs;
-  for (rr=(&w14), cs=w23+6; cs!=w23+7; cs+=1) *rr++ = *cs;
-  w17  = (w13*w14);
-  for (rr=(&w11), cs=w23+18; cs!=w23+19; cs+=1) *rr++ = *cs;
-  for (rr=(&w16), cs=w23+5; cs!=w23+6; cs+=1) *rr++ = *cs;
-  w15  = (w11*w16);
-  w17 -= w15;
-  for (rr=(&w15), cs=w23+4; cs!=w23+5; cs+=1) *rr++ = *cs;
-  w11 *= w15;
-  for (rr=(&w12), cs=w23+16; cs!=w23+17; cs+=1) *rr++ = *cs;
-  w14  = (w12*w14);
-  w11 -= w14;
-  w12 *= w16;
-  w13 *= w15;
-  w12 -= w13;
-  rr=w09;
-  *rr++ = w17;
-  *rr++ = w11;
-  *rr++ = w12;
-  for (i=0, rr=w08, cs=w09; i<3; ++i) (*rr++) += (*cs++);
-  for (i=0, rr=w08, cs=w08; i<3; ++i) (*rr++)  = (w10*(*cs++));
-  for (rr=w18, cs=w23+19; cs!=w23+25; cs+=1) *rr++ = *cs;
-  for (rr=w00, cs=w23+0; cs!=w23+7; cs+=1) *rr++ = *cs;
-  for (rr=w01, cs=w23+7; cs!=w23+13; cs+=1) *rr++ = *cs;
-  for (rr=w02, cs=w23+13; cs!=w23+25; cs+=1) *rr++ = *cs;
+  arg1[0]=w03;
+  arg1[1]=w06;
+  res1[0]=w07;
+  if (casadi_f17(arg1, res1, iw, w, 0)) return 1;
+  w08 = arg[5] ? arg[5][0] : 0;
+  w09 = 2.f;
+  w09  = (w08/w09);
+  arg1[0]=w03;
+  arg1[1]=w07;
+  arg1[2]=(&w09);
+  res1[0]=w10;
+  if (casadi_f18(arg1, res1, iw, w, 0)) return 1;
+  for (rr=w00, cs=w10+0; cs!=w10+7; cs+=1) *rr++ = *cs;
+  for (rr=w01, cs=w10+7; cs!=w10+13; cs+=1) *rr++ = *cs;
+  for (rr=w02, cs=w10+13; cs!=w10+25; cs+=1) *rr++ = *cs;
   arg1[0]=w00;
   arg1[1]=w01;
   arg1[2]=w02;
-  arg1[3]=w19;
-  arg1[4]=wr20;
-  res1[0]=w24;
+  arg1[3]=w04;
+  arg1[4]=wr05;
+  res1[0]=w11;
   if (casadi_f11(arg1, res1, iw, w, 0)) return 1;
-  rr=w23;
-  for (i=0, cs=w06; i<3; ++i) *rr++ = *cs++;
-  *rr++ = w07;
-  for (i=0, cs=w08; i<3; ++i) *rr++ = *cs++;
-  for (i=0, cs=w18; i<6; ++i) *rr++ = *cs++;
-  for (i=0, cs=w24; i<12; ++i) *rr++ = *cs++;
-  for (i=0, rr=w25, cs=w23; i<25; ++i) *rr++ = (2.f* *cs++ );
-  for (i=0, rr=w22, cs=w25; i<25; ++i) (*rr++) += (*cs++);
-  w07 = 2.f;
-  w07  = (w04/w07);
-  for (i=0, rr=w23, cs=w23; i<25; ++i) (*rr++)  = (w07*(*cs++));
-  for (i=0, rr=w23, cr=w03, cs=w23; i<25; ++i) (*rr++)  = ((*cr++)+(*cs++));
-  for (rr=w06, cs=w23+13; cs!=w23+16; cs+=1) *rr++ = *cs;
-  w07 = -5.0000000000000000e-01f;
-  for (rr=w08, cs=w23+16; cs!=w23+19; cs+=1) *rr++ = *cs;
-  for (rr=w09, cs=w23+4; cs!=w23+7; cs+=1) *rr++ = *cs;
-  w10 = casadi_dot(3, w08, w09);
-  w07 *= w10;
-  w10 = 5.0000000000000000e-01f;
-  for (rr=(&w17), cs=w23+3; cs!=w23+4; cs+=1) *rr++ = *cs;
-  for (i=0, rr=w08, cs=w08; i<3; ++i) (*rr++)  = (w17*(*cs++));
-  for (rr=(&w17), cs=w23+17; cs!=w23+18; cs+=1) *rr++ = *cs;
-  for (rr=(&w11), cs=w23+6; cs!=w23+7; cs+=1) *rr++ = *cs;
-  w12  = (w17*w11);
-  for (rr=(&w13), cs=w23+18; cs!=w23+19; cs+=1) *rr++ = *cs;
-  for (rr=(&w15), cs=w23+5; cs!=w23+6; cs+=1) *rr++ = *cs;
-  w16  = (w13*w15);
-  w12 -= w16;
-  for (rr=(&w16), cs=w23+4; cs!=w23+5; cs+=1) *rr++ = *cs;
-  w13 *= w16;
-  for (rr=(&w14), cs=w23+16; cs!=w23+17; cs+=1) *rr++ = *cs;
-  w11  = (w14*w11);
-  w13 -= w11;
-  w14 *= w15;
-  w17 *= w16;
-  w14 -= w17;
-  rr=w09;
-  *rr++ = w12;
-  *rr++ = w13;
-  *rr++ = w14;
-  for (i=0, rr=w08, cs=w09; i<3; ++i) (*rr++) += (*cs++);
-  for (i=0, rr=w08, cs=w08; i<3; ++i) (*rr++)  = (w10*(*cs++));
-  for (rr=w18, cs=w23+19; cs!=w23+25; cs+=1) *rr++ = *cs;
-  for (rr=w00, cs=w23+0; cs!=w23+7; cs+=1) *rr++ = *cs;
-  for (rr=w01, cs=w23+7; cs!=w23+13; cs+=1) *rr++ = *cs;
-  for (rr=w24, cs=w23+13; cs!=w23+25; cs+=1) *rr++ = *cs;
+  arg1[0]=w10;
+  arg1[1]=w11;
+  res1[0]=w12;
+  if (casadi_f17(arg1, res1, iw, w, 0)) return 1;
+  w09 = 2.f;
+  w09  = (w08/w09);
+  arg1[0]=w03;
+  arg1[1]=w12;
+  arg1[2]=(&w09);
+  res1[0]=w10;
+  if (casadi_f18(arg1, res1, iw, w, 0)) return 1;
+  for (rr=w00, cs=w10+0; cs!=w10+7; cs+=1) *rr++ = *cs;
+  for (rr=w01, cs=w10+7; cs!=w10+13; cs+=1) *rr++ = *cs;
+  for (rr=w11, cs=w10+13; cs!=w10+25; cs+=1) *rr++ = *cs;
   arg1[0]=w00;
   arg1[1]=w01;
-  arg1[2]=w24;
-  arg1[3]=w19;
-  arg1[4]=wr20;
+  arg1[2]=w11;
+  arg1[3]=w04;
+  arg1[4]=wr05;
   res1[0]=w02;
   if (casadi_f11(arg1, res1, iw, w, 0)) return 1;
-  rr=w23;
-  for (i=0, cs=w06; i<3; ++i) *rr++ = *cs++;
-  *rr++ = w07;
-  for (i=0, cs=w08; i<3; ++i) *rr++ = *cs++;
-  for (i=0, cs=w18; i<6; ++i) *rr++ = *cs++;
-  for (i=0, cs=w02; i<12; ++i) *rr++ = *cs++;
-  for (i=0, rr=w25, cs=w23; i<25; ++i) *rr++ = (2.f* *cs++ );
-  for (i=0, rr=w22, cs=w25; i<25; ++i) (*rr++) += (*cs++);
-  for (i=0, rr=w23, cs=w23; i<25; ++i) (*rr++)  = (w04*(*cs++));
-  for (i=0, rr=w23, cr=w03, cs=w23; i<25; ++i) (*rr++)  = ((*cr++)+(*cs++));
-  for (rr=w06, cs=w23+13; cs!=w23+16; cs+=1) *rr++ = *cs;
-  w04 = -5.0000000000000000e-01f;
-  for (rr=w08, cs=w23+16; cs!=w23+19; cs+=1) *rr++ = *cs;
-  for (rr=w09, cs=w23+4; cs!=w23+7; cs+=1) *rr++ = *cs;
-  w07 = casadi_dot(3, w08, w09);
-  w04 *= w07;
-  w07 = 5.0000000000000000e-01f;
-  for (rr=(&w10), cs=w23+3; cs!=w23+4; cs+=1) *rr++ = *cs;
-  for (i=0, rr=w08, cs=w08; i<3; ++i) (*rr++)  = (w10*(*cs++));
-  for (rr=(&w10), cs=w23+17; cs!=w23+18; cs+=1) *rr++ = *cs;
-  for (rr=(&w12), cs=w23+6; cs!=w23+7; cs+=1) *rr++ = *cs;
-  w13  = (w10*w12);
-  for (rr=(&w14), cs=w23+18; cs!=w23+19; cs+=1) *rr++ = *cs;
-  for (rr=(&w17), cs=w23+5; cs!=w23+6; cs+=1) *rr++ = *cs;
-  w16  = (w14*w17);
-  w13 -= w16;
-  for (rr=(&w16), cs=w23+4; cs!=w23+5; cs+=1) *rr++ = *cs;
-  w14 *= w16;
-  for (rr=(&w15), cs=w23+16; cs!=w23+17; cs+=1) *rr++ = *cs;
-  w12  = (w15*w12);
-  w14 -= w12;
-  w15 *= w17;
-  w10 *= w16;
-  w15 -= w10;
-  rr=w09;
-  *rr++ = w13;
-  *rr++ = w14;
-  *rr++ = w15;
-  for (i=0, rr=w08, cs=w09; i<3; ++i) (*rr++) += (*cs++);
-  for (i=0, rr=w08, cs=w08; i<3; ++i) (*rr++)  = (w07*(*cs++));
-  for (rr=w18, cs=w23+19; cs!=w23+25; cs+=1) *rr++ = *cs;
-  for (rr=w00, cs=w23+0; cs!=w23+7; cs+=1) *rr++ = *cs;
-  for (rr=w01, cs=w23+7; cs!=w23+13; cs+=1) *rr++ = *cs;
-  for (rr=w02, cs=w23+13; cs!=w23+25; cs+=1) *rr++ = *cs;
+  arg1[0]=w10;
+  arg1[1]=w02;
+  res1[0]=w13;
+  if (casadi_f17(arg1, res1, iw, w, 0)) return 1;
+  arg1[0]=w03;
+  arg1[1]=w13;
+  arg1[2]=(&w08);
+  res1[0]=w10;
+  if (casadi_f18(arg1, res1, iw, w, 0)) return 1;
+  for (rr=w00, cs=w10+0; cs!=w10+7; cs+=1) *rr++ = *cs;
+  for (rr=w01, cs=w10+7; cs!=w10+13; cs+=1) *rr++ = *cs;
+  for (rr=w02, cs=w10+13; cs!=w10+25; cs+=1) *rr++ = *cs;
   arg1[0]=w00;
   arg1[1]=w01;
   arg1[2]=w02;
-  arg1[3]=w19;
-  arg1[4]=wr20;
-  res1[0]=w24;
+  arg1[3]=w04;
+  arg1[4]=wr05;
+  res1[0]=w11;
   if (casadi_f11(arg1, res1, iw, w, 0)) return 1;
-  rr=w23;
-  for (i=0, cs=w06; i<3; ++i) *rr++ = *cs++;
-  *rr++ = w04;
-  for (i=0, cs=w08; i<3; ++i) *rr++ = *cs++;
-  for (i=0, cs=w18; i<6; ++i) *rr++ = *cs++;
-  for (i=0, cs=w24; i<12; ++i) *rr++ = *cs++;
-  for (i=0, rr=w22, cs=w23; i<25; ++i) (*rr++) += (*cs++);
-  for (i=0, rr=w22, cs=w22; i<25; ++i) (*rr++)  = (w05*(*cs++));
-  for (i=0, rr=w03, cs=w22; i<25; ++i) (*rr++) += (*cs++);
-  for (rr=w06, cs=w03+0; cs!=w03+3; cs+=1) *rr++ = *cs;
-  casadi_copy(w06, 3, res[0]);
-  for (rr=w26, cs=w03+3; cs!=w03+7; cs+=1) *rr++ = *cs;
-  for (rr=w27, cs=w03+3; cs!=w03+7; cs+=1) *rr++ = *cs;
-  w05 = casadi_norm_2(4, w27);
-  for (i=0, rr=w26; i<4; ++i) (*rr++) /= w05;
-  if (res[0]) casadi_copy(w26, 4, res[0]+3);
-  for (rr=w18, cs=w03+7; cs!=w03+13; cs+=1) *rr++ = *cs;
-  casadi_copy(w18, 6, res[1]);
-  for (rr=w24, cs=w03+13; cs!=w03+25; cs+=1) *rr++ = *cs;
-  casadi_copy(w24, 12, res[2]);
-  casadi_copy(w21, 12, res[3]);
+  arg1[0]=w10;
+  arg1[1]=w11;
+  res1[0]=w14;
+  if (casadi_f17(arg1, res1, iw, w, 0)) return 1;
+  arg1[0]=w03;
+  arg1[1]=w07;
+  arg1[2]=w12;
+  arg1[3]=w13;
+  arg1[4]=w14;
+  arg1[5]=(&w08);
+  res1[0]=w00;
+  res1[1]=w01;
+  res1[2]=w11;
+  if (casadi_f19(arg1, res1, iw, w, 0)) return 1;
+  casadi_copy(w00, 7, res[0]);
+  casadi_copy(w01, 6, res[1]);
+  casadi_copy(w11, 12, res[2]);
+  casadi_copy(w06, 12, res[3]);
   return 0;
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_plant_step_torque(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f13(arg, res, iw, w, mem);
+  return casadi_f16(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_plant_step_torque_checkout(void) {
@@ -40850,23 +41726,23 @@ CASADI_SYMBOL_EXPORT const casadi_int* paper6dof_plant_step_torque_sparsity_out(
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_plant_step_torque_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
-  if (sz_arg) *sz_arg = 11;
-  if (sz_res) *sz_res = 5;
+  if (sz_arg) *sz_arg = 12;
+  if (sz_res) *sz_res = 7;
   if (sz_iw) *sz_iw = 0;
-  if (sz_w) *sz_w = 365;
+  if (sz_w) *sz_w = 392;
   return 0;
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_plant_step_torque_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
-  if (sz_arg) *sz_arg = 11*sizeof(const casadi_real*);
-  if (sz_res) *sz_res = 5*sizeof(casadi_real*);
+  if (sz_arg) *sz_arg = 12*sizeof(const casadi_real*);
+  if (sz_res) *sz_res = 7*sizeof(casadi_real*);
   if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
-  if (sz_w) *sz_w = 365*sizeof(casadi_real);
+  if (sz_w) *sz_w = 392*sizeof(casadi_real);
   return 0;
 }
 
 /* paper6dof_controller_law_definite:(Hbo[3x3])->(definite) */
-static int casadi_f16(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f22(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13;
@@ -40924,7 +41800,7 @@ static int casadi_f16(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_controller_law_lambda2_jacobi:(i0[3x3],i1)->(o0[3x3],o1) */
-static int casadi_f18(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f24(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
@@ -41933,7 +42809,7 @@ static int casadi_f18(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_controller_law_lambda2_definite:(i0[3x3],i1)->(o0[3x3],o1) */
-static int casadi_f19(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f25(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a0;
   a0=0.f;
@@ -41951,18 +42827,18 @@ static int casadi_f19(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_controller_law_lambda2:(i0,i1[3x3],i2)->(o0[3x3],o1) */
-static int casadi_f17(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f23(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   if (arg[0] ? casadi_to_int(*arg[0]) : 0) {
-    if (casadi_f19(arg+1, res, iw, w, 0)) return 1;
+    if (casadi_f25(arg+1, res, iw, w, 0)) return 1;
   } else {
-    if (casadi_f18(arg+1, res, iw, w, 0)) return 1;
+    if (casadi_f24(arg+1, res, iw, w, 0)) return 1;
   }
   return 0;
 }
 
 /* paper6dof_controller_law_core:(state[21],t,qb[7],theta[6],nu[12],Hbo[3x3],Hbmo[3x6],cbo[3],Lambda2[3x3],p[38])->(command[6],b[3],bound[6],sigma,damped) */
-static int casadi_f20(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f26(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
@@ -43171,7 +44047,7 @@ static int casadi_f20(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_controller_law:(state[21],t,qb[7],theta[6],nu[12],Hbo[3x3],Hbmo[3x6],cbo[3],p[38])->(command[6],b[3],bound[6],sigma,damped,hbo_indefinite) */
-static int casadi_f15(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f21(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real **res1=res+6, w01, *w02=w+60, *w03=w+67, *w07=w+73, w08, w10, *w11=w+76, w12, *w13=w+85, *w14=w+91, *w15=w+94;
   const casadi_real **arg1=arg+9, *wr00, *wr04, *wr05, *wr06, *wr09;
@@ -43185,7 +44061,7 @@ static int casadi_f15(const casadi_real** arg, casadi_real** res, casadi_int* iw
   casadi_copy(arg[7], 3, w07);
   arg1[0]=wr05;
   res1[0]=(&w08);
-  if (casadi_f16(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f22(arg1, res1, iw, w, 0)) return 1;
   wr09 = arg[8] ? arg[8] : casadi_zeros;
   w10 = wr09[7];
   arg1[0]=(&w08);
@@ -43193,7 +44069,7 @@ static int casadi_f15(const casadi_real** arg, casadi_real** res, casadi_int* iw
   arg1[2]=(&w10);
   res1[0]=w11;
   res1[1]=(&w12);
-  if (casadi_f17(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f23(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=wr00;
   arg1[1]=(&w01);
   arg1[2]=w02;
@@ -43209,7 +44085,7 @@ static int casadi_f15(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[2]=w15;
   res1[3]=(&w08);
   res1[4]=(&w10);
-  if (casadi_f20(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f26(arg1, res1, iw, w, 0)) return 1;
   casadi_copy(w13, 6, res[0]);
   casadi_copy(w14, 3, res[1]);
   casadi_copy(w15, 6, res[2]);
@@ -43220,7 +44096,7 @@ static int casadi_f15(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_controller_commit:(state[21],t,nu[12],command[6],usable,p[38])->(state_next[21],ddtheta[6]) */
-static int casadi_f21(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f27(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20;
@@ -43445,7 +44321,7 @@ static int casadi_f21(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_controller_step:(controller_state[21],t,qb[7],theta[6],nu[12],h_hat[10],usable,controller_p[38])->(controller_state_next[21],ddtheta[6],controller_diagnostics[5],Hbmo[3x6],b[3],bound[6]) */
-static int casadi_f14(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f20(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_int i;
   casadi_real **res1=res+6, *rr, w01, *w03=w+202, *w04=w+209, *w05=w+215, w06, w08, *w09=w+225, *w10=w+234, *w11=w+252, *w12=w+255;
@@ -43488,7 +44364,7 @@ static int casadi_f14(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[3]=(&w06);
   res1[4]=(&w08);
   res1[5]=(&w15);
-  if (casadi_f15(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f21(arg1, res1, iw, w, 0)) return 1;
   w16 = 0.f;
   w17 = arg[6] ? arg[6][0] : 0;
   w16  = (w16<w17);
@@ -43532,7 +44408,7 @@ static int casadi_f14(const casadi_real** arg, casadi_real** res, casadi_int* iw
   arg1[5]=wr07;
   res1[0]=w21;
   res1[1]=w04;
-  if (casadi_f21(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f27(arg1, res1, iw, w, 0)) return 1;
   casadi_copy(w21, 21, res[0]);
   casadi_copy(w04, 6, res[1]);
   w06  = (w16?w06:0);
@@ -43562,7 +44438,7 @@ static int casadi_f14(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_controller_step(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f14(arg, res, iw, w, mem);
+  return casadi_f20(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_controller_step_checkout(void) {
@@ -43658,7 +44534,7 @@ CASADI_SYMBOL_EXPORT int paper6dof_controller_step_work_bytes(casadi_int *sz_arg
 }
 
 /* paper6dof_estimator_step_core:(i0[225],i1[3],i2[3x10],i3[3x24],i4[30x24],i5,i6[95])->(o0[225],o1[10],o2[10],o3[3],o4[8],o5[3x13],o6[3]) */
-static int casadi_f23(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f29(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a0000, a0001, a0002, a0003, a0004, a0005, a0006, a0007, a0008, a0009, a0010, a0011;
   casadi_real a0012, a0013, a0014, a0015, a0016, a0017, a0018, a0019, a0020, a0021, a0022, a0023;
@@ -64588,7 +65464,7 @@ static int casadi_f23(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_estimator_step_projection_check:(i0[10],i1,i2)->(o0[10],o1,o2) */
-static int casadi_f24(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f30(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12;
@@ -64659,7 +65535,7 @@ static int casadi_f24(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_estimator_step_projection_keep:(i0[10],i1)->(o0[7]) */
-static int casadi_f26(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f32(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a0;
   a0=arg[0]? arg[0][4] : 0;
@@ -64680,7 +65556,7 @@ static int casadi_f26(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_estimator_step_projection_clip:(i0[10],i1)->(o0[7]) */
-static int casadi_f27(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f33(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
@@ -65618,18 +66494,18 @@ static int casadi_f27(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_estimator_step_projection_switch:(i0,i1[10],i2)->(o0[7]) */
-static int casadi_f25(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f31(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   if (arg[0] ? casadi_to_int(*arg[0]) : 0) {
-    if (casadi_f27(arg+1, res, iw, w, 0)) return 1;
+    if (casadi_f33(arg+1, res, iw, w, 0)) return 1;
   } else {
-    if (casadi_f26(arg+1, res, iw, w, 0)) return 1;
+    if (casadi_f32(arg+1, res, iw, w, 0)) return 1;
   }
   return 0;
 }
 
 /* paper6dof_estimator_step:(estimator_state[225],qb[7],theta[6],nu[12],usable,estimator_p[95])->(estimator_state_next[225],h[10],h_control[10],L[3],estimator_diagnostics[8],A[3x13],b[3]) */
-static int casadi_f22(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f28(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real **res1=res+7, *rr, *w01=w+1149, *w02=w+1156, *w04=w+1162, *w05=w+1165, *w06=w+1195, *w07=w+1267, w08, *w10=w+1987, *w11=w+2212, *w12=w+2222;
   casadi_real *w13=w+2225, *w14=w+2233, *w15=w+2272, *w16=w+2275, w17, w18, w19, *w20=w+2499, w21, w22, *w23=w+2509;
@@ -65666,7 +66542,7 @@ static int casadi_f22(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[4]=w13;
   res1[5]=w14;
   res1[6]=w15;
-  if (casadi_f23(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f29(arg1, res1, iw, w, 0)) return 1;
   for (rr=w16, cs=w10+0; cs!=w10+224; cs+=1) *rr++ = *cs;
   casadi_copy(w16, 224, res[0]);
   w08 = wr00[224];
@@ -65679,13 +66555,13 @@ static int casadi_f22(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[0]=w20;
   res1[1]=(&w21);
   res1[2]=(&w22);
-  if (casadi_f24(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f30(arg1, res1, iw, w, 0)) return 1;
   w21 = (! w21 );
   arg1[0]=(&w21);
   arg1[1]=w11;
   arg1[2]=(&w19);
   res1[0]=w01;
-  if (casadi_f25(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f31(arg1, res1, iw, w, 0)) return 1;
   for (rr=(&w21), cs=w01+6; cs!=w01+7; cs+=1) *rr++ = *cs;
   w22  = (w22||w21);
   w17  = (w17&&w22);
@@ -65708,7 +66584,7 @@ static int casadi_f22(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_estimator_step(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f22(arg, res, iw, w, mem);
+  return casadi_f28(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_estimator_step_checkout(void) {
@@ -65802,7 +66678,7 @@ CASADI_SYMBOL_EXPORT int paper6dof_estimator_step_work_bytes(casadi_int *sz_arg,
 }
 
 /* paper6dof_qp_bounds:(theta[6],dtheta[6],position[6],rate[6],acceleration[6],dt,braking)->(lo[6],hi[6],bound_conflict) */
-static int casadi_f28(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f34(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
@@ -66363,7 +67239,7 @@ static int casadi_f28(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_qp_bounds(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f28(arg, res, iw, w, mem);
+  return casadi_f34(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_qp_bounds_checkout(void) {
@@ -66451,7 +67327,7 @@ CASADI_SYMBOL_EXPORT int paper6dof_qp_bounds_work_bytes(casadi_int *sz_arg, casa
 }
 
 /* paper6dof_qp_iteration:(Hbmo[3x6],b[3],target[6],lo[6],hi[6],w,rel_tol,lam[3],taken)->(lam_next[3],taken_next,ddtheta[6],slack[3],converged) */
-static int casadi_f29(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f35(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
@@ -68145,7 +69021,7 @@ static int casadi_f29(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_qp_iteration(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f29(arg, res, iw, w, mem);
+  return casadi_f35(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_qp_iteration_checkout(void) {
@@ -68241,7 +69117,7 @@ CASADI_SYMBOL_EXPORT int paper6dof_qp_iteration_work_bytes(casadi_int *sz_arg, c
 }
 
 /* paper6dof_qp_solve_continue_advance:(i0[3x6],i1[3],i2[6],i3[6],i4[6],i5,i6,i7[3],i8,i9[6],i10[3],i11)->(o0[3],o1,o2[6],o3[3],o4) */
-static int casadi_f32(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f38(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real **res1=res+5, *w01=w+98, *w02=w+101, *w03=w+107, *w04=w+113, w05, w06, *w07=w+119, w08, *w09=w+122, w10, *w11=w+125;
   casadi_real *w12=w+131, w13;
@@ -68269,7 +69145,7 @@ static int casadi_f32(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[2]=w11;
   res1[3]=w12;
   res1[4]=(&w13);
-  if (casadi_f29(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f35(arg1, res1, iw, w, 0)) return 1;
   casadi_copy(w09, 3, res[0]);
   if (res[1]) res[1][0] = w10;
   casadi_copy(w11, 6, res[2]);
@@ -68279,7 +69155,7 @@ static int casadi_f32(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_qp_solve_continue_keep:(i0[3x6],i1[3],i2[6],i3[6],i4[6],i5,i6,i7[3],i8,i9[6],i10[3],i11)->(o0[3],o1,o2[6],o3[3],o4) */
-static int casadi_f33(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f39(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real *w0=w+0, w1, *w2=w+3;
   casadi_copy(arg[7], 3, w0);
@@ -68296,18 +69172,18 @@ static int casadi_f33(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_qp_solve_continue:(i0,i1[3x6],i2[3],i3[6],i4[6],i5[6],i6,i7,i8[3],i9,i10[6],i11[3],i12)->(o0[3],o1,o2[6],o3[3],o4) */
-static int casadi_f31(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f37(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   if (arg[0] ? casadi_to_int(*arg[0]) : 0) {
-    if (casadi_f33(arg+1, res, iw, w, 0)) return 1;
+    if (casadi_f39(arg+1, res, iw, w, 0)) return 1;
   } else {
-    if (casadi_f32(arg+1, res, iw, w, 0)) return 1;
+    if (casadi_f38(arg+1, res, iw, w, 0)) return 1;
   }
   return 0;
 }
 
 /* paper6dof_qp_solve:(Hbmo[3x6],b[3],target[6],lo[6],hi[6],w,rel_tol)->(ddtheta[6],slack[3],converged,iterations) */
-static int casadi_f30(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f36(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real **res1=res+4, *w01=w+157, *w02=w+160, *w03=w+166, *w04=w+172, w05, w06, *w07=w+178, w08, *w09=w+181, w10, *w11=w+184;
   casadi_real *w12=w+190, w13, *w14=w+193, *w15=w+199, w16;
@@ -68335,7 +69211,7 @@ static int casadi_f30(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[2]=w11;
   res1[3]=w12;
   res1[4]=(&w13);
-  if (casadi_f29(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f35(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=(&w13);
   arg1[1]=wr00;
   arg1[2]=w01;
@@ -68354,7 +69230,7 @@ static int casadi_f30(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[2]=w14;
   res1[3]=w15;
   res1[4]=(&w16);
-  if (casadi_f31(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f37(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=(&w16);
   arg1[1]=wr00;
   arg1[2]=w01;
@@ -68373,7 +69249,7 @@ static int casadi_f30(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[2]=w11;
   res1[3]=w12;
   res1[4]=(&w10);
-  if (casadi_f31(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f37(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=(&w10);
   arg1[1]=wr00;
   arg1[2]=w01;
@@ -68392,7 +69268,7 @@ static int casadi_f30(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[2]=w14;
   res1[3]=w15;
   res1[4]=(&w08);
-  if (casadi_f31(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f37(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=(&w08);
   arg1[1]=wr00;
   arg1[2]=w01;
@@ -68411,7 +69287,7 @@ static int casadi_f30(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[2]=w11;
   res1[3]=w12;
   res1[4]=(&w13);
-  if (casadi_f31(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f37(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=(&w13);
   arg1[1]=wr00;
   arg1[2]=w01;
@@ -68430,7 +69306,7 @@ static int casadi_f30(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[2]=w14;
   res1[3]=w15;
   res1[4]=(&w16);
-  if (casadi_f31(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f37(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=(&w16);
   arg1[1]=wr00;
   arg1[2]=w01;
@@ -68449,7 +69325,7 @@ static int casadi_f30(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[2]=w11;
   res1[3]=w12;
   res1[4]=(&w10);
-  if (casadi_f31(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f37(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=(&w10);
   arg1[1]=wr00;
   arg1[2]=w01;
@@ -68468,7 +69344,7 @@ static int casadi_f30(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[2]=w14;
   res1[3]=w15;
   res1[4]=(&w08);
-  if (casadi_f31(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f37(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=(&w08);
   arg1[1]=wr00;
   arg1[2]=w01;
@@ -68487,7 +69363,7 @@ static int casadi_f30(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[2]=w11;
   res1[3]=w12;
   res1[4]=(&w13);
-  if (casadi_f31(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f37(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=(&w13);
   arg1[1]=wr00;
   arg1[2]=w01;
@@ -68506,7 +69382,7 @@ static int casadi_f30(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[2]=w14;
   res1[3]=w15;
   res1[4]=(&w16);
-  if (casadi_f31(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f37(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=(&w16);
   arg1[1]=wr00;
   arg1[2]=w01;
@@ -68525,7 +69401,7 @@ static int casadi_f30(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[2]=w11;
   res1[3]=w12;
   res1[4]=(&w10);
-  if (casadi_f31(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f37(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=(&w10);
   arg1[1]=wr00;
   arg1[2]=w01;
@@ -68544,7 +69420,7 @@ static int casadi_f30(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[2]=w14;
   res1[3]=w15;
   res1[4]=(&w08);
-  if (casadi_f31(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f37(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=(&w08);
   arg1[1]=wr00;
   arg1[2]=w01;
@@ -68563,7 +69439,7 @@ static int casadi_f30(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[2]=w11;
   res1[3]=w12;
   res1[4]=(&w13);
-  if (casadi_f31(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f37(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=(&w13);
   arg1[1]=wr00;
   arg1[2]=w01;
@@ -68582,7 +69458,7 @@ static int casadi_f30(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[2]=w14;
   res1[3]=w15;
   res1[4]=(&w16);
-  if (casadi_f31(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f37(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=(&w16);
   arg1[1]=wr00;
   arg1[2]=w01;
@@ -68601,7 +69477,7 @@ static int casadi_f30(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[2]=w11;
   res1[3]=w12;
   res1[4]=(&w10);
-  if (casadi_f31(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f37(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=(&w10);
   arg1[1]=wr00;
   arg1[2]=w01;
@@ -68620,7 +69496,7 @@ static int casadi_f30(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[2]=w14;
   res1[3]=w07;
   res1[4]=(&w08);
-  if (casadi_f31(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f37(arg1, res1, iw, w, 0)) return 1;
   casadi_copy(w14, 6, res[0]);
   casadi_copy(w07, 3, res[1]);
   if (res[2]) res[2][0] = w08;
@@ -68632,7 +69508,7 @@ static int casadi_f30(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_qp_solve(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f30(arg, res, iw, w, mem);
+  return casadi_f36(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_qp_solve_checkout(void) {
@@ -68722,7 +69598,7 @@ CASADI_SYMBOL_EXPORT int paper6dof_qp_solve_work_bytes(casadi_int *sz_arg, casad
 }
 
 /* paper6dof_qp_step:(Hbmo[3x6],b[3],target[6],theta[6],dtheta[6],position[6],rate[6],acceleration[6],dt,w,braking,rel_tol)->(ddtheta[6],slack[3],converged,bound_conflict,iterations) */
-static int casadi_f34(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f40(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real **res1=res+5, *w01=w+226, *w02=w+229, *w03=w+235, *w04=w+241, *w05=w+247, *w06=w+253, *w07=w+259, w08, w09, *w10=w+265, *w11=w+271;
   casadi_real w12, *w13=w+277, w14, w15;
@@ -68747,7 +69623,7 @@ static int casadi_f34(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[0]=w10;
   res1[1]=w11;
   res1[2]=(&w12);
-  if (casadi_f28(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f34(arg1, res1, iw, w, 0)) return 1;
   w08 = arg[9] ? arg[9][0] : 0;
   w09 = arg[11] ? arg[11][0] : 0;
   arg1[0]=wr00;
@@ -68761,7 +69637,7 @@ static int casadi_f34(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[1]=w13;
   res1[2]=(&w14);
   res1[3]=(&w15);
-  if (casadi_f30(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f36(arg1, res1, iw, w, 0)) return 1;
   casadi_copy(w03, 6, res[0]);
   casadi_copy(w13, 3, res[1]);
   if (res[2]) res[2][0] = w14;
@@ -68771,7 +69647,7 @@ static int casadi_f34(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_qp_step(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f34(arg, res, iw, w, mem);
+  return casadi_f40(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_qp_step_checkout(void) {
@@ -68873,7 +69749,7 @@ CASADI_SYMBOL_EXPORT int paper6dof_qp_step_work_bytes(casadi_int *sz_arg, casadi
 }
 
 /* paper6dof_controller_qp_step:(controller_state[21],t,qb[7],theta[6],nu[12],h_hat[10],usable,controller_p[38])->(controller_state_next[21],ddtheta[6],controller_qp_diagnostics[9],Hbmo[3x6],b[3],bound[6]) */
-static int casadi_f35(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f41(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_int i;
   casadi_real **res1=res+6, *rr, w01, w03, w04, *w05=w+303, *w06=w+310, *w07=w+316, w08, w10, *w11=w+326, *w12=w+335;
@@ -68920,7 +69796,7 @@ static int casadi_f35(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[3]=(&w08);
   res1[4]=(&w10);
   res1[5]=(&w17);
-  if (casadi_f15(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f21(arg1, res1, iw, w, 0)) return 1;
   wr18 = wr02+6;
   wr19 = wr09+24;
   wr20 = wr09+30;
@@ -68946,7 +69822,7 @@ static int casadi_f35(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[2]=(&w27);
   res1[3]=(&w28);
   res1[4]=(&w29);
-  if (casadi_f34(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f40(arg1, res1, iw, w, 0)) return 1;
   w22  = (w03&&w27);
   for (i=0, rr=w26, cs=w26; i<6; ++i) (*rr++)  = (w22?cs[i]:0);
   w23 = (! w22 );
@@ -68994,7 +69870,7 @@ static int casadi_f35(const casadi_real** arg, casadi_real** res, casadi_int* iw
   arg1[5]=wr09;
   res1[0]=w31;
   res1[1]=w14;
-  if (casadi_f21(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f27(arg1, res1, iw, w, 0)) return 1;
   casadi_copy(w31, 21, res[0]);
   casadi_copy(w14, 6, res[1]);
   w01 = 1.f;
@@ -69037,7 +69913,7 @@ static int casadi_f35(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_controller_qp_step(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f35(arg, res, iw, w, mem);
+  return casadi_f41(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_controller_qp_step_checkout(void) {
@@ -69133,7 +70009,7 @@ CASADI_SYMBOL_EXPORT int paper6dof_controller_qp_step_work_bytes(casadi_int *sz_
 }
 
 /* paper6dof_concurrent_step_point:(state[2640],z[6],Psi[6x10],usable,p[16])->(d[10],gram[55],rhs[10],has_data,update,want,threshold,xi2,ruled) */
-static int casadi_f37(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f43(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a000, a001, a002, a003, a004, a005, a006, a007, a008, a009, a010, a011;
   casadi_real a012, a013, a014, a015, a016, a017, a018, a019, a020, a021, a022, a023;
@@ -70265,7 +71141,7 @@ static int casadi_f37(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_rule_skip:(i0[2640],i1[16],i2[55],i3[10])->(o0[23]) */
-static int casadi_f39(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f45(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real *w0=w+0;
   casadi_clear(w0, 23);
@@ -70274,7 +71150,7 @@ static int casadi_f39(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_rule_weakest:(state[2640],p[16],d[10])->(stack[55],v[10],stack_lambda,weakest) */
-static int casadi_f41(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f47(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a0000, a0001, a0002, a0003, a0004, a0005, a0006, a0007, a0008, a0009, a0010, a0011;
   casadi_real a0012, a0013, a0014, a0015, a0016, a0017, a0018, a0019, a0020, a0021, a0022, a0023;
@@ -76921,7 +77797,7 @@ static int casadi_f41(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_rule_candidate:(stack[55],removed[55],gram[55],d[10],v[10],stack_lambda)->(replace,w[10]) */
-static int casadi_f42(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f48(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a000, a001, a002, a003, a004, a005, a006, a007, a008, a009, a010, a011;
   casadi_real a012, a013, a014, a015, a016, a017, a018, a019, a020, a021, a022, a023;
@@ -78533,7 +79409,7 @@ static int casadi_f42(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_rule:(i0[2640],i1[16],i2[55],i3[10])->(o0[23]) */
-static int casadi_f40(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f46(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_int i;
   casadi_real **res1=res+1, *rr, *w03=w+1150, *w04=w+1205, w05, w06, *w08=w+1215, w09, *w10=w+1270, *w11=w+1325;
@@ -78548,7 +79424,7 @@ static int casadi_f40(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[1]=w04;
   res1[2]=(&w05);
   res1[3]=(&w06);
-  if (casadi_f41(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f47(arg1, res1, iw, w, 0)) return 1;
   if (res[0]) res[0][0] = w06;
   wr07 = wr00+10;
   wr08 = casadi_c0;
@@ -78565,7 +79441,7 @@ static int casadi_f40(const casadi_real** arg, casadi_real** res, casadi_int* iw
   arg1[5]=(&w05);
   res1[0]=(&w09);
   res1[1]=w11;
-  if (casadi_f42(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f48(arg1, res1, iw, w, 0)) return 1;
   if (res[0]) res[0][1] = w09;
   if (res[0]) casadi_copy(w04, 10, res[0]+2);
   if (res[0]) casadi_copy(w11, 10, res[0]+12);
@@ -78574,18 +79450,18 @@ static int casadi_f40(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_rule_switch:(i0,i1[2640],i2[16],i3[55],i4[10])->(o0[23]) */
-static int casadi_f38(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f44(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   if (arg[0] ? casadi_to_int(*arg[0]) : 0) {
-    if (casadi_f40(arg+1, res, iw, w, 0)) return 1;
+    if (casadi_f46(arg+1, res, iw, w, 0)) return 1;
   } else {
-    if (casadi_f39(arg+1, res, iw, w, 0)) return 1;
+    if (casadi_f45(arg+1, res, iw, w, 0)) return 1;
   }
   return 0;
 }
 
 /* paper6dof_concurrent_step_select:(state[2640],p[16],Psi[6x10],threshold,xi2)->(selected[20],used,few,one) */
-static int casadi_f43(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f49(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a000, a001, a002, a003, a004, a005, a006, a007, a008, a009, a010, a011;
   casadi_real a012, a013, a014, a015, a016, a017, a018, a019, a020, a021, a022, a023;
@@ -82708,7 +83584,7 @@ static int casadi_f43(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_sums_every:(i0[2640],i1[20],i2,i3)->(o0[65]) */
-static int casadi_f45(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f51(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22;
@@ -86283,7 +87159,7 @@ static int casadi_f45(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_sums_one:(i0[2640],i1[20],i2,i3)->(o0[65]) */
-static int casadi_f46(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f52(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_int i;
   casadi_real *rr, w00, *w03=w+0, w04, w05, *w06=w+55, *w08=w+110, *w09=w+120, *w10=w+130;
@@ -86312,18 +87188,18 @@ static int casadi_f46(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_sums:(i0,i1[2640],i2[20],i3,i4)->(o0[65]) */
-static int casadi_f44(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f50(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   if (arg[0] ? casadi_to_int(*arg[0]) : 0) {
-    if (casadi_f46(arg+1, res, iw, w, 0)) return 1;
+    if (casadi_f52(arg+1, res, iw, w, 0)) return 1;
   } else {
-    if (casadi_f45(arg+1, res, iw, w, 0)) return 1;
+    if (casadi_f51(arg+1, res, iw, w, 0)) return 1;
   }
   return 0;
 }
 
 /* paper6dof_concurrent_step_core:(i0[2640],i1,i2[7],i3[6],i4[12],i5[6x10],i6,i7[16],i8[10],i9[55],i10[10],i11,i12,i13,i14,i15,i16,i17[23],i18[20],i19,i20[65])->(o0[120],o1[10],o2[40],o3) */
-static int casadi_f47(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f53(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a000, a001, a002, a003, a004, a005, a006, a007, a008, a009, a010, a011;
   casadi_real a012, a013, a014, a015, a016, a017, a018, a019, a020, a021, a022, a023;
@@ -89641,7 +90517,7 @@ static int casadi_f47(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_projection_check:(i0[10],i1,i2)->(o0[10],o1,o2) */
-static int casadi_f48(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f54(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12;
@@ -89712,7 +90588,7 @@ static int casadi_f48(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_projection_keep:(i0[10],i1)->(o0[7]) */
-static int casadi_f50(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f56(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a0;
   a0=arg[0]? arg[0][4] : 0;
@@ -89733,7 +90609,7 @@ static int casadi_f50(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_projection_clip:(i0[10],i1)->(o0[7]) */
-static int casadi_f51(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f57(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
@@ -90671,18 +91547,18 @@ static int casadi_f51(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_projection_switch:(i0,i1[10],i2)->(o0[7]) */
-static int casadi_f49(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f55(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   if (arg[0] ? casadi_to_int(*arg[0]) : 0) {
-    if (casadi_f51(arg+1, res, iw, w, 0)) return 1;
+    if (casadi_f57(arg+1, res, iw, w, 0)) return 1;
   } else {
-    if (casadi_f50(arg+1, res, iw, w, 0)) return 1;
+    if (casadi_f56(arg+1, res, iw, w, 0)) return 1;
   }
   return 0;
 }
 
 /* paper6dof_concurrent_step:(concurrent_state[2640],t,qb[7],theta[6],nu[12],dnu[12],usable,concurrent_p[16])->(concurrent_state_next[2640],h[10],h_control[10],concurrent_diagnostics[40],z[6],Psi[6x10]) */
-static int casadi_f36(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f42(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_int i;
   casadi_real **res1=res+6, *rr, w01, *w02=w+5104, *w03=w+5111, *w04=w+5117, w05, w07, w08, w09, *w10=w+5129, *w11=w+5136;
@@ -90774,14 +91650,14 @@ static int casadi_f36(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[6]=(&w24);
   res1[7]=(&w25);
   res1[8]=(&w26);
-  if (casadi_f37(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f43(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=(&w26);
   arg1[1]=wr00;
   arg1[2]=wr06;
   arg1[3]=w22;
   arg1[4]=w21;
   res1[0]=w27;
-  if (casadi_f38(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f44(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=wr00;
   arg1[1]=wr06;
   arg1[2]=w20;
@@ -90791,14 +91667,14 @@ static int casadi_f36(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[1]=(&w29);
   res1[2]=(&w30);
   res1[3]=(&w31);
-  if (casadi_f43(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f49(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=(&w30);
   arg1[1]=wr00;
   arg1[2]=w28;
   arg1[3]=(&w31);
   arg1[4]=(&w29);
   res1[0]=w32;
-  if (casadi_f44(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f50(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=wr00;
   arg1[1]=(&w01);
   arg1[2]=w02;
@@ -90824,7 +91700,7 @@ static int casadi_f36(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[1]=w34;
   res1[2]=w35;
   res1[3]=(&w30);
-  if (casadi_f47(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f53(arg1, res1, iw, w, 0)) return 1;
   for (rr=w21, cs=w33+0; cs!=w33+10; cs+=1) *rr++ = *cs;
   casadi_copy(w21, 10, res[0]);
   wr36 = wr00+10;
@@ -90890,7 +91766,7 @@ static int casadi_f36(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[0]=w23;
   res1[1]=(&w08);
   res1[2]=(&w07);
-  if (casadi_f48(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f54(arg1, res1, iw, w, 0)) return 1;
   for (rr=w12, cs=w23+0; cs!=w23+4; cs+=1) *rr++ = *cs;
   casadi_copy(w12, 4, res[2]);
   w08 = (! w08 );
@@ -90898,7 +91774,7 @@ static int casadi_f36(const casadi_real** arg, casadi_real** res, casadi_int* iw
   arg1[1]=w34;
   arg1[2]=(&w30);
   res1[0]=w02;
-  if (casadi_f49(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f55(arg1, res1, iw, w, 0)) return 1;
   for (rr=w03, cs=w02+0; cs!=w02+6; cs+=1) *rr++ = *cs;
   if (res[2]) casadi_copy(w03, 6, res[2]+4);
   for (rr=w42, cs=w35+0; cs!=w35+39; cs+=1) *rr++ = *cs;
@@ -90912,7 +91788,7 @@ static int casadi_f36(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_concurrent_step(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f36(arg, res, iw, w, mem);
+  return casadi_f42(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_concurrent_step_checkout(void) {
@@ -91008,7 +91884,7 @@ CASADI_SYMBOL_EXPORT int paper6dof_concurrent_step_work_bytes(casadi_int *sz_arg
 }
 
 /* paper6dof_sensor_sample:(qb[7],theta[6],nu[12],sensor_errors[24],encoder[6],sensor_p[3])->(sample[25],encoder_next[6]) */
-static int casadi_f52(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f58(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
@@ -91342,7 +92218,7 @@ static int casadi_f52(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_sensor_sample(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f52(arg, res, iw, w, mem);
+  return casadi_f58(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_sensor_sample_checkout(void) {
