@@ -54,6 +54,7 @@ INPUTS = ("concurrent_state", "t", "qb", "theta", "nu", "dnu", "usable", "concur
 OUTPUTS = ("concurrent_state_next", "h", "h_control", "concurrent_diagnostics", "z", "Psi")
 INVERSE_SHIFT, INVERSE_FLOOR, INVERSE_STEPS = 1e-12, 1e-30, 2     # runtime/estimator.py inverse_iteration
 ROWS = 6
+RECORDED = ("gram", "rhs", "psi", "order")     # the stack's fields, written at the recording slot (codegen/emit.py)
 
 
 def concurrent_step(name: str, regressor: ca.Function, n: int) -> ca.Function:
@@ -95,7 +96,7 @@ def concurrent_step(name: str, regressor: ca.Function, n: int) -> ca.Function:
                                                         P["inertia_margin"])
     at = CONCURRENT_DIAGNOSTICS.slices(dims)["projected"].start
     diag = ca.vertcat(diag[:at], projected, diag[at + 1:])
-    recorded = {"gram": point[1], "rhs": point[2], "psi": ca.vec(Psi), "order": S_["count"] + 1}
+    recorded = dict(zip(RECORDED, (point[1], point[2], ca.vec(Psi), S_["count"] + 1)))
     pieces, offset = [], 0
     for fld in CONCURRENT_STATE.fields:
         if fld.name in recorded:

@@ -6,9 +6,10 @@ very same bytes. CasADi's output is post-processed in these places, each asserte
 of every `_release` are cast to void (stock output fails -Wextra -Werror), CasADi's helpers are made static
 (in a shared library GCC called each casadi_sq through the PLT), casadi_nan is cast to casadi_real,
 casadi_copy copies four entries at a time (GCC keeps its element loop scalar at -O2; the steps' MX parts copy
-thousands of entries, the stack of the concurrent step among them), a banner is put on top,
-`<model>_model_hash()` is appended so that a compiled library can be checked against the manifest it was built
-from, the double variant calls the portable sin and cos of codegen/portable_trig.c (the same bits on every
+thousands of entries, the stack of the concurrent step among them), the concurrent step's stack slot writes go
+into its output directly instead of through a work vector (one copy of the stack a step, not two), a banner is
+put on top, `<model>_model_hash()` is appended so that a compiled library can be checked against the manifest it
+was built from, the double variant calls the portable sin and cos of codegen/portable_trig.c (the same bits on every
 target), and the single-precision variant in float/ rewrites the typedef, the libm calls and the literals.
 """
 
@@ -22,7 +23,7 @@ from pathlib import Path
 
 import casadi as ca
 
-from codegen import identification, layout, symbolic
+from codegen import concurrent, identification, layout, symbolic
 from codegen.spec import PARAMETER_NAMES, PARAMETER_UNITS, ModelSpec
 from spacecl.errors import StaleGeneratedError
 from spacecl.paths import GENERATED_DIR, MODELS_DIR, PACKAGE_ROOT
@@ -57,6 +58,14 @@ _COPY_UNROLLED = ("    if (x) {\n"
                   "      for (; i<n; ++i) y[i] = x[i];\n"
                   "    } else {\n")
 _CLOSING = '#ifdef __cplusplus\n} /* extern "C" */\n#endif\n'
+# The history stack's slot writes of the concurrent step (codegen/concurrent.py `_write`: an MX SetNonzeros of a
+# state field at a parametric index): CasADi copies the field into a work vector, writes the slot there and copies
+# the work vector into the output. They write into the output itself: one copy of the 2,520-entry stack a step
+# instead of two (0.6 of 6.6 us measured). Only where the work vector is not read again in its function (checked);
+# the work vector is then cast to void (-Wunused-variable).
+_SLOT_WRITE = re.compile(r"  casadi_copy\((wr\d+), (\d+), (w\d+)\);\n"
+                         r"  (for \([^\n]*\{ i=\(int\) \*cr\+\+; if \(i>=0 && i<\2\) )\3\[i\] = \*cs; \}\n"
+                         r"  if \(res\[0\]\) casadi_copy\(\3, \2, res\[0\]\+(\d+)\);\n")
 # The single-precision variant: every libm call to its f form, every floating literal to a float literal.
 _LIBM_CALL = re.compile(r"\b(sin|cos|tan|asin|acos|atan|atan2|sinh|cosh|tanh|exp|log|log10|pow|sqrt|fabs|fmin|fmax|"
                         r"floor|ceil|fmod|erf|copysign)\(")
@@ -160,7 +169,21 @@ def _casadi_sources(model: symbolic.SymbolicModel) -> tuple[str, str]:
     c_text, helpers = _HELPER.subn(r"static \1", c_text)
     if not helpers:
         raise RuntimeError(f"CasADi {ca.__version__} output has no helper definitions; update codegen/emit.py")
+    c_text = _direct_slot_writes(c_text, len(concurrent.RECORDED))
     return _unrolled_copy(c_text.replace(_NAN_DEFINE, _NAN_TYPED)), h_text
+
+
+def _direct_slot_writes(text: str, expected: int) -> str:
+    """The stack's slot writes into the output directly (see _SLOT_WRITE); `expected` of them."""
+    def direct(match: re.Match) -> str:
+        source, size, work, scatter, offset = match.groups()
+        rest = text[match.end():text.index("\n}\n", match.end())]
+        if re.search(rf"\b{work}\b", rest):
+            raise RuntimeError(f"CasADi {ca.__version__} output reads {work} after a stack slot write; update "
+                               "codegen/emit.py")
+        return (f"  (void){work};\n  if (res[0]) {{\n    casadi_copy({source}, {size}, res[0]+{offset});\n"
+                f"    {scatter}res[0][{offset}+i] = *cs; }}\n  }}\n")
+    return _substitute(_SLOT_WRITE, direct, text, expected)
 
 
 def _unrolled_copy(text: str) -> str:

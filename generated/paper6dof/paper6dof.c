@@ -91767,33 +91767,41 @@ static int casadi_f42(const casadi_real** arg, casadi_real** res, casadi_int* iw
   w01 = 55.;
   w01 *= w30;
   for (i=0, rr=w37, cr=wr37; i<55; ++i) (*rr++)  = ((*cr++)+w01);
-  casadi_copy(wr36, 1100, w36);
-  for (cs=w22, cr=w37; cs!=w22+55; ++cs) { i=(int) *cr++; if (i>=0 && i<1100) w36[i] = *cs; }
-  if (res[0]) casadi_copy(w36, 1100, res[0]+10);
+  (void)w36;
+  if (res[0]) {
+    casadi_copy(wr36, 1100, res[0]+10);
+    for (cs=w22, cr=w37; cs!=w22+55; ++cs) { i=(int) *cr++; if (i>=0 && i<1100) res[0][10+i] = *cs; }
+  }
   wr38 = wr00+1110;
   wr21 = casadi_c1;
   w01 = 10.;
   w01 *= w30;
   for (i=0, rr=w21, cr=wr21; i<10; ++i) (*rr++)  = ((*cr++)+w01);
-  casadi_copy(wr38, 200, w38);
-  for (cs=w23, cr=w21; cs!=w23+10; ++cs) { i=(int) *cr++; if (i>=0 && i<200) w38[i] = *cs; }
-  if (res[0]) casadi_copy(w38, 200, res[0]+1110);
+  (void)w38;
+  if (res[0]) {
+    casadi_copy(wr38, 200, res[0]+1110);
+    for (cs=w23, cr=w21; cs!=w23+10; ++cs) { i=(int) *cr++; if (i>=0 && i<200) res[0][1110+i] = *cs; }
+  }
   wr39 = wr00+1310;
   casadi_copy(w20, 60, w40);
   wr41 = casadi_c2;
   w01 = 60.;
   w01 *= w30;
   for (i=0, rr=w41, cr=wr41; i<60; ++i) (*rr++)  = ((*cr++)+w01);
-  casadi_copy(wr39, 1200, w39);
-  for (cs=w40, cr=w41; cs!=w40+60; ++cs) { i=(int) *cr++; if (i>=0 && i<1200) w39[i] = *cs; }
-  if (res[0]) casadi_copy(w39, 1200, res[0]+1310);
+  (void)w39;
+  if (res[0]) {
+    casadi_copy(wr39, 1200, res[0]+1310);
+    for (cs=w40, cr=w41; cs!=w40+60; ++cs) { i=(int) *cr++; if (i>=0 && i<1200) res[0][1310+i] = *cs; }
+  }
   wr28 = wr00+2510;
   w01 = 1.;
   w08 = wr00[2531];
   w01 += w08;
-  casadi_copy(wr28, 20, w28);
-  for (cs=(&w01), cr=(&w30); cs!=(&w01)+1; ++cs) { i=(int) *cr++; if (i>=0 && i<20) w28[i] = *cs; }
-  if (res[0]) casadi_copy(w28, 20, res[0]+2510);
+  (void)w28;
+  if (res[0]) {
+    casadi_copy(wr28, 20, res[0]+2510);
+    for (cs=(&w01), cr=(&w30); cs!=(&w01)+1; ++cs) { i=(int) *cr++; if (i>=0 && i<20) res[0][2510+i] = *cs; }
+  }
   for (rr=(&w01), cs=w33+10; cs!=w33+11; cs+=1) *rr++ = *cs;
   if (res[0]) res[0][2530] = w01;
   for (rr=(&w01), cs=w33+11; cs!=w33+12; cs+=1) *rr++ = *cs;
