@@ -1,11 +1,18 @@
-/* The closed loop's output on a host: every row as raw casadi_real values on stdout; its input: the sensor errors
- * from the file loop_errors_path (raw casadi_real values, one sample's after the other). */
+/* The closed loop's output on a host: every row as raw casadi_real values on stdout, through a 1 MB buffer (the
+ * default one, the file's 4 kB block, made 5,352 write calls for the 22 MB of a 200 s run; this one 21); its input:
+ * the sensor errors from the file loop_errors_path (raw casadi_real values, one sample's after the other). */
 #include <stdio.h>
 #include <stdlib.h>
 
 #include "loop_data.h"
 
 void loop_output(const casadi_real *row, int count) {
+  static int buffered;
+  static char buffer[1 << 20];
+  if (!buffered) {
+    setvbuf(stdout, buffer, _IOFBF, sizeof buffer);
+    buffered = 1;
+  }
   fwrite(row, sizeof(casadi_real), (size_t)count, stdout);
 }
 
