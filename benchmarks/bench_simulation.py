@@ -6,7 +6,9 @@ Cases (every one `--duration` simulated seconds, default 200, dt = 0.01 s):
 - paper_80pct: scenarios/paper_80pct.toml (noise-free, derivative form, the generated concurrent step), pinv;
 - paper_80pct, qp: the same with prioritization = "qp";
 - default: Scenario() (nominal sensors, reduced form, the generated information-law step), pinv;
-- noise_free: scenarios/noise_free.toml (the default without noise), the Python engine and `--engine c`.
+- noise_free: scenarios/noise_free.toml (the default without noise), the Python engine and `--engine c`;
+- paper_80pct, --engine c: the paper run in the C loop (its loop column: the executable alone, writing its rows to
+  a file, the time the summary's wall_time_s reports).
 
 Per step through the runtime: the means of the logs' plant_us, estimator_us (screen + commit) and controller_us
 (the QP included), and the rest of the loop (sensors, screening, logging); the bare C calls: `call_unchecked`
@@ -28,7 +30,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from runtime import engine as engine_module, model as model_module  # noqa: E402
+from runtime import model as model_module  # noqa: E402
 from runtime.engine import simulate_engine  # noqa: E402
 from runtime.model import Model  # noqa: E402
 from runtime.scenario import Scenario, load_scenario  # noqa: E402
@@ -42,9 +44,10 @@ CASES = {      # name: (scenario, changes, engine)
     "default": (Scenario(), {}, "python"),
     "noise_free": (NOISE_FREE, {}, "python"),
     "noise_free, --engine c": (NOISE_FREE, {}, "c"),
+    "paper_80pct, --engine c": (PAPER, {}, "c"),
 }
-PAIRED = {"paper_80pct, qp": "paper_80pct", "default": "paper_80pct", "noise_free": "paper_80pct",
-          "noise_free, --engine c": "noise_free"}    # case: the case its paired ratio divides by
+PAIRED = {"paper_80pct, qp": "paper_80pct", "default": "paper_80pct", "noise_free": "paper_80pct",     # case: the
+          "noise_free, --engine c": "noise_free", "paper_80pct, --engine c": "paper_80pct"}  # case it divides by
 PARTS = ("plant", "estimator", "controller")
 BARE = ("plant_step", "controller_step", "estimator_step", "concurrent_step", "qp_step")
 LOOPS = {"paper_80pct": ("concurrent_step", "controller_step", "plant_step"),    # one step's C calls, in its order
@@ -60,28 +63,11 @@ def cpu_model() -> str:
 
 
 def run(model: Model, scenario: Scenario, engine: str) -> tuple[float, float, dict]:
-    """(wall time of the whole call, of the loop, the summary); the C engine's loop: its executable alone (the
-    summary's wall time includes building it)."""
+    """(wall time of the whole call, of the loop, the summary); the loop: the summary's wall_time_s (the C engines:
+    the executable alone, not building it or reading its rows)."""
     start = time.perf_counter()
-    if engine == "python":
-        result = simulate(model, scenario)
-        return time.perf_counter() - start, result.summary["wall_time_s"], result.summary
-    executed = []
-    original = engine_module.subprocess.run
-
-    def timed(cmd, *args, **kwargs):
-        begin = time.perf_counter()
-        out = original(cmd, *args, **kwargs)
-        if Path(cmd[0]).name == "loop":
-            executed.append(time.perf_counter() - begin)
-        return out
-
-    engine_module.subprocess.run = timed
-    try:
-        result = simulate_engine(model, scenario, engine)
-    finally:
-        engine_module.subprocess.run = original
-    return time.perf_counter() - start, executed[0], result.summary
+    result = simulate(model, scenario) if engine == "python" else simulate_engine(model, scenario, engine)
+    return time.perf_counter() - start, result.summary["wall_time_s"], result.summary
 
 
 def recorded_workspaces(model: Model, scenario: Scenario) -> list:
@@ -185,7 +171,7 @@ def main() -> None:
               f"{cost} |")
     print("\nrun: the whole simulate() call (the C engine: packing the scenario, building and running embedded/loop.c, "
           "reading its rows back); loop: the summary's wall_time_s (the C engine: its executable alone, writing its "
-          "rows to a pipe). "
+          "rows to a file). "
           "Per step: means of the logs' channels (median over the rounds); estimator = the screen (the information "
           "law's step runs there) and the commit; controller includes the QP (the generated solver, qp_solver = 'generated'); rest = loop / steps minus "
           "the three: sensors, screening, logging, the loop itself.\n")
