@@ -46,9 +46,9 @@ _PER_PARAMETER = ("h", "h_bar", "d", "param_error")    # series whose columns ar
 
 @contextlib.contextmanager
 def deferred_interrupts():
-    """SIGINT and SIGTERM held back while the block runs and delivered again when it ends (their handlers swapped
-    for one that notes them: masking the signal would not do, since any thread of the process may take it). Only
-    the main thread can set handlers; elsewhere the block runs as it is."""
+    """SIGINT and SIGTERM held back while the block runs and handed to their handlers when it ends (the handlers
+    swapped for one that notes them: masking the signal would not do, since any thread of the process may take
+    it). Only the main thread can set handlers; elsewhere the block runs as it is."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
@@ -60,8 +60,12 @@ def deferred_interrupts():
     finally:
         for number, handler in previous.items():
             signal.signal(number, handler)
-        for number in dict.fromkeys(noted):
-            os.kill(os.getpid(), number)
+        for number in dict.fromkeys(noted):      # each held signal to its own handler, at once (a signal sent
+            handler = previous[number]           # again could land in a __del__, where Python drops the error)
+            if callable(handler):
+                handler(number, None)
+            elif handler == signal.SIG_DFL:
+                os.kill(os.getpid(), number)
 
 
 class MemorySeries(Mapping):

@@ -184,8 +184,12 @@ def test_ctrl_c_during_a_chunks_write_waits_for_it(paper_model, tmp_path, monkey
             os.kill(os.getpid(), signal.SIGINT)
         save(f, **arrays)
     monkeypatch.setattr(results.np, "savez_compressed", interrupting)
-    with pytest.raises(SimulationInterrupted) as err:
-        simulate(paper_model, PAPER.replace(duration=5.0), out=tmp_path)
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)     # Python's own, whatever ran before
+    try:
+        with pytest.raises(SimulationInterrupted) as err:
+            simulate(paper_model, PAPER.replace(duration=5.0), out=tmp_path)
+    finally:
+        signal.signal(signal.SIGINT, previous)
     err.value.result.save(tmp_path)
     loaded = SimulationResult.load(tmp_path)
     rows = len(loaded.series["t"])
