@@ -30,8 +30,9 @@ step holds as without a usable sample and says so (non_finite).
 is the same step with the priority of Eq. (32)-(33) (the attitude task Hbmo ddtheta = b of Eq. 28 first, the
 joint task ddtheta = bound of Eq. 30 second) given to the bounded QP of codegen/qp.py instead: from a usable
 sample, qp_step on (Hbmo, b, bound) with the joint bounds at the sample's theta, dtheta (p's limits, braking,
-qp_slack_weight, qp_rel_tol); its command is issued when it converged, else the pseudoinverse command
-(counted: qp_fallback). Both steps are MX calls of generated functions, so each equation is in one place:
+qp_slack_weight, qp_rel_tol); its command is issued when it converged, else the pseudoinverse command clipped
+into the joint bounds of qp_bounds (counted: qp_fallback; unclipped, a pseudoinverse command of a task the joints
+cannot meet reached 170x the acceleration limit). Both steps are MX calls of generated functions, so each equation is in one place:
 attitude_dynamics, `law` (Eq. 19-33 with the pseudoinverse, the SX function <model>_controller_law), the QP
 (controller_qp_step only) and `commit` (<model>_controller_commit: hold and braking, and the state from the
 command issued).
@@ -132,20 +133,24 @@ def controller_step(name: str, attitude_dynamics: ca.Function, law: ca.Function,
 
 
 def controller_qp_step(name: str, attitude_dynamics: ca.Function, law: ca.Function, commit: ca.Function,
-                       qp_step: ca.Function, n: int) -> ca.Function:
+                       qp_step: ca.Function, qp_bounds: ca.Function, n: int) -> ca.Function:
     """The Function `name` of the module docstring (INPUTS -> QP_OUTPUTS): `law`'s tasks, b (Eq. 28) and bound
     (Eq. 30), to `qp_step` (codegen.qp.qp_step: the priority of Eq. 32-33 within the joint bounds; INPUTS ->
     ddtheta, slack, converged, bound_conflict, iterations), its command issued through `commit` when it
-    converged from a usable sample, else `law`'s pseudoinverse command (Eq. 32-33)."""
+    converged from a usable sample, else `law`'s pseudoinverse command (Eq. 32-33) clipped into the joint bounds
+    of `qp_bounds` (codegen.qp.qp_bounds). Whether a command is issued is judged on the unclipped one (a
+    non-finite pseudoinverse command is held, not clipped into a finite one)."""
     step = _Step(attitude_dynamics, law, n)
     P = step.P
+    limits = (P["position_limit"], P["rate_limit"], P["acceleration_limit"], P["dt"])
     u, slack, converged, conflict, iterations = qp_step(
-        step.Hbmo, step.b, step.bound, step.theta, step.nu[6:], P["position_limit"], P["rate_limit"],
-        P["acceleration_limit"], P["dt"], P["qp_slack_weight"], P["braking"], P["qp_rel_tol"])
+        step.Hbmo, step.b, step.bound, step.theta, step.nu[6:], *limits, P["qp_slack_weight"], P["braking"],
+        P["qp_rel_tol"])
+    lo, hi, _ = qp_bounds(step.theta, step.nu[6:], *limits[:3], P["dt"], P["braking"])
     ok = step.usable > 0
     solved, fallback = ca.logic_and(ok, converged), ca.logic_and(ok, 1 - converged)
-    command = ca.if_else(solved, u, step.command)
-    issued = step.issued(command)
+    issued = step.issued(ca.if_else(solved, u, step.command))
+    command = ca.if_else(solved, u, ca.fmin(ca.fmax(step.command, lo), hi))
     state_next, ddtheta = commit(step.state, step.t, step.nu, command, issued, step.p)
     diagnostics = step.pinv_diagnostics(ca.logic_and(fallback, issued), issued)
     diagnostics.update(qp_slack=ca.if_else(solved, ca.mmax(ca.fabs(slack)), 0), qp_fallback=fallback,

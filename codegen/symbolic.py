@@ -161,7 +161,8 @@ def build(spec: ModelSpec) -> SymbolicModel:
     functions.update(qp_bounds=bounds, qp_iteration=iteration, qp_solve=solve,
                      qp_step=qp.qp_step(spec.n, f"{spec.name}_qp_step", bounds, solve))
     functions["controller_qp_step"] = control.controller_qp_step(
-        f"{spec.name}_controller_qp_step", functions["attitude_dynamics"], law, commit, functions["qp_step"], spec.n)
+        f"{spec.name}_controller_qp_step", functions["attitude_dynamics"], law, commit, functions["qp_step"], bounds,
+        spec.n)
     functions["concurrent_step"] = concurrent.concurrent_step(f"{spec.name}_concurrent_step", functions["regressor"],
                                                               spec.n)
     functions["sensor_sample"] = measurement.sensor_sample(f"{spec.name}_sensor_sample", spec.n)

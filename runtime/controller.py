@@ -10,8 +10,8 @@ are the parameter vector `p`, packed here from the scenario by the names of the 
 
 With qp_solver = "clarabel" the pinv step's attitude and joint tasks (Hbmo, b, bound) go to the bounded QP of
 runtime/qp.py (Clarabel) instead, and its command replaces the step's in the state (`last`, `rates`); when it
-does not solve, the step's pseudoinverse command is used and counted. This is the reference the generated QP
-is tested against.
+does not solve, the step's pseudoinverse command clipped into the joint bounds is used and counted. This is the
+reference the generated QP is tested against.
 """
 
 from __future__ import annotations
@@ -144,10 +144,11 @@ class Controller:
         if self._qp is None or sample is None or non_finite:
             return Command(ddtheta.copy(), sigma, damped, indefinite, 0.0, False, False, False, non_finite)
         solved = self._qp.solve(Hbmo, b, bound, sample.theta, sample.nu[6:])
-        if solved is None:
-            return Command(ddtheta.copy(), sigma, damped, indefinite, 0.0, True, False, False)
-        state[self._state["last"]] = solved.ddtheta            # Clarabel's command replaces the step's
-        state[self._state["rates"]] = sample.nu[6:] + self.dt * solved.ddtheta
+        command = self._qp.clip(ddtheta, sample.theta, sample.nu[6:]) if solved is None else solved.ddtheta
+        state[self._state["last"]] = command            # Clarabel's command (or the clipped fallback) replaces the step's
+        state[self._state["rates"]] = sample.nu[6:] + self.dt * command
+        if solved is None:                              # as the generated QP step: the pseudoinverse command, clipped
+            return Command(command, sigma, damped, indefinite, 0.0, True, False, False)
         return Command(solved.ddtheta, math.nan, False, indefinite, solved.slack, False, solved.almost,
                        solved.bound_conflict)
 

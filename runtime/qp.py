@@ -114,6 +114,12 @@ class BoundedQP:
                                               [clarabel.ZeroConeT(3), clarabel.NonnegativeConeT(2 * n + 6)],
                                               settings)
 
+    def clip(self, ddtheta: np.ndarray, theta, dtheta) -> np.ndarray:
+        """A command clipped into this step's joint bounds: what a step whose QP did not solve issues (its
+        pseudoinverse command, which knows no limit)."""
+        lo, hi, _ = joint_bounds(theta, dtheta, self.dt, *self._limits, self.braking)
+        return np.minimum(np.maximum(ddtheta, lo), hi)
+
     def solve(self, Hbmo: np.ndarray, b: np.ndarray, target: np.ndarray, theta, dtheta) -> QPStep | None:
         """The bounded command for this step, or None when Clarabel does not solve it."""
         n = self.n

@@ -66,7 +66,7 @@ def _parameters(model, **changes):
 
 def _by_hand(model, p, state, t, qb, theta, nu, h_hat, usable):
     """controller_step, then qp_step on its tasks from a usable sample: the QP's command if it converged, else
-    the pseudoinverse's, with `last` and `rates` of the state from the command issued."""
+    the pseudoinverse's clipped into qp_bounds, with `last` and `rates` of the state from the command issued."""
     P = {k: p[v] for k, v in field_slices(model.manifest["layouts"]["controller_parameters"]).items()}
     S = field_slices(model.manifest["layouts"]["controller_state"])
     pinv = model.controller_step(state, [t], qb, theta, nu, h_hat, [usable], p)
@@ -77,11 +77,15 @@ def _by_hand(model, p, state, t, qb, theta, nu, h_hat, usable):
     solved = model.qp_step(pinv.Hbmo, pinv.b, pinv.bound, theta, nu[6:], P["position_limit"], P["rate_limit"],
                            P["acceleration_limit"], P["dt"], P["qp_slack_weight"], P["braking"], P["qp_rel_tol"])
     converged = bool(solved.converged[0])
-    if converged:
+    if not converged:                                    # the pseudoinverse command, clipped into the joint bounds
+        lo, hi, _ = model.qp_bounds(theta, nu[6:], P["position_limit"], P["rate_limit"], P["acceleration_limit"],
+                                    P["dt"], P["braking"])
+        ddtheta = np.minimum(np.maximum(ddtheta, lo), hi)
+    else:
         ddtheta = solved.ddtheta
-        state_next[S["last"]] = ddtheta
-        state_next[S["rates"]] = nu[6:] + P["dt"] * ddtheta
         diag[0], diag[1] = np.nan, 0.0                   # sigma_min and damped: of the pseudoinverse command only
+    state_next[S["last"]] = ddtheta
+    state_next[S["rates"]] = nu[6:] + P["dt"] * ddtheta
     return state_next, ddtheta, diag + [np.abs(solved.slack).max() if converged else 0.0, float(not converged),
                                         float(solved.bound_conflict[0]), float(solved.iterations[0])]
 

@@ -101,15 +101,19 @@ def test_infeasible_task_uses_the_slack_and_says_so(paper_model):
     assert np.linalg.norm(Hbmo @ step.ddtheta - b, 1) < np.linalg.norm(b, 1)   # it still does what it can
 
 
-def test_solver_failure_falls_back_to_the_pseudoinverse_and_is_counted(paper_model):
+def test_solver_failure_falls_back_to_the_clipped_pseudoinverse_and_is_counted(paper_model):
+    """Clarabel starved of iterations: the pseudoinverse command, clipped into the step's joint bounds (as the
+    generated QP step does), counted as a fallback."""
     model = paper_model
     qb, theta, nu = at_rest_momentum_state(model, 74)
     starving = dataclasses.replace(ControllerConfig(), prioritization="qp", qp_solver="clarabel", qp_max_iter=1)
     sample = Sample(0.03, qb, theta, nu)
     cmd = Controller(model, starving, np.array([1.0, 0, 0, 0]), DT).step(0.03, sample, model.h_true)
     reference = Controller(model, ControllerConfig(), np.array([1.0, 0, 0, 0]), DT)
-    np.testing.assert_array_equal(cmd.ddtheta, reference.step(0.03, sample, model.h_true).ddtheta)
-    assert cmd.fallback
+    pinv = reference.step(0.03, sample, model.h_true).ddtheta
+    lo, hi, _ = joint_bounds(theta, nu[6:], DT, *LIMITS_LISTS, starving.qp_braking)
+    np.testing.assert_array_equal(cmd.ddtheta, np.minimum(np.maximum(pinv, lo), hi))
+    assert np.all(lo <= cmd.ddtheta) and np.all(cmd.ddtheta <= hi) and cmd.fallback
     summary = simulate(model, PAPER.replace(duration=0.5, controller={"prioritization": "qp", "qp_solver": "clarabel",
                                                                          "qp_max_iter": 1})).summary
     assert summary["qp_fallbacks"] == 50
