@@ -247,15 +247,15 @@ PLOT_ROWS = 50_000   # the plots of a longer run read every k-th row of its seri
 def _save_and_plot(result, out: Path, title: str | None, quiet: bool, csv: bool = True, every: int = 1) -> None:
     """result.save(out), then its plots unless `title` is None, with a progress bar (on a terminal only)."""
     from tqdm import tqdm
-    from runtime.results import SimulationResult
+    from runtime.results import FileSeries, SimulationResult
     with tqdm(total=2 if title is not None else 1, desc="saving", disable=True if quiet else None, leave=False) as bar:
         result.save(out, csv=csv, every=every)
         bar.update()
         if title is not None:
             from runtime.report import plot_result
             bar.set_description("plotting")
-            rows = SimulationResult.load(out).series.rows
-            plot_result(SimulationResult.load(out, every=-(-rows // PLOT_ROWS)), out, title=title)
+            every_plotted = -(-FileSeries(out).rows // PLOT_ROWS)
+            plot_result(SimulationResult.load(out, every=every_plotted), out, title=title)
             bar.update()
 
 

@@ -121,7 +121,11 @@ class FileSeries(Mapping):
     @property
     def rows(self) -> int:
         """The rows the parts hold (before `every`)."""
-        return sum(len(chunk["t"]) for chunk in FileSeries(self.folder).chunks(["t"]))
+        total = 0
+        for path in self.parts:
+            with np.load(path) as part:
+                total += len(part["t"])
+        return total
 
     def __getitem__(self, name: str) -> np.ndarray:
         if name not in self._names:
