@@ -29,12 +29,14 @@ them, the farthest (or the most recent) first; then the update; then the point i
 against the last recording; a free slot, else the oldest (FIFO) or the rule above).
 
 Cost (the C runs every step): SX does the arithmetic, MX what SX would unroll over every slot. The recording
-writes its one slot by a parametric index (the C copies the stack and stores 126 entries; an SX select over the
-20 slots' 2,520 entries took 7,500 instructions), the rule reads the weakest slot's gram the same way, and the
-Jacobi eigensolver of the projection runs only when h's inertia is outside the margin. The sums of the selected
-past points' grams and rhs over the 20 slots (3,600 instructions, a third of the step's SX) run only when more
-than one point is selected; with one (p_low = 1: most steps of a converged run) its gram and rhs are read by its
-index, with none the sums are zeros (`_sums_switch`: the same values). The structural zeros of
+writes its one slot by a parametric index (the C copies the stack and stores 126 entries, or, called in place,
+stores them alone; an SX select over the 20 slots' 2,520 entries took 7,500 instructions), the rule reads the
+weakest slot's gram the same way, and the Jacobi eigensolver of the projection runs only when h's inertia is
+outside the margin. The sums of the selected past points' grams and rhs over the 20 slots (3,600 instructions, a
+third of the step's SX) run only when more than one point is selected; with one (p_low = 1: most steps of a
+converged run) its gram and rhs are read by its index, with none the sums are zeros (`_sums_switch`: the same
+values); with p <= 1 the choice of the point is the first of the largest key, not a rank of all 20 (190
+comparisons; `_select_switch`: the same choice). The structural zeros of
 the model's Psi (21 of 60 entries for paper6dof, and the 6 of 55 Gram entries they make) are left out of every
 sum and difference. Each Switch is made from Functions of its own inputs (Function.if_else):
 ca.if_else(c, a, b, True) makes the branches functions of the step's inputs, so that they recompute all that
@@ -62,12 +64,13 @@ def concurrent_step(name: str, regressor: ca.Function, n: int) -> ca.Function:
     generated one, called (in MX) at the sample or, differenced, at the midpoint of the last two samples.
 
     SX functions do the work: `_point` (the sample's data and whether it wants into a full stack under the
-    max_min_eig rule), `_rule` (that rule), `_select` (the past points used), `_sums_switch` (the sums of their
-    grams and rhs) and `_core` (the update, which slot records). The rule
+    max_min_eig rule), `_rule` (that rule), `_select_switch` (the past points used), `_sums_switch` (the sums of
+    their grams and rhs) and `_core` (the update, which slot records). The rule
     runs only when it is needed (an MX short-circuit: an `if` in the C), so FIFO and the gradient law never pay
     for it; its cost is the worst case of a step. The recording itself is an MX write of the one slot (a
-    parametric index: the C copies the stack and writes slot `slot` alone, nothing for slot -1), not a select
-    over every entry of every slot. The entries of Psi that the regressor never makes nonzero (its structural
+    parametric index: the C copies the stack and writes slot `slot` alone, nothing for slot -1; called in place,
+    with its state output the input buffer, the C only writes the slot), not a select over every entry of every
+    slot. The entries of Psi that the regressor never makes nonzero (its structural
     zeros, and the Gram entries they zero) are left out of every sum and difference (they are 0 in every
     stored point too: the step stores the dense Psi it computed)."""
     dims = dimensions(n)
@@ -88,7 +91,9 @@ def concurrent_step(name: str, regressor: ca.Function, n: int) -> ca.Function:
     point = _point(f"{name}_point", n, structure)(state, z, Psi, usable, p)
     ruled = point[-1]
     decision = _rule_switch(f"{name}_rule", n, structure)(ruled, state, p, point[1], point[0])
-    selected, used, few, one = _select(f"{name}_select", n, structure)(state, p, Psi, point[6], point[7])
+    p_now = point[POINT.index("p_now")]
+    selected, used, few, one = _select_switch(f"{name}_select", n, structure)(p_now <= 1, state, p, Psi,
+                                                                              point[POINT.index("threshold")], p_now)
     sums = _sums_switch(f"{name}_sums", n, structure)(few, state, selected, one, used)
     rest, h, diag, slot = _core(f"{name}_core", n, structure)(state, t, qb, theta, nu, Psi, usable, p, *point,
                                                               decision, selected, used, sums)
@@ -175,7 +180,7 @@ def _argmin(values: list, allowed: list) -> ca.SX:
 
 
 GRAM = PARAMETER_COUNT * (PARAMETER_COUNT + 1) // 2       # a packed symmetric 10x10
-POINT = ("d", "gram", "rhs", "has_data", "update", "want", "threshold", "xi2", "ruled")
+POINT = ("d", "gram", "rhs", "has_data", "update", "want", "threshold", "xi2", "p_now", "ruled")
 RULE_SIZE = 2 + 2 * PARAMETER_COUNT + 1                    # (weakest, replace, v, w, stack_lambda)
 
 
@@ -195,7 +200,8 @@ def _slots(S_: dict, field: str, size: int, keep: list[int] | None = None) -> li
 def _point(name: str, n: int, structure: _Structure) -> ca.Function:
     """(state, z, Psi, usable, p) -> POINT: the sample's scaling D, W^T W (packed), W^T zbar, whether it is data
     and updates the estimate, whether it wants into the stack (Eq. 13 against the last recording), the Eq. (13)
-    threshold, xi2 (Eq. 14) at the current estimate, and whether the max_min_eig rule must decide."""
+    threshold, xi2 (Eq. 14) at the current estimate, p (Eq. 14: p_high when xi2 exceeds its threshold, else p_low)
+    and whether the max_min_eig rule must decide."""
     m = PARAMETER_COUNT
     state, p, S_, P = _symbols(n)
     z, Psi_in, usable = ca.SX.sym("z", ROWS), ca.SX.sym("Psi", ROWS, m), ca.SX.sym("usable")
@@ -215,7 +221,8 @@ def _point(name: str, n: int, structure: _Structure) -> ca.Function:
     novel = ca.logic_or(S_["has_last"] <= 0, ca.dot(change_last, change_last) > threshold)
     want = ca.logic_and(ca.logic_and(update, has_data), ca.logic_and(P["concurrent"] > 0, novel))
     ruled = ca.logic_and(want, ca.logic_and(S_["size"] >= P["capacity"], P["max_min_eig"] > 0))
-    outputs = [d, linalg.packed_gram(W), ca.mtimes(W.T, zbar), has_data, update, want, threshold, xi2, ruled]
+    p_now = ca.if_else(xi2 > P["xi2_threshold"], P["p_high"], P["p_low"])
+    outputs = [d, linalg.packed_gram(W), ca.mtimes(W.T, zbar), has_data, update, want, threshold, xi2, p_now, ruled]
     return ca.Function(name, [state, z, Psi_in, usable, p], [ca.densify(out) for out in outputs],
                        ["state", "z", "Psi", "usable", "p"], list(POINT), {"cse": True})
 
@@ -281,13 +288,24 @@ def _outer(d: ca.SX) -> ca.SX:
     return ca.vertcat(*[ca.horzcat(*[products[min(i, j), max(i, j)] for j in range(m)]) for i in range(m)])
 
 
-def _select(name: str, n: int, structure: _Structure) -> ca.Function:
-    """(state, p, Psi, threshold, xi2) -> (selected, used, few, one): the past points of Eq. (13) against the
-    current Psi, at most p of them, the farthest or the most recent first; few: at most one is (used <= 1); one:
-    the selected slot's index when one is (0 when none)."""
+def _select_switch(name: str, n: int, structure: _Structure) -> ca.Function:
+    """(at_most_one, state, p, Psi, threshold, p_now) -> (selected, used, few, one): the past points of Eq. (13)
+    against the current Psi, at most p_now of them, the farthest or the most recent first; few: at most one is
+    (used <= 1); one: the selected slot's index when one is (0 when none). A Switch of Functions of these inputs
+    alone: with p_now <= 1 (at_most_one; p_low = 1 in most steps of a converged run) the first of the largest key
+    (20 comparisons), else the rank of every point (190)."""
+    first = _select(f"{name}_first", n, structure, _first_of_largest)
+    ranked = _select(f"{name}_ranked", n, structure, _ranked)
+    return ca.Function.if_else(name, first, ranked)
+
+
+def _select(name: str, n: int, structure: _Structure, choose) -> ca.Function:
+    """(state, p, Psi, threshold, p_now) -> (selected, used, few, one) of `_select_switch`, the eligible points
+    (Eq. 13: filled, concurrent, ||Psi_k - Psi||_F^2 above the threshold) chosen by `choose(rank, eligible, p_now)`
+    (rank: the key of an eligible point, -1 for the others)."""
     m, cap = PARAMETER_COUNT, CAPACITY
     state, p, S_, P = _symbols(n)
-    Psi_in, threshold, xi2 = ca.SX.sym("Psi", ROWS, m), ca.SX.sym("threshold"), ca.SX.sym("xi2")
+    Psi_in, threshold, p_now = ca.SX.sym("Psi", ROWS, m), ca.SX.sym("threshold"), ca.SX.sym("p_now")
     psis = [slot[structure.psi] for slot in _slots(S_, "psi", ROWS * m)]
     orders = [S_["order"][k] for k in range(cap)]
     concurrent = P["concurrent"] > 0
@@ -295,23 +313,43 @@ def _select(name: str, n: int, structure: _Structure) -> ca.Function:
     psi = ca.vec(structure.psi_matrix(Psi_in))[structure.psi]
     change2 = [ca.dot(psis[k] - psi, psis[k] - psi) for k in range(cap)]
     eligible = [ca.logic_and(concurrent, ca.logic_and(filled[k], change2[k] > threshold)) for k in range(cap)]
-    p_now = ca.if_else(xi2 > P["xi2_threshold"], P["p_high"], P["p_low"])
     key = [ca.if_else(P["select_recent"] > 0, orders[k], change2[k]) for k in range(cap)]
-    # ahead[k]: the eligible points that come before k (a larger key; of equal keys the lower slot). The keys of
-    # eligible points are >= 0 (a distance, or the order of a filled slot), so an ineligible point, at -1, is
-    # never ahead of one; one comparison per pair: a before b (a < b) unless b's key is larger.
+    # The keys of eligible points are >= 0 (a distance, or the order of a filled slot), so an ineligible point, at
+    # -1, never comes before one.
     rank = [ca.if_else(eligible[k], key[k], -1) for k in range(cap)]
+    selected = choose(rank, eligible, p_now)
+    used = sum(selected, ca.SX(0))
+    one = sum((k * selected[k] for k in range(1, cap)), ca.SX(0))
+    return ca.Function(name, [state, p, Psi_in, threshold, p_now],
+                       [ca.densify(out) for out in (ca.vertcat(*selected), used, used <= 1, one)],
+                       ["state", "p", "Psi", "threshold", "p_now"], ["selected", "used", "few", "one"], {"cse": True})
+
+
+def _ranked(rank: list, eligible: list, p_now: ca.SX) -> list:
+    """The eligible points with fewer than p_now ahead of them. ahead[k]: the points that come before k (a larger
+    rank; of equal ranks the lower slot); one comparison per pair: a before b (a < b) unless b's rank is larger."""
+    cap = len(rank)
     ahead = [ca.SX(k) for k in range(cap)]
     for a in range(cap):
         for b in range(a + 1, cap):
             later = rank[b] > rank[a]
             ahead[a], ahead[b] = ahead[a] + later, ahead[b] - later
-    selected = [ca.logic_and(eligible[k], ahead[k] < p_now) for k in range(cap)]
-    used = sum(selected, ca.SX(0))
-    one = sum((k * selected[k] for k in range(1, cap)), ca.SX(0))
-    return ca.Function(name, [state, p, Psi_in, threshold, xi2],
-                       [ca.densify(out) for out in (ca.vertcat(*selected), used, used <= 1, one)],
-                       ["state", "p", "Psi", "threshold", "xi2"], ["selected", "used", "few", "one"], {"cse": True})
+    return [ca.logic_and(eligible[k], ahead[k] < p_now) for k in range(cap)]
+
+
+def _first_of_largest(rank: list, eligible: list, p_now: ca.SX) -> list:
+    """For p_now <= 1, what `_ranked` selects: the eligible point with none ahead of it, the lowest slot of the
+    largest rank (fmax returns one of its arguments, so `== best` finds the largest exactly), if p_now > 0."""
+    best = rank[0]
+    for value in rank[1:]:
+        best = ca.fmax(best, value)
+    wanted, earlier = ca.logic_and(p_now > 0, best >= 0), ca.SX(0)
+    selected = []
+    for k, value in enumerate(rank):
+        largest = value == best
+        selected.append(ca.logic_and(ca.logic_and(wanted, largest), ca.logic_not(earlier)))
+        earlier = ca.logic_or(earlier, largest)
+    return selected
 
 
 def _sums_switch(name: str, n: int, structure: _Structure) -> ca.Function:
@@ -340,15 +378,15 @@ def _sums_switch(name: str, n: int, structure: _Structure) -> ca.Function:
 
 def _core(name: str, n: int, structure: _Structure) -> ca.Function:
     """The update and which slot records (-1: none), from the sample's POINT, the rule's decision, the selected
-    past points (`_select`) and the sums of their grams and rhs (`_sums_switch`); the state's fields but the
+    past points (`_select_switch`) and the sums of their grams and rhs (`_sums_switch`); the state's fields but the
     stack's (gram, rhs, psi, order), which the caller writes."""
     m, cap = PARAMETER_COUNT, CAPACITY
     state, p, S_, P = _symbols(n)
     t, qb, theta, nu, usable = ca.SX.sym("t"), ca.SX.sym("qb", 7), ca.SX.sym("theta", n), ca.SX.sym("nu", 6 + n), \
         ca.SX.sym("usable")
     Psi_in = ca.SX.sym("Psi", ROWS, m)
-    point = [ca.SX.sym(key, size) for key, size in zip(POINT, (m, GRAM, m, 1, 1, 1, 1, 1, 1))]
-    d, gram, rhs, has_data, update, want, threshold, xi2, ruled = point
+    point = [ca.SX.sym(key, size) for key, size in zip(POINT, (m, GRAM, m, 1, 1, 1, 1, 1, 1, 1))]
+    d, gram, rhs, has_data, update, want, threshold, xi2, _, ruled = point
     gram = linalg.masked(gram, structure.gram)
     decision = ca.SX.sym("decision", RULE_SIZE)
     selected_in, used, sums = ca.SX.sym("selected", cap), ca.SX.sym("used"), ca.SX.sym("sums", GRAM + m)

@@ -174,16 +174,63 @@ def _casadi_sources(model: symbolic.SymbolicModel) -> tuple[str, str]:
 
 
 def _direct_slot_writes(text: str, expected: int) -> str:
-    """The stack's slot writes into the output directly (see _SLOT_WRITE); `expected` of them."""
+    """The stack's slot writes into the output directly (see _SLOT_WRITE); `expected` of them. The copy of a
+    stack field is skipped when the output is the input (a call in place), and the function is checked to stay
+    right in place (`_check_in_place`)."""
     def direct(match: re.Match) -> str:
         source, size, work, scatter, offset = match.groups()
         rest = text[match.end():text.index("\n}\n", match.end())]
         if re.search(rf"\b{work}\b", rest):
             raise RuntimeError(f"CasADi {ca.__version__} output reads {work} after a stack slot write; update "
                                "codegen/emit.py")
-        return (f"  (void){work};\n  if (res[0]) {{\n    casadi_copy({source}, {size}, res[0]+{offset});\n"
+        return (f"  (void){work};\n  if (res[0]) {{\n"
+                f"    if (res[0]+{offset} != {source}) casadi_copy({source}, {size}, res[0]+{offset});\n"
                 f"    {scatter}res[0][{offset}+i] = *cs; }}\n  }}\n")
-    return _substitute(_SLOT_WRITE, direct, text, expected)
+    text = _substitute(_SLOT_WRITE, direct, text, expected)
+    start = text.rindex("\nstatic int casadi_f", 0, text.index("    if (res[0]+"))
+    _check_in_place(text[start:text.index("\n}\n", start)])
+    return text
+
+
+def _check_in_place(body: str) -> None:
+    """Raise unless the function `body` may be called with its first output the same buffer as its first input:
+    after its first write into res[0], it reads no entry of arg[0] that it has already written, but for the
+    skipped copies of `_direct_slot_writes` (an entry onto itself in place). Reads are `S[k]`, `casadi_copy(A, n,
+    ...)` of an alias A = S+k, and any other use of S or of an alias (a call's argument: all of it, from its
+    offset on); writes are `casadi_copy(X, n, res[0]+k)`, `res[0][k] =` and the scatter `res[0][k+i]` over
+    `i<n`."""
+    state = re.search(r"(wr\d+) = arg\[0\] \? arg\[0\] : casadi_zeros;", body)
+    if state is None:
+        raise RuntimeError(f"CasADi {ca.__version__} output: the concurrent step reads its state otherwise; update "
+                           "codegen/emit.py")
+    aliases, written = {state.group(1): 0}, []
+    for line in body.splitlines():
+        alias = re.fullmatch(rf"\s*(wr\d+) = {state.group(1)}\+(\d+);", line)
+        if alias:
+            aliases[alias.group(1)] = int(alias.group(2))
+            continue
+        skipped = re.search(r"if \(res\[0\]\+(\d+) != (wr\d+)\)", line)
+        reads = []
+        for name, offset in aliases.items():
+            for use in re.finditer(rf"\b{name}\b(\[(\d+)\])?", line):
+                if skipped and name == skipped.group(2) and aliases[name] == int(skipped.group(1)):
+                    continue
+                copied = re.search(rf"casadi_copy\({name}, (\d+),", line)
+                start = offset + int(use.group(2) or 0)
+                end = start + 1 if use.group(1) else start + int(copied.group(1)) if copied else float("inf")
+                reads.append((start, end))
+        for start, end in reads:
+            if any(start < w_end and w_start < end for w_start, w_end in written):
+                raise RuntimeError(f"CasADi {ca.__version__} output: the concurrent step reads entries {start}.."
+                                   f"{end} of its state after writing them into its output, so it cannot run in "
+                                   f"place ({line.strip()!r}); update codegen/emit.py")
+        for copy in re.finditer(r"casadi_copy\(\w+, (\d+), res\[0\](?:\+(\d+))?\)", line):
+            written.append((int(copy.group(2) or 0), int(copy.group(2) or 0) + int(copy.group(1))))
+        for entry in re.finditer(r"res\[0\]\[(\d+)\] =", line):
+            written.append((int(entry.group(1)), int(entry.group(1)) + 1))
+        scatter = re.search(r"i<(\d+)\) res\[0\]\[(\d+)\+i\] =", line)
+        if scatter:
+            written.append((int(scatter.group(2)), int(scatter.group(2)) + int(scatter.group(1))))
 
 
 def _unrolled_copy(text: str) -> str:
@@ -213,9 +260,47 @@ def _portable_trigonometry(text: str) -> str:
         return text
     if _INT_TYPEDEF not in text:
         raise RuntimeError(f"CasADi {ca.__version__} output has no '{_INT_TYPEDEF.strip()}'; update codegen/emit.py")
-    text = re.sub(r"\b(sin|cos)\(", r"spacecl_\1(", text)
+    text = _fused_sine_cosine(re.sub(r"\b(sin|cos)\(", r"spacecl_\1(", text))
     block = (Path(__file__).with_name("portable_trig.c")).read_text()
+    for name in ("spacecl_sin", "spacecl_cos", "spacecl_sincos"):
+        if not re.search(rf"\b{name}\(", text):     # -Wunused-function: only what the C calls
+            start = block.index(f"static {'void' if name.endswith('sincos') else 'double'} {name}(")
+            block = block[:start] + block[block.index("\n}\n", start) + 3:]
     return text.replace(_INT_TYPEDEF, _INT_TYPEDEF + "\n" + block, 1)
+
+
+_TRIG_LINE = re.compile(r"  (a\d+)=spacecl_(sin|cos)\((a\d+)\);")
+
+
+def _fused_sine_cosine(text: str) -> str:
+    """Where a generated function takes the sine and the cosine of one variable (each `aN=spacecl_sin(aK);` and a
+    later `aM=spacecl_cos(aK);` or the other way round, aK not assigned in between), one spacecl_sincos call at
+    the first, its other result kept in a new local until the second: one argument reduction instead of two, the
+    same bits."""
+    out, end = [], 0
+    for match in re.finditer(r"static int casadi_f\d+\(.*?\n}\n", text, re.S):
+        lines, kept = match.group(0).split("\n"), []
+        for i, line in enumerate(lines):
+            first = _TRIG_LINE.fullmatch(line)
+            if not first or first.group(1) == first.group(3):
+                continue
+            target, name, angle = first.groups()
+            for j in range(i + 1, len(lines)):
+                second = _TRIG_LINE.fullmatch(lines[j])
+                if second and second.group(3) == angle and second.group(2) != name:
+                    temp = f"sc{len(kept)}"
+                    sine, cosine = (f"&{target}", f"&{temp}") if name == "sin" else (f"&{temp}", f"&{target}")
+                    lines[i] = f"  spacecl_sincos({angle}, {sine}, {cosine});"
+                    lines[j] = f"  {second.group(1)}={temp};"
+                    kept.append(temp)
+                    break
+                if re.match(rf"\s*{angle}=", lines[j]):
+                    break
+        if kept:
+            lines.insert(1, f"  casadi_real {', '.join(kept)};")
+        out += [text[end:match.start()], "\n".join(lines)]
+        end = match.end()
+    return "".join(out) + text[end:]
 
 
 def _substitute(pattern: re.Pattern, replacement: str, text: str, expected: int) -> str:

@@ -2,7 +2,9 @@
  * the same bits on every IEEE-754 double target compiled with -ffp-contract=off (glibc on the host, newlib on the
  * Cortex-M7, ...), so that a double build reproduces the host's numbers exactly. Argument reduction by x - k pi/2 in three parts
  * (exact products for |k| < 2^20), then the minimax kernels of FreeBSD's msun (k_sin.c, k_cos.c); at most 1 ulp
- * from the true value for |x| <= 1e6 rad; beyond that, libm's sin and cos.
+ * from the true value for |x| <= 1e6 rad; beyond that, libm's sin and cos. spacecl_sincos gives both of an angle with
+ * one reduction and the same bits as spacecl_sin and spacecl_cos (codegen/emit.py calls it where the generated C
+ * takes the sine and the cosine of one variable, and drops the functions it does not call).
  * The kernels' coefficients: Copyright (C) 1993 by Sun Microsystems, Inc. All rights reserved. Developed at
  * SunPro, a Sun Microsystems, Inc. business. Permission to use, copy, modify, and distribute this software is
  * freely granted, provided that this notice is preserved. */
@@ -54,5 +56,23 @@ static double spacecl_cos(double x) {
     case 1: return -spacecl_kernel_sin(hi, lo);
     case 2: return -spacecl_kernel_cos(hi, lo);
     default: return spacecl_kernel_sin(hi, lo);
+  }
+}
+static void spacecl_sincos(double x, double* s, double* c) {
+  double hi, lo, ks, kc;
+  int quadrant;
+  if (!(fabs(x) <= 1e6)) {
+    *s = sin(x);
+    *c = cos(x);
+    return;
+  }
+  quadrant = spacecl_reduce(x, &hi, &lo);
+  ks = spacecl_kernel_sin(hi, lo);
+  kc = spacecl_kernel_cos(hi, lo);
+  switch (quadrant) {
+    case 0: *s = ks; *c = kc; break;
+    case 1: *s = kc; *c = -ks; break;
+    case 2: *s = -ks; *c = -kc; break;
+    default: *s = -kc; *c = ks; break;
   }
 }

@@ -47,9 +47,14 @@ static casadi_real w[WORK_W + 1];
 static casadi_int iw[WORK_IW + 1];
 
 static casadi_real qb[7], theta[LOOP_N], nu[6 + LOOP_N];
-/* the estimator's state and the next one: two buffers whose roles swap at each commit instead of a copy back (the
- * concurrent step's state is 2,640 values, its history stack: 21 kB a step) */
+/* the estimator's state and the next one. The concurrent step runs in place (the generated C allows it: its
+ * 2,640-value state, the history stack, is then neither copied nor held twice), so both are one buffer; the
+ * information law's step writes the next state apart, and the two buffers swap roles at each commit. */
+#if LOOP_CONCURRENT
+static casadi_real est_a[LOOP_EST_STATE], *est_state = est_a, *est_next = est_a;
+#else
 static casadi_real est_a[LOOP_EST_STATE], est_b[LOOP_EST_STATE], *est_state = est_a, *est_next = est_b;
+#endif
 static casadi_real est_diag[LOOP_EST_DIAG];
 static casadi_real ctl_state[LOOP_CTL_STATE], ctl_next[LOOP_CTL_STATE], ctl_diag[LOOP_CTL_DIAG];
 static casadi_real h[10], h_control[10], h_next[10], h_control_next[10], L[3], L_next[3];

@@ -269,13 +269,18 @@ def test_check_covers_every_generated_folder(tmp_path, arm3_generated, capsys, m
 def test_portable_sine_and_cosine_are_within_one_ulp(tmp_path):
     """codegen/portable_trig.c against glibc (through numpy) and exact values (mpmath, 200 bits): within 1 ulp of
     glibc and of the truth (0.76 ulp measured) on |x| <= 1e6; signed zeros, tiny, NaN and infinite arguments as libm; beyond
-    1e6 rad libm itself. And the generated double C calls it (not libm's sin and cos)."""
+    1e6 rad libm itself; spacecl_sincos gives the bits of both. And the generated double C calls it (not libm's sin
+    and cos)."""
     import ctypes
     from mpmath import mp
     block = Path(emit.__file__).with_name("portable_trig.c").read_text()
     (tmp_path / "t.c").write_text("#include <math.h>\n" + block + """
 void vsin(const double* x, double* y, long n) { long i; for (i = 0; i < n; ++i) y[i] = spacecl_sin(x[i]); }
 void vcos(const double* x, double* y, long n) { long i; for (i = 0; i < n; ++i) y[i] = spacecl_cos(x[i]); }
+void vsincos(const double* x, double* s, double* c, long n) {
+  long i;
+  for (i = 0; i < n; ++i) spacecl_sincos(x[i], s + i, c + i);
+}
 """)
     subprocess.run(["gcc", *STRICT, "-ffp-contract=off", "-fPIC", "-shared", "t.c", "-o", "libt.so", "-lm"],
                    cwd=tmp_path, check=True, capture_output=True)
@@ -303,5 +308,44 @@ void vcos(const double* x, double* y, long n) { long i; for (i = 0; i < n; ++i) 
             expected = reference(special)
         got = run(name, special)
         assert np.array_equal(got, expected, equal_nan=True) and np.array_equal(np.signbit(got), np.signbit(expected))
+        x_all = np.concatenate([x, special])
+        sine, cosine = np.empty_like(x_all), np.empty_like(x_all)
+        lib.vsincos(*(ctypes.c_void_p(a.ctypes.data) for a in (x_all, sine, cosine)), ctypes.c_long(len(x_all)))
+        both = sine if name == "vsin" else cosine
+        assert np.array_equal(both.view(np.uint64), run(name, x_all).view(np.uint64)), \
+            "spacecl_sincos: other bits than spacecl_sin and spacecl_cos"
     source = (paths.GENERATED_DIR / "paper6dof" / "paper6dof.c").read_text()
-    assert "spacecl_sin(" in source and len(re.findall(r"\b(sin|cos)\(", source)) == 2   # the two fallbacks
+    assert "spacecl_sincos(" in source and len(re.findall(r"\b(sin|cos)\(", source)) == 2   # the two fallbacks
+
+
+def test_the_in_place_check_refuses_a_read_of_an_entry_already_written():
+    """codegen/emit.py `_check_in_place` on the concurrent step's C: the generated body passes; moved so that it
+    reads an entry of its state after writing it into its output (a scalar read, a copy from an alias, the state
+    passed to a call), it is refused."""
+    text = (paths.GENERATED_DIR / "paper6dof" / "paper6dof.c").read_text()
+    start = text.rindex("\nstatic int casadi_f", 0, text.index("    if (res[0]+"))
+    body = text[start:text.index("\n}\n", start)]
+    emit._check_in_place(body)
+    last_write = re.findall(r"  if \(res\[0\]\) res\[0\]\[(\d+)\] = \w+;\n", body)[-1]
+    state = re.search(r"(wr\d+) = arg\[0\]", body).group(1)
+    alias = re.search(rf"(wr\d+) = {state}\+10;", body).group(1)     # the grams' field, written first
+    for read in (f"  w01 = {state}[{last_write}];", f"  casadi_copy({alias}, 55, w40);", f"  arg1[0]={state};"):
+        with pytest.raises(RuntimeError, match="cannot run in place"):
+            emit._check_in_place(body + "\n" + read)
+
+
+def test_sine_and_cosine_of_one_variable_share_one_call():
+    """codegen/emit.py `_fused_sine_cosine`: a sine and a later cosine of one variable become one spacecl_sincos
+    call (the other result kept until its line), in either order; not when the variable is assigned in between,
+    nor from a call that overwrites its own argument."""
+    body = ("static int casadi_f0(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, "
+            "int mem) {\n  casadi_real a0, a1, a2, a3;\n"
+            "  a1=spacecl_cos(a0);\n  a2=a1;\n  a0=spacecl_sin(a0);\n"          # a pair, cosine first
+            "  a3=spacecl_sin(a2);\n  a2=(a2+a1);\n  a1=spacecl_cos(a2);\n"     # a2 changes in between
+            "  a3=spacecl_sin(a3);\n  a0=spacecl_cos(a3);\n"                    # the sine overwrote a3
+            "  return 0;\n}\n")
+    fused = emit._fused_sine_cosine(body)
+    assert "  casadi_real sc0;\n" in fused
+    assert "  spacecl_sincos(a0, &sc0, &a1);\n  a2=a1;\n  a0=sc0;\n" in fused
+    assert "  a3=spacecl_sin(a2);\n  a2=(a2+a1);\n  a1=spacecl_cos(a2);\n" in fused
+    assert "  a3=spacecl_sin(a3);\n  a0=spacecl_cos(a3);\n" in fused

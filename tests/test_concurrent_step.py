@@ -161,6 +161,72 @@ def test_every_step_of_a_recorded_run_equals_the_oracle(paper_model, monkeypatch
         assert counts["partial"] > 0, "the selection of past points was never exercised"
 
 
+def _recorded_calls(model, scenario, monkeypatch) -> list:
+    """Every call of the generated concurrent step in a run of `scenario`: (its inputs, its outputs), copies."""
+    calls = []
+
+    class _Calls(GeneratedConcurrent):
+        def __init__(self, *args):
+            super().__init__(*args)
+            fn, call = self._fn, self._fn.call_unchecked
+
+            def recorded():
+                inputs = [x.copy() for x in fn.inputs]
+                status = call()
+                calls.append((inputs, [y.copy() for y in fn.outputs]))
+                return status
+            monkeypatch.setattr(fn, "call_unchecked", recorded)
+
+    monkeypatch.setattr(simulation, "make_estimator", lambda *args: _Calls(*args))
+    simulation.simulate(model, scenario)
+    return calls
+
+
+@pytest.mark.parametrize("run", ["paper max_min_eig", "max_min_eig, p_high 5", "differenced", "capacity 6"])
+def test_the_step_called_in_place_gives_the_same_bits(paper_model, monkeypatch, run):
+    """embedded/loop.c calls the concurrent step with its state output the state input itself (codegen/emit.py
+    skips the copy of the stack then, and checks the C for it). Every call of a recorded run (the rule deciding and
+    replacing, the sums over several points, differenced samples, fewer slots) replayed in place: the same bits in
+    every output."""
+    calls = _recorded_calls(paper_model, RUNS[run], monkeypatch)
+    fn = paper_model.workspace().concurrent_step
+    fn._res[0] = fn.inputs[0].ctypes.data          # the state's output buffer is its input buffer
+    replaced = 0
+    for inputs, outputs in calls:
+        for buffer, value in zip(fn.inputs, inputs):
+            buffer[...] = value
+        assert fn.call_unchecked() == 0
+        assert np.array_equal(fn.inputs[0], outputs[0], equal_nan=True)
+        for ours, theirs in zip(fn.outputs[1:], outputs[1:]):
+            assert np.array_equal(ours, theirs, equal_nan=True)
+        replaced += not np.array_equal(inputs[0], outputs[0])
+    assert len(calls) > 250 and replaced > 250
+
+
+@pytest.mark.parametrize("p_low, chosen", [(1, [3]), (2, [3, 7]), (0, [])])
+def test_of_equally_far_points_the_lower_slots_are_used(paper_model, monkeypatch, p_low, chosen):
+    """Eq. (13)'s choice among ties, by both branches of the generated selection (p <= 1: the first of the
+    largest distance; p > 1: the rank of every point): a full stack whose slots 3, 7 and 11 hold the same Psi, far
+    from the sample's; p = p_low (xi2 never above its threshold) points are used, the lowest slots first."""
+    from codegen.layout import field_slices
+    last, _ = _recorded_calls(paper_model, BASE, monkeypatch)[-1]
+    layouts = paper_model.manifest["layouts"]
+    fields, params = field_slices(layouts["concurrent_state"]), field_slices(layouts["concurrent_parameters"])
+    fn = paper_model.workspace().concurrent_step
+    for buffer, value in zip(fn.inputs, last):
+        buffer[...] = value
+    state, p = fn.inputs[0], fn.inputs[7]
+    assert state[fields["size"]][0] == 20
+    fn.call_unchecked()
+    far = 10 * fn.outputs[5].ravel(order="F")                  # 10 Psi: 81 ||Psi||^2 from the sample's Psi
+    psi = state[fields["psi"]].reshape(20, 60)
+    psi[[3, 7, 11]] = far
+    p[params["xi2_threshold"]], p[params["p_low"]] = 1e300, p_low
+    fn.call_unchecked()
+    selected = np.flatnonzero(fn.outputs[3][dict(_diag_slices(paper_model))["selected"]])
+    assert selected.tolist() == chosen
+
+
 def stack_capacity(config):
     return config.capacity if config.law == "concurrent" else 0
 

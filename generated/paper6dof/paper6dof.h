@@ -414,8 +414,8 @@ const casadi_int* paper6dof_concurrent_step_sparsity_in(casadi_int i);
 const casadi_int* paper6dof_concurrent_step_sparsity_out(casadi_int i);
 int paper6dof_concurrent_step_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
 int paper6dof_concurrent_step_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
-#define paper6dof_concurrent_step_SZ_ARG 29
-#define paper6dof_concurrent_step_SZ_RES 15
+#define paper6dof_concurrent_step_SZ_ARG 30
+#define paper6dof_concurrent_step_SZ_RES 16
 #define paper6dof_concurrent_step_SZ_IW 0
 #define paper6dof_concurrent_step_SZ_W 8329
 int paper6dof_sensor_sample(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
