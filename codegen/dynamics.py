@@ -1,6 +1,7 @@
 """Free-floating base + arm on CasADi SX: kinematics in the inertial frame (`Chain`: momentum, identification),
 H and c (Eq. 5) by CRBA and RNEA in body frames (`BodyFrames`), momentum (Eq. 1), base-attitude sub-dynamics
-(Eq. 21-24), the base response to joint accelerations and forward dynamics.
+(Eq. 21-24), the base response to joint accelerations (O(n), from the base's rows of Eq. 5) and forward
+dynamics.
 
 Coordinates (docs/conventions.md): qb = (r0, eta, eps), theta (n), nu = (v_b, w_b, dtheta) with v_b and w_b in
 the inertial frame, [0; tau] = H dnu + c. The parameters of the last body enter through h (10, see
@@ -138,30 +139,44 @@ class BodyFrames:
         return force, ca.mtimes(self.rotation[i], moment) + ca.cross(self.offset[i], force)
 
 
-def mass_matrix(frames: BodyFrames) -> ca.SX:
-    """H of Eq. (5) by composite rigid bodies (CRBA) in the body frames.
-
-    Composite j (bodies j..n) about origin j in frame j: mass M_j, first moment c_j, inertia Jbar_j, accumulated
-    from the tip (a child's c and Jbar rotated into the parent and shifted by the offset d: c + M d and
-    Jbar + M S(d) + 2 (d.c) E - d c^T - c d^T). A unit rate of joint j gives the composite the momentum
-    (f_j, g_j) = (k_j x c_j, Jbar_j k_j) about p_j; carried down the chain as a wrench it gives H[i, j] = k_i . g
-    in frame i (i <= j) and, in frame 0, the base column (R_0 f, R_0 g). The base block is M_0 E,
-    -[R_0 c_0 x] and R_0 Jbar_0 R_0^T.
+def composite_bodies(frames: BodyFrames) -> tuple[list, list, list]:
+    """Composite j (bodies j..n) about origin j in frame j, j = 0..n: its mass M_j, first moment c_j and inertia
+    Jbar_j, accumulated from the tip: a child's c and Jbar rotated into the parent and shifted by the offset d,
+    c + M d and Jbar + M S(d) + 2 (d.c) E - d c^T - c d^T. Composite 0 is the whole system about the base CoM.
     """
-    n, R0 = frames.n, frames.R0
     mass, first, inertia = list(frames.mass), list(frames.first), list(frames.inertia)
-    for j in range(n, 0, -1):
+    for j in range(frames.n, 0, -1):
         rot, d = frames.rotation[j], frames.offset[j]
         c = ca.mtimes(rot, first[j])
         shift = 2 * ca.dot(d, c) * ca.SX.eye(3) - ca.mtimes(d, c.T) - ca.mtimes(c, d.T) + mass[j] * _parallel_axis(d)
         inertia[j - 1] = _symmetric(inertia[j - 1] + ca.mtimes([rot, inertia[j], rot.T]) + shift)
         first[j - 1] = first[j - 1] + c + mass[j] * d
         mass[j - 1] = mass[j - 1] + mass[j]
+    return mass, first, inertia
+
+
+def _base_block(R0: ca.SX, mass: ca.SX, first: ca.SX, inertia: ca.SX) -> ca.SX:
+    """The base block H[0:6, 0:6] from composite 0 (M_0, c_0, Jbar_0): M_0 E, -[R_0 c_0 x] and R_0 Jbar_0 R_0^T."""
+    Hb = ca.SX(6, 6)
+    Hb[0:3, 0:3] = mass * ca.SX.eye(3)
+    Hb[0:3, 3:6] = -skew(ca.mtimes(R0, first))
+    Hb[3:6, 0:3] = Hb[0:3, 3:6].T
+    Hb[3:6, 3:6] = ca.mtimes([R0, inertia, R0.T])
+    return Hb
+
+
+def mass_matrix(frames: BodyFrames) -> ca.SX:
+    """H of Eq. (5) by composite rigid bodies (CRBA) in the body frames.
+
+    The composites (M_j, c_j, Jbar_j) of `composite_bodies`. A unit rate of joint j gives composite j the momentum
+    (f_j, g_j) = (k_j x c_j, Jbar_j k_j) about p_j; carried down the chain as a wrench it gives H[i, j] = k_i . g
+    in frame i (i <= j) and, in frame 0, the base column (R_0 f, R_0 g). The base block is M_0 E,
+    -[R_0 c_0 x] and R_0 Jbar_0 R_0^T.
+    """
+    n, R0 = frames.n, frames.R0
+    mass, first, inertia = composite_bodies(frames)
     H = ca.SX(6 + n, 6 + n)
-    H[0:3, 0:3] = mass[0] * ca.SX.eye(3)
-    H[0:3, 3:6] = -skew(ca.mtimes(R0, first[0]))
-    H[3:6, 0:3] = H[0:3, 3:6].T
-    H[3:6, 3:6] = ca.mtimes([R0, inertia[0], R0.T])
+    H[0:6, 0:6] = _base_block(R0, mass[0], first[0], inertia[0])
     for j in range(1, n + 1):
         k = frames.axis[j]
         force, moment = ca.cross(k, first[j]), ca.mtimes(inertia[j], k)
@@ -185,6 +200,17 @@ def bias_forces(frames: BodyFrames, sym: Symbols) -> ca.SX:
     w x L + v x l. Inward: joint i gets k_i . moment, the parent the wrench carried to its origin; the base's
     sum, rotated by R_0, is the force and the moment about r_0 in the inertial frame.
     """
+    force, moment, tau = _newton_euler(frames, sym)
+    return ca.vertcat(ca.mtimes(frames.R0, force), ca.mtimes(frames.R0, moment), *tau)
+
+
+def _newton_euler(frames: BodyFrames, sym: Symbols, ddtheta: ca.SX | None = None,
+                  torques: bool = True) -> tuple[ca.SX, ca.SX, list]:
+    """The RNEA passes of `bias_forces` with the base acceleration zero: the base wrench (force, moment about the
+    base CoM) in frame 0 and the joint torques (None entries without `torques`). With `ddtheta` the joint
+    accelerations enter: alpha_i gains k_i ddtheta_i (a_i follows from the parent's alpha as before), and the base
+    wrench is then (H_bm ddtheta + c_b) in frame 0, the torques H_mm ddtheta + c_m.
+    """
     n, R0 = frames.n, frames.R0
     dtheta = sym.nu[6:6 + n]
     w, v = [ca.mtimes(R0.T, sym.nu[3:6])], [ca.SX.zeros(3)]
@@ -195,7 +221,10 @@ def bias_forces(frames: BodyFrames, sym: Symbols) -> ca.SX:
         w_carried = ca.mtimes(rot.T, w[i - 1])
         v.append(ca.mtimes(rot.T, v[i - 1] + ca.cross(w[i - 1], d)))
         w.append(w_carried + joint_rate)
-        alpha.append(ca.mtimes(rot.T, alpha[i - 1]) + ca.cross(w_carried, joint_rate))
+        alpha_i = ca.mtimes(rot.T, alpha[i - 1]) + ca.cross(w_carried, joint_rate)
+        if ddtheta is not None:
+            alpha_i = alpha_i + frames.axis[i] * ddtheta[i - 1]
+        alpha.append(alpha_i)
         acc.append(ca.mtimes(rot.T, acc[i - 1] + ca.cross(alpha[i - 1], d)) + ca.cross(v[i], joint_rate))
     force, moment = ca.SX.zeros(3), ca.SX.zeros(3)
     tau = [None] * n
@@ -207,9 +236,34 @@ def bias_forces(frames: BodyFrames, sym: Symbols) -> ca.SX:
         moment = moment + ca.mtimes(J, alpha[i]) + ca.cross(c, acc[i]) + ca.cross(w[i], angular) \
             + ca.cross(v[i], linear)
         if i > 0:
-            tau[i - 1] = ca.dot(frames.axis[i], moment)
+            if torques:
+                tau[i - 1] = ca.dot(frames.axis[i], moment)
             force, moment = frames.to_parent(i, force, moment)
-    return ca.vertcat(ca.mtimes(R0, force), ca.mtimes(R0, moment), *tau)
+    return force, moment, tau
+
+
+def base_acceleration(frames: BodyFrames, sym: Symbols, ddtheta: ca.SX) -> ca.SX:
+    """dnu = (dv_b, dw_b, ddtheta) for commanded joint accelerations (Eq. 21-23) in O(n), from the base's rows alone.
+
+    The base rows of [0; tau] = H dnu + c are H_b (dv_b; dw_b) + F = 0 with F = H_bm ddtheta + c_b: F is the base
+    wrench of the Newton-Euler pass of `bias_forces` run with the base acceleration zero and the joint accelerations
+    in (alpha_i = Rot^T alpha_{i-1} + w_i x k_i dtheta_i + k_i ddtheta_i, a_i as there), rotated by R_0: F_v the
+    force, F_w the moment about r_0, inertial frame. H_b is the base block of `mass_matrix` from composite 0 of
+    `composite_bodies` (no joint columns): M = M_0, H_vw = -[R_0 c_0 x], H_ww = R_0 Jbar_0 R_0^T. Then, as Eq.
+    (22a)-(24) with F in place of H_bm ddtheta + c_b:
+
+        Hbo dw_b = -(F_w - H_vw^T F_v / M),   Hbo = H_ww - H_vw^T H_vw / M,
+        dv_b = -(H_vw dw_b + F_v) / M.
+    """
+    mass, first, inertia = composite_bodies(frames)
+    Hb = _base_block(frames.R0, mass[0], first[0], inertia[0])
+    force, moment, _ = _newton_euler(frames, sym, ddtheta, torques=False)
+    F_v, F_w = ca.mtimes(frames.R0, force), ca.mtimes(frames.R0, moment)
+    M, H_vw = Hb[0, 0], Hb[0:3, 3:6]
+    Hbo = _symmetric(Hb[3:6, 3:6] - ca.mtimes(H_vw.T, H_vw) / M)
+    dw = ldl_solve(Hbo, -(F_w - ca.mtimes(H_vw.T, F_v) / M))
+    dv = -(ca.mtimes(H_vw, dw) + F_v) / M
+    return ca.vertcat(dv, dw, ddtheta)
 
 
 def momentum(chain: Chain) -> tuple[ca.SX, ca.SX]:
@@ -231,16 +285,13 @@ def attitude_dynamics(H: ca.SX, c: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX]:
     return _symmetric(Hbo), Hbmo, cbo
 
 
-def base_response(H: ca.SX, c: ca.SX, ddtheta: ca.SX) -> tuple[ca.SX, ca.SX]:
+def base_response(frames: BodyFrames, sym: Symbols, H: ca.SX, c: ca.SX, ddtheta: ca.SX) -> tuple[ca.SX, ca.SX]:
     """Base acceleration for commanded joint accelerations (Eq. 21-23) and the joint torques that make them.
 
-    dw_b solves Eq. (23), dv_b follows from Eq. (22a); returns dnu = (dv_b, dw_b, ddtheta) and
-    tau = rows 7.. of H dnu + c.
+    dnu = (dv_b, dw_b, ddtheta) of `base_acceleration` (dw_b solves Eq. 23, dv_b follows from Eq. 22a; the base's
+    rows only, O(n)) and tau = rows 7.. of H dnu + c.
     """
-    Hbo, Hbmo, cbo = attitude_dynamics(H, c)
-    dw = ldl_solve(Hbo, -(ca.mtimes(Hbmo, ddtheta) + cbo))
-    dv = -(ca.mtimes(H[0:3, 3:6], dw) + ca.mtimes(H[0:3, 6:], ddtheta) + c[0:3]) / H[0, 0]
-    dnu = ca.vertcat(dv, dw, ddtheta)
+    dnu = base_acceleration(frames, sym, ddtheta)
     return dnu, (ca.mtimes(H, dnu) + c)[6:]
 
 

@@ -139,7 +139,7 @@ def build(spec: ModelSpec) -> SymbolicModel:
         "momentum_sensitivity": identification.sensitivity(momentum_regressor, sym),
         "reduced_sensitivity": identification.sensitivity(reduced_regressor, sym),
         "attitude_dynamics": dynamics.attitude_dynamics(H, c),
-        "base_response": dynamics.base_response(H, c, ddtheta),
+        "base_response": dynamics.base_response(frames, sym, H, c, ddtheta),
         "forward_dynamics": (dynamics.forward_dynamics(H, c, tau),),
     }
     functions = {  # dense outputs: the C writes every entry, column-major, structural zeros included
@@ -147,7 +147,11 @@ def build(spec: ModelSpec) -> SymbolicModel:
                               [ca.densify(out) for out in outputs[doc.name]], list(doc.inputs), list(doc.outputs),
                               FUNCTION_OPTIONS)
         for doc in FUNCTIONS if doc.name in outputs}
-    for doc, rate in (("plant_step", functions["base_response"]), ("plant_step_torque", functions["forward_dynamics"])):
+    # The plant's rate under joint accelerations: base_response's dnu alone (O(n), without H, c and the torques)
+    acceleration_rate = ca.Function(f"{spec.name}_plant_step_rate", [sym.qb, sym.theta, sym.nu, ddtheta, sym.h],
+                                    [outputs["base_response"][0]], ["qb", "theta", "nu", "ddtheta", "h"], ["dnu"],
+                                    FUNCTION_OPTIONS)
+    for doc, rate in (("plant_step", acceleration_rate), ("plant_step_torque", functions["forward_dynamics"])):
         functions[doc] = _rk4_step(f"{spec.name}_{doc}", rate, spec.n, _doc(doc))
     law = control.controller_law(f"{spec.name}_controller_law", spec.n)
     commit = control.controller_commit(f"{spec.name}_controller_commit", spec.n)

@@ -149,6 +149,29 @@ def test_attitude_dynamics_consistent_with_H_and_c(any_spec):
         assert_close(H @ dnu + c, np.concatenate([np.zeros(6), tau]), "Eq. (5) with the base response")
 
 
+def test_base_response_solves_the_base_rows_of_H_and_c(any_spec):
+    """base_response's dnu (the O(n) base rows: Newton-Euler with ddtheta, composite 0) against H and c of the
+    generated `dynamics`: the base rows of H dnu + c vanish to round-off, and dnu equals the formula of Eq. (22a)-(24)
+    on the full H and c (base_response's before the O(n) pass, kept here as the oracle)."""
+    rng = np.random.default_rng(12)
+    n, h = any_spec.n, any_spec.h_true
+    for _ in range(STATES):
+        qb, theta, nu = random_state(rng, n)
+        ddtheta = rng.normal(size=n)
+        H, c = call(any_spec, "dynamics", qb, theta, nu, h)
+        dnu, tau = call(any_spec, "base_response", qb, theta, nu, ddtheta, h)
+        np.testing.assert_array_equal(dnu[6:], ddtheta)
+        scale = (np.abs(H[0:6]) @ np.abs(dnu) + np.abs(c[0:6])).max()
+        base = H[0:6] @ dnu + c[0:6]
+        assert np.abs(base).max() <= 1e-14 * scale, f"base rows of H dnu + c: {np.abs(base).max() / scale:.3g}"
+        M, H_vw, J_Tw = H[0, 0], H[0:3, 3:6], H[0:3, 6:]
+        dw = np.linalg.solve(H[3:6, 3:6] - H_vw.T @ H_vw / M,
+                             -((H[3:6, 6:] - H_vw.T @ J_Tw / M) @ ddtheta + c[3:6] - H_vw.T @ c[0:3] / M))
+        dv = -(H_vw @ dw + J_Tw @ ddtheta + c[0:3]) / M
+        assert_close(dnu, np.concatenate([dv, dw, ddtheta]), "dnu against the full-H formula", rel=1e-14)
+        assert_close(tau, (H @ dnu + c)[6:], "tau", rel=1e-14)
+
+
 def test_dynamics_match_inertial_formulation(any_spec):
     """H and c against the inertial-frame composite bodies and Newton-Euler (the formulation codegen used
     before its body-frame CRBA/RNEA), to round-off."""
