@@ -88,7 +88,8 @@ FUNCTIONS = (
                 "(qp_fallback); hold and braking without a usable sample, the state from the command issued"),
     FunctionDoc("concurrent_step", concurrent.INPUTS, concurrent.OUTPUTS,
                 "One step of concurrent learning (Eq. 8-18) or the gradient law (Eq. 7) on the derivative form z = Psi h "
-                "(backward Euler, bounded history stack, consistency projection); vectors laid out as manifest.layouts says"),
+                "(backward Euler, bounded history stack, consistency projection); vectors laid out as manifest.layouts says;"
+                " may run in place (res[0] == arg[0]: the stack is not copied then, only its recorded slot written)"),
     FunctionDoc("sensor_sample", measurement.INPUTS, measurement.OUTPUTS,
                 "One sample of the sensors (qb, theta, nu as measured) from the true state and the sample's errors "
                 "(star tracker, gyro, encoders, tachometers or differenced encoders, relative navigation); "

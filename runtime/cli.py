@@ -119,7 +119,9 @@ def _parser() -> argparse.ArgumentParser:
     rep = sub.add_parser("reproduce", help="run the paper's Section 5 set and write a report",
                          description="Run scenarios/paper_80pct, paper_10pct, paper_no_feedback, paper_gradient, "
                                      "paper_max_min_eig and other_target; write each run to DIR/<name>/ and "
-                                     "DIR/report.md with every claim of Section 5 beside what was measured.")
+                                     "DIR/report.md with every claim of Section 5 beside what was measured "
+                                     "(each judged on the run and on a twin whose initial estimate differs by "
+                                     "1e-12: a verdict that differs rests on round-off).")
     rep.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder (created)")
     rep.add_argument("--no-series", action="store_true", help="write summaries and plots only (no NPZ/CSV)")
     rep.add_argument("--duration", type=float, default=None, metavar="S",
@@ -265,7 +267,10 @@ def _reproduce(args) -> int:
     from runtime.reproduce import reproduce
     claims = reproduce(args.out, write_series=not args.no_series, duration=args.duration)
     for claim in claims:
-        print(f"[{'holds' if claim.holds else 'does not hold'}] {claim.claim}: {claim.measured}")
+        verdict = "holds" if claim.holds else "does not hold"
+        if claim.holds != claim.twin_holds:
+            verdict += f"; {'holds' if claim.twin_holds else 'does not hold'} in the twin: steered by round-off"
+        print(f"[{verdict}] {claim.claim}: {claim.measured}")
     print(f"report: {args.out / 'report.md'}")
     return 0
 

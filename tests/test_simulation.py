@@ -196,13 +196,30 @@ def test_reproduce_writes_the_report(tmp_path, capsys):
     assert cli(["reproduce", "--out", str(tmp_path), "--duration", "3", "--no-series"]) == 0
     report = (tmp_path / "report.md").read_text()
     claims = json.loads((tmp_path / "claims.json").read_text())
-    assert len(claims) == 12 and all(set(c) == {"source", "claim", "measured", "holds"} for c in claims)
+    assert len(claims) == 12 and all(set(c) == {"source", "claim", "measured", "holds", "twin_measured",
+                                                "twin_holds"} for c in claims)
     for name in ("paper_80pct", "paper_10pct", "paper_no_feedback", "paper_gradient", "paper_max_min_eig",
                  "other_target"):
         assert f"![parameter_errors]({name}/parameter_errors.png)" in report
         assert (tmp_path / name / "parameter_errors.png").is_file() and (tmp_path / name / "summary.json").is_file()
         assert not (tmp_path / name / "series.csv").exists()
     assert "3 s, the scenario files" in report and "holds" in capsys.readouterr().out
+    assert "twin: 1 % at" in report and all(c["twin_measured"] for c in claims)
+
+
+def test_a_verdict_that_its_twin_does_not_share_is_flagged():
+    """runtime/reproduce.py: a claim judged otherwise on the twin run (initial estimate x (1 + 1e-12)) is reported
+    as steered by round-off, with the twin's measurement; agreeing verdicts read as one."""
+    from runtime.reproduce import Claim, _verdict
+    assert _verdict(Claim("s", "c", "m", True, "t", True)) == "yes"
+    assert _verdict(Claim("s", "c", "m", False, "t", False)) == "**no**"
+    assert _verdict(Claim("s", "c", "m", False, "t", True)) == "**no**; yes in the twin: steered by round-off"
+    from runtime.reproduce import _steered
+    run = {"param_error_final_max": 1e-5, "t_converge": 44.9, "joint_abs_max_rad": [2.24]}
+    assert _steered(run, dict(run, param_error_final_max=1.9e-5)) == ""
+    assert "largest final error" in _steered(run, dict(run, param_error_final_max=2.1e-5))
+    assert "1 % at 44.9 s against never" in _steered(run, dict(run, t_converge=None))
+    assert "max |theta|" in _steered(run, dict(run, joint_abs_max_rad=[2.5]))
 
 
 def test_noise_reaches_the_loop_but_not_the_momentum_monitor(paper_model):
