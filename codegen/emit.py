@@ -50,12 +50,13 @@ _NAN_TYPED = "  #define casadi_nan ((casadi_real)NAN)\n"
 # They are file-local: the header declares none of them.
 _HELPER = re.compile(r"^((?:casadi_real|casadi_int|void|int) casadi_\w+\()", re.MULTILINE)
 _COPY_LOOP = "    if (x) {\n      for (i=0; i<n; ++i) *y++ = *x++;\n    } else {\n"
-_COPY_UNROLLED = ("    if (x) {\n"
-                  "      for (i=0; i+4<=n; i+=4) {\n"
+_COPY_UNROLLED = ("    if (x) {\n"       # the bound computed once: `i+4<=n` made GCC 12 -O3 warn (aggressive loops)
+                  "      casadi_int whole = n - n % 4;\n"
+                  "      for (i=0; i<whole; i+=4) {\n"
                   "        casadi_real x0=x[i], x1=x[i+1], x2=x[i+2], x3=x[i+3];\n"
                   "        y[i]=x0; y[i+1]=x1; y[i+2]=x2; y[i+3]=x3;\n"
                   "      }\n"
-                  "      for (; i<n; ++i) y[i] = x[i];\n"
+                  "      for (i=whole; i<n; ++i) y[i] = x[i];\n"
                   "    } else {\n")
 _CLOSING = '#ifdef __cplusplus\n} /* extern "C" */\n#endif\n'
 # The history stack's slot writes of the concurrent step (codegen/concurrent.py `_write`: an MX SetNonzeros of a

@@ -177,10 +177,11 @@ def test_strict_c99_build_with_only_libm(any_spec, request):
 
 
 def test_float_variant_is_strict_c99_and_pure_single_precision(tmp_path):
-    """float/paper6dof.c: strict flags plus -Wdouble-promotion -Wfloat-conversion, every function of the manifest
+    """float/paper6dof.c: strict flags plus -Wdouble-promotion -Wfloat-conversion, at -O3 (the runtime's build
+    covers -O2; GCC 12 -O3 once warned on the helpers both variants share), every function of the manifest
     defined (the steps' Switches among them), only float libm functions."""
     src = paths.GENERATED_DIR / "paper6dof" / "float" / "paper6dof.c"
-    flags = [*STRICT, "-Wdouble-promotion", "-Wfloat-conversion"]
+    flags = [*STRICT, "-O3", "-Wdouble-promotion", "-Wfloat-conversion"]
     subprocess.run(["gcc", *flags, "-c", str(src), "-o", str(tmp_path / "f.o")], check=True, capture_output=True)
     defined = subprocess.run(["nm", "--defined-only", str(tmp_path / "f.o")], check=True, capture_output=True,
                              text=True).stdout.split()

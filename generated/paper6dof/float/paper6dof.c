@@ -160,11 +160,12 @@ static void casadi_copy(const casadi_real* x, casadi_int n, casadi_real* y) {
   casadi_int i;
   if (y) {
     if (x) {
-      for (i=0; i+4<=n; i+=4) {
+      casadi_int whole = n - n % 4;
+      for (i=0; i<whole; i+=4) {
         casadi_real x0=x[i], x1=x[i+1], x2=x[i+2], x3=x[i+3];
         y[i]=x0; y[i+1]=x1; y[i+2]=x2; y[i+3]=x3;
       }
-      for (; i<n; ++i) y[i] = x[i];
+      for (i=whole; i<n; ++i) y[i] = x[i];
     } else {
       for (i=0; i<n; ++i) *y++ = 0.f;
     }
