@@ -204,11 +204,10 @@ def bias_forces(frames: BodyFrames, sym: Symbols) -> ca.SX:
     return ca.vertcat(ca.mtimes(frames.R0, force), ca.mtimes(frames.R0, moment), *tau)
 
 
-def _newton_euler(frames: BodyFrames, sym: Symbols, ddtheta: ca.SX | None = None,
-                  torques: bool = True) -> tuple[ca.SX, ca.SX, list]:
+def _newton_euler(frames: BodyFrames, sym: Symbols, ddtheta: ca.SX | None = None) -> tuple[ca.SX, ca.SX, list]:
     """The RNEA passes of `bias_forces` with the base acceleration zero: the base wrench (force, moment about the
-    base CoM) in frame 0 and the joint torques (None entries without `torques`). With `ddtheta` the joint
-    accelerations enter: alpha_i gains k_i ddtheta_i (a_i follows from the parent's alpha as before), and the base
+    base CoM) in frame 0 and the joint torques (a Function without them drops their operations). With `ddtheta` the
+    joint accelerations enter: alpha_i gains k_i ddtheta_i (a_i follows from the parent's alpha as before), and the base
     wrench is then (H_bm ddtheta + c_b) in frame 0, the torques H_mm ddtheta + c_m.
     """
     n, R0 = frames.n, frames.R0
@@ -236,8 +235,7 @@ def _newton_euler(frames: BodyFrames, sym: Symbols, ddtheta: ca.SX | None = None
         moment = moment + ca.mtimes(J, alpha[i]) + ca.cross(c, acc[i]) + ca.cross(w[i], angular) \
             + ca.cross(v[i], linear)
         if i > 0:
-            if torques:
-                tau[i - 1] = ca.dot(frames.axis[i], moment)
+            tau[i - 1] = ca.dot(frames.axis[i], moment)
             force, moment = frames.to_parent(i, force, moment)
     return force, moment, tau
 
@@ -257,7 +255,7 @@ def base_acceleration(frames: BodyFrames, sym: Symbols, ddtheta: ca.SX) -> ca.SX
     """
     mass, first, inertia = composite_bodies(frames)
     Hb = _base_block(frames.R0, mass[0], first[0], inertia[0])
-    force, moment, _ = _newton_euler(frames, sym, ddtheta, torques=False)
+    force, moment, _ = _newton_euler(frames, sym, ddtheta)
     F_v, F_w = ca.mtimes(frames.R0, force), ca.mtimes(frames.R0, moment)
     M, H_vw = Hb[0, 0], Hb[0:3, 3:6]
     Hbo = _symmetric(Hb[3:6, 3:6] - ca.mtimes(H_vw.T, H_vw) / M)

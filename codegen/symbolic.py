@@ -206,8 +206,7 @@ def _rk4_step(name: str, rate: ca.Function, n: int, doc: FunctionDoc) -> ca.Func
     u, h, dt = ca.MX.sym(doc.inputs[3], n), ca.MX.sym("h", 10), ca.MX.sym("dt")
 
     def derivative(x):
-        dnu = rate(x[0:7], x[7:7 + n], x[7 + n:], u, h)
-        dnu = dnu[0] if isinstance(dnu, (list, tuple)) else dnu
+        dnu = rate(x[0:7], x[7:7 + n], x[7 + n:], u, h)      # a rate Function has the one output dnu
         return slope(x, dnu), dnu
 
     x = ca.vertcat(qb, theta, nu)

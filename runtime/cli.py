@@ -264,13 +264,10 @@ def _save_and_plot(result, out: Path, title: str | None, quiet: bool, csv: bool 
 def _reproduce(args) -> int:
     from runtime.preflight import check_output
     check_output(args.out)
-    from runtime.reproduce import reproduce
+    from runtime.reproduce import reproduce, verdict
     claims = reproduce(args.out, write_series=not args.no_series, duration=args.duration)
     for claim in claims:
-        verdict = "holds" if claim.holds else "does not hold"
-        if claim.holds != claim.twin_holds:
-            verdict += f"; {'holds' if claim.twin_holds else 'does not hold'} in the twin: steered by round-off"
-        print(f"[{verdict}] {claim.claim}: {claim.measured}")
+        print(f"[{verdict(claim, 'holds', 'does not hold')}] {claim.claim}: {claim.measured}")
     print(f"report: {args.out / 'report.md'}")
     return 0
 

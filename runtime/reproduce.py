@@ -192,7 +192,7 @@ def render(results: dict[str, SimulationResult], claims: list[Claim], twins: dic
              "could resolve); a verdict that differs between the two rests on a run that round-off steers, and "
              "says so.", "",
              "| source | claim | measured | holds |", "|---|---|---|---|"]
-    lines += [f"| {c.source} | {_cell(c.claim)} | {_cell(c.measured)} | {_verdict(c)} |" for c in claims]
+    lines += [f"| {c.source} | {_cell(c.claim)} | {_cell(c.measured)} | {verdict(c)} |" for c in claims]
     steered = [c for c in claims if c.holds != c.twin_holds]
     if steered:
         lines += ["", "Steered by round-off, the twins measured:", ""]
@@ -236,9 +236,10 @@ def _steered(run: dict, twin: dict) -> str:
     return ", ".join(why)
 
 
-def _verdict(claim: Claim) -> str:
+def verdict(claim: Claim, yes: str = "yes", no: str = "**no**") -> str:
+    """The claim's verdict in these words, with the twin's when it differs (then steered by round-off)."""
     def word(holds: bool) -> str:
-        return "yes" if holds else "**no**"
+        return yes if holds else no
     if claim.holds == claim.twin_holds:
         return word(claim.holds)
     return f"{word(claim.holds)}; {word(claim.twin_holds)} in the twin: steered by round-off"

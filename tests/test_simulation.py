@@ -210,10 +210,10 @@ def test_reproduce_writes_the_report(tmp_path, capsys):
 def test_a_verdict_that_its_twin_does_not_share_is_flagged():
     """runtime/reproduce.py: a claim judged otherwise on the twin run (initial estimate x (1 + 1e-12)) is reported
     as steered by round-off, with the twin's measurement; agreeing verdicts read as one."""
-    from runtime.reproduce import Claim, _verdict
-    assert _verdict(Claim("s", "c", "m", True, "t", True)) == "yes"
-    assert _verdict(Claim("s", "c", "m", False, "t", False)) == "**no**"
-    assert _verdict(Claim("s", "c", "m", False, "t", True)) == "**no**; yes in the twin: steered by round-off"
+    from runtime.reproduce import Claim, verdict
+    assert verdict(Claim("s", "c", "m", True, "t", True)) == "yes"
+    assert verdict(Claim("s", "c", "m", False, "t", False)) == "**no**"
+    assert verdict(Claim("s", "c", "m", False, "t", True)) == "**no**; yes in the twin: steered by round-off"
     from runtime.reproduce import _steered
     run = {"param_error_final_max": 1e-5, "t_converge": 44.9, "joint_abs_max_rad": [2.24]}
     assert _steered(run, dict(run, param_error_final_max=1.9e-5)) == ""
