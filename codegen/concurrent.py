@@ -80,14 +80,7 @@ def concurrent_step(name: str, regressor: ca.Function, n: int) -> ca.Function:
     dnu, usable = ca.MX.sym("dnu", 6 + n), ca.MX.sym("usable")
     S_ = {k: state[v] for k, v in CONCURRENT_STATE.slices(dims).items()}
     P = {k: p[v] for k, v in CONCURRENT_PARAMETERS.slices(dims).items()}
-    midpoint = ca.logic_and(P["differenced"] > 0, S_["has_prev"] > 0)
-    q_mid = 0.5 * (qb + S_["qb_prev"])
-    q_mid = ca.vertcat(q_mid[0:3], q_mid[3:7] / ca.norm_2(q_mid[3:7]))
-    dt = ca.if_else(midpoint, t - S_["t_prev"], 1)
-    args = [ca.if_else(midpoint, q_mid, qb), ca.if_else(midpoint, 0.5 * (theta + S_["theta_prev"]), theta),
-            ca.if_else(midpoint, 0.5 * (nu + S_["nu_prev"]), nu),
-            ca.if_else(P["differenced"] > 0, (nu - S_["nu_prev"]) / dt, dnu)]
-    z, Psi = regressor(*args)
+    z, Psi = regressor(*_regressor_arguments(f"{name}_arguments", n)(state, t, qb, theta, nu, dnu, p))
     point = _point(f"{name}_point", n, structure)(state, z, Psi, usable, p)
     ruled = point[-1]
     decision = _rule_switch(f"{name}_rule", n, structure)(ruled, state, p, point[1], point[0])
@@ -102,16 +95,47 @@ def concurrent_step(name: str, regressor: ca.Function, n: int) -> ca.Function:
     at = CONCURRENT_DIAGNOSTICS.slices(dims)["projected"].start
     diag = ca.vertcat(diag[:at], projected, diag[at + 1:])
     recorded = dict(zip(RECORDED, (point[1], point[2], ca.vec(Psi), S_["count"] + 1)))
-    pieces, offset = [], 0
+    pieces, offset = [], 0      # the core's fields in runs: one copy into the output for each run, not each field
     for fld in CONCURRENT_STATE.fields:
         if fld.name in recorded:
             pieces.append(_write(S_[fld.name], slot, recorded[fld.name]))
         else:
             size = fld.length(dims)
-            pieces.append(rest[offset:offset + size])
+            if pieces and isinstance(pieces[-1], tuple):
+                pieces[-1] = (pieces[-1][0], offset + size)
+            else:
+                pieces.append((offset, offset + size))
             offset += size
+    pieces = [rest[piece[0]:piece[1]] if isinstance(piece, tuple) else piece for piece in pieces]
     return ca.Function(name, [state, t, qb, theta, nu, dnu, usable, p],
                        [ca.vertcat(*pieces), h, h_control, diag, z, Psi], list(INPUTS), list(OUTPUTS))
+
+
+def _regressor_arguments(name: str, n: int) -> ca.Function:
+    """(state, t, qb, theta, nu, dnu, p) -> the regressor's (qb, theta, nu, dnu): the sample's, or differenced
+    (p's `differenced`, after a usable sample) the midpoint of the last two samples (the attitude's quaternion
+    renormalized) with dnu their difference over the time between them. SX: as MX, each of these vector
+    operations was a loop of its own in the C (1,300 instructions a step)."""
+    state, p, S_, P = _symbols(n)
+    t, qb, theta, nu, dnu = ca.SX.sym("t"), ca.SX.sym("qb", 7), ca.SX.sym("theta", n), ca.SX.sym("nu", 6 + n), \
+        ca.SX.sym("dnu", 6 + n)
+    midpoint = ca.logic_and(P["differenced"] > 0, S_["has_prev"] > 0)
+    q_mid = 0.5 * (qb + S_["qb_prev"])
+    q_mid = ca.vertcat(q_mid[0:3], q_mid[3:7] / ca.norm_2(q_mid[3:7]))
+    dt = ca.if_else(midpoint, t - S_["t_prev"], 1)
+    args = [ca.if_else(midpoint, q_mid, qb), ca.if_else(midpoint, 0.5 * (theta + S_["theta_prev"]), theta),
+            ca.if_else(midpoint, 0.5 * (nu + S_["nu_prev"]), nu),
+            ca.if_else(P["differenced"] > 0, (nu - S_["nu_prev"]) / dt, dnu)]
+    return ca.Function(name, [state, t, qb, theta, nu, dnu, p], args,
+                       ["state", "t", "qb", "theta", "nu", "dnu", "p"], ["qb_r", "theta_r", "nu_r", "dnu_r"],
+                       {"cse": True})
+
+
+def _read(field: slice, slot: ca.MX, size: int, state: ca.MX) -> ca.MX:
+    """Slot `slot` (0..CAPACITY-1) of the state's stack field `field`, `size` entries a slot: a parametric slice,
+    which the C reads at a pointer offset with no bounds check, so the slot is clamped into the stack first."""
+    slot = ca.fmin(ca.fmax(slot, 0), CAPACITY - 1)
+    return state.get_nz(False, ca.Slice(field.start, field.start + size), slot * size)
 
 
 def _write(stack: ca.MX, slot: ca.MX, value: ca.MX) -> ca.MX:
@@ -244,8 +268,7 @@ def _rule(name: str, n: int, structure: _Structure, state: ca.MX, p: ca.MX, gram
     stack and the point's packed gram and scaling d. Two SX functions, the weakest slot's gram read in between
     (a parametric index: one slot, not a sum over all of them)."""
     stack, v, stack_lambda, weakest = _rule_weakest(f"{name}_weakest", n, structure)(state, p, d)
-    grams = state[CONCURRENT_STATE.slices(dimensions(n))["gram"]]
-    removed = grams.nz[weakest * GRAM + ca.DM(list(range(GRAM)))]
+    removed = _read(CONCURRENT_STATE.slices(dimensions(n))["gram"], weakest, GRAM, state)
     replace, w = _rule_candidate(f"{name}_candidate", structure)(stack, removed, gram, d, v, stack_lambda)
     return ca.vertcat(weakest, replace, v, w, stack_lambda)
 
@@ -370,8 +393,7 @@ def _sums_switch(name: str, n: int, structure: _Structure) -> ca.Function:
     state_mx, selected_mx = ca.MX.sym("state", CONCURRENT_STATE.size(dims)), ca.MX.sym("selected", cap)
     one_mx, used_mx = ca.MX.sym("one"), ca.MX.sym("used")
     fields = CONCURRENT_STATE.slices(dims)
-    gram = state_mx[fields["gram"]].nz[one_mx * GRAM + ca.DM(list(range(GRAM)))]
-    rhs = state_mx[fields["rhs"]].nz[one_mx * m + ca.DM(list(range(m)))]
+    gram, rhs = _read(fields["gram"], one_mx, GRAM, state_mx), _read(fields["rhs"], one_mx, m, state_mx)
     single = ca.Function(f"{name}_one", [state_mx, selected_mx, one_mx, used_mx], [used_mx * ca.vertcat(gram, rhs)])
     return ca.Function.if_else(name, single, every)
 

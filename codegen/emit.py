@@ -67,6 +67,17 @@ _CLOSING = '#ifdef __cplusplus\n} /* extern "C" */\n#endif\n'
 _SLOT_WRITE = re.compile(r"  casadi_copy\((wr\d+), (\d+), (w\d+)\);\n"
                          r"  (for \([^\n]*\{ i=\(int\) \*cr\+\+; if \(i>=0 && i<\2\) )\3\[i\] = \*cs; \}\n"
                          r"  if \(res\[0\]\) casadi_copy\(\3, \2, res\[0\]\+(\d+)\);\n")
+# Then each slot write of a field of more than one entry a slot (all but the order) is one copy at the slot's
+# offset: CasADi writes entry by entry, each index the slot's offset plus an entry of a constant 0..size-1 (a
+# vector it fills first), each checked against the field's bounds (30 M of the 940 M instructions of the paper run's
+# C loop). The same entries for the integer slot the step computes: all of them when its first and last are in
+# the field, none else (slot -1: nothing recorded).
+_CONTIGUOUS_WRITE = re.compile(r"  (wr\d+) = (casadi_c\d+);\n  (w\d+) = (\d+)\.;\n  \3 \*= (w\d+);\n"
+                               r"  for \(i=0, rr=(w\d+), cr=\1; i<\4; \+\+i\) \(\*rr\+\+\)  = \(\(\*cr\+\+\)\+\3\);\n"
+                               r"  \(void\)(w\d+);\n  if \(res\[0\]\) \{\n"
+                               r"    if \(res\[0\]\+(\d+) != (wr\d+)\) casadi_copy\(\9, (\d+), res\[0\]\+\8\);\n"
+                               r"    for \(cs=(w\d+), cr=\6; cs!=\11\+\4; \+\+cs\) \{ i=\(int\) \*cr\+\+; if \(i>=0 && i<\10\) "
+                               r"res\[0\]\[\8\+i\] = \*cs; \}\n  \}\n")
 # The single-precision variant: every libm call to its f form, every floating literal to a float literal.
 _LIBM_CALL = re.compile(r"\b(sin|cos|tan|asin|acos|atan|atan2|sinh|cosh|tanh|exp|log|log10|pow|sqrt|fabs|fmin|fmax|"
                         r"floor|ceil|fmod|erf|copysign)\(")
@@ -188,6 +199,19 @@ def _direct_slot_writes(text: str, expected: int) -> str:
                 f"    if (res[0]+{offset} != {source}) casadi_copy({source}, {size}, res[0]+{offset});\n"
                 f"    {scatter}res[0][{offset}+i] = *cs; }}\n  }}\n")
     text = _substitute(_SLOT_WRITE, direct, text, expected)
+
+    def contiguous(match: re.Match) -> str:
+        pointer, constant, index, size, slot, indices, work, offset, source, field, value = match.groups()
+        entries = re.search(rf"static const casadi_real {constant}\[{size}\] = \s*\{{([^}}]*)\}};", text)
+        if entries is None or [float(x) for x in entries.group(1).split(",")] != list(range(int(size))):
+            raise RuntimeError(f"CasADi {ca.__version__} output: a stack slot write's indices are not 0..{size}-1; "
+                               "update codegen/emit.py")
+        return (f"  {pointer} = {constant};\n  (void){pointer};\n"
+                f"  {index} = {size}.;\n  {index} *= {slot};\n  (void){indices}; (void){work};\n  if (res[0]) {{\n"
+                f"    if (res[0]+{offset} != {source}) casadi_copy({source}, {field}, res[0]+{offset});\n"
+                f"    i=(casadi_int){index};\n"
+                f"    if (i>=0 && i<={int(field) - int(size)}) casadi_copy({value}, {size}, res[0]+{offset}+i);\n  }}\n")
+    text = _substitute(_CONTIGUOUS_WRITE, contiguous, text, expected - 1)   # all but the order's
     start = text.rindex("\nstatic int casadi_f", 0, text.index("    if (res[0]+"))
     _check_in_place(text[start:text.index("\n}\n", start)])
     return text
@@ -198,8 +222,8 @@ def _check_in_place(body: str) -> None:
     after its first write into res[0], it reads no entry of arg[0] that it has already written, but for the
     skipped copies of `_direct_slot_writes` (an entry onto itself in place). Reads are `S[k]`, `casadi_copy(A, n,
     ...)` of an alias A = S+k, and any other use of S or of an alias (a call's argument: all of it, from its
-    offset on); writes are `casadi_copy(X, n, res[0]+k)`, `res[0][k] =` and the scatter `res[0][k+i]` over
-    `i<n`."""
+    offset on); writes are `casadi_copy(X, n, res[0]+k)`, `res[0][k] =`, the scatter `res[0][k+i]` over
+    `i<n` and the slot copy `casadi_copy(X, n, res[0]+k+i)` over `i<=b`."""
     state = re.search(r"(wr\d+) = arg\[0\] \? arg\[0\] : casadi_zeros;", body)
     if state is None:
         raise RuntimeError(f"CasADi {ca.__version__} output: the concurrent step reads its state otherwise; update "
@@ -232,6 +256,9 @@ def _check_in_place(body: str) -> None:
         scatter = re.search(r"i<(\d+)\) res\[0\]\[(\d+)\+i\] =", line)
         if scatter:
             written.append((int(scatter.group(2)), int(scatter.group(2)) + int(scatter.group(1))))
+        slot = re.search(r"i<=(\d+)\) casadi_copy\(\w+, (\d+), res\[0\]\+(\d+)\+i\)", line)
+        if slot:
+            written.append((int(slot.group(3)), int(slot.group(3)) + int(slot.group(1)) + int(slot.group(2))))
 
 
 def _unrolled_copy(text: str) -> str:

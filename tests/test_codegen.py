@@ -327,12 +327,19 @@ def test_the_in_place_check_refuses_a_read_of_an_entry_already_written():
     start = text.rindex("\nstatic int casadi_f", 0, text.index("    if (res[0]+"))
     body = text[start:text.index("\n}\n", start)]
     emit._check_in_place(body)
-    last_write = re.findall(r"  if \(res\[0\]\) res\[0\]\[(\d+)\] = \w+;\n", body)[-1]
+    size, start = re.findall(r"  if \(res\[0\]\) casadi_copy\(\w+, (\d+), res\[0\]\+(\d+)\);\n", body)[-1]
+    last_write = int(start) + int(size) - 1
     state = re.search(r"(wr\d+) = arg\[0\]", body).group(1)
     alias = re.search(rf"(wr\d+) = {state}\+10;", body).group(1)     # the grams' field, written first
     for read in (f"  w01 = {state}[{last_write}];", f"  casadi_copy({alias}, 55, w40);", f"  arg1[0]={state};"):
         with pytest.raises(RuntimeError, match="cannot run in place"):
             emit._check_in_place(body + "\n" + read)
+    # the grams' slot copy alone (its field's skipped copy taken out) marks the field written too
+    skipped = re.search(rf"    if \(res\[0\]\+10 != {alias}\) casadi_copy\({alias}, \d+, res\[0\]\+10\);\n", body)
+    slot_only = body[:skipped.start()] + body[skipped.end():]
+    emit._check_in_place(slot_only)
+    with pytest.raises(RuntimeError, match="cannot run in place"):
+        emit._check_in_place(slot_only + f"\n  w01 = {state}[1000];")
 
 
 def test_sine_and_cosine_of_one_variable_share_one_call():

@@ -98,7 +98,6 @@ static void spacecl_sincos(double x, double* s, double* c) {
 #define casadi_c2 CASADI_PREFIX(c2)
 #define casadi_clear CASADI_PREFIX(clear)
 #define casadi_copy CASADI_PREFIX(copy)
-#define casadi_dot CASADI_PREFIX(dot)
 #define casadi_f0 CASADI_PREFIX(f0)
 #define casadi_f1 CASADI_PREFIX(f1)
 #define casadi_f10 CASADI_PREFIX(f10)
@@ -158,6 +157,7 @@ static void spacecl_sincos(double x, double* s, double* c) {
 #define casadi_f6 CASADI_PREFIX(f6)
 #define casadi_f60 CASADI_PREFIX(f60)
 #define casadi_f61 CASADI_PREFIX(f61)
+#define casadi_f62 CASADI_PREFIX(f62)
 #define casadi_f7 CASADI_PREFIX(f7)
 #define casadi_f8 CASADI_PREFIX(f8)
 #define casadi_f9 CASADI_PREFIX(f9)
@@ -165,7 +165,6 @@ static void spacecl_sincos(double x, double* s, double* c) {
 #define casadi_fmax CASADI_PREFIX(fmax)
 #define casadi_fmin CASADI_PREFIX(fmin)
 #define casadi_mmax CASADI_PREFIX(mmax)
-#define casadi_norm_2 CASADI_PREFIX(norm_2)
 #define casadi_s0 CASADI_PREFIX(s0)
 #define casadi_s1 CASADI_PREFIX(s1)
 #define casadi_s10 CASADI_PREFIX(s10)
@@ -285,17 +284,6 @@ static casadi_real casadi_mmax(const casadi_real* x, casadi_int n, casadi_int is
   casadi_real r = is_dense ? -casadi_inf : 0;
   if (!x) return r;
   return casadi_vfmax(x, n, r);
-}
-
-static casadi_real casadi_dot(casadi_int n, const casadi_real* x, const casadi_real* y) {
-  casadi_int i;
-  casadi_real r = 0;
-  for (i=0; i<n; ++i) r += *x++ * *y++;
-  return r;
-}
-
-static casadi_real casadi_norm_2(casadi_int n, const casadi_real* x) {
-  return sqrt(casadi_dot(n, x, x));
 }
 
 /* Configuration this file was compiled with */
@@ -71914,8 +71902,329 @@ CASADI_SYMBOL_EXPORT int paper6dof_controller_qp_step_work_bytes(casadi_int *sz_
   return 0;
 }
 
-/* paper6dof_concurrent_step_point:(state[2640],z[6],Psi[6x10],usable,p[16])->(d[10],gram[55],rhs[10],has_data,update,want,threshold,xi2,p_now,ruled) */
+/* paper6dof_concurrent_step_arguments:(state[2640],t,qb[7],theta[6],nu[12],dnu[12],p[16])->(qb_r[7],theta_r[6],nu_r[12],dnu_r[12]) */
 static int casadi_f44(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  (void)arg; (void)iw; (void)w; (void)mem;
+  casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
+  casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
+  casadi_real a24, a25, a26, a27, a28;
+  a00=0.;
+  a01=arg[6]? arg[6][11] : 0;
+  a01=(a00<a01);
+  a02=arg[0]? arg[0][2639] : 0;
+  a00=(a00<a02);
+  a00=(a01&&a00);
+  a02=5.0000000000000000e-01;
+  a03=arg[2]? arg[2][0] : 0;
+  a04=arg[0]? arg[0][2614] : 0;
+  a04=(a03+a04);
+  a04=(a02*a04);
+  a04=(a00?a04:0);
+  a05=(!a00);
+  a03=(a05?a03:0);
+  a04=(a04+a03);
+  if (res[0]!=0) res[0][0]=a04;
+  a04=arg[2]? arg[2][1] : 0;
+  a03=arg[0]? arg[0][2615] : 0;
+  a03=(a04+a03);
+  a03=(a02*a03);
+  a03=(a00?a03:0);
+  a04=(a05?a04:0);
+  a03=(a03+a04);
+  if (res[0]!=0) res[0][1]=a03;
+  a03=arg[2]? arg[2][2] : 0;
+  a04=arg[0]? arg[0][2616] : 0;
+  a04=(a03+a04);
+  a04=(a02*a04);
+  a04=(a00?a04:0);
+  a03=(a05?a03:0);
+  a04=(a04+a03);
+  if (res[0]!=0) res[0][2]=a04;
+  a04=arg[2]? arg[2][3] : 0;
+  a03=arg[0]? arg[0][2617] : 0;
+  a03=(a04+a03);
+  a03=(a02*a03);
+  a06=casadi_sq(a03);
+  a07=arg[2]? arg[2][4] : 0;
+  a08=arg[0]? arg[0][2618] : 0;
+  a08=(a07+a08);
+  a08=(a02*a08);
+  a09=casadi_sq(a08);
+  a06=(a06+a09);
+  a09=arg[2]? arg[2][5] : 0;
+  a10=arg[0]? arg[0][2619] : 0;
+  a10=(a09+a10);
+  a10=(a02*a10);
+  a11=casadi_sq(a10);
+  a06=(a06+a11);
+  a11=arg[2]? arg[2][6] : 0;
+  a12=arg[0]? arg[0][2620] : 0;
+  a12=(a11+a12);
+  a12=(a02*a12);
+  a13=casadi_sq(a12);
+  a06=(a06+a13);
+  a06=sqrt(a06);
+  a03=(a03/a06);
+  a03=(a00?a03:0);
+  a04=(a05?a04:0);
+  a03=(a03+a04);
+  if (res[0]!=0) res[0][3]=a03;
+  a08=(a08/a06);
+  a08=(a00?a08:0);
+  a07=(a05?a07:0);
+  a08=(a08+a07);
+  if (res[0]!=0) res[0][4]=a08;
+  a10=(a10/a06);
+  a10=(a00?a10:0);
+  a09=(a05?a09:0);
+  a10=(a10+a09);
+  if (res[0]!=0) res[0][5]=a10;
+  a12=(a12/a06);
+  a12=(a00?a12:0);
+  a11=(a05?a11:0);
+  a12=(a12+a11);
+  if (res[0]!=0) res[0][6]=a12;
+  a12=arg[3]? arg[3][0] : 0;
+  a11=arg[0]? arg[0][2621] : 0;
+  a11=(a12+a11);
+  a11=(a02*a11);
+  a11=(a00?a11:0);
+  a12=(a05?a12:0);
+  a11=(a11+a12);
+  if (res[1]!=0) res[1][0]=a11;
+  a11=arg[3]? arg[3][1] : 0;
+  a12=arg[0]? arg[0][2622] : 0;
+  a12=(a11+a12);
+  a12=(a02*a12);
+  a12=(a00?a12:0);
+  a11=(a05?a11:0);
+  a12=(a12+a11);
+  if (res[1]!=0) res[1][1]=a12;
+  a12=arg[3]? arg[3][2] : 0;
+  a11=arg[0]? arg[0][2623] : 0;
+  a11=(a12+a11);
+  a11=(a02*a11);
+  a11=(a00?a11:0);
+  a12=(a05?a12:0);
+  a11=(a11+a12);
+  if (res[1]!=0) res[1][2]=a11;
+  a11=arg[3]? arg[3][3] : 0;
+  a12=arg[0]? arg[0][2624] : 0;
+  a12=(a11+a12);
+  a12=(a02*a12);
+  a12=(a00?a12:0);
+  a11=(a05?a11:0);
+  a12=(a12+a11);
+  if (res[1]!=0) res[1][3]=a12;
+  a12=arg[3]? arg[3][4] : 0;
+  a11=arg[0]? arg[0][2625] : 0;
+  a11=(a12+a11);
+  a11=(a02*a11);
+  a11=(a00?a11:0);
+  a12=(a05?a12:0);
+  a11=(a11+a12);
+  if (res[1]!=0) res[1][4]=a11;
+  a11=arg[3]? arg[3][5] : 0;
+  a12=arg[0]? arg[0][2626] : 0;
+  a12=(a11+a12);
+  a12=(a02*a12);
+  a12=(a00?a12:0);
+  a11=(a05?a11:0);
+  a12=(a12+a11);
+  if (res[1]!=0) res[1][5]=a12;
+  a12=arg[4]? arg[4][0] : 0;
+  a11=arg[0]? arg[0][2627] : 0;
+  a06=(a12+a11);
+  a06=(a02*a06);
+  a06=(a00?a06:0);
+  a10=(a05?a12:0);
+  a06=(a06+a10);
+  if (res[2]!=0) res[2][0]=a06;
+  a06=arg[4]? arg[4][1] : 0;
+  a10=arg[0]? arg[0][2628] : 0;
+  a09=(a06+a10);
+  a09=(a02*a09);
+  a09=(a00?a09:0);
+  a08=(a05?a06:0);
+  a09=(a09+a08);
+  if (res[2]!=0) res[2][1]=a09;
+  a09=arg[4]? arg[4][2] : 0;
+  a08=arg[0]? arg[0][2629] : 0;
+  a07=(a09+a08);
+  a07=(a02*a07);
+  a07=(a00?a07:0);
+  a03=(a05?a09:0);
+  a07=(a07+a03);
+  if (res[2]!=0) res[2][2]=a07;
+  a07=arg[4]? arg[4][3] : 0;
+  a03=arg[0]? arg[0][2630] : 0;
+  a04=(a07+a03);
+  a04=(a02*a04);
+  a04=(a00?a04:0);
+  a13=(a05?a07:0);
+  a04=(a04+a13);
+  if (res[2]!=0) res[2][3]=a04;
+  a04=arg[4]? arg[4][4] : 0;
+  a13=arg[0]? arg[0][2631] : 0;
+  a14=(a04+a13);
+  a14=(a02*a14);
+  a14=(a00?a14:0);
+  a15=(a05?a04:0);
+  a14=(a14+a15);
+  if (res[2]!=0) res[2][4]=a14;
+  a14=arg[4]? arg[4][5] : 0;
+  a15=arg[0]? arg[0][2632] : 0;
+  a16=(a14+a15);
+  a16=(a02*a16);
+  a16=(a00?a16:0);
+  a17=(a05?a14:0);
+  a16=(a16+a17);
+  if (res[2]!=0) res[2][5]=a16;
+  a16=arg[4]? arg[4][6] : 0;
+  a17=arg[0]? arg[0][2633] : 0;
+  a18=(a16+a17);
+  a18=(a02*a18);
+  a18=(a00?a18:0);
+  a19=(a05?a16:0);
+  a18=(a18+a19);
+  if (res[2]!=0) res[2][6]=a18;
+  a18=arg[4]? arg[4][7] : 0;
+  a19=arg[0]? arg[0][2634] : 0;
+  a20=(a18+a19);
+  a20=(a02*a20);
+  a20=(a00?a20:0);
+  a21=(a05?a18:0);
+  a20=(a20+a21);
+  if (res[2]!=0) res[2][7]=a20;
+  a20=arg[4]? arg[4][8] : 0;
+  a21=arg[0]? arg[0][2635] : 0;
+  a22=(a20+a21);
+  a22=(a02*a22);
+  a22=(a00?a22:0);
+  a23=(a05?a20:0);
+  a22=(a22+a23);
+  if (res[2]!=0) res[2][8]=a22;
+  a22=arg[4]? arg[4][9] : 0;
+  a23=arg[0]? arg[0][2636] : 0;
+  a24=(a22+a23);
+  a24=(a02*a24);
+  a24=(a00?a24:0);
+  a25=(a05?a22:0);
+  a24=(a24+a25);
+  if (res[2]!=0) res[2][9]=a24;
+  a24=arg[4]? arg[4][10] : 0;
+  a25=arg[0]? arg[0][2637] : 0;
+  a26=(a24+a25);
+  a26=(a02*a26);
+  a26=(a00?a26:0);
+  a27=(a05?a24:0);
+  a26=(a26+a27);
+  if (res[2]!=0) res[2][10]=a26;
+  a26=arg[4]? arg[4][11] : 0;
+  a27=arg[0]? arg[0][2638] : 0;
+  a28=(a26+a27);
+  a02=(a02*a28);
+  a02=(a00?a02:0);
+  a28=(a05?a26:0);
+  a02=(a02+a28);
+  if (res[2]!=0) res[2][11]=a02;
+  a12=(a12-a11);
+  a11=arg[1]? arg[1][0] : 0;
+  a02=arg[0]? arg[0][2613] : 0;
+  a11=(a11-a02);
+  a00=(a00?a11:0);
+  a11=1.;
+  a05=(a05?a11:0);
+  a00=(a00+a05);
+  a12=(a12/a00);
+  a12=(a01?a12:0);
+  a05=(!a01);
+  a11=arg[5]? arg[5][0] : 0;
+  a11=(a05?a11:0);
+  a12=(a12+a11);
+  if (res[3]!=0) res[3][0]=a12;
+  a06=(a06-a10);
+  a06=(a06/a00);
+  a06=(a01?a06:0);
+  a10=arg[5]? arg[5][1] : 0;
+  a10=(a05?a10:0);
+  a06=(a06+a10);
+  if (res[3]!=0) res[3][1]=a06;
+  a09=(a09-a08);
+  a09=(a09/a00);
+  a09=(a01?a09:0);
+  a08=arg[5]? arg[5][2] : 0;
+  a08=(a05?a08:0);
+  a09=(a09+a08);
+  if (res[3]!=0) res[3][2]=a09;
+  a07=(a07-a03);
+  a07=(a07/a00);
+  a07=(a01?a07:0);
+  a03=arg[5]? arg[5][3] : 0;
+  a03=(a05?a03:0);
+  a07=(a07+a03);
+  if (res[3]!=0) res[3][3]=a07;
+  a04=(a04-a13);
+  a04=(a04/a00);
+  a04=(a01?a04:0);
+  a13=arg[5]? arg[5][4] : 0;
+  a13=(a05?a13:0);
+  a04=(a04+a13);
+  if (res[3]!=0) res[3][4]=a04;
+  a14=(a14-a15);
+  a14=(a14/a00);
+  a14=(a01?a14:0);
+  a15=arg[5]? arg[5][5] : 0;
+  a15=(a05?a15:0);
+  a14=(a14+a15);
+  if (res[3]!=0) res[3][5]=a14;
+  a16=(a16-a17);
+  a16=(a16/a00);
+  a16=(a01?a16:0);
+  a17=arg[5]? arg[5][6] : 0;
+  a17=(a05?a17:0);
+  a16=(a16+a17);
+  if (res[3]!=0) res[3][6]=a16;
+  a18=(a18-a19);
+  a18=(a18/a00);
+  a18=(a01?a18:0);
+  a19=arg[5]? arg[5][7] : 0;
+  a19=(a05?a19:0);
+  a18=(a18+a19);
+  if (res[3]!=0) res[3][7]=a18;
+  a20=(a20-a21);
+  a20=(a20/a00);
+  a20=(a01?a20:0);
+  a21=arg[5]? arg[5][8] : 0;
+  a21=(a05?a21:0);
+  a20=(a20+a21);
+  if (res[3]!=0) res[3][8]=a20;
+  a22=(a22-a23);
+  a22=(a22/a00);
+  a22=(a01?a22:0);
+  a23=arg[5]? arg[5][9] : 0;
+  a23=(a05?a23:0);
+  a22=(a22+a23);
+  if (res[3]!=0) res[3][9]=a22;
+  a24=(a24-a25);
+  a24=(a24/a00);
+  a24=(a01?a24:0);
+  a25=arg[5]? arg[5][10] : 0;
+  a25=(a05?a25:0);
+  a24=(a24+a25);
+  if (res[3]!=0) res[3][10]=a24;
+  a26=(a26-a27);
+  a26=(a26/a00);
+  a01=(a01?a26:0);
+  a26=arg[5]? arg[5][11] : 0;
+  a05=(a05?a26:0);
+  a01=(a01+a05);
+  if (res[3]!=0) res[3][11]=a01;
+  return 0;
+}
+
+/* paper6dof_concurrent_step_point:(state[2640],z[6],Psi[6x10],usable,p[16])->(d[10],gram[55],rhs[10],has_data,update,want,threshold,xi2,p_now,ruled) */
+static int casadi_f45(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a000, a001, a002, a003, a004, a005, a006, a007, a008, a009, a010, a011;
   casadi_real a012, a013, a014, a015, a016, a017, a018, a019, a020, a021, a022, a023;
@@ -73056,7 +73365,7 @@ static int casadi_f44(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_rule_skip:(i0[2640],i1[16],i2[55],i3[10])->(o0[23]) */
-static int casadi_f46(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f47(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real *w0=w+0;
   casadi_clear(w0, 23);
@@ -73065,7 +73374,7 @@ static int casadi_f46(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_rule_weakest:(state[2640],p[16],d[10])->(stack[55],v[10],stack_lambda,weakest) */
-static int casadi_f48(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f49(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a0000, a0001, a0002, a0003, a0004, a0005, a0006, a0007, a0008, a0009, a0010, a0011;
   casadi_real a0012, a0013, a0014, a0015, a0016, a0017, a0018, a0019, a0020, a0021, a0022, a0023;
@@ -79712,7 +80021,7 @@ static int casadi_f48(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_rule_candidate:(stack[55],removed[55],gram[55],d[10],v[10],stack_lambda)->(replace,w[10]) */
-static int casadi_f49(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f50(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a000, a001, a002, a003, a004, a005, a006, a007, a008, a009, a010, a011;
   casadi_real a012, a013, a014, a015, a016, a017, a018, a019, a020, a021, a022, a023;
@@ -81324,11 +81633,10 @@ static int casadi_f49(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_rule:(i0[2640],i1[16],i2[55],i3[10])->(o0[23]) */
-static int casadi_f47(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f48(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
-  casadi_int i;
-  casadi_real **res1=res+1, *rr, *w03=w+1150, *w04=w+1205, w05, w06, *w08=w+1215, w09, *w10=w+1270, *w11=w+1325;
-  const casadi_real **arg1=arg+4, *cr, *wr00, *wr01, *wr02, *wr07, *wr08;
+  casadi_real **res1=res+1, *w03=w+1150, *w04=w+1205, w05, w06, w07, w08, w09, *w12=w+1215;
+  const casadi_real **arg1=arg+4, *wr00, *wr01, *wr02, *wr10, *wr11;
   wr00 = arg[0] ? arg[0] : casadi_zeros;
   wr01 = arg[1] ? arg[1] : casadi_zeros;
   wr02 = arg[3] ? arg[3] : casadi_zeros;
@@ -81339,44 +81647,45 @@ static int casadi_f47(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[1]=w04;
   res1[2]=(&w05);
   res1[3]=(&w06);
-  if (casadi_f48(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f49(arg1, res1, iw, w, 0)) return 1;
   if (res[0]) res[0][0] = w06;
-  wr07 = wr00+10;
-  wr08 = casadi_c0;
-  w09 = 55.;
-  w09 *= w06;
-  for (i=0, rr=w08, cr=wr08; i<55; ++i) (*rr++)  = ((*cr++)+w09);
-  for (rr=w10, cr=w08; rr!=w10+55; ++rr) { i=(int) *cr++; *rr = i>=0 && i<1100 ? wr07[i] : casadi_nan; }
-  wr08 = arg[2] ? arg[2] : casadi_zeros;
+  w07 = 55.;
+  w08 = 19.;
+  w09 = 0.;
+  w09  = casadi_fmax(w09,w06);
+  w08  = casadi_fmin(w08,w09);
+  w07 *= w08;
+  wr10 = wr00 + 10 + (int)w07;
+  wr11 = arg[2] ? arg[2] : casadi_zeros;
   arg1[0]=w03;
-  arg1[1]=w10;
-  arg1[2]=wr08;
+  arg1[1]=wr10;
+  arg1[2]=wr11;
   arg1[3]=wr02;
   arg1[4]=w04;
   arg1[5]=(&w05);
-  res1[0]=(&w09);
-  res1[1]=w11;
-  if (casadi_f49(arg1, res1, iw, w, 0)) return 1;
-  if (res[0]) res[0][1] = w09;
+  res1[0]=(&w07);
+  res1[1]=w12;
+  if (casadi_f50(arg1, res1, iw, w, 0)) return 1;
+  if (res[0]) res[0][1] = w07;
   if (res[0]) casadi_copy(w04, 10, res[0]+2);
-  if (res[0]) casadi_copy(w11, 10, res[0]+12);
+  if (res[0]) casadi_copy(w12, 10, res[0]+12);
   if (res[0]) res[0][22] = w05;
   return 0;
 }
 
 /* paper6dof_concurrent_step_rule_switch:(i0,i1[2640],i2[16],i3[55],i4[10])->(o0[23]) */
-static int casadi_f45(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f46(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   if (arg[0] ? casadi_to_int(*arg[0]) : 0) {
-    if (casadi_f47(arg+1, res, iw, w, 0)) return 1;
+    if (casadi_f48(arg+1, res, iw, w, 0)) return 1;
   } else {
-    if (casadi_f46(arg+1, res, iw, w, 0)) return 1;
+    if (casadi_f47(arg+1, res, iw, w, 0)) return 1;
   }
   return 0;
 }
 
 /* paper6dof_concurrent_step_select_ranked:(state[2640],p[16],Psi[6x10],threshold,p_now)->(selected[20],used,few,one) */
-static int casadi_f51(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f52(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a000, a001, a002, a003, a004, a005, a006, a007, a008, a009, a010, a011;
   casadi_real a012, a013, a014, a015, a016, a017, a018, a019, a020, a021, a022, a023;
@@ -85491,7 +85800,7 @@ static int casadi_f51(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_select_first:(state[2640],p[16],Psi[6x10],threshold,p_now)->(selected[20],used,few,one) */
-static int casadi_f52(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f53(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
@@ -89112,18 +89421,18 @@ static int casadi_f52(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_select:(i0,i1[2640],i2[16],i3[6x10],i4,i5)->(o0[20],o1,o2,o3) */
-static int casadi_f50(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f51(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   if (arg[0] ? casadi_to_int(*arg[0]) : 0) {
-    if (casadi_f52(arg+1, res, iw, w, 0)) return 1;
+    if (casadi_f53(arg+1, res, iw, w, 0)) return 1;
   } else {
-    if (casadi_f51(arg+1, res, iw, w, 0)) return 1;
+    if (casadi_f52(arg+1, res, iw, w, 0)) return 1;
   }
   return 0;
 }
 
 /* paper6dof_concurrent_step_sums_every:(i0[2640],i1[20],i2,i3)->(o0[65]) */
-static int casadi_f54(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f55(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22;
@@ -92698,47 +93007,49 @@ static int casadi_f54(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_sums_one:(i0[2640],i1[20],i2,i3)->(o0[65]) */
-static int casadi_f55(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f56(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_int i;
-  casadi_real *rr, w00, *w03=w+0, w04, w05, *w06=w+55, *w08=w+110, *w09=w+120, *w10=w+130;
-  const casadi_real *cr, *cs, *wr01, *wr02, *wr03, *wr07, *wr08;
-  w00 = arg[3] ? arg[3][0] : 0;
-  wr01 = arg[0] ? arg[0] : casadi_zeros;
-  wr02 = wr01+10;
-  wr03 = casadi_c0;
-  w04 = 55.;
-  w05 = arg[2] ? arg[2][0] : 0;
-  w04 *= w05;
-  for (i=0, rr=w03, cr=wr03; i<55; ++i) (*rr++)  = ((*cr++)+w04);
-  for (rr=w06, cr=w03; rr!=w06+55; ++rr) { i=(int) *cr++; *rr = i>=0 && i<1100 ? wr02[i] : casadi_nan; }
-  wr07 = wr01+1110;
-  wr08 = casadi_c1;
-  w04 = 10.;
-  w04 *= w05;
-  for (i=0, rr=w08, cr=wr08; i<10; ++i) (*rr++)  = ((*cr++)+w04);
-  for (rr=w09, cr=w08; rr!=w09+10; ++rr) { i=(int) *cr++; *rr = i>=0 && i<200 ? wr07[i] : casadi_nan; }
-  rr=w10;
-  for (i=0, cs=w06; i<55; ++i) *rr++ = *cs++;
-  for (i=0, cs=w09; i<10; ++i) *rr++ = *cs++;
-  for (i=0, rr=w10, cs=w10; i<65; ++i) (*rr++)  = (w00*(*cs++));
-  casadi_copy(w10, 65, res[0]);
+  casadi_real *rr, w0, w2, w3, w4, w5, *w8=w+0;
+  const casadi_real *cs, *wr1, *wr6, *wr7;
+  w0 = arg[3] ? arg[3][0] : 0;
+  wr1 = arg[0] ? arg[0] : casadi_zeros;
+  w2 = 55.;
+  w3 = 19.;
+  w4 = 0.;
+  w5 = arg[2] ? arg[2][0] : 0;
+  w4  = casadi_fmax(w4,w5);
+  w3  = casadi_fmin(w3,w4);
+  w2 *= w3;
+  wr6 = wr1 + 10 + (int)w2;
+  w2 = 10.;
+  w3 = 19.;
+  w4 = 0.;
+  w4  = casadi_fmax(w4,w5);
+  w3  = casadi_fmin(w3,w4);
+  w2 *= w3;
+  wr7 = wr1 + 1110 + (int)w2;
+  rr=w8;
+  for (i=0, cs=wr6; i<55; ++i) *rr++ = *cs++;
+  for (i=0, cs=wr7; i<10; ++i) *rr++ = *cs++;
+  for (i=0, rr=w8, cs=w8; i<65; ++i) (*rr++)  = (w0*(*cs++));
+  casadi_copy(w8, 65, res[0]);
   return 0;
 }
 
 /* paper6dof_concurrent_step_sums:(i0,i1[2640],i2[20],i3,i4)->(o0[65]) */
-static int casadi_f53(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f54(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   if (arg[0] ? casadi_to_int(*arg[0]) : 0) {
-    if (casadi_f55(arg+1, res, iw, w, 0)) return 1;
+    if (casadi_f56(arg+1, res, iw, w, 0)) return 1;
   } else {
-    if (casadi_f54(arg+1, res, iw, w, 0)) return 1;
+    if (casadi_f55(arg+1, res, iw, w, 0)) return 1;
   }
   return 0;
 }
 
 /* paper6dof_concurrent_step_core:(i0[2640],i1,i2[7],i3[6],i4[12],i5[6x10],i6,i7[16],i8[10],i9[55],i10[10],i11,i12,i13,i14,i15,i16,i17,i18[23],i19[20],i20,i21[65])->(o0[120],o1[10],o2[40],o3) */
-static int casadi_f56(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f57(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a000, a001, a002, a003, a004, a005, a006, a007, a008, a009, a010, a011;
   casadi_real a012, a013, a014, a015, a016, a017, a018, a019, a020, a021, a022, a023;
@@ -96056,7 +96367,7 @@ static int casadi_f56(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_projection_check:(i0[10],i1,i2)->(o0[10],o1,o2) */
-static int casadi_f57(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f58(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12;
@@ -96127,7 +96438,7 @@ static int casadi_f57(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_projection_keep:(i0[10],i1)->(o0[7]) */
-static int casadi_f59(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f60(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a0;
   a0=arg[0]? arg[0][4] : 0;
@@ -96148,7 +96459,7 @@ static int casadi_f59(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_projection_clip:(i0[10],i1)->(o0[7]) */
-static int casadi_f60(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f61(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
@@ -97086,12 +97397,12 @@ static int casadi_f60(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_projection_switch:(i0,i1[10],i2)->(o0[7]) */
-static int casadi_f58(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f59(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   if (arg[0] ? casadi_to_int(*arg[0]) : 0) {
-    if (casadi_f60(arg+1, res, iw, w, 0)) return 1;
+    if (casadi_f61(arg+1, res, iw, w, 0)) return 1;
   } else {
-    if (casadi_f59(arg+1, res, iw, w, 0)) return 1;
+    if (casadi_f60(arg+1, res, iw, w, 0)) return 1;
   }
   return 0;
 }
@@ -97100,242 +97411,183 @@ static int casadi_f58(const casadi_real** arg, casadi_real** res, casadi_int* iw
 static int casadi_f43(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_int i;
-  casadi_real **res1=res+6, *rr, w01, *w02=w+5104, *w03=w+5111, *w04=w+5117, w05, w07, w08, w09, *w10=w+5129, *w11=w+5136;
-  casadi_real *w12=w+5139, *w13=w+5143, *w14=w+5147, *w15=w+5154, *w16=w+5160, *w17=w+5166, *w18=w+5178, *w19=w+5190, *w20=w+5202, *w21=w+5262, *w22=w+5272, *w23=w+5327;
-  casadi_real w24, w25, w26, w27, *w28=w+5337, w29, *w30=w+5360, w31, w32, w33, *w34=w+5380, *w35=w+5445;
-  casadi_real *w36=w+5565, *w37=w+5575, *w38=w+5615, *w39=w+6715, *w40=w+6770, *w41=w+6970, *w42=w+8170, *w43=w+8230, *w44=w+8290;
-  const casadi_real **arg1=arg+8, *cr, *cs, *wr00, *wr04, *wr06, *wr10, *wr15, *wr17, *wr19, *wr21, *wr30;
-  const casadi_real *wr38, *wr39, *wr40, *wr41, *wr43;
+  casadi_real **res1=res+6, *rr, w01, *w02=w+4006, *w03=w+4013, *w07=w+4019, *w08=w+4026, *w09=w+4032, *w10=w+4044, *w11=w+4056, *w12=w+4062, w13;
+  casadi_real *w14=w+4122, *w15=w+4132, *w16=w+4187, w17, w18, w19, w20, w21, w22, w23, *w24=w+4197, w25;
+  casadi_real *w26=w+4220, w27, w28, w29, *w30=w+4240, *w31=w+4305, *w32=w+4425, *w33=w+4435, *w34=w+4475, *w35=w+5575, *w36=w+5630, *w37=w+5830;
+  casadi_real *w38=w+7030, *w39=w+7090, *w40=w+7150, *w41=w+7260, *w42=w+7264;
+  const casadi_real **arg1=arg+8, *cr, *cs, *wr00, *wr04, *wr05, *wr06, *wr14, *wr26, *wr34, *wr35, *wr36;
+  const casadi_real *wr37, *wr39;
   wr00 = arg[0] ? arg[0] : casadi_zeros;
   w01 = arg[1] ? arg[1][0] : 0;
   casadi_copy(arg[2], 7, w02);
   casadi_copy(arg[3], 6, w03);
   wr04 = arg[4] ? arg[4] : casadi_zeros;
-  w05 = 0.;
+  wr05 = arg[5] ? arg[5] : casadi_zeros;
   wr06 = arg[7] ? arg[7] : casadi_zeros;
-  w07 = wr06[11];
-  w05  = (w05<w07);
-  w08 = 0.;
-  w09 = wr00[2639];
-  w08  = (w08<w09);
-  w05  = (w05&&w08);
-  w08 = 5.0000000000000000e-01;
-  wr10 = wr00+2614;
-  for (i=0, rr=w10, cr=w02, cs=wr10; i<7; ++i) (*rr++)  = ((*cr++)+(*cs++));
-  for (i=0, rr=w10, cs=w10; i<7; ++i) (*rr++)  = (w08*(*cs++));
-  for (rr=w11, cs=w10+0; cs!=w10+3; cs+=1) *rr++ = *cs;
-  for (rr=w12, cs=w10+3; cs!=w10+7; cs+=1) *rr++ = *cs;
-  for (rr=w13, cs=w10+3; cs!=w10+7; cs+=1) *rr++ = *cs;
-  w08 = casadi_norm_2(4, w13);
-  for (i=0, rr=w12; i<4; ++i) (*rr++) /= w08;
-  rr=w10;
-  for (i=0, cs=w11; i<3; ++i) *rr++ = *cs++;
-  for (i=0, cs=w12; i<4; ++i) *rr++ = *cs++;
-  for (i=0, rr=w10, cs=w10; i<7; ++i) (*rr++)  = (w05?cs[i]:0);
-  w08 = (! w05 );
-  for (i=0, rr=w14, cs=w02; i<7; ++i) (*rr++)  = (w08?cs[i]:0);
-  for (i=0, rr=w10, cs=w14; i<7; ++i) (*rr++) += (*cs++);
-  w08 = 5.0000000000000000e-01;
-  wr15 = wr00+2621;
-  for (i=0, rr=w15, cr=w03, cs=wr15; i<6; ++i) (*rr++)  = ((*cr++)+(*cs++));
-  for (i=0, rr=w15, cs=w15; i<6; ++i) (*rr++)  = (w08*(*cs++));
-  for (i=0, rr=w15, cs=w15; i<6; ++i) (*rr++)  = (w05?cs[i]:0);
-  w08 = (! w05 );
-  for (i=0, rr=w16, cs=w03; i<6; ++i) (*rr++)  = (w08?cs[i]:0);
-  for (i=0, rr=w15, cs=w16; i<6; ++i) (*rr++) += (*cs++);
-  w08 = 5.0000000000000000e-01;
-  wr17 = wr00+2627;
-  for (i=0, rr=w18, cr=wr04, cs=wr17; i<12; ++i) (*rr++)  = ((*cr++)+(*cs++));
-  for (i=0, rr=w18, cs=w18; i<12; ++i) (*rr++)  = (w08*(*cs++));
-  for (i=0, rr=w18, cs=w18; i<12; ++i) (*rr++)  = (w05?cs[i]:0);
-  w08 = (! w05 );
-  for (i=0, rr=w19, cs=wr04; i<12; ++i) (*rr++)  = (w08?cs[i]:0);
-  for (i=0, rr=w18, cs=w19; i<12; ++i) (*rr++) += (*cs++);
-  w08 = 0.;
-  w08  = (w08<w07);
-  for (i=0, rr=w17, cr=wr04, cs=wr17; i<12; ++i) (*rr++)  = ((*cr++)-(*cs++));
-  w07 = wr00[2613];
-  w07  = (w01-w07);
-  w07  = (w05?w07:0);
-  w05 = (! w05 );
-  w09 = 1.;
-  w05  = (w05?w09:0);
-  w07 += w05;
-  for (i=0, rr=w17; i<12; ++i) (*rr++) /= w07;
-  for (i=0, rr=w17, cs=w17; i<12; ++i) (*rr++)  = (w08?cs[i]:0);
-  w08 = (! w08 );
-  wr19 = arg[5] ? arg[5] : casadi_zeros;
-  for (i=0, rr=w19, cs=wr19; i<12; ++i) (*rr++)  = (w08?cs[i]:0);
-  for (i=0, rr=w17, cs=w19; i<12; ++i) (*rr++) += (*cs++);
-  arg1[0]=w10;
-  arg1[1]=w15;
-  arg1[2]=w18;
-  arg1[3]=w17;
-  res1[0]=w16;
-  res1[1]=w20;
-  if (casadi_f3(arg1, res1, iw, w, 0)) return 1;
-  w08 = arg[6] ? arg[6][0] : 0;
-  arg1[0]=wr00;
-  arg1[1]=w16;
-  arg1[2]=w20;
-  arg1[3]=(&w08);
-  arg1[4]=wr06;
-  res1[0]=w21;
-  res1[1]=w22;
-  res1[2]=w23;
-  res1[3]=(&w07);
-  res1[4]=(&w05);
-  res1[5]=(&w09);
-  res1[6]=(&w24);
-  res1[7]=(&w25);
-  res1[8]=(&w26);
-  res1[9]=(&w27);
-  if (casadi_f44(arg1, res1, iw, w, 0)) return 1;
-  arg1[0]=(&w27);
-  arg1[1]=wr00;
-  arg1[2]=wr06;
-  arg1[3]=w22;
-  arg1[4]=w21;
-  res1[0]=w28;
-  if (casadi_f45(arg1, res1, iw, w, 0)) return 1;
-  w29 = 1.;
-  w29  = (w26<=w29);
-  arg1[0]=(&w29);
-  arg1[1]=wr00;
-  arg1[2]=wr06;
-  arg1[3]=w20;
-  arg1[4]=(&w24);
-  arg1[5]=(&w26);
-  res1[0]=w30;
-  res1[1]=(&w31);
-  res1[2]=(&w32);
-  res1[3]=(&w33);
-  if (casadi_f50(arg1, res1, iw, w, 0)) return 1;
-  arg1[0]=(&w32);
-  arg1[1]=wr00;
-  arg1[2]=w30;
-  arg1[3]=(&w33);
-  arg1[4]=(&w31);
-  res1[0]=w34;
-  if (casadi_f53(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=wr00;
   arg1[1]=(&w01);
   arg1[2]=w02;
   arg1[3]=w03;
   arg1[4]=wr04;
-  arg1[5]=w20;
-  arg1[6]=(&w08);
-  arg1[7]=wr06;
-  arg1[8]=w21;
-  arg1[9]=w22;
-  arg1[10]=w23;
-  arg1[11]=(&w07);
-  arg1[12]=(&w05);
-  arg1[13]=(&w09);
-  arg1[14]=(&w24);
-  arg1[15]=(&w25);
-  arg1[16]=(&w26);
-  arg1[17]=(&w27);
-  arg1[18]=w28;
-  arg1[19]=w30;
-  arg1[20]=(&w31);
-  arg1[21]=w34;
-  res1[0]=w35;
-  res1[1]=w36;
-  res1[2]=w37;
-  res1[3]=(&w32);
-  if (casadi_f56(arg1, res1, iw, w, 0)) return 1;
-  for (rr=w21, cs=w35+0; cs!=w35+10; cs+=1) *rr++ = *cs;
-  casadi_copy(w21, 10, res[0]);
-  wr38 = wr00+10;
-  wr39 = casadi_c0;
-  w01 = 55.;
-  w01 *= w32;
-  for (i=0, rr=w39, cr=wr39; i<55; ++i) (*rr++)  = ((*cr++)+w01);
-  (void)w38;
-  if (res[0]) {
-    if (res[0]+10 != wr38) casadi_copy(wr38, 1100, res[0]+10);
-    for (cs=w22, cr=w39; cs!=w22+55; ++cs) { i=(int) *cr++; if (i>=0 && i<1100) res[0][10+i] = *cs; }
-  }
-  wr40 = wr00+1110;
-  wr21 = casadi_c1;
-  w01 = 10.;
-  w01 *= w32;
-  for (i=0, rr=w21, cr=wr21; i<10; ++i) (*rr++)  = ((*cr++)+w01);
-  (void)w40;
-  if (res[0]) {
-    if (res[0]+1110 != wr40) casadi_copy(wr40, 200, res[0]+1110);
-    for (cs=w23, cr=w21; cs!=w23+10; ++cs) { i=(int) *cr++; if (i>=0 && i<200) res[0][1110+i] = *cs; }
-  }
-  wr41 = wr00+1310;
-  casadi_copy(w20, 60, w42);
-  wr43 = casadi_c2;
-  w01 = 60.;
-  w01 *= w32;
-  for (i=0, rr=w43, cr=wr43; i<60; ++i) (*rr++)  = ((*cr++)+w01);
-  (void)w41;
-  if (res[0]) {
-    if (res[0]+1310 != wr41) casadi_copy(wr41, 1200, res[0]+1310);
-    for (cs=w42, cr=w43; cs!=w42+60; ++cs) { i=(int) *cr++; if (i>=0 && i<1200) res[0][1310+i] = *cs; }
-  }
-  wr30 = wr00+2510;
-  w01 = 1.;
-  w08 = wr00[2531];
-  w01 += w08;
-  (void)w30;
-  if (res[0]) {
-    if (res[0]+2510 != wr30) casadi_copy(wr30, 20, res[0]+2510);
-    for (cs=(&w01), cr=(&w32); cs!=(&w01)+1; ++cs) { i=(int) *cr++; if (i>=0 && i<20) res[0][2510+i] = *cs; }
-  }
-  for (rr=(&w01), cs=w35+10; cs!=w35+11; cs+=1) *rr++ = *cs;
-  if (res[0]) res[0][2530] = w01;
-  for (rr=(&w01), cs=w35+11; cs!=w35+12; cs+=1) *rr++ = *cs;
-  if (res[0]) res[0][2531] = w01;
-  for (rr=w42, cs=w35+12; cs!=w35+72; cs+=1) *rr++ = *cs;
-  if (res[0]) casadi_copy(w42, 60, res[0]+2532);
-  for (rr=(&w01), cs=w35+72; cs!=w35+73; cs+=1) *rr++ = *cs;
-  if (res[0]) res[0][2592] = w01;
-  for (rr=w23, cs=w35+73; cs!=w35+83; cs+=1) *rr++ = *cs;
-  if (res[0]) casadi_copy(w23, 10, res[0]+2593);
-  for (rr=w23, cs=w35+83; cs!=w35+93; cs+=1) *rr++ = *cs;
-  if (res[0]) casadi_copy(w23, 10, res[0]+2603);
-  for (rr=(&w01), cs=w35+93; cs!=w35+94; cs+=1) *rr++ = *cs;
-  if (res[0]) res[0][2613] = w01;
-  for (rr=w02, cs=w35+94; cs!=w35+101; cs+=1) *rr++ = *cs;
-  if (res[0]) casadi_copy(w02, 7, res[0]+2614);
-  for (rr=w03, cs=w35+101; cs!=w35+107; cs+=1) *rr++ = *cs;
-  if (res[0]) casadi_copy(w03, 6, res[0]+2621);
-  for (rr=w04, cs=w35+107; cs!=w35+119; cs+=1) *rr++ = *cs;
-  if (res[0]) casadi_copy(w04, 12, res[0]+2627);
-  for (rr=(&w01), cs=w35+119; cs!=w35+120; cs+=1) *rr++ = *cs;
-  if (res[0]) res[0][2639] = w01;
-  casadi_copy(w36, 10, res[1]);
-  w01 = wr06[14];
-  w32 = wr06[15];
-  arg1[0]=w36;
+  arg1[5]=wr05;
+  arg1[6]=wr06;
+  res1[0]=w07;
+  res1[1]=w08;
+  res1[2]=w09;
+  res1[3]=w10;
+  if (casadi_f44(arg1, res1, iw, w, 0)) return 1;
+  arg1[0]=w07;
+  arg1[1]=w08;
+  arg1[2]=w09;
+  arg1[3]=w10;
+  res1[0]=w11;
+  res1[1]=w12;
+  if (casadi_f3(arg1, res1, iw, w, 0)) return 1;
+  w13 = arg[6] ? arg[6][0] : 0;
+  arg1[0]=wr00;
+  arg1[1]=w11;
+  arg1[2]=w12;
+  arg1[3]=(&w13);
+  arg1[4]=wr06;
+  res1[0]=w14;
+  res1[1]=w15;
+  res1[2]=w16;
+  res1[3]=(&w17);
+  res1[4]=(&w18);
+  res1[5]=(&w19);
+  res1[6]=(&w20);
+  res1[7]=(&w21);
+  res1[8]=(&w22);
+  res1[9]=(&w23);
+  if (casadi_f45(arg1, res1, iw, w, 0)) return 1;
+  arg1[0]=(&w23);
+  arg1[1]=wr00;
+  arg1[2]=wr06;
+  arg1[3]=w15;
+  arg1[4]=w14;
+  res1[0]=w24;
+  if (casadi_f46(arg1, res1, iw, w, 0)) return 1;
+  w25 = 1.;
+  w25  = (w22<=w25);
+  arg1[0]=(&w25);
+  arg1[1]=wr00;
+  arg1[2]=wr06;
+  arg1[3]=w12;
+  arg1[4]=(&w20);
+  arg1[5]=(&w22);
+  res1[0]=w26;
+  res1[1]=(&w27);
+  res1[2]=(&w28);
+  res1[3]=(&w29);
+  if (casadi_f51(arg1, res1, iw, w, 0)) return 1;
+  arg1[0]=(&w28);
+  arg1[1]=wr00;
+  arg1[2]=w26;
+  arg1[3]=(&w29);
+  arg1[4]=(&w27);
+  res1[0]=w30;
+  if (casadi_f54(arg1, res1, iw, w, 0)) return 1;
+  arg1[0]=wr00;
   arg1[1]=(&w01);
-  arg1[2]=(&w32);
-  res1[0]=w23;
-  res1[1]=(&w08);
-  res1[2]=(&w07);
+  arg1[2]=w02;
+  arg1[3]=w03;
+  arg1[4]=wr04;
+  arg1[5]=w12;
+  arg1[6]=(&w13);
+  arg1[7]=wr06;
+  arg1[8]=w14;
+  arg1[9]=w15;
+  arg1[10]=w16;
+  arg1[11]=(&w17);
+  arg1[12]=(&w18);
+  arg1[13]=(&w19);
+  arg1[14]=(&w20);
+  arg1[15]=(&w21);
+  arg1[16]=(&w22);
+  arg1[17]=(&w23);
+  arg1[18]=w24;
+  arg1[19]=w26;
+  arg1[20]=(&w27);
+  arg1[21]=w30;
+  res1[0]=w31;
+  res1[1]=w32;
+  res1[2]=w33;
+  res1[3]=(&w28);
   if (casadi_f57(arg1, res1, iw, w, 0)) return 1;
-  for (rr=w12, cs=w23+0; cs!=w23+4; cs+=1) *rr++ = *cs;
-  casadi_copy(w12, 4, res[2]);
-  w08 = (! w08 );
-  arg1[0]=(&w08);
-  arg1[1]=w36;
-  arg1[2]=(&w32);
-  res1[0]=w02;
+  for (rr=w14, cs=w31+0; cs!=w31+10; cs+=1) *rr++ = *cs;
+  casadi_copy(w14, 10, res[0]);
+  wr34 = wr00+10;
+  wr35 = casadi_c0;
+  (void)wr35;
+  w01 = 55.;
+  w01 *= w28;
+  (void)w35; (void)w34;
+  if (res[0]) {
+    if (res[0]+10 != wr34) casadi_copy(wr34, 1100, res[0]+10);
+    i=(casadi_int)w01;
+    if (i>=0 && i<=1045) casadi_copy(w15, 55, res[0]+10+i);
+  }
+  wr36 = wr00+1110;
+  wr14 = casadi_c1;
+  (void)wr14;
+  w01 = 10.;
+  w01 *= w28;
+  (void)w14; (void)w36;
+  if (res[0]) {
+    if (res[0]+1110 != wr36) casadi_copy(wr36, 200, res[0]+1110);
+    i=(casadi_int)w01;
+    if (i>=0 && i<=190) casadi_copy(w16, 10, res[0]+1110+i);
+  }
+  wr37 = wr00+1310;
+  casadi_copy(w12, 60, w38);
+  wr39 = casadi_c2;
+  (void)wr39;
+  w01 = 60.;
+  w01 *= w28;
+  (void)w39; (void)w37;
+  if (res[0]) {
+    if (res[0]+1310 != wr37) casadi_copy(wr37, 1200, res[0]+1310);
+    i=(casadi_int)w01;
+    if (i>=0 && i<=1140) casadi_copy(w38, 60, res[0]+1310+i);
+  }
+  wr26 = wr00+2510;
+  w01 = 1.;
+  w13 = wr00[2531];
+  w01 += w13;
+  (void)w26;
+  if (res[0]) {
+    if (res[0]+2510 != wr26) casadi_copy(wr26, 20, res[0]+2510);
+    for (cs=(&w01), cr=(&w28); cs!=(&w01)+1; ++cs) { i=(int) *cr++; if (i>=0 && i<20) res[0][2510+i] = *cs; }
+  }
+  for (rr=w40, cs=w31+10; cs!=w31+120; cs+=1) *rr++ = *cs;
+  if (res[0]) casadi_copy(w40, 110, res[0]+2530);
+  casadi_copy(w32, 10, res[1]);
+  w01 = wr06[14];
+  w28 = wr06[15];
+  arg1[0]=w32;
+  arg1[1]=(&w01);
+  arg1[2]=(&w28);
+  res1[0]=w16;
+  res1[1]=(&w13);
+  res1[2]=(&w17);
   if (casadi_f58(arg1, res1, iw, w, 0)) return 1;
+  for (rr=w41, cs=w16+0; cs!=w16+4; cs+=1) *rr++ = *cs;
+  casadi_copy(w41, 4, res[2]);
+  w13 = (! w13 );
+  arg1[0]=(&w13);
+  arg1[1]=w32;
+  arg1[2]=(&w28);
+  res1[0]=w02;
+  if (casadi_f59(arg1, res1, iw, w, 0)) return 1;
   for (rr=w03, cs=w02+0; cs!=w02+6; cs+=1) *rr++ = *cs;
   if (res[2]) casadi_copy(w03, 6, res[2]+4);
-  for (rr=w44, cs=w37+0; cs!=w37+39; cs+=1) *rr++ = *cs;
-  casadi_copy(w44, 39, res[3]);
-  for (rr=(&w08), cs=w02+6; cs!=w02+7; cs+=1) *rr++ = *cs;
-  w07  = (w07||w08);
-  if (res[3]) res[3][39] = w07;
-  casadi_copy(w16, 6, res[4]);
-  casadi_copy(w20, 60, res[5]);
+  for (rr=w42, cs=w33+0; cs!=w33+39; cs+=1) *rr++ = *cs;
+  casadi_copy(w42, 39, res[3]);
+  for (rr=(&w13), cs=w02+6; cs!=w02+7; cs+=1) *rr++ = *cs;
+  w17  = (w17||w13);
+  if (res[3]) res[3][39] = w17;
+  casadi_copy(w11, 6, res[4]);
+  casadi_copy(w12, 60, res[5]);
   return 0;
 }
 
@@ -97423,7 +97675,7 @@ CASADI_SYMBOL_EXPORT int paper6dof_concurrent_step_work(casadi_int *sz_arg, casa
   if (sz_arg) *sz_arg = 30;
   if (sz_res) *sz_res = 16;
   if (sz_iw) *sz_iw = 0;
-  if (sz_w) *sz_w = 8329;
+  if (sz_w) *sz_w = 7303;
   return 0;
 }
 
@@ -97431,12 +97683,12 @@ CASADI_SYMBOL_EXPORT int paper6dof_concurrent_step_work_bytes(casadi_int *sz_arg
   if (sz_arg) *sz_arg = 30*sizeof(const casadi_real*);
   if (sz_res) *sz_res = 16*sizeof(casadi_real*);
   if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
-  if (sz_w) *sz_w = 8329*sizeof(casadi_real);
+  if (sz_w) *sz_w = 7303*sizeof(casadi_real);
   return 0;
 }
 
 /* paper6dof_sensor_sample:(qb[7],theta[6],nu[12],sensor_errors[24],encoder[6],sensor_p[3])->(sample[25],encoder_next[6]) */
-static int casadi_f61(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f62(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
@@ -97770,7 +98022,7 @@ static int casadi_f61(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_sensor_sample(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f61(arg, res, iw, w, mem);
+  return casadi_f62(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_sensor_sample_checkout(void) {

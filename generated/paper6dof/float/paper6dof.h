@@ -417,7 +417,7 @@ int paper6dof_concurrent_step_work_bytes(casadi_int *sz_arg, casadi_int* sz_res,
 #define paper6dof_concurrent_step_SZ_ARG 30
 #define paper6dof_concurrent_step_SZ_RES 16
 #define paper6dof_concurrent_step_SZ_IW 0
-#define paper6dof_concurrent_step_SZ_W 8329
+#define paper6dof_concurrent_step_SZ_W 7303
 int paper6dof_sensor_sample(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
 int paper6dof_sensor_sample_checkout(void);
 void paper6dof_sensor_sample_release(int mem);
