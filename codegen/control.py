@@ -48,7 +48,6 @@ from codegen import linalg
 from codegen.layout import (CONTROLLER_DIAGNOSTICS, CONTROLLER_PARAMETERS, CONTROLLER_QP_DIAGNOSTICS,
                             CONTROLLER_STATE)
 
-EIGEN_SWEEPS = 5     # Jacobi sweeps for the 3x3 eigenproblems (4 reach round-off in tests/test_linalg.py)
 COMMAND_CEILING = 1e30   # rad/s^2: a command beyond it (or NaN) is not issued (module docstring); a float's range
 DEFINITE_MARGIN = 1e-3   # certainly_definite: how far right of 0 (relative) Hbo's Gershgorin discs must lie
 
@@ -80,7 +79,7 @@ def joint_reference(t, amplitude, period, harmonic) -> tuple[ca.SX, ca.SX, ca.SX
 
 def negative_part(Hbo: ca.SX, xi3) -> tuple[ca.SX, ca.SX]:
     """(Lambda_2, indefinite): sum over the negative eigenvalues zeta_i of Hbo of (xi_3 - zeta_i) mu_i mu_i^T."""
-    zeta, mu = linalg.jacobi_eigen(Hbo, EIGEN_SWEEPS)
+    zeta, mu = linalg.jacobi_eigen(Hbo, linalg.SWEEPS_3X3)
     weight = ca.vertcat(*[ca.if_else(zeta[i] < 0, xi3 - zeta[i], 0) for i in range(3)])
     return ca.mtimes([mu, ca.diag(weight), mu.T]), linalg.smallest(zeta) < 0
 
@@ -111,7 +110,7 @@ def negative_part_switch(name: str) -> ca.Function:
 def damped_priority(Hbmo: ca.SX, b: ca.SX, bound: ca.SX, sigma_min) -> tuple[ca.SX, ca.SX, ca.SX]:
     """(ddtheta, sigma_3, damped) of Eq. (32)-(33) with the variable damping of the module docstring."""
     AAt = ca.mtimes(Hbmo, Hbmo.T)
-    values, _ = linalg.jacobi_eigen(AAt, EIGEN_SWEEPS)
+    values, _ = linalg.jacobi_eigen(AAt, linalg.SWEEPS_3X3)
     sigma = ca.sqrt(ca.fmax(linalg.smallest(values), 0))
     damped = sigma < sigma_min
     rho2 = ca.if_else(damped, (1 - (sigma / sigma_min) ** 2) * sigma_min ** 2, 0)

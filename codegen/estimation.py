@@ -36,8 +36,6 @@ import casadi as ca
 from codegen import linalg
 from codegen.layout import ESTIMATOR_DIAGNOSTICS, ESTIMATOR_PARAMETERS, ESTIMATOR_STATE, dimensions
 
-EIGEN_SWEEPS = 5
-
 INPUTS = ("estimator_state", "qb", "theta", "nu", "usable", "estimator_p")
 OUTPUTS = ("estimator_state_next", "h", "h_control", "L", "estimator_diagnostics", "A", "b")
 
@@ -115,7 +113,7 @@ def _projection_check(h, inv_mass_floor, margin) -> tuple[ca.SX, ca.SX, ca.SX]:
 def _clipped_inertia(h, margin) -> tuple[ca.SX, ca.SX]:
     """(the inertia entries with the eigenvalues of Sigma clipped, whether some was below the floor)."""
     sigma = _sigma(h)
-    values, V = linalg.jacobi_eigen(sigma, EIGEN_SWEEPS)
+    values, V = linalg.jacobi_eigen(sigma, linalg.SWEEPS_3X3)
     largest = ca.fmax(ca.fmax(ca.fabs(values[0]), ca.fabs(values[1])), ca.fabs(values[2]))
     floor = margin * ca.fmax(largest, 1e-12)
     clip = linalg.smallest(values) < floor

@@ -11,6 +11,9 @@ from __future__ import annotations
 import casadi as ca
 
 TINY = 1e-37           # keeps 0/0 out of a rotation of an already diagonal pair (a normal float too)
+# Cyclic Jacobi sweeps for the 3x3 symmetric eigenproblems of the steps: the fewest that reach round-off on every
+# kind of matrix of tests/test_linalg.py (definite, indefinite, graded, clustered); one fewer does not.
+SWEEPS_3X3 = 4
 
 
 def ldl(A: ca.SX) -> tuple[list, list, ca.SX]:
@@ -55,7 +58,7 @@ def jacobi_eigen(A: ca.SX, sweeps: int) -> tuple[ca.SX, ca.SX]:
 
     Each rotation zeroes one off-diagonal pair with the stable tangent t = sign(d) 2 a / (|d| + sqrt(d^2 + 4 a^2)),
     d = a_qq - a_pp (sign(0) = +1: equal diagonals rotate by 45 deg); convergence is quadratic, so a few sweeps
-    reach round-off for the 3x3 and 10x10 cases used here (tests/test_linalg.py measures how many).
+    reach round-off for the 3x3 cases used here (SWEEPS_3X3; tests/test_linalg.py measures how many).
     """
     n = A.shape[0]
     a = [[A[i, j] for j in range(n)] for i in range(n)]
@@ -66,7 +69,7 @@ def jacobi_eigen(A: ca.SX, sweeps: int) -> tuple[ca.SX, ca.SX]:
                 apq, d = a[p][q], a[q][q] - a[p][p]
                 sign = ca.if_else(d >= 0, 1.0, -1.0)
                 t = sign * 2 * apq / ca.fmax(ca.fabs(d) + ca.sqrt(d * d + 4 * apq * apq), TINY)
-                c = 1 / ca.sqrt(1 + t * t)
+                c = ca.sqrt(1 / (1 + t * t))     # not 1 / sqrt: CasADi turns each x * (1 / y) into a division
                 s = t * c
                 for k in range(n):          # A <- A J (columns p, q), then J^T A (rows p, q)
                     akp, akq = a[k][p], a[k][q]
