@@ -48,19 +48,15 @@ class Symbols:
         return ca.vertcat(v_b, deta, deps, dtheta, self.dnu)
 
 
-def time_derivative(expr: ca.SX, sym: Symbols) -> ca.SX:
-    """d expr / dt along (x, dx/dt), for an expression of (qb, theta, nu) of any shape."""
-    rate = ca.jtimes(ca.vec(expr), sym.state, sym.state_rate)
-    return ca.reshape(rate, expr.shape[0], expr.shape[1])
-
-
 class Chain:
     """Kinematics of every body in the inertial frame, with the unknown body's parameters taken from h.
 
     R_i = R_{i-1} R_fixed,i Rot(k_i, theta_i) (R_fixed,i: joint i's fixed rotation, `Body.rotation`, often E).
     Attributes, one entry per body i = 0..n: R (3x3), r (CoM), w (angular velocity), dr (CoM velocity),
-    mass, inertia (about the CoM, inertial frame); per joint j = 1..n (list index j-1): p (position), dp
-    (its velocity) and k (axis, inertial frame).
+    mass, inertia (about the CoM, inertial frame), inertia_body (the same in body i's frame), offset
+    (r_i - p_i = R_i a_i, zero for the base), and for the links (None for the base) axis (`Body.axis`) and
+    fixed (`Body.rotation`, None when aligned); per joint j = 1..n (list index j-1): p (position), dp (its
+    velocity), k (axis, inertial frame) and lever (p_j - r_{j-1} = R_{j-1} b_{j-1}).
     """
 
     def __init__(self, spec: ModelSpec, sym: Symbols):
@@ -80,7 +76,9 @@ class Chain:
                 a.append(ca.SX(ca.DM(body.a)))
                 inertia_local.append(ca.SX(ca.DM(body.inertia)))
         self.R, self.r, self.w, self.dr = [quaternion_to_rotation(eta, eps)], [r0], [w_b], [v_b]
-        self.p, self.dp, self.k = [], [], []
+        self.p, self.dp, self.k, self.lever, self.offset = [], [], [], [], [ca.SX.zeros(3)]
+        self.axis = [None] + [body.axis for body in spec.bodies[1:]]
+        self.fixed = [None] + [body.rotation for body in spec.bodies[1:]]
         for i in range(1, n + 1):
             parent = spec.bodies[i - 1]
             lever = ca.mtimes(self.R[i - 1], ca.DM(parent.b))
@@ -94,10 +92,13 @@ class Chain:
             self.p.append(p_i)
             self.dp.append(dp_i)
             self.k.append(k_i)
+            self.lever.append(lever)
+            self.offset.append(offset)
             self.R.append(R_i)
             self.w.append(w_i)
             self.r.append(p_i + offset)
             self.dr.append(dp_i + ca.cross(w_i, offset))
+        self.inertia_body = inertia_local
         self.inertia = [ca.mtimes([R, I, R.T]) for R, I in zip(self.R, inertia_local)]
 
 

@@ -32,8 +32,8 @@ from __future__ import annotations
 
 import casadi as ca
 
-from codegen.dynamics import Chain, Symbols, _parallel_axis, _tensor, time_derivative
-from codegen.spatial import skew
+from codegen.dynamics import Chain, Symbols, _parallel_axis, _tensor
+from codegen.spatial import joint_rotation, skew
 from codegen.spec import INERTIA_ENTRIES, ModelSpec
 
 REDUCED_PARAMETER_NAMES = ("mu", "c_x", "c_y", "c_z", "J_xx", "J_xy", "J_xz", "J_yy", "J_yz", "J_zz")
@@ -55,9 +55,87 @@ def momentum_regressor(chain: Chain) -> tuple[ca.SX, ca.SX]:
 
 
 def regressor(chain: Chain, sym: Symbols) -> tuple[ca.SX, ca.SX]:
-    """z = dy/dt (6) and Psi = dPhi/dt (6x10) of Eq. (3), functions of (qb, theta, nu, dnu)."""
-    y, Phi = momentum_regressor(chain)
-    return time_derivative(y, sym), time_derivative(Phi, sym)
+    """z = dy/dt (6) and Psi = dPhi/dt (6x10) of Eq. (3), functions of (qb, theta, nu, dnu), in closed form.
+
+    The time derivatives of `momentum_regressor`'s y and Phi from the link accelerations, outward in O(n): the
+    values of forward-mode AD of y and Phi along dx/dt (`Symbols.state_rate`) to round-off (tests/reference/
+    regressor_ad.py), in about half its SX instructions (paper6dof: 1,600 against 3,007). The base's rates are
+    inertial (dR_0 = [w_b x] R_0, ddr_0 = dv_b, dw_0 = dw_b); per joint i, k_i is fixed in body i-1 and
+    dR_i = [w_i x] R_i, so with the levers R_{i-1} b_{i-1} and offsets R_i a_i of `Chain`:
+
+        dw_i = dw_{i-1} + w_{i-1} x k_i dtheta_i + k_i ddtheta_i,
+        ddp_i = ddr_{i-1} + dw_{i-1} x lever_i + w_{i-1} x (w_{i-1} x lever_i),
+        ddr_i = ddp_i + dw_i x offset_i + w_i x (w_i x offset_i).
+
+    Over the known bodies dP_k = sum m_i ddr_i and dL_k = sum d(I_i w_i)/dt + r_i x m_i ddr_i, where
+    d(I_i w_i)/dt = w_i x I_i w_i + I_i dw_i = R_i g_i with g_i = u_i x J_i u_i + J_i du_i in body i's frame
+    (J_i its inertia there, u_i = R_i^T w_i, du_i = R_i^T dw_i: by u_i = G_i^T u_{i-1} + axis_i dtheta_i and
+    du_i = G_i^T du_{i-1} + (G_i^T u_{i-1}) x axis_i dtheta_i + axis_i ddtheta_i, G_i = Rot(axis_i, theta_i),
+    across a joint without a fixed rotation; the g_i summed inward across such joints, G_i g, and rotated once).
+    Then, with A = [w_n x] R_n and W of `_inertia_map`,
+
+        z = [-ddp_n; dp_n x P_k + p_n x dP_k - dL_k],
+        Psi = [[dP_k, ([dw_n x] + [w_n x]^2) R_n, 0], [0, [dP_k x] R_n + [P_k x] A, A W(u_n) + R_n W(du_n)]].
+    """
+    n = chain.n
+    dv_b, dw_b, ddtheta = sym.dnu[0:3], sym.dnu[3:6], sym.dnu[6:6 + n]
+    dtheta = sym.nu[6:6 + n]
+    w, R = chain.w, chain.R
+    dw, ddr, ddp = [dw_b], [dv_b], []
+    u, du = [ca.mtimes(R[0].T, w[0])], [ca.mtimes(R[0].T, dw_b)]
+    rotation = [None] * (n + 1)      # G_i where the recursion ran
+    for i in range(1, n + 1):
+        k = chain.k[i - 1]
+        dw.append(dw[i - 1] + ca.cross(w[i - 1], k * dtheta[i - 1]) + k * ddtheta[i - 1])
+        ddp.append(ddr[i - 1] + _point_acceleration(w[i - 1], dw[i - 1], chain.lever[i - 1]))
+        if i < n:
+            ddr.append(ddp[i - 1] + _point_acceleration(w[i], dw[i], chain.offset[i]))
+        if chain.fixed[i] is not None:       # R_i^T w_i is then cheaper than the recursion
+            u.append(ca.mtimes(R[i].T, w[i]))
+            du.append(ca.mtimes(R[i].T, dw[i]))
+        else:
+            rot, axis = joint_rotation(chain.axis[i], sym.theta[i - 1]), ca.DM(chain.axis[i])
+            rotation[i] = rot
+            carried = ca.mtimes(rot.T, u[i - 1])
+            u.append(carried + axis * dtheta[i - 1])
+            du.append(ca.mtimes(rot.T, du[i - 1]) + ca.cross(carried, axis * dtheta[i - 1]) + axis * ddtheta[i - 1])
+    P_k, dP_k, dL_k, g = ca.SX.zeros(3), ca.SX.zeros(3), ca.SX.zeros(3), ca.SX.zeros(3)
+    for i in range(n - 1, -1, -1):
+        m, J = chain.mass[i], chain.inertia_body[i]
+        P_k = P_k + m * chain.dr[i]
+        dP_k = dP_k + m * ddr[i]
+        dL_k = dL_k + ca.cross(chain.r[i], m * ddr[i])
+        g = g + ca.cross(u[i], ca.mtimes(J, u[i])) + ca.mtimes(J, du[i])       # in body i's frame
+        if rotation[i] is not None:
+            g = ca.mtimes(rotation[i], g)
+        else:
+            dL_k, g = dL_k + ca.mtimes(R[i], g), ca.SX.zeros(3)
+    R_n, w_n, p_n, dp_n = R[n], w[n], chain.p[n - 1], chain.dp[n - 1]
+    A = _cross_columns(w_n, R_n)
+    z = ca.vertcat(-ddp[n - 1], ca.cross(dp_n, P_k) + ca.cross(p_n, dP_k) - dL_k)
+    linear = ca.horzcat(dP_k, ca.mtimes(_point_acceleration_map(w_n, dw[n]), R_n), ca.SX(3, 6))
+    angular = ca.horzcat(ca.SX(3, 1), _cross_columns(dP_k, R_n) + _cross_columns(P_k, A),
+                         ca.mtimes(A, _inertia_map(u[n])) + ca.mtimes(R_n, _inertia_map(du[n])))
+    return z, ca.vertcat(linear, angular)
+
+
+def _point_acceleration(w: ca.SX, dw: ca.SX, d: ca.SX) -> ca.SX:
+    """dw x d + w x (w x d): the acceleration of a body's point at d from another of its points, relative to it
+    (w x d is the velocity term `Chain` formed)."""
+    return ca.cross(dw, d) + ca.cross(w, ca.cross(w, d))
+
+
+def _point_acceleration_map(w: ca.SX, dw: ca.SX) -> ca.SX:
+    """[dw x] + [w x]^2 = [dw x] + w w^T - |w|^2 E, the matrix of `_point_acceleration` in d."""
+    ww = [[w[r] * w[c] for c in range(3)] for r in range(3)]
+    return ca.vertcat(ca.horzcat(-(ww[1][1] + ww[2][2]), ww[0][1] - dw[2], ww[0][2] + dw[1]),
+                      ca.horzcat(ww[0][1] + dw[2], -(ww[0][0] + ww[2][2]), ww[1][2] - dw[0]),
+                      ca.horzcat(ww[0][2] - dw[1], ww[1][2] + dw[0], -(ww[0][0] + ww[1][1])))
+
+
+def _cross_columns(v: ca.SX, M: ca.SX) -> ca.SX:
+    """[v x] M, column by column."""
+    return ca.horzcat(*(ca.cross(v, M[:, j]) for j in range(M.shape[1])))
 
 
 def known_mass(spec: ModelSpec) -> float:

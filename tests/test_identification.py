@@ -4,6 +4,9 @@ Starting with P = 0 and a nonzero angular momentum L, a small-step RK4 of the fo
 P and L constant, Phi h* - y = [0; L] constant, z = Psi h* at every step, z = dy/dt by finite
 differences, and least squares over the stacked Psi must give back h*.
 
+The closed-form z and Psi of every model equal the forward-mode AD of y and Phi (tests/reference/regressor_ad.py)
+at random states, entry structure included.
+
 The reduced rows hold for any P: along a motion with P != 0, Psir hr* - yr = L_c = L - r_c x P (r_c from
 H, an independent route), least squares over [Psir, -E] gives back [hr*, L_c], and they do not see r0 or
 v_b. The maps h <-> hr against numpy, and the measurement-error sensitivities against central differences.
@@ -11,16 +14,20 @@ v_b. The maps h <-> hr against numpy, and the measurement-error sensitivities ag
 
 from __future__ import annotations
 
+import casadi as ca
 import numpy as np
 import pytest
 
-from codegen.spec import INERTIA_ENTRIES
-from conftest import random_state, runtime_model
+from codegen.spec import INERTIA_ENTRIES, load_model
+from conftest import TESTS, random_state, runtime_model, symbolic_model
+from spacecl.paths import MODELS_DIR
+from tests.reference.regressor_ad import regressor_by_ad
 
 DT = 1e-3          # s; RK4's momentum drift at this step is below round-off of the sums (~1e-13)
 STEPS = 1000
 MOMENTUM_TOL = 1e-11      # relative to |L0|, or to the largest |m_i dr_i| for P
 REGRESSOR_TOL = 1e-12     # Psi h* = z, relative to |z|
+AD_TOL = 1e-12            # closed-form z, Psi against AD, relative per block (see test_regressor_equals_ad)
 CONSTANT_TOL = 1e-10      # Phi h* - y = [0; L0], relative to |L0|
 DERIVATIVE_TOL = 1e-5     # z against the central difference of y, relative to max |z|
 LSQ_TOL = 1e-9            # relative error of h from least squares
@@ -134,6 +141,36 @@ def test_momentum_regressor_does_not_need_h(motion):
     names = {entry["short"]: [p["name"] for p in entry["inputs"]] for entry in model.manifest["functions"]}
     assert names["momentum_regressor"] == ["qb", "theta", "nu"]
     assert names["regressor"] == ["qb", "theta", "nu", "dnu"]
+
+
+MODEL_FILES = sorted(MODELS_DIR.glob("*.toml")) + sorted((TESTS / "models").glob("*.toml"))
+
+
+@pytest.mark.parametrize("path", MODEL_FILES, ids=[path.stem for path in MODEL_FILES])
+def test_regressor_equals_ad(path):
+    """The closed-form z, Psi (codegen/identification.py) against forward-mode AD of y, Phi at random states: per
+    row block (linear, angular) and column of [z, Psi] (each column has its own unit), relative to the oracle's
+    norm there; a block the oracle has exactly zero must be zero. The structural zeros, which the concurrent step
+    leaves out of its sums, must be the same."""
+    spec = load_model(path)
+    ours, oracle = symbolic_model(spec).function("regressor"), regressor_by_ad(spec)
+    structure = lambda f: ca.sparsify(f(*f.sx_in())[1]).sparsity()
+    assert structure(ours) == structure(oracle)
+    rng = np.random.default_rng(41)
+    worst = 0.0
+    for _ in range(8):
+        qb, theta, nu = random_state(rng, spec.n)
+        theta = rng.uniform(-2.0, 2.0, size=spec.n)
+        dnu = rng.normal(scale=1.0, size=6 + spec.n)
+        ours_zPsi = np.hstack([np.array(out) for out in ours(qb, theta, nu, dnu)])
+        ad_zPsi = np.hstack([np.array(out) for out in oracle(qb, theta, nu, dnu)])
+        for rows in (slice(0, 3), slice(3, 6)):
+            for col in range(ad_zPsi.shape[1]):
+                scale = np.linalg.norm(ad_zPsi[rows, col])
+                error = np.linalg.norm(ours_zPsi[rows, col] - ad_zPsi[rows, col])
+                assert error <= AD_TOL * scale, f"{spec.name} rows {rows} column {col}: {error:.3g} of {scale:.3g}"
+                worst = max(worst, error / scale) if scale else worst
+    assert worst > 0.0       # round-off: the two routes differ, so the comparison is not of one expression
 
 
 def momentum_about_com(model, x):

@@ -44,7 +44,9 @@ def test_concurrent_learning_converges_and_beats_the_gradient_law(runs):
     assert cl["t_converge"] is not None and cl["t_converge"] <= 50.0
     assert grad["t_converge"] is None or grad["t_converge"] >= 2 * cl["t_converge"]
     assert grad["param_error_final_max"] >= 10 * cl["param_error_final_max"]
-    assert cl["lambda_min_theta_min"] == 0.0 and np.nanmin(runs["paper"].series["lambda_min"][100:-1]) > 0.0
+    # the first sample alone: Thetabar of rank 6 in 10, singular to round-off (its computed lambda_min was exactly
+    # 0.0 with the regressor by AD, 1.7e-17 with the closed form), then positive
+    assert abs(cl["lambda_min_theta_min"]) <= 1e-12 and np.nanmin(runs["paper"].series["lambda_min"][100:-1]) > 0.0
 
 
 def test_base_attitude_stays_still(runs):
