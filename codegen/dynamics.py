@@ -117,6 +117,8 @@ class BodyFrames:
         self.n = n
         self.R0 = quaternion_to_rotation(sym.qb[3], sym.qb[4:7])
         self.axis = [None] + [ca.DM(body.axis) for body in spec.bodies[1:]]
+        self.joints = [None] + [(tuple(float(v) for v in body.axis), body.rotation, theta)
+                                for body, theta in zip(spec.bodies[1:], ca.vertsplit(sym.theta))]
         self.rotation = [None] + [in_parent(body.rotation, joint_rotation(body.axis, theta))
                                   for body, theta in zip(spec.bodies[1:], ca.vertsplit(sym.theta))]
         self.offset = [None, ca.DM(spec.bodies[0].b)] + [
@@ -133,6 +135,29 @@ class BodyFrames:
             self.first.append(mass * a)
             self.inertia.append(_symmetric(inertia + mass * _parallel_axis(a)))
 
+    def inertia_to_parent(self, i: int, J: ca.SX) -> ca.SX:
+        """A symmetric J in frame i -> rotation[i] J rotation[i]^T in frame i-1 (upper triangle computed, mirrored).
+
+        About a coordinate axis +-e_a, Rot turns the plane (p, q) = (a+1, a+2) mod 3 by +-theta, and its 2x2 block
+        is rotated as rows then columns, its second diagonal entry from the trace (X_qq = J_pp + J_qq - X_pp); any
+        other axis, or a joint with a fixed rotation, by the matrix product.
+        """
+        axis, fixed, theta = self.joints[i]
+        if fixed is not None or sorted(abs(v) for v in axis) != [0.0, 0.0, 1.0]:
+            return _symmetric(ca.mtimes([self.rotation[i], J, self.rotation[i].T]))
+        a = next(k for k, v in enumerate(axis) if v != 0.0)
+        p, q = (a + 1) % 3, (a + 2) % 3
+        c, s = ca.cos(theta), axis[a] * ca.sin(theta)
+        X = ca.SX(3, 3)
+        row_pp, row_pq = c * J[p, p] - s * J[p, q], c * J[p, q] - s * J[q, q]
+        X[p, p] = c * row_pp - s * row_pq
+        X[p, q] = X[q, p] = s * row_pp + c * row_pq
+        X[q, q] = J[p, p] + J[q, q] - X[p, p]
+        X[p, a] = X[a, p] = c * J[p, a] - s * J[q, a]
+        X[q, a] = X[a, q] = s * J[p, a] + c * J[q, a]
+        X[a, a] = J[a, a]
+        return X
+
     def to_parent(self, i: int, force: ca.SX, moment: ca.SX) -> tuple[ca.SX, ca.SX]:
         """A wrench (force, moment about p_i) in frame i -> the same wrench in frame i-1, moment about its origin."""
         force = ca.mtimes(self.rotation[i], force)
@@ -142,15 +167,17 @@ class BodyFrames:
 def composite_bodies(frames: BodyFrames) -> tuple[list, list, list]:
     """Composite j (bodies j..n) about origin j in frame j, j = 0..n: its mass M_j, first moment c_j and inertia
     Jbar_j, accumulated from the tip: a child's c and Jbar rotated into the parent and shifted by the offset d,
-    c + M d and Jbar + M S(d) + 2 (d.c) E - d c^T - c d^T. Composite 0 is the whole system about the base CoM.
+    g = c + M d and Jbar + M S(d) + 2 (d.c) E - d c^T - c d^T, written Jbar + (d.(c + g)) E - d g^T - c d^T. Composite
+    0 is the whole system about the base CoM.
     """
     mass, first, inertia = list(frames.mass), list(frames.first), list(frames.inertia)
     for j in range(frames.n, 0, -1):
         rot, d = frames.rotation[j], frames.offset[j]
         c = ca.mtimes(rot, first[j])
-        shift = 2 * ca.dot(d, c) * ca.SX.eye(3) - ca.mtimes(d, c.T) - ca.mtimes(c, d.T) + mass[j] * _parallel_axis(d)
-        inertia[j - 1] = _symmetric(inertia[j - 1] + ca.mtimes([rot, inertia[j], rot.T]) + shift)
-        first[j - 1] = first[j - 1] + c + mass[j] * d
+        g = c + mass[j] * d
+        shift = ca.dot(d, c + g) * ca.SX.eye(3) - ca.mtimes(d, g.T) - ca.mtimes(c, d.T)
+        inertia[j - 1] = _symmetric(inertia[j - 1] + frames.inertia_to_parent(j, inertia[j]) + shift)
+        first[j - 1] = first[j - 1] + g
         mass[j - 1] = mass[j - 1] + mass[j]
     return mass, first, inertia
 
@@ -192,12 +219,11 @@ def bias_forces(frames: BodyFrames, sym: Symbols) -> ca.SX:
     """c of Eq. (5): the generalized forces when dnu = 0, by the recursive Newton-Euler algorithm (RNEA).
 
     c does not depend on v_b (a uniform velocity added to every body changes neither H nor the forces), so
-    the pass runs with v_b = 0: base twist (w_0 = R_0^T w_b, 0) at the base CoM and zero acceleration there.
-    Outward, in frame i at p_i: w_i = Rot^T w_{i-1} + k_i dtheta_i, v_i = Rot^T (v_{i-1} + w_{i-1} x d_i), and
-    the bias accelerations alpha_i = Rot^T alpha_{i-1} + w_i x k_i dtheta_i, a_i = Rot^T (a_{i-1} +
-    alpha_{i-1} x d_i) + v_i x k_i dtheta_i (a_i: body derivative of the origin's velocity). Body wrench about
-    p_i, momentum l = m v + w x c, L = J w + c x v: force m a + alpha x c + w x l, moment J alpha + c x a +
-    w x L + v x l. Inward: joint i gets k_i . moment, the parent the wrench carried to its origin; the base's
+    the pass runs with v_b = 0: base angular velocity w_0 = R_0^T w_b and zero acceleration at the base CoM.
+    Outward, in frame i at p_i: w_i = Rot^T w_{i-1} + k_i dtheta_i, alpha_i = Rot^T alpha_{i-1} + (Rot^T w_{i-1}) x
+    k_i dtheta_i, and the acceleration of the origin p_i (fixed in body i-1) a_i = Rot^T (a_{i-1} + alpha_{i-1} x d_i
+    + w_{i-1} x (w_{i-1} x d_i)). Body wrench about p_i: force m a + alpha x c + w x (w x c), moment J alpha +
+    w x J w + c x a. Inward: joint i gets k_i . moment, the parent the wrench carried to its origin; the base's
     sum, rotated by R_0, is the force and the moment about r_0 in the inertial frame.
     """
     force, moment, tau = _newton_euler(frames, sym)
@@ -212,28 +238,23 @@ def _newton_euler(frames: BodyFrames, sym: Symbols, ddtheta: ca.SX | None = None
     """
     n, R0 = frames.n, frames.R0
     dtheta = sym.nu[6:6 + n]
-    w, v = [ca.mtimes(R0.T, sym.nu[3:6])], [ca.SX.zeros(3)]
-    alpha, acc = [ca.SX.zeros(3)], [ca.SX.zeros(3)]
+    w, alpha, acc = [ca.mtimes(R0.T, sym.nu[3:6])], [ca.SX.zeros(3)], [ca.SX.zeros(3)]
     for i in range(1, n + 1):
         rot, d = frames.rotation[i], frames.offset[i]
         joint_rate = frames.axis[i] * dtheta[i - 1]
         w_carried = ca.mtimes(rot.T, w[i - 1])
-        v.append(ca.mtimes(rot.T, v[i - 1] + ca.cross(w[i - 1], d)))
-        w.append(w_carried + joint_rate)
         alpha_i = ca.mtimes(rot.T, alpha[i - 1]) + ca.cross(w_carried, joint_rate)
         if ddtheta is not None:
             alpha_i = alpha_i + frames.axis[i] * ddtheta[i - 1]
+        acc.append(ca.mtimes(rot.T, acc[i - 1] + ca.cross(alpha[i - 1], d) + ca.cross(w[i - 1], ca.cross(w[i - 1], d))))
+        w.append(w_carried + joint_rate)
         alpha.append(alpha_i)
-        acc.append(ca.mtimes(rot.T, acc[i - 1] + ca.cross(alpha[i - 1], d)) + ca.cross(v[i], joint_rate))
     force, moment = ca.SX.zeros(3), ca.SX.zeros(3)
     tau = [None] * n
     for i in range(n, -1, -1):
         m, c, J = frames.mass[i], frames.first[i], frames.inertia[i]
-        linear = m * v[i] + ca.cross(w[i], c)
-        angular = ca.mtimes(J, w[i]) + ca.cross(c, v[i])
-        force = force + m * acc[i] + ca.cross(alpha[i], c) + ca.cross(w[i], linear)
-        moment = moment + ca.mtimes(J, alpha[i]) + ca.cross(c, acc[i]) + ca.cross(w[i], angular) \
-            + ca.cross(v[i], linear)
+        force = force + m * acc[i] + ca.cross(alpha[i], c) + ca.cross(w[i], ca.cross(w[i], c))
+        moment = moment + ca.mtimes(J, alpha[i]) + ca.cross(w[i], ca.mtimes(J, w[i])) + ca.cross(c, acc[i])
         if i > 0:
             tau[i - 1] = ca.dot(frames.axis[i], moment)
             force, moment = frames.to_parent(i, force, moment)
@@ -243,25 +264,29 @@ def _newton_euler(frames: BodyFrames, sym: Symbols, ddtheta: ca.SX | None = None
 def base_acceleration(frames: BodyFrames, sym: Symbols, ddtheta: ca.SX) -> ca.SX:
     """dnu = (dv_b, dw_b, ddtheta) for commanded joint accelerations (Eq. 21-23) in O(n), from the base's rows alone.
 
-    The base rows of [0; tau] = H dnu + c are H_b (dv_b; dw_b) + F = 0 with F = H_bm ddtheta + c_b: F is the base
-    wrench of the Newton-Euler pass of `bias_forces` run with the base acceleration zero and the joint accelerations
-    in (alpha_i = Rot^T alpha_{i-1} + w_i x k_i dtheta_i + k_i ddtheta_i, a_i as there), rotated by R_0: F_v the
-    force, F_w the moment about r_0, inertial frame. H_b is the base block of `mass_matrix` from composite 0 of
-    `composite_bodies` (no joint columns): M = M_0, H_vw = -[R_0 c_0 x], H_ww = R_0 Jbar_0 R_0^T. Then, as Eq.
-    (22a)-(24) with F in place of H_bm ddtheta + c_b:
+    The base rows of [0; tau] = H dnu + c are H_b (dv_b; dw_b) + F = 0 with F = H_bm ddtheta + c_b: F = (R_0 f, R_0 g),
+    (f, g) the base wrench in frame 0 of the Newton-Euler pass of `bias_forces` run with the base acceleration zero and
+    the joint accelerations in (alpha_i = Rot^T alpha_{i-1} + w_i x k_i dtheta_i + k_i ddtheta_i, a_i as there). H_b
+    is the base block of `mass_matrix` from composite 0 of `composite_bodies` (M, c, Jbar about the base CoM, frame 0):
+    M E, H_vw = -[R_0 c x], H_ww = R_0 Jbar R_0^T. The rows are solved in frame 0: R_0 = s Q with Q a rotation and
+    s = eta^2 + eps.eps (1 for a unit quaternion; the plant's RK4 stages are not unit, and there dnu is the same
+    function of q as Eq. (22a)-(24) on the full H and c). With dv_b = R_0 y and dw_b = R_0 z / s the rows read
+    M y - c x z = -f and c x y + Jbar z = -g / s, so that
 
-        Hbo dw_b = -(F_w - H_vw^T F_v / M),   Hbo = H_ww - H_vw^T H_vw / M,
-        dv_b = -(H_vw dw_b + F_v) / M.
+        Hbo_0 z = c x f / M - g / s,   Hbo_0 = Jbar - (|c|^2 E - c c^T) / M,   y = (c x z - f) / M,
+
+    Hbo_0 being Hbo of Eq. (24) in frame 0 (the system's inertia about its CoM): positive definite.
     """
     mass, first, inertia = composite_bodies(frames)
-    Hb = _base_block(frames.R0, mass[0], first[0], inertia[0])
     force, moment, _ = _newton_euler(frames, sym, ddtheta)
-    F_v, F_w = ca.mtimes(frames.R0, force), ca.mtimes(frames.R0, moment)
-    M, H_vw = Hb[0, 0], Hb[0:3, 3:6]
-    Hbo = _symmetric(Hb[3:6, 3:6] - ca.mtimes(H_vw.T, H_vw) / M)
-    dw = ldl_solve(Hbo, -(F_w - ca.mtimes(H_vw.T, F_v) / M))
-    dv = -(ca.mtimes(H_vw, dw) + F_v) / M
-    return ca.vertcat(dv, dw, ddtheta)
+    eta, eps = sym.qb[3], sym.qb[4:7]
+    scale = eta**2 + ca.dot(eps, eps)
+    M, c = mass[0], first[0]
+    u = c / M
+    Hbo = _symmetric(inertia[0] - (ca.dot(c, u) * ca.SX.eye(3) - ca.mtimes(c, u.T)))
+    z = ldl_solve(Hbo, ca.cross(u, force) - moment / scale)
+    y = (ca.cross(c, z) - force) / M
+    return ca.vertcat(ca.mtimes(frames.R0, y), ca.mtimes(frames.R0, z) / scale, ddtheta)
 
 
 def momentum(chain: Chain) -> tuple[ca.SX, ca.SX]:

@@ -13,8 +13,14 @@ def skew(v) -> ca.SX:
 
 
 def quaternion_to_rotation(eta, eps) -> ca.SX:
-    """R_0 = (eta^2 - eps.eps) E + 2 eps eps^T + 2 eta [eps x], scalar-first q = (eta, eps); base -> inertial."""
-    return (eta**2 - ca.dot(eps, eps)) * ca.SX.eye(3) + 2 * ca.mtimes(eps, eps.T) + 2 * eta * skew(eps)
+    """R_0 = (eta^2 - eps.eps) E + 2 eps eps^T + 2 eta [eps x], scalar-first q = (eta, eps); base -> inertial.
+
+    eps eps^T with each product eps_i eps_j once (the same values: a product does not depend on the order)."""
+    outer = ca.SX(3, 3)
+    for i in range(3):
+        for j in range(i, 3):
+            outer[i, j] = outer[j, i] = eps[i] * eps[j]
+    return (eta**2 - ca.dot(eps, eps)) * ca.SX.eye(3) + 2 * outer + 2 * eta * skew(eps)
 
 
 def quaternion_rate(eta, eps, w) -> tuple[ca.SX, ca.SX]:

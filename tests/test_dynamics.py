@@ -7,10 +7,13 @@ CRBA/RNEA), and a plain numpy forward kinematics; all in tests/reference/, shari
 
 from __future__ import annotations
 
+import casadi as ca
 import numpy as np
 import pytest
 
-from conftest import chain_dict, random_state, spec_from_chain, symbolic_model
+from codegen.dynamics import BodyFrames, Symbols
+from codegen.spec import load_model, model_from_dict
+from conftest import ARM3_TOML, PAPER_TOML, TESTS, chain_dict, random_state, spec_from_chain, symbolic_model
 from tests.reference.inertial_dynamics import inertial_dynamics
 from tests.reference.pinocchio_ref import PinocchioChain, numpy_kinetic_energy, numpy_momentum, paper6dof_chain
 from tests.reference.sympy_lagrange import LagrangianChain, small_chain
@@ -149,34 +152,92 @@ def test_attitude_dynamics_consistent_with_H_and_c(any_spec):
         assert_close(H @ dnu + c, np.concatenate([np.zeros(6), tau]), "Eq. (5) with the base response")
 
 
-def test_base_response_solves_the_base_rows_of_H_and_c(any_spec):
-    """base_response's dnu (the O(n) base rows: Newton-Euler with ddtheta, composite 0) against H and c of the
-    generated `dynamics`: the base rows of H dnu + c vanish to round-off, and dnu equals the formula of Eq. (22a)-(24)
-    on the full H and c (base_response's before the O(n) pass, kept here as the oracle)."""
+def flipped_axes(spec):
+    """A spec whose joints turn about negative coordinate axes, aligned (no fixed rotation): the chain of `spec` with
+    joint i about -e_(i mod 3)."""
+    chain = chain_dict(spec)
+    chain["axis"] = np.array([-np.eye(3)[i % 3] for i in range(spec.n)])
+    return spec_from_chain(chain, f"{spec.name}_flipped")
+
+
+@pytest.fixture(scope="module", params=["paper6dof", "arm3", "arm4_sat", "arm7_sat", "arm3_flipped"])
+def every_spec(request):
+    """Every model of the project (codegen/models, tests/models: the URDF-based ones have fixed rotations and general
+    axes) and one with negative coordinate axes."""
+    if request.param == "arm3_flipped":
+        return flipped_axes(load_model(ARM3_TOML))
+    return load_model(PAPER_TOML if request.param == "paper6dof" else TESTS / "models" / f"{request.param}.toml")
+
+
+def dense_base_response(H, c, ddtheta):
+    """dnu of Eq. (22a)-(24) on the full H and c (base_response's formula before the O(n) pass)."""
+    M, H_vw, J_Tw = H[0, 0], H[0:3, 3:6], H[0:3, 6:]
+    dw = np.linalg.solve(H[3:6, 3:6] - H_vw.T @ H_vw / M,
+                         -((H[3:6, 6:] - H_vw.T @ J_Tw / M) @ ddtheta + c[3:6] - H_vw.T @ c[0:3] / M))
+    dv = -(H_vw @ dw + J_Tw @ ddtheta + c[0:3]) / M
+    return np.concatenate([dv, dw, ddtheta])
+
+
+def test_base_response_solves_the_base_rows_of_H_and_c(every_spec):
+    """base_response's dnu, the plant's rate (the O(n) base rows: Newton-Euler with ddtheta, composite 0, solved in
+    the base frame), at random states: against the formula of Eq. (22a)-(24) on the full H and c of the
+    inertial-frame numpy reference (tests/reference/inertial_dynamics.py, no code shared with codegen/), with the base
+    rows of H dnu + c of the generated `dynamics` vanishing to round-off; and at a quaternion off the unit sphere
+    (R_0 = |q|^2 Q, as at the plant's RK4 stages) against the formula on the generated H and c there."""
+    spec, chain = every_spec, chain_dict(every_spec)
     rng = np.random.default_rng(12)
-    n, h = any_spec.n, any_spec.h_true
+    n, h = spec.n, spec.h_true
     for _ in range(STATES):
         qb, theta, nu = random_state(rng, n)
         ddtheta = rng.normal(size=n)
-        H, c = call(any_spec, "dynamics", qb, theta, nu, h)
-        dnu, tau = call(any_spec, "base_response", qb, theta, nu, ddtheta, h)
+        dnu, tau = call(spec, "base_response", qb, theta, nu, ddtheta, h)
         np.testing.assert_array_equal(dnu[6:], ddtheta)
+        H_ref, c_ref = inertial_dynamics(chain, qb, theta, nu)
+        assert_close(dnu, dense_base_response(H_ref, c_ref, ddtheta), "dnu against the full-H formula", rel=1e-13)
+        H, c = call(spec, "dynamics", qb, theta, nu, h)
         scale = (np.abs(H[0:6]) @ np.abs(dnu) + np.abs(c[0:6])).max()
         base = H[0:6] @ dnu + c[0:6]
         assert np.abs(base).max() <= 1e-14 * scale, f"base rows of H dnu + c: {np.abs(base).max() / scale:.3g}"
-        M, H_vw, J_Tw = H[0, 0], H[0:3, 3:6], H[0:3, 6:]
-        dw = np.linalg.solve(H[3:6, 3:6] - H_vw.T @ H_vw / M,
-                             -((H[3:6, 6:] - H_vw.T @ J_Tw / M) @ ddtheta + c[3:6] - H_vw.T @ c[0:3] / M))
-        dv = -(H_vw @ dw + J_Tw @ ddtheta + c[0:3]) / M
-        assert_close(dnu, np.concatenate([dv, dw, ddtheta]), "dnu against the full-H formula", rel=1e-14)
         assert_close(tau, (H @ dnu + c)[6:], "tau", rel=1e-14)
+        qb[3:7] *= 1.1
+        dnu, _ = call(spec, "base_response", qb, theta, nu, ddtheta, h)
+        H, c = call(spec, "dynamics", qb, theta, nu, h)
+        assert_close(dnu, dense_base_response(H, c, ddtheta), "dnu off the unit sphere", rel=1e-13)
 
 
-def test_dynamics_match_inertial_formulation(any_spec):
+def test_inertia_to_parent_is_the_rotation_product():
+    """BodyFrames.inertia_to_parent (a plane rotation about a coordinate axis) against rotation J rotation^T, about
+    every signed coordinate axis and a general one, with and without a fixed rotation."""
+    rng = np.random.default_rng(13)
+    axes = [tuple(sign * e) for e in np.eye(3) for sign in (1.0, -1.0)] + [(0.0, 0.6, 0.8)]
+    fixed = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    fixed *= np.linalg.det(fixed)
+    bodies = [{"name": "base", "mass": 10.0, "b": [0.1, 0.2, 0.3], "inertia": np.eye(3).tolist()}]
+    for i, axis in enumerate(axes + axes):
+        body = {"name": f"body{i + 1}", "mass": 1.0, "a": [0.1, 0.0, 0.0], "b": [0.0, 0.1, 0.0], "axis": list(axis),
+                "inertia": np.eye(3).tolist()}
+        if i >= len(axes):
+            body["rotation"] = fixed.tolist()
+        bodies.append(body)
+    spec = model_from_dict({"name": "axes", "unknown_body": bodies[-1]["name"], "bodies": bodies,
+                            "joint_limits": {"position": 1.0, "rate": 1.0, "acceleration": 1.0}})
+    sym = Symbols.make(spec.n)
+    frames = BodyFrames(spec, sym)
+    J = rng.normal(size=(3, 3))
+    J = J @ J.T
+    theta = rng.uniform(-3.0, 3.0, size=spec.n)
+    for i in range(1, spec.n + 1):
+        rotated = ca.Function("f", [sym.theta], [frames.inertia_to_parent(i, ca.SX(ca.DM(J))), frames.rotation[i]])
+        X, R = (np.array(out) for out in rotated(theta))
+        np.testing.assert_array_equal(X, X.T)
+        assert np.abs(X - R @ J @ R.T).max() <= 1e-15 * np.abs(J).max(), f"joint {i}: axis {spec.bodies[i].axis}"
+
+
+def test_dynamics_match_inertial_formulation(every_spec):
     """H and c against the inertial-frame composite bodies and Newton-Euler (the formulation codegen used
-    before its body-frame CRBA/RNEA), to round-off."""
-    chain = chain_dict(any_spec)
-    for qb, theta, nu, H, c in random_dynamics(any_spec, 7):
+    before its body-frame CRBA/RNEA), to round-off, on every model."""
+    chain = chain_dict(every_spec)
+    for qb, theta, nu, H, c in random_dynamics(every_spec, 7):
         H_ref, c_ref = inertial_dynamics(chain, qb, theta, nu)
         assert_close(H, H_ref, "H", rel=1e-14)
         assert_close(c, c_ref, "c", rel=1e-14)

@@ -255,7 +255,7 @@ int paper6dof_plant_step_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casa
 #define paper6dof_plant_step_SZ_ARG 12
 #define paper6dof_plant_step_SZ_RES 7
 #define paper6dof_plant_step_SZ_IW 0
-#define paper6dof_plant_step_SZ_W 379
+#define paper6dof_plant_step_SZ_W 366
 int paper6dof_plant_step_torque(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
 int paper6dof_plant_step_torque_checkout(void);
 void paper6dof_plant_step_torque_release(int mem);
@@ -273,7 +273,7 @@ int paper6dof_plant_step_torque_work_bytes(casadi_int *sz_arg, casadi_int* sz_re
 #define paper6dof_plant_step_torque_SZ_ARG 12
 #define paper6dof_plant_step_torque_SZ_RES 7
 #define paper6dof_plant_step_torque_SZ_IW 0
-#define paper6dof_plant_step_torque_SZ_W 392
+#define paper6dof_plant_step_torque_SZ_W 360
 int paper6dof_controller_step(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
 int paper6dof_controller_step_checkout(void);
 void paper6dof_controller_step_release(int mem);

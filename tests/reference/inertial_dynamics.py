@@ -16,7 +16,7 @@ k_j . (moment about p_j), the base the force and the moment about r_0.
 
 import numpy as np
 
-from tests.reference.pinocchio_ref import numpy_kinematics, skew
+from tests.reference.pinocchio_ref import fixed_rotations, numpy_kinematics, skew
 
 
 def _point_inertia(d):
@@ -28,10 +28,10 @@ def inertial_dynamics(chain, qb, theta, nu):
     n = len(chain["axis"])
     kin = numpy_kinematics(chain, qb, theta, nu)
     R, r, w = kin["R"], kin["r"], kin["w"]
-    mass = chain["mass"]
+    mass, fixed = chain["mass"], fixed_rotations(chain)
     inertia = [R[i] @ chain["inertia"][i] @ R[i].T for i in range(n + 1)]
     p = [r[i - 1] + R[i - 1] @ chain["b"][i - 1] for i in range(1, n + 1)]
-    k = [R[i - 1] @ chain["axis"][i - 1] for i in range(1, n + 1)]
+    k = [R[i - 1] @ fixed[i - 1] @ chain["axis"][i - 1] for i in range(1, n + 1)]   # R_{i-1} R_fixed,i k_i
     origins = [r[0]] + p
 
     H = np.zeros((6 + n, 6 + n))
