@@ -240,9 +240,8 @@ def _point(name: str, n: int, structure: _Structure) -> ca.Function:
                      for j in range(m)])
     xi2 = ca.norm_2(ca.mtimes(Psi, S_["h"]) - z) * ca.if_else(ca.logic_and(P["xi2_relative"] > 0, has_data), inv_z, 1)
     psi = ca.vec(Psi)[structure.psi]
-    threshold = P["xi1"] * P["xi1"] * ca.dot(psi, psi)
-    change_last = psi - S_["last_psi"][structure.psi]
-    novel = ca.logic_or(S_["has_last"] <= 0, ca.dot(change_last, change_last) > threshold)
+    threshold = P["xi1"] * P["xi1"] * linalg.balanced([x * x for x in ca.vertsplit(psi)])
+    novel = ca.logic_or(S_["has_last"] <= 0, linalg.squared_distance(psi, S_["last_psi"][structure.psi]) > threshold)
     want = ca.logic_and(ca.logic_and(update, has_data), ca.logic_and(P["concurrent"] > 0, novel))
     ruled = ca.logic_and(want, ca.logic_and(S_["size"] >= P["capacity"], P["max_min_eig"] > 0))
     p_now = ca.if_else(xi2 > P["xi2_threshold"], P["p_high"], P["p_low"])
@@ -334,15 +333,15 @@ def _select(name: str, n: int, structure: _Structure, choose) -> ca.Function:
     concurrent = P["concurrent"] > 0
     filled = [S_["size"] > k for k in range(cap)]
     psi = ca.vec(structure.psi_matrix(Psi_in))[structure.psi]
-    change2 = [ca.dot(psis[k] - psi, psis[k] - psi) for k in range(cap)]
+    change2 = [linalg.squared_distance(psis[k], psi) for k in range(cap)]
     eligible = [ca.logic_and(concurrent, ca.logic_and(filled[k], change2[k] > threshold)) for k in range(cap)]
     key = [ca.if_else(P["select_recent"] > 0, orders[k], change2[k]) for k in range(cap)]
     # The keys of eligible points are >= 0 (a distance, or the order of a filled slot), so an ineligible point, at
     # -1, never comes before one.
     rank = [ca.if_else(eligible[k], key[k], -1) for k in range(cap)]
     selected = choose(rank, eligible, p_now)
-    used = sum(selected, ca.SX(0))
-    one = sum((k * selected[k] for k in range(1, cap)), ca.SX(0))
+    used = linalg.balanced(selected)
+    one = linalg.balanced([k * selected[k] for k in range(1, cap)])
     return ca.Function(name, [state, p, Psi_in, threshold, p_now],
                        [ca.densify(out) for out in (ca.vertcat(*selected), used, used <= 1, one)],
                        ["state", "p", "Psi", "threshold", "p_now"], ["selected", "used", "few", "one"], {"cse": True})
@@ -363,9 +362,7 @@ def _ranked(rank: list, eligible: list, p_now: ca.SX) -> list:
 def _first_of_largest(rank: list, eligible: list, p_now: ca.SX) -> list:
     """For p_now <= 1, what `_ranked` selects: the eligible point with none ahead of it, the lowest slot of the
     largest rank (fmax returns one of its arguments, so `== best` finds the largest exactly), if p_now > 0."""
-    best = rank[0]
-    for value in rank[1:]:
-        best = ca.fmax(best, value)
+    best = linalg.balanced(rank, ca.fmax)
     wanted, earlier = ca.logic_and(p_now > 0, best >= 0), ca.SX(0)
     selected = []
     for k, value in enumerate(rank):

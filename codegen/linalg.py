@@ -116,6 +116,24 @@ def packed_gram(W: ca.SX) -> ca.SX:
     return ca.vertcat(*[ca.dot(W[:, i], W[:, j]) for j in range(m) for i in range(j + 1)])
 
 
+def balanced(terms: list, op=lambda a, b: a + b) -> ca.SX:
+    """op over `terms` in pairs (a balanced tree; a sum by default, 0 for none): the same number of operations as a
+    running reduction, but log2(n) of them in a row instead of n, so that the CPU overlaps independent ones (a
+    running sum of 39 squares is a chain of 39 dependent additions, 3-4 cycles each). For an associative op on
+    exact values (a max, a count) the result is the running one's; a floating sum differs at round-off."""
+    terms = list(terms)
+    if not terms:
+        return ca.SX(0)
+    while len(terms) > 1:
+        terms = [op(terms[i], terms[i + 1]) for i in range(0, len(terms) - 1, 2)] + terms[len(terms) - len(terms) % 2:]
+    return terms[0]
+
+
+def squared_distance(a: ca.SX, b: ca.SX) -> ca.SX:
+    """||a - b||^2 of two vectors, its squares summed by `balanced`."""
+    return balanced([(a[i] - b[i]) ** 2 for i in range(a.numel())])
+
+
 def masked(v: ca.SX, keep: list[int]) -> ca.SX:
     """v with the entries not in `keep` replaced by constant zeros: structural zeros of the data (an input's
     entries that its producer never makes nonzero), never read, and CasADi drops every operation they touch."""

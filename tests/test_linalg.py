@@ -1,8 +1,11 @@
-"""codegen/linalg.py's cyclic Jacobi eigensolver: SWEEPS_3X3 sweeps reach round-off on every kind of 3x3 symmetric
-matrix the steps meet (positive definite, indefinite, graded over ten decades, with a double eigenvalue, and
-Gram matrices A A^T as the controller's damping takes), against LAPACK; one sweep fewer does not."""
+"""codegen/linalg.py: the cyclic Jacobi eigensolver's SWEEPS_3X3 sweeps reach round-off on every kind of 3x3
+symmetric matrix the steps meet (positive definite, indefinite, graded over ten decades, with a double eigenvalue,
+and Gram matrices A A^T as the controller's damping takes), against LAPACK, and one sweep fewer does not; the
+balanced reductions are the running ones to round-off (exactly for exact values)."""
 
 from __future__ import annotations
+
+import math
 
 import casadi as ca
 import numpy as np
@@ -72,3 +75,23 @@ def test_more_sweeps_change_no_eigenvalue(extra):
     more, _ = _solve(linalg.SWEEPS_3X3 + extra, matrices)
     scale = np.abs(values).max(axis=1)
     assert np.all(np.abs(np.sort(values)[:, 0] - np.sort(more)[:, 0]) <= EPS * scale)
+
+
+def test_a_balanced_reduction_is_the_running_one_to_round_off_and_exact_on_exact_values():
+    """linalg.balanced: n - 1 operations for n terms; a sum within round-off of the exact one (math.fsum), a count
+    and a max exactly the running ones; linalg.squared_distance is ||a - b||^2 to round-off."""
+    rng = np.random.default_rng(3)
+    for n in (1, 2, 3, 7, 20, 39, 64):
+        x = ca.SX.sym("x", n)
+        total = ca.Function("total", [x], [linalg.balanced(ca.vertsplit(x))])
+        largest = ca.Function("largest", [x], [linalg.balanced(ca.vertsplit(x), ca.fmax)])
+        assert sum(total.instruction_id(i) == ca.OP_ADD for i in range(total.n_instructions())) == n - 1
+        values = rng.normal(size=n) * 10.0 ** rng.uniform(-3, 3, n)
+        assert abs(float(total(values)) - math.fsum(values)) <= 4 * n * EPS * np.abs(values).sum()
+        flags = rng.integers(0, 2, n).astype(float)
+        assert float(total(flags)) == flags.sum() and float(largest(values)) == values.max()
+        a, b = ca.SX.sym("a", n), ca.SX.sym("b", n)
+        distance = ca.Function("distance", [a, b], [linalg.squared_distance(a, b)])
+        u, v = rng.normal(size=n), rng.normal(size=n)
+        assert abs(float(distance(u, v)) - math.fsum((u - v) ** 2)) <= 4 * n * EPS * ((u - v) ** 2).sum()
+    assert float(ca.Function("none", [], [linalg.balanced([])])()["o0"]) == 0.0
