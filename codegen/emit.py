@@ -202,6 +202,10 @@ def _direct_slot_writes(text: str, expected: int) -> str:
 
     def contiguous(match: re.Match) -> str:
         pointer, constant, index, size, slot, indices, work, offset, source, field, value = match.groups()
+        rest = text[match.end():text.index("\n}\n", match.end())]
+        if re.search(rf"\b{indices}\b", rest):        # the index vector is no longer filled
+            raise RuntimeError(f"CasADi {ca.__version__} output reads {indices} after a stack slot write; update "
+                               "codegen/emit.py")
         entries = re.search(rf"static const casadi_real {constant}\[{size}\] = \s*\{{([^}}]*)\}};", text)
         if entries is None or [float(x) for x in entries.group(1).split(",")] != list(range(int(size))):
             raise RuntimeError(f"CasADi {ca.__version__} output: a stack slot write's indices are not 0..{size}-1; "

@@ -357,3 +357,45 @@ def test_sine_and_cosine_of_one_variable_share_one_call():
     assert "  spacecl_sincos(a0, &sc0, &a1);\n  a2=a1;\n  a0=sc0;\n" in fused
     assert "  a3=spacecl_sin(a2);\n  a2=(a2+a1);\n  a1=spacecl_cos(a2);\n" in fused
     assert "  a3=spacecl_sin(a3);\n  a0=spacecl_cos(a3);\n" in fused
+
+
+_SLOT_WRITES = """
+static const casadi_real casadi_c0[2] = 
+  {0., 1.};
+
+static int casadi_f0(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  casadi_int i;
+  casadi_real *rr, w01, w02, *w03=w+0, *w04=w+2, *w05=w+6, *w06=w+8;
+  const casadi_real *cr, *cs, *wr00, *wr03, *wr07, *wr08;
+  wr00 = arg[0] ? arg[0] : casadi_zeros;
+  w02 = arg[1] ? arg[1][0] : 0;
+  wr07 = wr00+2;
+  wr03 = casadi_c0;
+  w01 = 2.;
+  w01 *= w02;
+  for (i=0, rr=w03, cr=wr03; i<2; ++i) (*rr++)  = ((*cr++)+w01);
+  casadi_copy(wr07, 4, w04);
+  for (cs=w05, cr=w03; cs!=w05+2; ++cs) { i=(int) *cr++; if (i>=0 && i<4) w04[i] = *cs; }
+  if (res[0]) casadi_copy(w04, 4, res[0]+2);
+  wr08 = wr00+6;
+  w01 = 1.;
+  casadi_copy(wr08, 2, w06);
+  for (cs=(&w01), cr=(&w02); cs!=(&w01)+1; ++cs) { i=(int) *cr++; if (i>=0 && i<2) w06[i] = *cs; }
+  if (res[0]) casadi_copy(w06, 2, res[0]+6);
+  return 0;
+}
+"""
+
+
+def test_a_slot_write_becomes_one_copy_at_the_slot_offset_and_odd_output_is_refused():
+    """codegen/emit.py `_direct_slot_writes` on a function in CasADi's form (a 2-entry slot of a 4-entry field at
+    offset 2, then a 1-entry order field): the field's write becomes one copy of the slot at 2 + 2 slot, for a slot
+    in the field only; the 1-entry write stays a scatter. Refused: index constants other than 0..size-1, and C that
+    reads the index vector it no longer fills."""
+    out = emit._direct_slot_writes(_SLOT_WRITES, 2)
+    assert "    i=(casadi_int)w01;\n    if (i>=0 && i<=2) casadi_copy(w05, 2, res[0]+2+i);\n" in out
+    assert "if (i>=0 && i<2) res[0][6+i] = *cs; }" in out and "w04[i]" not in out
+    with pytest.raises(RuntimeError, match="indices are not 0..2-1"):
+        emit._direct_slot_writes(_SLOT_WRITES.replace("{0., 1.}", "{1., 0.}"), 2)
+    with pytest.raises(RuntimeError, match="reads w03 after a stack slot write"):
+        emit._direct_slot_writes(_SLOT_WRITES.replace("  return 0;", "  w01 = w03[1];\n  return 0;"), 2)

@@ -160,10 +160,11 @@ def flipped_axes(spec):
     return spec_from_chain(chain, f"{spec.name}_flipped")
 
 
-@pytest.fixture(scope="module", params=["paper6dof", "arm3", "arm4_sat", "arm7_sat", "arm3_flipped"])
+@pytest.fixture(scope="module", params=["paper6dof", "arm3", "arm4_sat", "arm7_sat", "arm3_flipped", "arm1", "arm4_mixed"])
 def every_spec(request):
     """Every model of the project (codegen/models, tests/models: the URDF-based ones have fixed rotations and general
-    axes) and one with negative coordinate axes."""
+    axes; arm1 has one joint; arm4_mixed aligned joints about negative axes between rotated ones) and one with
+    negative coordinate axes."""
     if request.param == "arm3_flipped":
         return flipped_axes(load_model(ARM3_TOML))
     return load_model(PAPER_TOML if request.param == "paper6dof" else TESTS / "models" / f"{request.param}.toml")
