@@ -95,18 +95,15 @@ def concurrent_step(name: str, regressor: ca.Function, n: int) -> ca.Function:
     at = CONCURRENT_DIAGNOSTICS.slices(dims)["projected"].start
     diag = ca.vertcat(diag[:at], projected, diag[at + 1:])
     recorded = dict(zip(RECORDED, (point[1], point[2], ca.vec(Psi), S_["count"] + 1)))
-    pieces, offset = [], 0      # the core's fields in runs: one copy into the output for each run, not each field
+    pieces, run, offset = [], 0, 0    # the core's fields in runs: one copy into the output a run, not a field
     for fld in CONCURRENT_STATE.fields:
         if fld.name in recorded:
+            pieces += [rest[run:offset]] if offset > run else []
             pieces.append(_write(S_[fld.name], slot, recorded[fld.name]))
+            run = offset
         else:
-            size = fld.length(dims)
-            if pieces and isinstance(pieces[-1], tuple):
-                pieces[-1] = (pieces[-1][0], offset + size)
-            else:
-                pieces.append((offset, offset + size))
-            offset += size
-    pieces = [rest[piece[0]:piece[1]] if isinstance(piece, tuple) else piece for piece in pieces]
+            offset += fld.length(dims)
+    pieces += [rest[run:offset]] if offset > run else []
     return ca.Function(name, [state, t, qb, theta, nu, dnu, usable, p],
                        [ca.vertcat(*pieces), h, h_control, diag, z, Psi], list(INPUTS), list(OUTPUTS))
 

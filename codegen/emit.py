@@ -63,21 +63,19 @@ _CLOSING = '#ifdef __cplusplus\n} /* extern "C" */\n#endif\n'
 # state field at a parametric index): CasADi copies the field into a work vector, writes the slot there and copies
 # the work vector into the output. They write into the output itself: one copy of the 2,520-entry stack a step
 # instead of two (0.6 of 6.6 us measured). Only where the work vector is not read again in its function (checked);
-# the work vector is then cast to void (-Wunused-variable).
-_SLOT_WRITE = re.compile(r"  casadi_copy\((wr\d+), (\d+), (w\d+)\);\n"
-                         r"  (for \([^\n]*\{ i=\(int\) \*cr\+\+; if \(i>=0 && i<\2\) )\3\[i\] = \*cs; \}\n"
-                         r"  if \(res\[0\]\) casadi_copy\(\3, \2, res\[0\]\+(\d+)\);\n")
-# Then each slot write of a field of more than one entry a slot (all but the order) is one copy at the slot's
-# offset: CasADi writes entry by entry, each index the slot's offset plus an entry of a constant 0..size-1 (a
-# vector it fills first), each checked against the field's bounds (30 M of the 940 M instructions of the paper run's
-# C loop). The same entries for the integer slot the step computes: all of them when its first and last are in
-# the field, none else (slot -1: nothing recorded).
-_CONTIGUOUS_WRITE = re.compile(r"  (wr\d+) = (casadi_c\d+);\n  (w\d+) = (\d+)\.;\n  \3 \*= (w\d+);\n"
-                               r"  for \(i=0, rr=(w\d+), cr=\1; i<\4; \+\+i\) \(\*rr\+\+\)  = \(\(\*cr\+\+\)\+\3\);\n"
-                               r"  \(void\)(w\d+);\n  if \(res\[0\]\) \{\n"
-                               r"    if \(res\[0\]\+(\d+) != (wr\d+)\) casadi_copy\(\9, (\d+), res\[0\]\+\8\);\n"
-                               r"    for \(cs=(w\d+), cr=\6; cs!=\11\+\4; \+\+cs\) \{ i=\(int\) \*cr\+\+; if \(i>=0 && i<\10\) "
-                               r"res\[0\]\[\8\+i\] = \*cs; \}\n  \}\n")
+# the work vector is then cast to void (-Wunused-variable). A field of more than one entry a slot (all but the
+# order) has a prefix: the slot's indices, its offset plus a constant 0..size-1, filled into a vector that the
+# scatter reads entry by entry, each checked against the field's bounds (30 M of the 940 M instructions of the
+# paper run's C loop); its write is then one copy at the slot's offset instead: the same entries for the integer
+# slot the step computes, all of them when its first and last are in the field, none else (slot -1: nothing).
+_SLOT_WRITE = re.compile(r"(?P<prefix>  (?P<pointer>wr\d+) = (?P<constant>casadi_c\d+);\n"
+                         r"  (?P<index>w\d+) = (?P<size>\d+)\.;\n  (?P=index) \*= (?P<slot>w\d+);\n"
+                         r"  for \(i=0, rr=(?P<indices>w\d+), cr=(?P=pointer); i<(?P=size); \+\+i\) "
+                         r"\(\*rr\+\+\)  = \(\(\*cr\+\+\)\+(?P=index)\);\n)?"
+                         r"  casadi_copy\((?P<source>wr\d+), (?P<field>\d+), (?P<work>w\d+)\);\n"
+                         r"  (?P<scatter>for \(cs=(?P<value>\S+?), cr=(?P<cursor>\S+?); [^\n]*\{ i=\(int\) \*cr\+\+; "
+                         r"if \(i>=0 && i<(?P=field)\) )(?P=work)\[i\] = \*cs; \}\n"
+                         r"  if \(res\[0\]\) casadi_copy\((?P=work), (?P=field), res\[0\]\+(?P<offset>\d+)\);\n")
 # The single-precision variant: every libm call to its f form, every floating literal to a float literal.
 _LIBM_CALL = re.compile(r"\b(sin|cos|tan|asin|acos|atan|atan2|sinh|cosh|tanh|exp|log|log10|pow|sqrt|fabs|fmin|fmax|"
                         r"floor|ceil|fmod|erf|copysign)\(")
@@ -186,36 +184,41 @@ def _casadi_sources(model: symbolic.SymbolicModel) -> tuple[str, str]:
 
 
 def _direct_slot_writes(text: str, expected: int) -> str:
-    """The stack's slot writes into the output directly (see _SLOT_WRITE); `expected` of them. The copy of a
-    stack field is skipped when the output is the input (a call in place), and the function is checked to stay
-    right in place (`_check_in_place`)."""
-    def direct(match: re.Match) -> str:
-        source, size, work, scatter, offset = match.groups()
-        rest = text[match.end():text.index("\n}\n", match.end())]
-        if re.search(rf"\b{work}\b", rest):
-            raise RuntimeError(f"CasADi {ca.__version__} output reads {work} after a stack slot write; update "
-                               "codegen/emit.py")
-        return (f"  (void){work};\n  if (res[0]) {{\n"
-                f"    if (res[0]+{offset} != {source}) casadi_copy({source}, {size}, res[0]+{offset});\n"
-                f"    {scatter}res[0][{offset}+i] = *cs; }}\n  }}\n")
-    text = _substitute(_SLOT_WRITE, direct, text, expected)
+    """The stack's slot writes into the output directly (see _SLOT_WRITE); `expected` of them, all but one (the
+    order's) with the prefix of a slot's indices, written as one copy. The copy of a stack field is skipped when the
+    output is the input (a call in place), and the function is checked to stay right in place (`_check_in_place`)."""
+    copies = []
 
-    def contiguous(match: re.Match) -> str:
-        pointer, constant, index, size, slot, indices, work, offset, source, field, value = match.groups()
+    def direct(match: re.Match) -> str:
+        m = match.groupdict()
         rest = text[match.end():text.index("\n}\n", match.end())]
-        if re.search(rf"\b{indices}\b", rest):        # the index vector is no longer filled
-            raise RuntimeError(f"CasADi {ca.__version__} output reads {indices} after a stack slot write; update "
-                               "codegen/emit.py")
-        entries = re.search(rf"static const casadi_real {constant}\[{size}\] = \s*\{{([^}}]*)\}};", text)
-        if entries is None or [float(x) for x in entries.group(1).split(",")] != list(range(int(size))):
+        unfilled = [m["work"]] + ([m["indices"]] if m["prefix"] else [])   # vectors no longer written
+        for vector in unfilled:
+            if re.search(rf"\b{vector}\b", rest):
+                raise RuntimeError(f"CasADi {ca.__version__} output reads {vector} after a stack slot write; "
+                                   "update codegen/emit.py")
+        offset, source, field = m["offset"], m["source"], m["field"]
+        skipped = f"    if (res[0]+{offset} != {source}) casadi_copy({source}, {field}, res[0]+{offset});\n"
+        if not m["prefix"]:
+            return (f"  (void){m['work']};\n  if (res[0]) {{\n{skipped}"
+                    f"    {m['scatter']}res[0][{m['offset']}+i] = *cs; }}\n  }}\n")
+        size = m["size"]
+        entries = re.search(rf"static const casadi_real {m['constant']}\[{size}\] = \s*\{{([^}}]*)\}};", text)
+        if (m["cursor"] != m["indices"] or entries is None
+                or [float(x) for x in entries.group(1).split(",")] != list(range(int(size)))):
             raise RuntimeError(f"CasADi {ca.__version__} output: a stack slot write's indices are not 0..{size}-1; "
                                "update codegen/emit.py")
-        return (f"  {pointer} = {constant};\n  (void){pointer};\n"
-                f"  {index} = {size}.;\n  {index} *= {slot};\n  (void){indices}; (void){work};\n  if (res[0]) {{\n"
-                f"    if (res[0]+{offset} != {source}) casadi_copy({source}, {field}, res[0]+{offset});\n"
-                f"    i=(casadi_int){index};\n"
-                f"    if (i>=0 && i<={int(field) - int(size)}) casadi_copy({value}, {size}, res[0]+{offset}+i);\n  }}\n")
-    text = _substitute(_CONTIGUOUS_WRITE, contiguous, text, expected - 1)   # all but the order's
+        copies.append(m["offset"])
+        return (f"  {m['pointer']} = {m['constant']};\n  (void){m['pointer']};\n"
+                f"  {m['index']} = {size}.;\n  {m['index']} *= {m['slot']};\n"
+                f"  (void){m['indices']}; (void){m['work']};\n  if (res[0]) {{\n{skipped}"
+                f"    i=(casadi_int){m['index']};\n"
+                f"    if (i>=0 && i<={int(m['field']) - int(size)}) casadi_copy({m['value']}, {size}, "
+                f"res[0]+{m['offset']}+i);\n  }}\n")
+    text = _substitute(_SLOT_WRITE, direct, text, expected)
+    if len(copies) != expected - 1:
+        raise RuntimeError(f"CasADi {ca.__version__} output: {len(copies)} stack slot writes with their slot's "
+                           f"indices, expected {expected - 1}; update codegen/emit.py")
     start = text.rindex("\nstatic int casadi_f", 0, text.index("    if (res[0]+"))
     _check_in_place(text[start:text.index("\n}\n", start)])
     return text
