@@ -2,16 +2,18 @@
 process (a slow phase of this shared machine hits them alike) and compared by paired ratios (each round's
 ratio, then the median over the rounds).
 
-Cases (every one `--duration` simulated seconds, default 200, dt = 0.01 s):
+Cases (every one `--duration` simulated seconds, default 200, dt = 0.01 s), each by the default engine (which runs
+these scenarios by the C loop in its own process), stepwise (`--stepwise`: the Python loop, one generated call per
+step and part) or `--engine c` (the C loop as an executable):
 - paper_80pct: scenarios/paper_80pct.toml (noise-free, derivative form, the generated concurrent step), pinv;
 - paper_80pct, qp: the same with prioritization = "qp";
 - default: Scenario() (nominal sensors, reduced form, the generated information-law step), pinv;
-- noise_free: scenarios/noise_free.toml (the default without noise), the Python engine and `--engine c`;
-- paper_80pct, --engine c: the paper run in the C loop (its loop column: the executable alone, writing its rows to
-  a file, the time the summary's wall_time_s reports).
+- noise_free: scenarios/noise_free.toml (the default without noise);
+- the C engine's loop column: the executable alone, writing its rows to a file (the summary's wall_time_s).
 
-Per step through the runtime: the means of the logs' plant_us, estimator_us (screen + commit) and controller_us
-(the QP included), and the rest of the loop (sensors, screening, logging); the bare C calls: `call_unchecked`
+Per step: the means of the logs' plant_us, estimator_us and controller_us (the QP included; in process the C
+loop's own clock around each call, stepwise Python's around each part: the screen and commit for the estimator),
+and the rest of the loop (sensors, screening, logging, reading the rows back); the bare C calls: `call_unchecked`
 in a tight loop on the inputs the last step of a run left in the buffers.
 
     python benchmarks/bench_simulation.py [--rounds 5] [--duration 200] [--calls 2000]
@@ -38,16 +40,22 @@ from runtime.simulation import simulate  # noqa: E402
 
 PAPER = load_scenario(ROOT / "scenarios" / "paper_80pct.toml")
 NOISE_FREE = load_scenario(ROOT / "scenarios" / "noise_free.toml")
-CASES = {      # name: (scenario, changes, engine)
+QP = {"controller": {"prioritization": "qp"}}
+CASES = {      # name: (scenario, changes, engine); "stepwise": the default engine with stepwise=True
     "paper_80pct": (PAPER, {}, "python"),
-    "paper_80pct, qp": (PAPER, {"controller": {"prioritization": "qp"}}, "python"),
+    "paper_80pct, stepwise": (PAPER, {}, "stepwise"),
+    "paper_80pct, qp": (PAPER, QP, "python"),
+    "paper_80pct, qp, stepwise": (PAPER, QP, "stepwise"),
     "default": (Scenario(), {}, "python"),
+    "default, stepwise": (Scenario(), {}, "stepwise"),
     "noise_free": (NOISE_FREE, {}, "python"),
     "noise_free, --engine c": (NOISE_FREE, {}, "c"),
     "paper_80pct, --engine c": (PAPER, {}, "c"),
 }
-PAIRED = {"paper_80pct, qp": "paper_80pct", "default": "paper_80pct", "noise_free": "paper_80pct",     # case: the
-          "noise_free, --engine c": "noise_free", "paper_80pct, --engine c": "paper_80pct"}  # case it divides by
+PAIRED = {"paper_80pct, stepwise": "paper_80pct", "paper_80pct, qp": "paper_80pct",     # case: the case it divides by
+          "paper_80pct, qp, stepwise": "paper_80pct, stepwise", "default": "paper_80pct",
+          "default, stepwise": "default", "noise_free": "paper_80pct", "noise_free, --engine c": "noise_free",
+          "paper_80pct, --engine c": "paper_80pct"}
 PARTS = ("plant", "estimator", "controller")
 BARE = ("plant_step", "controller_step", "estimator_step", "concurrent_step", "qp_step")
 LOOPS = {"paper_80pct": ("concurrent_step", "controller_step", "plant_step"),    # one step's C calls, in its order
@@ -66,12 +74,15 @@ def run(model: Model, scenario: Scenario, engine: str) -> tuple[float, float, di
     """(wall time of the whole call, of the loop, the summary); the loop: the summary's wall_time_s (the C engines:
     the executable alone, not building it or reading its rows)."""
     start = time.perf_counter()
-    result = simulate(model, scenario) if engine == "python" else simulate_engine(model, scenario, engine)
+    if engine in ("python", "stepwise"):
+        result = simulate(model, scenario, stepwise=engine == "stepwise")
+    else:
+        result = simulate_engine(model, scenario, engine)
     return time.perf_counter() - start, result.summary["wall_time_s"], result.summary
 
 
 def recorded_workspaces(model: Model, scenario: Scenario) -> list:
-    """The workspaces a short run of `scenario` made, their buffers as its last step left them."""
+    """The workspaces a short stepwise run of `scenario` made, their buffers as its last step left them."""
     made = []
     original = model_module.Model.workspace
 
@@ -81,7 +92,7 @@ def recorded_workspaces(model: Model, scenario: Scenario) -> list:
 
     model_module.Model.workspace = recording
     try:
-        simulate(model, scenario)
+        simulate(model, scenario, stepwise=True)
     finally:
         model_module.Model.workspace = original
     return made
@@ -140,7 +151,7 @@ def main() -> None:
             wall, loop, s = run(model, scenario, engine)
             walls[name].append(wall)
             loops[name].append(loop)
-            if engine == "python":
+            if engine in ("python", "stepwise"):
                 parts[name].append([s["time_share"][p]["total_s"] / steps * 1e6 for p in PARTS])
         for name, fn in bare.items():
             c_calls[name].append(bare_us((fn,), args.calls))
@@ -170,11 +181,12 @@ def main() -> None:
         print(f"| {name} | {np.median(wall):.2f} | {wall.min():.2f} | {np.median(loops[name]):.2f} | {paired} | "
               f"{cost} |")
     print("\nrun: the whole simulate() call (the C engine: packing the scenario, building and running embedded/loop.c, "
-          "reading its rows back); loop: the summary's wall_time_s (the C engine: its executable alone, writing its "
-          "rows to a file). "
-          "Per step: means of the logs' channels (median over the rounds); estimator = the screen (the information "
-          "law's step runs there) and the commit; controller includes the QP (the generated solver, qp_solver = 'generated'); rest = loop / steps minus "
-          "the three: sensors, screening, logging, the loop itself.\n")
+          "reading its rows back); loop: the summary's wall_time_s (in process: the C loop's calls and reading their "
+          "rows back; the C engine: its executable alone, writing its rows to a file). "
+          "Per step: means of the logs' channels (median over the rounds): in process the C loop's clock around each "
+          "generated call, stepwise Python's around each part (estimator = the screen, where the information law's "
+          "step runs, and the commit); controller includes the QP (the generated solver, qp_solver = 'generated'); "
+          "rest = loop / steps minus the three: sensors, screening, logging, the loop itself.\n")
     print("| C function | bare call (us), median | min |")
     print("|---|---|---|")
     for name, times in c_calls.items():

@@ -1,5 +1,5 @@
 /* The closed loop in C alone: plant step + estimator step + controller step of generated/<model>/, for a
- * scenario that Python has written into loop_data.h / loop_data.c (`runtime/engine.py`). The controller step is
+ * scenario that Python has written into loop_data.h / loop_data.c (`runtime/engine.py`), or set in them. The controller step is
  * LOOP_CONTROLLER of loop_data.h: controller_step (pseudoinverse) or controller_qp_step (bounded QP); both take
  * the same inputs and give the same outputs but for the size of their diagnostics (LOOP_CTL_DIAG).
  *
@@ -14,8 +14,13 @@
  * that command; the concurrent step updates with the sample and the plant's accelerations over the step (the
  * information law's update is committed then too). No sensor faults, so no other screening (runtime/engine.py
  * refuses them). Each row written is (k, truth qb theta nu, the sample qb theta nu, h, L, h_control, then
- * ddtheta, dnu, controller and estimator diagnostics of step k; the final row has NaN there), through
- * loop_output() (loop_host.c: binary on stdout; loop_target.c: semihosting hex).
+ * ddtheta, dnu, controller and estimator diagnostics of step k, with LOOP_CLOCKS the seconds its controller,
+ * estimator and plant steps took, and with LOOP_USED_ROWS the identification rows (A, then b) the estimator used,
+ * NaN when it used none; the final row has NaN there), through loop_output()
+ * (loop_host.c: binary on stdout; loop_target.c: semihosting hex; loop_library.c: the caller's buffer).
+ *
+ * loop_begin() sets the initial state and loop_rows(count) runs the next rows, so a caller can run a scenario a
+ * piece at a time (loop_library.c); main() runs them all.
  *
  * An estimator update that fails (its normal matrix not positive definite: single precision) drops the sample
  * and keeps the estimate; its diagnostics row says so and the loop goes on.
@@ -38,6 +43,14 @@
 #define S_QB (sample)
 #define S_THETA (sample + 7)
 #define S_NU (sample + 7 + LOOP_N)
+
+#if LOOP_CLOCKS
+double loop_clock(void);        /* seconds, monotonic (loop_library.c) */
+static casadi_real clocks[3];   /* the step's controller, estimator and plant step, in seconds */
+#define TIMED(part, call) do { double start_ = loop_clock(); call; clocks[part] = (casadi_real)(loop_clock() - start_); } while (0)
+#else
+#define TIMED(part, call) call
+#endif
 
 void loop_output(const casadi_real *row, int count);
 void loop_finish(int status);
@@ -111,12 +124,12 @@ static void controller(casadi_real t, casadi_real usable) {
   copy(ctl_state, ctl_next, LOOP_CTL_STATE);
 }
 
-/* The sensors' sample of the true state (qb, theta, nu) into `sample`. */
-static void measure(void) {
+/* The sensors' sample of the true state (qb, theta, nu) into `sample`; 0 when the sensor errors ran out. */
+static int measure(void) {
 #if LOOP_NOISE
   const casadi_real *arg[FN(sensor_sample_SZ_ARG)];
   casadi_real *res[FN(sensor_sample_SZ_RES)];
-  if (loop_input(errors, LOOP_SENSOR_ERRORS) != LOOP_SENSOR_ERRORS) loop_finish(3);   /* the errors ran out */
+  if (loop_input(errors, LOOP_SENSOR_ERRORS) != LOOP_SENSOR_ERRORS) return 0;
   arg[0] = qb; arg[1] = theta; arg[2] = nu; arg[3] = errors; arg[4] = encoder; arg[5] = loop_sensor_p;
   res[0] = sample; res[1] = encoder_next;
   FN(sensor_sample)(arg, res, iw, w, 0);
@@ -124,6 +137,7 @@ static void measure(void) {
 #else
   copy(S_QB, qb, 7); copy(S_THETA, theta, LOOP_N); copy(S_NU, nu, 6 + LOOP_N);
 #endif
+  return 1;
 }
 
 static void plant(void) {
@@ -145,8 +159,10 @@ static void commit_estimator(void) {
   copy(h, h_next, 10); copy(h_control, h_control_next, 10); copy(L, L_next, 3);
 }
 
-int main(void) {
-  long k;
+static long k;     /* the next row */
+
+/* The state before row 0: the scenario's initial state, the estimator's outputs of its initial state. */
+void loop_begin(void) {
   int at;
   copy(qb, loop_qb0, 7); copy(theta, loop_theta0, LOOP_N); copy(nu, loop_nu0, 6 + LOOP_N);
   copy(est_state, loop_est_state0, LOOP_EST_STATE); copy(ctl_state, loop_ctl_state0, LOOP_CTL_STATE);
@@ -156,33 +172,55 @@ int main(void) {
   for (at = 0; at < 3; ++at) L_next[at] = (casadi_real)NAN;   /* the derivative form has no L */
   estimator(0.0, 0.0);                     /* no sample: the outputs of the initial state */
   commit_estimator();
-  for (k = 0; k <= LOOP_STEPS; ++k) {
+  k = 0;
+}
+
+/* The next `count` rows of the run (fewer after its last, row LOOP_STEPS); 0, or 3 when the sensor errors ran
+ * out. Rows are written through loop_output() as they are done, so a caller may run a long scenario a piece at a
+ * time. */
+int loop_rows(long count) {
+  int at;
+  for (; count > 0 && k <= LOOP_STEPS; --count, ++k) {
     casadi_real t = (casadi_real)k * loop_dt, k_real = (casadi_real)k;
     at = put(0, &k_real, 1);
     at = put(at, qb, 7); at = put(at, theta, LOOP_N); at = put(at, nu, 6 + LOOP_N);
-    measure();
+    if (!measure()) return 3;
     at = put(at, sample, 13 + 2 * LOOP_N);
     at = put(at, h, 10); at = put(at, L, 3); at = put(at, h_control, 10);
     if (k == LOOP_STEPS) {
-      at = put_nan(at, LOOP_N + 6 + LOOP_N + LOOP_CTL_DIAG + LOOP_EST_DIAG);
+      at = put_nan(at, LOOP_N + 6 + LOOP_N + LOOP_CTL_DIAG + LOOP_EST_DIAG + 3 * LOOP_CLOCKS + LOOP_USED_ROWS);
       loop_output(row, at);
-      break;
+      continue;
     }
 #if LOOP_CONCURRENT
-    controller(t, 1.0);
-    plant();
-    estimator(t, 1.0);
+    TIMED(0, controller(t, 1.0));
+    TIMED(2, plant());
+    TIMED(1, estimator(t, 1.0));
 #else
-    estimator(t, 1.0);
-    controller(t, est_diag[LOOP_EST_OUTLIER] > 0 ? 0.0 : 1.0);
-    plant();
+    TIMED(1, estimator(t, 1.0));
+    TIMED(0, controller(t, est_diag[LOOP_EST_OUTLIER] > 0 ? 0.0 : 1.0));
+    TIMED(2, plant());
 #endif
     advance();
     commit_estimator();
     at = put(at, ddtheta, LOOP_N); at = put(at, dnu, 6 + LOOP_N);
     at = put(at, ctl_diag, LOOP_CTL_DIAG); at = put(at, est_diag, LOOP_EST_DIAG);
+#if LOOP_CLOCKS
+    at = put(at, clocks, 3);
+#endif
+#if LOOP_USED_ROWS
+    at = est_diag[LOOP_EST_USED] > 0 ? put(put(at, A, LOOP_USED_ROWS - LOOP_ROWS_B), b, LOOP_ROWS_B)
+                                     : put_nan(at, LOOP_USED_ROWS);
+#endif
     loop_output(row, at);
   }
-  loop_finish(0);
   return 0;
 }
+
+#ifndef LOOP_LIBRARY
+int main(void) {
+  loop_begin();
+  loop_finish(loop_rows(LOOP_STEPS + 1));
+  return 0;
+}
+#endif

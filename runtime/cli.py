@@ -109,11 +109,15 @@ def _parser() -> argparse.ArgumentParser:
                      help="keep every N-th step of the time series (and the last); the summary counts every step")
     sim.add_argument("--no-csv", action="store_true", help="write the time series as NPZ parts only")
     sim.add_argument("--engine", default="python", choices=("python", "c", "qemu-m7", "qemu-m4f"),
-                     help="who runs the loop: python (default; it calls the generated steps), c (the whole loop "
-                          "in C on this machine), qemu-m7 / qemu-m4f (cross-built, under QEMU: double on "
-                          "mps2-an500, float on mps2-an386; use a short duration). The C engines run scenarios "
-                          "with sensor noise (the same noise sequence as python) but without faults, the "
-                          "acceleration drive (the paper's runs among them)")
+                     help="who runs the loop: python (default; Python reads the scenario, draws the noise and logs, "
+                          "the generated steps run in C, by the C loop in this process when it covers the scenario), "
+                          "c (the C loop as its own executable on this machine), qemu-m7 / qemu-m4f (cross-built, "
+                          "under QEMU: double on mps2-an500, float on mps2-an386; use a short duration). The C loop "
+                          "covers scenarios with sensor noise (the same noise sequence) but without faults, the "
+                          "acceleration drive and the generated estimators and QP (the paper's runs among them)")
+    sim.add_argument("--stepwise", action="store_true",
+                     help="python engine: step the loop in Python, one generated call per step and part, even where "
+                          "the C loop covers the scenario (the same numbers, slower; per-step clocks include Python)")
     sim.set_defaults(run=_simulate)
 
     rep = sub.add_parser("reproduce", help="run the paper's Section 5 set and write a report",
@@ -210,18 +214,20 @@ def _build(args) -> int:
 
 
 def _simulate(args) -> int:
-    from spacecl.errors import SimulationDiverged, SimulationInterrupted
+    from spacecl.errors import ScenarioError, SimulationDiverged, SimulationInterrupted
     from runtime.model import Model
     from runtime.scenario import load_scenario
     from runtime.preflight import check_output
     from runtime.simulation import simulate
+    if args.stepwise and args.engine != "python":
+        raise ScenarioError(f"--stepwise: the {args.engine} engine runs the whole loop in C; drop one of the two")
     scenario = load_scenario(args.scenario)
     check_output(args.out)
     model = Model.load(scenario.model)
     try:
         if args.engine == "python":
             result = simulate(model, scenario, progress=not args.quiet, out=args.out, every=args.every,
-                              csv=not args.no_csv)
+                              csv=not args.no_csv, stepwise=args.stepwise)
         else:
             from runtime.engine import simulate_engine
             result = simulate_engine(model, scenario, args.engine, out=args.out, every=args.every,

@@ -1,28 +1,39 @@
-"""The C engines: the whole closed loop in C (embedded/loop.c) on the host ("c") or under QEMU on the Cortex-M
-boards ("qemu-m7": mps2-an500, double; "qemu-m4f": mps2-an386, float).
+"""The C loop (embedded/loop.c): the whole closed loop in C, run by the default engine in its own process when
+it covers the scenario (`simulate_in_process`), or as the C engines: an executable on the host ("c") or under
+QEMU on the Cortex-M boards ("qemu-m7": mps2-an500, double; "qemu-m4f": mps2-an386, float).
 
-Python reads the scenario and packs what the loop starts from exactly as the default engine does (it builds
-the run's Controller and GeneratedEstimator and takes their state and parameter vectors), writes it into
-loop_data.h/.c, builds the loop (on the host against the very library the default engine loads), runs it
-and reads its rows back into the same SimulationResult, so `summary.json` is computed by the same code.
+Python reads the scenario and packs what the loop starts from exactly as the stepwise loop does (it builds the
+run's Controller and GeneratedEstimator and takes their state and parameter vectors), and reads the loop's rows
+back into the same SimulationResult, so `summary.json` is computed by the same code. In process, the loop is a
+shared library (built once per structural variant into the model's cache folder, linked against the very library
+the stepwise loop calls) whose data Python sets, run a piece of PIECE_ROWS rows at a time; the C engines write
+the data into loop_data.h/.c, build an executable and read its rows from a file.
 
 What the loop covers today: sensors with noise (any preset, tachometers or differenced encoders) but without
 faults, the acceleration drive, the information law on the reduced form or concurrent learning and the
 gradient law on the derivative form, the pseudoinverse priority and the generated bounded QP. The loop calls
-the steps the default engine calls (sensor_sample, estimator_step or concurrent_step, controller_step or
-controller_qp_step, named in loop_data.h); the sensor errors are drawn here by the default engine's
-SensorSuite, from the scenario's seed, and written to a file the loop reads a sample at a time, so both
-engines consume the same noise sequence. Anything else (Clarabel among it: it is Python) is refused naming the
-key (ScenarioError).
+the steps the stepwise loop calls (sensor_sample, estimator_step or concurrent_step, controller_step or
+controller_qp_step, named in loop_data.h); the sensor errors are drawn here by the stepwise loop's SensorSuite,
+from the scenario's seed, and handed to the loop a sample at a time, so every engine consumes the same noise
+sequence. Anything else (Clarabel among it: it is Python) the default engine steps in Python, and the C engines
+refuse naming the key (ScenarioError).
+
+A run stops where the stepwise loop stops: at the first non-finite state or estimate (or, in double, a failed
+estimator update), its rows up to there kept in the result that SimulationDiverged carries.
 """
 
 from __future__ import annotations
 
+import ctypes
+import hashlib
+import shlex
 import struct
 import subprocess
 import tempfile
+import threading
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -34,14 +45,52 @@ from runtime.plant import momentum_about_com
 from runtime.preflight import check_run
 from runtime.scenario import Scenario, truth_parameters
 from runtime.sensors import REJECTION_REASONS, SensorSuite
-from runtime.results import MemorySink, SeriesWriter, SimulationResult
-from runtime.simulation import CHUNK_ROWS, SCALARS, EstimatorEnd, RawLog, Recorder, initial_velocity, make_result
-from spacecl.errors import LibraryError, ScenarioError, SimulationDiverged
-from spacecl.paths import EMBEDDED_DIR
+from runtime.results import MemorySink, SeriesWriter, SimulationResult, deferred_interrupts
+from runtime import simulation
+from runtime.simulation import (SCALARS, EstimatorEnd, RawLog, Recorder, initial_velocity, make_result, progress_bar,
+                                truth_in_form)
+from spacecl.errors import LibraryError, ScenarioError, SimulationDiverged, SimulationInterrupted
+from spacecl.paths import EMBEDDED_DIR, cache_lock
 
 ENGINES = ("python", "c", "qemu-m7", "qemu-m4f")   # runtime/cli.py offers the same
 BOARDS = {"qemu-m7": ("mps2-an500", "double"), "qemu-m4f": ("mps2-an386", "float")}
 LOOP_SOURCES = ("loop.c",)
+PIECE_ROWS = 1000       # rows of one in-process loop call (at most): Ctrl-C and the progress bar act between calls
+
+
+class _Run(NamedTuple):
+    """What a run of the C loop starts from, made as the stepwise loop makes it."""
+
+    h_true: np.ndarray
+    qb0: np.ndarray
+    theta0: np.ndarray
+    nu0: np.ndarray
+    sensors: SensorSuite
+    controller: Controller
+    estimator: GeneratedConcurrent | GeneratedEstimator
+    recorder: Recorder
+    P0: np.ndarray
+    L0: np.ndarray
+
+
+def _prepare(model: Model, scenario: Scenario, out, every: int, csv: bool, rows: bool) -> _Run:
+    """The run's objects and its recorder (in memory, or streaming to `out`); with `rows`, the recorder keeps the
+    identification rows for the regressor residual, as the stepwise loop's does."""
+    n, dt, steps = model.n, scenario.dt, scenario.steps
+    h_true = truth_parameters(scenario, model.h_true)
+    nu0 = initial_velocity(model, scenario, h_true)
+    qb0, theta0 = np.array([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0]), np.zeros(n)
+    sensors = SensorSuite(model, scenario.sensors, scenario.faults, dt, np.random.default_rng(scenario.seed),
+                          nu0[6:].copy())     # as the stepwise loop makes it: the same draws
+    controller = Controller(model, scenario.controller, qb0[3:7].copy(), dt)
+    estimator = _estimator(model, scenario, h_true, sensors)
+    P0, L0 = momentum_about_com(model, h_true, qb0, theta0, nu0)
+    sink = MemorySink() if out is None else SeriesWriter(out, model.parameter_names, every, csv, steps + 1)
+    form = estimator.form
+    recorder = Recorder(model, scenario, h_true, qb0[3:7], sink, steps + 1 if out is None else simulation.CHUNK_ROWS,
+                        (form.row_count, form.size) if rows else None,
+                        truth_in_form(form, h_true, L0) if rows else None)
+    return _Run(h_true, qb0, theta0, nu0, sensors, controller, estimator, recorder, P0, L0)
 
 
 def simulate_engine(model: Model, scenario: Scenario, engine: str, out: str | Path | None = None, every: int = 1,
@@ -50,60 +99,216 @@ def simulate_engine(model: Model, scenario: Scenario, engine: str, out: str | Pa
     runtime.simulation.simulate: with `out` the loop's rows are read back a chunk at a time and streamed there."""
     if engine not in ENGINES[1:]:
         raise ScenarioError(f"engine {engine!r}: the C engines are {list(ENGINES[1:])}")
-    _check_supported(scenario)
+    why = not_covered(scenario)
+    if why is not None:
+        raise ScenarioError(f"--engine c/qemu: {why}")
     check_run(scenario, model.n, out, every)
-    n, dt, steps = model.n, scenario.dt, scenario.steps
-    h_true = truth_parameters(scenario, model.h_true)
-    nu0 = initial_velocity(model, scenario, h_true)
-    qb0, theta0 = np.array([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0]), np.zeros(n)
-    sensors = SensorSuite(model, scenario.sensors, scenario.faults, dt, np.random.default_rng(scenario.seed),
-                          nu0[6:].copy())     # as the default engine makes it: the same draws
-    controller = Controller(model, scenario.controller, qb0[3:7].copy(), dt)
-    estimator = _estimator(model, scenario, h_true, sensors)
+    run = _prepare(model, scenario, out, every, csv, rows=False)
     real = BOARDS[engine][1] if engine in BOARDS else "double"
-    sink = MemorySink() if out is None else SeriesWriter(out, model.parameter_names, every, csv, steps + 1)
-    recorder = Recorder(model, scenario, h_true, qb0[3:7], sink, steps + 1 if out is None else CHUNK_ROWS)
     with tempfile.TemporaryDirectory(prefix="spacecl-loop-") as tmp:
         work = Path(tmp)
-        encoder0 = _write_errors(work, sensors, steps, theta0, real)
-        _write_data(work, model, real, steps, dt, h_true, qb0, theta0, nu0, controller, estimator, sensors, encoder0)
-        run = _run_host if engine == "c" else lambda *args: _run_board(*args, *BOARDS[engine])
-        chunks, wall = run(work, model, controller, estimator, recorder.capacity)
-        counts = _read(chunks, recorder, model, steps, controller, estimator)
-    failures = counts["failed"]
-    if failures and real == "double":
-        raise SimulationDiverged(f"{engine}: the estimator's update lost positive definiteness ({failures} updates)")
-    P0, L0 = momentum_about_com(model, h_true, qb0, theta0, nu0)
-    end = EstimatorEnd(h_control=counts["h_control"], L=None if estimator.L is None else counts["L"],
-                       projections=counts["projected"], residual_alarms=counts["alarm"])
-    rejected = dict.fromkeys(REJECTION_REASONS, 0)
-    rejected["outlier"] = counts["outlier"]
-    result = make_result(model, scenario, h_true, recorder, sink.series(), wall, end, rejected, L0, P0)
-    result.summary["engine"] = engine
-    result.summary["stopped"] = None
-    result.summary["estimator_failures"] = failures     # dropped updates (single precision: expected)
-    return result
+        encoder0 = _write_errors(work, run.sensors, scenario.steps, run.theta0, real)
+        _write_data(work, model, real, scenario.steps, scenario.dt, run, encoder0)
+        launch = _run_host if engine == "c" else lambda *args: _run_board(*args, *BOARDS[engine])
+        chunks, wall = launch(work, model, run.controller, run.estimator, simulation.CHUNK_ROWS)
+        reader = _Reader(model, scenario, run, stop_on_failure=real == "double")
+        for rows in chunks:
+            if not reader.take(rows):
+                break
+        if reader.seen != scenario.steps + 1 and reader.stopped is None:
+            raise LibraryError(f"the C loop wrote {reader.seen} rows, expected {scenario.steps + 1}")
+    return reader.result(wall, engine)
 
 
-def _read(chunks, recorder: Recorder, model: Model, steps: int, controller: Controller, estimator) -> dict:
-    """Pass the loop's rows, chunk by chunk, through the recorder as the default engine's logs (`_fill`); the
-    counts the summary needs of the estimator's diagnostics, the last h_control and L."""
-    counted = {"failed": ("failed",), "alarm": ("alarm",), "outlier": ("outlier",),
-               "projected": ("projected", "updated" if _kind(estimator) == "concurrent" else "accepted")}
-    counts, seen, last = dict.fromkeys(counted, 0), 0, None
-    for rows in chunks:
-        seen += len(rows)
-        if seen > steps + 1:
-            break
-        _fill(recorder.log, model, rows, controller, estimator)
-        recorder.flush(len(rows), last=seen == steps + 1)
-        for key, names in counted.items():
-            counts[key] += _count(rows, model, controller, estimator, *names)
-        last = _split(rows[-1:], model, controller, estimator)
-    if seen != steps + 1:
-        raise LibraryError(f"the C loop wrote {seen if seen <= steps + 1 else 'more than ' + str(steps + 1)} rows, "
-                           f"expected {steps + 1}")
-    return {**counts, "h_control": last["h_control"][0].copy(), "L": last["L"][0].copy()}
+def simulate_in_process(model: Model, scenario: Scenario, progress: bool = False, out: str | Path | None = None,
+                        every: int = 1, csv: bool = True) -> SimulationResult:
+    """Run `scenario` (which the C loop must cover: `not_covered`) by the C loop in this process, PIECE_ROWS rows a
+    call; the arguments, the result, SimulationDiverged and SimulationInterrupted as runtime.simulation.simulate's,
+    every logged channel the same to the last bit but the per-step clocks (NaN: the loop has none)."""
+    why = not_covered(scenario)
+    if why is not None:
+        raise ScenarioError(f"the in-process C loop: {why}")
+    check_run(scenario, model.n, out, every)
+    run = _prepare(model, scenario, out, every, csv, rows=True)
+    loop = _LoopLibrary.load(model, _header(model, run.controller, run.estimator, run.sensors))
+    total, sensors = scenario.steps + 1, run.sensors
+    reader = _Reader(model, scenario, run, stop_on_failure=True)
+    buffer = np.empty((min(PIECE_ROWS, simulation.CHUNK_ROWS, total), loop.row))     # no more than a chunk
+    bar = progress_bar(scenario.steps, progress)
+    with loop.lock:
+        errors = sensors.errors(len(buffer)) if not sensors.exact else None      # drawn before encoder0 (its noise)
+        loop.start(scenario, run, sensors.initial_encoder(run.theta0) if sensors.differenced else np.zeros(model.n))
+        start = time.perf_counter()
+        try:
+            while reader.seen < total and reader.stopped is None:
+                count = min(len(buffer), total - reader.seen)
+                if errors is None and not sensors.exact:
+                    errors = sensors.errors(count)
+                written = loop.rows(count, buffer, errors)
+                errors = None
+                with deferred_interrupts():       # a piece's rows are all taken, or none
+                    reader.take(buffer[:written])
+                if bar is not None:
+                    bar.update(written)
+        except KeyboardInterrupt:                 # between two pieces: every row taken is complete
+            kept = max(reader.seen, 1)
+            result = reader.result(time.perf_counter() - start, "python", "interrupted")
+            raise SimulationInterrupted(f"{scenario.model}: interrupted at t = {kept * scenario.dt:.4g} s; {kept} "
+                                        "rows kept", result) from None
+        finally:
+            if bar is not None:
+                bar.close()
+    return reader.result(time.perf_counter() - start, "python")
+
+
+class _Reader:
+    """The loop's rows, a piece at a time, into the recorder as the stepwise loop logs them (`_fill`), where the
+    run would stop included: at the first row whose state or estimate is not finite (the stepwise loop stops the
+    step before, whose update made it) and, with `stop_on_failure`, after a failed estimator update (the stepwise
+    loop raises in it). `result` makes the SimulationResult, raising SimulationDiverged if the run stopped."""
+
+    def __init__(self, model: Model, scenario: Scenario, run: _Run, stop_on_failure: bool):
+        self.model, self.scenario, self.run, self.stop_on_failure = model, scenario, run, stop_on_failure
+        self.seen = 0            # rows taken
+        self.filled = 0          # rows of the recorder's current chunk
+        self.stopped: str | None = None     # why the run stopped
+        self.concurrent = _kind(run.estimator) == "concurrent"
+        self.layout = _RowLayout(model, run.controller, run.estimator, in_process=run.recorder.row_shape is not None)
+        self.counted = {"failed": ("failed",), "alarm": ("alarm",), "outlier": ("outlier",),
+                        "projected": ("projected", "updated" if self.concurrent else "accepted")}
+        self.counts = dict.fromkeys(self.counted, 0)
+        self.last = None
+
+    def take(self, rows: np.ndarray) -> bool:
+        """Take the next rows of the run; False once the run has stopped (the rows after the stop dropped)."""
+        rows = rows[:self._kept(rows)]
+        recorder, layout = self.run.recorder, self.layout
+        while len(rows):
+            if self.filled == recorder.capacity:     # a full chunk goes on when more rows come (`result`: the last)
+                recorder.flush(self.filled)
+                self.filled = 0
+            part = rows[:recorder.capacity - self.filled]
+            _fill(recorder.log, self.filled, part, layout, self.concurrent)
+            fields = _fields(layout.split(part)["est"], layout.estimator_layout)
+            for key, names in self.counted.items():
+                self.counts[key] += _count(fields, *names)
+            self.last = layout.split(part[-1:])
+            self.filled += len(part)
+            self.seen += len(part)
+            rows = rows[len(part):]
+        return self.stopped is None
+
+    def _kept(self, rows: np.ndarray) -> int:
+        """How many of the rows the run keeps (all of them, unless it stops among them: then `stopped` says why)."""
+        n, blocks = self.model.n, self.layout.split(rows)
+        bad = ~(np.isfinite(blocks["h"]).all(axis=1) & np.isfinite(blocks["x"][:, 7 + n:]).all(axis=1))
+        bad[rows[:, 0] == 0] = False            # the initial state is the scenario's
+        if self.stop_on_failure:
+            failed = np.flatnonzero(_fields(blocks["est"], self.layout.estimator_layout)["failed"] > 0)
+        else:
+            failed = np.array([], dtype=int)
+        first_bad = int(np.argmax(bad)) if bad.any() else len(rows)
+        if failed.size and failed[0] < first_bad:          # the step that failed is kept, as the stepwise loop's
+            self.stopped = type(self.run.estimator).FAILURE
+            return int(failed[0]) + 1
+        if first_bad < len(rows):
+            self.stopped = f"non-finite state or estimate at t = {rows[first_bad, 0] * self.scenario.dt:.4g} s"
+        return first_bad
+
+    def result(self, wall: float, engine: str, stopped: str | None = None) -> SimulationResult:
+        """The run's result; SimulationDiverged with it when the run stopped."""
+        run, scenario = self.run, self.scenario
+        run.recorder.flush(self.filled, last=True)
+        last = self.last
+        end = EstimatorEnd(h_control=last["h_control"][0].copy(),
+                           L=None if run.estimator.L is None else last["L"][0].copy(),
+                           projections=self.counts["projected"], residual_alarms=self.counts["alarm"])
+        rejected = dict.fromkeys(REJECTION_REASONS, 0)
+        rejected["outlier"] = self.counts["outlier"]
+        result = make_result(self.model, scenario, run.h_true, run.recorder, run.recorder.sink.series(), wall, end,
+                             rejected, run.L0, run.P0)
+        result.summary["engine"] = engine
+        result.summary["loop"] = "c"
+        result.summary["stopped"] = "diverged" if self.stopped is not None else stopped
+        result.summary["estimator_failures"] = self.counts["failed"]   # dropped updates (single precision: expected)
+        if self.stopped is not None:
+            raise SimulationDiverged(f"{scenario.model}: the run diverged ({self.stopped}); {self.seen} rows kept",
+                                     result)
+        return result
+
+
+class _LoopLibrary:
+    """The C loop of one structural variant (the loop_data.h of `_header`: model, steps called, sizes) as a shared
+    library in the model's cache folder, loaded once per process; `lock` serializes its runs (the loop's state is
+    static)."""
+
+    _loaded: dict[Path, "_LoopLibrary"] = {}
+    _guard = threading.Lock()
+    SOURCES = ("loop.c", "loop_library.c")
+
+    def __init__(self, path: Path, row: int):
+        self.lib, self.row, self.lock = ctypes.CDLL(str(path)), row, threading.Lock()
+        self._rows = self.lib.spacecl_loop_rows
+        self._rows.restype = ctypes.c_long
+        self._rows.argtypes = (ctypes.c_long, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_long)
+
+    @classmethod
+    def load(cls, model: Model, header: tuple[str, int]) -> "_LoopLibrary":
+        text, row = header
+        data = _data_source(text)
+        flags = (*COMPILE_FLAGS, "-Wl,-Bsymbolic", "-DLOOP_LIBRARY")
+        digest = hashlib.sha256("\0".join([text, data, compiler(), *flags, str(model.library)]).encode())
+        for name in cls.SOURCES:
+            digest.update((EMBEDDED_DIR / name).read_bytes())
+        path = model.library.parent / f"loop-{digest.hexdigest()[:16]}.so"
+        with cls._guard:
+            if path not in cls._loaded:
+                if not path.is_file():
+                    _build_loop_library(path, model, text, data, flags, cls.SOURCES)
+                cls._loaded[path] = cls(path, row)
+            return cls._loaded[path]
+
+    def start(self, scenario: Scenario, run: _Run, encoder0: np.ndarray) -> None:
+        """Set the run's data and its state before row 0."""
+        ctypes.c_long.in_dll(self.lib, "loop_steps").value = scenario.steps
+        ctypes.c_double.in_dll(self.lib, "loop_dt").value = scenario.dt
+        for name, value in _arrays(run, encoder0).items():
+            target = np.ctypeslib.as_array((ctypes.c_double * len(value)).in_dll(self.lib, name))
+            target[:] = value
+        self.lib.loop_begin()
+
+    def rows(self, count: int, out: np.ndarray, errors: np.ndarray | None) -> int:
+        """The run's next `count` rows (the run has that many left) into out[:count]; how many were written."""
+        if out.shape[1] != self.row or not out.flags.c_contiguous or len(out) < count:
+            raise ValueError(f"the loop's row buffer must be C-contiguous, {count} x {self.row}")
+        errors = None if errors is None else np.ascontiguousarray(errors, dtype=np.float64)
+        written = self._rows(count, out.ctypes.data, None if errors is None else errors.ctypes.data,
+                             0 if errors is None else errors.size)
+        if written < 0:
+            raise LibraryError("the in-process C loop ran out of sensor errors")
+        if written != count:        # its state is not this run's (another run started it over?)
+            raise LibraryError(f"the in-process C loop wrote {written} rows where the run has {count} more")
+        return written
+
+
+def _build_loop_library(path: Path, model: Model, header: str, data: str, flags: tuple, sources: tuple) -> None:
+    with cache_lock(path.parent):
+        if path.is_file():
+            return
+        with tempfile.TemporaryDirectory(dir=path.parent) as tmp:
+            work = Path(tmp)
+            (work / "loop_data.h").write_text(header)
+            (work / "loop_data.c").write_text(data)
+            lib = model.library
+            out = work / path.name
+            cmd = [compiler(), *flags, "-I", str(work), "-I", str(model.folder),
+                   *(str(EMBEDDED_DIR / name) for name in sources), str(work / "loop_data.c"), str(lib),
+                   f"-Wl,-rpath,{lib.parent}", "-lm", "-o", str(out)]
+            result = subprocess.run(cmd, capture_output=True, text=True)
+            if result.returncode != 0:
+                raise LibraryError(f"could not build the in-process C loop: {shlex.join(cmd)}\n{result.stderr[-3000:]}")
+            path.with_suffix(".log").write_text(f"{shlex.join(cmd)}\n{result.stderr}")    # as the model's build.log
+            out.replace(path)
 
 
 def _estimator(model: Model, scenario: Scenario, h_true: np.ndarray, sensors: SensorSuite):
@@ -119,46 +324,48 @@ def _kind(estimator) -> str:
     return "concurrent" if isinstance(estimator, GeneratedConcurrent) else "estimator"
 
 
-def _check_supported(scenario: Scenario) -> None:
-    where = "--engine c/qemu"
+def not_covered(scenario: Scenario) -> str | None:
+    """What of the scenario the C loop does not run ("KEY: why"), or None when it runs all of it."""
     if scenario.faults != type(scenario.faults)():
-        raise ScenarioError(f"{where}: faults: the C loop runs without faults")
+        return "faults: the C loop runs without faults"
     if scenario.drive != "acceleration":
-        raise ScenarioError(f"{where}: drive: the C loop drives the joints by acceleration")
+        return "drive: the C loop drives the joints by acceleration"
     law = (scenario.estimator.law, scenario.estimator.form)
     if law not in (("information", "reduced"), ("concurrent", "derivative"), ("gradient", "derivative")):
-        raise ScenarioError(f"{where}: estimator: the C loop runs the information law on the reduced form or "
-                            f"concurrent learning and the gradient law on the derivative form, not {law[0]!r} on "
-                            f"{law[1]!r}")
+        return (f"estimator: the C loop runs the information law on the reduced form or concurrent learning and the "
+                f"gradient law on the derivative form, not {law[0]!r} on {law[1]!r}")
     controller = scenario.controller
     if controller.prioritization == "qp" and controller.qp_solver != "generated":
-        raise ScenarioError(f"{where}: controller.qp_solver: the C loop runs the generated QP (\"generated\"), not "
-                            f"{controller.qp_solver!r} (Clarabel runs in Python: use the default engine)")
+        return (f"controller.qp_solver: the C loop runs the generated QP (\"generated\"), not {controller.qp_solver!r} "
+                "(Clarabel runs in Python: use the default engine)")
+    return None
 
 
-def _layout(model: Model, controller: Controller, estimator) -> dict[str, int]:
-    """Sizes of the loop's vectors and of one output row (embedded/loop.c writes the same)."""
-    layouts, kind = model.manifest["layouts"], _kind(estimator)
-    sizes = {name: sum(f["size"] for f in layouts[name]) for name in layouts}
-    sizes["est_state"], sizes["est_diag"] = sizes[f"{kind}_state"], sizes[f"{kind}_diagnostics"]
-    sizes["row"] = 1 + sum(size for _, size in _row_blocks(model, controller, estimator))
-    return sizes
+class _RowLayout:
+    """The blocks of one row of the loop after its step index, in embedded/loop.c's order (name -> columns); the
+    in-process library's rows end with the step's clocks and the identification rows used (A column-major, b)."""
+
+    def __init__(self, model: Model, controller: Controller, estimator, in_process: bool):
+        layouts, n, kind = model.manifest["layouts"], model.n, _kind(estimator)
+        self.controller_layout, self.estimator_layout = layouts[controller.diagnostics], layouts[f"{kind}_diagnostics"]
+        form = estimator.form
+        self.used_shape = (form.row_count, form.size) if in_process else None
+        blocks = [("x", 13 + 2 * n), ("meas", 13 + 2 * n), ("h", 10), ("L", 3), ("h_control", 10), ("ddtheta", n),
+                  ("dnu", 6 + n), ("ctl", _size(self.controller_layout)), ("est", _size(self.estimator_layout))]
+        if in_process:
+            blocks += [("clocks", 3), ("A", form.row_count * form.size), ("b", form.row_count)]
+        self.blocks, at = {}, 1
+        for name, size in blocks:
+            self.blocks[name], at = slice(at, at + size), at + size
+        self.width = at
+
+    def split(self, rows: np.ndarray) -> dict[str, np.ndarray]:
+        """The rows' blocks by name (views)."""
+        return {name: rows[:, columns] for name, columns in self.blocks.items()}
 
 
-def _row_blocks(model: Model, controller: Controller, estimator) -> list[tuple[str, int]]:
-    """The blocks of an output row after its step index, in embedded/loop.c's order: (name, size)."""
-    layouts, n = model.manifest["layouts"], model.n
-    return [("x", 13 + 2 * n), ("meas", 13 + 2 * n), ("h", 10), ("L", 3), ("h_control", 10), ("ddtheta", n),
-            ("dnu", 6 + n), ("ctl", sum(f["size"] for f in layouts[controller.diagnostics])),
-            ("est", sum(f["size"] for f in layouts[_kind(estimator) + "_diagnostics"]))]
-
-
-def _split(rows: np.ndarray, model: Model, controller: Controller, estimator) -> dict[str, np.ndarray]:
-    """The rows' blocks by name (`_row_blocks`)."""
-    blocks, at = {}, 1
-    for name, size in _row_blocks(model, controller, estimator):
-        blocks[name], at = rows[:, at:at + size], at + size
-    return blocks
+def _size(layout: list[dict]) -> int:
+    return sum(f["size"] for f in layout)
 
 
 def _literal(value: float, real: str) -> str:
@@ -174,39 +381,83 @@ def _write_errors(work: Path, sensors: SensorSuite, steps: int, theta0: np.ndarr
     if sensors.exact:
         return np.zeros(sensors.n)
     with open(work / "loop_errors.bin", "wb") as f:      # a chunk at a time: the draws are the same
-        for start in range(0, steps + 1, CHUNK_ROWS):
-            sensors.errors(min(CHUNK_ROWS, steps + 1 - start)).astype(
+        chunk = simulation.CHUNK_ROWS
+        for start in range(0, steps + 1, chunk):
+            sensors.errors(min(chunk, steps + 1 - start)).astype(
                 np.float32 if real == "float" else np.float64).tofile(f)
     return sensors.initial_encoder(theta0) if sensors.differenced else np.zeros(sensors.n)
 
 
-def _write_data(work: Path, model: Model, real: str, steps: int, dt: float, h_true, qb0, theta0, nu0,
-                controller: Controller, estimator, sensors: SensorSuite, encoder0: np.ndarray) -> None:
-    sizes, name, kind = _layout(model, controller, estimator), model.name, _kind(estimator)
-    diag = {f["name"]: f["offset"] for f in model.manifest["layouts"][f"{kind}_diagnostics"]}
+def _header(model: Model, controller: Controller, estimator, sensors: SensorSuite,
+            steps: int | None = None) -> tuple[str, int]:
+    """loop_data.h of a run and the width of the loop's rows. With `steps` (an executable) its data are constants
+    (`_write_data`); without (the in-process library) they are variables the runtime sets, and the rows carry the
+    identification rows used."""
+    name, kind = model.name, _kind(estimator)
+    layouts = model.manifest["layouts"]
+    row = _RowLayout(model, controller, estimator, in_process=steps is None)
+    diag = {f["name"]: f["offset"] for f in layouts[f"{kind}_diagnostics"]}
+    used = diag["updated" if kind == "concurrent" else "accepted"]
+    rows_a, rows_b = (row.blocks["A"].stop - row.blocks["A"].start, row.used_shape[0]) if steps is None else (0, 0)
     header = ["#ifndef LOOP_DATA_H", "#define LOOP_DATA_H", f'#include "{name}.h"', f"#define LOOP_MODEL {name}",
-              f"#define LOOP_CONTROLLER {controller.function}",
-              f"#define LOOP_N {model.n}", f"#define LOOP_STEPS {steps}L",
+              f"#define LOOP_CONTROLLER {controller.function}", f"#define LOOP_N {model.n}",
+              f"#define LOOP_STEPS {steps}L" if steps is not None else "#define LOOP_STEPS loop_steps",
               f"#define LOOP_ESTIMATOR {kind}_step", f"#define LOOP_CONCURRENT {int(kind == 'concurrent')}",
-              f"#define LOOP_EST_STATE {sizes['est_state']}", f"#define LOOP_EST_DIAG {sizes['est_diag']}",
-              f"#define LOOP_CTL_STATE {sizes['controller_state']}",
-              f"#define LOOP_CTL_DIAG {sizes[controller.diagnostics]}",
-              f"#define LOOP_EST_OUTLIER {diag.get('outlier', -1)}",
-              f"#define LOOP_NOISE {int(not sensors.exact)}", f"#define LOOP_SENSOR_ERRORS {sizes['sensor_errors']}",
-              f"#define LOOP_ROW {sizes['row']}"]
-    arrays = {"loop_h_true": h_true, "loop_qb0": qb0, "loop_theta0": theta0, "loop_nu0": nu0,
-              "loop_est_state0": estimator._fn.inputs[0], "loop_est_p": estimator._fn.inputs[-1],
-              "loop_ctl_state0": controller._step.inputs[0], "loop_ctl_p": controller._step.inputs[7],
-              "loop_sensor_p": sensors.parameters, "loop_encoder0": encoder0}
-    header += ["extern const casadi_real loop_dt;", "extern const char loop_errors_path[];"]
-    header += [f"extern const casadi_real {key}[{len(value)}];" for key, value in arrays.items()]
-    (work / "loop_data.h").write_text("\n".join(header + ["#endif", ""]))
+              f"#define LOOP_EST_STATE {_size(layouts[f'{kind}_state'])}",
+              f"#define LOOP_EST_DIAG {_size(row.estimator_layout)}",
+              f"#define LOOP_CTL_STATE {_size(layouts['controller_state'])}",
+              f"#define LOOP_CTL_DIAG {_size(row.controller_layout)}",
+              f"#define LOOP_EST_OUTLIER {diag.get('outlier', -1)}", f"#define LOOP_EST_USED {used}",
+              f"#define LOOP_USED_ROWS {rows_a + rows_b}", f"#define LOOP_ROWS_B {rows_b}",
+              f"#define LOOP_CLOCKS {int(steps is None)}",
+              f"#define LOOP_NOISE {int(not sensors.exact)}",
+              f"#define LOOP_SENSOR_ERRORS {_size(layouts['sensor_errors'])}", f"#define LOOP_ROW {row.width}"]
+    const = "const " if steps is not None else ""
+    if steps is None:
+        header.append("extern long loop_steps;")
+    else:
+        header.append("extern const char loop_errors_path[];")
+    header.append(f"extern {const}casadi_real loop_dt;")
+    header += [f"extern {const}casadi_real {key}[{size}];" for key, size in _array_sizes(model, controller, estimator)]
+    return "\n".join(header + ["#endif", ""]), row.width
+
+
+def _array_sizes(model: Model, controller: Controller, estimator) -> list[tuple[str, int]]:
+    """The loop's data arrays and their sizes (`_arrays` gives their values)."""
+    layouts, n = model.manifest["layouts"], model.n
+    kind = _kind(estimator)
+    return [("loop_h_true", 10), ("loop_qb0", 7), ("loop_theta0", n), ("loop_nu0", 6 + n),
+            ("loop_est_state0", _size(layouts[f"{kind}_state"])), ("loop_est_p", _size(layouts[f"{kind}_parameters"])),
+            ("loop_ctl_state0", _size(layouts["controller_state"])),
+            ("loop_ctl_p", _size(layouts["controller_parameters"])),
+            ("loop_sensor_p", _size(layouts["sensor_parameters"])), ("loop_encoder0", n)]
+
+
+def _arrays(run: _Run, encoder0: np.ndarray) -> dict[str, np.ndarray]:
+    """The values of the loop's data arrays for a run."""
+    estimator, controller = run.estimator, run.controller
+    return {"loop_h_true": run.h_true, "loop_qb0": run.qb0, "loop_theta0": run.theta0, "loop_nu0": run.nu0,
+            "loop_est_state0": estimator._fn.inputs[0], "loop_est_p": estimator._fn.inputs[-1],
+            "loop_ctl_state0": controller._step.inputs[0], "loop_ctl_p": controller._step.inputs[7],
+            "loop_sensor_p": run.sensors.parameters, "loop_encoder0": encoder0}
+
+
+def _data_source(header: str) -> str:
+    """loop_data.c of the in-process library: its variables, zero until the runtime sets them."""
+    declared = [line.removeprefix("extern ") for line in header.splitlines() if line.startswith("extern ")]
+    return "\n".join(['#include "loop_data.h"', *declared, ""])
+
+
+def _write_data(work: Path, model: Model, real: str, steps: int, dt: float, run: _Run, encoder0: np.ndarray) -> None:
+    """loop_data.h and loop_data.c of an executable: the run's data as constants."""
+    header, _ = _header(model, run.controller, run.estimator, run.sensors, steps)
+    (work / "loop_data.h").write_text(header)
     path = str(work / "loop_errors.bin")
     if '"' in path or "\\" in path:
         raise LibraryError(f"the temporary folder {work} has a quote or a backslash in its name")
     body = ['#include "loop_data.h"', f"const casadi_real loop_dt = {_literal(dt, real)};",
             f'const char loop_errors_path[] = "{path}";']
-    for key, value in arrays.items():
+    for key, value in _arrays(run, encoder0).items():
         body.append(f"const casadi_real {key}[{len(value)}] = {{{', '.join(_literal(v, real) for v in value)}}};")
     (work / "loop_data.c").write_text("\n".join(body + [""]))
 
@@ -230,7 +481,7 @@ def _run_host(work: Path, model: Model, controller: Controller, estimator, chunk
     if run.returncode != 0:
         why = " (it ran out of sensor errors: loop_errors.bin is shorter than the run)" if run.returncode == 3 else ""
         raise LibraryError(f"the C loop exited with {run.returncode}{why}: {run.stderr.decode()[-2000:]}")
-    return _row_chunks(rows, _layout(model, controller, estimator)["row"], chunk), wall
+    return _row_chunks(rows, _RowLayout(model, controller, estimator, in_process=False).width, chunk), wall
 
 
 def _row_chunks(path: Path, width: int, chunk: int):
@@ -274,21 +525,27 @@ def _check(result: subprocess.CompletedProcess, what: str) -> None:
         raise LibraryError(f"could not {what}:\n{result.stderr[-3000:]}")
 
 
-def _fill(log: RawLog, model: Model, rows: np.ndarray, controller: Controller, estimator) -> None:
-    """The first len(rows) rows of `log` filled as the default engine fills them, from the loop's rows
-    (embedded/loop.c's row layout)."""
-    layouts, k = model.manifest["layouts"], len(rows)
-    log = log.view(k)
-    blocks = _split(rows, model, controller, estimator)
+def _fill(log: RawLog, at: int, rows: np.ndarray, layout: _RowLayout, concurrent: bool) -> None:
+    """Rows at .. at + len(rows) - 1 of `log` filled as the stepwise loop fills them, from the loop's rows."""
+    k = len(rows)
+    log = log.view(at + k)
+    blocks = layout.split(rows)
     for name in ("x", "meas", "h", "L", "ddtheta", "dnu"):
-        getattr(log, name)[:] = blocks[name]
-    c = _fields(blocks["ctl"], layouts[controller.diagnostics])
-    e = _fields(blocks["est"], layouts[_kind(estimator) + "_diagnostics"])
-    log.applied[:] = log.ddtheta              # no actuator faults
-    zero = np.where(np.isnan(c["damped"]), np.nan, 0.0)      # NaN on the final row, as the default engine logs
-    if _kind(estimator) == "concurrent":      # what GeneratedConcurrent's report gives the default engine's log
+        getattr(log, name)[at:] = blocks[name]
+    if layout.used_shape is not None:              # each A column-major, as RawLog keeps it
+        rows_count, size = layout.used_shape
+        log.A[at:] = blocks["A"].reshape(k, size, rows_count).transpose(0, 2, 1)
+        log.b[at:] = blocks["b"]
+        for j, name in enumerate(("controller_us", "estimator_us", "plant_us")):
+            log.scalars[at:, SCALARS.index(name)] = blocks["clocks"][:, j]
+    c = _fields(blocks["ctl"], layout.controller_layout)
+    e = _fields(blocks["est"], layout.estimator_layout)
+    log.applied[at:] = log.ddtheta[at:]            # no actuator faults
+    zero = np.where(np.isnan(c["damped"]), np.nan, 0.0)      # NaN on the final row, as the stepwise loop logs
+    d = log.d[at:]
+    if concurrent:      # what GeneratedConcurrent's report gives the stepwise loop's log
         updated = e["updated"] > 0
-        log.d[updated] = e["d"][updated]
+        d[updated] = e["d"][updated]
         estimated = {"lambda_min": np.where(updated, e["lambda_min"], np.nan),
                      "p_used": np.where(updated, e["p_used"], np.nan), "xi2": np.where(updated, e["xi2"], np.nan),
                      "outlier_distance": np.full(k, np.nan),        # no outlier test on this form
@@ -298,7 +555,7 @@ def _fill(log: RawLog, model: Model, rows: np.ndarray, controller: Controller, e
     else:
         accepted = e["accepted"] > 0
         rejected = np.where(e["outlier"] > 0, REJECTION_REASONS.index("outlier"), -1.0)
-        log.d[accepted] = 1.0
+        d[accepted] = 1.0
         estimated = {"lambda_min": np.full(k, np.nan), "p_used": np.where(accepted, 0.0, np.nan),
                      "xi2": np.where(accepted, e["xi2"], np.nan), "outlier_distance": e["distance"],
                      "projected": e["projected"], "well_posed": np.where(accepted, e["well_posed"], np.nan)}
@@ -308,7 +565,7 @@ def _fill(log: RawLog, model: Model, rows: np.ndarray, controller: Controller, e
               "qp_bound_conflict": c.get("qp_bound_conflict", zero), "rejected": zero + rejected, **estimated}
     for j, name in enumerate(SCALARS):
         if name in values:
-            log.scalars[:, j] = values[name]
+            log.scalars[at:, j] = values[name]
 
 
 def _fields(block: np.ndarray, layout: list[dict]) -> dict[str, np.ndarray]:
@@ -317,10 +574,8 @@ def _fields(block: np.ndarray, layout: list[dict]) -> dict[str, np.ndarray]:
             for f in layout}
 
 
-def _count(rows: np.ndarray, model: Model, controller: Controller, estimator, *names: str) -> int:
-    """Steps whose estimator diagnostics `names` are all set (0 when the step has no such field)."""
-    layout = model.manifest["layouts"][_kind(estimator) + "_diagnostics"]
-    fields = _fields(_split(rows, model, controller, estimator)["est"], layout)
+def _count(fields: dict[str, np.ndarray], *names: str) -> int:
+    """Rows whose estimator diagnostics `names` are all set (0 when the step has no such field)."""
     if any(name not in fields for name in names):
         return 0
     return int(np.sum(np.all([fields[name] > 0 for name in names], axis=0)))

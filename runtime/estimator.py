@@ -490,6 +490,8 @@ class GeneratedEstimator:
     The parameter vector is packed from the scenario by the names of the manifest's layout.
     """
 
+    FAILURE = "information law: the normal matrix lost positive definiteness"     # its "failed" diagnostic
+
     def __init__(self, model: Model, config: EstimatorConfig, covariance: np.ndarray, h0: np.ndarray, dt: float,
                  inv_mass_floor: float, weight_covariance: np.ndarray | None = None):
         if config.law != "information" or config.form != "reduced":
@@ -539,7 +541,7 @@ class GeneratedEstimator:
         state_next, h, h_control, L = self._fn.outputs[:4]
         failed, projected, xi2, well_posed = self._report(self._diagnostics)
         if failed:
-            raise FloatingPointError("information law: the normal matrix lost positive definiteness")
+            raise FloatingPointError(self.FAILURE)
         self._fn.inputs[0][:] = state_next
         self.h, self.h_control, self.L = h.copy(), h_control.copy(), L.copy()
         self.projected = bool(projected)
@@ -571,6 +573,8 @@ class GeneratedConcurrent:
     keeps the previous usable sample in its state). The stack's slot count is fixed at generation: a scenario
     asking for more is refused, fewer are run as the step's `capacity` parameter (active slots).
     """
+
+    FAILURE = "concurrent step: E + gamma dt Thetabar lost positive definiteness"    # its "failed" diagnostic
 
     def __init__(self, model: Model, config: EstimatorConfig, covariance: np.ndarray, h0: np.ndarray, dt: float,
                  inv_mass_floor: float, weight_covariance: np.ndarray | None = None):
@@ -630,7 +634,7 @@ class GeneratedConcurrent:
         self.last_diagnostics = diag = diag.copy()
         failed, updated, projected, lambda_min, p_used, xi2 = self._report(diag.tolist())
         if failed:
-            raise FloatingPointError("concurrent step: E + gamma dt Thetabar lost positive definiteness")
+            raise FloatingPointError(self.FAILURE)
         state[:] = state_next
         if not updated:
             self.rows_used = None

@@ -10,6 +10,11 @@ produced; the last row (t = duration) holds the final state and estimate and NaN
 A run that diverges (SimulationDiverged) or is interrupted (Ctrl-C: SimulationInterrupted) hands on what it
 logged, with summary["stopped"] = "diverged" or "interrupted" (None for a complete run).
 
+This module's loop steps the run in Python, one generated call per step and part. When the scenario is one the
+C loop covers (no faults, the acceleration drive, the generated estimators and QP), `simulate` hands the same run
+to that loop instead, in this process (runtime/engine.py): the same calls in the same order, made from C, the
+rows read back a piece at a time into the same Recorder; `stepwise=True` keeps this module's loop.
+
 The loop logs into a `Recorder`, a chunk of rows at a time: each full chunk becomes named series (the derived
 channels computed), feeds the summary's statistics and goes to its sink, memory or a result folder
 (runtime/results.py), so a run streamed to disk needs memory independent of its duration. `SimulationResult`
@@ -54,14 +59,22 @@ def limit_tolerance(scenario: Scenario) -> dict[str, float]:
             "rate": LIMIT_TOL["rate"] + LIMIT_NOISE_SIGMAS * rate, "acceleration": LIMIT_TOL["acceleration"]}
 
 def simulate(model: Model, scenario: Scenario, progress: bool = False, out: str | Path | None = None,
-             every: int = 1, csv: bool = True) -> SimulationResult:
+             every: int = 1, csv: bool = True, stepwise: bool = False) -> SimulationResult:
     """Run `scenario` on `model`; raises SimulationDiverged (with the partial result) on a non-finite state.
 
     Without `out` the series stay in memory. With `out` they stream into that result folder (runtime/results.py)
     in chunks of CHUNK_ROWS steps, every every-th row and the last (and series.csv with `csv`), so the run's
-    memory does not grow with its duration; the summary is computed from every step all the same."""
+    memory does not grow with its duration; the summary is computed from every step all the same.
+
+    A scenario the C loop covers (runtime/engine.py, `not_covered`) runs by that loop in this process, unless
+    `stepwise`: the same generated steps, called by C instead of one at a time from this module's loop, so every
+    logged channel is the same to the last bit but the per-step clocks (controller_us, estimator_us, plant_us:
+    NaN). summary["loop"] says which loop ran ("c" or "python")."""
     if scenario.model != model.name:
         raise ScenarioError(f"scenario is for model {scenario.model!r}, but model {model.name!r} was given")
+    from runtime import engine      # engine builds on this module's logs and results
+    if not stepwise and engine.not_covered(scenario) is None:
+        return engine.simulate_in_process(model, scenario, progress, out, every, csv)
     check_run(scenario, model.n, out, every)
     n, dt, steps = model.n, scenario.dt, scenario.steps
     h_true = truth_parameters(scenario, model.h_true)
@@ -74,15 +87,14 @@ def simulate(model: Model, scenario: Scenario, progress: bool = False, out: str 
                                sensors.weight_covariance())
     form = estimator.form
     P0, L0 = momentum_about_com(model, h_true, plant.qb, plant.theta, plant.nu)
-    x_true = form.from_h(h_true)
-    x_true[10:] = L0[:len(x_true) - 10]      # the constants of the form: L about the system CoM
+    x_true = truth_in_form(form, h_true, L0)
     inverse = model.workspace().base_response
     actuators = _Actuators(scenario, n, dt)
     sink = MemorySink() if out is None else SeriesWriter(out, model.parameter_names, every, csv, steps + 1)
     recorder = Recorder(model, scenario, h_true, controller.q_d, sink, steps + 1 if out is None else CHUNK_ROWS,
                         (form.row_count, form.size), x_true)
     log, j = recorder.log, 0      # row j of the current chunk is step k
-    bar = _progress(steps, progress)
+    bar = progress_bar(steps, progress)
     clock = time.perf_counter
     t0 = clock()
     k = 0
@@ -98,7 +110,7 @@ def simulate(model: Model, scenario: Scenario, progress: bool = False, out: str 
         recorder.flush(rows - recorder.start, last=True)
         result = make_result(model, scenario, h_true, recorder, sink.series(), clock() - t0,
                              estimator_end(estimator), rejected, L0, P0)
-        result.summary["stopped"] = stopped
+        result.summary.update(engine="python", loop="python", stopped=stopped)
         return result
 
     try:
@@ -162,6 +174,13 @@ def simulate(model: Model, scenario: Scenario, progress: bool = False, out: str 
     return finish(steps + 1)
 
 
+def truth_in_form(form, h_true: np.ndarray, L0: np.ndarray) -> np.ndarray:
+    """The truth in the form's unknowns: h* and the form's constants (L about the system CoM)."""
+    x_true = form.from_h(h_true)
+    x_true[10:] = L0[:len(x_true) - 10]
+    return x_true
+
+
 def initial_velocity(model: Model, scenario: Scenario, h_true: np.ndarray) -> np.ndarray:
     """nu at the capture: the scenario's base and joint rates, v_b solved for the linear momentum."""
     capture = scenario.capture
@@ -199,7 +218,7 @@ def _torque(inverse, sample, ddtheta, h_hat) -> np.ndarray:
     return inverse.outputs[1].copy()
 
 
-def _progress(steps: int, enabled: bool):
+def progress_bar(steps: int, enabled: bool):
     if not enabled:
         return None
     from tqdm import tqdm
@@ -442,7 +461,7 @@ class RunStatistics:
         rows = len(s["t"])
         if rows == 0:
             return
-        err, att, step = s["param_error"], s["attitude_deg"], ~np.isnan(s["controller_us"])
+        err, att, step = s["param_error"], s["attitude_deg"], ~np.isnan(s["damped"])    # the rows of a step
         worst = err.max(axis=1)
         for name, threshold in self.THRESHOLDS.items():
             above = np.flatnonzero(~(worst < threshold))       # a NaN error counts as not converged
@@ -475,7 +494,8 @@ class RunStatistics:
         for name in ("plant", "estimator", "controller"):
             sums[name] += float(np.nansum(s[f"{name}_us"]))
         self.attitude.append(np.array(att))
-        self.controller_us.append(np.array(s["controller_us"][step]))
+        timed = s["controller_us"][step]
+        self.controller_us.append(timed[~np.isnan(timed)])        # the C loop has no clock: none
         self.rows += rows
 
     def _time_within(self, name: str) -> float | None:
@@ -513,8 +533,8 @@ class RunStatistics:
             "regressor_residual_max": m.get("regressor_residual"),
             **{key: int(sums[key]) for key in self.COUNTS},
             "qp_slack_max": m.get("qp_slack", math.nan) if steps else None,
-            "controller_step_us_median": float(np.median(cus, overwrite_input=True)) if steps else None,
-            "controller_step_us_p99": float(np.percentile(cus, 99, overwrite_input=True)) if steps else None,
+            "controller_step_us_median": float(np.median(cus, overwrite_input=True)) if cus.size else None,
+            "controller_step_us_p99": float(np.percentile(cus, 99, overwrite_input=True)) if cus.size else None,
             "time_share": {name: {"total_s": sums[name] / 1e6} for name in ("plant", "estimator", "controller")},
             "steps": int(sums["steps"]),
             "wall_time_s": wall,

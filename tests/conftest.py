@@ -136,3 +136,19 @@ def interrupt_plant(monkeypatch, after: int) -> dict:
         return step(self, u)
     monkeypatch.setattr(plant.Plant, "step", interrupted)
     return calls
+
+
+def interrupt_loop(monkeypatch, after: int) -> dict:
+    """Ctrl-C (KeyboardInterrupt) between two calls of the in-process C loop, after `after` rows (its pieces made
+    `after` rows long); the returned counter can be reset (`calls["n"] = 0`) to interrupt a second run."""
+    from runtime import engine
+    rows, calls = engine._LoopLibrary.rows, {"n": 0}
+
+    def interrupted(self, count, out, errors):
+        calls["n"] += 1
+        if calls["n"] > 1:
+            raise KeyboardInterrupt
+        return rows(self, count, out, errors)
+    monkeypatch.setattr(engine, "PIECE_ROWS", after)
+    monkeypatch.setattr(engine._LoopLibrary, "rows", interrupted)
+    return calls

@@ -54,7 +54,7 @@ class _Recorder(GeneratedConcurrent):
 def _recorded(model, scenario, monkeypatch):
     _Recorder.log = []
     monkeypatch.setattr(simulation, "make_estimator", lambda *args: _Recorder(*args))
-    simulation.simulate(model, scenario)
+    simulation.simulate(model, scenario, stepwise=True)     # the loop that calls the patched estimator
     return _Recorder.log
 
 
@@ -178,7 +178,7 @@ def _recorded_calls(model, scenario, monkeypatch) -> list:
             monkeypatch.setattr(fn, "call_unchecked", recorded)
 
     monkeypatch.setattr(simulation, "make_estimator", lambda *args: _Calls(*args))
-    simulation.simulate(model, scenario)
+    simulation.simulate(model, scenario, stepwise=True)     # the loop that calls the patched estimator
     return calls
 
 

@@ -295,7 +295,7 @@ def test_every_command_of_a_recorded_run_equals_the_oracle(paper_model, monkeypa
     scenario = RUNS[run]
     _Recorder.log = []
     monkeypatch.setattr(simulation, "Controller", _Recorder)
-    result = simulation.simulate(paper_model, scenario)
+    result = simulation.simulate(paper_model, scenario, stepwise=True)     # the loop that calls the patched class
     log = _Recorder.log
     q_d = result.series["qb"][0, 3:7]
     oracle = _oracle_replay(paper_model, scenario.controller, q_d, scenario.steps, log)

@@ -1,6 +1,7 @@
-"""The C engines (runtime/engine.py, embedded/loop.c): the closed loop in C alone gives what the default engine
-gives, on the host and under QEMU, noise-free and with sensor noise (both consume the same noise sequence);
-what it does not cover is refused by name."""
+"""The C loop (runtime/engine.py, embedded/loop.c): the closed loop in C alone gives what the stepwise loop of
+runtime/simulation.py gives, in this process (the default engine's loop where it covers the scenario), as an
+executable on the host and under QEMU, noise-free and with sensor noise (every loop consumes the same noise
+sequence); what it does not cover the C engines refuse by name and the default engine steps in Python."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ from runtime.cli import main as cli
 from runtime import engine
 from runtime.engine import simulate_engine
 from runtime.scenario import Scenario
+from runtime import simulation
 from runtime.simulation import simulate
 from spacecl.errors import ScenarioError
 from conftest import PAPER
@@ -22,7 +24,15 @@ NOISE_FREE = Scenario().replace(duration=3.0, sensors={"preset": "none"})
 # the generated QP, its bounds active from the first step (the joints start near their rate limit)
 QP = NOISE_FREE.replace(capture={"joint_rates": [0.45, -0.45, 0.4, -0.4, 0.45, 0.3]},
                         controller={"prioritization": "qp"})
-AGREE = 1e-9        # relative, host C loop against the default engine (the issue's bound; they share every step)
+AGREE = 1e-9        # relative, host C loop against the stepwise loop (the issue's bound; they share every step)
+C_LOOPS = ["in-process", "c"]     # the default engine's C loop, --engine c
+
+
+def _c_loop(model, scenario, how: str):
+    """The run by the C loop: in this process (the default engine) or as the host executable (--engine c)."""
+    result = simulate(model, scenario) if how == "in-process" else simulate_engine(model, scenario, "c")
+    assert result.summary["loop"] == "c" and result.summary["engine"] == ("python" if how == "in-process" else "c")
+    return result
 ATTITUDE = ("base_attitude_max_deg", "base_attitude_median_deg", "base_attitude_frac_below_2e-4deg",
             "base_attitude_max_after_10s_deg")
 
@@ -32,8 +42,9 @@ def _close(a, b, tol):
     return np.all(np.abs(a - b) <= tol * np.maximum(np.abs(b), 1e-300)) or np.array_equal(a, b)
 
 
-def test_the_host_loop_gives_what_the_default_engine_gives(paper_model):
-    ours, theirs = simulate_engine(paper_model, NOISE_FREE, "c"), simulate(paper_model, NOISE_FREE)
+@pytest.mark.parametrize("how", C_LOOPS)
+def test_the_c_loop_gives_what_the_stepwise_loop_gives(paper_model, how):
+    ours, theirs = _c_loop(paper_model, NOISE_FREE, how), simulate(paper_model, NOISE_FREE, stepwise=True)
     assert _close(ours.series["h"][-1], theirs.series["h"][-1], AGREE)
     for key in ATTITUDE:
         if theirs.summary[key] is not None:
@@ -48,12 +59,13 @@ PAPER_RUNS = {"fifo": PAPER.replace(duration=3.0),
               "differenced": PAPER.replace(duration=2.0, estimator={"accelerations": "differenced"})}
 
 
+@pytest.mark.parametrize("how", C_LOOPS)
 @pytest.mark.parametrize("run", sorted(PAPER_RUNS))
-def test_the_host_loop_runs_the_concurrent_step_as_the_default_engine_does(paper_model, run):
+def test_the_c_loop_runs_the_concurrent_step_as_the_stepwise_loop_does(paper_model, run, how):
     """The paper's laws on the derivative form (the concurrent step after the plant step, with its accelerations):
-    every logged channel of the two engines equal to the last bit."""
+    every logged channel of the two loops equal to the last bit."""
     scenario = PAPER_RUNS[run]
-    ours, theirs = simulate_engine(paper_model, scenario, "c"), simulate(paper_model, scenario)
+    ours, theirs = _c_loop(paper_model, scenario, how), simulate(paper_model, scenario, stepwise=True)
     for name in ("qb", "theta", "dtheta", "h", "L_estimate", "ddtheta_cmd", "dw_b", "lambda_min", "p_used", "xi2",
                  "d", "projected", "well_posed", "sigma_min"):
         assert np.array_equal(ours.series[name], theirs.series[name], equal_nan=True), name
@@ -68,47 +80,59 @@ NOISY_RUNS = {"nominal": Scenario().replace(duration=3.0),
               "concurrent, nominal": PAPER.replace(duration=2.0, sensors={"preset": "nominal"},
                                                    estimator={"accelerations": "differenced"}),
               "qp, low": QP.replace(sensors={"preset": "low"})}
-NOT_LOGGED = ("regressor_residual", "controller_us", "estimator_us", "plant_us")   # the loop keeps no rows, no clock
+CLOCKS = ("controller_us", "estimator_us", "plant_us")      # each loop's own clock
+NOT_LOGGED = {"in-process": CLOCKS, "c": ("regressor_residual", *CLOCKS)}     # the executable keeps no rows, no clock
 
 
+@pytest.mark.parametrize("how", C_LOOPS)
 @pytest.mark.parametrize("run", sorted(NOISY_RUNS))
-def test_with_sensor_noise_the_host_loop_gives_what_the_default_engine_gives(paper_model, run):
+def test_with_sensor_noise_the_c_loop_gives_what_the_stepwise_loop_gives(paper_model, run, how):
     """The same errors (drawn once, from the scenario's seed), the same generated sensor_sample: every logged
-    channel equal to the last bit, the measured samples, outlier verdicts and alarms included."""
+    channel equal to the last bit, the measured samples, outlier verdicts and alarms included (and, in process,
+    the regressor residual of the rows each step used)."""
     scenario = NOISY_RUNS[run]
-    ours, theirs = simulate_engine(paper_model, scenario, "c"), simulate(paper_model, scenario)
+    ours, theirs = _c_loop(paper_model, scenario, how), simulate(paper_model, scenario, stepwise=True)
     assert np.abs(theirs.series["measured_theta"] - theirs.series["theta"]).max() > 0 or run.startswith("noise-free")
     for name in theirs.series:
-        if name not in NOT_LOGGED:
+        if name not in NOT_LOGGED[how]:
             assert np.array_equal(ours.series[name], theirs.series[name], equal_nan=True), name
     for key in ("h_final", "t_converge", "samples_rejected_by_reason", "residual_alarms", "projections",
                 "L_estimate", "P_estimate", *ATTITUDE):
         assert ours.summary[key] == theirs.summary[key], key
 
 
-@pytest.mark.parametrize("run", ["noise-free, differenced encoders", "concurrent, nominal"])
-def test_a_c_run_streamed_to_its_folder_equals_the_c_run_in_memory(paper_model, tmp_path, monkeypatch, run):
-    """--engine c with --out: the loop's rows read back and streamed 77 at a time, every 7th kept (its estimator's counts summed
-    over the chunks: the noise-free differenced run has outliers and alarms) give the in-memory run's result."""
+@pytest.mark.parametrize("how", C_LOOPS)
+@pytest.mark.parametrize("run, chunk", [("noise-free, differenced encoders", 77), ("concurrent, nominal", 77),
+                                        ("concurrent, nominal", 67)])
+def test_a_c_run_streamed_to_its_folder_equals_the_c_run_in_memory(paper_model, tmp_path, monkeypatch, run, how,
+                                                                   chunk):
+    """With --out: the loop's rows read back and streamed `chunk` at a time (in process, from calls of 33 rows; 67
+    divides the run's 201 rows), every 7th kept (its estimator's counts summed over the chunks: the noise-free
+    differenced run has outliers and alarms) give the in-memory run's result."""
     scenario = NOISY_RUNS[run]
-    whole = simulate_engine(paper_model, scenario, "c")
-    monkeypatch.setattr(engine, "CHUNK_ROWS", 77)
-    streamed = simulate_engine(paper_model, scenario, "c", out=tmp_path, every=7)
-    assert len(list((tmp_path / "series").glob("part-*.npz"))) == -(-(scenario.steps + 1) // 77)
+    whole = _c_loop(paper_model, scenario, how)
+    monkeypatch.setattr(simulation, "CHUNK_ROWS", chunk)
+    monkeypatch.setattr(engine, "PIECE_ROWS", 33)
+    streamed = (simulate(paper_model, scenario, out=tmp_path, every=7) if how == "in-process"
+                else simulate_engine(paper_model, scenario, "c", out=tmp_path, every=7))
+    assert len(list((tmp_path / "series").glob("part-*.npz"))) == -(-(scenario.steps + 1) // chunk)
     kept = np.r_[np.arange(0, scenario.steps + 1, 7), scenario.steps][:-1 if scenario.steps % 7 == 0 else None]
     # the linear-momentum test averages the kept rows, chunk by chunk; every other entry counts every step
-    momentum_test = ("wall_time_s", "time_share", "P_estimate", "P_estimate_sigma", "linear_momentum_detected")
+    momentum_test = ("wall_time_s", "time_share", "P_estimate", "P_estimate_sigma", "linear_momentum_detected",
+                     "controller_step_us_median", "controller_step_us_p99")     # and the clocks
     assert {k: v for k, v in streamed.summary.items() if k not in momentum_test} == \
         {k: v for k, v in whole.summary.items() if k not in momentum_test}
     assert run.startswith("concurrent") or whole.summary["residual_alarms"] > 0
     for name in whole.series:
-        assert np.array_equal(streamed.series[name], whole.series[name][kept], equal_nan=True), name
+        if name not in CLOCKS:
+            assert np.array_equal(streamed.series[name], whole.series[name][kept], equal_nan=True), name
 
 
-def test_the_host_loop_runs_the_generated_qp_as_the_default_engine_does(paper_model):
-    """prioritization = "qp": the loop calls controller_qp_step, as the default engine does (qp_solver "generated")."""
-    ours, theirs = simulate_engine(paper_model, QP, "c"), simulate(paper_model, QP)
-    pinv = simulate(paper_model, QP.replace(controller={"prioritization": "pinv"}))
+@pytest.mark.parametrize("how", C_LOOPS)
+def test_the_c_loop_runs_the_generated_qp_as_the_stepwise_loop_does(paper_model, how):
+    """prioritization = "qp": the loop calls controller_qp_step, as the stepwise loop does (qp_solver "generated")."""
+    ours, theirs = _c_loop(paper_model, QP, how), simulate(paper_model, QP, stepwise=True)
+    pinv = simulate(paper_model, QP.replace(controller={"prioritization": "pinv"}), stepwise=True)
     assert np.abs(theirs.series["ddtheta_cmd"][:-1] - pinv.series["ddtheta_cmd"][:-1]).max() > 0.1   # bounds acted
     for name in ("qb", "theta", "dtheta", "h", "ddtheta_cmd", "sigma_min", "damped", "qp_slack", "qp_fallback",
                  "qp_bound_conflict"):
@@ -127,7 +151,7 @@ def test_the_m7_board_in_double_computes_what_the_host_computes(paper_model, tmp
     require_cross_tools()
     short = NOISY_RUNS["high, differenced encoders"].replace(duration=0.3)
     host = simulate_engine(paper_model, short, "c")
-    monkeypatch.setattr(engine, "CHUNK_ROWS", 7)
+    monkeypatch.setattr(simulation, "CHUNK_ROWS", 7)
     board = simulate_engine(paper_model, short, "qemu-m7", out=tmp_path)
     for name in ("qb", "theta", "dtheta", "measured_qb", "measured_nu", "h", "L_estimate", "ddtheta_cmd", "dw_b",
                  "sigma_min"):
@@ -161,3 +185,86 @@ def test_simulate_cli_takes_the_engine(tmp_path, paper_model):
     assert cli(["simulate", str(scenario), "--out", str(tmp_path / "out"), "--engine", "c", "--no-plots"]) == 0
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())["summary"]
     assert summary["engine"] == "c" and summary["h_final"]
+
+
+@pytest.mark.parametrize("change, key", [
+    ({"faults": {"nan_at": [1.0]}}, "faults"), ({"drive": "torque"}, "drive"),
+    ({"estimator": {"form": "momentum"}}, "estimator"), ({"controller": {"prioritization": "qp", "qp_solver": "clarabel"}}, "qp_solver"),
+])
+def test_what_the_c_loop_does_not_cover_the_default_engine_steps_in_python(paper_model, change, key):
+    scenario = NOISE_FREE.replace(duration=0.2, **change)
+    assert key in engine.not_covered(scenario)
+    assert simulate(paper_model, scenario).summary["loop"] == "python"
+
+
+def test_the_in_process_loop_times_each_part_of_each_step(paper_model):
+    """The library's rows carry each step's controller, estimator and plant seconds: positive on every step's row,
+    NaN on the final one; the summary's step count and controller quantiles are the stepwise loop's kind."""
+    result = simulate(paper_model, PAPER.replace(duration=1.0))
+    for name in CLOCKS:
+        values = result.series[name]
+        assert (values[:-1] > 0).all() and (values[:-1] < 1e5).all() and np.isnan(values[-1]), name
+    # the concurrent step executes ~3x the controller step's instructions (callgrind, benchmarks/bench_loop.py)
+    assert np.median(result.series["estimator_us"][:-1]) > np.median(result.series["controller_us"][:-1])
+    s = result.summary
+    assert s["steps"] == 100 and s["controller_step_us_median"] > 0
+    assert s["time_share"]["estimator"]["total_s"] > 0
+
+
+def test_runs_in_threads_take_turns_at_the_in_process_loop(paper_model):
+    """The library's state is static: runs in two threads (the same variant) wait for each other, each its own."""
+    import threading
+    scenarios = [NOISY_RUNS["nominal"].replace(duration=1.0, seed=seed) for seed in (1, 2)]
+    alone = [simulate(paper_model, s).series["h"] for s in scenarios]
+    together = [None, None]
+
+    def run(i):
+        together[i] = simulate(paper_model, scenarios[i]).series["h"]
+    threads = [threading.Thread(target=run, args=(i,)) for i in range(2)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    for ours, theirs in zip(together, alone):
+        assert np.array_equal(ours, theirs)
+    assert not np.array_equal(alone[0], alone[1])
+
+
+def test_the_in_process_loop_is_built_once_clean_and_kept(paper_model):
+    """Built into the model's cache folder with the strict warnings and none of them (its log: the command alone),
+    loaded again from there; another variant (the QP step) is another library."""
+    run = engine._prepare(paper_model, PAPER, None, 1, True, rows=True)
+    loop = engine._LoopLibrary.load(paper_model, engine._header(paper_model, run.controller, run.estimator,
+                                                                run.sensors))
+    path = engine.Path(loop.lib._name)
+    assert path.parent == paper_model.library.parent and path.is_file()
+    command, warnings = path.with_suffix(".log").read_text().split("\n", 1)
+    assert "-Wall" in command and "-pedantic" in command and warnings == ""
+    again = engine._LoopLibrary.load(paper_model, engine._header(paper_model, run.controller, run.estimator,
+                                                                 run.sensors))
+    assert again is loop
+    qp = engine._prepare(paper_model, PAPER.replace(controller={"prioritization": "qp"}), None, 1, True, rows=True)
+    other = engine._LoopLibrary.load(paper_model, engine._header(paper_model, qp.controller, qp.estimator, qp.sensors))
+    assert engine.Path(other.lib._name) != path
+
+
+def test_stepwise_is_an_option_of_the_default_engine_only(tmp_path, paper_model, capsys):
+    scenario = tmp_path / "s.toml"
+    scenario.write_text('duration = 0.5\n[sensors]\npreset = "none"\n')
+    assert cli(["simulate", str(scenario), "--out", str(tmp_path / "out"), "--engine", "c", "--stepwise"]) == 1
+    assert "--stepwise" in capsys.readouterr().err
+    assert cli(["simulate", str(scenario), "--out", str(tmp_path / "out"), "--stepwise", "--no-plots"]) == 0
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())["summary"]
+    assert summary["engine"] == "python" and summary["loop"] == "python"
+
+
+def test_a_loop_call_beyond_the_run_is_an_error_not_a_silent_stop(paper_model):
+    """The library's loop state is its last run's: rows asked of a run that has ended (another run's state, had the
+    lock failed) are refused, not returned as zero rows that the reader would wait on."""
+    scenario = PAPER.replace(duration=0.05)
+    simulate(paper_model, scenario)
+    run = engine._prepare(paper_model, scenario, None, 1, True, rows=True)
+    loop = engine._LoopLibrary.load(paper_model, engine._header(paper_model, run.controller, run.estimator,
+                                                                run.sensors))
+    with pytest.raises(engine.LibraryError, match="wrote 0 rows where the run has 1 more"):
+        loop.rows(1, np.empty((1, loop.row)), None)

@@ -48,7 +48,7 @@ class _Recorder(GeneratedEstimator):
 def _recorded(model, scenario: Scenario, monkeypatch):
     _Recorder.log = []
     monkeypatch.setattr(simulation, "make_estimator", lambda *args: _Recorder(*args))
-    result = simulation.simulate(model, scenario)
+    result = simulation.simulate(model, scenario, stepwise=True)     # the loop that calls the patched estimator
     return result, _Recorder.log
 
 

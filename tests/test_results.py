@@ -78,7 +78,7 @@ def test_an_interrupted_streamed_run_keeps_its_parts(paper_model, tmp_path, monk
     monkeypatch.setattr(simulation, "CHUNK_ROWS", 40)
     interrupt_plant(monkeypatch, 100)
     with pytest.raises(SimulationInterrupted) as err:
-        simulate(paper_model, PAPER.replace(duration=20.0), out=tmp_path)
+        simulate(paper_model, PAPER.replace(duration=20.0), out=tmp_path, stepwise=True)
     err.value.result.save(tmp_path)
     loaded = SimulationResult.load(tmp_path)
     assert loaded.summary["stopped"] == "interrupted" and len(loaded.series["t"]) == 100
@@ -170,9 +170,12 @@ def test_the_cli_streams_thins_and_refuses_a_bad_every(paper_model, tmp_path, ca
     assert not (out / "series.csv").exists() and loaded.summary["steps"] == 300
 
 
-def test_ctrl_c_during_a_chunks_write_waits_for_it(paper_model, tmp_path, monkeypatch):
+@pytest.mark.parametrize("stepwise, kept", [(True, 100), (False, 150)])
+def test_ctrl_c_during_a_chunks_write_waits_for_it(paper_model, tmp_path, monkeypatch, stepwise, kept):
     """A real SIGINT that arrives while a chunk is written is held until the chunk is done: its rows are counted
-    once and the CSV has one header (an interrupt half way through the write counted the chunk twice)."""
+    once and the CSV has one header (an interrupt half way through the write counted the chunk twice). The second
+    chunk (rows 50..99) is written when row 100 comes: the stepwise loop stops there; the in-process loop had
+    computed the piece of rows 100..149 that came, and keeps it whole."""
     import os
     import signal
     monkeypatch.setattr(simulation, "CHUNK_ROWS", 50)
@@ -187,13 +190,13 @@ def test_ctrl_c_during_a_chunks_write_waits_for_it(paper_model, tmp_path, monkey
     previous = signal.signal(signal.SIGINT, signal.default_int_handler)     # Python's own, whatever ran before
     try:
         with pytest.raises(SimulationInterrupted) as err:
-            simulate(paper_model, PAPER.replace(duration=5.0), out=tmp_path)
+            simulate(paper_model, PAPER.replace(duration=5.0), out=tmp_path, stepwise=stepwise)
     finally:
         signal.signal(signal.SIGINT, previous)
     err.value.result.save(tmp_path)
     loaded = SimulationResult.load(tmp_path)
     rows = len(loaded.series["t"])
-    assert rows == 100 and loaded.summary["steps"] == int(np.sum(~np.isnan(loaded.series["controller_us"])))
+    assert rows == kept and loaded.summary["steps"] == rows          # a control step a row, counted once
     lines = (tmp_path / "series.csv").read_text().splitlines()
     assert len(lines) == rows + 1 and sum(line.startswith("t [s]") for line in lines) == 1
 
@@ -202,7 +205,7 @@ def test_an_interrupt_at_a_chunk_boundary_keeps_the_last_row(paper_model, tmp_pa
     monkeypatch.setattr(simulation, "CHUNK_ROWS", 50)
     interrupt_plant(monkeypatch, 100)                 # rows 0..99 kept: the run ends on the second chunk's last row
     with pytest.raises(SimulationInterrupted) as err:
-        simulate(paper_model, PAPER.replace(duration=5.0), out=tmp_path, every=7)
+        simulate(paper_model, PAPER.replace(duration=5.0), out=tmp_path, every=7, stepwise=True)
     assert err.value.result.series["t"][-1] == pytest.approx(0.99)
 
 

@@ -34,7 +34,7 @@ def test_no_plant_acceleration_reaches_the_estimator_or_the_controller(paper_mod
     """With the plant's reported accelerations replaced by NaN, the default run is unchanged (only the log
     of dw_b differs): nothing but the sensor samples reaches the loop."""
     scenario = Scenario(duration=3.0)
-    clean = simulate(paper_model, scenario)
+    clean = simulate(paper_model, scenario, stepwise=True)      # the loop that calls the patched plant
     step = plant_module.Plant.step
 
     def poisoned(self, u):
@@ -42,7 +42,7 @@ def test_no_plant_acceleration_reaches_the_estimator_or_the_controller(paper_mod
         return np.full_like(self.dnu, np.nan)
 
     monkeypatch.setattr(plant_module.Plant, "step", poisoned)
-    poisoned_run = simulate(paper_model, scenario)
+    poisoned_run = simulate(paper_model, scenario, stepwise=True)
     np.testing.assert_array_equal(poisoned_run.series["h"], clean.series["h"])
     np.testing.assert_array_equal(poisoned_run.series["qb"], clean.series["qb"])
     np.testing.assert_array_equal(poisoned_run.series["ddtheta_cmd"], clean.series["ddtheta_cmd"])
@@ -79,7 +79,7 @@ def test_zero_quaternion_samples_are_refused_without_aborting(paper_model, monke
         return sample
 
     monkeypatch.setattr(sensors.SensorSuite, "measure", zero_quaternion)
-    s = simulate(paper_model, Scenario(duration=2.0)).summary
+    s = simulate(paper_model, Scenario(duration=2.0), stepwise=True).summary     # the loop that calls measure
     assert s["samples_rejected_by_reason"]["quaternion"] == 1
 
 

@@ -8,10 +8,10 @@ import json
 import numpy as np
 import pytest
 
-from runtime import simulation
+from runtime import engine, simulation
 from runtime.cli import main as cli
 from spacecl.errors import SimulationDiverged, SimulationInterrupted
-from conftest import PAPER, interrupt_plant
+from conftest import PAPER, interrupt_loop, interrupt_plant
 from runtime.scenario import Scenario, load_scenario
 from spacecl import paths
 from runtime.results import SimulationResult
@@ -83,7 +83,7 @@ def test_the_regressor_residual_is_that_of_each_steps_rows(paper_model, monkeypa
         return estimator
 
     monkeypatch.setattr(simulation, "make_estimator", recording)
-    result = simulate(paper_model, scenario)
+    result = simulate(paper_model, scenario, stepwise=True)     # the loop that calls the spy
     x_true = made[0].form.from_h(result.h_true)
     x_true[10:] = result.summary["L_true"][:len(x_true) - 10]
     expected = np.array([np.nan if rows is None else np.linalg.norm(rows[0] @ x_true - rows[1]) /
@@ -150,21 +150,58 @@ def _diverging_plant(monkeypatch, after: int = 150) -> None:
     monkeypatch.setattr(simulation.Plant, "step", failing)
 
 
-def test_divergence_stops_with_a_clear_error_and_keeps_the_log(paper_model, tmp_path, capsys, monkeypatch):
-    _diverging_plant(monkeypatch)
+def _diverging_loop(monkeypatch, after: int = 150) -> None:
+    """The in-process C loop's rows after step `after` with NaN velocities (what the plant's NaN gives them)."""
+    rows, n = engine._LoopLibrary.rows, 6
+
+    def failing(self, count, out, errors):
+        written = rows(self, count, out, errors)
+        late = np.flatnonzero(out[:written, 0] > after)
+        out[late, 1 + 7 + n:1 + 13 + 2 * n] = np.nan      # the row's true nu (after its step index and qb, theta)
+        return written
+    monkeypatch.setattr(engine._LoopLibrary, "rows", failing)
+
+
+@pytest.mark.parametrize("stepwise", [True, False], ids=["stepwise", "in-process C loop"])
+def test_divergence_stops_with_a_clear_error_and_keeps_the_log(paper_model, tmp_path, capsys, monkeypatch, stepwise):
+    """Both loops stop at the step whose update made the state non-finite, keep the rows before it, say when."""
+    diverge = _diverging_plant if stepwise else _diverging_loop
+    diverge(monkeypatch)
     scenario = PAPER.replace(duration=20.0)
     with pytest.raises(SimulationDiverged, match=r"paper6dof: the run diverged \(non-finite state or estimate at t = 1.51 s"
-                       ) as err:
-        simulate(paper_model, scenario)
+                       r"\); 151 rows kept") as err:
+        simulate(paper_model, scenario, stepwise=stepwise)
     partial = err.value.result
-    assert len(partial.series["t"]) == 151
-    assert np.isfinite(partial.series["theta"][:-1]).all()
+    assert len(partial.series["t"]) == 151 and partial.summary["stopped"] == "diverged"
+    assert partial.summary["loop"] == ("python" if stepwise else "c")
+    assert np.isfinite(partial.series["theta"][:-1]).all() and np.isfinite(partial.series["dtheta"]).all()
     path = tmp_path / "diverging.toml"
     path.write_text("duration = 20.0\n")
-    _diverging_plant(monkeypatch)
-    assert cli(["simulate", str(path), "--out", str(tmp_path / "out"), "--quiet"]) == 1
+    diverge(monkeypatch)
+    assert cli(["simulate", str(path), "--out", str(tmp_path / "out"), "--quiet", *(["--stepwise"] * stepwise)]) == 1
     assert "the run diverged" in capsys.readouterr().err
     assert SimulationResult.load(tmp_path / "out").series["t"].size == 151
+
+
+def test_a_failed_update_of_the_in_process_loop_stops_the_run_where_the_stepwise_loop_stops(paper_model, monkeypatch):
+    """In double a failed estimator update is a divergence: the stepwise loop raises in that step's commit, the C
+    loop's reader keeps the rows up to that step and stops with the estimator's own message."""
+    rows = engine._LoopLibrary.rows
+
+    def failing(self, count, out, errors):
+        written = rows(self, count, out, errors)
+        layout = engine._RowLayout(paper_model, run.controller, run.estimator, in_process=True)
+        failed = layout.blocks["est"].start + next(f["offset"] for f in layout.estimator_layout
+                                                   if f["name"] == "failed")
+        out[np.flatnonzero(out[:written, 0] == 42), failed] = 1.0
+        return written
+    scenario = PAPER.replace(duration=2.0)
+    run = engine._prepare(paper_model, scenario, None, 1, True, rows=True)
+    monkeypatch.setattr(engine._LoopLibrary, "rows", failing)
+    with pytest.raises(SimulationDiverged, match=r"E \+ gamma dt Thetabar lost positive definiteness\); 43 rows kept"
+                       ) as err:
+        simulate(paper_model, scenario)
+    assert err.value.result.series["t"][-1] == pytest.approx(0.42)
 
 
 def test_save_load_and_cli_outputs(paper_model, tmp_path):
@@ -237,35 +274,40 @@ def test_zero_com_truth_keeps_errors_finite(paper_model):
     assert np.isfinite(result.series["param_error"]).all()
 
 
-def test_an_interrupted_run_keeps_its_complete_steps(paper_model, tmp_path, capsys, monkeypatch):
-    """Ctrl-C in the loop: the steps before it are kept, summary.stopped says so, the CLI saves them and exits 130."""
-    calls = interrupt_plant(monkeypatch, 100)
+@pytest.mark.parametrize("stepwise", [True, False], ids=["stepwise", "in-process C loop"])
+def test_an_interrupted_run_keeps_its_complete_steps(paper_model, tmp_path, capsys, monkeypatch, stepwise):
+    """Ctrl-C in the loop (the stepwise loop's plant step, between two calls of the in-process C loop): the steps
+    before it are kept, summary.stopped says so, the CLI saves them and exits 130."""
+    calls = (interrupt_plant if stepwise else interrupt_loop)(monkeypatch, 100)
     with pytest.raises(SimulationInterrupted, match=r"interrupted at t = 1 s; 100 rows kept") as err:
-        simulate(paper_model, PAPER.replace(duration=20.0))
+        simulate(paper_model, PAPER.replace(duration=20.0), stepwise=stepwise)
     result = err.value.result
     assert len(result.series["t"]) == 100 and result.summary["stopped"] == "interrupted"
     assert np.isfinite(result.series["ddtheta_cmd"]).all()      # every kept step complete
     path = tmp_path / "s.toml"
     path.write_text("duration = 20.0\n")
     calls["n"] = 0
-    assert cli(["simulate", str(path), "--out", str(tmp_path / "out"), "--quiet", "--no-plots"]) == 130
+    assert cli(["simulate", str(path), "--out", str(tmp_path / "out"), "--quiet", "--no-plots",
+                *(["--stepwise"] * stepwise)]) == 130
     assert "interrupted at t = 1 s" in capsys.readouterr().err
     loaded = SimulationResult.load(tmp_path / "out")
     assert loaded.summary["stopped"] == "interrupted" and len(loaded.series["t"]) == 100
 
 
-def test_sigterm_stops_a_run_and_leaves_a_readable_result(tmp_path):
+@pytest.mark.parametrize("stepwise, duration", [(True, 2000.0), (False, 20000.0)],
+                         ids=["stepwise", "in-process C loop"])
+def test_sigterm_stops_a_run_and_leaves_a_readable_result(tmp_path, stepwise, duration):
     """A real SIGTERM to `spacecl simulate` in its loop (3 s after it made its --out folder, just before the model
-    loads; the 2000 s run takes ~15 s here): exit 130, the folder loads."""
+    loads; the stepwise 2000 s run takes ~15 s here, the in-process 20000 s one ~40 s): exit 130, the folder loads."""
     import signal
     import subprocess
     import sys
     import time
     path = tmp_path / "long.toml"
-    path.write_text("duration = 2000.0\n[sensors]\npreset = \"none\"\n")
+    path.write_text(f"duration = {duration}\n[sensors]\npreset = \"none\"\n")
     out = tmp_path / "out"
     process = subprocess.Popen([sys.executable, "-m", "runtime.cli", "simulate", str(path), "--out", str(out),
-                                "--no-plots"], stderr=subprocess.PIPE, text=True)
+                                "--no-plots", *(["--stepwise"] * stepwise)], stderr=subprocess.PIPE, text=True)
     while not out.is_dir() and process.poll() is None:
         time.sleep(0.05)
     time.sleep(3.0)
@@ -273,7 +315,8 @@ def test_sigterm_stops_a_run_and_leaves_a_readable_result(tmp_path):
     _, err = process.communicate(timeout=120)
     assert process.returncode == 130, err
     loaded = SimulationResult.load(out)
-    assert loaded.summary["stopped"] == "interrupted" and 1 < len(loaded.series["t"]) < 200001
+    assert loaded.summary["stopped"] == "interrupted" and 1 < len(loaded.series["t"]) < duration / 0.01 + 1
+    assert loaded.summary["loop"] == ("python" if stepwise else "c")
 
 
 def test_no_progress_redraws_when_stderr_is_not_a_terminal(paper_model, capsys):
