@@ -139,7 +139,8 @@ def loop_counts(host: Model, engine: str) -> tuple[np.ndarray, int]:
 
     with mock.patch.object(cross, "run", counted_run):
         result = simulate_engine(host, load_scenario(LOOP_SCENARIO), engine)
-    return np.array(cross.step_counts(outputs[-1])), result.summary["estimator_failures"]
+    # counted in single precision; in double a failed update ends the run (SimulationDiverged)
+    return np.array(cross.step_counts(outputs[-1])), result.summary.get("estimator_failures", 0)
 
 
 def main() -> None:

@@ -169,6 +169,8 @@ void loop_begin(void) {
 #if LOOP_NOISE
   copy(encoder, loop_encoder0, LOOP_N);
 #endif
+  for (at = 0; at < 13 + 2 * LOOP_N; ++at) sample[at] = 0;    /* no sample yet: nothing of a previous run */
+  for (at = 0; at < 6 + LOOP_N; ++at) dnu[at] = 0;
   for (at = 0; at < 3; ++at) L_next[at] = (casadi_real)NAN;   /* the derivative form has no L */
   estimator(0.0, 0.0);                     /* no sample: the outputs of the initial state */
   commit_estimator();
@@ -217,7 +219,13 @@ int loop_rows(long count) {
   return 0;
 }
 
-#ifndef LOOP_LIBRARY
+#ifdef LOOP_LIBRARY
+/* The estimate the next row starts with (h_control, then L): where a caller stops the run between two pieces. */
+void loop_estimate(casadi_real *out) {
+  copy(out, h_control, 10);
+  copy(out + 10, L, 3);
+}
+#else
 int main(void) {
   loop_begin();
   loop_finish(loop_rows(LOOP_STEPS + 1));

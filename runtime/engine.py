@@ -26,6 +26,8 @@ from __future__ import annotations
 
 import ctypes
 import hashlib
+import json
+import os
 import shlex
 import struct
 import subprocess
@@ -50,11 +52,10 @@ from runtime import simulation
 from runtime.simulation import (SCALARS, EstimatorEnd, RawLog, Recorder, initial_velocity, make_result, progress_bar,
                                 truth_in_form)
 from spacecl.errors import LibraryError, ScenarioError, SimulationDiverged, SimulationInterrupted
-from spacecl.paths import EMBEDDED_DIR, cache_lock
+from spacecl.paths import CACHE_DIR, EMBEDDED_DIR, cache_lock
 
 ENGINES = ("python", "c", "qemu-m7", "qemu-m4f")   # runtime/cli.py offers the same
 BOARDS = {"qemu-m7": ("mps2-an500", "double"), "qemu-m4f": ("mps2-an386", "float")}
-LOOP_SOURCES = ("loop.c",)
 PIECE_ROWS = 1000       # rows of one in-process loop call (at most): Ctrl-C and the progress bar act between calls
 
 
@@ -124,7 +125,7 @@ def simulate_in_process(model: Model, scenario: Scenario, progress: bool = False
                         every: int = 1, csv: bool = True) -> SimulationResult:
     """Run `scenario` (which the C loop must cover: `not_covered`) by the C loop in this process, PIECE_ROWS rows a
     call; the arguments, the result, SimulationDiverged and SimulationInterrupted as runtime.simulation.simulate's,
-    every logged channel the same to the last bit but the per-step clocks (NaN: the loop has none)."""
+    every logged channel the same to the last bit but the per-step clocks (the C loop's own, around each call)."""
     why = not_covered(scenario)
     if why is not None:
         raise ScenarioError(f"the in-process C loop: {why}")
@@ -135,26 +136,34 @@ def simulate_in_process(model: Model, scenario: Scenario, progress: bool = False
     reader = _Reader(model, scenario, run, stop_on_failure=True)
     buffer = np.empty((min(PIECE_ROWS, simulation.CHUNK_ROWS, total), loop.row))     # no more than a chunk
     bar = progress_bar(scenario.steps, progress)
+
+    def piece(errors: np.ndarray | None) -> None:
+        """The next rows of the run, taken; `errors`: their sensor errors (drawn here when None)."""
+        count = min(len(buffer), total - reader.seen)
+        if errors is None and not sensors.exact:
+            errors = sensors.errors(count)
+        reader.take(buffer[:loop.rows(count, buffer, errors)])
+        if bar is not None:
+            bar.update(min(reader.seen, scenario.steps) - bar.n)
+
     with loop.lock:
-        errors = sensors.errors(len(buffer)) if not sensors.exact else None      # drawn before encoder0 (its noise)
-        loop.start(scenario, run, sensors.initial_encoder(run.theta0) if sensors.differenced else np.zeros(model.n))
         start = time.perf_counter()
         try:
+            with deferred_interrupts():    # the start and the first piece: an interrupted run keeps its first rows
+                errors = sensors.errors(len(buffer)) if not sensors.exact else None   # before encoder0 (its noise)
+                loop.start(scenario, run, sensors.initial_encoder(run.theta0) if sensors.differenced
+                           else np.zeros(model.n))
+                piece(errors)
             while reader.seen < total and reader.stopped is None:
-                count = min(len(buffer), total - reader.seen)
-                if errors is None and not sensors.exact:
-                    errors = sensors.errors(count)
-                written = loop.rows(count, buffer, errors)
-                errors = None
-                with deferred_interrupts():       # a piece's rows are all taken, or none
-                    reader.take(buffer[:written])
-                if bar is not None:
-                    bar.update(written)
-        except KeyboardInterrupt:                 # between two pieces: every row taken is complete
-            kept = max(reader.seen, 1)
+                with deferred_interrupts():       # Ctrl-C between two pieces: every row taken is complete
+                    piece(None)
+        except KeyboardInterrupt:
+            if reader.seen == 0:               # not from a signal (those wait for the first piece): nothing to keep
+                raise
+            reader.end = loop.estimate()       # where the next row would start, as the stepwise loop's estimator
             result = reader.result(time.perf_counter() - start, "python", "interrupted")
-            raise SimulationInterrupted(f"{scenario.model}: interrupted at t = {kept * scenario.dt:.4g} s; {kept} "
-                                        "rows kept", result) from None
+            raise SimulationInterrupted(f"{scenario.model}: interrupted at t = {reader.seen * scenario.dt:.4g} s; "
+                                        f"{reader.seen} rows kept", result) from None
         finally:
             if bar is not None:
                 bar.close()
@@ -177,12 +186,20 @@ class _Reader:
         self.counted = {"failed": ("failed",), "alarm": ("alarm",), "outlier": ("outlier",),
                         "projected": ("projected", "updated" if self.concurrent else "accepted")}
         self.counts = dict.fromkeys(self.counted, 0)
-        self.last = None
+        self.end: dict[str, np.ndarray] | None = None    # h_control and L after the last row taken's step
 
     def take(self, rows: np.ndarray) -> bool:
         """Take the next rows of the run; False once the run has stopped (the rows after the stop dropped)."""
-        rows = rows[:self._kept(rows)]
+        if not len(rows):
+            return self.stopped is None
+        kept = self._kept(rows)
         recorder, layout = self.run.recorder, self.layout
+        failed = self.stopped == type(self.run.estimator).FAILURE
+        ends = kept - 1 if failed or kept == len(rows) else kept
+        self.end = {name: block[0].copy() for name, block in layout.split(rows[ends:ends + 1]).items()
+                    if name in ("h_control", "L")}     # the next row's start (mid-run, an interrupt's is the C's)
+        rows = rows[:kept]
+        failed_row = rows[-1:] if failed else None
         while len(rows):
             if self.filled == recorder.capacity:     # a full chunk goes on when more rows come (`result`: the last)
                 recorder.flush(self.filled)
@@ -192,11 +209,23 @@ class _Reader:
             fields = _fields(layout.split(part)["est"], layout.estimator_layout)
             for key, names in self.counted.items():
                 self.counts[key] += _count(fields, *names)
-            self.last = layout.split(part[-1:])
             self.filled += len(part)
             self.seen += len(part)
             rows = rows[len(part):]
+        if failed_row is not None:
+            self._unlog_failed(failed_row)
         return self.stopped is None
+
+    def _unlog_failed(self, row: np.ndarray) -> None:
+        """The failed step's row as the stepwise loop leaves it, raising in the estimator's commit: its truth,
+        estimate, sample and applied command logged, not the rest; the step's projection and alarm not counted."""
+        log, at = self.run.recorder.log, self.filled - 1
+        for channel in (log.ddtheta, log.dnu, log.d, log.scalars, log.A, log.b):
+            if channel is not None:
+                channel[at] = np.nan
+        fields = _fields(self.layout.split(row)["est"], self.layout.estimator_layout)
+        for key in ("failed", "alarm", "projected"):
+            self.counts[key] -= _count(fields, *self.counted[key])
 
     def _kept(self, rows: np.ndarray) -> int:
         """How many of the rows the run keeps (all of them, unless it stops among them: then `stopped` says why)."""
@@ -219,9 +248,7 @@ class _Reader:
         """The run's result; SimulationDiverged with it when the run stopped."""
         run, scenario = self.run, self.scenario
         run.recorder.flush(self.filled, last=True)
-        last = self.last
-        end = EstimatorEnd(h_control=last["h_control"][0].copy(),
-                           L=None if run.estimator.L is None else last["L"][0].copy(),
+        end = EstimatorEnd(h_control=self.end["h_control"], L=None if run.estimator.L is None else self.end["L"],
                            projections=self.counts["projected"], residual_alarms=self.counts["alarm"])
         rejected = dict.fromkeys(REJECTION_REASONS, 0)
         rejected["outlier"] = self.counts["outlier"]
@@ -230,7 +257,8 @@ class _Reader:
         result.summary["engine"] = engine
         result.summary["loop"] = "c"
         result.summary["stopped"] = "diverged" if self.stopped is not None else stopped
-        result.summary["estimator_failures"] = self.counts["failed"]   # dropped updates (single precision: expected)
+        if not self.stop_on_failure:           # dropped updates (single precision: expected)
+            result.summary["estimator_failures"] = self.counts["failed"]
         if self.stopped is not None:
             raise SimulationDiverged(f"{scenario.model}: the run diverged ({self.stopped}); {self.seen} rows kept",
                                      result)
@@ -257,10 +285,12 @@ class _LoopLibrary:
         text, row = header
         data = _data_source(text)
         flags = (*COMPILE_FLAGS, "-Wl,-Bsymbolic", "-DLOOP_LIBRARY")
-        digest = hashlib.sha256("\0".join([text, data, compiler(), *flags, str(model.library)]).encode())
+        files = json.dumps(model.manifest["files"], sort_keys=True)     # the generated C (its sizes) it links to
+        digest = hashlib.sha256("\0".join([text, data, compiler(), *flags, str(model.library), files]).encode())
         for name in cls.SOURCES:
             digest.update((EMBEDDED_DIR / name).read_bytes())
-        path = model.library.parent / f"loop-{digest.hexdigest()[:16]}.so"
+        folder = model.library.parent if os.access(model.library.parent, os.W_OK) else CACHE_DIR / "loops"
+        path = folder / f"loop-{digest.hexdigest()[:16]}.so"
         with cls._guard:
             if path not in cls._loaded:
                 if not path.is_file():
@@ -276,6 +306,12 @@ class _LoopLibrary:
             target = np.ctypeslib.as_array((ctypes.c_double * len(value)).in_dll(self.lib, name))
             target[:] = value
         self.lib.loop_begin()
+
+    def estimate(self) -> dict[str, np.ndarray]:
+        """The estimate the loop's next row starts with: h_control and L."""
+        out = np.empty(13)
+        self.lib.loop_estimate(out.ctypes.data_as(ctypes.c_void_p))
+        return {"h_control": out[:10], "L": out[10:]}
 
     def rows(self, count: int, out: np.ndarray, errors: np.ndarray | None) -> int:
         """The run's next `count` rows (the run has that many left) into out[:count]; how many were written."""

@@ -68,8 +68,8 @@ def simulate(model: Model, scenario: Scenario, progress: bool = False, out: str 
 
     A scenario the C loop covers (runtime/engine.py, `not_covered`) runs by that loop in this process, unless
     `stepwise`: the same generated steps, called by C instead of one at a time from this module's loop, so every
-    logged channel is the same to the last bit but the per-step clocks (controller_us, estimator_us, plant_us:
-    NaN). summary["loop"] says which loop ran ("c" or "python")."""
+    logged channel is the same to the last bit but the per-step clocks (controller_us, estimator_us, plant_us: the
+    C loop's time the generated calls alone). summary["loop"] says which loop ran ("c" or "python")."""
     if scenario.model != model.name:
         raise ScenarioError(f"scenario is for model {scenario.model!r}, but model {model.name!r} was given")
     from runtime import engine      # engine builds on this module's logs and results
@@ -495,7 +495,7 @@ class RunStatistics:
             sums[name] += float(np.nansum(s[f"{name}_us"]))
         self.attitude.append(np.array(att))
         timed = s["controller_us"][step]
-        self.controller_us.append(timed[~np.isnan(timed)])        # the C loop has no clock: none
+        self.controller_us.append(timed[~np.isnan(timed)])        # the C executables have no clock: none
         self.rows += rows
 
     def _time_within(self, name: str) -> float | None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -152,3 +153,20 @@ def interrupt_loop(monkeypatch, after: int) -> dict:
     monkeypatch.setattr(engine, "PIECE_ROWS", after)
     monkeypatch.setattr(engine._LoopLibrary, "rows", interrupted)
     return calls
+
+
+CLOCKS = ("controller_us", "estimator_us", "plant_us")      # each loop's own clock
+TIMING = ("controller_step_us_median", "controller_step_us_p99", "time_share", "wall_time_s", "engine", "loop")
+
+
+def assert_same_run(ours, theirs, not_logged=CLOCKS, not_summarized=()) -> None:
+    """Two results of one run by two loops: every series channel but `not_logged` equal to the last bit, and every
+    summary entry but the timings and `not_summarized` (NaN equal to NaN: compared as JSON)."""
+    assert ours.series.keys() == theirs.series.keys()
+    for name in theirs.series:
+        if name not in not_logged:
+            assert np.array_equal(ours.series[name], theirs.series[name], equal_nan=True), name
+    keys = (set(ours.summary) | set(theirs.summary)) - set(TIMING) - set(not_summarized)
+    for key in sorted(keys):
+        assert json.dumps(ours.summary.get(key, "absent"), sort_keys=True) == json.dumps(
+            theirs.summary.get(key, "absent"), sort_keys=True), key

@@ -5,6 +5,7 @@ sequence); what it does not cover the C engines refuse by name and the default e
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -17,7 +18,7 @@ from runtime.scenario import Scenario
 from runtime import simulation
 from runtime.simulation import simulate
 from spacecl.errors import ScenarioError
-from conftest import PAPER
+from conftest import CLOCKS, PAPER, assert_same_run
 from test_embedded import require_cross_tools
 
 NOISE_FREE = Scenario().replace(duration=3.0, sensors={"preset": "none"})
@@ -37,6 +38,10 @@ ATTITUDE = ("base_attitude_max_deg", "base_attitude_median_deg", "base_attitude_
             "base_attitude_max_after_10s_deg")
 
 
+NOT_LOGGED = {"in-process": CLOCKS, "c": ("regressor_residual", *CLOCKS)}     # the executable keeps no rows, no clock
+NOT_SUMMARIZED = {"in-process": (), "c": ("regressor_residual_max",)}
+
+
 def _close(a, b, tol):
     a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
     return np.all(np.abs(a - b) <= tol * np.maximum(np.abs(b), 1e-300)) or np.array_equal(a, b)
@@ -51,6 +56,7 @@ def test_the_c_loop_gives_what_the_stepwise_loop_gives(paper_model, how):
             assert _close(ours.summary[key], theirs.summary[key], AGREE), key
     assert ours.summary["t_converge"] == theirs.summary["t_converge"]
     np.testing.assert_allclose(ours.series["qb"], theirs.series["qb"], rtol=0, atol=1e-12)
+    assert_same_run(ours, theirs, NOT_LOGGED[how], NOT_SUMMARIZED[how])      # the issue's 1e-9, and in fact the bits
 
 
 PAPER_RUNS = {"fifo": PAPER.replace(duration=3.0),
@@ -66,11 +72,7 @@ def test_the_c_loop_runs_the_concurrent_step_as_the_stepwise_loop_does(paper_mod
     every logged channel of the two loops equal to the last bit."""
     scenario = PAPER_RUNS[run]
     ours, theirs = _c_loop(paper_model, scenario, how), simulate(paper_model, scenario, stepwise=True)
-    for name in ("qb", "theta", "dtheta", "h", "L_estimate", "ddtheta_cmd", "dw_b", "lambda_min", "p_used", "xi2",
-                 "d", "projected", "well_posed", "sigma_min"):
-        assert np.array_equal(ours.series[name], theirs.series[name], equal_nan=True), name
-    for key in ("L_estimate", "L_error", "projections", "t_converge_5pct", "h_final", "param_error_final_max"):
-        assert ours.summary[key] == theirs.summary[key], key
+    assert_same_run(ours, theirs, NOT_LOGGED[how], NOT_SUMMARIZED[how])
 
 
 NOISY_RUNS = {"nominal": Scenario().replace(duration=3.0),
@@ -80,8 +82,6 @@ NOISY_RUNS = {"nominal": Scenario().replace(duration=3.0),
               "concurrent, nominal": PAPER.replace(duration=2.0, sensors={"preset": "nominal"},
                                                    estimator={"accelerations": "differenced"}),
               "qp, low": QP.replace(sensors={"preset": "low"})}
-CLOCKS = ("controller_us", "estimator_us", "plant_us")      # each loop's own clock
-NOT_LOGGED = {"in-process": CLOCKS, "c": ("regressor_residual", *CLOCKS)}     # the executable keeps no rows, no clock
 
 
 @pytest.mark.parametrize("how", C_LOOPS)
@@ -93,12 +93,7 @@ def test_with_sensor_noise_the_c_loop_gives_what_the_stepwise_loop_gives(paper_m
     scenario = NOISY_RUNS[run]
     ours, theirs = _c_loop(paper_model, scenario, how), simulate(paper_model, scenario, stepwise=True)
     assert np.abs(theirs.series["measured_theta"] - theirs.series["theta"]).max() > 0 or run.startswith("noise-free")
-    for name in theirs.series:
-        if name not in NOT_LOGGED[how]:
-            assert np.array_equal(ours.series[name], theirs.series[name], equal_nan=True), name
-    for key in ("h_final", "t_converge", "samples_rejected_by_reason", "residual_alarms", "projections",
-                "L_estimate", "P_estimate", *ATTITUDE):
-        assert ours.summary[key] == theirs.summary[key], key
+    assert_same_run(ours, theirs, NOT_LOGGED[how], NOT_SUMMARIZED[how])
 
 
 @pytest.mark.parametrize("how", C_LOOPS)
@@ -134,12 +129,7 @@ def test_the_c_loop_runs_the_generated_qp_as_the_stepwise_loop_does(paper_model,
     ours, theirs = _c_loop(paper_model, QP, how), simulate(paper_model, QP, stepwise=True)
     pinv = simulate(paper_model, QP.replace(controller={"prioritization": "pinv"}), stepwise=True)
     assert np.abs(theirs.series["ddtheta_cmd"][:-1] - pinv.series["ddtheta_cmd"][:-1]).max() > 0.1   # bounds acted
-    for name in ("qb", "theta", "dtheta", "h", "ddtheta_cmd", "sigma_min", "damped", "qp_slack", "qp_fallback",
-                 "qp_bound_conflict"):
-        np.testing.assert_allclose(ours.series[name], theirs.series[name], rtol=AGREE, atol=0, err_msg=name)
-    for key in ("qp_fallbacks", "qp_bound_conflict_steps", "joint_rate_violation_max", *ATTITUDE):
-        expected = theirs.summary[key]
-        assert ours.summary[key] == (expected if expected is None else pytest.approx(expected, rel=AGREE, abs=0)), key
+    assert_same_run(ours, theirs, NOT_LOGGED[how], NOT_SUMMARIZED[how])
 
 
 def test_the_m7_board_in_double_computes_what_the_host_computes(paper_model, tmp_path, monkeypatch):
@@ -246,6 +236,11 @@ def test_the_in_process_loop_is_built_once_clean_and_kept(paper_model):
     qp = engine._prepare(paper_model, PAPER.replace(controller={"prioritization": "qp"}), None, 1, True, rows=True)
     other = engine._LoopLibrary.load(paper_model, engine._header(paper_model, qp.controller, qp.estimator, qp.sensors))
     assert engine.Path(other.lib._name) != path
+    files = dict(paper_model.manifest["files"], **{"paper6dof.h": "0" * 64})      # a regenerated model, same path
+    regenerated = dataclasses.replace(paper_model, manifest=dict(paper_model.manifest, files=files))
+    built = engine._LoopLibrary.load(regenerated, engine._header(regenerated, run.controller, run.estimator,
+                                                                 run.sensors))
+    assert engine.Path(built.lib._name) not in (path, engine.Path(other.lib._name))
 
 
 def test_stepwise_is_an_option_of_the_default_engine_only(tmp_path, paper_model, capsys):
@@ -268,3 +263,20 @@ def test_a_loop_call_beyond_the_run_is_an_error_not_a_silent_stop(paper_model):
                                                                 run.sensors))
     with pytest.raises(engine.LibraryError, match="wrote 0 rows where the run has 1 more"):
         loop.rows(1, np.empty((1, loop.row)), None)
+
+
+@pytest.mark.parametrize("stepwise", [True, False], ids=["stepwise", "in-process"])
+def test_the_progress_bar_ends_at_the_runs_steps(paper_model, monkeypatch, stepwise):
+    """Both loops advance the bar by steps, pieces of 37 rows or 100 steps, to the run's steps and no further."""
+    import io
+    from tqdm import tqdm
+    bars = []
+
+    def bar(steps, enabled):
+        bars.append(tqdm(total=steps, file=io.StringIO(), disable=False))
+        return bars[-1]
+    monkeypatch.setattr(engine, "progress_bar", bar)
+    monkeypatch.setattr(simulation, "progress_bar", bar)
+    monkeypatch.setattr(engine, "PIECE_ROWS", 37)
+    simulate(paper_model, PAPER.replace(duration=2.5), progress=True, stepwise=stepwise)
+    assert [b.n for b in bars] == [250]

@@ -11,7 +11,7 @@ import pytest
 from runtime import engine, simulation
 from runtime.cli import main as cli
 from spacecl.errors import SimulationDiverged, SimulationInterrupted
-from conftest import PAPER, interrupt_loop, interrupt_plant
+from conftest import PAPER, assert_same_run, interrupt_loop, interrupt_plant
 from runtime.scenario import Scenario, load_scenario
 from spacecl import paths
 from runtime.results import SimulationResult
@@ -183,25 +183,93 @@ def test_divergence_stops_with_a_clear_error_and_keeps_the_log(paper_model, tmp_
     assert SimulationResult.load(tmp_path / "out").series["t"].size == 151
 
 
-def test_a_failed_update_of_the_in_process_loop_stops_the_run_where_the_stepwise_loop_stops(paper_model, monkeypatch):
-    """In double a failed estimator update is a divergence: the stepwise loop raises in that step's commit, the C
-    loop's reader keeps the rows up to that step and stops with the estimator's own message."""
+def _failing_commit(monkeypatch, step: int) -> None:
+    """The stepwise estimator's update of step `step` fails (the commit after that step's plant step raises)."""
+    from runtime.estimator import GeneratedConcurrent, GeneratedEstimator
+    plant_steps = {"n": 0}
+
+    def counted(self, u):
+        plant_steps["n"] += 1
+        return _PLANT_STEP(self, u)
+
+    def failing(commit):
+        def commit_or_fail(self, dnu=None):
+            if plant_steps["n"] == step + 1:
+                raise FloatingPointError(self.FAILURE)
+            return commit(self, dnu)
+        return commit_or_fail
+    monkeypatch.setattr(simulation.Plant, "step", counted)
+    for cls in (GeneratedConcurrent, GeneratedEstimator):
+        monkeypatch.setattr(cls, "commit", failing(cls.commit))
+
+
+def _failing_loop(monkeypatch, model, scenario, step: int) -> None:
+    """The in-process C loop's row of step `step` says that its estimator update failed (and, as a failed update's
+    row may, that it projected and raised an alarm: the stepwise loop counts neither)."""
     rows = engine._LoopLibrary.rows
+    run = engine._prepare(model, scenario, None, 1, True, rows=True)
+    layout = engine._RowLayout(model, run.controller, run.estimator, in_process=True)
+    flags = [layout.blocks["est"].start + f["offset"] for f in layout.estimator_layout
+             if f["name"] in ("failed", "projected", "alarm")]
 
     def failing(self, count, out, errors):
         written = rows(self, count, out, errors)
-        layout = engine._RowLayout(paper_model, run.controller, run.estimator, in_process=True)
-        failed = layout.blocks["est"].start + next(f["offset"] for f in layout.estimator_layout
-                                                   if f["name"] == "failed")
-        out[np.flatnonzero(out[:written, 0] == 42), failed] = 1.0
+        out[np.flatnonzero(out[:written, 0] == step)[:, None], flags] = 1.0
         return written
-    scenario = PAPER.replace(duration=2.0)
-    run = engine._prepare(paper_model, scenario, None, 1, True, rows=True)
     monkeypatch.setattr(engine._LoopLibrary, "rows", failing)
-    with pytest.raises(SimulationDiverged, match=r"E \+ gamma dt Thetabar lost positive definiteness\); 43 rows kept"
-                       ) as err:
-        simulate(paper_model, scenario)
-    assert err.value.result.series["t"][-1] == pytest.approx(0.42)
+
+
+STOPPED_RUNS = {"concurrent": PAPER.replace(duration=3.0),
+                "information, nominal sensors": Scenario().replace(duration=3.0)}
+
+
+@pytest.mark.parametrize("stop", ["diverged", "interrupted", "failed update"])
+@pytest.mark.parametrize("run", sorted(STOPPED_RUNS))
+def test_both_loops_end_a_stopped_run_alike(paper_model, monkeypatch, run, stop):
+    """A run stopped by a divergence (after step 150), Ctrl-C (before step 100's update) or a failed estimator
+    update (step 42): the in-process C loop keeps the rows the stepwise loop keeps, logged alike (a failed step's
+    row without its command, accelerations and diagnostics), and the same summary: the estimate the run ends with
+    (L, P, the projections and alarms counted) that of the stepwise loop's estimator when it stopped."""
+    scenario = STOPPED_RUNS[run]
+    results = []
+    for stepwise in (True, False):
+        with monkeypatch.context() as patch:
+            if stop == "diverged":
+                (_diverging_plant if stepwise else _diverging_loop)(patch)
+            elif stop == "interrupted":
+                (interrupt_plant if stepwise else interrupt_loop)(patch, 100)
+            elif stepwise:
+                _failing_commit(patch, 42)
+            else:
+                _failing_loop(patch, paper_model, scenario, 42)
+            with pytest.raises((SimulationDiverged, SimulationInterrupted)) as err:
+                simulate(paper_model, scenario, stepwise=stepwise)
+        results.append(err.value.result)
+    theirs, ours = results
+    assert ours.summary["loop"] == "c" and theirs.summary["loop"] == "python"
+    assert len(ours.series["t"]) == {"diverged": 151, "interrupted": 100, "failed update": 43}[stop]
+    assert_same_run(ours, theirs)
+
+
+def test_a_signal_during_the_first_piece_keeps_that_piece(paper_model, monkeypatch):
+    """A real SIGINT while the in-process loop computes its first rows waits for them: the run stops with them
+    kept, not with nothing to show."""
+    import os
+    import signal
+    rows = engine._LoopLibrary.rows
+
+    def interrupted(self, count, out, errors):
+        os.kill(os.getpid(), signal.SIGINT)
+        return rows(self, count, out, errors)
+    monkeypatch.setattr(engine, "PIECE_ROWS", 30)
+    monkeypatch.setattr(engine._LoopLibrary, "rows", interrupted)
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(SimulationInterrupted, match="30 rows kept") as err:
+            simulate(paper_model, PAPER.replace(duration=2.0))
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    assert len(err.value.result.series["t"]) == 30 and err.value.result.summary["stopped"] == "interrupted"
 
 
 def test_save_load_and_cli_outputs(paper_model, tmp_path):
