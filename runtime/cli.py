@@ -151,7 +151,7 @@ def _parser() -> argparse.ArgumentParser:
                                        "and prioritization over SEEDS seeds (a process pool), and write DIR/runs.csv "
                                        "(one row per run), DIR/study.json, DIR/report.md (tables and the issue's "
                                        "thresholds) and DIR/final_error.png. The full study (4 x 4 x 2 x 5 = 160 "
-                                       "runs of 200 s) took 5 min on this 2-core machine.")
+                                       "runs of 200 s) took 3 min on this 2-core machine.")
     noise.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder (created)")
     noise.add_argument("--seeds", type=int, default=5, metavar="N", help="seeds per cell (default 5)")
     noise.add_argument("--duration", type=float, default=200.0, metavar="S", help="seconds per run (default 200)")
