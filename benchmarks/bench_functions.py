@@ -25,51 +25,64 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from benchmarks.bench_simulation import cpu_model  # noqa: E402
-from codegen import emit, symbolic  # noqa: E402
-from codegen.layout import example_inputs  # noqa: E402
+from codegen import cross, emit, symbolic  # noqa: E402
 from codegen.spec import load_model  # noqa: E402
-from runtime.library import build_library  # noqa: E402
+from runtime.library import COMPILE_FLAGS, build_library  # noqa: E402
 from runtime.model import Model  # noqa: E402
 from spacecl import paths  # noqa: E402
 
+RUNTIME_FLAGS = [f for f in COMPILE_FLAGS if f not in ("-fPIC", "-shared", "-std=c99")]
 C_LOOP = r"""
 #define _POSIX_C_SOURCE 199309L
 #include <stdio.h>
 #include <time.h>
 #include "%(model)s.h"
 static double now(void) { struct timespec t; clock_gettime(CLOCK_MONOTONIC, &t); return t.tv_sec + 1e-9 * t.tv_nsec; }
-static casadi_real in[8][200], out[4][200], w[4096];
-static casadi_int iw[256];
-#define BENCH(fn, nin, nout) do { \
-  const casadi_real* arg[fn##_SZ_ARG]; casadi_real* res[fn##_SZ_RES]; long k, reps = %(reps)d; double t0, best = 1e30; int r; \
-  for (k = 0; k < nin; ++k) arg[k] = in[k]; for (k = 0; k < nout; ++k) res[k] = out[k]; \
-  for (r = 0; r < 5; ++r) { t0 = now(); for (k = 0; k < reps; ++k) { in[2][0] += 1e-9; fn(arg, res, iw, w, 0); } \
+static casadi_real w[%(sz_w)d];
+static casadi_int iw[%(sz_iw)d];
+#define BENCH(fn, arg, res) do { \
+  long k, reps = %(reps)d; double t0, best = 1e30; int r; \
+  for (r = 0; r < 5; ++r) { t0 = now(); for (k = 0; k < reps; ++k) fn(arg, res, iw, w, 0); \
     if (now() - t0 < best) best = now() - t0; } \
   printf("%%s %%.1f\n", #fn, 1e9 * best / reps); } while (0)
+%(buffers)s
 int main(void) {
-  int i, j;
-  for (i = 0; i < 8; ++i) for (j = 0; j < 200; ++j) in[i][j] = 0.1 + 0.01 * j;
-  for (i = 0; i < 8; ++i) { in[i][3] = 1.0; in[i][4] = in[i][5] = in[i][6] = 0.0; }  /* unit quaternion in qb */
-  in[0][3] = 0.9; in[0][4] = 0.3; in[0][5] = 0.3; in[0][6] = 0.0954451150103322;
-  for (i = 0; i < 8; ++i) in[i][0] = 1.0 / 30;   /* a positive 1/m wherever h lands */
 %(calls)s
   return 0;
 }
 """
 
 
-def c_loops(folder: Path, manifest: dict, reps: int, builds: dict[str, list[str]], rounds: int) -> dict[str, dict]:
-    """ns per call of each function for every build (label -> compile flags), against the folder alone.
+def _c_array(name: str, values: np.ndarray | None, size: int, const: bool) -> str:
+    body = "" if values is None else " = {" + ", ".join(repr(float(v)) for v in values.ravel(order="F")) + "}"
+    return f"static {'const ' if const else ''}casadi_real {name}[{max(size, 1)}]{body};"
+
+
+def c_loops(folder: Path, manifest: dict, inputs: dict[str, list], reps: int, builds: dict[str, list[str]],
+            rounds: int) -> dict[str, dict]:
+    """ns per call of each function for every build (label -> compile flags), against the folder alone, each
+    function called on `inputs[name]` (the runtime's inputs, column-major), its buffers sized from the manifest.
 
     The executables run alternately, `rounds` times each, so that a slow phase of the machine hits every build
     alike; each function's figure is its best over the rounds (each run: best of 5 runs of `reps` calls).
     """
     model = manifest["model"]
-    calls = "\n".join(f"  BENCH({f['name']}, {len(f['inputs'])}, {len(f['outputs'])});" for f in manifest["functions"])
+    buffers, calls = [], []
+    for i, f in enumerate(manifest["functions"]):
+        args = [f"in_{i}_{k}" for k in range(len(f["inputs"]))]
+        results = [f"out_{i}_{k}" for k in range(len(f["outputs"]))]
+        for name, port, value in zip(args, f["inputs"], inputs[f["name"]]):
+            buffers.append(_c_array(name, np.asarray(value, dtype=float), int(np.prod(port["shape"])), True))
+        buffers += [_c_array(name, None, int(np.prod(port["shape"])), False) for name, port in zip(results, f["outputs"])]
+        calls.append(f"  {{ const casadi_real* arg[{f['work']['sz_arg']}] = {{{', '.join(args)}}}; "
+                     f"casadi_real* res[{f['work']['sz_res']}] = {{{', '.join(results)}}}; BENCH({f['name']}, arg, res); }}")
+    work = [f["work"] for f in manifest["functions"]]
+    source = C_LOOP % {"model": model, "reps": reps, "buffers": "\n".join(buffers), "calls": "\n".join(calls),
+                       "sz_w": max(1, *(x["sz_w"] for x in work)), "sz_iw": max(1, *(x["sz_iw"] for x in work))}
     best: dict[str, dict] = {label: {} for label in builds}
     with tempfile.TemporaryDirectory() as tmp:
         src = Path(tmp) / "bench.c"
-        src.write_text(C_LOOP % {"model": model, "reps": reps, "calls": calls})
+        src.write_text(source)
         exes = {}
         for i, (label, flags) in enumerate(builds.items()):
             exes[label] = Path(tmp) / f"bench{i}"
@@ -87,17 +100,6 @@ def c_loops(folder: Path, manifest: dict, reps: int, builds: dict[str, list[str]
 def per_call_us(fn, number: int) -> float:
     """Best of 5 timeit repeats, in microseconds per call."""
     return 1e6 * min(timeit.repeat(fn, number=number, repeat=5)) / number
-
-
-def sample_inputs(model: Model, names, rng):
-    quat = rng.normal(size=4)
-    quat /= np.linalg.norm(quat)
-    pool = {"qb": np.r_[rng.normal(size=3), quat], "theta": rng.normal(size=model.n),
-            "nu": rng.normal(size=6 + model.n), "dnu": rng.normal(size=6 + model.n), "h": model.h_true.copy(),
-            "ddtheta": rng.normal(size=model.n), "tau": rng.normal(size=model.n), "dt": np.array([0.01]),
-            "h_hat": model.h_true.copy(), **example_inputs(model.manifest, quat[::-1])}
-    pool["hr"] = model.reduced_parameters(model.h_true).hr
-    return [pool[name] for name in names]
 
 
 def pinocchio_us(spec, number: int) -> tuple[float, float] | None:
@@ -139,26 +141,26 @@ def main() -> None:
         compile_s = time.perf_counter() - start
     model = Model.load(args.model)
     folder = paths.GENERATED_DIR / args.model
-    loops = c_loops(folder, model.manifest, args.reps, {"-O2": ["-O2", "-ffp-contract=off"],
-                                                        "native": ["-O2", "-march=native", "-ffp-contract=off"]},
+    ws = model.workspace()
+    by_short = cross.fixed_inputs(model.manifest, model.h_true)     # the parity runs' inputs, every function's
+    inputs = {entry["name"]: by_short[entry["short"]] for entry in model.manifest["functions"]}
+    loops = c_loops(folder, model.manifest, inputs, args.reps, {"-O2": ["-O2", "-ffp-contract=off"],
+                                                                "native": RUNTIME_FLAGS},
                     args.rounds)
     c_ns, native_ns = loops["-O2"], loops["native"]
-    ws = model.workspace()
-    rng = np.random.default_rng(0)
     rows = []
     number = max(args.reps // 4, 1000)
     for entry in model.manifest["functions"]:
         fn = getattr(ws, entry["short"])
-        inputs = sample_inputs(model, fn.input_names, rng)
-        for buffer, value in zip(fn.inputs, inputs):
+        for buffer, value in zip(fn.inputs, inputs[entry["name"]]):
             buffer[:] = value
         casadi_fn = sym.function(entry["short"])
         rows.append({
             "function": entry["short"], "instructions": entry["n_instructions"], "c_ns": c_ns[entry["name"]],
             "native_ns": native_ns[entry["name"]],
             "unchecked_us": per_call_us(fn.call_unchecked, number),
-            "checked_us": per_call_us(lambda: model.evaluate(entry["short"], *inputs), number // 4),
-            "casadi_us": per_call_us(lambda: casadi_fn(*inputs), number // 10),
+            "checked_us": per_call_us(lambda: model.evaluate(entry["short"], *inputs[entry["name"]]), number // 4),
+            "casadi_us": per_call_us(lambda: casadi_fn(*inputs[entry["name"]]), number // 10),
         })
     pin = pinocchio_us(spec, number)
 
@@ -171,8 +173,8 @@ def main() -> None:
         print(f"| {r['function']} | {r['instructions']} | {r['c_ns']:.0f} | {r['native_ns']:.0f} | "
               f"{r['unchecked_us']:.2f} | {r['unchecked_us'] - r['native_ns'] / 1e3:.2f} | {r['checked_us']:.1f} | "
               f"{r['casadi_us']:.1f} | {r['casadi_us'] / r['unchecked_us']:.0f}x |")
-    print(f"\nC loop -O2: -O2 -ffp-contract=off; native: -O2 -march=native -ffp-contract=off, the flags the runtime "
-          f"builds with; the two alternate, {args.rounds} runs each, best kept. "
+    print(f"\nC loop -O2: -O2 -ffp-contract=off; native: {' '.join(RUNTIME_FLAGS)}, the flags the runtime builds "
+          f"with (not -fPIC -shared); the two alternate, {args.rounds} runs each, best kept. "
           "Overhead = runtime unchecked - C loop native.")
     if pin:
         dyn = next(r for r in rows if r["function"] == "dynamics")
