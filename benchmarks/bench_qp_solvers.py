@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import ctypes
+import importlib.util
 import subprocess
 import sys
 import tempfile
@@ -232,6 +233,9 @@ def main() -> None:
         return u, slack, bool(np.all(np.isfinite(u)))
 
     candidates = {"generated": run_ours, "qrqp": run_qrqp, "daqp": daqp_solve}
+    if importlib.util.find_spec("daqp") is None:
+        print("daqp is not installed (pip install -e \".[bench]\"): its column is left out\n")
+        del candidates["daqp"]
     results = {name: {} for name in (*candidates, "clarabel")}     # name -> case index -> (seconds, output)
     refs = []
     for index, (kind, A, b, t, lo, hi, w_case, theta, dtheta) in enumerate(cases):
