@@ -73,9 +73,11 @@ def c_loops(folder: Path, manifest: dict, inputs: dict[str, list], reps: int, bu
         results = [f"out_{i}_{k}" for k in range(len(f["outputs"]))]
         for name, port, value in zip(args, f["inputs"], inputs[f["name"]]):
             buffers.append(_c_array(name, np.asarray(value, dtype=float), int(np.prod(port["shape"])), True))
-        buffers += [_c_array(name, None, int(np.prod(port["shape"])), False) for name, port in zip(results, f["outputs"])]
+        buffers += [_c_array(name, None, int(np.prod(port["shape"])), False)
+                    for name, port in zip(results, f["outputs"])]
         calls.append(f"  {{ const casadi_real* arg[{f['work']['sz_arg']}] = {{{', '.join(args)}}}; "
-                     f"casadi_real* res[{f['work']['sz_res']}] = {{{', '.join(results)}}}; BENCH({f['name']}, arg, res); }}")
+                     f"casadi_real* res[{f['work']['sz_res']}] = {{{', '.join(results)}}}; "
+                     f"BENCH({f['name']}, arg, res); }}")
     work = [f["work"] for f in manifest["functions"]]
     source = C_LOOP % {"model": model, "reps": reps, "buffers": "\n".join(buffers), "calls": "\n".join(calls),
                        "sz_w": max(1, *(x["sz_w"] for x in work)), "sz_iw": max(1, *(x["sz_iw"] for x in work))}

@@ -40,7 +40,7 @@ from typing import NamedTuple
 import numpy as np
 
 from runtime.controller import Controller
-from runtime.estimator import GeneratedConcurrent, GeneratedEstimator
+from runtime.estimator import GeneratedConcurrent, GeneratedEstimator, make_estimator
 from runtime.library import COMPILE_FLAGS, compiler
 from runtime.model import Model
 from runtime.plant import momentum_about_com
@@ -84,7 +84,9 @@ def _prepare(model: Model, scenario: Scenario, out, every: int, csv: bool, rows:
     sensors = SensorSuite(model, scenario.sensors, scenario.faults, dt, np.random.default_rng(scenario.seed),
                           nu0[6:].copy())     # as the stepwise loop makes it: the same draws
     controller = Controller(model, scenario.controller, qb0[3:7].copy(), dt)
-    estimator = _estimator(model, scenario, h_true, sensors)
+    estimator = make_estimator(model, scenario.estimator, sensors.error_covariance(),   # generated: `not_covered`
+                               scenario.estimator.initial * h_true, dt, scenario.controller.inv_mass_floor,
+                               sensors.weight_covariance())
     P0, L0 = momentum_about_com(model, h_true, qb0, theta0, nu0)
     sink = MemorySink() if out is None else SeriesWriter(out, model.parameter_names, every, csv, steps + 1)
     form = estimator.form
@@ -131,7 +133,7 @@ def simulate_in_process(model: Model, scenario: Scenario, progress: bool = False
         raise ScenarioError(f"the in-process C loop: {why}")
     check_run(scenario, model.n, out, every)
     run = _prepare(model, scenario, out, every, csv, rows=True)
-    loop = _LoopLibrary.load(model, _header(model, run.controller, run.estimator, run.sensors))
+    loop = _LoopLibrary.load(model, _header(model, run))
     total, sensors = scenario.steps + 1, run.sensors
     reader = _Reader(model, scenario, run, stop_on_failure=True)
     buffer = np.empty((min(PIECE_ROWS, simulation.CHUNK_ROWS, total), loop.row))     # no more than a chunk
@@ -347,14 +349,6 @@ def _build_loop_library(path: Path, model: Model, header: str, data: str, flags:
             out.replace(path)
 
 
-def _estimator(model: Model, scenario: Scenario, h_true: np.ndarray, sensors: SensorSuite):
-    """The run's generated estimator, made as the default engine makes it (weighted by the sensors' covariance)."""
-    config = scenario.estimator
-    h0, floor = config.initial * h_true, scenario.controller.inv_mass_floor
-    cls = GeneratedConcurrent if config.form == "derivative" else GeneratedEstimator
-    return cls(model, config, sensors.error_covariance(), h0, scenario.dt, floor, sensors.weight_covariance())
-
-
 def _kind(estimator) -> str:
     """The generated step an estimator runs: "concurrent" (concurrent_step) or "estimator" (estimator_step)."""
     return "concurrent" if isinstance(estimator, GeneratedConcurrent) else "estimator"
@@ -424,11 +418,11 @@ def _write_errors(work: Path, sensors: SensorSuite, steps: int, theta0: np.ndarr
     return sensors.initial_encoder(theta0) if sensors.differenced else np.zeros(sensors.n)
 
 
-def _header(model: Model, controller: Controller, estimator, sensors: SensorSuite,
-            steps: int | None = None) -> tuple[str, int]:
+def _header(model: Model, run: _Run, steps: int | None = None) -> tuple[str, int]:
     """loop_data.h of a run and the width of the loop's rows. With `steps` (an executable) its data are constants
     (`_write_data`); without (the in-process library) they are variables the runtime sets, and the rows carry the
     identification rows used."""
+    controller, estimator, sensors = run.controller, run.estimator, run.sensors
     name, kind = model.name, _kind(estimator)
     layouts = model.manifest["layouts"]
     row = _RowLayout(model, controller, estimator, in_process=steps is None)
@@ -454,23 +448,13 @@ def _header(model: Model, controller: Controller, estimator, sensors: SensorSuit
     else:
         header.append("extern const char loop_errors_path[];")
     header.append(f"extern {const}casadi_real loop_dt;")
-    header += [f"extern {const}casadi_real {key}[{size}];" for key, size in _array_sizes(model, controller, estimator)]
+    arrays = _arrays(run, np.zeros(model.n))        # their sizes: the values are the runtime's (`_LoopLibrary.start`)
+    header += [f"extern {const}casadi_real {key}[{len(value)}];" for key, value in arrays.items()]
     return "\n".join(header + ["#endif", ""]), row.width
 
 
-def _array_sizes(model: Model, controller: Controller, estimator) -> list[tuple[str, int]]:
-    """The loop's data arrays and their sizes (`_arrays` gives their values)."""
-    layouts, n = model.manifest["layouts"], model.n
-    kind = _kind(estimator)
-    return [("loop_h_true", 10), ("loop_qb0", 7), ("loop_theta0", n), ("loop_nu0", 6 + n),
-            ("loop_est_state0", _size(layouts[f"{kind}_state"])), ("loop_est_p", _size(layouts[f"{kind}_parameters"])),
-            ("loop_ctl_state0", _size(layouts["controller_state"])),
-            ("loop_ctl_p", _size(layouts["controller_parameters"])),
-            ("loop_sensor_p", _size(layouts["sensor_parameters"])), ("loop_encoder0", n)]
-
-
 def _arrays(run: _Run, encoder0: np.ndarray) -> dict[str, np.ndarray]:
-    """The values of the loop's data arrays for a run."""
+    """The loop's data arrays for a run (their sizes declared in loop_data.h: `_header`)."""
     estimator, controller = run.estimator, run.controller
     return {"loop_h_true": run.h_true, "loop_qb0": run.qb0, "loop_theta0": run.theta0, "loop_nu0": run.nu0,
             "loop_est_state0": estimator._fn.inputs[0], "loop_est_p": estimator._fn.inputs[-1],
@@ -486,7 +470,7 @@ def _data_source(header: str) -> str:
 
 def _write_data(work: Path, model: Model, real: str, steps: int, dt: float, run: _Run, encoder0: np.ndarray) -> None:
     """loop_data.h and loop_data.c of an executable: the run's data as constants."""
-    header, _ = _header(model, run.controller, run.estimator, run.sensors, steps)
+    header, _ = _header(model, run, steps)
     (work / "loop_data.h").write_text(header)
     path = str(work / "loop_errors.bin")
     if '"' in path or "\\" in path:

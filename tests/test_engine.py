@@ -224,22 +224,19 @@ def test_the_in_process_loop_is_built_once_clean_and_kept(paper_model):
     """Built into the model's cache folder with the strict warnings and none of them (its log: the command alone),
     loaded again from there; another variant (the QP step) is another library."""
     run = engine._prepare(paper_model, PAPER, None, 1, True, rows=True)
-    loop = engine._LoopLibrary.load(paper_model, engine._header(paper_model, run.controller, run.estimator,
-                                                                run.sensors))
+    loop = engine._LoopLibrary.load(paper_model, engine._header(paper_model, run))
     path = engine.Path(loop.lib._name)
     assert path.parent == paper_model.library.parent and path.is_file()
     command, warnings = path.with_suffix(".log").read_text().split("\n", 1)
     assert "-Wall" in command and "-pedantic" in command and warnings == ""
-    again = engine._LoopLibrary.load(paper_model, engine._header(paper_model, run.controller, run.estimator,
-                                                                 run.sensors))
+    again = engine._LoopLibrary.load(paper_model, engine._header(paper_model, run))
     assert again is loop
     qp = engine._prepare(paper_model, PAPER.replace(controller={"prioritization": "qp"}), None, 1, True, rows=True)
-    other = engine._LoopLibrary.load(paper_model, engine._header(paper_model, qp.controller, qp.estimator, qp.sensors))
+    other = engine._LoopLibrary.load(paper_model, engine._header(paper_model, qp))
     assert engine.Path(other.lib._name) != path
     files = dict(paper_model.manifest["files"], **{"paper6dof.h": "0" * 64})      # a regenerated model, same path
     regenerated = dataclasses.replace(paper_model, manifest=dict(paper_model.manifest, files=files))
-    built = engine._LoopLibrary.load(regenerated, engine._header(regenerated, run.controller, run.estimator,
-                                                                 run.sensors))
+    built = engine._LoopLibrary.load(regenerated, engine._header(regenerated, run))
     assert engine.Path(built.lib._name) not in (path, engine.Path(other.lib._name))
 
 
@@ -259,8 +256,7 @@ def test_a_loop_call_beyond_the_run_is_an_error_not_a_silent_stop(paper_model):
     scenario = PAPER.replace(duration=0.05)
     simulate(paper_model, scenario)
     run = engine._prepare(paper_model, scenario, None, 1, True, rows=True)
-    loop = engine._LoopLibrary.load(paper_model, engine._header(paper_model, run.controller, run.estimator,
-                                                                run.sensors))
+    loop = engine._LoopLibrary.load(paper_model, engine._header(paper_model, run))
     with pytest.raises(engine.LibraryError, match="wrote 0 rows where the run has 1 more"):
         loop.rows(1, np.empty((1, loop.row)), None)
 
