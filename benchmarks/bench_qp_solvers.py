@@ -18,6 +18,7 @@ import argparse
 import contextlib
 import ctypes
 import importlib.util
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -181,14 +182,26 @@ def daqp_solve(A, b, t, lo, hi, w):
     return x[:n], x[n:n + 3] - x[n + 3:], exitflag >= 1
 
 
+def _tool(cmd: list[str]) -> str:
+    """A cross tool's stdout; on failure a RuntimeError that shows the command and the tool's own stderr."""
+    done = subprocess.run(cmd, capture_output=True, text=True)
+    if done.returncode:
+        raise RuntimeError(f"{' '.join(cmd)} failed (exit {done.returncode}):\n{done.stderr or done.stdout}")
+    return done.stdout
+
+
+def cross_missing() -> list[str]:
+    """The ARM tools that the M4F size column needs and PATH lacks."""
+    return [tool for tool in ("arm-none-eabi-gcc", "arm-none-eabi-size", "arm-none-eabi-nm") if shutil.which(tool) is None]
+
+
 def object_size(source: Path, folder: Path, real: str) -> tuple[int, bool]:
     """(.text bytes on the M4F, heap symbols referenced) of a generated C file, double or float."""
     obj = folder / f"{source.stem}_{real}.o"
-    subprocess.run([*M4F, f"-Dcasadi_real={real}", str(source), "-o", str(obj)], check=True, capture_output=True)
-    text = subprocess.run(["arm-none-eabi-size", "-A", str(obj)], check=True, capture_output=True,
-                          text=True).stdout
+    _tool([*M4F, f"-Dcasadi_real={real}", str(source), "-o", str(obj)])
+    text = _tool(["arm-none-eabi-size", "-A", str(obj)])
     size = sum(int(line.split()[1]) for line in text.splitlines() if line.startswith(".text"))
-    undefined = subprocess.run(["arm-none-eabi-nm", "-u", str(obj)], check=True, capture_output=True, text=True).stdout
+    undefined = _tool(["arm-none-eabi-nm", "-u", str(obj)])
     return size, any(sym in undefined.split() for sym in HEAP)
 
 
@@ -216,8 +229,14 @@ def main() -> None:
         folder = Path(tmp)
         qrqp, qrqp_source = compile_function(qrqp_function(model.n), folder)
         _, ours_source = compile_function(qp_codegen.qp_step(model.n, "qp_step_alone"), folder)
-        sizes = {"generated": object_size(ours_source, folder, "float") + object_size(ours_source, folder, "double"),
-                 "qrqp": object_size(qrqp_source, folder, "float") + object_size(qrqp_source, folder, "double")}
+        missing = cross_missing()
+        if missing:     # the size column needs the ARM toolchain; the solver columns do not
+            print(f"{', '.join(missing)} not on PATH (apt-get install gcc-arm-none-eabi): the M4F size column is "
+                  "left out\n")
+            sizes = {}
+        else:
+            sizes = {name: object_size(src, folder, "float") + object_size(src, folder, "double")
+                     for name, src in (("generated", ours_source), ("qrqp", qrqp_source))}
 
     def run_ours(A, b, t, lo, hi, w):
         for buffer, value in zip(ours.inputs, (A, b, t, lo, hi, w, REL_TOL)):
@@ -281,7 +300,8 @@ def main() -> None:
             size = sizes.get(name)
             size_text = f"{size[0]} / {size[2]}" if size else "-"
             heap = ("yes" if size[1] or size[3] else "no") if size else \
-                ("yes (setup mallocs its workspace)" if name == "daqp" else "yes (Rust)")
+                ("yes (setup mallocs its workspace)" if name == "daqp" else "yes (Rust)" if name == "clarabel"
+                 else "not measured")
             print(f"| {name} ({subset}) | {len(t)} | {fails} | {max(du, default=np.nan):.2e} | "
                   f"{max(ds, default=np.nan):.2e} | {bad} | {np.median(t):.1f} | {np.percentile(t, 99):.1f} | "
                   f"{t.max():.1f} | {ratio:.2f} | {size_text} | {heap} |")

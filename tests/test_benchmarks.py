@@ -4,6 +4,7 @@ generated). Their figures are not checked: speed lives in the scripts' tables, n
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 
@@ -37,3 +38,5 @@ def test_the_quick_benchmarks_print_their_table(script, tmp_path):
     assert done.returncode == 0, done.stderr[-2000:]
     assert "|---" in done.stdout, done.stdout[-2000:]
     assert not list(tmp_path.iterdir())
+    if os.environ.get("CI"):     # .ci/run installs the ARM toolchain: a column left out there is a failure
+        assert "left out" not in done.stdout, done.stdout[:2000]
