@@ -65,7 +65,7 @@ def main() -> None:
     model = Model.load()
     cfg = Scenario().controller
     tasks = recorded_tasks(model, args.steps)
-    qp = BoundedQP(model.n, model.limits, 0.01, cfg.qp_slack_weight, cfg.qp_max_iter, cfg.qp_braking)
+    qp = BoundedQP(model.n, model.limits.bounds(), 0.01, cfg.qp_slack_weight, cfg.qp_max_iter, cfg.qp_braking)
 
     def pinv_step(Hbmo, b, target, theta, dtheta):
         pinv, _, _ = damped_pinv(Hbmo, cfg.sigma_min)

@@ -78,7 +78,7 @@ def reference(n: int, w: float) -> BoundedQP:
     """runtime/qp.py's BoundedQP with tight tolerances; `solve_bounds` takes lo, hi instead of the joint state."""
     limits = Model.load().limits
     with tight_clarabel():
-        return BoundedQP(n, limits, DT, w, 400, Scenario().controller.qp_braking)
+        return BoundedQP(n, limits.bounds(), DT, w, 400, Scenario().controller.qp_braking)
 
 
 def solve_bounds(qp: BoundedQP, A, b, t, lo, hi):
@@ -213,7 +213,7 @@ def main() -> None:
     args = parser.parse_args()
     model = Model.load()
     cfg = Scenario().controller
-    limits = (model.limits.position.tolist(), model.limits.rate.tolist(), model.limits.acceleration.tolist())
+    limits = tuple(a.tolist() for a in model.limits.bounds())
     recorded = load_tasks(model, args.steps, args.tasks)
     w = cfg.qp_slack_weight
     cases = []
@@ -222,7 +222,7 @@ def main() -> None:
         cases.append(("recorded", A, b, t, np.array(lo), np.array(hi), w, theta, dtheta))
     cases += [(*case, None, None) for case in random_instances(np.random.default_rng(0), args.random)]
 
-    runtime_qp = BoundedQP(model.n, model.limits, DT, w, cfg.qp_max_iter, cfg.qp_braking)
+    runtime_qp = BoundedQP(model.n, model.limits.bounds(), DT, w, cfg.qp_max_iter, cfg.qp_braking)
     references = {}
     ours = model.workspace().qp_solve
     with tempfile.TemporaryDirectory() as tmp:

@@ -46,7 +46,7 @@ def main() -> None:
     model = Model.load()
     cfg = Scenario().controller
     tasks = load_tasks(model, args.steps, args.tasks)
-    limits = (model.limits.position, model.limits.rate, model.limits.acceleration)
+    limits = model.limits.bounds()
     with tempfile.TemporaryDirectory() as tmp:
         functions = {"short circuit": compile_function(variant(model.n, True), Path(tmp))[0],
                      "every call": compile_function(variant(model.n, False), Path(tmp))[0]}

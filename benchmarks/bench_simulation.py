@@ -112,7 +112,8 @@ def bare_inputs(model: Model) -> dict:
     config = PAPER.controller
     lim = model.limits
     task = {"Hbmo": values["Hbmo"], "b": values["b"], "target": values["bound"], "theta": values["theta"],
-            "dtheta": values["nu"][6:], "position": lim.position, "rate": lim.rate, "acceleration": lim.acceleration,
+            "dtheta": values["nu"][6:], "lower": lim.lower, "upper": lim.upper, "rate": lim.rate,
+            "acceleration": lim.acceleration,
             "dt": PAPER.dt, "w": config.qp_slack_weight, "braking": config.qp_braking, "rel_tol": 1e-14}
     for name, buffer in zip(qp.input_names, qp.inputs):
         buffer[...] = task[name]

@@ -14,8 +14,11 @@ the current one depends on the command being computed). Lambda_2 comes from a fi
 eigendecomposition of Hbo (codegen/linalg.py), run only when Hbo is not certainly positive definite (its Gershgorin
 discs, `certainly_definite`); otherwise Lambda_2 = 0, as the sweeps would find (a Switch: the sweeps were half the
 law's time: 1.8 us with them, 0.9 us without; no closed-loop run makes Hbo indefinite).
-Joint task (Eq. 30): bound = ddtheta_d + f (k_1 (dtheta_d - dtheta) + k_2 (theta_d - theta)), theta_d,i =
-A sin(2 pi i t / T), f = joint_feedback.
+Joint task (Eq. 30): bound = ddtheta_d + f (k_1 (dtheta_d - dtheta) + k_2 (theta_d - theta)), f =
+joint_feedback, about the joints' home pose: theta_d,i = home_i + (capture_i - home_i) beta(t) + (1 - beta(t)) A_i
+sin(2 pi harmonic_i t / T), with beta the quintic blend from 1 at t = 0 to 0 at home_time (and after: 0; beta = 0
+throughout for home_time = 0, and with home = capture = 0 this is the paper's A_i sin(2 pi i t / T) to the bit).
+It starts at the capture pose at rest (beta' = beta'' = 0 at both ends).
 Priority (Eq. 32-33): ddtheta = bound + Hbmo^T (Hbmo Hbmo^T + rho^2 E)^-1 (b - Hbmo bound), rho = 0 while the
 smallest singular value sigma_3 of Hbmo is at least sigma_min and rho^2 = (1 - (sigma_3/sigma_min)^2) sigma_min^2
 below (variable damping: ||Hbmo^+|| <= 1/sigma_min whatever the estimate).
@@ -29,8 +32,8 @@ step holds as without a usable sample and says so (non_finite).
 
 is the same step with the priority of Eq. (32)-(33) (the attitude task Hbmo ddtheta = b of Eq. 28 first, the
 joint task ddtheta = bound of Eq. 30 second) given to the bounded QP of codegen/qp.py instead: from a usable
-sample, qp_step on (Hbmo, b, bound) with the joint bounds at the sample's theta, dtheta (p's limits, braking,
-qp_slack_weight, qp_rel_tol); its command is issued when it converged, else the pseudoinverse command clipped
+sample, qp_step on (Hbmo, b, bound) with the joint bounds at the sample's theta, dtheta (p's limits, each
+position_margin and rate_margin inside them, braking, qp_slack_weight, qp_rel_tol); its command is issued when it converged, else the pseudoinverse command clipped
 into the joint bounds of qp_bounds (counted: qp_fallback; unclipped, a pseudoinverse command of a task the joints
 cannot meet reached 170x the acceleration limit). Both steps are MX calls of generated functions, so each equation is in one place:
 attitude_dynamics, `law` (Eq. 19-33 with the pseudoinverse, the SX function <model>_controller_law), the QP
@@ -75,6 +78,27 @@ def joint_reference(t, amplitude, period, harmonic) -> tuple[ca.SX, ca.SX, ca.SX
     phase = w * t
     s, c = ca.sin(phase), ca.cos(phase)
     return amplitude * s, amplitude * w * c, -amplitude * w * w * s
+
+
+def homing_blend(t, home_time) -> tuple[ca.SX, ca.SX, ca.SX]:
+    """beta, beta', beta'' of the joint reference's blend (module docstring): 1 - (10 x^3 - 15 x^4 + 6 x^5), x =
+    t / home_time, for t < home_time, else 0 (exact zeros: home_time = 0 leaves the reference unchanged)."""
+    x = ca.fmin(ca.fmax(t, 0.0) / ca.fmax(home_time, 1e-30), 1.0)     # clamped: no overflow in single precision
+    inside = t < home_time
+    beta = 1.0 - x * x * x * (10.0 + x * (-15.0 + 6.0 * x))
+    dbeta = -30.0 * x * x * (1.0 - x) * (1.0 - x) / ca.fmax(home_time, 1e-30)
+    ddbeta = -60.0 * x * (1.0 - x) * (1.0 - 2.0 * x) / ca.fmax(home_time * home_time, 1e-30)
+    return ca.if_else(inside, beta, 0.0), ca.if_else(inside, dbeta, 0.0), ca.if_else(inside, ddbeta, 0.0)
+
+
+def joint_task_reference(t, P: dict) -> tuple[ca.SX, ca.SX, ca.SX]:
+    """theta_d, dtheta_d, ddtheta_d of the joint task (Eq. 30 about theta_home, from theta_capture: module
+    docstring) from the controller parameters P."""
+    s, ds, dds = joint_reference(t, P["amplitude"], P["period"], P["harmonic"])
+    beta, dbeta, ddbeta = homing_blend(t, P["home_time"])
+    d, keep = P["theta_capture"] - P["theta_home"], 1.0 - beta
+    return (P["theta_home"] + d * beta + keep * s, d * dbeta + keep * ds - dbeta * s,
+            d * ddbeta + keep * dds - 2.0 * dbeta * ds - ddbeta * s)
 
 
 def negative_part(Hbo: ca.SX, xi3) -> tuple[ca.SX, ca.SX]:
@@ -141,11 +165,12 @@ def controller_qp_step(name: str, attitude_dynamics: ca.Function, law: ca.Functi
     non-finite pseudoinverse command is held, not clipped into a finite one)."""
     step = _Step(attitude_dynamics, law, n)
     P = step.P
-    limits = (P["position_limit"], P["rate_limit"], P["acceleration_limit"], P["dt"])
+    limits = (P["position_lower"] + P["position_margin"], P["position_upper"] - P["position_margin"],
+              P["rate_limit"] - P["rate_margin"], P["acceleration_limit"], P["dt"])
     u, slack, converged, conflict, iterations = qp_step(
         step.Hbmo, step.b, step.bound, step.theta, step.nu[6:], *limits, P["qp_slack_weight"], P["braking"],
         P["qp_rel_tol"])
-    lo, hi, _ = qp_bounds(step.theta, step.nu[6:], *limits[:3], P["dt"], P["braking"])
+    lo, hi, _ = qp_bounds(step.theta, step.nu[6:], *limits, P["braking"])
     ok = step.usable > 0
     solved, fallback = ca.logic_and(ok, converged), ca.logic_and(ok, 1 - converged)
     issued = step.issued(ca.if_else(solved, u, step.command))
@@ -234,7 +259,7 @@ def _law_core(name: str, n: int) -> ca.Function:
 
     deta_ref, s = reference_velocity(qb[3:7], w_b, P["q_d"], P["k_o1"], P["k_o2"])
     b = -(ca.mtimes(Hbo, deta_ref + 0.5 * s) + cbo + P["xi4"] * s + ca.mtimes(Lambda2, deta_ref - S["dw_prev"]))
-    theta_d, dtheta_d, ddtheta_d = joint_reference(t, P["amplitude"], P["period"], P["harmonic"])
+    theta_d, dtheta_d, ddtheta_d = joint_task_reference(t, P)
     bound = ddtheta_d + P["joint_feedback"] * (P["k_theta1"] * (dtheta_d - dtheta) + P["k_theta2"] * (theta_d - theta))
     command, sigma, damped = damped_priority(Hbmo, b, bound, P["sigma_min"])
     return ca.Function(name, [state, t, qb, theta, nu, Hbo, Hbmo, cbo, Lambda2, p], [command, b, bound, sigma, damped],

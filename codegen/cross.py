@@ -93,10 +93,11 @@ def fixed_inputs(manifest: dict, h: np.ndarray, seed: int = 80) -> dict[str, lis
 def qp_inputs(rng: np.random.Generator, n: int, cast=np.asarray) -> dict[str, np.ndarray]:
     """Inputs of the qp_ functions by name: an attitude task that the bounds cannot meet (slack weight 1, so the
     slack is large and a relative comparison of it means something: a met task has a slack at round-off), joints
-    mid-range (paper6dof's limits); rel_tol 1e-3: single precision then stops at the same iteration as double."""
+    mid-range (limits like paper6dof's, asymmetric); rel_tol 1e-3: single precision then stops at the same
+    iteration as double."""
     return {"Hbmo": cast(rng.normal(scale=20.0, size=(3, n))), "b": cast(rng.normal(scale=1000.0, size=3)),
             "target": cast(rng.normal(scale=0.5, size=n)), "dtheta": cast(rng.uniform(-0.3, 0.3, n)),
-            "position": cast(np.full(n, np.pi / 3)), "rate": cast(np.full(n, 0.5)), "acceleration": cast(np.full(n, 2.0)),
+            "lower": cast(np.full(n, -np.pi / 4)), "upper": cast(np.full(n, np.pi / 3)), "rate": cast(np.full(n, 0.5)), "acceleration": cast(np.full(n, 2.0)),
             "w": cast([1.0]), "braking": cast([0.5]), "rel_tol": cast([1e-3]),
             "lo": cast(np.full(n, -2.0)), "hi": cast(np.full(n, 2.0)), "lam": cast(rng.normal(scale=0.01, size=3)),
             "taken": cast([0.0])}

@@ -28,7 +28,7 @@ from codegen.spec import PARAMETER_NAMES, PARAMETER_UNITS, ModelSpec
 from spacecl.errors import StaleGeneratedError
 from spacecl.paths import GENERATED_DIR, MODELS_DIR, PACKAGE_ROOT
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 
 # Every CasADi code-generation option in one place; changing one changes the bytes of generated/.
 CODEGEN_OPTIONS = {"with_header": True, "casadi_int": "long long int", "casadi_real": "double",
@@ -378,7 +378,8 @@ def _manifest(model: symbolic.SymbolicModel, source: str, files: dict[str, bytes
                        "known_mass": identification.known_mass(spec),
                        "reduced_names": list(identification.REDUCED_PARAMETER_NAMES),
                        "reduced_units": list(identification.REDUCED_PARAMETER_UNITS)},
-        "joint_limits": {key: [getattr(lim, key) for lim in limits] for key in ("position", "rate", "acceleration")},
+        "joint_limits": {key: [lim.to_dict()[key] for lim in limits]          # None: unbounded, no limit
+                         for key in ("lower", "upper", "rate", "acceleration", "effort")},
         "bodies": spec.to_dict()["bodies"],
         "functions": [_function_entry(doc, fn) for doc, fn in zip(symbolic.FUNCTIONS, model.functions)],
         "layouts": {name: table.describe(layout.dimensions(spec.n)) for name, table in LAYOUTS.items()},

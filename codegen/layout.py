@@ -85,20 +85,34 @@ def field_slices(entries: list[dict]) -> dict[str, slice]:
     return {e["name"]: slice(e["offset"], e["offset"] + e["size"]) for e in entries}
 
 
+UNBOUNDED_POSITION = 1e30   # rad: the C parameters' position limit of an unbounded joint (finite in float too)
+
+
+def joint_limit_parameters(lower, upper) -> dict[str, np.ndarray]:
+    """position_lower, position_upper of the controller parameters from a model's position limits (None or
+    infinite, an unbounded joint: -+UNBOUNDED_POSITION)."""
+    def finite(values, sign):
+        return np.array([sign * UNBOUNDED_POSITION if v is None or not math.isfinite(v) else v for v in values])
+    return {"position_lower": finite(lower, -1.0), "position_upper": finite(upper, 1.0)}
+
+
 def example_inputs(manifest: dict, q_d: np.ndarray) -> dict[str, np.ndarray]:
     """Plausible values of the steps' own inputs (states, t, usable, parameter vectors) for parity tests and
     benchmarks: the default gains (but the QP's slack weight and tolerance of codegen.cross.qp_inputs: these
     states' attitude tasks are far beyond the bounds, and single precision must meet the tolerance), the desired
-    attitude q_d, the model's limits, unit sensor variances."""
-    layouts, n = manifest["layouts"], manifest["dimensions"]["n"]
+    attitude q_d, the model's limits, unit sensor variances; t inside the joint reference's blend from a capture
+    pose to a home pose, and bound margins, so that every term of the joint task is exercised."""
+    layouts, n, limits = manifest["layouts"], manifest["dimensions"]["n"], manifest["joint_limits"]
     ne = 12 + 2 * n
     x0 = np.r_[manifest["parameters"]["h_true"], np.zeros(3)]
     return {"controller_state": vector(layouts["controller_state"], {}), "t": np.array([1.25]),
             "usable": np.array([1.0]),
             "controller_p": vector(layouts["controller_parameters"], {
-                "harmonic": np.arange(1.0, n + 1.0), "q_d": q_d, "acceleration_limit": manifest["joint_limits"]["acceleration"],
-                "position_limit": manifest["joint_limits"]["position"], "rate_limit": manifest["joint_limits"]["rate"],
-                "qp_slack_weight": 1.0, "qp_rel_tol": 1e-3}),    # as codegen.cross.qp_inputs (see there)
+                "harmonic": np.arange(1.0, n + 1.0), "q_d": q_d, "acceleration_limit": limits["acceleration"],
+                **joint_limit_parameters(limits["lower"], limits["upper"]), "rate_limit": limits["rate"],
+                "qp_slack_weight": 1.0, "qp_rel_tol": 1e-3,      # as codegen.cross.qp_inputs (see there)
+                "theta_home": 0.1 * np.sin(np.arange(1.0, n + 1.0)), "theta_capture": 0.2 * np.cos(np.arange(n)),
+                "home_time": 2.0, "position_margin": np.full(n, 1e-3), "rate_margin": np.full(n, 1e-3)}),
             "estimator_state": vector(layouts["estimator_state"], {"x": x0}),
             "concurrent_state": vector(layouts["concurrent_state"], {"h": x0[:10]}),
             "concurrent_p": vector(layouts["concurrent_parameters"], {}),
@@ -119,8 +133,12 @@ CONTROLLER_PARAMETERS = Layout((
     Field("xi4", 1, "kg m^2/s", 0.1, "xi_4 of Lambda_1 = Hbo/2 + xi_4 E (Eq. 26)"),
     Field("k_theta1", 1, "1/s", 5.0, "k_1 of the joint task (Eq. 30)"),
     Field("k_theta2", 1, "1/s^2", 10.0, "k_2 of the joint task (Eq. 30)"),
-    Field("amplitude", "n", "rad", math.pi / 4, "A_i of theta_d,i = A_i sin(w_i t), w_i = 2 pi harmonic_i / period "
-                                               "(Eq. 30)"),
+    Field("amplitude", "n", "rad", math.pi / 4, "A_i of theta_d,i = home_i + A_i sin(w_i t), w_i = 2 pi harmonic_i "
+                                               "/ period (Eq. 30, about theta_home)"),
+    Field("theta_home", "n", "rad", 0.0, "the centre of the joint reference (the paper: 0)"),
+    Field("theta_capture", "n", "rad", 0.0, "the joints at the capture: the reference starts there"),
+    Field("home_time", 1, "s", 0.0, "the reference blends from theta_capture to its sinusoids about theta_home "
+                                    "over this time (quintic; 0: no blend, the paper's reference)"),
     Field("period", 1, "s", 100.0, "T of w_i = 2 pi harmonic_i / T (Eq. 30: harmonic_i = i, T_i = T / i)"),
     Field("harmonic", "n", "1", None, "harmonic_i of w_i (the run sets them; the paper's: 1, 2, ..., n)"),
     Field("joint_feedback", 1, "1", 1.0, "1: Eq. (30) with feedback; 0: the reference acceleration alone"),
@@ -131,8 +149,15 @@ CONTROLLER_PARAMETERS = Layout((
     Field("braking", 1, "1", 0.5, "braking deceleration as a fraction of the acceleration limit (fault "
                                    "braking; the QP's braking curve)"),
     Field("acceleration_limit", "n", "rad/s^2", None, "joint acceleration limits (the model's)"),
-    Field("position_limit", "n", "rad", None, "joint position limits (the model's; the QP only)"),
+    Field("position_lower", "n", "rad", None, "joint position lower limits (the model's, -1e30: unbounded; the QP "
+                                              "only)"),
+    Field("position_upper", "n", "rad", None, "joint position upper limits (the model's, 1e30: unbounded; the QP "
+                                              "only)"),
     Field("rate_limit", "n", "rad/s", None, "joint rate limits (the model's; the QP only)"),
+    Field("position_margin", "n", "rad", 0.0, "the QP keeps the measured joints this far inside their position "
+                                              "limits (the run sets it from the sensors' sigma)"),
+    Field("rate_margin", "n", "rad/s", 0.0, "the QP keeps the measured joint rates this far inside their rate "
+                                            "limits (the run sets it from the sensors' sigma)"),
     Field("qp_slack_weight", 1, "(rad/s^2)^2/(N m)", 1e5, "QP: weight w of the L1 slack on the attitude task"),
     Field("qp_rel_tol", 1, "1", 1e-14, "QP: tolerance of the dual optimality test relative to the round-off "
                                        "scale of the dual gradient (codegen/qp.py); in single precision 1e-14 is "

@@ -40,10 +40,10 @@ ITERATIONS = 15              # dual Newton iterations (the most seen: 9)
 REGULARIZATION = 1e-13       # pivot floor of the 3x3 LDL^T, relative to trace(A A^T)
 TINY = 1e-30                 # absolute floor (an all-zero A); representable in float
 BIG = 1e30                   # "no box ahead" step length; representable in float
-INPUTS = ("Hbmo", "b", "target", "theta", "dtheta", "position", "rate", "acceleration", "dt", "w", "braking",
-          "rel_tol")
+INPUTS = ("Hbmo", "b", "target", "theta", "dtheta", "lower", "upper", "rate", "acceleration", "dt", "w",
+          "braking", "rel_tol")
 OUTPUTS = ("ddtheta", "slack", "converged", "bound_conflict", "iterations")
-BOUNDS_INPUTS = ("theta", "dtheta", "position", "rate", "acceleration", "dt", "braking")
+BOUNDS_INPUTS = ("theta", "dtheta", "lower", "upper", "rate", "acceleration", "dt", "braking")
 BOUNDS_OUTPUTS = ("lo", "hi", "bound_conflict")
 ITERATION_INPUTS = ("Hbmo", "b", "target", "lo", "hi", "w", "rel_tol", "lam", "taken")
 ITERATION_OUTPUTS = ("lam_next", "taken_next", "ddtheta", "slack", "converged")
@@ -66,13 +66,14 @@ def braking_rate(theta, v, dt, theta_max, a_max):
     return ca.if_else(ca.logic_and(disc >= 0.0, root >= 0.0), root, beyond)
 
 
-def joint_bounds(theta, dtheta, dt, position, rate, acceleration, braking):
-    """runtime.qp.joint_bounds per joint: (lo, hi, conflict) as SX columns and a 0/1 scalar."""
+def joint_bounds(theta, dtheta, dt, lower, upper, rate, acceleration, braking):
+    """runtime.qp.joint_bounds per joint: (lo, hi, conflict) as SX columns and a 0/1 scalar. The lower limit is
+    the upper one of the mirrored joint (-theta, -dtheta, -lower)."""
     lo, hi, conflicts = [], [], []
     for j in range(theta.numel()):
-        th, v, p, r, a = theta[j], dtheta[j], position[j], rate[j], acceleration[j]
-        w_hi = ca.fmin(braking_rate(th, v, dt, p, braking * a), r)
-        w_lo = ca.fmax(-braking_rate(-th, -v, dt, p, braking * a), -r)
+        th, v, r, a = theta[j], dtheta[j], rate[j], acceleration[j]
+        w_hi = ca.fmin(braking_rate(th, v, dt, upper[j], braking * a), r)
+        w_lo = ca.fmax(-braking_rate(-th, -v, dt, -lower[j], braking * a), -r)
         u_hi = ca.fmin(ca.fmax((w_hi - v) / dt, -a), a)
         u_lo = ca.fmax(ca.fmin((w_lo - v) / dt, a), -a)
         conflict = u_lo > u_hi
@@ -189,10 +190,11 @@ def _nonzero(x):
 def qp_bounds(n: int, name: str = "qp_bounds") -> ca.Function:
     """BOUNDS_INPUTS -> (lo, hi, bound_conflict): runtime.qp.joint_bounds."""
     theta, dtheta = ca.SX.sym("theta", n), ca.SX.sym("dtheta", n)
-    position, rate, acceleration = ca.SX.sym("position", n), ca.SX.sym("rate", n), ca.SX.sym("acceleration", n)
+    lower, upper = ca.SX.sym("lower", n), ca.SX.sym("upper", n)
+    rate, acceleration = ca.SX.sym("rate", n), ca.SX.sym("acceleration", n)
     dt, braking = ca.SX.sym("dt"), ca.SX.sym("braking")
-    lo, hi, conflict = joint_bounds(theta, dtheta, dt, position, rate, acceleration, braking)
-    return ca.Function(name, [theta, dtheta, position, rate, acceleration, dt, braking], [lo, hi, conflict],
+    lo, hi, conflict = joint_bounds(theta, dtheta, dt, lower, upper, rate, acceleration, braking)
+    return ca.Function(name, [theta, dtheta, lower, upper, rate, acceleration, dt, braking], [lo, hi, conflict],
                        list(BOUNDS_INPUTS), list(BOUNDS_OUTPUTS), {"cse": True})
 
 
@@ -261,9 +263,10 @@ def qp_step(n: int, name: str = "qp_step", bounds: ca.Function | None = None,
     A = ca.MX.sym("Hbmo", 3, n)
     b, t = ca.MX.sym("b", 3), ca.MX.sym("target", n)
     theta, dtheta = ca.MX.sym("theta", n), ca.MX.sym("dtheta", n)
-    position, rate, acceleration = ca.MX.sym("position", n), ca.MX.sym("rate", n), ca.MX.sym("acceleration", n)
+    lower, upper = ca.MX.sym("lower", n), ca.MX.sym("upper", n)
+    rate, acceleration = ca.MX.sym("rate", n), ca.MX.sym("acceleration", n)
     dt, w, braking, rel_tol = ca.MX.sym("dt"), ca.MX.sym("w"), ca.MX.sym("braking"), ca.MX.sym("rel_tol")
-    lo, hi, conflict = bounds(theta, dtheta, position, rate, acceleration, dt, braking)
+    lo, hi, conflict = bounds(theta, dtheta, lower, upper, rate, acceleration, dt, braking)
     u, g, converged, taken = solve(A, b, t, lo, hi, w, rel_tol)
-    return ca.Function(name, [A, b, t, theta, dtheta, position, rate, acceleration, dt, w, braking, rel_tol],
+    return ca.Function(name, [A, b, t, theta, dtheta, lower, upper, rate, acceleration, dt, w, braking, rel_tol],
                        [u, g, converged, conflict, taken], list(INPUTS), list(OUTPUTS))

@@ -22,10 +22,10 @@ import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import numpy as np
-from pydantic import BeforeValidator, model_validator
+from pydantic import BeforeValidator, WithJsonSchema, model_validator
 
 from codegen.schema import FieldError, Identifier, Real, Text, key, read_toml, table, validate, vector
 from spacecl.errors import ModelError
@@ -49,11 +49,66 @@ _EIGEN_TOL = 1e-12        # relative to the trace, for positive definiteness and
 
 @dataclass(frozen=True)
 class JointLimits:
-    """Symmetric joint limits: |theta| <= position (rad), |dtheta| <= rate (rad/s), |ddtheta| <= acceleration (rad/s^2)."""
+    """One joint's limits: lower <= theta <= upper (rad; -inf and inf for an unbounded, continuous joint),
+    |dtheta| <= rate (rad/s), |ddtheta| <= acceleration (rad/s^2), |tau| <= effort (N m; inf: none given)."""
 
-    position: float
+    lower: float
+    upper: float
     rate: float
     acceleration: float
+    effort: float = math.inf
+
+    def to_dict(self) -> dict:
+        """Plain JSON data: an infinite bound or effort is None (unbounded, no limit)."""
+        return {name: (None if math.isinf(value) else value) for name, value in vars(self).items()}
+
+    @staticmethod
+    def from_file(limits: "LimitsFile") -> "JointLimits":
+        lower, upper = position_range(limits.position)
+        return JointLimits(lower, upper, limits.rate, limits.acceleration,
+                           math.inf if limits.effort is None else limits.effort)
+
+
+UNBOUNDED = "unbounded"     # the `position` of a joint without position limits (a continuous joint)
+MAX_POSITION = 4 * math.pi  # rad: the largest |bound| a position range takes (two turns either way)
+
+
+def position_range(position) -> tuple[float, float]:
+    """(lower, upper) of a `position` key: p (|theta| <= p), [lower, upper], or "unbounded" (-inf, inf)."""
+    if position == UNBOUNDED:
+        return -math.inf, math.inf
+    if isinstance(position, (int, float)):
+        return -float(position), float(position)
+    return float(position[0]), float(position[1])
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _check_position(value):
+    """A `position` key: a number in (0, 2 pi], a range [lower, upper] with lower < upper, each within
+    MAX_POSITION, or "unbounded"; as float, (float, float) or UNBOUNDED."""
+    if value == UNBOUNDED:
+        return value
+    if _is_number(value):
+        if not 0 < value <= 2 * math.pi:
+            raise ValueError(f"a symmetric limit |theta| <= position must be in (0, 2 pi] rad, got {value}")
+        return float(value)
+    if isinstance(value, (list, tuple)) and len(value) == 2 and all(_is_number(v) for v in value):
+        lower, upper = value
+        if lower < upper and -MAX_POSITION <= lower and upper <= MAX_POSITION:
+            return float(lower), float(upper)
+        raise ValueError(f"a range [lower, upper] needs lower < upper, both within +-{MAX_POSITION:.4g} rad "
+                         f"(two turns), got {list(value)}")
+    raise ValueError(f'must be a number p (-p <= theta <= p), a range [lower, upper] of two numbers or '
+                     f'"{UNBOUNDED}", got {value!r}')
+
+
+Position = Annotated[Any, BeforeValidator(_check_position),
+                     WithJsonSchema({"type": 'number, [lower, upper] or "unbounded"'})]
+OptionalPosition = Annotated[Any, BeforeValidator(lambda v: None if v is None else _check_position(v)),
+                             WithJsonSchema({"type": 'number, [lower, upper] or "unbounded"'})]  # an override
 
 
 @dataclass(frozen=True)
@@ -102,7 +157,7 @@ class ModelSpec:
                    "inertia": [list(row) for row in body.inertia]}
             if body.axis is not None:
                 out["axis"] = list(body.axis)
-                out["limits"] = vars(body.limits).copy()
+                out["limits"] = body.limits.to_dict()
             if body.rotation is not None:       # absent when aligned: the hash of such a model is unchanged
                 out["rotation"] = [list(row) for row in body.rotation]
             return out
@@ -150,11 +205,13 @@ Matrix3 = Annotated[tuple[vector(3), vector(3), vector(3)], BeforeValidator(_thr
 
 @table(ModelError)
 class LimitsFile:
-    """Symmetric joint limits ([joint_limits] for every joint, or a link's own `limits`)."""
+    """Joint limits ([joint_limits] for every joint, or a link's own `limits`)."""
 
-    position: Real = key(..., "rad", "|theta| <= position", gt=0, le=2 * math.pi)
+    position: Position = key(..., "rad", 'lower <= theta <= upper: [lower, upper] (lower < upper, each within two '
+                                         'turns), a number p for [-p, p] (0 < p <= 2 pi), or "unbounded"')
     rate: Real = key(..., "rad/s", "|dtheta| <= rate", gt=0, le=100.0)
     acceleration: Real = key(..., "rad/s^2", "|ddtheta| <= acceleration", gt=0, le=1e4)
+    effort: Real | None = key(None, "N m", "|tau| <= effort, the joint torque (none: no limit)", gt=0, le=1e6)
 
 
 @table(ModelError)
@@ -257,7 +314,7 @@ def model_from_dict(data: dict, where: str = "<model>") -> ModelSpec:
     for i, body in enumerate(spec.bodies):
         limits = (body.limits or spec.joint_limits) if i else None
         bodies.append(Body(body.name, body.mass, body.a or (0.0, 0.0, 0.0), body.b, body.inertia, body.axis,
-                           limits and JointLimits(limits.position, limits.rate, limits.acceleration),
+                           limits and JointLimits.from_file(limits),
                            body.fixed_rotation))
     return ModelSpec(name=spec.name, description=spec.description, bodies=tuple(bodies))
 

@@ -16,11 +16,12 @@ holding the captured target (`[target]`, in the tip link's frame). docs/conventi
 URDF rules: an origin is `xyz` and `rpy` with R = Rz(yaw) Ry(pitch) Rx(roll); an axis is in the joint frame,
 default (1, 0, 0), normalised; an inertial origin places the CoM and rotates the inertia (I_link = R I R^T); a
 link without <inertial> has no mass; numbers are literal (no xacro). Visuals, collisions, meshes, transmissions
-and every other element are ignored. Position limits are symmetric about theta = 0: a revolute joint's
-min(-lower, upper), at most FULL_TURN (2 pi, the largest the format takes); rates are the URDF's `velocity`
-(effort is not used: the toolchain has no torque limit); the model file's `[joint_limits]` fills what the URDF
-lacks (acceleration always; a continuous joint's position, else FULL_TURN) and `[joints.<name>]` overrides a
-joint.
+and every other element are ignored. Limits are the URDF's: a revolute joint's position range [lower, upper]
+as it is (a range need not contain theta = 0, nor be symmetric); a continuous joint is unbounded (no position
+limit: the joint-limit task's reference moves about its theta_home = 0 unless given, and the QP bounds only its rate
+and acceleration); rates are `velocity`, efforts `effort` (N m). The model file's `[joint_limits]` fills what the
+URDF lacks (acceleration always; a continuous joint's position, which makes it bounded) and `[joints.<name>]`
+overrides a joint.
 
 The XML is read with the standard library's `xml.etree.ElementTree`: a URDF's kinematic and inertial subset is a
 few elements, and a parser package would add dependencies (yourdfpy: lxml and trimesh; urdf-parser-py: lxml and
@@ -38,11 +39,10 @@ import numpy as np
 from pydantic import model_validator
 
 from codegen.schema import FieldError, Identifier, Real, Text, key, read_text, table, validate, vector
-from codegen.spec import MASS_RANGE, Matrix3, body_problem, rpy_matrix
+from codegen.spec import MASS_RANGE, UNBOUNDED, Matrix3, OptionalPosition, body_problem, rpy_matrix
 from spacecl.errors import ModelError
 
 MAX_URDF_BYTES = 16 << 20          # a URDF with inline meshes can be large; its kinematics are a few kB
-FULL_TURN = 2 * math.pi            # rad: a continuous joint's position limit unless overridden, and the largest one
 MOVING = ("revolute", "continuous")
 
 
@@ -77,9 +77,11 @@ class TargetFile:
 class LimitsOverride:
     """Joint limits that replace or complete the URDF's (any subset of the keys)."""
 
-    position: Real | None = key(None, "rad", "|theta| <= position", gt=0, le=2 * math.pi)
+    position: OptionalPosition = key(None, "rad", 'lower <= theta <= upper: [lower, upper], a number p for [-p, p], '
+                                                 'or "unbounded" (the URDF\'s lower and upper)')
     rate: Real | None = key(None, "rad/s", "|dtheta| <= rate (the URDF's velocity)", gt=0, le=100.0)
     acceleration: Real | None = key(None, "rad/s^2", "|ddtheta| <= acceleration (not in a URDF)", gt=0, le=1e4)
+    effort: Real | None = key(None, "N m", "|tau| <= effort (the URDF's effort)", gt=0, le=1e6)
 
 
 @table(ModelError)
@@ -149,6 +151,7 @@ class Joint:
     lower: float | None
     upper: float | None
     velocity: float | None
+    effort: float | None
     mimic: bool
 
 
@@ -238,28 +241,28 @@ def _segment(urdf: Urdf, link: str, stops: set[str]) -> tuple[MassProperties, di
 
 
 def _limits(joint: Joint, spec: UrdfModelFile, path: Path) -> dict:
-    """position, rate, acceleration of a moving joint: [joints.<name>], else the URDF, else [joint_limits], else
-    (a continuous joint's position) FULL_TURN."""
+    """position, rate, acceleration, effort of a moving joint (a model file's `limits`): [joints.<name>], else the
+    URDF, else [joint_limits]; a continuous joint's position, else "unbounded"; no effort: none."""
     own = spec.joints.get(joint.name, LimitsOverride())
-    revolute = joint.kind == "revolute" and own.position is None
-    sources = (vars(own), {"position": _position(joint, path) if revolute else None, "rate": joint.velocity or None},
-               vars(spec.joint_limits), {"position": FULL_TURN if joint.kind == "continuous" else None})
+    urdf = {"position": _position(joint, path) if joint.kind == "revolute" and own.position is None else None,
+            "rate": joint.velocity or None, "effort": joint.effort or None}
+    sources = (vars(own), urdf, vars(spec.joint_limits),
+               {"position": UNBOUNDED if joint.kind == "continuous" else None})
     out = {}
-    for name in ("position", "rate", "acceleration"):
+    for name in ("position", "rate", "acceleration", "effort"):
         out[name] = next((source[name] for source in sources if source.get(name) is not None), None)
-        if out[name] is None:
+        if out[name] is None and name != "effort":
             raise ModelError(f"{path}: joint {joint.name!r}: no {name} limit (give joint_limits.{name} or "
                              f"joints.{joint.name}.{name} in the model file)")
-    return out
+    return {name: value for name, value in out.items() if value is not None}
 
 
-def _position(joint: Joint, path: Path) -> float:
-    """The symmetric position limit of a revolute joint's URDF range."""
-    if joint.lower is None or joint.upper is None or not joint.lower < 0.0 < joint.upper:
-        raise ModelError(f"{path}: joint {joint.name!r}: its range [{joint.lower}, {joint.upper}] rad does not "
-                         "contain theta = 0 inside, and the limits are symmetric about it; give "
-                         f"joints.{joint.name}.position in the model file")
-    return min(-joint.lower, joint.upper, FULL_TURN)
+def _position(joint: Joint, path: Path) -> list[float]:
+    """A revolute joint's URDF range [lower, upper], as it is."""
+    if joint.lower is None or joint.upper is None or not joint.lower < joint.upper:
+        raise ModelError(f"{path}: joint {joint.name!r}: its range [{joint.lower}, {joint.upper}] rad is not a "
+                         f"range lower < upper; give joints.{joint.name}.position in the model file")
+    return [joint.lower, joint.upper]
 
 
 def _rotation(pose: np.ndarray) -> dict:
@@ -364,9 +367,9 @@ def _joint(element, links: dict, path: Path) -> Joint:
         raise ModelError(f"{where}: <axis xyz> is zero")
     limit = element.find("limit")
     values = {k: (_numbers(limit, k, 1, (None,), where)[0] if limit is not None else None)
-              for k in ("lower", "upper", "velocity")}
+              for k in ("lower", "upper", "velocity", "effort")}
     return Joint(name, kind, *ends, _origin(element.find("origin"), where), axis / (norm or 1.0), values["lower"],
-                 values["upper"], values["velocity"], element.find("mimic") is not None)
+                 values["upper"], values["velocity"], values["effort"], element.find("mimic") is not None)
 
 
 def _origin(element, where: str) -> np.ndarray:

@@ -24,10 +24,10 @@ from operator import itemgetter
 
 import numpy as np
 
-from codegen.layout import field_slices, vector
+from codegen.layout import field_slices, joint_limit_parameters, vector
 from runtime.model import Model
 from runtime.qp import BoundedQP
-from runtime.scenario import ControllerConfig
+from runtime.scenario import ControllerConfig, Scenario, Sensors, joint_poses
 from runtime.sensors import Sample
 from spacecl.errors import InputWarning, ScenarioError
 
@@ -56,28 +56,63 @@ def attitude_error_deg(q: np.ndarray, q_d: np.ndarray) -> np.ndarray:
 
 
 REFERENCE_SHARE = 0.8    # the automatic amplitude keeps each joint's reference within this share of its limits
+HOME_SHARE = 0.9         # the automatic home_time keeps the blended reference within this share of them
 
 
-def joint_reference(model: Model, config: ControllerConfig) -> tuple[np.ndarray, np.ndarray]:
-    """(A_i, harmonic_i) of the joint reference theta_d,i = A_i sin(w_i t), w_i = 2 pi harmonic_i / period (Eq.
-    30), for the model's joints. The automatic amplitude (`amplitude` none) is pi/4, less where a joint's limits
-    need it: at most REFERENCE_SHARE of its position limit, of its rate limit / w_i and of its acceleration limit
-    / w_i^2. A given amplitude whose reference passes a limit is legal (the QP bounds the joints, the
-    pseudoinverse does not) and warned about, naming the joint."""
-    n, lim = model.n, model.limits
+class JointReference(NamedTuple):
+    """The joint task's reference (codegen.control.joint_task_reference): its centre, the capture pose it starts
+    from, the blend time between them and the sinusoids' amplitudes and harmonics."""
+
+    home: np.ndarray
+    capture: np.ndarray
+    home_time: float
+    amplitude: np.ndarray
+    harmonic: np.ndarray
+
+
+def joint_reference(model: Model, scenario: Scenario) -> JointReference:
+    """The joint reference of a run (Eq. 30 about theta_home, from the capture pose: codegen/control.py) for the
+    model's joints. The automatic amplitude (`amplitude` none) is pi/4, less where a joint's limits need it: at
+    most REFERENCE_SHARE of the room between theta_home and each position limit, of its rate limit / w_i and of
+    its acceleration limit / w_i^2. A given amplitude whose reference passes a limit is legal (the QP bounds the
+    joints, the pseudoinverse does not) and warned about, naming the joint. The automatic home_time
+    (`home_time_for`) is 0 when the capture pose is theta_home."""
+    config, n, lim = scenario.controller, model.n, model.limits
+    home, capture = joint_poses(scenario, lim.lower, lim.upper)
     harmonic = np.arange(1.0, n + 1.0) if config.harmonics is None else _per_joint(config.harmonics, n, "harmonics")
     w = 2 * math.pi * harmonic / config.period
-    reach = np.minimum(lim.position, np.minimum(lim.rate / w, lim.acceleration / w**2))   # A_i at the first limit
+    room = np.minimum(lim.upper - home, home - lim.lower)
+    reach = np.minimum(room, np.minimum(lim.rate / w, lim.acceleration / w**2))   # A_i at the first limit
     if config.amplitude is None:
-        return np.minimum(math.pi / 4, REFERENCE_SHARE * reach), harmonic
-    amplitude = _per_joint(config.amplitude, n, "amplitude")
-    beyond = np.flatnonzero(amplitude > reach)
-    if beyond.size:
-        warnings.warn("controller.amplitude: the joint reference passes the model's limits (position, rate or "
-                      "acceleration) at " + "; ".join(f"joint {i + 1}: {amplitude[i]:.3g} rad at w = {w[i]:.3g} "
-                                                      f"rad/s, within them up to {reach[i]:.3g} rad" for i in beyond),
-                      InputWarning, stacklevel=3)
-    return amplitude, harmonic
+        amplitude = np.minimum(math.pi / 4, REFERENCE_SHARE * reach)
+    else:
+        amplitude = _per_joint(config.amplitude, n, "amplitude")
+        beyond = np.flatnonzero(amplitude > reach)
+        if beyond.size:
+            warnings.warn("controller.amplitude: the joint reference passes the model's limits (position, rate or "
+                          "acceleration) at " + "; ".join(f"joint {i + 1}: {amplitude[i]:.3g} rad at w = "
+                                                          f"{w[i]:.3g} rad/s, within them up to {reach[i]:.3g} rad"
+                                                          for i in beyond), InputWarning, stacklevel=3)
+    home_time = config.home_time
+    if home_time is None:
+        home_time = home_time_for(np.abs(capture - home), amplitude, w, lim.rate, lim.acceleration)
+    return JointReference(home, capture, float(home_time), amplitude, harmonic)
+
+
+def home_time_for(distance, amplitude, w, rate, acceleration) -> float:
+    """The shortest blend time T whose reference keeps HOME_SHARE of every joint's rate and acceleration limits
+    (0 when no joint moves between the capture pose and theta_home). With the quintic blend beta (max |beta'| =
+    1.875 / T, max |beta''| = 5.7735 / T^2) the reference of codegen.control.joint_task_reference is bounded by
+    |dtheta_d| <= 1.875 (d + A) / T + A w and |ddtheta_d| <= 5.7735 (d + A) / T^2 + 3.75 A w / T + A w^2; the share
+    left to the blend is at least a tenth of each limit."""
+    if not np.any(distance > 0.0):
+        return 0.0
+    span = distance + amplitude
+    rate_room = np.maximum(HOME_SHARE * rate - amplitude * w, 0.1 * rate)
+    accel_room = np.maximum(HOME_SHARE * acceleration - amplitude * w**2, 0.1 * acceleration)
+    a2, a1 = 5.7735 * span, 3.75 * amplitude * w             # a2 u^2 + a1 u <= accel_room, u = 1 / T
+    u = 2.0 * accel_room / (a1 + np.sqrt(a1 * a1 + 4.0 * a2 * accel_room))
+    return float(np.max(np.maximum(1.875 * span / rate_room, 1.0 / u)))
 
 
 def _per_joint(values: tuple[float, ...], n: int, name: str) -> np.ndarray:
@@ -87,21 +122,51 @@ def _per_joint(values: tuple[float, ...], n: int, name: str) -> np.ndarray:
     return np.broadcast_to(np.asarray(values, dtype=float), n).copy()
 
 
-def controller_parameters(model: Model, config: ControllerConfig, q_desired: np.ndarray, dt: float) -> np.ndarray:
-    """The parameter vector p of the generated controller step for a scenario's controller section."""
+def bound_margins(model: Model, config: ControllerConfig, sensors: Sensors, dt: float) -> tuple[np.ndarray,
+                                                                                                  np.ndarray]:
+    """(position_margin, rate_margin) of the QP's joint bounds: bound_margin_sigma times the sigma of the measured
+    joint angle one step ahead (sigma_theta + dt sigma_dtheta) and of the measured rate (sigma_dtheta: the
+    tachometer's, or sqrt(2) sigma_theta / dt for differenced encoders); at most a third of each range and rate
+    limit. Zero with noise-free sensors (the paper's runs)."""
+    if sensors.noise_free:
+        return np.zeros(model.n), np.zeros(model.n)
+    s_theta = sensors.sigma("encoder")
+    s_rate = math.sqrt(2.0) * s_theta / dt if sensors.joint_rate_source == "encoders" else sensors.sigma("joint_rate")
+    lim, k = model.limits, config.bound_margin_sigma
+    position = np.minimum(np.full(model.n, k * (s_theta + dt * s_rate)), (lim.upper - lim.lower) / 3.0)
+    return position, np.minimum(np.full(model.n, k * s_rate), lim.rate / 3.0)
+
+
+def controller_parameters(model: Model, scenario: Scenario, q_desired: np.ndarray) -> np.ndarray:
+    """The parameter vector p of the generated controller step for a scenario (its controller section, joint
+    reference and sensors)."""
+    config, dt = scenario.controller, scenario.dt
     entries = model.manifest["layouts"]["controller_parameters"]
     values = {e["name"]: getattr(config, e["name"]) for e in entries if hasattr(config, e["name"])}
-    amplitude, harmonic = joint_reference(model, config)
+    ref = joint_reference(model, scenario)
+    position_margin, rate_margin = bound_margins(model, config, scenario.sensors, dt)
     values.update(dt=dt, q_d=q_desired, joint_feedback=float(config.joint_feedback), braking=config.qp_braking,
-                  acceleration_limit=model.limits.acceleration, position_limit=model.limits.position,
-                  rate_limit=model.limits.rate, amplitude=amplitude, harmonic=harmonic)
+                  acceleration_limit=model.limits.acceleration, rate_limit=model.limits.rate,
+                  **joint_limit_parameters(model.limits.lower, model.limits.upper), position_margin=position_margin,
+                  rate_margin=rate_margin, amplitude=ref.amplitude, harmonic=ref.harmonic, theta_home=ref.home,
+                  theta_capture=ref.capture, home_time=ref.home_time)
     return vector(entries, values)
+
+
+def qp_limits(model: Model, scenario: Scenario) -> tuple[list[float], ...]:
+    """(lower, upper, rate, acceleration) of the QP's bounds, the margins inside the model's limits, as
+    codegen.control.controller_qp_step forms them from p (the same additions)."""
+    position, rate = bound_margins(model, scenario.controller, scenario.sensors, scenario.dt)
+    bounds = joint_limit_parameters(model.limits.lower, model.limits.upper)
+    return ((bounds["position_lower"] + position).tolist(), (bounds["position_upper"] - position).tolist(),
+            (model.limits.rate - rate).tolist(), model.limits.acceleration.tolist())
 
 
 class Controller:
     """Per-run controller state: the generated step's state vector and parameters, and Clarabel (if used)."""
 
-    def __init__(self, model: Model, config: ControllerConfig, q_desired: np.ndarray, dt: float):
+    def __init__(self, model: Model, scenario: Scenario, q_desired: np.ndarray):
+        config, dt = scenario.controller, scenario.dt
         self.config, self.n, self.dt = config, model.n, dt
         self.q_d = np.array(q_desired, dtype=float)
         qp = config.prioritization == "qp"
@@ -115,8 +180,8 @@ class Controller:
         self._report = _report_offsets(layouts[self.diagnostics], self._generated_qp)
         inputs = self._step.inputs
         inputs[0][:] = 0.0
-        inputs[7][:] = controller_parameters(model, config, self.q_d, dt)
-        self._qp = BoundedQP(model.n, model.limits, dt, config.qp_slack_weight, config.qp_max_iter,
+        inputs[7][:] = controller_parameters(model, scenario, self.q_d)
+        self._qp = BoundedQP(model.n, qp_limits(model, scenario), dt, config.qp_slack_weight, config.qp_max_iter,
                              config.qp_braking) if qp and config.qp_solver == "clarabel" else None
 
     @property

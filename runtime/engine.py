@@ -49,7 +49,7 @@ from runtime.scenario import Scenario, truth_parameters
 from runtime.sensors import REJECTION_REASONS, SensorSuite
 from runtime.results import MemorySink, SeriesWriter, SimulationResult, deferred_interrupts
 from runtime import simulation
-from runtime.simulation import (SCALARS, EstimatorEnd, RawLog, Recorder, initial_velocity, make_result, progress_bar,
+from runtime.simulation import (SCALARS, EstimatorEnd, RawLog, Recorder, initial_state, make_result, progress_bar,
                                 truth_in_form)
 from spacecl.errors import LibraryError, ScenarioError, SimulationDiverged, SimulationInterrupted
 from spacecl.paths import CACHE_DIR, EMBEDDED_DIR, cache_lock
@@ -77,13 +77,12 @@ class _Run(NamedTuple):
 def _prepare(model: Model, scenario: Scenario, out, every: int, csv: bool, rows: bool) -> _Run:
     """The run's objects and its recorder (in memory, or streaming to `out`); with `rows`, the recorder keeps the
     identification rows for the regressor residual, as the stepwise loop's does."""
-    n, dt, steps = model.n, scenario.dt, scenario.steps
+    dt, steps = scenario.dt, scenario.steps
     h_true = truth_parameters(scenario, model.h_true)
-    nu0 = initial_velocity(model, scenario, h_true)
-    qb0, theta0 = np.array([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0]), np.zeros(n)
+    qb0, theta0, nu0 = initial_state(model, scenario, h_true)
     sensors = SensorSuite(model, scenario.sensors, scenario.faults, dt, np.random.default_rng(scenario.seed),
                           nu0[6:].copy())     # as the stepwise loop makes it: the same draws
-    controller = Controller(model, scenario.controller, qb0[3:7].copy(), dt)
+    controller = Controller(model, scenario, qb0[3:7].copy())
     estimator = make_estimator(model, scenario.estimator, sensors.error_covariance(),   # generated: `not_covered`
                                scenario.estimator.initial * h_true, dt, scenario.controller.inv_mass_floor,
                                sensors.weight_covariance())

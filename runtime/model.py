@@ -10,6 +10,7 @@ for a fresh `Workspace`, whose `CFunction`s own their buffers, so two runs never
 
 from __future__ import annotations
 
+import math
 from collections import namedtuple
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,11 +26,23 @@ QUATERNION_TOL = 1e-6   # |norm(q) - 1| accepted by the checked calls
 
 @dataclass(frozen=True)
 class JointLimits:
-    """Per-joint symmetric limits (n,): rad, rad/s, rad/s^2."""
+    """Per-joint limits (n,): lower <= theta <= upper (rad; -inf, inf: unbounded), |dtheta| <= rate (rad/s),
+    |ddtheta| <= acceleration (rad/s^2), |tau| <= effort (N m; inf: none given)."""
 
-    position: np.ndarray
+    lower: np.ndarray
+    upper: np.ndarray
     rate: np.ndarray
     acceleration: np.ndarray
+    effort: np.ndarray
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(lower, upper, rate, acceleration): the limits of the QP's joint bounds (runtime.qp.BoundedQP)."""
+        return self.lower, self.upper, self.rate, self.acceleration
+
+    def to_dict(self) -> dict[str, list]:
+        """The limits as the manifest and results hold them (None: unbounded, or no limit given)."""
+        return {name: [float(v) if math.isfinite(v) else None for v in getattr(self, name)]
+                for name in ("lower", "upper", "rate", "acceleration", "effort")}
 
 
 class Workspace:
@@ -81,8 +94,10 @@ class Model:
         library = Path(lib._name)
         limits = manifest["joint_limits"]
         params = manifest["parameters"]
-        h_true, *limit_arrays = (_read_only(params["h_true"]),
-                                 *(_read_only(limits[k]) for k in ("position", "rate", "acceleration")))
+        h_true = _read_only(params["h_true"])
+        limit_arrays = (_read_only([-math.inf if v is None else v for v in limits["lower"]]),
+                        *(_read_only([math.inf if v is None else v for v in limits[k]])
+                          for k in ("upper", "rate", "acceleration", "effort")))
         return Model(name=manifest["model"], n=manifest["dimensions"]["n"], h_true=h_true,
                      parameter_names=tuple(params["names"]), parameter_units=tuple(params["units"]),
                      limits=JointLimits(*limit_arrays), folder=folder, library=library,

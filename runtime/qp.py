@@ -50,15 +50,16 @@ class QPStep(NamedTuple):
     bound_conflict: bool  # lo > hi in some joint: bounds collapsed to braking
 
 
-def joint_bounds(theta, dtheta, dt, position, rate, acceleration, braking: float = 1.0
+def joint_bounds(theta, dtheta, dt, lower, upper, rate, acceleration, braking: float = 1.0
                  ) -> tuple[list[float], list[float], bool]:
     """(lo, hi, conflict): bounds on this step's joint accelerations from the three limits (module docstring);
-    the braking curve assumes the deceleration braking * acceleration. Plain floats: six joints, every step."""
+    the braking curve assumes the deceleration braking * acceleration; the lower limit is the upper one of the
+    mirrored joint (-theta, -dtheta, -lower). Plain floats: six joints, every step."""
     lo, hi = [], []
     conflict = False
-    for th, v, p, r, a in zip(theta.tolist(), dtheta.tolist(), position, rate, acceleration):
-        w_hi = min(_braking_rate(th, v, dt, p, braking * a), r)
-        w_lo = max(-_braking_rate(-th, -v, dt, p, braking * a), -r)
+    for th, v, low, up, r, a in zip(theta.tolist(), dtheta.tolist(), lower, upper, rate, acceleration):
+        w_hi = min(_braking_rate(th, v, dt, up, braking * a), r)
+        w_lo = max(-_braking_rate(-th, -v, dt, -low, braking * a), -r)
         # within [-a, a] on both ends: on the braking curve (w_hi - v) / dt is -braking a up to round-off,
         # and outside it (a perturbed start) full braking is the best there is
         u_hi, u_lo = min(max((w_hi - v) / dt, -a), a), max(min((w_lo - v) / dt, a), -a)
@@ -88,9 +89,9 @@ def _braking_rate(theta: float, v: float, dt: float, theta_max: float, a_max: fl
 class BoundedQP:
     """One Clarabel solver per run; `solve` updates its data and solves one step."""
 
-    def __init__(self, n: int, limits, dt: float, slack_weight: float, max_iter: int, braking: float):
+    def __init__(self, n: int, limits: tuple, dt: float, slack_weight: float, max_iter: int, braking: float):
         self.n, self.dt, self.braking = n, dt, braking
-        self._limits = (limits.position.tolist(), limits.rate.tolist(), limits.acceleration.tolist())
+        self._limits = tuple(list(values) for values in limits)     # (lower, upper, rate, acceleration)
         self.slack_weight = slack_weight
         P = sp.block_diag([sp.eye(n), sp.csc_matrix((6, 6))], format="csc")
         A = sp.vstack([

@@ -96,14 +96,23 @@ def _base_attitude(r: SimulationResult):
     return fig
 
 
+def limit_lines(limits: dict, key: str) -> list[float]:
+    """The distinct finite levels to draw for a result's limits: "position", the lower and upper limits (a
+    result written before format 2: +-position); "rate", +-rate (None, an unbounded joint: no line)."""
+    if key == "position" and "lower" in limits:
+        values = [v for v in (*limits["lower"], *limits["upper"]) if v is not None]
+    else:
+        values = [s * v for v in limits.get(key, []) if v is not None for s in (1.0, -1.0)]
+    return sorted(set(values))
+
+
 def _joints(r: SimulationResult):
     fig, ax = _figure()
     t = r.series["t"]
     for i in range(r.series["theta"].shape[1]):
         ax.plot(t, r.series["theta"][:, i], lw=1, label=f"theta_{i + 1}")
-    for limit in sorted(set(r.limits.get("position", []))):
+    for limit in limit_lines(r.limits, "position"):
         ax.axhline(limit, color="k", ls="--", lw=0.8)
-        ax.axhline(-limit, color="k", ls="--", lw=0.8)
     ax.set(xlabel="t [s]", ylabel="theta [rad]")
     ax.legend(ncol=6, fontsize=8)
     ax.grid(alpha=0.3)
@@ -213,9 +222,8 @@ def plot_comparison(results: dict[str, SimulationResult], out_dir: str | Path) -
         for ax, (run, r) in zip(axes[0], results.items()):
             for i in range(r.series[channel].shape[1]):
                 ax.plot(r.series["t"], r.series[channel][:, i], lw=0.9, label=f"joint {i + 1}")
-            for limit in sorted(set(r.limits.get(limit_key, []))):
+            for limit in limit_lines(r.limits, limit_key):
                 ax.axhline(limit, color="k", ls="--", lw=0.8)
-                ax.axhline(-limit, color="k", ls="--", lw=0.8)
             ax.set(title=run, xlabel="t [s]", ylabel=ylabel)
             ax.grid(alpha=0.3)
         axes[0][0].legend(ncol=3, fontsize=8)

@@ -55,6 +55,9 @@ def _one_or_list(value):
     return (value,) if isinstance(value, (int, float)) and not isinstance(value, bool) else value
 
 
+MAX_JOINT_ANGLE = 4 * math.pi    # rad: as codegen.spec.MAX_POSITION
+Angles = Annotated[tuple[Annotated[Real, Field(ge=-MAX_JOINT_ANGLE, le=MAX_JOINT_ANGLE)], ...],
+                   BeforeValidator(_one_or_list)]
 Amplitudes = Annotated[tuple[Annotated[Real, Field(ge=0, le=2 * math.pi)], ...], BeforeValidator(_one_or_list)]
 Harmonics = Annotated[tuple[Harmonic, ...], BeforeValidator(_one_or_list)]
 
@@ -128,6 +131,9 @@ class Capture:
         None, "rad/s", "one per joint (none: zeros)")
     linear_momentum: vector(3, ge=-1e6) = key((0.0, 0.0, 0.0), "N s",
                                                       "total linear momentum P (v_b is solved for it)")
+    theta: tuple[Annotated[Real, Field(ge=-MAX_JOINT_ANGLE, le=MAX_JOINT_ANGLE)], ...] | None = key(
+        None, "rad", "the joints at the capture, one per joint, inside the model's position limits (none: "
+        "controller.theta_home)")
 
 
 @table(ScenarioError, "faults")
@@ -220,9 +226,23 @@ class ControllerConfig:
     xi3: Real = _layout(CONTROLLER_PARAMETERS, "xi3", gt=0)
     xi4: Real = _layout(CONTROLLER_PARAMETERS, "xi4", gt=0)
     amplitude: Amplitudes | None = key(
-        None, "rad", "A_i of the joint reference theta_d,i = A_i sin(w_i t) (Eq. 30): one number for every joint or "
+        None, "rad", "A_i of the joint reference theta_d,i = theta_home,i + A_i sin(w_i t) (Eq. 30): one number for every joint or "
         "a list, one per joint; none: pi/4, less where a joint's limits need it (at most REFERENCE_SHARE = 0.8 of "
-        "its position limit, of its rate limit / w_i and of its acceleration limit / w_i^2)")
+        "the room between theta_home and its nearer position limit, of its rate limit / w_i and of its "
+        "acceleration limit / w_i^2)")
+    theta_home: Angles | None = key(
+        None, "rad", "the centre of the joint reference, one number for every joint or a list, inside the model's "
+        "position limits; none: 0 for a joint whose limits are symmetric about 0 (or unbounded), else the middle "
+        "of its range")
+    home_time: Real | None = key(
+        None, "s", "the reference blends from the capture pose to its sinusoids about theta_home over this time "
+        "(a quintic, at rest at both ends); none: 0 when the capture pose is theta_home, else the shortest "
+        "time whose reference keeps HOME_SHARE = 0.9 of each joint's rate and acceleration limits", ge=0,
+        le=MAX_DURATION)
+    bound_margin_sigma: Real = key(
+        6.0, "sigma", "QP: its joint bounds lie this many sensor sigmas inside the limits (position: sigma_theta + "
+        "dt sigma_dtheta, rate: sigma_dtheta, of the [sensors]), so that the true joints keep the limits the "
+        "measured ones are held to (0 with noise-free sensors)", ge=0, le=100.0)
     period: Real = _layout(CONTROLLER_PARAMETERS, "period", gt=0, le=MAX_DURATION)
     harmonics: Harmonics | None = key(
         None, "1", "harmonic_i of w_i = 2 pi harmonic_i / period: one number for every joint or a list, one per "
@@ -313,7 +333,8 @@ def scenario_from_dict(data: dict, where: str = "<scenario>") -> Scenario:
 
 
 def check_model(scenario: Scenario, spec: ModelSpec, where: str = "scenario") -> None:
-    """What depends on the model: one joint rate per joint, a locked joint that exists, a plausible truth."""
+    """What depends on the model: one joint rate per joint, a capture pose and home inside the limits, a locked
+    joint that exists, a plausible truth."""
     rates, lock = scenario.capture.joint_rates, scenario.faults.joint_lock
     if rates is not None and len(rates) != spec.n:
         raise ScenarioError(f"{where}: capture.joint_rates: model {spec.name} has {spec.n} joints, got {len(rates)} "
@@ -321,7 +342,37 @@ def check_model(scenario: Scenario, spec: ModelSpec, where: str = "scenario") ->
     if lock is not None and lock[0] > spec.n:
         raise ScenarioError(f"{where}: faults.joint_lock: joint {int(lock[0])} does not exist (model {spec.name} "
                             f"has {spec.n})")
+    limits = [body.limits for body in spec.bodies[1:]]
+    joint_poses(scenario, np.array([lim.lower for lim in limits]), np.array([lim.upper for lim in limits]), where)
     truth_parameters(scenario, spec.h_true, where)
+
+
+def joint_poses(scenario: Scenario, lower: np.ndarray, upper: np.ndarray, where: str = "scenario"
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """(theta_home, theta_capture) of the run for a model with these position limits: the given ones, checked
+    (one per joint, inside [lower, upper]: ScenarioError naming the joint), or the defaults (ControllerConfig,
+    Capture)."""
+    n = len(lower)
+    home_given, capture = scenario.controller.theta_home, scenario.capture.theta
+    if home_given is None:
+        bounded = np.isfinite(lower) & np.isfinite(upper)
+        middle = 0.5 * np.where(bounded, lower, 0.0) + 0.5 * np.where(bounded, upper, 0.0)
+        home = np.where((lower == -upper) | ~bounded, 0.0, middle)
+    else:
+        if len(home_given) not in (1, n):
+            raise ScenarioError(f"{where}: controller.theta_home: one number or {n} (one per joint), got "
+                                f"{len(home_given)}")
+        home = np.broadcast_to(np.asarray(home_given, dtype=float), n).copy()
+    if capture is not None and len(capture) != n:
+        raise ScenarioError(f"{where}: capture.theta: the model has {n} joints, got {len(capture)} angles")
+    pose = home.copy() if capture is None else np.array(capture, dtype=float)
+    for name, values in (("controller.theta_home", home), ("capture.theta", pose)):
+        outside = np.flatnonzero((values < lower) | (values > upper))
+        if outside.size:
+            i = int(outside[0])
+            raise ScenarioError(f"{where}: {name}[{i}]: joint {i + 1} at {values[i]:.6g} rad is outside its position "
+                                f"limits [{lower[i]:.6g}, {upper[i]:.6g}] rad")
+    return home, pose
 
 
 def truth_parameters(scenario: Scenario, h_model, where: str = "scenario") -> np.ndarray:

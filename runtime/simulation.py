@@ -38,25 +38,20 @@ from runtime.model import Model
 from runtime.plant import Plant, capture_velocity, momentum_about_com
 from runtime.preflight import check_run
 from runtime.results import MemorySink, SeriesWriter, SimulationResult, deferred_interrupts
-from runtime.scenario import SENSOR_FIELDS, Scenario, truth_parameters
+from runtime.scenario import SENSOR_FIELDS, Scenario, joint_poses, truth_parameters
 from runtime.sensors import REJECTION_REASONS, SensorSuite, screen
 
 ATTITUDE_THRESHOLD_DEG = 2e-4     # the paper's "less than 0.0002 deg most of the time"
 LIMIT_TOL = {"position": 1e-4, "rate": 1e-6, "acceleration": 1e-6}   # "outside a limit" means beyond it by more
-LIMIT_NOISE_SIGMAS = 5.0   # and, under sensor noise, by more than this many sigma of the joint's measurement
 
 
 def limit_tolerance(scenario: Scenario) -> dict[str, float]:
-    """How far beyond a joint limit counts as outside it: LIMIT_TOL, plus LIMIT_NOISE_SIGMAS sigma of what the
-    controller measures of that joint (its bounds act on the measured state, so the true joint passes a limit by
-    the measurement's noise: encoders for the angle; tachometers, or differenced encoders sqrt(2) sigma_e / dt,
-    for the rate). Commanded accelerations are not measured: round-off only."""
-    sensors = scenario.sensors
-    encoder = sensors.sigma("encoder")
-    rate = (math.sqrt(2.0) * encoder / scenario.dt if sensors.joint_rate_source == "encoders"
-            else sensors.sigma("joint_rate"))
-    return {"position": LIMIT_TOL["position"] + LIMIT_NOISE_SIGMAS * encoder,
-            "rate": LIMIT_TOL["rate"] + LIMIT_NOISE_SIGMAS * rate, "acceleration": LIMIT_TOL["acceleration"]}
+    """How far beyond a joint limit the true joint counts as outside it: LIMIT_TOL, whatever the sensors (the
+    QP's bounds lie bound_margin_sigma sigmas of the measurement inside the limits, so that the true joints keep
+    them; `scenario` is kept for the callers)."""
+    del scenario
+    return dict(LIMIT_TOL)
+
 
 def simulate(model: Model, scenario: Scenario, progress: bool = False, out: str | Path | None = None,
              every: int = 1, csv: bool = True, stepwise: bool = False) -> SimulationResult:
@@ -79,9 +74,10 @@ def simulate(model: Model, scenario: Scenario, progress: bool = False, out: str 
     n, dt, steps = model.n, scenario.dt, scenario.steps
     h_true = truth_parameters(scenario, model.h_true)
     rng = np.random.default_rng(scenario.seed)
-    plant = Plant(model, h_true, dt, scenario.drive, nu0=initial_velocity(model, scenario, h_true))
+    qb0, theta0, nu0 = initial_state(model, scenario, h_true)
+    plant = Plant(model, h_true, dt, scenario.drive, qb0=qb0, theta0=theta0, nu0=nu0)
     sensors = SensorSuite(model, scenario.sensors, scenario.faults, dt, rng, plant.nu[6:].copy())
-    controller = Controller(model, scenario.controller, plant.qb[3:7].copy(), dt)
+    controller = Controller(model, scenario, plant.qb[3:7].copy())
     estimator = make_estimator(model, scenario.estimator, sensors.error_covariance(),
                                scenario.estimator.initial * h_true, dt, scenario.controller.inv_mass_floor,
                                sensors.weight_covariance())
@@ -181,15 +177,20 @@ def truth_in_form(form, h_true: np.ndarray, L0: np.ndarray) -> np.ndarray:
     return x_true
 
 
-def initial_velocity(model: Model, scenario: Scenario, h_true: np.ndarray) -> np.ndarray:
-    """nu at the capture: the scenario's base and joint rates, v_b solved for the linear momentum."""
+def initial_state(model: Model, scenario: Scenario, h_true: np.ndarray) -> tuple[np.ndarray, np.ndarray,
+                                                                                 np.ndarray]:
+    """(qb, theta, nu) at the capture: the base at the origin with the identity attitude, the joints at the
+    capture pose (`[capture] theta`, checked against the limits), the scenario's base and joint rates, v_b solved
+    for the linear momentum."""
     capture = scenario.capture
     rates = np.zeros(model.n) if capture.joint_rates is None else np.array(capture.joint_rates)
     if rates.shape != (model.n,):
         raise ScenarioError(f"capture.joint_rates: model {model.name} has {model.n} joints, got {len(rates)} rates")
     qb = np.array([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
-    return capture_velocity(model, h_true, qb, np.zeros(model.n), np.array(capture.base_angular_velocity), rates,
-                            capture.linear_momentum)
+    _, theta = joint_poses(scenario, model.limits.lower, model.limits.upper)
+    nu = capture_velocity(model, h_true, qb, theta, np.array(capture.base_angular_velocity), rates,
+                          capture.linear_momentum)
+    return qb, theta, nu
 
 
 class _Actuators:
@@ -369,8 +370,7 @@ def make_result(model: Model, scenario: Scenario, h_true, recorder: Recorder, se
                 estimator: EstimatorEnd, rejected: dict, L0: np.ndarray, P0: np.ndarray) -> SimulationResult:
     """The SimulationResult of a run whose rows have all passed through `recorder` (this module's loop or a C
     engine's), its series kept by the recorder's sink."""
-    limits = {"position": model.limits.position.tolist(), "rate": model.limits.rate.tolist(),
-              "acceleration": model.limits.acceleration.tolist()}
+    limits = model.limits.to_dict()
     summary = recorder.stats.summary(wall)
     summary.update(_identification_summary(series, model, scenario, estimator, rejected, L0, P0, recorder.sink.every))
     return SimulationResult(series, summary, scenario.to_dict(), h_true, model.parameter_names, limits)
@@ -424,6 +424,11 @@ def _linear_momentum_test(series, model: Model, scenario: Scenario, h_hat: np.nd
     return total / count, mass * sigma_v + 1e-6
 
 
+def position_excess(theta: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+    """How far each joint angle lies beyond [lower, upper] (0 inside; NaN stays NaN)."""
+    return np.maximum(np.maximum(theta - upper, lower - theta), 0.0)
+
+
 class RunStatistics:
     """The run's summary statistics, gathered a chunk of rows at a time (`add`), so that a streamed run needs no
     row kept but the columns of its three quantiles (attitude median, controller median and p99: 16 bytes a
@@ -436,7 +441,7 @@ class RunStatistics:
 
     def __init__(self, model: Model, scenario: Scenario):
         lim = model.limits
-        self.limits = (lim.position, lim.rate, lim.acceleration)
+        self.limits = (lim.lower, lim.upper, lim.rate, lim.acceleration)
         self.tol, self.dt = limit_tolerance(scenario), scenario.dt
         self.rows = 0
         self.last_above = dict.fromkeys(self.THRESHOLDS, -1)   # the last row with an error above the threshold
@@ -468,15 +473,21 @@ class RunStatistics:
             if above.size:
                 self.last_above[name] = self.rows + int(above[-1])
         self.last = (err[-1], s["h"][-1])
-        position, rate, accel = self.limits
+        lower, upper, rate, accel = self.limits
         cmd = s["ddtheta_cmd"][step]
         self._max("attitude", att, nan=True)
         self._max("attitude_after_10s", att[s["t"] >= 10.0], nan=True)
         theta_abs = np.abs(s["theta"]).max(axis=0)             # NaN for a joint that went NaN, as np.max gives
         self.maxima["theta_abs"] = np.maximum(self.maxima.get("theta_abs", theta_abs), theta_abs)
-        for name, values, limit in (("excess_position", s["theta"], position), ("excess_rate", s["dtheta"], rate),
-                                    ("excess_accel", cmd, accel)):
-            self._max(name, np.maximum(np.abs(values) - limit, 0.0).ravel())
+        self.maxima["theta_min"] = np.minimum(self.maxima.get("theta_min", np.inf), s["theta"].min(axis=0))
+        self.maxima["theta_max"] = np.maximum(self.maxima.get("theta_max", -np.inf), s["theta"].max(axis=0))
+        excess = {"position": position_excess(s["theta"], lower, upper),
+                  "rate": np.maximum(np.abs(s["dtheta"]) - rate, 0.0), "accel": np.maximum(np.abs(cmd) - accel, 0.0)}
+        for name, values in excess.items():
+            self._max(f"excess_{name}", values.ravel())
+        sample = np.isfinite(s["measured_theta"]).all(axis=1)      # the samples that came (a dropout: NaN)
+        self._max("measured_excess_position", position_excess(s["measured_theta"][sample], lower, upper).ravel())
+        self._max("measured_excess_rate", np.maximum(np.abs(s["measured_nu"][sample, 6:]) - rate, 0.0).ravel())
         self._max("minus_lambda_min", -s["lambda_min"])
         self._max("regressor_residual", s["regressor_residual"])
         self._max("qp_slack", s["qp_slack"])
@@ -486,9 +497,8 @@ class RunStatistics:
         sums = self.sums
         for key, name in self.COUNTS.items():
             sums[key] += float(np.nansum(s[name]))
-        sums["outside_position"] += int(np.sum((np.abs(s["theta"]) > position + self.tol["position"]).any(axis=1)))
-        sums["outside_rate"] += int(np.sum((np.abs(s["dtheta"]) > rate + self.tol["rate"]).any(axis=1)))
-        sums["outside_accel"] += int(np.sum((np.abs(cmd) > accel + self.tol["acceleration"]).any(axis=1)))
+        for name, key in (("position", "position"), ("rate", "rate"), ("accel", "acceleration")):
+            sums[f"outside_{name}"] += int(np.sum((excess[name] > self.tol[key]).any(axis=1)))
         sums["below"] += int(np.sum(att < ATTITUDE_THRESHOLD_DEG))
         sums["steps"] += int(step.sum())
         for name in ("plant", "estimator", "controller"):
@@ -521,8 +531,12 @@ class RunStatistics:
             "base_attitude_median_deg": float(np.median(att, overwrite_input=True)),   # att is our copy
             "base_attitude_frac_below_2e-4deg": sums["below"] / self.rows,
             "joint_abs_max_rad": np.asarray(m["theta_abs"]).tolist(),
+            "joint_min_rad": np.asarray(m["theta_min"]).tolist(),
+            "joint_max_rad": np.asarray(m["theta_max"]).tolist(),
             "joint_limit_violation_max_rad": m.get("excess_position", 0.0),
             "joint_rate_violation_max": m.get("excess_rate", 0.0),
+            "joint_limit_violation_measured_max_rad": m.get("measured_excess_position", 0.0),
+            "joint_rate_violation_measured_max": m.get("measured_excess_rate", 0.0),
             "joint_accel_violation_max": m.get("excess_accel", 0.0),
             "joint_time_outside_position_s": sums["outside_position"] * dt,
             "joint_time_outside_rate_s": sums["outside_rate"] * dt,

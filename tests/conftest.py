@@ -170,3 +170,12 @@ def assert_same_run(ours, theirs, not_logged=CLOCKS, not_summarized=()) -> None:
     for key in sorted(keys):
         assert json.dumps(ours.summary.get(key, "absent"), sort_keys=True) == json.dumps(
             theirs.summary.get(key, "absent"), sort_keys=True), key
+
+
+def with_limits(model: Model, lower, upper) -> Model:
+    """The model with other position limits (the controller takes them as parameters: no new library)."""
+    import dataclasses
+    from runtime.model import JointLimits
+    lim = model.limits
+    return dataclasses.replace(model, limits=JointLimits(np.asarray(lower, float), np.asarray(upper, float),
+                                                         lim.rate, lim.acceleration, lim.effort))

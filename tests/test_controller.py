@@ -30,8 +30,13 @@ Q_D = np.array([1.0, 0.0, 0.0, 0.0])
 COMMAND_TOL = 1e-9        # relative, against the oracle: LAPACK vs unrolled LDL/Jacobi round-off, not more
 
 
+def run_of(config: ControllerConfig):
+    """A noise-free scenario of step DT with this controller section (no margins on the QP's bounds)."""
+    return PAPER.replace(controller=config)
+
+
 def controller(model, **changes) -> Controller:
-    return Controller(model, dataclasses.replace(ControllerConfig(), **changes), Q_D, DT)
+    return Controller(model, run_of(dataclasses.replace(ControllerConfig(), **changes)), Q_D)
 
 
 def at_rest_momentum_state(model, seed):
@@ -101,7 +106,7 @@ def test_true_model_gives_the_closed_loop_of_eq_29(paper_model, seed):
     qb, theta, nu = at_rest_momentum_state(model, seed)
     q_d = np.r_[0.9, 0.1, -0.3, 0.2] / np.linalg.norm([0.9, 0.1, -0.3, 0.2])
     cfg = ControllerConfig()
-    cmd = Controller(model, cfg, q_d, DT).step(0.07, sample(qb, theta, nu), model.h_true)
+    cmd = Controller(model, run_of(cfg), q_d).step(0.07, sample(qb, theta, nu), model.h_true)
     dnu, _ = model.base_response(qb, theta, nu, cmd.ddtheta, model.h_true)
     Hbo = model.attitude_dynamics(qb, theta, nu, model.h_true).Hbo
     deta_ref, s = _reference_velocity(qb[3:7], nu[3:6], q_d, cfg.k_o1, cfg.k_o2)
@@ -264,9 +269,9 @@ class _Recorder(Controller):
         return cmd
 
 
-def _oracle_replay(model, config: ControllerConfig, q_d, steps, log) -> list[Command]:
+def _oracle_replay(model, scenario, q_d, steps, log) -> list[Command]:
     """The oracle driven with the recorded inputs, as the simulation drove it before the step was generated."""
-    oracle = ReactionlessController(model, config, q_d, DT, steps)
+    oracle = ReactionlessController(model, scenario, q_d, steps)
     out = []
     for t, smp, h_hat, _ in log:
         if smp is None:
@@ -287,6 +292,9 @@ RUNS = {
                                                              "amplitude": 0.3, "period": 40.0}),
     "reference per joint": PAPER.replace(duration=3.0, controller={
         "amplitude": [0.3, 0.2, 0.1, 0.3, 0.2, 0.1], "harmonics": [1.0, 1.5, 2.0, 3.0, 0.5, 1.0], "period": 20.0}),
+    "bent capture, homing": PAPER.replace(duration=4.0, capture={"theta": [0.4, -0.6, 0.9, -0.2, 0.5, -0.8]},
+                                          controller={"theta_home": [0.1, -0.2, 0.3, 0.0, 0.2, -0.3],
+                                                      "amplitude": 0.3}),
 }
 
 
@@ -298,7 +306,7 @@ def test_every_command_of_a_recorded_run_equals_the_oracle(paper_model, monkeypa
     result = simulation.simulate(paper_model, scenario, stepwise=True)     # the loop that calls the patched class
     log = _Recorder.log
     q_d = result.series["qb"][0, 3:7]
-    oracle = _oracle_replay(paper_model, scenario.controller, q_d, scenario.steps, log)
+    oracle = _oracle_replay(paper_model, scenario, q_d, scenario.steps, log)
     held = 0
     for (t, smp, _, ours), theirs in zip(log, oracle):
         scale = max(np.linalg.norm(theirs.ddtheta), 1e-3)
@@ -321,8 +329,8 @@ def test_estimates_that_make_hbo_indefinite_give_the_oracle_command(paper_model)
     bad = model.h_true.copy()
     bad[4:10] = -60.0 * np.array([1, 0, 0, 1, 0, 1])
     log = [(t, smp, bad * (1 + 0.01 * np.sin(t)), None) for t, smp, _, _ in _Recorder.log]
-    ours = Controller(model, ControllerConfig(), Q_D, DT)
-    theirs = _oracle_replay(model, ControllerConfig(), Q_D, len(log), log)
+    ours = Controller(model, run_of(ControllerConfig()), Q_D)
+    theirs = _oracle_replay(model, run_of(ControllerConfig()), Q_D, len(log), log)
     for (t, smp, h_hat, _), ref in zip(log, theirs):
         cmd = ours.step(t, smp, h_hat)
         assert cmd.hbo_indefinite and ref.hbo_indefinite
@@ -334,17 +342,18 @@ def test_the_joint_reference_keeps_within_each_joints_limits(paper_model):
     acceleration limit binds first (a fast reference), each joint within REFERENCE_SHARE of its three limits; a
     given amplitude beyond them is warned about naming the joint; a count other than 1 or n refused."""
     lim = paper_model.limits
-    amplitude, harmonic = joint_reference(paper_model, PAPER.controller)
-    assert np.array_equal(amplitude, np.full(6, math.pi / 4)) and np.array_equal(harmonic, np.arange(1.0, 7.0))
-    fast = PAPER.replace(controller={"period": 20.0}).controller
-    amplitude, harmonic = joint_reference(paper_model, fast)
+    ref = joint_reference(paper_model, PAPER)
+    assert np.array_equal(ref.amplitude, np.full(6, math.pi / 4)) and np.array_equal(ref.harmonic, np.arange(1.0, 7.0))
+    assert not ref.home.any() and not ref.capture.any() and ref.home_time == 0.0     # the paper's: no blend
+    fast = PAPER.replace(controller={"period": 20.0})
+    amplitude, harmonic = (ref := joint_reference(paper_model, fast)).amplitude, ref.harmonic
     w = 2 * math.pi * harmonic / 20.0
     share = REFERENCE_SHARE * (1 + 1e-12)
-    assert np.all(amplitude <= share * lim.position) and np.all(amplitude * w <= share * lim.rate)
+    assert np.all(amplitude <= share * lim.upper) and np.all(amplitude * w <= share * lim.rate)
     assert np.all(amplitude * w**2 <= share * lim.acceleration) and np.all(amplitude <= math.pi / 4)
     assert amplitude[0] == math.pi / 4 and amplitude[5] == pytest.approx(REFERENCE_SHARE * lim.rate[5] / w[5])
     with pytest.warns(InputWarning, match=r"passes the model's limits .* at joint 1: 1.2 rad at w = 0.0628 rad/s, "
                                           r"within them up to 1.05 rad; joint 2: .*; joint 6: 1.2 rad at w = 0.377"):
-        joint_reference(paper_model, PAPER.replace(controller={"amplitude": 1.2}).controller)
+        joint_reference(paper_model, PAPER.replace(controller={"amplitude": 1.2}))
     with pytest.raises(ScenarioError, match=r"controller.harmonics: one number or 6 .* got 2"):
-        joint_reference(paper_model, PAPER.replace(controller={"harmonics": [1.0, 2.0]}).controller)
+        joint_reference(paper_model, PAPER.replace(controller={"harmonics": [1.0, 2.0]}))

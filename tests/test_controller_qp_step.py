@@ -57,8 +57,7 @@ def recorded(paper_model):
 
 
 def _parameters(model, **changes):
-    config = RECORDED.controller
-    p = controller_parameters(model, config, np.array([1.0, 0.0, 0.0, 0.0]), DT)
+    p = controller_parameters(model, RECORDED, np.array([1.0, 0.0, 0.0, 0.0]))
     for name, value in changes.items():
         p[field_slices(model.manifest["layouts"]["controller_parameters"])[name]] = value
     return p
@@ -74,12 +73,13 @@ def _by_hand(model, p, state, t, qb, theta, nu, h_hat, usable):
     diag = list(pinv.controller_diagnostics)
     if not usable:
         return state_next, ddtheta, diag + [0.0, 0.0, 0.0, 0.0]
-    solved = model.qp_step(pinv.Hbmo, pinv.b, pinv.bound, theta, nu[6:], P["position_limit"], P["rate_limit"],
-                           P["acceleration_limit"], P["dt"], P["qp_slack_weight"], P["braking"], P["qp_rel_tol"])
+    limits = (P["position_lower"] + P["position_margin"], P["position_upper"] - P["position_margin"],
+              P["rate_limit"] - P["rate_margin"], P["acceleration_limit"], P["dt"])      # the margins inside
+    solved = model.qp_step(pinv.Hbmo, pinv.b, pinv.bound, theta, nu[6:], *limits, P["qp_slack_weight"], P["braking"],
+                           P["qp_rel_tol"])
     converged = bool(solved.converged[0])
     if not converged:                                    # the pseudoinverse command, clipped into the joint bounds
-        lo, hi, _ = model.qp_bounds(theta, nu[6:], P["position_limit"], P["rate_limit"], P["acceleration_limit"],
-                                    P["dt"], P["braking"])
+        lo, hi, _ = model.qp_bounds(theta, nu[6:], *limits, P["braking"])
         ddtheta = np.minimum(np.maximum(ddtheta, lo), hi)
     else:
         ddtheta = solved.ddtheta
@@ -133,7 +133,7 @@ def test_the_runtime_controller_runs_the_generated_step_alone(paper_model, recor
     """qp_solver = "generated": Controller.step returns the step's command and diagnostics and keeps its state,
     nothing patched (the Command of a converged step: sigma_min NaN, slack the step's)."""
     p = _parameters(paper_model)
-    ctl = Controller(paper_model, RECORDED.controller, np.array([1.0, 0.0, 0.0, 0.0]), DT)
+    ctl = Controller(paper_model, RECORDED, np.array([1.0, 0.0, 0.0, 0.0]))
     assert ctl.function == "controller_qp_step"
     from runtime.sensors import Sample
     slacks = 0

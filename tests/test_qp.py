@@ -19,23 +19,30 @@ from runtime.simulation import simulate
 from test_controller import at_rest_momentum_state
 
 DT = 0.01
-LIMITS = (np.full(6, np.pi / 3), np.full(6, 0.5), np.full(6, 2.0))    # paper6dof's limits
+LIMITS = (np.full(6, -np.pi / 3), np.full(6, np.pi / 3), np.full(6, 0.5), np.full(6, 2.0))    # paper6dof's
 LIMITS_LISTS = tuple(a.tolist() for a in LIMITS)
+# ranges of an arm's own: two without 0 inside, one a sliver (0.3 rad)
+ASYMMETRIC = (np.array([-0.5, 0.1, -1.8, -2.3, -0.2, 0.6]), np.array([1.6, 2.2, 0.3, -0.2, 1.9, 0.9]),
+              np.full(6, 0.5), np.full(6, 2.0))
 
 
 def qp_for(model, **changes):
     cfg = dataclasses.replace(ControllerConfig(), **changes)
-    return BoundedQP(model.n, model.limits, DT, cfg.qp_slack_weight, cfg.qp_max_iter, cfg.qp_braking)
+    return BoundedQP(model.n, model.limits.bounds(), DT, cfg.qp_slack_weight, cfg.qp_max_iter, cfg.qp_braking)
 
 
 @pytest.mark.parametrize("braking", [1.0, 0.5])
-def test_bounds_keep_every_limit_along_any_feasible_motion(braking):
-    """Random accelerations inside [lo, hi], exact ZOH joint kinematics: position, rate and acceleration limits hold."""
+@pytest.mark.parametrize("limits", [LIMITS, ASYMMETRIC], ids=["symmetric", "asymmetric"])
+def test_bounds_keep_every_limit_along_any_feasible_motion(braking, limits):
+    """Random accelerations inside [lo, hi], exact ZOH joint kinematics: position, rate and acceleration limits
+    hold, on either side of each range."""
     rng = np.random.default_rng(70)
-    position, rate, acceleration = LIMITS
-    theta, dtheta = np.zeros(6), np.zeros(6)
+    lower, upper, rate, acceleration = limits
+    as_lists = tuple(a.tolist() for a in limits)
+    theta, dtheta = 0.5 * (lower + upper), np.zeros(6)
+    reached = np.zeros((2, 6), bool)
     for step in range(20000):
-        lo, hi, conflict = joint_bounds(theta, dtheta, DT, *LIMITS_LISTS, braking)
+        lo, hi, conflict = joint_bounds(theta, dtheta, DT, *as_lists, braking)
         assert not conflict
         lo, hi = np.array(lo), np.array(hi)
         pick = rng.choice([0.0, 1.0, rng.uniform()], size=6)        # push against the bounds often
@@ -44,8 +51,9 @@ def test_bounds_keep_every_limit_along_any_feasible_motion(braking):
         dtheta = dtheta + DT * u
         assert np.all(np.abs(u) <= acceleration + 1e-12)
         assert np.all(np.abs(dtheta) <= rate + 1e-12)
-        assert np.all(np.abs(theta) <= position + 1e-12), f"step {step}: {theta}"
-    assert np.abs(theta).max() > 0.9 * position[0]                  # the walk did reach the limits
+        assert np.all(theta <= upper + 1e-12) and np.all(theta >= lower - 1e-12), f"step {step}: {theta}"
+        reached |= [theta > upper - 0.05 * (upper - lower), theta < lower + 0.05 * (upper - lower)]
+    assert reached.all()                  # the walk did reach every limit
 
 
 def test_braking_bound_lets_a_joint_stop_at_the_limit():
@@ -108,8 +116,9 @@ def test_solver_failure_falls_back_to_the_clipped_pseudoinverse_and_is_counted(p
     qb, theta, nu = at_rest_momentum_state(model, 74)
     starving = dataclasses.replace(ControllerConfig(), prioritization="qp", qp_solver="clarabel", qp_max_iter=1)
     sample = Sample(0.03, qb, theta, nu)
-    cmd = Controller(model, starving, np.array([1.0, 0, 0, 0]), DT).step(0.03, sample, model.h_true)
-    reference = Controller(model, ControllerConfig(), np.array([1.0, 0, 0, 0]), DT)
+    cmd = Controller(model, PAPER.replace(controller=starving), np.array([1.0, 0, 0, 0])).step(0.03, sample,
+                                                                                             model.h_true)
+    reference = Controller(model, PAPER.replace(controller=ControllerConfig()), np.array([1.0, 0, 0, 0]))
     pinv = reference.step(0.03, sample, model.h_true).ddtheta
     lo, hi, _ = joint_bounds(theta, nu[6:], DT, *LIMITS_LISTS, starving.qp_braking)
     np.testing.assert_array_equal(cmd.ddtheta, np.minimum(np.maximum(pinv, lo), hi))
@@ -162,12 +171,13 @@ def test_a_joint_measured_beyond_its_limit_returns_gently():
     """Encoder noise puts a joint that rides its limit a few 1e-5 rad beyond it every other sample; the bound
     then asks for a return at excess / RETURN_TIME, not within one step (which cost the base 0.3 deg)."""
     from runtime.qp import RETURN_TIME
-    position, rate, acceleration = LIMITS_LISTS
+    lower, upper, rate, acceleration = (a.tolist() for a in ASYMMETRIC)
     excess = 3e-5
-    theta = np.array([position[0] + excess] + [0.0] * 5)
-    lo, hi, conflict = joint_bounds(theta, np.zeros(6), DT, position, rate, acceleration, 0.5)
-    assert not conflict and lo[0] <= hi[0]
+    theta = np.array([upper[0] + excess, lower[1] - excess, -1.0, -1.0, 1.0, 0.7])
+    lo, hi, conflict = joint_bounds(theta, np.zeros(6), DT, lower, upper, rate, acceleration, 0.5)
+    assert not conflict and lo[0] <= hi[0] and lo[1] <= hi[1]
     assert hi[0] == pytest.approx(-excess / RETURN_TIME / DT, rel=1e-9)        # -3e-3 rad/s^2, not -0.6
-    inside = joint_bounds(np.array([position[0] - 1e-3] + [0.0] * 5), np.zeros(6), DT, position, rate,
-                          acceleration, 0.5)
-    assert inside[1][0] > 0.0
+    assert lo[1] == pytest.approx(excess / RETURN_TIME / DT, rel=1e-9)         # the same from below
+    inside = joint_bounds(theta + [-1e-3 - excess, 1e-3 + excess, 0, 0, 0, 0], np.zeros(6), DT, lower, upper,
+                          rate, acceleration, 0.5)
+    assert inside[1][0] > 0.0 and inside[0][1] < 0.0

@@ -28,8 +28,8 @@ TOL = 1e-6
 
 def step(model, Hbmo, b, target, theta, dtheta, w=W):
     lim = model.limits
-    return model.qp_step(Hbmo, b, target, theta, dtheta, lim.position, lim.rate, lim.acceleration, [DT], [w], [BRAKING],
-                         [1e-14])
+    return model.qp_step(Hbmo, b, target, theta, dtheta, lim.lower, lim.upper, lim.rate, lim.acceleration, [DT], [w],
+                         [BRAKING], [1e-14])
 
 
 @pytest.fixture(scope="module")
@@ -46,8 +46,9 @@ def test_recorded_tasks_equal_clarabel(paper_model, clarabel_tight):
         assert ours.converged == 1.0 and ref is not None
         assert np.abs(ours.ddtheta - ref.ddtheta).max() <= TOL
         assert abs(np.abs(ours.slack).max() - ref.slack) <= TOL
-        lo, hi, _ = joint_bounds(theta, dtheta, DT, *(a.tolist() for a in (paper_model.limits.position,
-                                 paper_model.limits.rate, paper_model.limits.acceleration)), BRAKING)
+        lim = paper_model.limits
+        lo, hi, _ = joint_bounds(theta, dtheta, DT, *(a.tolist() for a in (lim.lower, lim.upper, lim.rate,
+                                                                          lim.acceleration)), BRAKING)
         active += bool(np.any(np.isclose(ours.ddtheta, lo, atol=1e-12) | np.isclose(ours.ddtheta, hi, atol=1e-12)))
     assert active > 0
 
@@ -111,17 +112,20 @@ def test_random_bounds_and_weights_equal_clarabel(paper_model):
 
 @pytest.mark.parametrize("braking", [1.0, 0.5])
 def test_joint_bounds_equal_runtime(paper_model, braking):
-    """Inside, on and beyond the limits (the return rate), at and beyond the rate limit. (lo > hi needs rounding,
-    runtime/qp.py: no sample here has it, so the flag is only checked to agree.)"""
+    """Inside, on and beyond the limits (the return rate), at and beyond the rate limit, on asymmetric ranges (two
+    without 0 inside). (lo > hi needs rounding, runtime/qp.py: no sample here has it, so the flag is only checked
+    to agree.)"""
     rng = np.random.default_rng(124)
-    position, rate, acceleration = (np.full(6, np.pi / 3), np.full(6, 0.5), np.full(6, 2.0))
+    lower, upper = np.array([-np.pi / 3, 0.1, -1.8, -2.3, -0.2, 0.6]), np.array([np.pi / 3, 2.2, 0.3, -0.2, 1.9, 0.9])
+    rate, acceleration = np.full(6, 0.5), np.full(6, 2.0)
     for _ in range(300):
-        theta = rng.uniform(-1.3, 1.3, size=6)
+        theta = rng.uniform(lower - 0.25, upper + 0.25)
         dtheta = rng.uniform(-0.7, 0.7, size=6)
-        theta[rng.uniform(size=6) < 0.2] = np.pi / 3
-        lo, hi, conflict = joint_bounds(theta, dtheta, DT, position.tolist(), rate.tolist(), acceleration.tolist(),
-                                        braking)
-        ours = paper_model.qp_bounds(theta, dtheta, position, rate, acceleration, [DT], [braking])
+        on = rng.uniform(size=6)
+        theta = np.where(on < 0.1, lower, np.where(on > 0.9, upper, theta))
+        lo, hi, conflict = joint_bounds(theta, dtheta, DT, lower.tolist(), upper.tolist(), rate.tolist(),
+                                        acceleration.tolist(), braking)
+        ours = paper_model.qp_bounds(theta, dtheta, lower, upper, rate, acceleration, [DT], [braking])
         np.testing.assert_allclose(ours.lo, lo, rtol=0, atol=1e-12)
         np.testing.assert_allclose(ours.hi, hi, rtol=0, atol=1e-12)
         assert bool(ours.bound_conflict) == conflict

@@ -12,7 +12,7 @@ from runtime.cli import main as cli
 from spacecl.errors import ModelError, ScenarioError
 from runtime.model import Model
 from spacecl.paths import SCENARIOS_DIR
-from runtime.scenario import (ControllerConfig, EstimatorConfig, Scenario, load_scenario,
+from runtime.scenario import (ControllerConfig, EstimatorConfig, Scenario, check_model, joint_poses, load_scenario,
                               truth_parameters)
 
 
@@ -110,3 +110,25 @@ def test_a_section_made_in_code_is_checked_too(section, key, value):
     """A misspelt option is refused however the section is made, not silently run as another variant."""
     with pytest.raises(ScenarioError, match=rf"{section.__name__}: \w+\.{key}: must be"):
         section(**{key: value})
+
+
+@pytest.mark.parametrize("changes, says", [
+    ({"capture": {"theta": [0.0, 1.2, 0.0, 0.0, 0.0, 0.0]}},
+     r"capture.theta\[1\]: joint 2 at 1.2 rad is outside its position limits \[-1.0472, 1.0472\] rad"),
+    ({"controller": {"theta_home": [0.0, 0.0, 0.0, 0.0, -1.1, 0.0]}},
+     r"controller.theta_home\[4\]: joint 5 at -1.1 rad is outside its position limits"),
+    ({"capture": {"theta": [0.0, 0.0]}}, r"capture.theta: the model has 6 joints, got 2 angles"),
+    ({"controller": {"theta_home": [0.0, 0.0]}}, r"controller.theta_home: one number or 6 \(one per joint\), got 2"),
+])
+def test_a_capture_pose_or_home_outside_the_limits_is_refused_naming_the_joint(paper_spec, changes, says):
+    with pytest.raises(ScenarioError, match=says):
+        check_model(Scenario().replace(**changes), paper_spec, "s.toml")
+
+
+def test_the_default_home_is_the_middle_of_a_range_and_zero_where_symmetric():
+    lower, upper = np.array([-1.0, 0.82, -3.07, -np.inf]), np.array([1.0, 5.46, -0.07, np.inf])
+    home, capture = joint_poses(Scenario(), lower, upper)
+    np.testing.assert_allclose(home, [0.0, 3.14, -1.57, 0.0], rtol=1e-15, atol=0)
+    np.testing.assert_array_equal(capture, home)          # no capture pose given: captured at home
+    _, capture = joint_poses(Scenario().replace(capture={"theta": [0.5, 1.0, -1.0, 12.0]}), lower, upper)
+    np.testing.assert_array_equal(capture, [0.5, 1.0, -1.0, 12.0])

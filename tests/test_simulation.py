@@ -11,7 +11,7 @@ import pytest
 from runtime import engine, simulation
 from runtime.cli import main as cli
 from spacecl.errors import SimulationDiverged, SimulationInterrupted
-from conftest import PAPER, assert_same_run, interrupt_loop, interrupt_plant
+from conftest import PAPER, assert_same_run, interrupt_loop, interrupt_plant, with_limits
 from runtime.scenario import Scenario, load_scenario
 from spacecl import paths
 from runtime.results import SimulationResult
@@ -392,14 +392,83 @@ def test_no_progress_redraws_when_stderr_is_not_a_terminal(paper_model, capsys):
     assert capsys.readouterr().err == ""
 
 
-def test_limits_held_within_what_the_sensors_resolve(paper_model):
-    """The QP's bounds act on the measured joints: under nominal encoder noise (3e-5 rad) a joint riding its limit
-    passes it by about 4 sigma; that counts as held (within LIMIT_TOL + 5 sigma), the raw excess is still reported.
-    Noise-free, the tolerance is round-off only."""
-    tumbling = load_scenario(paths.SCENARIOS_DIR / "tumbling_capture.toml")
-    s = simulate(paper_model, tumbling.replace(duration=30.0, controller={"prioritization": "qp"})).summary
-    assert simulation.LIMIT_TOL["position"] < s["joint_limit_violation_max_rad"] < s["limit_tolerance"]["position"]
+TRUE_EXCESS = 1e-6     # rad, rad/s: the true joints keep the QP's limits under nominal sensors (issue thresholds)
+QP_RUNS = {"paper": PAPER.replace(sensors={"preset": "nominal"}, controller={"prioritization": "qp"}),
+           "tumbling": load_scenario(paths.SCENARIOS_DIR / "tumbling_capture.toml").replace(
+               controller={"prioritization": "qp"})}
+
+
+@pytest.mark.parametrize("run", sorted(QP_RUNS))
+def test_the_qp_holds_the_true_joints_not_only_the_measured_ones(paper_model, run):
+    """Its bounds lie bound_margin_sigma sensor sigmas inside the limits: under nominal sensors the true joints
+    keep them over the whole run (200 s). Without the margin (0 sigma) the measured joints are held and the true
+    ones pass by about 4 sigma of the encoders; the summary gives the true and the measured excess apart."""
+    scenario = QP_RUNS[run]
+    s = simulate(paper_model, scenario).summary
+    assert s["joint_limit_violation_max_rad"] <= TRUE_EXCESS and s["joint_rate_violation_max"] <= TRUE_EXCESS
     assert s["joint_time_outside_position_s"] == 0.0 and s["joint_time_outside_rate_s"] == 0.0
-    assert s["limit_tolerance"]["position"] == pytest.approx(1e-4 + 5 * 3e-5)
-    quiet = simulation.limit_tolerance(Scenario().replace(sensors={"preset": "none"}))
-    assert quiet == simulation.LIMIT_TOL
+    bare = simulate(paper_model, scenario.replace(controller={"bound_margin_sigma": 0.0})).summary
+    assert bare["joint_limit_violation_max_rad"] > 30 * TRUE_EXCESS     # measured: 1.1e-4 and 1.3e-4 rad
+    assert bare["joint_limit_violation_measured_max_rad"] > bare["joint_limit_violation_max_rad"] / 2
+    assert simulation.limit_tolerance(scenario) == simulation.LIMIT_TOL    # no sensor allowance
+
+
+def test_the_qp_margins_follow_the_sensors(paper_model):
+    """position_margin = k (sigma_theta + dt sigma_dtheta), rate_margin = k sigma_dtheta; sqrt(2) sigma_theta / dt
+    for differenced encoders; none noise-free (the paper's runs unchanged)."""
+    from runtime.controller import bound_margins
+    nominal = Scenario()
+    s = nominal.sensors
+    position, rate = bound_margins(paper_model, nominal.controller, s, nominal.dt)
+    k, st, sr = nominal.controller.bound_margin_sigma, s.sigma("encoder"), s.sigma("joint_rate")
+    np.testing.assert_allclose(position, k * (st + nominal.dt * sr), rtol=1e-15)
+    np.testing.assert_allclose(rate, k * sr, rtol=1e-15)
+    encoders = nominal.replace(sensors={"joint_rate_source": "encoders"})
+    _, rate = bound_margins(paper_model, encoders.controller, encoders.sensors, encoders.dt)
+    np.testing.assert_allclose(rate, k * np.sqrt(2) * st / nominal.dt, rtol=1e-15)
+    quiet = PAPER.sensors
+    assert not np.any(bound_margins(paper_model, nominal.controller, quiet, 0.01)[0])
+
+
+# ranges of the paper's widths (2.1 rad), two of them without 0 inside; a capture pose bent near the limits
+ASYMMETRIC = ([-0.5, 0.1, -1.8, -2.3, -0.2, -1.2], [1.6, 2.2, 0.3, -0.2, 1.9, 0.9])
+BENT = [1.4, 0.3, -1.5, -0.5, 1.7, 0.6]
+
+
+@pytest.mark.parametrize("seed", [0, 3])
+def test_asymmetric_limits_captured_bent_the_qp_keeps_the_true_joints_inside(paper_model, seed):
+    """Limits as the arm has them ([lower, upper]), the capture pose inside them: the reference starts there and
+    moves about the middle of each range; under nominal sensors the QP keeps every true joint in [lower, upper]
+    and the rates within theirs for 200 s, and the target is identified (1 % from 20 s, < 1e-3 at 200 s)."""
+    model = with_limits(paper_model, *ASYMMETRIC)
+    scenario = Scenario().replace(seed=seed, capture={"theta": BENT}, controller={"prioritization": "qp"})
+    r = simulate(model, scenario)
+    s = r.summary
+    np.testing.assert_array_equal(r.series["theta"][0], BENT)
+    assert s["joint_limit_violation_max_rad"] <= TRUE_EXCESS and s["joint_rate_violation_max"] <= TRUE_EXCESS
+    assert np.all(np.array(s["joint_min_rad"]) >= np.array(ASYMMETRIC[0]) - TRUE_EXCESS)
+    assert np.all(np.array(s["joint_max_rad"]) <= np.array(ASYMMETRIC[1]) + TRUE_EXCESS)
+    assert s["t_converge"] is not None and s["t_converge"] <= 20.0 and max(s["param_error_final"]) < 1e-3
+
+
+def test_the_paper_limits_seen_as_a_range_give_the_paper_run(paper_model):
+    """[-p, p] written as a range is the symmetric limit: the same run to the bit."""
+    lim = paper_model.limits
+    ours = simulate(with_limits(paper_model, lim.lower.copy(), lim.upper.copy()), PAPER.replace(duration=20.0))
+    theirs = simulate(paper_model, PAPER.replace(duration=20.0))
+    np.testing.assert_array_equal(ours.series["h"], theirs.series["h"])
+
+
+def test_an_unbounded_joint_runs_under_the_qp(paper_model):
+    """A continuous joint (-inf, inf): its bounds are the rate and acceleration limits alone (no conflict, no
+    excess); a capture angle beyond a turn is taken, and its home is 0: the joint task (secondary to the
+    attitude) takes it from 9 rad to about 4.4 rad in 100 s."""
+    lower, upper = paper_model.limits.lower.copy(), paper_model.limits.upper.copy()
+    lower[3], upper[3] = -np.inf, np.inf
+    r = simulate(with_limits(paper_model, lower, upper),
+                 Scenario().replace(duration=100.0, capture={"theta": [0, 0, 0, 9.0, 0, 0]},
+                                    controller={"prioritization": "qp"}))
+    s = r.summary
+    assert s["stopped"] is None and s["qp_bound_conflict_steps"] == 0
+    assert s["joint_limit_violation_max_rad"] <= TRUE_EXCESS and s["joint_rate_violation_max"] <= TRUE_EXCESS
+    assert r.series["theta"][0, 3] == 9.0 and abs(r.series["theta"][-1, 3]) < 6.0

@@ -20,8 +20,8 @@ def test_reference_model(paper_spec):
     assert paper_spec.n == 6
     assert [b.mass for b in paper_spec.bodies] == [400, 12, 10, 10, 8, 6, 30]
     assert [b.axis for b in paper_spec.bodies[1:]] == [(0, 0, 1), (0, 1, 0), (0, 1, 0), (0, 0, 1), (1, 0, 0), (0, 1, 0)]
-    assert all(b.limits.position == np.pi / 3 and b.limits.rate == 0.5 and b.limits.acceleration == 2.0
-               for b in paper_spec.bodies[1:])
+    assert all((b.limits.lower, b.limits.upper, b.limits.rate, b.limits.acceleration, b.limits.effort)
+               == (-np.pi / 3, np.pi / 3, 0.5, 2.0, np.inf) for b in paper_spec.bodies[1:])    # position = pi/3
     assert paper_spec.unknown.name == "link6"
     np.testing.assert_array_equal(inertia_from_parameters(paper_spec.h_true), paper_spec.unknown.inertia)
 
@@ -52,3 +52,33 @@ def test_a_refusal_lists_every_problem_naming_the_file_and_key():
     assert len(lines) == 2 and all(line.startswith("m.toml: ") for line in lines)
     assert any(": joint_limits.rate: " in line for line in lines)
     assert any(": bodies[1] (link1).mass: " in line for line in lines)
+
+
+@pytest.mark.parametrize("position, expected", [
+    (1.0, (-1.0, 1.0)),                          # a number: symmetric
+    ([0.82, 5.46], (0.82, 5.46)),                # a range, not holding 0 (the Kinova Jaco2's joint 2)
+    ([-3.07, -0.07], (-3.07, -0.07)),            # the Panda's joint 4
+    ("unbounded", (-np.inf, np.inf)),            # a continuous joint
+])
+def test_position_limits_as_the_arm_has_them(position, expected):
+    data = copy.deepcopy(PAPER)
+    data["bodies"][2]["limits"] = {"position": position, "rate": 0.7, "acceleration": 3.0, "effort": 40.0}
+    spec = model_from_dict(data)
+    own, other = spec.bodies[2].limits, spec.bodies[1].limits
+    assert (own.lower, own.upper, own.rate, own.acceleration, own.effort) == (*expected, 0.7, 3.0, 40.0)
+    assert (other.lower, other.upper, other.effort) == (-np.pi / 3, np.pi / 3, np.inf)    # [joint_limits]
+    json_limits = spec.to_dict()["bodies"][2]["limits"]                                   # the manifest's form
+    assert json_limits["lower"] == (None if expected[0] == -np.inf else expected[0])
+    assert spec.to_dict()["bodies"][1]["limits"]["effort"] is None
+
+
+@pytest.mark.parametrize("position, says", [
+    ([1.0, 0.5], "lower < upper"), ([0.0, 0.0], "lower < upper"), ([-20.0, 1.0], "two turns"),
+    (7.0, "(0, 2 pi]"), (0.0, "(0, 2 pi]"), ("free", "unbounded"), ([1.0], "a range"),
+])
+def test_a_bad_position_limit_is_refused_naming_the_key(position, says):
+    data = copy.deepcopy(PAPER)
+    data["bodies"][2]["limits"] = {"position": position, "rate": 0.7, "acceleration": 3.0}
+    with pytest.raises(ModelError) as err:
+        model_from_dict(data, where="m.toml")
+    assert "m.toml: bodies[2] (link2).limits.position: " in str(err.value) and says in str(err.value)

@@ -39,10 +39,9 @@ SPACECRAFT = {"mass": 500.0, "inertia": [[40.0, 0.5, -0.3], [0.5, 36.0, 0.4], [-
 TARGET = {"mass": 30.0, "com": [0.01, 0.02, 0.2], "inertia": [[1.1, 0.04, -0.02], [0.04, 1.3, 0.03],
                                                               [-0.02, 0.03, 0.8]]}
 # example-robot-data arms: (URDF inside the package, tip link, joint overrides). The Panda's joint 4 range
-# [-3.07, -0.07] and joint 6 range [-0.02, 3.75] do not hold theta = 0 inside: our limits are symmetric about it.
+# [-3.07, -0.07] and joint 6 range [-0.02, 3.75] do not hold theta = 0 inside: taken as they are.
 PUBLIC = {"ur5": ("ur_description/urdf/ur5_robot.urdf", "tool0", {}),
-          "panda": ("panda_description/urdf/panda.urdf", "panda_hand",
-                    {"panda_joint4": {"position": 1.5}, "panda_joint6": {"position": 1.5}})}
+          "panda": ("panda_description/urdf/panda.urdf", "panda_hand", {})}
 
 
 def robot_urdf(relative: str) -> Path:
@@ -194,15 +193,16 @@ def test_arm7_import():
     assert spec.unknown.name == "tool_plate" and spec.h_true[0] == 1 / 31.5
     np.testing.assert_allclose(spec.bodies[3].axis, [0.0, 0.6, 0.8], rtol=0, atol=1e-16)   # "0 3 4" normalised
     assert spec.bodies[5].axis == (1.0, 0.0, 0.0)                                           # no <axis>: x
-    limits = [(b.limits.position, b.limits.rate, b.limits.acceleration) for b in spec.bodies[1:]]
-    assert limits[1] == (2.0, 1.5, 2.0)      # [-2.0, 2.2]: the symmetric part
-    assert limits[2] == (3.0, 2.0, 2.0)      # continuous, overridden by [joints.joint3]
+    limits = [(b.limits.lower, b.limits.upper, b.limits.rate, b.limits.acceleration, b.limits.effort)
+              for b in spec.bodies[1:]]
+    assert limits[1] == (-2.0, 2.2, 1.5, 2.0, 80.0)      # the URDF's range as it is, its velocity and effort
+    assert limits[2] == (-3.0, 3.0, 2.0, 2.0, 40.0)      # continuous, overridden by [joints.joint3]
     data = tomllib.loads(ARM7.read_text())
     del data["joints"]
-    assert model_data(data, ARM7)["bodies"][3]["limits"]["position"] == 2 * np.pi     # continuous: a full turn
+    assert model_data(data, ARM7)["bodies"][3]["limits"]["position"] == "unbounded"     # continuous
     data["joint_limits"]["position"] = 1.0                                              # ... or [joint_limits]'s
-    assert [b["limits"]["position"] for b in model_data(data, ARM7)["bodies"][1:]] == [2.9, 2.0, 1.0, 2.5, 2.5,
-                                                                                      2.5, 2.9]
+    assert [b["limits"]["position"] for b in model_data(data, ARM7)["bodies"][1:]] == [
+        [-2.9, 2.9], [-2.0, 2.2], 1.0, [-2.5, 2.5], [-2.5, 2.5], [-2.5, 2.5], [-2.9, 2.9]]
 
 
 def test_a_model_without_rotations_keeps_its_hash(paper_spec):

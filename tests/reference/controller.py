@@ -33,10 +33,10 @@ import math
 import numpy as np
 from scipy.linalg import lapack
 
-from runtime.controller import Command, joint_reference
+from runtime.controller import Command, joint_reference, qp_limits
 from runtime.model import Model
 from runtime.qp import BoundedQP
-from runtime.scenario import ControllerConfig
+from runtime.scenario import Scenario
 
 
 def attitude_error(q, q_d) -> np.ndarray:
@@ -65,7 +65,8 @@ def damped_pinv(A: np.ndarray, sigma_min: float) -> tuple[np.ndarray, float, boo
 class ReactionlessController:
     """Per-run controller state: the desired attitude and the last measured base angular acceleration."""
 
-    def __init__(self, model: Model, config: ControllerConfig, q_desired: np.ndarray, dt: float, steps: int):
+    def __init__(self, model: Model, scenario: Scenario, q_desired: np.ndarray, steps: int):
+        config, dt = scenario.controller, scenario.dt
         self.config, self.n = config, model.n
         self.q_d = np.array(q_desired, dtype=float)
         self._attitude = model.workspace().attitude_dynamics
@@ -77,22 +78,34 @@ class ReactionlessController:
         self._held = 0.0
         self._brake = config.qp_braking * model.limits.acceleration
         self._K1, self._K2 = config.k_o1, config.k_o2
-        self._qp = BoundedQP(model.n, model.limits, dt, config.qp_slack_weight, config.qp_max_iter,
+        self._qp = BoundedQP(model.n, qp_limits(model, scenario), dt, config.qp_slack_weight, config.qp_max_iter,
                              config.qp_braking) \
             if config.prioritization == "qp" else None
-        self.amplitude, self.harmonic = joint_reference(model, config)     # the run's choice (tested apart)
+        self.joints = joint_reference(model, scenario)     # the run's choice (tested apart)
         theta_d, dtheta_d, ddtheta_d = self.reference(np.arange(steps + 1) * dt)   # on the run's time grid
         # Eq. (30) split into what depends on time only and the feedback: bound = feedforward - k1 dtheta - k2 theta
         self._feedforward = ddtheta_d + (config.k_theta1 * dtheta_d + config.k_theta2 * theta_d
                                          if config.joint_feedback else 0.0)
 
     def reference(self, t) -> np.ndarray:
-        """theta_d, dtheta_d, ddtheta_d of Eq. (30) at the time(s) t, stacked on the first axis."""
-        A, harmonic = self.amplitude, self.harmonic
-        w = 2 * np.pi * harmonic / self.config.period      # 2 pi / T_i
+        """theta_d, dtheta_d, ddtheta_d of Eq. (30) at the time(s) t, stacked on the first axis: about theta_home,
+        from the capture pose over home_time (the product rule on home + (capture - home) beta + (1 - beta) A sin,
+        beta = 1 - 10 x^3 + 15 x^4 - 6 x^5, x = t / home_time)."""
+        ref = self.joints
+        A, w = ref.amplitude, 2 * np.pi * ref.harmonic / self.config.period      # 2 pi / T_i
         phase = np.multiply.outer(t, w)
-        s, c = np.sin(phase), np.cos(phase)
-        return np.stack([A * s, A * w * c, -A * w * w * s])
+        s = np.stack([A * np.sin(phase), A * w * np.cos(phase), -A * w * w * np.sin(phase)])
+        beta = np.zeros((3, np.size(t), 1))
+        if ref.home_time > 0:
+            x = np.clip(np.reshape(t, (-1, 1)) / ref.home_time, 0.0, 1.0)
+            T = ref.home_time
+            beta = np.stack([1 - 10 * x**3 + 15 * x**4 - 6 * x**5, (-30 * x**2 + 60 * x**3 - 30 * x**4) / T,
+                             (-60 * x + 180 * x**2 - 120 * x**3) / T**2])
+        beta = beta.reshape((3,) + np.shape(phase)[:-1] + (1,))
+        d = ref.capture - ref.home
+        return np.stack([ref.home + d * beta[0] + (1 - beta[0]) * s[0],
+                         d * beta[1] + (1 - beta[0]) * s[1] - beta[1] * s[0],
+                         d * beta[2] + (1 - beta[0]) * s[2] - 2 * beta[1] * s[1] - beta[2] * s[0]])
 
     def attitude_terms(self, qb, theta, nu, h_hat) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Hbo, Hbmo, cbo (Eq. 24) at the estimate, with 1/m clipped to the floor."""
