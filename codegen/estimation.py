@@ -12,14 +12,22 @@ Per usable sample (the caller has refused dropouts, NaN, non-unit quaternions an
    S_w the same with Sigma_w (time-correlated errors at their long-run variance), floor = residual_floor (1 + |b|).
 2. Outlier test: d = sqrt(r^T (S + A P A^T)^-1 r), r = A x - b, P = M^-1 of the last update, once the data
    are well posed (else NaN). A sample with d > outlier_sigma is rejected, unless more than outlier_burst
-   samples in a row were: a longer run is a mismatch, not outliers, and is used and counted (alarms).
+   samples in a row were: a longer run is a mismatch between the data so far and the new ones (an outlier
+   taken before the test could act, a changed target), not outliers: the sample is used, the data so far
+   discounted by alarm_discount (0.1: the forgetting factor of that one update, so the estimate moves on to
+   the new data without a jump), counted (alarms). One outlier in the first sample otherwise had the gate
+   reject 165 good samples and left 0.37 at 30 s.
 3. Update (weighted recursive least squares with a prior, forgetting factor f): with S_w = L D L^T and
    T = D^-1/2 L^-1, Info <- f Info + (T A)^T (T A), rhs <- f rhs + (T A)^T (T b); errors in variables (C C^T =
    Sigma_e, lower by blocks: Sigma_e is diagonal but for each joint's angle-rate covariance): B <- f B +
    sum_l (T dA_l)^T (T dA_l), beta <- f beta + sum_l (T dA_l)^T (T db_l), dA_l = sum_j C[j, l] dA_j. Well posed when Info - 2 B - ratio Lambda0 is positive definite; then M = Lambda0 + Info - B,
    v = Lambda0 x0 + rhs - beta (plain M = Lambda0 + Info, v = Lambda0 x0 + rhs before). x = M^-1 v through the
    Jacobi-scaled LDL^T (the units of x differ by 1e6).
-4. h = parameters_from_reduced(hr) with mu at least mu_floor; h_control = h with 1/m >= inv_mass_floor and an
+4. h = parameters_from_reduced(hr) with mu at least mu_floor, of x once the data are well posed and of the
+   prior mean x0 before (noise-dominated data would move it anywhere the weak prior lets them: 1e8 off without
+   excitation); its 1-sigma h_sigma = sqrt(diag(J M^-1 J^T)), J = [d h / d hr, 0] at the estimate (M^-1, the
+   covariance of x, through the same factorization; the prior's Lambda0^-1 before well posed); L and its
+   L_sigma the same; h_control = h with 1/m >= inv_mass_floor and an
    inertia a rigid body can have: the eigenvalues of Sigma = tr(I)/2 E - I clipped to at least inertia_margin
    times the largest (fixed-sweep Jacobi), I = tr(Sigma) E - Sigma.
 A sample that is not usable, or rejected, changes nothing but the counters. `failed` reports a normal matrix
@@ -212,7 +220,7 @@ def _estimator_core(name: str, from_reduced: ca.Function, n: int, nonzeros=None)
     # 2. outlier test against the last update's M
     r = ca.mtimes(A, x) - b
     M_old, _ = _normal_matrix(P, info, rhs, bias, bias_rhs, well_posed)
-    _, _, scale_old, L_old, D_old = _scaled_solve(M_old, ca.SX.zeros(size))
+    _, solvable_old, scale_old, L_old, D_old = _scaled_solve(M_old, ca.SX.zeros(size))
     AD = A * ca.repmat(scale_old.T, rows, 1)
     S_total = S + ca.mtimes(AD, linalg.ldl_substitute(L_old, D_old, AD.T))
     distance = ca.if_else(well_posed, ca.sqrt(ca.fmax(ca.dot(r, linalg.ldl_solve(S_total, r)), 0)), math.nan)
@@ -221,8 +229,9 @@ def _estimator_core(name: str, from_reduced: ca.Function, n: int, nonzeros=None)
     alarm = ca.logic_and(usable > 0, ca.logic_and(large, burst > P["outlier_burst"]))
     outlier = ca.logic_and(usable > 0, ca.logic_and(large, ca.logic_not(burst > P["outlier_burst"])))
     accept = ca.logic_and(usable > 0, ca.logic_not(outlier))
-    # 3. update
-    f = P["decay"]
+    # 3. update; after a run of large residuals longer than the burst the data so far disagree with the new ones
+    # (an early outlier among them, a changed target): they are discounted by alarm_discount (step 2)
+    f = ca.if_else(alarm, P["alarm_discount"], P["decay"])
     Aw, bw = _whiten(S_w, A), _whiten(S_w, b)
     C = _covariance_factor(P["error_variance"], P["error_cross"], n)
     info_packed = f * S_["info"] + linalg.packed_gram(Aw)     # symmetric sums: each entry computed once
@@ -243,7 +252,7 @@ def _estimator_core(name: str, from_reduced: ca.Function, n: int, nonzeros=None)
     bias_rhs_new = ca.if_else(compensating, bias_rhs_new, bias_rhs)
     _, _, posed = linalg.ldl(info_new - 2 * bias_new - ca.diag(P["well_posed_ratio"] * P["prior"]))
     M, v = _normal_matrix(P, info_new, rhs_new, bias_new, bias_rhs_new, posed)
-    x_new, solvable, _, _, _ = _scaled_solve(M, v)
+    x_new, solvable, scale_new, L_new, D_new = _scaled_solve(M, v)
     failed = ca.logic_and(accept, ca.logic_not(solvable))
     updated = ca.logic_and(accept, solvable)
 
@@ -251,21 +260,43 @@ def _estimator_core(name: str, from_reduced: ca.Function, n: int, nonzeros=None)
         return ca.if_else(updated, new, old)
 
     x_next = keep(x_new, x)
-    # 4. parameters for the caller and the controller
-    hr = ca.vertcat(ca.fmax(x_next[0], P["mu_floor"]), x_next[1:10])
+    posed_next = keep(posed, S_["well_posed"])
+    # 4. parameters for the caller and the controller: the prior mean until the data are well posed
+    x_out = ca.if_else(posed_next, x_next, P["x0"])
+    hr = ca.vertcat(ca.fmax(x_out[0], P["mu_floor"]), x_out[1:10])
     h = from_reduced(hr)
+    h_sigma, L_sigma = _parameter_sigma(from_reduced, hr, size, P["prior"], posed_next,
+                                        ca.if_else(updated, solvable, solvable_old),
+                                        updated, (scale_new, L_new, D_new), (scale_old, L_old, D_old))
     h_control, projected = _fast_projection(h, P["inv_mass_floor"], P["inertia_margin"])
     values = {"x": x_next, "info": keep(info_packed, S_["info"]), "rhs": keep(rhs_new, rhs),
               "bias": keep(bias_packed, S_["bias"]), "bias_rhs": keep(bias_rhs_new, bias_rhs),
-              "well_posed": keep(posed, S_["well_posed"]), "burst": burst, "alarms": S_["alarms"] + alarm,
+              "well_posed": posed_next, "burst": burst, "alarms": S_["alarms"] + alarm,
               "projections": S_["projections"] + ca.logic_and(accept, projected)}
     state_next = ca.vertcat(*[values[fld.name] for fld in ESTIMATOR_STATE.fields])
     diagnostics = {"xi2": ca.norm_2(r), "distance": distance, "outlier": outlier, "accepted": accept, "alarm": alarm,
-                   "well_posed": keep(posed, S_["well_posed"]), "projected": projected, "failed": failed}
+                   "well_posed": posed_next, "projected": projected, "failed": failed,
+                   "h_sigma": h_sigma, "L_sigma": L_sigma}
     diag = ca.vertcat(*[diagnostics[fld.name] for fld in ESTIMATOR_DIAGNOSTICS.fields])
-    outputs = [state_next, h, h_control, x_next[10:13], diag, A, b]
+    outputs = [state_next, h, h_control, x_out[10:13], diag, A, b]
     return ca.Function(name, [state, yr, Psir, dyr_in, dPsir_in, usable, p], [ca.densify(out) for out in outputs],
                        {"cse": True})
+
+
+def _parameter_sigma(from_reduced: ca.Function, hr, size: int, prior, posed, solvable, updated, new, old
+                     ) -> tuple[ca.SX, ca.SX]:
+    """(h_sigma, L_sigma) of step 4: sqrt(diag(J M^-1 J^T)), J = d (h, L) / d x = [[d h / d hr, 0], [0, E]], with
+    M^-1 = S (S M S)^-1 S from the factorization (S, L, D) of the new normal matrix where the sample updated
+    the estimate, else of the kept one; NaN where that M is not positive definite. Before the data are well
+    posed (the estimate is the prior mean) the prior's: sqrt(diag(J Lambda0^-1 J^T))."""
+    hs = ca.SX.sym("hr", 10)
+    dh = ca.Function("J", [hs], [ca.jacobian(from_reduced(hs), hs)])(hr)
+    J = ca.vertcat(ca.horzcat(dh, ca.SX.zeros(10, size - 10)),
+                   ca.horzcat(ca.SX.zeros(size - 10, 10), ca.SX.eye(size - 10)))
+    new_q, old_q = (linalg.quadratic_diagonal(L, D, (J * ca.repmat(scale.T, size, 1)).T) for scale, L, D in (new, old))
+    posterior = ca.if_else(solvable, ca.sqrt(ca.if_else(updated, new_q, old_q)), math.nan)
+    sigma = ca.if_else(posed, posterior, ca.sqrt(ca.mtimes(J * J, 1.0 / prior)))
+    return sigma[:10], sigma[10:]
 
 
 def _fast_projection(h, inv_mass_floor, margin):

@@ -205,7 +205,9 @@ ESTIMATOR_PARAMETERS = Layout((
     Field("decay", 1, "1", 1.0, "forgetting factor exp(-dt / forgetting_time); 1: no forgetting"),
     Field("residual_floor", 1, "1", 1e-6, "relative floor of a row's noise (model and integration error)"),
     Field("outlier_sigma", 1, "1", 8.0, "a residual beyond this many sigma is an outlier"),
-    Field("outlier_burst", 1, "samples", 10.0, "a longer run of outliers is a mismatch: used and counted"),
+    Field("outlier_burst", 1, "samples", 10.0, "a longer run of outliers is a mismatch: the sample used, counted"),
+    Field("alarm_discount", 1, "1", 0.1, "after such a run the data so far count this much (the update's "
+                                          "forgetting factor)"),
     Field("bias_compensation", 1, "1", 1.0, "1: errors-in-variables compensation once well posed"),
     Field("well_posed_ratio", 1, "1", 100.0, "well posed: Info - 2B outweighs this times the prior everywhere"),
     Field("mu_floor", 1, "kg", None, "mu is mapped back to h with at least this (1e-9 x the known mass)"),
@@ -232,6 +234,8 @@ ESTIMATOR_DIAGNOSTICS = Layout((
     Field("well_posed", 1, "1", None, "1: well posed after the step"),
     Field("projected", 1, "1", None, "1: h_control is the projection of h"),
     Field("failed", 1, "1", None, "1: the normal matrix lost positive definiteness (stop the run)"),
+    Field("h_sigma", 10, "h's units", None, "1-sigma of each parameter of h: sqrt(diag(J M^-1 J^T)), J = dh/dx"),
+    Field("L_sigma", 3, "N m s", None, "1-sigma of each entry of the angular momentum estimate L"),
 ))
 
 

@@ -31,20 +31,36 @@ def ldl(A: ca.SX) -> tuple[list, list, ca.SX]:
     return L, D, ok
 
 
+def _forward(L: list, column: ca.SX) -> list:
+    """y with L y = column, L unit lower (lists of SX entries)."""
+    y = [None] * column.shape[0]
+    for i in range(len(y)):
+        y[i] = column[i] - sum((L[i][k] * y[k] for k in range(i)), ca.SX(0))
+    return y
+
+
 def ldl_substitute(L: list, D: list, B: ca.SX) -> ca.SX:
     """X with L diag(D) L^T X = B, column by column."""
     size = len(D)
     columns = []
     for col in range(B.shape[1]):
-        x = [None] * size
-        for i in range(size):           # L y = b
-            x[i] = B[i, col] - sum((L[i][k] * x[k] for k in range(i)), ca.SX(0))
+        x = _forward(L, B[:, col])       # L y = b
         for i in range(size):           # D z = y
             x[i] = x[i] / D[i]
         for i in reversed(range(size)):  # L^T x = z
             x[i] = x[i] - sum((L[k][i] * x[k] for k in range(i + 1, size)), ca.SX(0))
         columns.append(ca.vertcat(*x))
     return ca.horzcat(*columns)
+
+
+def quadratic_diagonal(L: list, D: list, K: ca.SX) -> ca.SX:
+    """diag(K^T A^-1 K) for A = L diag(D) L^T: the column sums of (D^-1/2 L^-1 K)^2 (one forward substitution per
+    column of K)."""
+    out = []
+    for col in range(K.shape[1]):
+        y = _forward(L, K[:, col])
+        out.append(sum((y[i] * y[i] / D[i] for i in range(len(D))), ca.SX(0)))
+    return ca.vertcat(*out)
 
 
 def ldl_solve(A: ca.SX, B: ca.SX) -> ca.SX:

@@ -49,8 +49,8 @@ from runtime.scenario import Scenario, truth_parameters
 from runtime.sensors import REJECTION_REASONS, SensorSuite
 from runtime.results import MemorySink, SeriesWriter, SimulationResult, deferred_interrupts
 from runtime import simulation
-from runtime.simulation import (SCALARS, EstimatorEnd, RawLog, Recorder, initial_state, make_result, progress_bar,
-                                truth_in_form)
+from runtime.simulation import (SCALARS, EstimatorEnd, RawLog, Recorder, divergence, divergence_bound, initial_state,
+                                make_result, progress_bar, truth_in_form)
 from spacecl.errors import LibraryError, ScenarioError, SimulationDiverged, SimulationInterrupted
 from spacecl.paths import CACHE_DIR, EMBEDDED_DIR, cache_lock
 
@@ -221,7 +221,7 @@ class _Reader:
         """The failed step's row as the stepwise loop leaves it, raising in the estimator's commit: its truth,
         estimate, sample and applied command logged, not the rest; the step's projection and alarm not counted."""
         log, at = self.run.recorder.log, self.filled - 1
-        for channel in (log.ddtheta, log.dnu, log.d, log.scalars, log.A, log.b):
+        for channel in (log.ddtheta, log.dnu, log.d, log.h_sigma, log.L_sigma, log.scalars, log.A, log.b):
             if channel is not None:
                 channel[at] = np.nan
         fields = _fields(self.layout.split(row)["est"], self.layout.estimator_layout)
@@ -237,12 +237,17 @@ class _Reader:
             failed = np.flatnonzero(_fields(blocks["est"], self.layout.estimator_layout)["failed"] > 0)
         else:
             failed = np.array([], dtype=int)
+        h0 = self.scenario.estimator.initial * self.run.h_true
+        away = np.abs(blocks["h"] - h0) > divergence_bound(self.scenario, h0)
+        far = away.any(axis=1)
+        bad |= far
         first_bad = int(np.argmax(bad)) if bad.any() else len(rows)
         if failed.size and failed[0] < first_bad:          # the step that failed is kept, as the stepwise loop's
             self.stopped = type(self.run.estimator).FAILURE
             return int(failed[0]) + 1
         if first_bad < len(rows):
-            self.stopped = f"non-finite state or estimate at t = {rows[first_bad, 0] * self.scenario.dt:.4g} s"
+            why = divergence(blocks["h"][first_bad], h0) if far[first_bad] else "non-finite state or estimate"
+            self.stopped = f"{why} at t = {rows[first_bad, 0] * self.scenario.dt:.4g} s"
         return first_bad
 
     def result(self, wall: float, engine: str, stopped: str | None = None) -> SimulationResult:
@@ -575,6 +580,8 @@ def _fill(log: RawLog, at: int, rows: np.ndarray, layout: _RowLayout, concurrent
         accepted = e["accepted"] > 0
         rejected = np.where(e["outlier"] > 0, REJECTION_REASONS.index("outlier"), -1.0)
         d[accepted] = 1.0
+        for name in ("h_sigma", "L_sigma"):                     # none on the last row
+            getattr(log, name)[at:] = np.where(np.isnan(c["damped"])[:, None], np.nan, e[name])
         estimated = {"lambda_min": np.full(k, np.nan), "p_used": np.where(accepted, 0.0, np.nan),
                      "xi2": np.where(accepted, e["xi2"], np.nan), "outlier_distance": e["distance"],
                      "projected": e["projected"], "well_posed": np.where(accepted, e["well_posed"], np.nan)}

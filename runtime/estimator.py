@@ -59,6 +59,7 @@ from spacecl.errors import ScenarioError
 Z_FLOOR = 1e-12
 WELL_POSED_RATIO = 100.0     # information: the data outweigh the prior by this in every direction
 OUTLIER_BURST = 10           # samples: a longer run of large residuals is a mismatch, not outliers
+ALARM_DISCOUNT = 0.1          # after it the data so far count this much (codegen/estimation.py, step 2)
 INERTIA_MARGIN = 1e-6        # consistency: eigenvalues of tr(I)/2 E - I at least this times the largest
 
 
@@ -319,6 +320,19 @@ class InformationLaw:
         S = self.residual_covariance(rows) + AD @ lapack.dpotrs(self._chol, AD.T, lower=1)[0]
         return math.sqrt(max(r @ np.linalg.solve(S, r), 0.0))
 
+    def discount(self, factor: float) -> None:
+        """The data so far count `factor` times (codegen/estimation.py, step 2: after an alarm)."""
+        self.info, self.rhs, self.bias, self.bias_rhs = (factor * a for a in (self.info, self.rhs, self.bias,
+                                                                               self.bias_rhs))
+
+    def sigma(self) -> np.ndarray:
+        """1-sigma of each unknown: sqrt(diag(M^-1)) of the normal matrix of the last update (the prior's before
+        any)."""
+        if self._chol is None:
+            return 1.0 / np.sqrt(self.prior)
+        inverse = lapack.dpotri(self._chol, lower=1)[0]           # (D M D)^-1, its lower triangle
+        return np.sqrt(np.diag(inverse)) * self._scale
+
     def update(self, rows: Rows) -> EstimatorStep:
         cfg, A, b = self.config, rows.A, rows.b
         xi2 = float(np.linalg.norm(A @ self.x - b))
@@ -408,9 +422,10 @@ class Identifier:
     """Per-run identification: a data form, a law, the current estimate (h, L) and the controller's h.
 
     Outliers: a sample whose residual is beyond `outlier_sigma` is rejected, but only in bursts of at most
-    OUTLIER_BURST samples; a longer run of large residuals is a mismatch between the estimate and the data (a
-    wrong early estimate, a changed target), not bad samples, and is used (and counted as `residual_alarms`)
-    so that the estimator cannot lock itself out.
+    OUTLIER_BURST samples; a longer run of large residuals is a mismatch between the data so far and the new
+    ones (an early outlier among them, a changed target), not bad samples: the sample is used and counted as
+    `residual_alarms`, and the information law discounts its data so far by ALARM_DISCOUNT, so that the
+    estimator cannot lock itself out.
     """
 
     def __init__(self, model: Model, config: EstimatorConfig, covariance: np.ndarray, h0: np.ndarray, dt: float,
@@ -426,6 +441,7 @@ class Identifier:
         self.projections = 0
         self.residual_alarms = 0
         self._burst = 0
+        self._restart = False       # the next update drops the data so far (a run of large residuals)
         self._pending = (None, None, False, None)
         self.rows_used: Rows | None = None      # the rows of the last update (None: the sample was not used)
         self._refresh()
@@ -465,16 +481,27 @@ class Identifier:
         self._burst += 1
         if self._burst > OUTLIER_BURST:
             self.residual_alarms += 1
+            self._restart = True
             return False
         return True
 
     def update(self, rows: Rows) -> EstimatorStep:
+        if self._restart and isinstance(self.law, InformationLaw):
+            self.law.discount(ALARM_DISCOUNT)
+        self._restart = False
         step = self.law.update(rows)
         self._refresh()
         return step
 
     def _refresh(self) -> None:
-        x = self.law.x
+        law, x = self.law, self.law.x
+        self.h_sigma = np.full(10, math.nan)    # no covariance: concurrent and gradient laws, the reduced form here
+        self.L_sigma = np.full(3, math.nan)
+        if isinstance(law, InformationLaw):     # the prior mean until well posed (codegen/estimation.py, step 4)
+            x = x if law.well_posed else law.x0
+            if not isinstance(self.form, ReducedForm):     # x = (h, L)
+                sigma = law.sigma() if law.well_posed else 1.0 / np.sqrt(law.prior)
+                self.h_sigma, self.L_sigma = sigma[:10], sigma[10:13] if len(sigma) > 10 else self.L_sigma
         self.h = self.form.to_h(x)
         self.L = self.form.momentum(x)
         self.h_control, self.projected = consistent_parameters(self.h, self.inv_mass_floor)
@@ -508,6 +535,7 @@ class GeneratedEstimator:
         diag = _scalar_offsets(layouts["estimator_diagnostics"])
         self._verdict = itemgetter(diag["accepted"], diag["outlier"], diag["distance"])     # what screen reads
         self._report = itemgetter(diag["failed"], diag["projected"], diag["xi2"], diag["well_posed"])   # and commit
+        self._sigma = itemgetter(*(field_slices(layouts["estimator_diagnostics"])[k] for k in ("h_sigma", "L_sigma")))
         self._fn = model.workspace().estimator_step
         inputs, outputs = self._fn.inputs, self._fn.outputs
         self._rows = Rows(outputs[5], outputs[6], None, None)     # views of the step's outputs
@@ -517,7 +545,7 @@ class GeneratedEstimator:
             "error_variance": variance, "error_cross": cross, "weight_variance": weight_variance,
             "weight_cross": weight_cross, "decay": math.exp(-dt / config.forgetting_time) if config.forgetting_time > 0
             else 1.0, "residual_floor": config.residual_floor, "outlier_sigma": config.outlier_sigma,
-            "bias_compensation": float(config.bias_compensation),
+            "bias_compensation": float(config.bias_compensation), "alarm_discount": ALARM_DISCOUNT,
             "mu_floor": MU_FLOOR * model.manifest["parameters"]["known_mass"], "inv_mass_floor": inv_mass_floor})
         self._usable = False
         self.screen(None, None, False)       # no sample: the outputs of the initial state, nothing changes
@@ -544,6 +572,7 @@ class GeneratedEstimator:
             raise FloatingPointError(self.FAILURE)
         self._fn.inputs[0][:] = state_next
         self.h, self.h_control, self.L = h.copy(), h_control.copy(), L.copy()
+        self.h_sigma, self.L_sigma = (a.copy() for a in self._sigma(self._fn.outputs[4]))
         self.projected = bool(projected)
         self.rows_used = self._rows if self._usable else None
         if not self._usable:
@@ -612,6 +641,8 @@ class GeneratedConcurrent:
         inputs[6][0] = 0.0
         self._fn.call_unchecked()             # no sample: the step's h_control of h0, its state unchanged
         self.h, self.h_control = np.array(h0, dtype=float), outputs[2].copy()
+        self.h_sigma = np.full(10, math.nan)       # the concurrent and gradient laws carry no covariance
+        self.L_sigma = np.full(3, math.nan)
         self.projected = bool(outputs[3][diag["projected"]])
 
     def screen(self, sample, accepted, usable: bool) -> tuple[bool, float]:

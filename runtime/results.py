@@ -32,6 +32,7 @@ from spacecl.errors import OutputError
 
 UNITS = {
     "t": "s", "h": "parameter_units", "h_bar": "1", "d": "parameter_units", "param_error": "1",
+    "h_sigma": "parameter_units", "L_sigma": "N m s",
     "L_estimate": "N m s", "measured_qb": "m | 1", "measured_theta": "rad", "measured_nu": "m/s | rad/s",
     "ddtheta_applied": "rad/s^2", "rejected": "index in rejection_reasons (-1: accepted)", "outlier_distance": "sigma",
     "projected": "1", "well_posed": "1",
@@ -41,7 +42,7 @@ UNITS = {
     "qp_slack": "N m", "qp_fallback": "1", "qp_almost": "1", "qp_bound_conflict": "1", "non_finite": "1",
     "controller_us": "us", "estimator_us": "us", "plant_us": "us",
 }
-_PER_PARAMETER = ("h", "h_bar", "d", "param_error")    # series whose columns are the entries of h
+_PER_PARAMETER = ("h", "h_bar", "d", "param_error", "h_sigma")    # series whose columns are the entries of h
 
 
 @contextlib.contextmanager

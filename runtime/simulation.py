@@ -78,8 +78,10 @@ def simulate(model: Model, scenario: Scenario, progress: bool = False, out: str 
     plant = Plant(model, h_true, dt, scenario.drive, qb0=qb0, theta0=theta0, nu0=nu0)
     sensors = SensorSuite(model, scenario.sensors, scenario.faults, dt, rng, plant.nu[6:].copy())
     controller = Controller(model, scenario, plant.qb[3:7].copy())
+    h0 = scenario.estimator.initial * h_true
+    far = divergence_bound(scenario, h0)       # divergence(): checked each step
     estimator = make_estimator(model, scenario.estimator, sensors.error_covariance(),
-                               scenario.estimator.initial * h_true, dt, scenario.controller.inv_mass_floor,
+                               h0, dt, scenario.controller.inv_mass_floor,
                                sensors.weight_covariance())
     form = estimator.form
     P0, L0 = momentum_about_com(model, h_true, plant.qb, plant.theta, plant.nu)
@@ -139,6 +141,7 @@ def simulate(model: Model, scenario: Scenario, progress: bool = False, out: str 
             c3 = clock()
             info = estimator.commit(dnu)
             c4 = clock()
+            log.h_sigma[j], log.L_sigma[j] = estimator.h_sigma, estimator.L_sigma
             rows = estimator.rows_used
             if rows is not None:      # kept for the regressor residual, computed per chunk
                 log.A[j], log.b[j] = rows.A, rows.b
@@ -155,6 +158,8 @@ def simulate(model: Model, scenario: Scenario, progress: bool = False, out: str 
             j += 1
             if not math.isfinite(sum(estimator.h.tolist()) + sum(nu.tolist())):   # a NaN anywhere reaches nu
                 raise FloatingPointError(f"non-finite state or estimate at t = {(k + 1) * dt:.4g} s")
+            if (np.abs(estimator.h - h0) > far).any():
+                raise FloatingPointError(f"{divergence(estimator.h, h0)} at t = {(k + 1) * dt:.4g} s")
             if bar is not None and k % 100 == 0:
                 bar.update(min(100, steps - k))
     except (FloatingPointError, np.linalg.LinAlgError) as err:
@@ -283,6 +288,8 @@ class RawLog:
         self.ddtheta = np.full((rows, n), np.nan)
         self.dnu = np.full((rows, 6 + n), np.nan)
         self.d = np.full((rows, 10), np.nan)
+        self.h_sigma = np.full((rows, 10), np.nan)     # after the row's step: the next row's h
+        self.L_sigma = np.full((rows, 3), np.nan)      # and L
         self.scalars = np.full((rows, len(SCALARS)), np.nan)
         self.per_step = self.scalars[:, :_RESIDUAL]      # what the loop writes each step (a view)
         self.A = self.b = None
@@ -313,7 +320,8 @@ class RawLog:
         qb, nu = x[:, 0:7], x[:, 7 + n:]
         meas = self.meas[:rows]
         series = {
-            "t": np.arange(start, start + rows) * dt, "h": self.h[:rows], "h_bar": self.h[:rows] / self.d[:rows], "d": self.d[:rows],
+            "t": np.arange(start, start + rows) * dt, "h": self.h[:rows], "h_bar": self.h[:rows] / self.d[:rows],
+            "d": self.d[:rows], "h_sigma": self.h_sigma[:rows], "L_sigma": self.L_sigma[:rows],
             "param_error": np.abs(self.h[:rows] - h_true) / parameter_scale(h_true),
             "attitude_deg": attitude_error_deg(qb[:, 3:7], q_d), "qb": qb, "theta": x[:, 7:7 + n], "dtheta": nu[:, 6:],
             "ddtheta_cmd": self.ddtheta[:rows], "ddtheta_applied": self.applied[:rows], "dw_b": self.dnu[:rows, 3:6],
@@ -351,6 +359,47 @@ def parameter_scale(h_true: np.ndarray) -> np.ndarray:
     the inertia entries."""
     trace = h_true[4] + h_true[7] + h_true[9]
     return np.array([abs(h_true[0])] + [max(np.linalg.norm(h_true[1:4]), COM_SCALE_FLOOR)] * 3 + [trace / 3] * 6)
+
+
+DIVERGED_SCALES = 1e3      # an estimate this many scales of the initial guess away from it has diverged
+
+
+def divergence_bound(scenario: Scenario, h0: np.ndarray) -> np.ndarray:
+    """How far from the initial guess h0 each parameter of a law without a covariance (concurrent, gradient) may
+    go before the run stops as diverged: DIVERGED_SCALES times parameter_scale(h0). The information law's
+    estimate is the least-squares solution of its data and the prior, not a dynamical law that can run away: no
+    bound (inf); an early outlier's pull on it is undone by the restart of codegen/estimation.py, step 2."""
+    if scenario.estimator.law == "information":
+        return np.full(10, np.inf)
+    return DIVERGED_SCALES * np.abs(parameter_scale(h0))
+
+
+def divergence(h: np.ndarray, h0: np.ndarray) -> str | None:
+    """Why the estimate h (rows of them) has diverged, or None: some parameter is DIVERGED_SCALES times the
+    initial guess's scale (parameter_scale(h0)) away from the guess h0 (the gradient law on the reduced form
+    reached 3.8e15 in 200 s; the paper's runs stay within a few scales)."""
+    away = np.abs(np.atleast_2d(h) - h0) / np.abs(parameter_scale(h0))
+    beyond = np.argwhere(away > DIVERGED_SCALES)
+    if not beyond.size:
+        return None
+    row, j = beyond[0]
+    return f"the estimate diverged: parameter {j} at {np.atleast_2d(h)[row, j]:.3g}, {away[row, j]:.3g} scales " \
+           f"of the initial guess away from it"
+
+
+IDENTIFIED_SHARE = 0.01     # identified: every parameter's 1-sigma within this share of its scale
+
+
+def identification_verdict(h: np.ndarray, h_sigma: np.ndarray) -> dict:
+    """h_sigma, its share of each parameter's scale (the scales of parameter_scale at the estimate h, which a
+    mission has: |1/m|, |a| for the CoM entries, |tr(I)|/3 for the inertia), and `identified`: every share within
+    IDENTIFIED_SHARE (false when the law gives no covariance)."""
+    scale = np.abs(parameter_scale(h))
+    share = h_sigma / scale
+    return {"h_sigma": [None if not math.isfinite(v) else float(v) for v in h_sigma],
+            "h_sigma_relative": [None if not math.isfinite(v) else float(v) for v in share],
+            "identification_scale": scale.tolist(),
+            "identified": bool(np.all(share <= IDENTIFIED_SHARE))}
 
 
 class EstimatorEnd(NamedTuple):
@@ -446,6 +495,7 @@ class RunStatistics:
         self.rows = 0
         self.last_above = dict.fromkeys(self.THRESHOLDS, -1)   # the last row with an error above the threshold
         self.last = None                                       # the last row's (param_error, h)
+        self.sigma = {"h_sigma": np.full(10, math.nan), "L_sigma": np.full(3, math.nan)}   # 1-sigma (NaN: none)
         self.maxima = {}                                       # name -> running maximum (NaN ignored)
         self.sums = dict.fromkeys(list(self.COUNTS) + ["outside_position", "outside_rate", "outside_accel", "below",
                                                        "steps", "plant", "estimator", "controller"], 0.0)
@@ -473,6 +523,10 @@ class RunStatistics:
             if above.size:
                 self.last_above[name] = self.rows + int(above[-1])
         self.last = (err[-1], s["h"][-1])
+        for name in ("h_sigma", "L_sigma"):
+            known = np.flatnonzero(np.isfinite(s[name]).all(axis=1))
+            if known.size:
+                self.sigma[name] = s[name][known[-1]]      # of the estimate after the last step: h_final's
         lower, upper, rate, accel = self.limits
         cmd = s["ddtheta_cmd"][step]
         self._max("attitude", att, nan=True)
@@ -526,6 +580,8 @@ class RunStatistics:
             "param_error_final": err.tolist(),
             "param_error_final_max": float(err.max()),
             "h_final": h.tolist(),
+            **identification_verdict(h, self.sigma["h_sigma"]),
+            "L_sigma": [None if not math.isfinite(v) else float(v) for v in self.sigma["L_sigma"]],
             "base_attitude_max_deg": m.get("attitude", math.nan),
             "base_attitude_max_after_10s_deg": m.get("attitude_after_10s"),
             "base_attitude_median_deg": float(np.median(att, overwrite_input=True)),   # att is our copy

@@ -111,11 +111,12 @@ def test_the_step_is_controller_step_and_qp_step_composed(paper_model, recorded,
         counts["qp"] += used
         pinv = paper_model.controller_step(*inputs[:1], [inputs[1]], *inputs[2:6], [inputs[6]], p).ddtheta
         counts["qp_differs"] += used and np.abs(pinv - ddtheta).max() > 1e-6
-    assert counts["holding"] == 30                     # the dropout: 10 steps held, 20 braking
+    unusable = sum(1 for inputs in recorded if not inputs[6])      # the dropout's 30 (10 held, 20 braking) and
+    assert counts["holding"] == unusable >= 30                     # the samples the estimator rejected
     if rel_tol:
         assert counts["qp_fallback"] == 0 and counts["qp_differs"] >= 20      # bounds active
     else:
-        assert counts["qp_fallback"] + counts["qp"] == len(recorded) - 30 and counts["qp_fallback"] >= 100
+        assert counts["qp_fallback"] + counts["qp"] == len(recorded) - unusable and counts["qp_fallback"] >= 100
 
 
 def test_the_state_keeps_the_command_issued(paper_model, recorded):

@@ -41,7 +41,7 @@ class _Recorder(GeneratedEstimator):
 
     def commit(self, dnu=None):
         step = super().commit(dnu)
-        _Recorder.log[-1].append(self.x.copy())
+        _Recorder.log[-1] += [self.x.copy(), self.h_sigma.copy()]
         return step
 
 
@@ -55,6 +55,30 @@ def _recorded(model, scenario: Scenario, monkeypatch):
 def _oracle() -> Identifier:
     """The numpy estimator, made with what the generated one was made with."""
     return Identifier(*_Recorder.args)
+
+
+SIGMA_TOL = 100 * ROUND_OFF     # relative, per unit of the condition number (the two invert M differently)
+DIFFERENCE_TOL = 1e-8  # relative: the Jacobian by central differences (measured 1.1e-10)
+
+
+def parameter_sigma(identifier: Identifier) -> np.ndarray:
+    """h_sigma from the numpy law: the Jacobian of the form's to_h by central differences at the reported
+    estimate (the prior mean before well posed), times M^-1 by numpy's inverse (the prior's before well posed)."""
+    law, form = identifier.law, identifier.form
+    x = law.x if law.well_posed else law.x0
+    if law.well_posed:
+        compensated = law.config.bias_compensation
+        P = np.linalg.inv(law._prior_matrix + law.info - (law.bias if compensated else 0.0))
+    else:
+        P = np.diag(1.0 / law.prior)
+    J = np.empty((10, 10))
+    for j in range(10):
+        step = 1e-5 * max(abs(x[j]), np.sqrt(P[j, j]) * 1e-3, 1e-9)
+        up, down = x.copy(), x.copy()
+        up[j] += step
+        down[j] -= step
+        J[:, j] = (form.to_h(up) - form.to_h(down)) / (2 * step)
+    return np.sqrt(np.diag(J @ P[:10, :10] @ J.T))
 
 
 def _condition(law) -> float:
@@ -86,7 +110,8 @@ def test_every_step_of_a_recorded_run_equals_the_oracle(paper_model, monkeypatch
     scale = np.sqrt(1.0 / oracle.law.prior)               # the prior's 1-sigma per unknown
     counts = {"outlier": 0, "accepted": 0, "well_posed": 0}
     condition = 1.0
-    for sample, usable, (outlier, distance), x in log:
+    sigma_checked = 0
+    for step, (sample, usable, (outlier, distance), x, h_sigma) in enumerate(log):
         if usable:
             rows = oracle.rows(sample)
             expected = oracle.outlier_distance(rows)
@@ -95,17 +120,21 @@ def test_every_step_of_a_recorded_run_equals_the_oracle(paper_model, monkeypatch
                 assert abs(distance - expected) <= DISTANCE_TOL * expected + DISTANCE_ABS
             assert outlier == oracle.is_outlier(expected)
             if not outlier:
-                oracle.update(rows)
+                oracle.update(rows)                  # (after a run longer than the burst: discounted first)
                 counts["accepted"] += 1
             counts["outlier"] += outlier
             counts["well_posed"] += oracle.law.well_posed
         condition = max(condition, _condition(oracle.law))
         error = (np.abs(x - oracle.law.x) / scale).max()
         assert error <= condition * ROUND_OFF, f"x differs by {error:.3g} prior sigmas"
+        mu_free = x[0] > 2.0 * oracle.form._mu_floor     # at its floor h has a kink: no central difference
+        if (step < 150 or step % 50 == 0) and mu_free:   # the prior's, the first updates, then every half second
+            np.testing.assert_allclose(h_sigma, parameter_sigma(oracle), rtol=max(SIGMA_TOL * condition, DIFFERENCE_TOL))
+            sigma_checked += 1
     assert counts["accepted"] > 100
     if run == "high, faults":
         assert counts["outlier"] >= 11 and counts["well_posed"] > 0     # the single outlier and 10 of the burst
-        assert result.summary["residual_alarms"] == oracle.residual_alarms >= 5
+        assert result.summary["residual_alarms"] == oracle.residual_alarms >= 1    # each: the data start again
 
 
 def test_projection_equals_the_numpy_projection():
