@@ -1,11 +1,18 @@
 """The estimator step on CasADi SX: the information law on the reduced form, with the outlier test and the
 consistency projection, as one pure function that Python and the target both run.
 
-    estimator_step(estimator_state, qb, theta, nu, usable, estimator_p)
+    estimator_step(estimator_state, qb, theta, nu, usable, ddtheta, estimator_p)
         -> (estimator_state_next, h, h_control, L, estimator_diagnostics, A, b)
 
 with the vectors of codegen/layout.py (ESTIMATOR_STATE, ESTIMATOR_PARAMETERS, ESTIMATOR_DIAGNOSTICS); x =
 (hr, L_c) are the unknowns of the reduced rows A x = b, A = [Psir, -E], b = yr (codegen/identification.py).
+
+The rows' sample. Without `rate_window` the sample given. With it (differenced encoders) the centre of the
+last RATE_WINDOW consecutive usable samples (`window_sample`): the centre sample's qb and base velocities, the
+joint angles and rates fitted to the window's encoder angles and the accelerations commanded between them
+(`ddtheta`: the command issued at the step before, held until this sample), exact when the joints realise the
+commands; until the window is full the sample is kept but no rows are formed, and a sample that is not usable,
+or whose row is an outlier, empties it. The step keeps the window in its state.
 
 Per usable sample (the caller has refused dropouts, NaN, non-unit quaternions and stale samples):
 1. Weights at the current estimate: G = dA x - db (d residual / d e), S = diag(floor^2) + G^T Sigma_e G and
@@ -34,9 +41,10 @@ import math
 import casadi as ca
 
 from codegen import linalg
-from codegen.layout import ESTIMATOR_DIAGNOSTICS, ESTIMATOR_PARAMETERS, ESTIMATOR_STATE, dimensions
+from codegen.layout import (ESTIMATOR_DIAGNOSTICS, ESTIMATOR_PARAMETERS, ESTIMATOR_STATE, RATE_HALF, RATE_WINDOW,
+                            dimensions, rate_window)
 
-INPUTS = ("estimator_state", "qb", "theta", "nu", "usable", "estimator_p")
+INPUTS = ("estimator_state", "qb", "theta", "nu", "usable", "ddtheta", "estimator_p")
 OUTPUTS = ("estimator_state_next", "h", "h_control", "L", "estimator_diagnostics", "A", "b")
 
 
@@ -147,23 +155,71 @@ def estimator_step(name: str, regressor: ca.Function, sensitivity: ca.Function, 
     dims = dimensions(n)
     state, p = ca.MX.sym("state", ESTIMATOR_STATE.size(dims)), ca.MX.sym("p", ESTIMATOR_PARAMETERS.size(dims))
     qb, theta, nu, usable = ca.MX.sym("qb", 7), ca.MX.sym("theta", n), ca.MX.sym("nu", 6 + n), ca.MX.sym("usable")
+    ddtheta = ca.MX.sym("ddtheta", n)
     S_ = {k: state[v] for k, v in ESTIMATOR_STATE.slices(dims).items()}
     P = {k: p[v] for k, v in ESTIMATOR_PARAMETERS.slices(dims).items()}
-    yr, Psir = regressor(qb, theta, nu)
-    dyr, dPsir = sensitivity(qb, theta, nu)
+    # the rows' sample: this one, or the centre of the encoder window once it is full
+    windowed = P["rate_window"] > 0
+    centre = window_sample(f"{name}_window", n)(S_["window_theta"], S_["window_u"], S_["window_qb"], S_["window_nu"],
+                                                 theta, ddtheta, P["dt"])
+    qb_r, theta_r, nu_r = (ca.if_else(windowed, c, x) for c, x in zip(centre, (qb, theta, nu)))
+    full = S_["window_count"] >= RATE_WINDOW - 1
+    rows_usable = ca.if_else(windowed, ca.logic_and(usable > 0, full), usable)
+    yr, Psir = regressor(qb_r, theta_r, nu_r)
+    dyr, dPsir = sensitivity(qb_r, theta_r, nu_r)
     core = _estimator_core(f"{name}_core", from_reduced, n, _structural_nonzeros(sensitivity))
-    state_next, h, h_fast, L, diag, A, b = core(state, yr, Psir, dyr, dPsir, usable, p)
+    state_next, h, h_fast, L, diag, A, b = core(state, yr, Psir, dyr, dPsir, rows_usable, p)
     h_control, projected = consistent_parameters_switch(f"{name}_projection", h, P["inv_mass_floor"],
                                                         P["inertia_margin"])
     # the core's h_control, projections and projected are those of the projection without its eigensolver
     # (consistent_parameters_switch runs it when needed): the counter and the flag are redone here
     at, count = ESTIMATOR_DIAGNOSTICS.slices(dims), ESTIMATOR_STATE.slices(dims)["projections"].start
     accepted = diag[at["accepted"].start]
+    # the window shifts by this sample when it was usable and its row (if any) no outlier; else it empties
+    keep = ca.logic_and(usable > 0, ca.logic_not(diag[at["outlier"].start] > 0))
+    window = ca.vertcat(_shift(S_["window_theta"], theta), _shift(S_["window_u"], ddtheta), _shift(S_["window_qb"], qb),
+                        _shift(S_["window_nu"], nu),
+                        ca.if_else(keep, ca.fmin(S_["window_count"] + 1, RATE_WINDOW - 1), 0))
+    start = ESTIMATOR_STATE.slices(dims)["window_theta"].start
     state_next = ca.vertcat(state_next[:count], S_["projections"] + ca.logic_and(accepted, projected),
-                            state_next[count + 1:])
+                            state_next[count + 1:start], window)
     diag = ca.vertcat(diag[:at["projected"].start], projected, diag[at["projected"].start + 1:])
-    return ca.Function(name, [state, qb, theta, nu, usable, p], [state_next, h, h_control, L, diag, A, b],
+    return ca.Function(name, [state, qb, theta, nu, usable, ddtheta, p], [state_next, h, h_control, L, diag, A, b],
                        list(INPUTS), list(OUTPUTS))
+
+
+def _shift(window: ca.MX, newest: ca.MX) -> ca.MX:
+    """The window (oldest first) without its oldest entry and with `newest` appended."""
+    return ca.vertcat(window[newest.numel():], newest)
+
+
+def window_sample(name: str, n: int) -> ca.Function:
+    """The rows' sample with differenced encoders, `name`(window_theta, window_u, window_qb, window_nu, theta,
+    ddtheta, dt) -> (qb, theta, nu): at the centre c = k - RATE_HALF of the last RATE_WINDOW samples (the window's
+    RATE_WINDOW - 1 earlier ones, oldest first, and this sample's theta) and of the RATE_WINDOW - 1 accelerations
+    commanded between them (the window's and ddtheta, the last: held over [t_k-1, t_k]). qb and (v_b, w_b) are the
+    centre sample's; the joint angles and rates the least-squares line through the encoder angles less the commanded
+    accelerations' part (codegen/layout.py `rate_window`), exact when the joints realise the commands (the
+    acceleration drive). Their errors, of variances sigma_e^2 / 21 and sigma_e^2 / (770 dt^2) for 21 samples
+    (differencing: 2 sigma_e^2 / dt^2, correlated with the angle's sigma_e^2), are uncorrelated: the rows carry
+    tachometer-like errors (nominal sensors: 1.1e-4 rad/s against 4.2e-3)."""
+    wt, wu = ca.SX.sym("window_theta", (RATE_WINDOW - 1) * n), ca.SX.sym("window_u", (RATE_WINDOW - 2) * n)
+    wq, wv = ca.SX.sym("window_qb", RATE_HALF * 7), ca.SX.sym("window_nu", RATE_HALF * (6 + n))
+    theta, ddtheta, dt = ca.SX.sym("theta", n), ca.SX.sym("ddtheta", n), ca.SX.sym("dt")
+    angles = ca.horzcat(ca.reshape(wt, n, RATE_WINDOW - 1), theta)       # column j: sample k - RATE_WINDOW + 1 + j
+    commands = ca.horzcat(ca.reshape(wu, n, RATE_WINDOW - 2), ddtheta)   # column i: held from that sample on
+    a, b, c, d = rate_window()
+
+    def combine(weights, columns):
+        return sum((float(w) * columns[:, j] for j, w in enumerate(weights) if w != 0.0), ca.SX.zeros(n))
+
+    middle = angles[:, RATE_HALF]
+    relative = angles - ca.repmat(middle, 1, RATE_WINDOW)     # sum a_j = 1, sum b_j = 0: less round-off in floats
+    angle = middle + combine(a, relative) - dt * dt * combine(c, commands)
+    rate = combine(b, relative) / dt - dt * combine(d, commands)
+    return ca.Function(name, [wt, wu, wq, wv, theta, ddtheta, dt], [wq[0:7], angle, ca.vertcat(wv[0:6], rate)],
+                       ["window_theta", "window_u", "window_qb", "window_nu", "theta", "ddtheta", "dt"],
+                       ["qb_c", "theta_c", "nu_c"], {"cse": True})
 
 
 def _structural_nonzeros(sensitivity: ca.Function) -> tuple[list[int], list[int]]:
@@ -259,7 +315,8 @@ def _estimator_core(name: str, from_reduced: ca.Function, n: int, nonzeros=None)
               "bias": keep(bias_packed, S_["bias"]), "bias_rhs": keep(bias_rhs_new, bias_rhs),
               "well_posed": keep(posed, S_["well_posed"]), "burst": burst, "alarms": S_["alarms"] + alarm,
               "projections": S_["projections"] + ca.logic_and(accept, projected)}
-    state_next = ca.vertcat(*[values[fld.name] for fld in ESTIMATOR_STATE.fields])
+    # the encoder window passes through (the step shifts it)
+    state_next = ca.vertcat(*[values.get(fld.name, S_[fld.name]) for fld in ESTIMATOR_STATE.fields])
     diagnostics = {"xi2": ca.norm_2(r), "distance": distance, "outlier": outlier, "accepted": accept, "alarm": alarm,
                    "well_posed": keep(posed, S_["well_posed"]), "projected": projected, "failed": failed}
     diag = ca.vertcat(*[diagnostics[fld.name] for fld in ESTIMATOR_DIAGNOSTICS.fields])

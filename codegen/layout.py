@@ -64,8 +64,9 @@ RETURN_TIME = 1.0
 def dimensions(n: int) -> dict[str, int]:
     """The sizes the layouts name: joints n, measurement errors ne = 12 + 2n, unknowns x = 13 of the reduced form
     (hr and L_c), xp = 13 * 14 / 2 (a symmetric 13x13 packed: its upper triangle column by column, (0,0), (0,1),
-    (1,1), (0,2), ...) and nv = 6 + n velocities."""
-    return {"n": n, "ne": 12 + 2 * n, "x": 13, "xp": 91, "nv": 6 + n}
+    (1,1), (0,2), ...), nv = 6 + n velocities and the estimator's encoder window (wt, wu, wq, wv: below)."""
+    return {"n": n, "ne": 12 + 2 * n, "x": 13, "xp": 91, "nv": 6 + n, "wt": (RATE_WINDOW - 1) * n,
+            "wu": (RATE_WINDOW - 2) * n, "wq": RATE_HALF * 7, "wv": RATE_HALF * (6 + n)}
 
 
 def vector(entries: list[dict], values: dict) -> np.ndarray:
@@ -166,7 +167,31 @@ CONTROLLER_QP_DIAGNOSTICS = Layout(CONTROLLER_DIAGNOSTICS.fields + (
 
 
 # The information law on the reduced form (codegen/estimation.py); sizes: x = 13 unknowns (hr, L_c), x2 = 13^2
-# (a matrix, column-major), ne = 12 + 2n measurement errors.
+# (a matrix, column-major), ne = 12 + 2n measurement errors; the encoder window (rate_window): wt = (RATE_WINDOW - 1)
+# n angles, wu = (RATE_WINDOW - 2) n commanded accelerations, wq = RATE_HALF 7 and wv = RATE_HALF (6 + n) of the
+# samples since the window's centre.
+RATE_WINDOW = 21            # samples of the encoder window (odd), fixed at generation
+RATE_HALF = RATE_WINDOW // 2
+
+
+def rate_window() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(a, b, c, d): the encoder window's estimate at its centre t_c of the joint angle, sum_j a_j theta_m,(c+j) -
+    dt^2 sum_i c_i u_(c+i), and rate, (sum_j b_j theta_m,(c+j)) / dt - dt sum_i d_i u_(c+i), for j = -RATE_HALF ..
+    RATE_HALF (the samples) and i = -RATE_HALF .. RATE_HALF - 1 (u_(c+i): the commanded joint accelerations, held
+    over [t_(c+i), t_(c+i+1)]).
+
+    With the accelerations known, theta(t_c + j dt) = theta_c + j dt omega_c + D_j exactly, D_j = dt^2 sum_i
+    K_ji u_(c+i) (K_ji = j - i - 1/2 for 0 <= i < j, i - j + 1/2 for j <= i < 0); the estimates are the
+    least-squares line through theta_m,(c+j) - D_j: a_j = 1/W, b_j = j / sum j^2. Their errors, of variances
+    sigma_e^2 / W and sigma_e^2 / (dt^2 sum j^2), are uncorrelated (sum j = 0)."""
+    j = np.arange(-RATE_HALF, RATE_HALF + 1, dtype=float)
+    i = np.arange(-RATE_HALF, RATE_HALF, dtype=float)
+    J, I = np.meshgrid(j, i, indexing="ij")
+    K = np.where((I >= 0) & (I < J), J - I - 0.5, 0.0) + np.where((I >= J) & (I < 0), I - J + 0.5, 0.0)
+    a, b = np.full(RATE_WINDOW, 1.0 / RATE_WINDOW), j / (j @ j)
+    return a, b, a @ K, b @ K
+
+
 ESTIMATOR_PARAMETERS = Layout((
     Field("x0", "x", "kg | kg m | kg m^2 | N m s", None, "prior mean: the initial estimate (hr, L_c)"),
     Field("prior", "x", "1/unit^2", None, "prior precision 1/sigma0^2 per unknown"),
@@ -186,6 +211,10 @@ ESTIMATOR_PARAMETERS = Layout((
     Field("mu_floor", 1, "kg", None, "mu is mapped back to h with at least this (1e-9 x the known mass)"),
     Field("inv_mass_floor", 1, "1/kg", 1e-4, "1/m of h_control is at least this"),
     Field("inertia_margin", 1, "1", 1e-6, "eigenvalues of tr(I)/2 E - I at least this times the largest"),
+    Field("rate_window", 1, "1", 0.0, f"1: the rows at the centre of the last {RATE_WINDOW} consecutive usable samples, "
+                                      "the joint angles and rates fitted to the encoder angles and the commanded "
+                                      "accelerations (differenced encoders); 0: the rows at each sample"),
+    Field("dt", 1, "s", 0.01, "sample period (the encoder window's rates divide by it)"),
 ))
 ESTIMATOR_STATE = Layout((
     Field("x", "x", "kg | kg m | kg m^2 | N m s", None, "the estimate (hr, L_c); starts at x0"),
@@ -197,6 +226,13 @@ ESTIMATOR_STATE = Layout((
     Field("burst", 1, "samples", 0.0, "current run of samples beyond outlier_sigma"),
     Field("alarms", 1, "samples", 0.0, "samples used although beyond outlier_sigma (runs longer than the burst)"),
     Field("projections", 1, "samples", 0.0, "updates whose h needed the consistency projection"),
+    Field("window_theta", "wt", "rad", 0.0, f"rate_window: theta of the last {RATE_WINDOW - 1} samples, oldest first"),
+    Field("window_u", "wu", "rad/s^2", 0.0, f"rate_window: the {RATE_WINDOW - 2} commanded accelerations before the "
+                                             "last, oldest first"),
+    Field("window_qb", "wq", "m | 1", 0.0, f"rate_window: qb of the last {RATE_HALF} samples (the first: the centre)"),
+    Field("window_nu", "wv", "m/s | rad/s", 0.0, f"rate_window: nu of the last {RATE_HALF} samples"),
+    Field("window_count", 1, "samples", 0.0, "rate_window: consecutive usable samples kept (at most "
+                                             f"{RATE_WINDOW - 1}; a rejected one or an outlier row empties the window)"),
 ))
 ESTIMATOR_DIAGNOSTICS = Layout((
     Field("xi2", 1, "N m s", None, "||A x - b|| before the update"),

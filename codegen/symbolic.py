@@ -68,7 +68,9 @@ FUNCTIONS = (
                 "hold and braking); state, p and diagnostics laid out as manifest.layouts says"),
     FunctionDoc("estimator_step", estimation.INPUTS, estimation.OUTPUTS,
                 "One step of the information law on the reduced form (weights, outlier test, errors-in-variables "
-                "compensation, update, consistency projection); vectors laid out as manifest.layouts says"),
+                "compensation, update, consistency projection), its rows at the sample or, with rate_window, at the "
+                "centre of a window of encoder angles and the commanded accelerations ddtheta (the last step's); "
+                "vectors laid out as manifest.layouts says"),
     FunctionDoc("qp_bounds", qp.BOUNDS_INPUTS, qp.BOUNDS_OUTPUTS,
                 "Bounds lo <= ddtheta <= hi of this step from the position (braking curve), rate and acceleration "
                 "limits, as runtime.qp.joint_bounds; bound_conflict 0/1 (lo > hi collapsed to braking)"),

@@ -97,7 +97,9 @@ static int put_nan(int at, int count) {
 }
 
 /* The estimator step on the sample (qb, theta, nu) of time t, `usable` or not; its outputs wait in the *_next
- * buffers until committed. The concurrent step also takes the plant's accelerations dnu over the step. */
+ * buffers until committed. The information law also takes the joint accelerations commanded at the step before
+ * (ddtheta, before the controller step overwrites it), the concurrent step the plant's accelerations dnu over the
+ * step. */
 static void estimator(casadi_real t, casadi_real usable) {
   const casadi_real *arg[CAT(ESTIMATOR, SZ_ARG)];
   casadi_real *res[CAT(ESTIMATOR, SZ_RES)];
@@ -107,7 +109,8 @@ static void estimator(casadi_real t, casadi_real usable) {
   res[0] = est_next; res[1] = h_next; res[2] = h_control_next; res[3] = est_diag; res[4] = b; res[5] = A;
 #else
   (void)t;
-  arg[0] = est_state; arg[1] = S_QB; arg[2] = S_THETA; arg[3] = S_NU; arg[4] = &usable; arg[5] = loop_est_p;
+  arg[0] = est_state; arg[1] = S_QB; arg[2] = S_THETA; arg[3] = S_NU; arg[4] = &usable; arg[5] = ddtheta;
+  arg[6] = loop_est_p;     /* ddtheta: the last step's command (the encoder window's input) */
   res[0] = est_next; res[1] = h_next; res[2] = h_control_next; res[3] = L_next; res[4] = est_diag;
   res[5] = A; res[6] = b;
 #endif

@@ -86,7 +86,7 @@ def _prepare(model: Model, scenario: Scenario, out, every: int, csv: bool, rows:
     controller = Controller(model, scenario.controller, qb0[3:7].copy(), dt)
     estimator = make_estimator(model, scenario.estimator, sensors.error_covariance(),   # generated: `not_covered`
                                scenario.estimator.initial * h_true, dt, scenario.controller.inv_mass_floor,
-                               sensors.weight_covariance())
+                               sensors.weight_covariance(), sensors.window_covariances())
     P0, L0 = momentum_about_com(model, h_true, qb0, theta0, nu0)
     sink = MemorySink() if out is None else SeriesWriter(out, model.parameter_names, every, csv, steps + 1)
     form = estimator.form

@@ -414,7 +414,8 @@ class Identifier:
     """
 
     def __init__(self, model: Model, config: EstimatorConfig, covariance: np.ndarray, h0: np.ndarray, dt: float,
-                 inv_mass_floor: float, weight_covariance: np.ndarray | None = None):
+                 inv_mass_floor: float, weight_covariance: np.ndarray | None = None, window=None):
+        """window: ignored (the numpy laws build their rows at each sample; GeneratedEstimator's docstring)."""
         self.config, self.inv_mass_floor = config, inv_mass_floor
         self.form = make_form(model, config.form, config.accelerations)
         x0 = self.form.from_h(np.asarray(h0, dtype=float))
@@ -432,6 +433,9 @@ class Identifier:
 
     def rows(self, sample, previous=None, dnu=None) -> Rows:
         return self.form.rows(sample, previous, dnu)
+
+    def issued(self, ddtheta: np.ndarray) -> None:
+        """The commanded joint accelerations: unused (the rows are at each sample)."""
 
     def screen(self, sample, accepted, usable: bool) -> tuple[bool, float]:
         """(outlier, distance) of a sample that passed the sensor checks (`usable`); the update waits for `commit`.
@@ -493,7 +497,11 @@ class GeneratedEstimator:
     FAILURE = "information law: the normal matrix lost positive definiteness"     # its "failed" diagnostic
 
     def __init__(self, model: Model, config: EstimatorConfig, covariance: np.ndarray, h0: np.ndarray, dt: float,
-                 inv_mass_floor: float, weight_covariance: np.ndarray | None = None):
+                 inv_mass_floor: float, weight_covariance: np.ndarray | None = None,
+                 window: tuple[np.ndarray, np.ndarray] | None = None):
+        """window: None (rows at each sample), or (error covariance, weight covariance) of the centre sample of the
+        encoder window (`SensorSuite.window_covariances`: differenced encoders), where the rows are then built (the
+        step's `rate_window` parameter: no rows until the window holds RATE_WINDOW consecutive usable samples)."""
         if config.law != "information" or config.form != "reduced":
             raise ValueError(f"the generated estimator step is the information law on the reduced form, not "
                              f"{config.law!r} on {config.form!r}")
@@ -501,6 +509,8 @@ class GeneratedEstimator:
         self.form = ReducedForm(model)
         x0 = self.form.from_h(np.asarray(h0, dtype=float))
         weight = covariance if weight_covariance is None else weight_covariance
+        if window is not None:
+            covariance, weight = window
         variance, cross = _covariance_parts(covariance, model.n)
         weight_variance, weight_cross = _covariance_parts(weight, model.n)
         layouts = model.manifest["layouts"]
@@ -512,20 +522,25 @@ class GeneratedEstimator:
         inputs, outputs = self._fn.inputs, self._fn.outputs
         self._rows = Rows(outputs[5], outputs[6], None, None)     # views of the step's outputs
         inputs[0][:] = vector(layouts["estimator_state"], {"x": x0})
-        inputs[5][:] = vector(layouts["estimator_parameters"], {
+        inputs[6][:] = vector(layouts["estimator_parameters"], {
             "x0": x0, "prior": 1.0 / prior_sigma(self.form, x0, config) ** 2,
             "error_variance": variance, "error_cross": cross, "weight_variance": weight_variance,
             "weight_cross": weight_cross, "decay": math.exp(-dt / config.forgetting_time) if config.forgetting_time > 0
             else 1.0, "residual_floor": config.residual_floor, "outlier_sigma": config.outlier_sigma,
             "bias_compensation": float(config.bias_compensation),
-            "mu_floor": MU_FLOOR * model.manifest["parameters"]["known_mass"], "inv_mass_floor": inv_mass_floor})
+            "mu_floor": MU_FLOOR * model.manifest["parameters"]["known_mass"], "inv_mass_floor": inv_mass_floor,
+            "rate_window": float(window is not None), "dt": dt})
         self._usable = False
         self.screen(None, None, False)       # no sample: the outputs of the initial state, nothing changes
         self.commit()
 
+    def issued(self, ddtheta: np.ndarray) -> None:
+        """The joint accelerations commanded this step (held until the next sample): the encoder window's input."""
+        self._fn.inputs[5][:] = ddtheta
+
     def screen(self, sample, accepted, usable: bool) -> tuple[bool, float]:
         """(outlier, distance): runs the step on the sample (`usable`: it passed the sensor checks)."""
-        _, qb, theta, nu, flag, _ = self._fn.inputs
+        _, qb, theta, nu, flag, _, _ = self._fn.inputs
         flag[0] = usable
         if usable:
             qb[:], theta[:], nu[:] = sample.qb, sample.theta, sample.nu
@@ -577,7 +592,7 @@ class GeneratedConcurrent:
     FAILURE = "concurrent step: E + gamma dt Thetabar lost positive definiteness"    # its "failed" diagnostic
 
     def __init__(self, model: Model, config: EstimatorConfig, covariance: np.ndarray, h0: np.ndarray, dt: float,
-                 inv_mass_floor: float, weight_covariance: np.ndarray | None = None):
+                 inv_mass_floor: float, weight_covariance: np.ndarray | None = None, window=None):
         if config.law not in ("concurrent", "gradient") or config.form != "derivative":
             raise ValueError(f"the generated concurrent step is concurrent learning or the gradient law on the "
                              f"derivative form, not {config.law!r} on {config.form!r}")
@@ -613,6 +628,9 @@ class GeneratedConcurrent:
         self._fn.call_unchecked()             # no sample: the step's h_control of h0, its state unchanged
         self.h, self.h_control = np.array(h0, dtype=float), outputs[2].copy()
         self.projected = bool(outputs[3][diag["projected"]])
+
+    def issued(self, ddtheta: np.ndarray) -> None:
+        """The commanded joint accelerations: unused (the differenced form takes the measured velocities)."""
 
     def screen(self, sample, accepted, usable: bool) -> tuple[bool, float]:
         """No outlier test on the derivative form: keeps the sample for `commit`."""
@@ -677,7 +695,7 @@ def _covariance_parts(covariance: np.ndarray, n: int) -> tuple[np.ndarray, np.nd
 
 
 def make_estimator(model: Model, config: EstimatorConfig, covariance: np.ndarray, h0: np.ndarray, dt: float,
-                   inv_mass_floor: float, weight_covariance: np.ndarray | None = None):
+                   inv_mass_floor: float, weight_covariance: np.ndarray | None = None, window=None):
     """The run's estimator: the generated steps for the information law on the reduced form (the default) and for
     concurrent learning or the gradient law on the derivative form (the paper's runs), the numpy laws
     (runtime/estimator.py) for the others until they are generated too."""
@@ -687,4 +705,4 @@ def make_estimator(model: Model, config: EstimatorConfig, covariance: np.ndarray
         cls = GeneratedConcurrent
     else:
         cls = Identifier
-    return cls(model, config, covariance, h0, dt, inv_mass_floor, weight_covariance)
+    return cls(model, config, covariance, h0, dt, inv_mass_floor, weight_covariance, window)

@@ -25,7 +25,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from codegen.layout import vector
+from codegen.layout import rate_window, vector
 from runtime.scenario import Faults, Sensors
 
 NOISE_BLOCK = 1000       # samples whose noise is drawn at once (the same sequence as one draw per sample)
@@ -108,6 +108,29 @@ class SensorSuite:
         velocity = np.arange(6 + self.n, 9 + self.n)
         cov[velocity, velocity] *= (1.0 + self._phi) / (1.0 - self._phi)
         return cov
+
+    def window_covariances(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """With differenced encoders, (error covariance, weight covariance) of the sample the estimator builds its
+        rows from (codegen/estimation.py `window_sample`: the centre of a window of encoder readings and commanded
+        accelerations); None with tachometers (the rows are at the sample).
+
+        That sample's base channels are the centre sample's; its joint angle and rate are the window's fit,
+        sum_j a_j theta_m,(c+j) and sum_j b_j theta_m,(c+j) / dt less the commanded accelerations' part
+        (codegen/layout.py `rate_window`): error_covariance() and weight_covariance() with the angle variance
+        sigma_e^2 |a|^2, the rate variance sigma_e^2 |b|^2 / dt^2 and no angle-rate cross term (a^T b = 0).
+        """
+        if not self.differenced:
+            return None
+        n = self.n
+        a, b, _, _ = rate_window()
+        angles, rates = np.arange(6, 6 + n), np.arange(12 + n, 12 + 2 * n)
+        out = []
+        for cov in (self.error_covariance(), self.weight_covariance()):
+            cov[angles, rates] = cov[rates, angles] = 0.0
+            cov[angles, angles] = self.s_enc ** 2 * float(a @ a)
+            cov[rates, rates] = self.s_enc ** 2 * float(b @ b) / self.dt ** 2
+            out.append(cov)
+        return out[0], out[1]
 
     def measure(self, t: float, qb: np.ndarray, theta: np.ndarray, nu: np.ndarray,
                 out: np.ndarray | None = None) -> Sample | None:

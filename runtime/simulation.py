@@ -84,7 +84,7 @@ def simulate(model: Model, scenario: Scenario, progress: bool = False, out: str 
     controller = Controller(model, scenario.controller, plant.qb[3:7].copy(), dt)
     estimator = make_estimator(model, scenario.estimator, sensors.error_covariance(),
                                scenario.estimator.initial * h_true, dt, scenario.controller.inv_mass_floor,
-                               sensors.weight_covariance())
+                               sensors.weight_covariance(), sensors.window_covariances())
     form = estimator.form
     P0, L0 = momentum_about_com(model, h_true, plant.qb, plant.theta, plant.nu)
     x_true = truth_in_form(form, h_true, L0)
@@ -132,6 +132,7 @@ def simulate(model: Model, scenario: Scenario, progress: bool = False, out: str 
                 reason = "outlier"
             c1 = clock()
             cmd = controller.step(t, sample if reason is None else None, estimator.h_control)
+            estimator.issued(cmd.ddtheta)
             if reason is not None:
                 rejected[reason] += 1
             c2 = clock()

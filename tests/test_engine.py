@@ -78,7 +78,10 @@ def test_the_c_loop_runs_the_concurrent_step_as_the_stepwise_loop_does(paper_mod
 NOISY_RUNS = {"nominal": Scenario().replace(duration=3.0),
               "high, differenced encoders": Scenario().replace(duration=3.0, sensors={
                   "preset": "high", "joint_rate_source": "encoders"}),
-              "noise-free, differenced encoders": NOISE_FREE.replace(sensors={"joint_rate_source": "encoders"}),
+              # the encoder window's rows are exact to round-off here: an outlier test at 1e-4 sigma rejects them
+              # in bursts, and the longer runs are alarms
+              "noise-free, differenced encoders": NOISE_FREE.replace(sensors={"joint_rate_source": "encoders"},
+                                                                     estimator={"outlier_sigma": 1e-4}),
               "concurrent, nominal": PAPER.replace(duration=2.0, sensors={"preset": "nominal"},
                                                    estimator={"accelerations": "differenced"}),
               "qp, low": QP.replace(sensors={"preset": "low"})}
@@ -103,7 +106,7 @@ def test_a_c_run_streamed_to_its_folder_equals_the_c_run_in_memory(paper_model, 
                                                                    chunk):
     """With --out: the loop's rows read back and streamed `chunk` at a time (in process, from calls of 33 rows; 67
     divides the run's 201 rows), every 7th kept (its estimator's counts summed over the chunks: the noise-free
-    differenced run has outliers and alarms) give the in-memory run's result."""
+    differenced run, with its outlier test at 1e-4 sigma, has outliers and alarms) give the in-memory run's result."""
     scenario = NOISY_RUNS[run]
     whole = _c_loop(paper_model, scenario, how)
     monkeypatch.setattr(simulation, "CHUNK_ROWS", chunk)

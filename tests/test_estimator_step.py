@@ -10,9 +10,12 @@ import numpy as np
 import pytest
 
 from codegen import estimation
+from codegen.layout import RATE_WINDOW
 from runtime import simulation
 from runtime.estimator import GeneratedEstimator, Identifier, consistent_parameters
 from runtime.scenario import Scenario
+from runtime.sensors import Sample
+from tests.reference import encoder_window
 
 # The two solve the same normal equations by different factorizations: they differ by round-off times the
 # condition number of the scaled normal matrix, up to 2e8 in the first samples; the weights depend on the
@@ -35,8 +38,9 @@ class _Recorder(GeneratedEstimator):
         _Recorder.args = args
 
     def screen(self, sample, accepted, usable):
+        command = self._fn.inputs[5].copy()       # the last step's command, the encoder window's input
         out = super().screen(sample, accepted, usable)
-        _Recorder.log.append([sample, usable, out])
+        _Recorder.log.append([sample, usable, out, command])
         return out
 
     def commit(self, dnu=None):
@@ -53,8 +57,37 @@ def _recorded(model, scenario: Scenario, monkeypatch):
 
 
 def _oracle() -> Identifier:
-    """The numpy estimator, made with what the generated one was made with."""
-    return Identifier(*_Recorder.args)
+    """The numpy estimator, made with what the generated one was made with (with the encoder window: the
+    covariances of the window's sample)."""
+    args = _Recorder.args
+    window = args[7] if len(args) > 7 else None
+    if window is None:
+        return Identifier(*args[:7])
+    return Identifier(args[0], args[1], window[0], args[3], args[4], args[5], window[1])
+
+
+class _Window:
+    """The oracle's encoder window: the rows' sample from the last RATE_WINDOW consecutive usable samples and the
+    commands between them (tests/reference/encoder_window.py), or the sample itself without a window."""
+
+    def __init__(self, active: bool, dt: float):
+        self.active, self.dt, self.samples, self.commands = active, dt, [], []
+
+    def sample(self, sample, command):
+        """The rows' sample with this one added, or None while the window is not full."""
+        if not self.active:
+            return sample
+        self.samples.append(sample)
+        self.commands.append(command)
+        self.samples, self.commands = self.samples[-RATE_WINDOW:], self.commands[-RATE_WINDOW:]
+        if len(self.samples) < RATE_WINDOW:
+            return None
+        qb, theta, nu = encoder_window.window_sample(self.samples, np.array(self.commands[1:]), self.dt)
+        return Sample(sample.t, qb, theta, nu)
+
+    def reject(self):
+        """An unusable sample or an outlier row: the window empties."""
+        self.samples, self.commands = [], []
 
 
 def _condition(law) -> float:
@@ -75,6 +108,9 @@ RUNS = {
     "no compensation": DEFAULT.replace(duration=3.0, estimator={"bias_compensation": False}),
     "noise-free": DEFAULT.replace(duration=3.0, sensors={"preset": "none"}),
     "differenced encoders": DEFAULT.replace(duration=3.0, sensors={"joint_rate_source": "encoders"}),
+    "differenced encoders, high, faults": DEFAULT.replace(
+        duration=4.0, sensors={"preset": "high", "joint_rate_source": "encoders"},
+        faults={"dropout": [[1.0, 1.2]], "nan_at": [2.0], "outlier_at": [2.5]}),
 }
 
 
@@ -86,9 +122,13 @@ def test_every_step_of_a_recorded_run_equals_the_oracle(paper_model, monkeypatch
     scale = np.sqrt(1.0 / oracle.law.prior)               # the prior's 1-sigma per unknown
     counts = {"outlier": 0, "accepted": 0, "well_posed": 0}
     condition = 1.0
-    for sample, usable, (outlier, distance), x in log:
-        if usable:
-            rows = oracle.rows(sample)
+    window = _Window(scenario.sensors.joint_rate_source == "encoders", scenario.dt)
+    for sample, usable, (outlier, distance), command, x in log:
+        centre = window.sample(sample, command) if usable else window.reject()
+        if usable and centre is None:       # the window is filling: no rows
+            assert not outlier
+        elif usable:
+            rows = oracle.rows(centre)
             expected = oracle.outlier_distance(rows)
             assert np.isnan(distance) == np.isnan(expected)
             if not np.isnan(expected):
@@ -97,6 +137,8 @@ def test_every_step_of_a_recorded_run_equals_the_oracle(paper_model, monkeypatch
             if not outlier:
                 oracle.update(rows)
                 counts["accepted"] += 1
+            else:
+                window.reject()
             counts["outlier"] += outlier
             counts["well_posed"] += oracle.law.well_posed
         condition = max(condition, _condition(oracle.law))

@@ -306,10 +306,10 @@ const casadi_int* paper6dof_estimator_step_sparsity_in(casadi_int i);
 const casadi_int* paper6dof_estimator_step_sparsity_out(casadi_int i);
 int paper6dof_estimator_step_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
 int paper6dof_estimator_step_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
-#define paper6dof_estimator_step_SZ_ARG 13
+#define paper6dof_estimator_step_SZ_ARG 14
 #define paper6dof_estimator_step_SZ_RES 14
 #define paper6dof_estimator_step_SZ_IW 0
-#define paper6dof_estimator_step_SZ_W 2513
+#define paper6dof_estimator_step_SZ_W 2994
 int paper6dof_qp_bounds(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
 int paper6dof_qp_bounds_checkout(void);
 void paper6dof_qp_bounds_release(int mem);
