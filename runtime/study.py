@@ -23,6 +23,7 @@ from spacecl.errors import MissingDependency, SimulationDiverged
 LEVELS = {   # label -> [sensors] of the scenario
     "none": {"preset": "none"}, "low": {"preset": "low"}, "nominal": {"preset": "nominal"}, "high": {"preset": "high"},
     "nominal+encoders": {"preset": "nominal", "joint_rate_source": "encoders"},   # rates differenced from encoders
+    "high+encoders": {"preset": "high", "joint_rate_source": "encoders"},
 }
 MAIN_LEVELS = ("none", "low", "nominal", "high")
 ESTIMATORS = {   # label -> [estimator] of the scenario
@@ -37,7 +38,8 @@ DEFAULT_ESTIMATOR = "reduced/information"
 PRIORITIZATIONS = ("pinv", "qp")
 # per level: largest error at the end, below 5 % from (s), below 1 % from (s), L error (N m s); None: no bound
 THRESHOLDS = {"none": (1e-6, None, 5.0, None), "low": (1e-4, None, 20.0, None),
-              "nominal": (1e-3, 10.0, 20.0, 1e-3), "high": (1e-2, None, 60.0, None)}
+              "nominal": (1e-3, 10.0, 20.0, 1e-3), "high": (1e-2, None, 60.0, None),
+              "nominal+encoders": (1e-3, None, 20.0, None), "high+encoders": (1e-2, None, 60.0, None)}   # as tachometers
 COLUMNS = ("level", "estimator", "prioritization", "seed", "status", "error_final_max", "t_5pct", "t_1pct",
            "t_01pct", "L_error", "attitude_median_deg", "attitude_max_after_10s_deg", "joint_abs_max_rad",
            "samples_rejected", "projections", "wall_time_s")
