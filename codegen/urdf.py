@@ -1,8 +1,9 @@
 """A URDF arm mounted on a spacecraft base -> the data of a model file (`[[bodies]]`), for `codegen.spec`.
 
-A model file that names `urdf` (relative to the model file) and `tip` describes its arm by the URDF's chain from
-its root link to `tip`, mounted on the base (`[base]`, its `mount` the URDF root's pose in the base frame) and
-holding the captured target (`[target]`, in the tip link's frame). docs/conventions.md says how it maps:
+A model file that names `urdf` (relative to the model file, or `package://NAME/path`: `urdf_path`) and `tip`
+describes its arm by the URDF's chain from its root link to `tip`, mounted on the base (`[base]`, its `mount` the
+URDF root's pose in the base frame) and holding the captured target (`[target]`, in the tip link's frame).
+docs/conventions.md says how it maps:
 
 * Body i (1..n) is what moves with the chain's i-th moving (revolute or continuous) joint: its child link, every
   link after it up to the next moving joint (fixed joints merged), and every link off the chain hanging from them.
@@ -30,6 +31,9 @@ PyYAML, unmaintained since 2021) without sparing any of the rules above.
 from __future__ import annotations
 
 import math
+import os
+import sys
+import sysconfig
 import xml.etree.ElementTree as ElementTree
 from dataclasses import dataclass
 from pathlib import Path
@@ -88,7 +92,8 @@ class UrdfModelFile:
 
     name: Identifier = key(..., "", "the model's name (a C identifier: generated/<name>/ and its C symbols)")
     description: Text = key("", "", "free text (in the manifest and the generated README)")
-    urdf: Text = key(..., "", "the URDF file, relative to this file")
+    urdf: Text = key(..., "", "the URDF file, relative to this file, or `package://NAME/path` inside an installed "
+                              "package (ROS_PACKAGE_PATH, then the share folders: docs/conventions.md)")
     tip: Text = key(..., "", "the URDF link that holds the target: the arm is the chain from the URDF root to it")
     base: BaseFile = key(..., "", "the spacecraft")
     target: TargetFile = key(..., "", "the captured object")
@@ -184,7 +189,7 @@ class Urdf:
 def model_data(data: dict, path: Path) -> dict:
     """The model-file data (`[[bodies]]` layout, codegen.spec.ModelFile) of a model file that names a URDF."""
     spec = validate(UrdfModelFile, data, ModelError, str(path))
-    urdf = read_urdf(path.parent / spec.urdf)
+    urdf = read_urdf(urdf_path(spec.urdf, path))
     chain = urdf.chain(spec.tip, str(path))
     moving = [j for j in chain if j.kind in MOVING]
     for joint in chain:
@@ -221,6 +226,84 @@ def model_data(data: dict, path: Path) -> dict:
     bodies[-1]["b"] = [0.0, 0.0, 0.0]
     return {"name": spec.name, "description": spec.description, "unknown_body": bodies[-1]["name"],
             "bodies": bodies}
+
+
+PACKAGE_SCHEME = "package://"
+
+
+def urdf_path(reference: str, model_file: Path) -> Path:
+    """The file a model file's `urdf` names: a path relative to the model file, or `package://NAME/path`, the file
+    `path` inside the package NAME where `find_package` finds it. ModelError names the model file, the key and, for a
+    package or file not found, every place searched."""
+    if not reference.startswith(PACKAGE_SCHEME):
+        return Path(model_file).parent / reference
+    name, _, inside = reference[len(PACKAGE_SCHEME):].partition("/")
+    where = f"{model_file}: urdf"
+    if not name or not inside.strip("/"):
+        raise ModelError(f"{where}: {reference!r}: a package URL is package://NAME/path/to/file.urdf")
+    folder, searched = find_package(name)
+    if folder is None:
+        raise ModelError(f"{where}: {reference}: no package {name!r} found; searched, in this order: "
+                         f"{'; '.join(searched)}")
+    path = folder / inside
+    if not path.is_file():
+        raise ModelError(f"{where}: {reference}: package {name!r} is {folder} (searched: {'; '.join(searched)}), "
+                         f"and it has no file {inside}")
+    return path
+
+
+def find_package(name: str) -> tuple[Path | None, list[str]]:
+    """(the folder of package `name`, or None; the places searched, in order) as a ROS user expects them: each
+    folder F of ROS_PACKAGE_PATH in turn (F itself when it is the package, i.e. named NAME with a package.xml; F/NAME;
+    else a folder NAME holding package.xml anywhere under F, in sorted order, not descending into other packages or
+    hidden folders, as rospack crawls), then the installed share folders: <sys.prefix>/share/NAME, the
+    <site-packages>/cmeel.prefix/share/NAME of pip-installed ROS-style packages (example-robot-data), and
+    <prefix>/share/NAME of each prefix of AMENT_PREFIX_PATH, then CMAKE_PREFIX_PATH."""
+    searched = []
+    roots = [Path(entry) for entry in os.environ.get("ROS_PACKAGE_PATH", "").split(os.pathsep) if entry]
+    if not roots:
+        searched.append("ROS_PACKAGE_PATH (not set)")
+    for root in roots:
+        searched.append(f"ROS_PACKAGE_PATH entry {root} (and the packages below it)")
+        if root.name == name and (root / "package.xml").is_file():
+            return root, searched
+        if (root / name).is_dir():
+            return root / name, searched
+        found = _crawl(root, name)
+        if found is not None:
+            return found, searched
+    prefixes = [Path(sys.prefix)]
+    prefixes += [Path(site) / "cmeel.prefix" for site in dict.fromkeys(sysconfig.get_paths()[key]
+                                                                       for key in ("purelib", "platlib"))]
+    for variable in ("AMENT_PREFIX_PATH", "CMAKE_PREFIX_PATH"):
+        prefixes += [Path(entry) for entry in os.environ.get(variable, "").split(os.pathsep) if entry]
+    for prefix in dict.fromkeys(prefixes):
+        share = prefix / "share" / name
+        searched.append(str(share))
+        if share.is_dir():
+            return share, searched
+    return None, searched
+
+
+def _crawl(root: Path, name: str) -> Path | None:
+    """The first folder `name` holding a package.xml below root (breadth first, sorted), or None; package folders
+    and hidden folders are not entered."""
+    level = [root]
+    while level:
+        below = []
+        for folder in level:
+            try:
+                children = sorted(p for p in folder.iterdir() if p.is_dir() and not p.name.startswith("."))
+            except OSError:
+                continue
+            for child in children:
+                if (child / "package.xml").is_file():
+                    if child.name == name:
+                        return child
+                else:
+                    below.append(child)
+        level = below
+    return None
 
 
 def _segment(urdf: Urdf, link: str, stops: set[str]) -> tuple[MassProperties, dict[str, np.ndarray]]:

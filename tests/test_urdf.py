@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import argparse
 import importlib.metadata
+import os
+import sys
 import tomllib
 from collections import namedtuple
 from pathlib import Path
@@ -22,10 +24,10 @@ import pytest
 
 from codegen import command, emit
 from codegen.spec import load_model, model_from_dict
-from codegen.urdf import model_data
+from codegen.urdf import find_package, model_data, urdf_path
 from conftest import TESTS, chain_dict, random_state, symbolic_model
 from test_identification import free_motion, split, test_momentum_conserved as momentum_conserved
-from spacecl.errors import StaleGeneratedError
+from spacecl.errors import ModelError, StaleGeneratedError
 from spacecl.paths import MODELS_DIR
 from tests.reference.pinocchio_ref import PinocchioChain, urdf_model
 
@@ -225,3 +227,89 @@ def test_codegen_check_covers_a_urdf_model_outside_codegen_models(tmp_path, caps
     (tmp_path / "arm7_sat" / "arm7_sat.h").write_text("/* edited */\n")
     with pytest.raises(StaleGeneratedError, match=r"arm7_sat\.h: stale"):
         command.run(args)
+
+
+def _package(folder: Path, name: str = "my_arm") -> Path:
+    """A ROS package `name` in `folder`: package.xml and urdf/arm7.urdf (the test arm); returns its folder."""
+    package = folder / name
+    (package / "urdf").mkdir(parents=True)
+    (package / "package.xml").write_text(f'<?xml version="1.0"?>\n<package format="3"><name>{name}</name></package>\n')
+    (package / "urdf" / "arm7.urdf").write_bytes((ARM7.parent / "arm7.urdf").read_bytes())
+    return package
+
+
+def _package_model(folder: Path, urdf: str) -> Path:
+    """tests/models/arm7_sat.toml in `folder`, naming `urdf` instead of its arm7.urdf."""
+    text = ARM7.read_text()
+    assert 'urdf = "arm7.urdf"\n' in text
+    path = folder / "arm7_pkg.toml"
+    path.write_text(text.replace('urdf = "arm7.urdf"\n', f'urdf = "{urdf}"\n'))
+    return path
+
+
+@pytest.fixture
+def no_ros_paths(monkeypatch):
+    for variable in ("ROS_PACKAGE_PATH", "AMENT_PREFIX_PATH", "CMAKE_PREFIX_PATH"):
+        monkeypatch.delenv(variable, raising=False)
+    return monkeypatch
+
+
+def test_a_package_url_is_found_on_ros_package_path(tmp_path, no_ros_paths):
+    """`package://NAME/path` through ROS_PACKAGE_PATH: a folder NAME in an entry, a package below an entry (a
+    workspace's src/), and the first entry that has it wins; the model is the one of the relative path."""
+    expected = load_model(ARM7).model_hash
+    model = _package_model(tmp_path, "package://my_arm/urdf/arm7.urdf")
+    first, second = _package(tmp_path / "first"), _package(tmp_path / "ws" / "src" / "group")
+    (second / "urdf" / "arm7.urdf").write_text("<robot name='other'/>")       # would fail if it were read
+    no_ros_paths.setenv("ROS_PACKAGE_PATH", os.pathsep.join([str(tmp_path / "first"), str(tmp_path / "ws")]))
+    assert load_model(model).model_hash == expected
+    assert find_package("my_arm")[0] == first
+    no_ros_paths.setenv("ROS_PACKAGE_PATH", os.pathsep.join([str(tmp_path / "empty"), str(tmp_path / "ws")]))
+    assert find_package("my_arm")[0] == second                # crawled: ws/src/group/my_arm/package.xml
+    (second / "urdf" / "arm7.urdf").write_bytes((ARM7.parent / "arm7.urdf").read_bytes())
+    assert load_model(model).model_hash == expected
+    no_ros_paths.setenv("ROS_PACKAGE_PATH", str(first))      # an entry that is the package itself
+    assert find_package("my_arm")[0] == first
+
+
+def test_a_package_url_is_found_in_the_share_folders(tmp_path, no_ros_paths):
+    """Not on ROS_PACKAGE_PATH: <prefix>/share/NAME of sys.prefix, then of AMENT_PREFIX_PATH, then CMAKE_PREFIX_PATH."""
+    model = _package_model(tmp_path, "package://my_arm/urdf/arm7.urdf")
+    ament, cmake = _package(tmp_path / "ament" / "share"), _package(tmp_path / "cmake" / "share")
+    no_ros_paths.setenv("CMAKE_PREFIX_PATH", str(tmp_path / "cmake"))
+    assert find_package("my_arm")[0] == cmake
+    no_ros_paths.setenv("AMENT_PREFIX_PATH", os.pathsep.join([str(tmp_path / "none"), str(tmp_path / "ament")]))
+    assert find_package("my_arm")[0] == ament
+    assert load_model(model).model_hash == load_model(ARM7).model_hash
+    prefix = _package(tmp_path / "venv" / "share")
+    no_ros_paths.setattr(sys, "prefix", str(tmp_path / "venv"))
+    assert find_package("my_arm")[0] == prefix
+
+
+def test_a_package_or_file_not_found_is_a_clear_error(tmp_path, no_ros_paths):
+    """ModelError naming the model file, the key `urdf`, the package and every place searched, in order."""
+    no_ros_paths.setenv("ROS_PACKAGE_PATH", str(tmp_path / "ros"))
+    no_ros_paths.setenv("AMENT_PREFIX_PATH", str(tmp_path / "ament"))
+    model = _package_model(tmp_path, "package://no_such_arm/urdf/arm7.urdf")
+    with pytest.raises(ModelError) as err:
+        load_model(model)
+    message = str(err.value)
+    assert message.startswith(f"{model}: urdf: package://no_such_arm/urdf/arm7.urdf: no package 'no_such_arm' found")
+    places = [f"ROS_PACKAGE_PATH entry {tmp_path / 'ros'}", str(Path(sys.prefix) / "share" / "no_such_arm"),
+              str(tmp_path / "ament" / "share" / "no_such_arm")]
+    assert all(place in message for place in places), message
+    assert [message.index(place) for place in places] == sorted(message.index(place) for place in places)
+    _package(tmp_path / "ros")
+    model = _package_model(tmp_path, "package://my_arm/urdf/missing.urdf")
+    with pytest.raises(ModelError, match=rf"{model}: urdf: .*package 'my_arm' is {tmp_path / 'ros' / 'my_arm'}.*no "
+                                         r"file urdf/missing\.urdf"):
+        load_model(model)
+    with pytest.raises(ModelError, match=r": urdf: 'package://my_arm': a package URL is package://NAME/path"):
+        load_model(_package_model(tmp_path, "package://my_arm"))
+
+
+def test_a_package_url_reaches_an_installed_wheels_share_folder(no_ros_paths):
+    """example-robot-data (a test extra) installs its robots into <site-packages>/cmeel.prefix/share/: a model file
+    names its URDFs as package://example-robot-data/robots/..."""
+    relative = PUBLIC["ur5"][0]
+    assert urdf_path(f"package://example-robot-data/robots/{relative}", Path("model.toml")) == robot_urdf(relative)
