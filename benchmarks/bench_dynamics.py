@@ -267,15 +267,20 @@ def main() -> None:
     libraries = {}
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        sources = {"generated": folder / f"{args.model}.c", "H and c apart": apart_source(spec, tmp)}
+        # <model>_dynamics.c: the translation unit of <model>_dynamics (codegen/emit.py translation_units)
+        sources = {"generated": folder / f"{args.model}_dynamics.c", "H and c apart": apart_source(spec, tmp)}
         if args.baseline:
             old = tmp / "baseline"
             old.mkdir()
-            for name in (f"{args.model}.c", f"{args.model}.h"):
-                text = subprocess.run(["git", "-C", str(ROOT), "show", f"{args.baseline}:generated/{args.model}/{name}"],
-                                      check=True, capture_output=True).stdout
-                (old / name).write_bytes(text)
-            sources[f"baseline {args.baseline}"] = old / f"{args.model}.c"
+            for name in (f"{args.model}_dynamics.c", f"{args.model}.c"):   # one file before the translation units
+                shown = subprocess.run(["git", "-C", str(ROOT), "show", f"{args.baseline}:generated/{args.model}/{name}"],
+                                       capture_output=True)
+                if shown.returncode == 0:
+                    (old / name).write_bytes(shown.stdout)
+                    sources[f"baseline {args.baseline}"] = old / name
+                    break
+            else:
+                raise SystemExit(f"{args.baseline}: no generated/{args.model}/{args.model}_dynamics.c nor .c")
         for label, c_file in sources.items():   # compiles one after the other (the machine has 2 cores)
             for flag_label, flags in C_FLAGS.items():
                 name = f"{label} {flag_label}"

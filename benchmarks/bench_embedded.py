@@ -54,22 +54,24 @@ def internal_functions(c_text: str) -> tuple[dict[str, int], dict[int, set[int]]
 
 
 def measure(model: str, real: str, board: str, work: Path) -> tuple[dict[str, tuple[int, int]], int]:
-    """(public function -> (.text bytes with its callees, stack bytes), the object's .text bytes) for one build."""
-    src = cross.source_folder(model, real) / f"{model}.c"
-    obj = work / f"{real}-{board}.o"
-    cross.compile_object(src, cross.BOARDS[board], obj, extra=("-fstack-usage",))
-    sizes, stack = {}, {}
-    for line in subprocess.run(["arm-none-eabi-nm", "-S", "--size-sort", str(obj)], check=True, capture_output=True,
-                               text=True).stdout.splitlines():
-        _, size, kind, name = line.split()
-        if kind in "tT":                     # code (the r symbols are gcc's switch tables)
-            name = name.split(".")[0]        # gcc's clones (f5.constprop.0) count as the function
-            sizes[name] = sizes.get(name, 0) + int(size, 16)
-    for line in obj.with_suffix(".su").read_text().splitlines():
-        location, size, _ = line.split("\t")
-        name = location.rsplit(":", 1)[1].split(".")[0]
-        stack[name] = max(stack.get(name, 0), int(size))
-    owner, calls = internal_functions(src.read_text())
+    """(public function -> (.text bytes with its callees, stack bytes), the objects' .text bytes) for one build: every
+    translation unit compiled (their internal functions have one numbering: casadi_f<i> is defined in one unit)."""
+    sizes, stack, text = {}, {}, ""
+    for src in cross.model_sources(model, real):
+        obj = work / f"{real}-{board}-{src.stem}.o"
+        cross.compile_object(src, cross.BOARDS[board], obj, extra=("-fstack-usage",))
+        for line in subprocess.run(["arm-none-eabi-nm", "-S", "--size-sort", str(obj)], check=True,
+                                   capture_output=True, text=True).stdout.splitlines():
+            _, size, kind, name = line.split()
+            if kind in "tT":                     # code (the r symbols are gcc's switch tables)
+                name = name.split(".")[0]        # gcc's clones (f5.constprop.0) count as the function
+                sizes[name] = sizes.get(name, 0) + int(size, 16)
+        for line in obj.with_suffix(".su").read_text().splitlines():
+            location, size, _ = line.split("\t")
+            name = location.rsplit(":", 1)[1].split(".")[0]
+            stack[name] = max(stack.get(name, 0), int(size))
+        text += src.read_text()
+    owner, calls = internal_functions(text)
 
     def internal(i):
         return f"{model}__f{i}"

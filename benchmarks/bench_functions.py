@@ -88,8 +88,9 @@ def c_loops(folder: Path, manifest: dict, inputs: dict[str, list], reps: int, bu
         exes = {}
         for i, (label, flags) in enumerate(builds.items()):
             exes[label] = Path(tmp) / f"bench{i}"
-            subprocess.run(["cc", "-std=c99", *flags, "-I", str(folder), str(src), str(folder / f"{model}.c"), "-o",
-                            str(exes[label]), "-lm"], check=True)
+            units = [str(folder / unit) for unit in paths.c_sources(manifest)]
+            subprocess.run(["cc", "-std=c99", *flags, "-I", str(folder), str(src), *units, "-o", str(exes[label]), "-lm"],
+                           check=True)
         for _ in range(rounds):
             for label, exe in exes.items():
                 out = subprocess.run([str(exe)], check=True, capture_output=True, text=True).stdout
@@ -143,6 +144,7 @@ def main() -> None:
         compile_s = time.perf_counter() - start
     model = Model.load(args.model)
     folder = paths.GENERATED_DIR / args.model
+    c_bytes = sum((folder / unit).stat().st_size for unit in paths.c_sources(model.manifest))
     ws = model.workspace()
     by_short = cross.fixed_inputs(model.manifest, model.h_true)     # the parity runs' inputs, every function's
     inputs = {entry["name"]: by_short[entry["short"]] for entry in model.manifest["functions"]}
@@ -167,7 +169,7 @@ def main() -> None:
     pin = pinocchio_us(spec, number)
 
     print(f"model {args.model} on {cpu_model()}: symbolic build {build_s:.2f} s, C generation {render_s:.2f} s, "
-          f"compile (-O2, shared) {compile_s:.1f} s; C source {len((folder / (args.model + '.c')).read_bytes()) / 1e3:.0f} kB\n")
+          f"compile (-O2, shared) {compile_s:.1f} s; C source {c_bytes / 1e3:.0f} kB\n")
     print("| function | instructions | C loop -O2 (ns) | C loop native (ns) | runtime unchecked (us) | "
           "overhead over C (us) | runtime checked (us) | CasADi Function (us) | CasADi / unchecked |")
     print("|---|---|---|---|---|---|---|---|---|")

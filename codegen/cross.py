@@ -9,11 +9,13 @@ runs it in QEMU, `parse` reads the outputs and, from a run with ICOUNT, `counts`
 
 from __future__ import annotations
 
+import concurrent.futures
 import hashlib
 import os
 import shutil
 import struct
 import subprocess
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -22,7 +24,7 @@ import numpy as np
 
 from codegen import identification
 from codegen.layout import example_inputs
-from spacecl.paths import CACHE_DIR, EMBEDDED_DIR, GENERATED_DIR, cache_lock, read_manifest
+from spacecl.paths import CACHE_DIR, EMBEDDED_DIR, GENERATED_DIR, c_sources, cache_lock, read_manifest
 
 GCC, QEMU = "arm-none-eabi-gcc", "qemu-system-arm"
 # -ffp-contract pinned: no FMA contraction, so the M7 double build computes what the host computes.
@@ -117,18 +119,29 @@ def compile_object(source: Path, board: Board, out: Path, include: tuple[Path, .
     return out
 
 
+def model_sources(model: str, real: str, generated: Path = GENERATED_DIR) -> list[Path]:
+    """The generated model's translation units for a precision (the manifest's, spacecl.paths.c_sources)."""
+    folder = Path(generated) / model
+    return [folder / name for name in c_sources(read_manifest(folder), real)]
+
+
 def model_object(model: str, real: str, board: Board, generated: Path = GENERATED_DIR,
                  cache_dir: Path = CACHE_DIR) -> Path:
-    """The generated model's object for a board and precision, compiled once per source and flags into the build
-    cache (a compile takes a minute; the tests, the harness and the C engines share it)."""
-    source = source_folder(model, real, generated) / f"{model}.c"
-    key = source.read_bytes() + " ".join((GCC, *board.flags, *COMMON_FLAGS)).encode()
+    """The generated model's object for a board and precision: its translation units compiled (as many at once as
+    the machine has cores) and joined into one relocatable object (`-r`), once per sources and flags, into the build
+    cache (the tests, the harness and the C engines share it)."""
+    sources = model_sources(model, real, generated)
+    key = b"".join(s.name.encode() + b"\0" + s.read_bytes() for s in sources) + " ".join((GCC, *board.flags, *COMMON_FLAGS)).encode()
     target = Path(cache_dir) / "boards" / f"{model}-{board.name}-{real}-{hashlib.sha256(key).hexdigest()[:16]}.o"
     with cache_lock(target.parent):
         if not target.is_file():
-            partial = target.with_suffix(f".{os.getpid()}.o")
-            compile_object(source, board, partial)
-            os.replace(partial, target)
+            with tempfile.TemporaryDirectory(dir=target.parent) as tmp:
+                objects = [Path(tmp) / f"{source.stem}.o" for source in sources]
+                with concurrent.futures.ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
+                    list(pool.map(lambda pair: compile_object(pair[0], board, pair[1]), zip(sources, objects)))
+                partial = Path(tmp) / "model.o"
+                _run([GCC, *board.flags, "-nostdlib", "-r", "-o", str(partial), *map(str, objects)])
+                os.replace(partial, target)
     return target
 
 

@@ -10,7 +10,9 @@ thousands of entries, the stack of the concurrent step among them), the concurre
 into its output directly instead of through a work vector (one copy of the stack a step, not two), a banner is
 put on top, `<model>_model_hash()` is appended so that a compiled library can be checked against the manifest it
 was built from, the double variant calls the portable sin and cos of codegen/portable_trig.c (the same bits on every
-target), and the single-precision variant in float/ rewrites the typedef, the libm calls and the literals.
+target), and the single-precision variant in float/ rewrites the typedef, the libm calls and the literals. Each
+variant's one file is then written as translation units that compile apart (`translation_units`; `one_file` is the
+text before).
 """
 
 from __future__ import annotations
@@ -100,19 +102,28 @@ def model_files() -> list[Path]:
 def render(spec: ModelSpec, source: str) -> dict[str, bytes]:
     """Every file of generated/<model>/ as bytes, keyed by file name; `source` is the model file's label."""
     model = symbolic.build(spec)
+    files = {}
+    for name, text in one_file(spec, source, model).items():
+        units = translation_units(spec.name, text) if name.endswith(".c") else [(Path(name).name, text)]
+        files.update({f"{Path(name).parent / unit}".removeprefix("./"): c.encode() for unit, c in units})
+    manifest = _manifest(model, source, files)
+    files["manifest.json"] = (json.dumps(manifest, indent=2, sort_keys=True) + "\n").encode()
+    files["README.md"] = _readme(model, manifest).encode()
+    return files
+
+
+def one_file(spec: ModelSpec, source: str, model: symbolic.SymbolicModel | None = None) -> dict[str, str]:
+    """The C of both variants as one file each, before `translation_units` splits them: `<model>.c`, `<model>.h`,
+    `float/<model>.c`, `float/<model>.h` (the split build's numbers are this file's: tests/test_codegen.py)."""
+    model = model or symbolic.build(spec)
     c_text, h_text = _casadi_sources(model)
     banner = _banner(spec, source)
     hash_fn = f'const char* {spec.name}_model_hash(void)'
     c_text = _append_before_closing(banner + c_text,
                                     f'CASADI_SYMBOL_EXPORT {hash_fn} {{ return "{spec.model_hash}"; }}\n\n')
     h_text = _append_before_closing(banner + h_text, f"{hash_fn};\n")
-    files = {f"{spec.name}.c": _portable_trigonometry(c_text).encode(), f"{spec.name}.h": h_text.encode(),
-             f"float/{spec.name}.c": _single_precision(c_text).encode(),
-             f"float/{spec.name}.h": _single_precision(h_text).encode()}
-    manifest = _manifest(model, source, files)
-    files["manifest.json"] = (json.dumps(manifest, indent=2, sort_keys=True) + "\n").encode()
-    files["README.md"] = _readme(model, manifest).encode()
-    return files
+    return {f"{spec.name}.c": _portable_trigonometry(c_text), f"{spec.name}.h": h_text,
+            f"float/{spec.name}.c": _single_precision(c_text), f"float/{spec.name}.h": _single_precision(h_text)}
 
 
 def write(spec: ModelSpec, source: str, out_dir: Path = GENERATED_DIR) -> Path:
@@ -181,6 +192,103 @@ def _casadi_sources(model: symbolic.SymbolicModel) -> tuple[str, str]:
         raise RuntimeError(f"CasADi {ca.__version__} output has no helper definitions; update codegen/emit.py")
     c_text = _direct_slot_writes(c_text, len(concurrent.RECORDED))
     return _unrolled_copy(c_text.replace(_NAN_DEFINE, _NAN_TYPED)), h_text
+
+
+# The translation units: CasADi writes one file, every function after a prologue (the prefix macros, the helpers,
+# the constant arrays); a section per function starts with its signature comment and its static core. A unit
+# holds the functions that call one another (a step and the cores and public functions it calls: all static, as in
+# one file, so GCC inlines what it did), the prologue's static definitions it uses (C99 -Wall refuses an unused
+# static one) and the rest of the prologue as it is; `<model>.c` holds CasADi's version functions and the model hash.
+_SECTION = re.compile(r"^/\* \w+:\([^\n]*\*/\nstatic int casadi_f\d+\(", re.MULTILINE)
+_STATIC_DEFINITION = re.compile(r"static (?:const )?[\w ]+?\b((?:casadi|spacecl)_\w+)\s*([\[(])")
+_MODEL_HASH = re.compile(r"^CASADI_SYMBOL_EXPORT const char\* \w+_model_hash\(void\) [^\n]*\n\n", re.MULTILINE)
+_INTERNAL = re.compile(r"\b(?:casadi|spacecl)_\w+\b")
+
+
+def translation_units(name: str, text: str) -> list[tuple[str, str]]:
+    """One variant's C as translation units: (file name, C), `<model>.c` first (CasADi's version functions and the
+    model hash), then a unit per group of functions that call one another (see _SECTION), named after the group's
+    last public function (the step that calls the others: `<model>_estimator_step.c`), in CasADi's order. The same
+    functions, the same code, so the same numbers; compiled apart, in parallel, they build in less than half the time
+    of the one file (benchmarks/bench_build.py)."""
+    starts = [m.start() for m in _SECTION.finditer(text)]
+    model_hash = list(_MODEL_HASH.finditer(text))
+    if not starts or len(model_hash) != 1 or model_hash[0].start() < starts[-1]:
+        raise RuntimeError(f"CasADi {ca.__version__} output: no function sections before the model hash; "
+                           "update codegen/emit.py")
+    closing = text.rindex(_CLOSING)
+    prologue, epilogue = text[:starts[0]], text[model_hash[0].start():]
+    sections = [text[a:b] for a, b in zip(starts, starts[1:] + [model_hash[0].start()])]
+    items = _prologue_items(prologue)
+    static = {item: body for item, body in items if item is not None and not item.startswith("export:")}
+    defined = {}
+    for i, section in enumerate(sections):
+        for line in section.splitlines():
+            if line and not line.startswith((" ", "}", "/*", "#", "static int casadi_f", "CASADI_SYMBOL_EXPORT ")):
+                raise RuntimeError(f"CasADi {ca.__version__} output: {line[:60]!r} at file scope between functions; "
+                                   "update codegen/emit.py")
+        for core in re.findall(r"^static int (casadi_f\d+)\(", section, re.MULTILINE):
+            defined[core] = i
+    group = list(range(len(sections)))
+
+    def root(i: int) -> int:
+        while group[i] != i:
+            i = group[i]
+        return i
+
+    for i, section in enumerate(sections):
+        for core in sorted(set(re.findall(r"\bcasadi_f\d+\b", section))):
+            a, b = sorted((root(i), root(defined[core])))
+            group[b] = a
+    members: dict[int, list[int]] = {}
+    for i in range(len(sections)):
+        members.setdefault(root(i), []).append(i)
+    tail = text[closing:]
+    units = [(f"{name}.c", "".join(body for item, body in items if item is None or item.startswith("export:"))
+              + epilogue)]
+    for indices in members.values():
+        body = "".join(sections[i] for i in indices)
+        public = re.findall(rf"^CASADI_SYMBOL_EXPORT int {name}_(\w+)\(const casadi_real\*\* arg", body, re.MULTILINE)
+        if not public:
+            raise RuntimeError(f"CasADi {ca.__version__} output: functions that no public function calls; "
+                               "update codegen/emit.py")
+        used, pending = set(), set(_INTERNAL.findall(body)) & set(static)
+        while pending:
+            used.add(item := pending.pop())
+            pending |= set(_INTERNAL.findall(static[item])) & set(static) - used
+        units.append((f"{name}_{public[-1]}.c", "".join(body for item, body in items if item is None or item in used)
+                      + body + tail))
+    if len({unit for unit, _ in units}) != len(units):
+        raise RuntimeError(f"{name}: two translation units of the same name; update codegen/emit.py")
+    return units
+
+
+def _prologue_items(prologue: str) -> list[tuple[str | None, str]]:
+    """The prologue as (name, text): a static definition (helper, constant array, portable sine) under its name,
+    a public one (CasADi's version functions) as "export:", everything else (comments, macros) as None."""
+    lines, items, i = prologue.splitlines(keepends=True), [], 0
+    while i < len(lines):
+        static, public = _STATIC_DEFINITION.match(lines[i]), lines[i].startswith("CASADI_SYMBOL_EXPORT ")
+        if not static and not public:
+            items.append((None, lines[i]))
+            i += 1
+            continue
+        end, line = i, lines[i].rstrip()
+        if static and static.group(2) == "[":                    # a constant array: to its `;`
+            while not lines[end].rstrip().endswith(";"):
+                end += 1
+        elif not (line.endswith("}") and "{" in line):         # a function of more than one line: to its `}`
+            while lines[end] != "}\n":
+                end += 1
+        comment = []                                           # the comment right above it goes with it
+        if items and items[-1][0] is None and items[-1][1].endswith("*/\n"):
+            while items and items[-1][0] is None and not items[-1][1].startswith("/*"):
+                comment.insert(0, items.pop()[1])
+            comment.insert(0, items.pop()[1])
+        end += end + 1 < len(lines) and lines[end + 1] == "\n"     # and the blank line after it
+        items.append((static.group(1) if static else f"export:{i}", "".join(comment + lines[i:end + 1])))
+        i = end + 1
+    return items
 
 
 def _direct_slot_writes(text: str, expected: int) -> str:
@@ -410,6 +518,7 @@ def _first_difference(old: bytes, new: bytes) -> str:
 
 def _readme(model: symbolic.SymbolicModel, manifest: dict) -> str:
     name = model.spec.name
+    units = ", ".join(f"`{unit}`" for unit in sorted(n for n in manifest["files"] if n.endswith(".c") and "/" not in n))
     rows = "\n".join(
         f"| `{f['name']}` | {_ports(f['inputs'])} | {_ports(f['outputs'])} | {f['work']['sz_w']} | {f['summary']} |"
         for f in manifest["functions"])
@@ -419,16 +528,19 @@ Generated by `spacecl codegen` from `{manifest['source']}` with CasADi {manifest
 (model hash `{manifest['model_hash']}`). {manifest['description']}.
 
 ## Files
-- `{name}.c`, `{name}.h`: every function below in double precision, standalone C99.
-- `float/{name}.c`, `float/{name}.h`: the same functions and signatures in single precision: `casadi_real`
+- `{name}.h` and the translation units {units}: every function below in double precision, standalone C99.
+  Each unit holds a step and the functions it calls (all of them file-local), so the units compile apart and in
+  parallel; `{name}.c` holds CasADi's version functions and `{name}_model_hash()`.
+- `float/`: the same files, functions and signatures in single precision: `casadi_real`
   is `float`, every libm call is its `f` form (`sinf`, `cosf`, `sqrtf`) and every literal a float literal,
   so no double arithmetic is left (CasADi's own `casadi_real` option changes only the typedef).
 - `manifest.json`: dimensions, parameter names and units, joint limits, each function's inputs, outputs
-  and work sizes, and the sha256 of the sources.
+  and work sizes, and the sha256 of every file.
 
-Take one `.c` and its `.h`; they need nothing but libm and `memset` (which GCC requires of every target),
-and allocate no heap memory. Both variants define the same symbols: link one of them. All internal
-symbols carry the prefix `{name}_`, so several models link into one binary.
+Take every `.c` of one variant and its `.h` (`cc -c` each, then link the objects, or `cc ... *.c`); they need nothing
+but libm and `memset` (which GCC requires of every target), and allocate no heap memory. Both variants define the
+same symbols: link one of them. All internal symbols carry the prefix `{name}_`, so several models link into one
+binary.
 
 ## Which build, which flags
 | core | sources | flags (tested with arm-none-eabi-gcc 12.2, newlib 3.3) |
@@ -460,7 +572,7 @@ dw_b, ddtheta)` (12 + 2n): dr0, dv_b, dw_b in the inertial frame, dphi a small b
 
 ## Accuracy to expect
 Double: the round-off of the operations. sin and cos are not libm's but the portable ones at the top of
-`{name}.c` (FreeBSD msun's kernels, within 1 ulp), so every IEEE-754 double target built with
+the units that call them (FreeBSD msun's kernels, within 1 ulp), so every IEEE-754 double target built with
 `-ffp-contract=off` computes the host's bits: the M7 parity tests require equality. Float: normwise relative errors of 1e-7 to 1e-6 per output against the
 double evaluation (tests allow 1e-5); the plant steps and forward dynamics, which solve with H, are at the
 upper end.

@@ -90,8 +90,9 @@ def _parser() -> argparse.ArgumentParser:
     gen.set_defaults(run=codegen_command.run)
 
     build = sub.add_parser("build", help="compile generated C into the build cache",
-                           description="Compile generated/<model>/<model>.c into a shared library in the cache "
-                                       "($SPACECL_CACHE, default ~/.cache/spacecl) and print its path.")
+                           description="Compile the C of generated/<model>/ (its translation units, in parallel) into "
+                                       "a shared library in the cache ($SPACECL_CACHE, default ~/.cache/spacecl) "
+                                       "and print its path.")
     build.add_argument("models", nargs="*", metavar="MODEL", help="model names (default: every generated model)")
     build.add_argument("--generated", type=Path, default=None, metavar="DIR", help="generated folder (default: generated/)")
     build.set_defaults(run=_build)

@@ -15,6 +15,7 @@ qb, theta, nu) as one flat view.
 
 from __future__ import annotations
 
+import concurrent.futures
 import ctypes
 import functools
 import hashlib
@@ -30,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from spacecl.errors import LibraryError, NonFiniteError, ShapeError, StaleLibraryError
-from spacecl.paths import CACHE_DIR, cache_lock, read_manifest, regenerate_command
+from spacecl.paths import CACHE_DIR, c_sources, cache_lock, read_manifest, regenerate_command
 # -march=native (x86-64): the library is built on the machine that runs it, and the step functions took
 # 0.79-0.94x the time of plain -O2 (AMD EPYC, 15 interleaved rounds, paired medians: the README's speed notes). -mno-fma with it: GCC 12's SLP
 # vectorizer emits fused vfmaddsub instructions even under -ffp-contract=off, and a fused multiply-add rounds
@@ -71,10 +72,12 @@ def _cpu_signature() -> str:
 
 
 def build_library(folder: Path, cache_dir: Path = CACHE_DIR) -> Path:
-    """Compile generated/<model>/<model>.c into the cache (atomic rename); returns the library path.
+    """Compile the translation units of generated/<model>/ into the cache (atomic rename); returns the library path.
 
-    Processes that build the same library at once (a process pool, parallel tests) wait for the first one
-    instead of compiling it again: the cache folder holds a lock file while a build runs."""
+    Each unit (the manifest's double-precision sources) is compiled to an object with COMPILE_FLAGS but `-shared`,
+    as many at once as the machine has cores, the largest first; the objects are then linked into one library
+    (the same flags). Processes that build the same library at once (a process pool, parallel tests) wait for the
+    first one instead of compiling it again: the cache folder holds a lock file while a build runs."""
     folder = Path(folder)
     manifest = read_manifest(folder)
     check_sources(folder, manifest)
@@ -84,20 +87,34 @@ def build_library(folder: Path, cache_dir: Path = CACHE_DIR) -> Path:
         if target.is_file():
             return target
         if sys.stderr.isatty():      # the first build of a model version sits silent otherwise
-            print(f"spacecl: compiling {manifest['model']} into {target.parent} (once per model version, up to a "
-                  "minute)", file=sys.stderr)
+            print(f"spacecl: compiling {manifest['model']} into {target.parent} (once per model version, up to "
+                  "half a minute)", file=sys.stderr)
         with tempfile.TemporaryDirectory(dir=target.parent) as tmp:
             out = Path(tmp) / target.name
-            cmd = [compiler(), *COMPILE_FLAGS, "-o", str(out), str(folder / f"{manifest['model']}.c"), "-lm"]
-            try:
-                result = subprocess.run(cmd, capture_output=True, text=True)
-            except FileNotFoundError:
-                raise LibraryError(f"no C compiler {cmd[0]!r} found; install gcc or set $CC") from None
-            if result.returncode != 0:
-                raise LibraryError(f"compiling {manifest['model']} failed: {shlex.join(cmd)}\n{result.stderr}")
-            (target.parent / BUILD_LOG).write_text(f"{shlex.join(cmd)}\n{result.stderr}")
+            sources = c_sources(manifest)
+            objects = {name: Path(tmp) / f"{Path(name).stem}.o" for name in sources}
+            flags = [flag for flag in COMPILE_FLAGS if flag != "-shared"]
+            compiles = [[compiler(), *flags, "-c", str(folder / name), "-o", str(objects[name])]
+                        for name in sorted(sources, key=lambda name: -(folder / name).stat().st_size)]
+            with concurrent.futures.ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
+                results = list(pool.map(lambda cmd: _compile(cmd, manifest["model"]), compiles))
+            link = [compiler(), *COMPILE_FLAGS, "-o", str(out), *(str(objects[name]) for name in sources), "-lm"]
+            results.append(_compile(link, manifest["model"]))
+            (target.parent / BUILD_LOG).write_text("".join(f"{shlex.join(cmd)}\n{result.stderr}"
+                                                           for cmd, result in zip(compiles + [link], results)))
             os.replace(out, target)
     return target
+
+
+def _compile(cmd: list[str], model: str) -> subprocess.CompletedProcess:
+    """Run a compiler command; LibraryError with its stderr when it fails."""
+    try:
+        result = subprocess.run(cmd, capture_output=True, text=True)
+    except FileNotFoundError:
+        raise LibraryError(f"no C compiler {cmd[0]!r} found; install gcc or set $CC") from None
+    if result.returncode != 0:
+        raise LibraryError(f"compiling {model} failed: {shlex.join(cmd)}\n{result.stderr}")
+    return result
 
 
 def check_sources(folder: Path, manifest: dict) -> None:

@@ -34,6 +34,15 @@ def read_manifest(folder: Path) -> dict:
     return json.loads(path.read_text())
 
 
+def c_sources(manifest: dict, real: str = "double") -> list[str]:
+    """The C translation units of a generated folder, relative to it, sorted: `<model>.c` and `<model>_<step>.c`
+    (codegen/emit.py `translation_units`) for double, the same below float/ for float. A build compiles each on its
+    own (none includes another; `<model>.h` declares what they define) and links the objects."""
+    folder = "float/" if real == "float" else ""
+    return sorted(name for name in manifest["files"]
+                  if name.endswith(".c") and name.startswith(folder) and "/" not in name[len(folder):])
+
+
 def regenerate_command(source: str, folder: Path) -> str:
     """The command that regenerates the generated folder `folder` from its model file `source` (a manifest's
     "source": relative to the project, or the file's name when it was outside)."""

@@ -3,6 +3,7 @@ no heap, a manifest that describes it, and `casadi.external` loading it."""
 
 from __future__ import annotations
 
+import ctypes
 import json
 import re
 import shutil
@@ -19,7 +20,7 @@ from codegen.layout import example_inputs
 from conftest import ARM3_TOML, PAPER_TOML, random_state, relative_error, runtime_model, symbolic_model
 from runtime.cli import main as cli
 from spacecl.errors import StaleGeneratedError
-from runtime.library import BUILD_LOG, library_path
+from runtime.library import BUILD_LOG, COMPILE_FLAGS, CFunction, compiler, library_path
 from spacecl import paths
 from spacecl.paths import read_manifest
 
@@ -129,12 +130,12 @@ def test_check_names_the_stale_file(tmp_path, paper_spec, capsys):
     label = emit.source_label(PAPER_TOML)
     folder = emit.write(paper_spec, label, tmp_path)
     emit.check(paper_spec, label, tmp_path)
-    c_file = folder / "paper6dof.c"
+    c_file = folder / "paper6dof_dynamics.c"
     c_file.write_text(c_file.read_text().replace("return 0;", "return 1;", 1))
-    with pytest.raises(StaleGeneratedError, match=r"paper6dof\.c: stale \(first difference at line \d+"):
+    with pytest.raises(StaleGeneratedError, match=r"paper6dof_dynamics\.c: stale \(first difference at line \d+"):
         emit.check(paper_spec, label, tmp_path)
     assert cli(["codegen", "--check", "--out", str(tmp_path), str(PAPER_TOML)]) == 1
-    assert "paper6dof.c: stale" in capsys.readouterr().err
+    assert "paper6dof_dynamics.c: stale" in capsys.readouterr().err
     emit.write(paper_spec, label, tmp_path)
     (folder / "manifest.json").unlink()
     with pytest.raises(StaleGeneratedError, match="manifest.json: missing"):
@@ -167,25 +168,56 @@ def _assert_only_libm(undefined: set[str]) -> None:
 
 
 def test_strict_c99_build_with_only_libm(any_spec, request):
-    """The runtime's build (-std=c99 -Wall -Wextra -pedantic -O2, from the generated folder alone) prints no
-    warning, and the library needs nothing but libm and the compiler's memset."""
+    """The runtime's build (-std=c99 -Wall -Wextra -pedantic -O2, from the generated folder alone: every translation
+    unit compiled, then linked) prints no warning, and the library needs nothing but libm and the compiler's memset."""
     model = runtime_model(any_spec, request)
-    command, *output = (model.library.parent / BUILD_LOG).read_text().splitlines()
-    assert all(flag in command.split() for flag in STRICT if flag != "-Werror"), command
-    assert not output, "\n".join(output)
+    lines = (model.library.parent / BUILD_LOG).read_text().splitlines()
+    commands = [line for line in lines if line.startswith(compiler())]
+    units = paths.c_sources(model.manifest)
+    assert len(commands) == len(units) + 1 and all(f"/{unit} -o " in " ".join(commands) for unit in units), commands
+    for command in commands:
+        assert all(flag in command.split() for flag in STRICT if flag != "-Werror"), command
+    assert lines == commands, "\n".join(line for line in lines if line not in commands)
     _assert_only_libm(_undefined(model.library, ("nm", "-D")))
 
 
+def test_the_split_build_computes_what_the_one_file_computes(paper_model, paper_spec, tmp_path):
+    """The translation units (codegen/emit.py `translation_units`) hold every function once, and the runtime's
+    library built from them gives, bit for bit, the outputs of the one file CasADi wrote (`emit.one_file`), compiled
+    here at -O0 (its bits are those of -O2 without FMA: runtime/library.py), on every function's fixed inputs."""
+    units = {name: (paper_model.folder / name).read_text() for name in paths.c_sources(paper_model.manifest)}
+    one = emit.one_file(paper_spec, emit.source_label(PAPER_TOML))
+    for text in (one["paper6dof.c"], "".join(units.values())):
+        cores = re.findall(r"^static int (casadi_f\d+)\(", text, re.MULTILINE)
+        public = re.findall(r"^CASADI_SYMBOL_EXPORT \w+ (paper6dof_\w+)\(", text, re.MULTILINE)
+        assert len(set(cores)) == len(cores) and len(set(public)) == len(public)
+    assert sorted(cores) == sorted(re.findall(r"^static int (casadi_f\d+)\(", one["paper6dof.c"], re.MULTILINE))
+    (tmp_path / "one.c").write_text(one["paper6dof.c"])
+    flags = [f for f in COMPILE_FLAGS if f != "-O2"]
+    subprocess.run([compiler(), *flags, "-O0", "one.c", "-o", "libone.so", "-lm"], cwd=tmp_path, check=True,
+                   capture_output=True)
+    whole = ctypes.CDLL(str(tmp_path / "libone.so"))
+    cases = cross.fixed_inputs(paper_model.manifest, paper_spec.h_true)
+    for entry in paper_model.manifest["functions"]:
+        split, single = CFunction(ctypes.CDLL(str(paper_model.library)), entry), CFunction(whole, entry)
+        for ours, theirs in zip(split(*cases[entry["short"]]), single(*cases[entry["short"]])):
+            assert ours.tobytes() == theirs.tobytes(), entry["name"]
+
+
 def test_float_variant_is_strict_c99_and_pure_single_precision(tmp_path):
-    """float/paper6dof.c: strict flags plus -Wdouble-promotion -Wfloat-conversion, at -O3 (the runtime's build
-    covers -O2; GCC 12 -O3 once warned on the helpers both variants share), every function of the manifest
-    defined (the steps' Switches among them), only float libm functions."""
-    src = paths.GENERATED_DIR / "paper6dof" / "float" / "paper6dof.c"
+    """float/: every translation unit with strict flags plus -Wdouble-promotion -Wfloat-conversion, at -O3 (the
+    runtime's build covers -O2; GCC 12 -O3 once warned on the helpers both variants share), every function of the
+    manifest defined (the steps' Switches among them), only float libm functions."""
+    folder = paths.GENERATED_DIR / "paper6dof"
+    manifest = read_manifest(folder)
     flags = [*STRICT, "-O3", "-Wdouble-promotion", "-Wfloat-conversion"]
-    subprocess.run(["gcc", *flags, "-c", str(src), "-o", str(tmp_path / "f.o")], check=True, capture_output=True)
+    for i, unit in enumerate(paths.c_sources(manifest, "float")):
+        subprocess.run(["gcc", *flags, "-c", str(folder / unit), "-o", str(tmp_path / f"f{i}.o")], check=True,
+                       capture_output=True)
+    subprocess.run(["gcc", "-r", "-nostdlib", *map(str, sorted(tmp_path.glob("f*.o"))), "-o", str(tmp_path / "f.o")],
+                   check=True, capture_output=True)
     defined = subprocess.run(["nm", "--defined-only", str(tmp_path / "f.o")], check=True, capture_output=True,
                              text=True).stdout.split()
-    manifest = read_manifest(paths.GENERATED_DIR / "paper6dof")
     assert {f["name"] for f in manifest["functions"]} <= set(defined), "a function of the manifest is missing"
     undefined = _undefined(tmp_path / "f.o")
     _assert_only_libm(undefined)
@@ -315,15 +347,17 @@ void vsincos(const double* x, double* s, double* c, long n) {
         both = sine if name == "vsin" else cosine
         assert np.array_equal(both.view(np.uint64), run(name, x_all).view(np.uint64)), \
             "spacecl_sincos: other bits than spacecl_sin and spacecl_cos"
-    source = (paths.GENERATED_DIR / "paper6dof" / "paper6dof.c").read_text()
-    assert "spacecl_sincos(" in source and len(re.findall(r"\b(sin|cos)\(", source)) == 2   # the two fallbacks
+    folder = paths.GENERATED_DIR / "paper6dof"
+    source = "".join((folder / unit).read_text() for unit in paths.c_sources(read_manifest(folder)))
+    outside = re.sub(r"static (?:double|void) spacecl_\w+\(.*?\n}\n", "", source, flags=re.S)   # the fallbacks
+    assert "spacecl_sincos(" in source and not re.findall(r"\b(sin|cos)\(", outside)
 
 
 def test_the_in_place_check_refuses_a_read_of_an_entry_already_written():
     """codegen/emit.py `_check_in_place` on the concurrent step's C: the generated body passes; moved so that it
     reads an entry of its state after writing it into its output (a scalar read, a copy from an alias, the state
     passed to a call), it is refused."""
-    text = (paths.GENERATED_DIR / "paper6dof" / "paper6dof.c").read_text()
+    text = (paths.GENERATED_DIR / "paper6dof" / "paper6dof_concurrent_step.c").read_text()
     start = text.rindex("\nstatic int casadi_f", 0, text.index("    if (res[0]+"))
     body = text[start:text.index("\n}\n", start)]
     emit._check_in_place(body)

@@ -90,9 +90,9 @@ def test_qemu_parity_with_the_host(real, board, tol, manifest, cases, paper_mode
 def test_float_variant_is_covered_by_the_stale_check(tmp_path, paper_spec):
     label = emit.source_label(paths.MODELS_DIR / f"{MODEL}.toml")
     folder = emit.write(paper_spec, label, tmp_path)
-    target = folder / "float" / f"{MODEL}.c"
+    target = folder / "float" / f"{MODEL}_dynamics.c"
     target.write_text(target.read_text().replace("sinf(", "sin(", 1))
-    with pytest.raises(StaleGeneratedError, match=r"float/paper6dof.c: stale"):
+    with pytest.raises(StaleGeneratedError, match=r"float/paper6dof_dynamics.c: stale"):
         emit.check(paper_spec, label, tmp_path)
 
 

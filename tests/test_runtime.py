@@ -15,7 +15,7 @@ from spacecl.errors import LibraryError, ModelError, NonFiniteError, ShapeError,
 from runtime.library import BUILD_LOG, build_library, library_path
 from runtime.model import Model
 from spacecl import paths
-from spacecl.paths import read_manifest
+from spacecl.paths import c_sources, read_manifest
 
 
 @pytest.fixture()
@@ -176,12 +176,12 @@ def test_compiler_failure_is_reported(generated_copy, monkeypatch):
 
 def test_concurrent_builds_compile_once(generated_copy, monkeypatch):
     """Processes building the same library at once (a process pool on a fresh cache) wait for the first build
-    instead of compiling again. The compiler here is a script that takes a second and counts its calls."""
+    instead of compiling again. The compiler here is a script that takes half a second and counts its calls."""
     import subprocess
     import sys
     calls = generated_copy / "calls"
     cc = generated_copy / "slowcc"
-    cc.write_text(f'#!/bin/sh\nsleep 1\necho x >> "{calls}"\n'
+    cc.write_text(f'#!/bin/sh\nsleep 0.5\necho x >> "{calls}"\n'
                   'while [ "$#" -gt 0 ]; do if [ "$1" = "-o" ]; then echo lib > "$2"; fi; shift; done\n')
     cc.chmod(0o755)
     monkeypatch.setenv("CC", str(cc))
@@ -192,7 +192,8 @@ def test_concurrent_builds_compile_once(generated_copy, monkeypatch):
     built = {worker.communicate()[0].strip() for worker in workers}
     assert all(worker.returncode == 0 for worker in workers)
     assert len(built) == 1 and Path(built.pop()).read_text() == "lib\n"
-    assert calls.read_text().count("x") == 1, "the library was compiled more than once"
+    units = c_sources(read_manifest(folder))      # a build: each translation unit compiled, then one link
+    assert calls.read_text().count("x") == len(units) + 1, "the library was compiled more than once"
     assert (cache / next(p.name for p in cache.iterdir()) / BUILD_LOG).is_file()
 
 
