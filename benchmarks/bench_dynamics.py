@@ -273,8 +273,8 @@ def main() -> None:
             old = tmp / "baseline"
             old.mkdir()
             for name in (f"{args.model}_dynamics.c", f"{args.model}.c"):   # one file before the translation units
-                shown = subprocess.run(["git", "-C", str(ROOT), "show", f"{args.baseline}:generated/{args.model}/{name}"],
-                                       capture_output=True)
+                shown = subprocess.run(["git", "-C", str(ROOT), "show",
+                                        f"{args.baseline}:generated/{args.model}/{name}"], capture_output=True)
                 if shown.returncode == 0:
                     (old / name).write_bytes(shown.stdout)
                     sources[f"baseline {args.baseline}"] = old / name

@@ -44,12 +44,15 @@ LOOP_STEP = 0.01       # s: 100 Hz
 
 
 def internal_functions(c_text: str) -> tuple[dict[str, int], dict[int, set[int]]]:
-    """(public name -> index of its casadi_f, call graph index -> callees) from the generated C."""
+    """(public name -> index of its casadi_f, call graph index -> callees) from the generated C (its translation
+    units, which call a public function of another unit by its name)."""
     owner = {m.group(1): int(m.group(2)) for m in re.finditer(r"/\* (\w+):\(.*?\*/\nstatic int casadi_f(\d+)\(", c_text)}
     calls = {}
     bodies = re.split(r"\nstatic int casadi_f(\d+)\(", c_text)
     for index, body in zip(bodies[1::2], bodies[2::2]):
-        calls[int(index)] = {int(j) for j in re.findall(r"\bcasadi_f(\d+)\(", body.split("\n}\n")[0])}
+        body = body.split("\n}\n")[0]
+        calls[int(index)] = {int(j) for j in re.findall(r"\bcasadi_f(\d+)\(", body)}
+        calls[int(index)] |= {owner[name] for name in re.findall(r"\b(\w+)\(arg1, res1", body) if name in owner}
     return owner, calls
 
 

@@ -89,8 +89,8 @@ def c_loops(folder: Path, manifest: dict, inputs: dict[str, list], reps: int, bu
         for i, (label, flags) in enumerate(builds.items()):
             exes[label] = Path(tmp) / f"bench{i}"
             units = [str(folder / unit) for unit in paths.c_sources(manifest)]
-            subprocess.run(["cc", "-std=c99", *flags, "-I", str(folder), str(src), *units, "-o", str(exes[label]), "-lm"],
-                           check=True)
+            subprocess.run(["cc", "-std=c99", *flags, "-I", str(folder), str(src), *units, "-o", str(exes[label]),
+                            "-lm"], check=True)
         for _ in range(rounds):
             for label, exe in exes.items():
                 out = subprocess.run([str(exe)], check=True, capture_output=True, text=True).stdout

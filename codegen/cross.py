@@ -131,7 +131,8 @@ def model_object(model: str, real: str, board: Board, generated: Path = GENERATE
     the machine has cores) and joined into one relocatable object (`-r`), once per sources and flags, into the build
     cache (the tests, the harness and the C engines share it)."""
     sources = model_sources(model, real, generated)
-    key = b"".join(s.name.encode() + b"\0" + s.read_bytes() for s in sources) + " ".join((GCC, *board.flags, *COMMON_FLAGS)).encode()
+    key = (b"".join(s.name.encode() + b"\0" + s.read_bytes() for s in sources)
+           + " ".join((GCC, *board.flags, *COMMON_FLAGS)).encode())
     target = Path(cache_dir) / "boards" / f"{model}-{board.name}-{real}-{hashlib.sha256(key).hexdigest()[:16]}.o"
     with cache_lock(target.parent):
         if not target.is_file():

@@ -195,22 +195,27 @@ def _casadi_sources(model: symbolic.SymbolicModel) -> tuple[str, str]:
 
 
 # The translation units: CasADi writes one file, every function after a prologue (the prefix macros, the helpers,
-# the constant arrays); a section per function starts with its signature comment and its static core. A unit
-# holds the functions that call one another (a step and the cores and public functions it calls: all static, as in
-# one file, so GCC inlines what it did), the prologue's static definitions it uses (C99 -Wall refuses an unused
-# static one) and the rest of the prologue as it is; `<model>.c` holds CasADi's version functions and the model hash.
+# the constant arrays); a section per function starts with its signature comment and its static core, and a public
+# function's section then has its wrapper (`<model>_<short>`, which returns its core's value). A unit holds a public
+# function and the internal functions it calls (file-local, as in the one file: GCC inlines what it did), with
+# every other public function that calls one of those internal functions too (the two controller steps share their
+# law); a public function of another unit is called through its wrapper (one call more, through the library's
+# symbol table; units of whole call trees left the estimator step's, with both sensitivities, 16 s of a 19 s build).
+# A unit takes the prologue's static definitions it uses (C99 -Wall refuses an unused static one) and the rest of the
+# prologue as it is; `<model>.c` holds CasADi's version functions and the model hash.
 _SECTION = re.compile(r"^/\* \w+:\([^\n]*\*/\nstatic int casadi_f\d+\(", re.MULTILINE)
 _STATIC_DEFINITION = re.compile(r"static (?:const )?[\w ]+?\b((?:casadi|spacecl)_\w+)\s*([\[(])")
 _MODEL_HASH = re.compile(r"^CASADI_SYMBOL_EXPORT const char\* \w+_model_hash\(void\) [^\n]*\n\n", re.MULTILINE)
 _INTERNAL = re.compile(r"\b(?:casadi|spacecl)_\w+\b")
+_SIGNATURE = "(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem)"
 
 
 def translation_units(name: str, text: str) -> list[tuple[str, str]]:
     """One variant's C as translation units: (file name, C), `<model>.c` first (CasADi's version functions and the
-    model hash), then a unit per group of functions that call one another (see _SECTION), named after the group's
-    last public function (the step that calls the others: `<model>_estimator_step.c`), in CasADi's order. The same
-    functions, the same code, so the same numbers; compiled apart, in parallel, they build in less than half the time
-    of the one file (benchmarks/bench_build.py)."""
+    model hash), then a unit per public function with the internal functions it calls (see _SECTION), named after
+    its last public function (`<model>_estimator_step.c`), in CasADi's order. The same functions, the same code, so
+    the same numbers; compiled apart and in parallel they build in less than half the time of the one file
+    (benchmarks/bench_build.py)."""
     starts = [m.start() for m in _SECTION.finditer(text)]
     model_hash = list(_MODEL_HASH.finditer(text))
     if not starts or len(model_hash) != 1 or model_hash[0].start() < starts[-1]:
@@ -229,6 +234,13 @@ def translation_units(name: str, text: str) -> list[tuple[str, str]]:
                                    "update codegen/emit.py")
         for core in re.findall(r"^static int (casadi_f\d+)\(", section, re.MULTILINE):
             defined[core] = i
+    wrapper = re.compile(rf"^CASADI_SYMBOL_EXPORT int ({name}_\w+){re.escape(_SIGNATURE)}\{{\n"
+                         r"  return (casadi_f\d+)\(arg, res, iw, w, mem\);\n\}", re.MULTILINE)
+    public = {core: function for section in sections for function, core in wrapper.findall(section)}
+    if len(public) != len(re.findall(rf"^CASADI_SYMBOL_EXPORT int {name}_\w+\(const casadi_real\*\* arg", text,
+                                     re.MULTILINE)):
+        raise RuntimeError(f"CasADi {ca.__version__} output: a public function that is no wrapper of its core; "
+                           "update codegen/emit.py")
     group = list(range(len(sections)))
 
     def root(i: int) -> int:
@@ -236,10 +248,12 @@ def translation_units(name: str, text: str) -> list[tuple[str, str]]:
             i = group[i]
         return i
 
-    for i, section in enumerate(sections):
-        for core in sorted(set(re.findall(r"\bcasadi_f\d+\b", section))):
-            a, b = sorted((root(i), root(defined[core])))
-            group[b] = a
+    references = [sorted(set(re.findall(r"\bcasadi_f\d+\b", section))) for section in sections]
+    for i, cores in enumerate(references):
+        for core in cores:
+            if core not in public or defined[core] == i:
+                a, b = sorted((root(i), root(defined[core])))
+                group[b] = a
     members: dict[int, list[int]] = {}
     for i in range(len(sections)):
         members.setdefault(root(i), []).append(i)
@@ -248,16 +262,24 @@ def translation_units(name: str, text: str) -> list[tuple[str, str]]:
               + epilogue)]
     for indices in members.values():
         body = "".join(sections[i] for i in indices)
-        public = re.findall(rf"^CASADI_SYMBOL_EXPORT int {name}_(\w+)\(const casadi_real\*\* arg", body, re.MULTILINE)
-        if not public:
+        own = [function for core, function in public.items() if defined[core] in indices]
+        if not own:
             raise RuntimeError(f"CasADi {ca.__version__} output: functions that no public function calls; "
                                "update codegen/emit.py")
+        called = [core for core in public
+                  if defined[core] not in indices and any(core in references[i] for i in indices)]
+        if called:
+            body = re.sub(r"\b(casadi_f\d+)\(",
+                          lambda m: f"{public[m.group(1)]}(" if m.group(1) in called else m.group(0), body)
         used, pending = set(), set(_INTERNAL.findall(body)) & set(static)
         while pending:
             used.add(item := pending.pop())
             pending |= set(_INTERNAL.findall(static[item])) & set(static) - used
-        units.append((f"{name}_{public[-1]}.c", "".join(body for item, body in items if item is None or item in used)
-                      + body + tail))
+        declarations = "".join(f"int {public[core]}{_SIGNATURE};\n" for core in called)
+        if declarations:
+            declarations = f"/* Public functions of the other units that this one calls */\n{declarations}\n"
+        units.append((f"{own[-1]}.c", "".join(body for item, body in items if item is None or item in used)
+                      + declarations + body + tail))
     if len({unit for unit, _ in units}) != len(units):
         raise RuntimeError(f"{name}: two translation units of the same name; update codegen/emit.py")
     return units
@@ -529,8 +551,9 @@ Generated by `spacecl codegen` from `{manifest['source']}` with CasADi {manifest
 
 ## Files
 - `{name}.h` and the translation units {units}: every function below in double precision, standalone C99.
-  Each unit holds a step and the functions it calls (all of them file-local), so the units compile apart and in
-  parallel; `{name}.c` holds CasADi's version functions and `{name}_model_hash()`.
+  A unit holds a public function and the internal (file-local) functions it calls and calls the public functions of
+  other units by name, so the units compile apart and in parallel; `{name}.c` holds CasADi's version functions and
+  `{name}_model_hash()`.
 - `float/`: the same files, functions and signatures in single precision: `casadi_real`
   is `float`, every libm call is its `f` form (`sinf`, `cosf`, `sqrtf`) and every literal a float literal,
   so no double arithmetic is left (CasADi's own `casadi_real` option changes only the typedef).

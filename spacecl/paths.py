@@ -35,7 +35,7 @@ def read_manifest(folder: Path) -> dict:
 
 
 def c_sources(manifest: dict, real: str = "double") -> list[str]:
-    """The C translation units of a generated folder, relative to it, sorted: `<model>.c` and `<model>_<step>.c`
+    """The C translation units of a generated folder, relative to it, sorted: `<model>.c` and `<model>_<function>.c`
     (codegen/emit.py `translation_units`) for double, the same below float/ for float. A build compiles each on its
     own (none includes another; `<model>.h` declares what they define) and links the objects."""
     folder = "float/" if real == "float" else ""
