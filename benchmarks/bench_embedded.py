@@ -44,32 +44,37 @@ LOOP_STEP = 0.01       # s: 100 Hz
 
 
 def internal_functions(c_text: str) -> tuple[dict[str, int], dict[int, set[int]]]:
-    """(public name -> index of its casadi_f, call graph index -> callees) from the generated C."""
+    """(public name -> index of its casadi_f, call graph index -> callees) from the generated C (its translation
+    units, which call a public function of another unit by its name)."""
     owner = {m.group(1): int(m.group(2)) for m in re.finditer(r"/\* (\w+):\(.*?\*/\nstatic int casadi_f(\d+)\(", c_text)}
     calls = {}
     bodies = re.split(r"\nstatic int casadi_f(\d+)\(", c_text)
     for index, body in zip(bodies[1::2], bodies[2::2]):
-        calls[int(index)] = {int(j) for j in re.findall(r"\bcasadi_f(\d+)\(", body.split("\n}\n")[0])}
+        body = body.split("\n}\n")[0]
+        calls[int(index)] = {int(j) for j in re.findall(r"\bcasadi_f(\d+)\(", body)}
+        calls[int(index)] |= {owner[name] for name in re.findall(r"\b(\w+)\(arg1, res1", body) if name in owner}
     return owner, calls
 
 
 def measure(model: str, real: str, board: str, work: Path) -> tuple[dict[str, tuple[int, int]], int]:
-    """(public function -> (.text bytes with its callees, stack bytes), the object's .text bytes) for one build."""
-    src = cross.source_folder(model, real) / f"{model}.c"
-    obj = work / f"{real}-{board}.o"
-    cross.compile_object(src, cross.BOARDS[board], obj, extra=("-fstack-usage",))
-    sizes, stack = {}, {}
-    for line in subprocess.run(["arm-none-eabi-nm", "-S", "--size-sort", str(obj)], check=True, capture_output=True,
-                               text=True).stdout.splitlines():
-        _, size, kind, name = line.split()
-        if kind in "tT":                     # code (the r symbols are gcc's switch tables)
-            name = name.split(".")[0]        # gcc's clones (f5.constprop.0) count as the function
-            sizes[name] = sizes.get(name, 0) + int(size, 16)
-    for line in obj.with_suffix(".su").read_text().splitlines():
-        location, size, _ = line.split("\t")
-        name = location.rsplit(":", 1)[1].split(".")[0]
-        stack[name] = max(stack.get(name, 0), int(size))
-    owner, calls = internal_functions(src.read_text())
+    """(public function -> (.text bytes with its callees, stack bytes), the objects' .text bytes) for one build: every
+    translation unit compiled (their internal functions have one numbering: casadi_f<i> is defined in one unit)."""
+    sizes, stack, text = {}, {}, ""
+    for src in cross.model_sources(model, real):
+        obj = work / f"{real}-{board}-{src.stem}.o"
+        cross.compile_object(src, cross.BOARDS[board], obj, extra=("-fstack-usage",))
+        for line in subprocess.run(["arm-none-eabi-nm", "-S", "--size-sort", str(obj)], check=True,
+                                   capture_output=True, text=True).stdout.splitlines():
+            _, size, kind, name = line.split()
+            if kind in "tT":                     # code (the r symbols are gcc's switch tables)
+                name = name.split(".")[0]        # gcc's clones (f5.constprop.0) count as the function
+                sizes[name] = sizes.get(name, 0) + int(size, 16)
+        for line in obj.with_suffix(".su").read_text().splitlines():
+            location, size, _ = line.split("\t")
+            name = location.rsplit(":", 1)[1].split(".")[0]
+            stack[name] = max(stack.get(name, 0), int(size))
+        text += src.read_text()
+    owner, calls = internal_functions(text)
 
     def internal(i):
         return f"{model}__f{i}"
