@@ -321,9 +321,9 @@ def _estimator_core(name: str, from_reduced: ca.Function, n: int, nonzeros=None)
     x_out = ca.if_else(posed_next, x_next, P["x0"])
     hr = ca.vertcat(ca.fmax(x_out[0], P["mu_floor"]), x_out[1:10])
     h = from_reduced(hr)
-    h_sigma, L_sigma = _parameter_sigma(from_reduced, hr, size, P["prior"], posed_next,
-                                        ca.if_else(updated, solvable, solvable_old),
-                                        updated, (scale_new, L_new, D_new), (scale_old, L_old, D_old))
+    h_sigma, L_sigma, h_covariance = _parameter_sigma(from_reduced, hr, size, P["prior"], posed_next,
+                                                      ca.if_else(updated, solvable, solvable_old), updated,
+                                                      (scale_new, L_new, D_new), (scale_old, L_old, D_old))
     h_control, projected = _fast_projection(h, P["inv_mass_floor"], P["inertia_margin"])
     values = {"x": x_next, "info": keep(info_packed, S_["info"]), "rhs": keep(rhs_new, rhs),
               "bias": keep(bias_packed, S_["bias"]), "bias_rhs": keep(bias_rhs_new, bias_rhs),
@@ -333,7 +333,7 @@ def _estimator_core(name: str, from_reduced: ca.Function, n: int, nonzeros=None)
     state_next = ca.vertcat(*[values.get(fld.name, S_[fld.name]) for fld in ESTIMATOR_STATE.fields])
     diagnostics = {"xi2": ca.norm_2(r), "distance": distance, "outlier": outlier, "accepted": accept, "alarm": alarm,
                    "well_posed": posed_next, "projected": projected, "failed": failed,
-                   "h_sigma": h_sigma, "L_sigma": L_sigma}
+                   "h_sigma": h_sigma, "L_sigma": L_sigma, "h_covariance": h_covariance}
     diag = ca.vertcat(*[diagnostics[fld.name] for fld in ESTIMATOR_DIAGNOSTICS.fields])
     outputs = [state_next, h, h_control, x_out[10:13], diag, A, b]
     return ca.Function(name, [state, yr, Psir, dyr_in, dPsir_in, usable, p], [ca.densify(out) for out in outputs],
@@ -341,19 +341,23 @@ def _estimator_core(name: str, from_reduced: ca.Function, n: int, nonzeros=None)
 
 
 def _parameter_sigma(from_reduced: ca.Function, hr, size: int, prior, posed, solvable, updated, new, old
-                     ) -> tuple[ca.SX, ca.SX]:
-    """(h_sigma, L_sigma) of step 4: sqrt(diag(J M^-1 J^T)), J = d (h, L) / d x = [[d h / d hr, 0], [0, E]], with
-    M^-1 = S (S M S)^-1 S from the factorization (S, L, D) of the new normal matrix where the sample updated
-    the estimate, else of the kept one; NaN where that M is not positive definite. Before the data are well
-    posed (the estimate is the prior mean) the prior's: sqrt(diag(J Lambda0^-1 J^T))."""
+                     ) -> tuple[ca.SX, ca.SX, ca.SX]:
+    """(h_sigma, L_sigma, h_covariance) of step 4: C = J M^-1 J^T, J = d (h, L) / d x = [[d h / d hr, 0], [0, E]],
+    with M^-1 = S (S M S)^-1 S from the factorization (S, L, D) of the new normal matrix where the sample
+    updated the estimate, else of the kept one; NaN where that M is not positive definite. Before the data are
+    well posed (the estimate is the prior mean) the prior's: J Lambda0^-1 J^T. The sigmas are sqrt(diag(C)),
+    h_covariance h's block of C, packed (linalg.pack_symmetric's layout)."""
     hs = ca.SX.sym("hr", 10)
     dh = ca.Function("J", [hs], [ca.jacobian(from_reduced(hs), hs)])(hr)
     J = ca.vertcat(ca.horzcat(dh, ca.SX.zeros(10, size - 10)),
                    ca.horzcat(ca.SX.zeros(size - 10, 10), ca.SX.eye(size - 10)))
-    new_q, old_q = (linalg.quadratic_diagonal(L, D, (J * ca.repmat(scale.T, size, 1)).T) for scale, L, D in (new, old))
-    posterior = ca.if_else(solvable, ca.sqrt(ca.if_else(updated, new_q, old_q)), math.nan)
-    sigma = ca.if_else(posed, posterior, ca.sqrt(ca.mtimes(J * J, 1.0 / prior)))
-    return sigma[:10], sigma[10:]
+    W_new, W_old = (linalg.whitened(L, D, (J * ca.repmat(scale.T, size, 1)).T) for scale, L, D in (new, old))
+    W = ca.if_else(posed, ca.if_else(updated, W_new, W_old), J.T * ca.repmat(1.0 / ca.sqrt(prior), 1, size))
+    ok = ca.logic_or(ca.logic_not(posed), solvable)
+    variance = ca.sum1(W * W).T
+    sigma = ca.if_else(ok, ca.sqrt(variance), math.nan)
+    covariance = ca.if_else(ok, linalg.packed_gram(W[:, :10]), math.nan)
+    return sigma[:10], sigma[10:], covariance
 
 
 def _fast_projection(h, inv_mass_floor, margin):

@@ -272,6 +272,8 @@ ESTIMATOR_DIAGNOSTICS = Layout((
     Field("failed", 1, "1", None, "1: the normal matrix lost positive definiteness (stop the run)"),
     Field("h_sigma", 10, "h's units", None, "1-sigma of each parameter of h: sqrt(diag(J M^-1 J^T)), J = dh/dx"),
     Field("L_sigma", 3, "N m s", None, "1-sigma of each entry of the angular momentum estimate L"),
+    Field("h_covariance", 55, "products of h's units", None, "the covariance of h, J M^-1 J^T, packed (upper "
+                                                             "triangle, column by column)"),
 ))
 
 

@@ -53,14 +53,14 @@ def ldl_substitute(L: list, D: list, B: ca.SX) -> ca.SX:
     return ca.horzcat(*columns)
 
 
-def quadratic_diagonal(L: list, D: list, K: ca.SX) -> ca.SX:
-    """diag(K^T A^-1 K) for A = L diag(D) L^T: the column sums of (D^-1/2 L^-1 K)^2 (one forward substitution per
-    column of K)."""
-    out = []
+def whitened(L: list, D: list, K: ca.SX) -> ca.SX:
+    """W = D^-1/2 L^-1 K for A = L diag(D) L^T, so that W^T W = K^T A^-1 K (one forward substitution per column of
+    K; A positive definite)."""
+    columns = []
     for col in range(K.shape[1]):
         y = _forward(L, K[:, col])
-        out.append(sum((y[i] * y[i] / D[i] for i in range(len(D))), ca.SX(0)))
-    return ca.vertcat(*out)
+        columns.append(ca.vertcat(*[y[i] / ca.sqrt(D[i]) for i in range(len(D))]))
+    return ca.horzcat(*columns)
 
 
 def ldl_solve(A: ca.SX, B: ca.SX) -> ca.SX:

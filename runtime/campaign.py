@@ -287,8 +287,9 @@ COLUMNS = {"status": "", "reason": "", "seed": "", "mass": "kg", "com_x": "m", "
            "base_rate": "rad/s", "linear_momentum": "N s", "t_1pct": "s", "t_5pct": "s", "error_final_max": "1",
            "attitude_max_after_10s_deg": "deg", "attitude_median_deg": "deg", "joint_limit_excess_rad": "rad",
            **{name: "s" for name in LIMIT_KEYS}, "qp_fallbacks": "", "controller_step_us_median": "us",
-           "wall_time_s": "s"}
-TEXT, INTEGER = {"status", "reason", "sensors"}, {"index", "seed", "qp_fallbacks"}
+           "wall_time_s": "s", "identified": "", "h_nees": "1"}
+TEXT, INTEGER = {"status", "reason", "sensors"}, {"index", "seed", "qp_fallbacks", "identified"}
+NEES_BOUND = 23.209     # chi-square(10) 99 % quantile: a consistent h_sigma keeps h_nees below it in 99 % of runs
 TIMING = {"wall_time_s", "controller_step_us_median"}   # the columns that differ between reruns of a run
 
 
@@ -323,7 +324,8 @@ def run_one(scenario: dict, index: int, levels: tuple, factors: tuple, draw: Dra
                attitude_median_deg=s.get("base_attitude_median_deg"),
                joint_limit_excess_rad=s.get("joint_limit_violation_max_rad"),
                **{name: s.get(name) for name in LIMIT_KEYS}, qp_fallbacks=s.get("qp_fallbacks"),
-               controller_step_us_median=s.get("controller_step_us_median"), wall_time_s=s.get("wall_time_s"))
+               controller_step_us_median=s.get("controller_step_us_median"), wall_time_s=s.get("wall_time_s"),
+               identified=None if "identified" not in s else int(s["identified"]), h_nees=s.get("h_nees"))
     return row
 
 
@@ -616,7 +618,7 @@ def write_report(campaign: Campaign, rows: list[dict], out: Path) -> dict:
                       "failures": [{"run": run_name(r["index"], levels), "status": r["status"], "reason": r["reason"]}
                                    for r in group if r["status"] != "ok"],
                       **{m: _quantiles([r[m] for r in group if r["status"] == "ok"]) for m in METRICS},
-                      "worst": replays})
+                      "uncertainty": _uncertainty(group), "worst": replays})
     report = {"campaign": campaign.to_dict(), "source": campaign.source, "runs": len(rows),
               "duration_s": campaign.base.duration, "cells": cells, "paired": paired(campaign, rows),
               "units": {**{m: label for m, label in METRICS.items()}, "rates": "fraction of the cell's runs"},
@@ -625,6 +627,16 @@ def write_report(campaign: Campaign, rows: list[dict], out: Path) -> dict:
     _plot_cdf(campaign, rows, out / "cdf.png")
     (out / "report.md").write_text(render(report))
     return report
+
+
+def _uncertainty(group: list[dict]) -> dict:
+    """The cell's runs with a covariance: how many identified, how many with h_nees within NEES_BOUND, and the
+    median and worst h_nees (None without such runs)."""
+    known = [r for r in group if r.get("h_nees") is not None]
+    nees = sorted(r["h_nees"] for r in known)
+    return {"runs": len(known), "identified": sum(bool(r["identified"]) for r in known),
+            "nees_within": sum(v <= NEES_BOUND for v in nees), "nees_bound": NEES_BOUND,
+            "nees_median": nees[len(nees) // 2] if nees else None, "nees_worst": nees[-1] if nees else None}
 
 
 def render(report: dict) -> str:
@@ -654,6 +666,15 @@ def render(report: dict) -> str:
     for cell in report["cells"]:
         lines.append(f"| {cell['label']} | {cell['runs']} | " + " | ".join(_pct(cell["rates"][k]) for k in CRITERIA)
                      + " |")
+    lines += ["", "## Estimate uncertainty", "", f"`identified` (every h_sigma within 1 % of its scale) and the "
+              f"consistency of h_sigma: h_nees = (h - h*)^T C^-1 (h - h*) at the end, within the chi-square(10) 99 % "
+              f"bound {NEES_BOUND} (a consistent covariance: 99 % of the runs).", "",
+              "| cell | runs with a covariance | identified | h_nees within the bound | h_nees median / worst |",
+              "|---|---|---|---|---|"]
+    for cell in report["cells"]:
+        u = cell["uncertainty"]
+        lines.append(f"| {cell['label']} | {u['runs']} | {u['identified']} | {u['nees_within']} | "
+                     f"{_fmt(u['nees_median'])} / {_fmt(u['nees_worst'])} |")
     lines += ["", "## Distributions (finished runs: median / 90th percentile / worst)", "",
               "| cell | " + " | ".join(METRICS.values()) + " |", "|---|" + "---|" * len(METRICS)]
     for cell in report["cells"]:

@@ -221,7 +221,8 @@ class _Reader:
         """The failed step's row as the stepwise loop leaves it, raising in the estimator's commit: its truth,
         estimate, sample and applied command logged, not the rest; the step's projection and alarm not counted."""
         log, at = self.run.recorder.log, self.filled - 1
-        for channel in (log.ddtheta, log.dnu, log.d, log.h_sigma, log.L_sigma, log.scalars, log.A, log.b):
+        for channel in (log.ddtheta, log.dnu, log.d, log.h_sigma, log.L_sigma, log.h_covariance, log.scalars, log.A,
+                        log.b):
             if channel is not None:
                 channel[at] = np.nan
         fields = _fields(self.layout.split(row)["est"], self.layout.estimator_layout)
@@ -580,7 +581,7 @@ def _fill(log: RawLog, at: int, rows: np.ndarray, layout: _RowLayout, concurrent
         accepted = e["accepted"] > 0
         rejected = np.where(e["outlier"] > 0, REJECTION_REASONS.index("outlier"), -1.0)
         d[accepted] = 1.0
-        for name in ("h_sigma", "L_sigma"):                     # none on the last row
+        for name in ("h_sigma", "L_sigma", "h_covariance"):     # none on the last row
             getattr(log, name)[at:] = np.where(np.isnan(c["damped"])[:, None], np.nan, e[name])
         estimated = {"lambda_min": np.full(k, np.nan), "p_used": np.where(accepted, 0.0, np.nan),
                      "xi2": np.where(accepted, e["xi2"], np.nan), "outlier_distance": e["distance"],

@@ -325,13 +325,13 @@ class InformationLaw:
         self.info, self.rhs, self.bias, self.bias_rhs = (factor * a for a in (self.info, self.rhs, self.bias,
                                                                                self.bias_rhs))
 
-    def sigma(self) -> np.ndarray:
-        """1-sigma of each unknown: sqrt(diag(M^-1)) of the normal matrix of the last update (the prior's before
-        any)."""
+    def covariance(self) -> np.ndarray:
+        """M^-1 of the normal matrix of the last update (the prior's before any)."""
         if self._chol is None:
-            return 1.0 / np.sqrt(self.prior)
-        inverse = lapack.dpotri(self._chol, lower=1)[0]           # (D M D)^-1, its lower triangle
-        return np.sqrt(np.diag(inverse)) * self._scale
+            return np.diag(1.0 / self.prior)
+        inverse = np.tril(lapack.dpotri(self._chol, lower=1)[0])     # (D M D)^-1, its lower triangle
+        inverse = inverse + np.tril(inverse, -1).T
+        return inverse * np.outer(self._scale, self._scale)
 
     def update(self, rows: Rows) -> EstimatorStep:
         cfg, A, b = self.config, rows.A, rows.b
@@ -359,6 +359,21 @@ class InformationLaw:
         self._chol, self._scale = chol, scale
         self.x = scale * lapack.dpotrs(chol, scale * v, lower=1)[0]
         return EstimatorStep(lambda_min=math.nan, p_used=0, xi2=xi2, d=self._ones, well_posed=bool(self.well_posed))
+
+
+def pack_symmetric(A: np.ndarray) -> np.ndarray:
+    """The upper triangle of a symmetric A, column by column (codegen.linalg.pack_symmetric's layout)."""
+    return np.array([A[i, j] for j in range(len(A)) for i in range(j + 1)])
+
+
+def unpack_symmetric(v: np.ndarray, m: int) -> np.ndarray:
+    """The symmetric m x m matrix of a packed upper triangle (pack_symmetric's layout)."""
+    A = np.empty((m, m))
+    rows, cols = np.triu_indices(m)
+    order = np.lexsort((rows, cols))              # column by column, then down the column
+    A[rows[order], cols[order]] = v
+    A[cols[order], rows[order]] = v
+    return A
 
 
 def consistent_parameters(h: np.ndarray, inv_mass_floor: float) -> tuple[np.ndarray, bool]:
@@ -501,11 +516,14 @@ class Identifier:
         law, x = self.law, self.law.x
         self.h_sigma = np.full(10, math.nan)    # no covariance: concurrent and gradient laws, the reduced form here
         self.L_sigma = np.full(3, math.nan)
+        self.h_covariance = np.full(55, math.nan)
         if isinstance(law, InformationLaw):     # the prior mean until well posed (codegen/estimation.py, step 4)
             x = x if law.well_posed else law.x0
             if not isinstance(self.form, ReducedForm):     # x = (h, L)
-                sigma = law.sigma() if law.well_posed else 1.0 / np.sqrt(law.prior)
+                C = law.covariance() if law.well_posed else np.diag(1.0 / law.prior)
+                sigma = np.sqrt(np.diag(C))
                 self.h_sigma, self.L_sigma = sigma[:10], sigma[10:13] if len(sigma) > 10 else self.L_sigma
+                self.h_covariance = pack_symmetric(C[:10, :10])
         self.h = self.form.to_h(x)
         self.L = self.form.momentum(x)
         self.h_control, self.projected = consistent_parameters(self.h, self.inv_mass_floor)
@@ -545,7 +563,8 @@ class GeneratedEstimator:
         diag = _scalar_offsets(layouts["estimator_diagnostics"])
         self._verdict = itemgetter(diag["accepted"], diag["outlier"], diag["distance"])     # what screen reads
         self._report = itemgetter(diag["failed"], diag["projected"], diag["xi2"], diag["well_posed"])   # and commit
-        self._sigma = itemgetter(*(field_slices(layouts["estimator_diagnostics"])[k] for k in ("h_sigma", "L_sigma")))
+        self._sigma = itemgetter(*(field_slices(layouts["estimator_diagnostics"])[k]
+                                   for k in ("h_sigma", "L_sigma", "h_covariance")))
         self._fn = model.workspace().estimator_step
         inputs, outputs = self._fn.inputs, self._fn.outputs
         self._rows = Rows(outputs[5], outputs[6], None, None)     # views of the step's outputs
@@ -587,7 +606,7 @@ class GeneratedEstimator:
             raise FloatingPointError(self.FAILURE)
         self._fn.inputs[0][:] = state_next
         self.h, self.h_control, self.L = h.copy(), h_control.copy(), L.copy()
-        self.h_sigma, self.L_sigma = (a.copy() for a in self._sigma(self._fn.outputs[4]))
+        self.h_sigma, self.L_sigma, self.h_covariance = (a.copy() for a in self._sigma(self._fn.outputs[4]))
         self.projected = bool(projected)
         self.rows_used = self._rows if self._usable else None
         if not self._usable:
@@ -657,7 +676,7 @@ class GeneratedConcurrent:
         self._fn.call_unchecked()             # no sample: the step's h_control of h0, its state unchanged
         self.h, self.h_control = np.array(h0, dtype=float), outputs[2].copy()
         self.h_sigma = np.full(10, math.nan)       # the concurrent and gradient laws carry no covariance
-        self.L_sigma = np.full(3, math.nan)
+        self.L_sigma, self.h_covariance = np.full(3, math.nan), np.full(55, math.nan)
         self.projected = bool(outputs[3][diag["projected"]])
 
     def issued(self, ddtheta: np.ndarray) -> None:

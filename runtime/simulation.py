@@ -33,7 +33,7 @@ import numpy as np
 
 from runtime.controller import Command, Controller, attitude_error_deg
 from spacecl.errors import ScenarioError, SimulationDiverged, SimulationInterrupted
-from runtime.estimator import EstimatorStep, make_estimator
+from runtime.estimator import EstimatorStep, make_estimator, unpack_symmetric
 from runtime.model import Model
 from runtime.plant import Plant, capture_velocity, momentum_about_com
 from runtime.preflight import check_run
@@ -143,6 +143,7 @@ def simulate(model: Model, scenario: Scenario, progress: bool = False, out: str 
             info = estimator.commit(dnu)
             c4 = clock()
             log.h_sigma[j], log.L_sigma[j] = estimator.h_sigma, estimator.L_sigma
+            log.h_covariance[j] = estimator.h_covariance
             rows = estimator.rows_used
             if rows is not None:      # kept for the regressor residual, computed per chunk
                 log.A[j], log.b[j] = rows.A, rows.b
@@ -269,6 +270,7 @@ class Recorder:
                 self.log.regressor_residual(rows, self.x_true)
             chunk = self.log.series(self.model, rows, self.h_true, self.q_d, self.dt, self.start)
             self.stats.add(chunk)
+            del chunk["h_covariance"]          # the summary's (h_nees); 55 columns a row are not written
             self.sink.append(chunk, last)
             self.start += rows
             if not last:
@@ -291,6 +293,7 @@ class RawLog:
         self.d = np.full((rows, 10), np.nan)
         self.h_sigma = np.full((rows, 10), np.nan)     # after the row's step: the next row's h
         self.L_sigma = np.full((rows, 3), np.nan)      # and L
+        self.h_covariance = np.full((rows, 55), np.nan)   # h's, packed (the summary's h_nees; not written)
         self.scalars = np.full((rows, len(SCALARS)), np.nan)
         self.per_step = self.scalars[:, :_RESIDUAL]      # what the loop writes each step (a view)
         self.A = self.b = None
@@ -323,6 +326,7 @@ class RawLog:
         series = {
             "t": np.arange(start, start + rows) * dt, "h": self.h[:rows], "h_bar": self.h[:rows] / self.d[:rows],
             "d": self.d[:rows], "h_sigma": self.h_sigma[:rows], "L_sigma": self.L_sigma[:rows],
+            "h_covariance": self.h_covariance[:rows],
             "param_error": np.abs(self.h[:rows] - h_true) / parameter_scale(h_true),
             "attitude_deg": attitude_error_deg(qb[:, 3:7], q_d), "qb": qb, "theta": x[:, 7:7 + n], "dtheta": nu[:, 6:],
             "ddtheta_cmd": self.ddtheta[:rows], "ddtheta_applied": self.applied[:rows], "dw_b": self.dnu[:rows, 3:6],
@@ -388,6 +392,19 @@ def divergence(h: np.ndarray, h0: np.ndarray) -> str | None:
            f"of the initial guess away from it"
 
 
+def nees(h: np.ndarray, h_true: np.ndarray, packed: np.ndarray) -> float | None:
+    """The normalized estimation error squared (h - h*)^T C^-1 (h - h*) of the estimate against its covariance C
+    (packed); chi-square with 10 degrees of freedom for a consistent estimator. None without a covariance or with a
+    singular one."""
+    if not np.all(np.isfinite(packed)):
+        return None
+    error = h - h_true
+    try:
+        return float(error @ np.linalg.solve(unpack_symmetric(packed, 10), error))
+    except np.linalg.LinAlgError:          # a covariance that round-off made singular (noise-free data)
+        return None
+
+
 IDENTIFIED_SHARE = 0.01     # identified: every parameter's 1-sigma within this share of its scale
 
 
@@ -422,6 +439,7 @@ def make_result(model: Model, scenario: Scenario, h_true, recorder: Recorder, se
     engine's), its series kept by the recorder's sink."""
     limits = model.limits.to_dict()
     summary = recorder.stats.summary(wall)
+    summary["h_nees"] = nees(np.array(summary["h_final"]), h_true, recorder.stats.sigma["h_covariance"])
     summary.update(_identification_summary(series, model, scenario, estimator, rejected, L0, P0, recorder.sink.every))
     return SimulationResult(series, summary, scenario.to_dict(), h_true, model.parameter_names, limits)
 
@@ -496,7 +514,8 @@ class RunStatistics:
         self.rows = 0
         self.last_above = dict.fromkeys(self.THRESHOLDS, -1)   # the last row with an error above the threshold
         self.last = None                                       # the last row's (param_error, h)
-        self.sigma = {"h_sigma": np.full(10, math.nan), "L_sigma": np.full(3, math.nan)}   # 1-sigma (NaN: none)
+        self.sigma = {"h_sigma": np.full(10, math.nan), "L_sigma": np.full(3, math.nan),    # NaN: no covariance
+                      "h_covariance": np.full(55, math.nan)}
         self.maxima = {}                                       # name -> running maximum (NaN ignored)
         self.sums = dict.fromkeys(list(self.COUNTS) + ["outside_position", "outside_rate", "outside_accel", "below",
                                                        "steps", "plant", "estimator", "controller"], 0.0)
@@ -524,7 +543,9 @@ class RunStatistics:
             if above.size:
                 self.last_above[name] = self.rows + int(above[-1])
         self.last = (err[-1], s["h"][-1])
-        for name in ("h_sigma", "L_sigma"):
+        for name in ("h_sigma", "L_sigma", "h_covariance"):       # (rows read back from a result: no covariance)
+            if name not in s:
+                continue
             known = np.flatnonzero(np.isfinite(s[name]).all(axis=1))
             if known.size:
                 self.sigma[name] = s[name][known[-1]]      # of the estimate after the last step: h_final's

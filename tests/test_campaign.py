@@ -292,3 +292,13 @@ def test_scheduler_without_dask_names_the_extra(tmp_path, monkeypatch, capsys):
     assert cli(["campaign", str(_file(tmp_path)), "--out", str(out), "--scheduler", "local", "--quiet"]) == 1
     assert "--scheduler needs dask.distributed: pip install 'spacecl[campaign]'" in capsys.readouterr().err
     assert not (out / "runs.csv").exists()
+
+
+def test_the_uncertainty_table_counts_the_runs_within_the_nees_bound():
+    from runtime.campaign import NEES_BOUND, _uncertainty
+    rows = [{"h_nees": 5.0, "identified": 1}, {"h_nees": NEES_BOUND + 1.0, "identified": 1},
+            {"h_nees": 12.0, "identified": 0}, {"h_nees": None, "identified": None}]
+    u = _uncertainty(rows)
+    assert (u["runs"], u["identified"], u["nees_within"], u["nees_median"], u["nees_worst"]) == \
+        (3, 2, 2, 12.0, NEES_BOUND + 1.0)
+    assert _uncertainty([])["nees_median"] is None

@@ -12,7 +12,7 @@ import pytest
 from codegen import estimation
 from codegen.layout import RATE_WINDOW
 from runtime import simulation
-from runtime.estimator import GeneratedEstimator, Identifier, consistent_parameters
+from runtime.estimator import GeneratedEstimator, Identifier, consistent_parameters, unpack_symmetric
 from runtime.scenario import Scenario
 from runtime.sensors import Sample
 from tests.reference import encoder_window
@@ -45,7 +45,7 @@ class _Recorder(GeneratedEstimator):
 
     def commit(self, dnu=None):
         step = super().commit(dnu)
-        _Recorder.log[-1] += [self.x.copy(), self.h_sigma.copy()]
+        _Recorder.log[-1] += [self.x.copy(), self.h_covariance.copy()]
         return step
 
 
@@ -94,8 +94,8 @@ SIGMA_TOL = 100 * ROUND_OFF     # relative, per unit of the condition number (th
 DIFFERENCE_TOL = 1e-8  # relative: the Jacobian by central differences (measured 1.1e-10)
 
 
-def parameter_sigma(identifier: Identifier) -> np.ndarray:
-    """h_sigma from the numpy law: the Jacobian of the form's to_h by central differences at the reported
+def parameter_covariance(identifier: Identifier) -> np.ndarray:
+    """h's covariance from the numpy law: the Jacobian of the form's to_h by central differences at the reported
     estimate (the prior mean before well posed), times M^-1 by numpy's inverse (the prior's before well posed)."""
     law, form = identifier.law, identifier.form
     x = law.x if law.well_posed else law.x0
@@ -111,7 +111,7 @@ def parameter_sigma(identifier: Identifier) -> np.ndarray:
         up[j] += step
         down[j] -= step
         J[:, j] = (form.to_h(up) - form.to_h(down)) / (2 * step)
-    return np.sqrt(np.diag(J @ P[:10, :10] @ J.T))
+    return J @ P[:10, :10] @ J.T
 
 
 def _condition(law) -> float:
@@ -148,7 +148,7 @@ def test_every_step_of_a_recorded_run_equals_the_oracle(paper_model, monkeypatch
     condition = 1.0
     window = _Window(scenario.sensors.joint_rate_source == "encoders", scenario.dt)
     sigma_checked = 0
-    for step, (sample, usable, (outlier, distance), command, x, h_sigma) in enumerate(log):
+    for step, (sample, usable, (outlier, distance), command, x, h_covariance) in enumerate(log):
         centre = window.sample(sample, command) if usable else window.reject()
         if usable and centre is None:       # the window is filling: no rows
             assert not outlier
@@ -172,8 +172,12 @@ def test_every_step_of_a_recorded_run_equals_the_oracle(paper_model, monkeypatch
         reported = oracle.law.x if oracle.law.well_posed else oracle.law.x0
         mu_free = reported[0] > 2.0 * oracle.form._mu_floor     # at its floor h has a kink: no central difference
         if (step < 150 or step % 50 == 0) and mu_free:   # the prior's, the first updates, then every half second
-            np.testing.assert_allclose(h_sigma, parameter_sigma(oracle),
-                                       rtol=max(SIGMA_TOL * condition, DIFFERENCE_TOL))
+            expected = parameter_covariance(oracle)       # h_covariance, and h_sigma its diagonal's roots
+            tol = max(SIGMA_TOL * condition, DIFFERENCE_TOL)
+            sizes = np.sqrt(np.outer(np.diag(expected), np.diag(expected)))     # |C_ij| <= sigma_i sigma_j
+            ours = unpack_symmetric(h_covariance, 10)
+            assert np.all(np.abs(ours - expected) <= 2 * tol * sizes), f"step {step}"
+            np.testing.assert_allclose(np.sqrt(np.diag(ours)), np.sqrt(np.diag(expected)), rtol=tol)
             sigma_checked += 1
     assert counts["accepted"] > 100 and sigma_checked > 100
     if run == "high, faults":

@@ -53,7 +53,7 @@ def test_the_memory_estimate_is_the_logs_allocation_and_refuses_what_does_not_fi
     n, rows = 6, 1000
     log = RawLog(rows, n, (6, 13))
     allocated = sum(a.nbytes for a in (log.x, log.meas, log.h, log.L, log.applied, log.ddtheta, log.dnu, log.d,
-                                       log.h_sigma, log.L_sigma, log.scalars, log.b)) + log.A.base.nbytes
+                                       log.h_sigma, log.L_sigma, log.h_covariance, log.scalars, log.b)) + log.A.base.nbytes
     assert preflight.log_bytes_per_step(n) * rows == allocated
     long = Scenario().replace(duration=1e5)
     preflight.check_memory(long, n, available=1000 * 2**30)

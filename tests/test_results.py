@@ -129,6 +129,8 @@ def test_a_streamed_runs_memory_does_not_grow_with_its_duration(paper_model, tmp
     the longer run holds ten times the rows but only its summary's quantile columns more (16 bytes a step). In
     memory, the same 30 s run needs ~10x the 3 s one's."""
     monkeypatch.setattr(simulation, "CHUNK_ROWS", 100)
+    simulate(paper_model, PAPER.replace(duration=30.0), out=tmp_path / "warm", csv=False)   # one-time work (a loop
+    # library built, a cache filled) out of the measurement: a 30 s run once peaked 3.9 MB above a 3 s one
     short, long = _peak_bytes(paper_model, 3.0, tmp_path / "a"), _peak_bytes(paper_model, 30.0, tmp_path / "b")
     assert long - short < 3000 * 16 * 2 + 200_000, (short, long)
     tracemalloc.start()

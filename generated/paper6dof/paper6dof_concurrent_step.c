@@ -127,6 +127,7 @@ extern "C" {
 #define casadi_s24 CASADI_PREFIX(s24)
 #define casadi_s25 CASADI_PREFIX(s25)
 #define casadi_s26 CASADI_PREFIX(s26)
+#define casadi_s27 CASADI_PREFIX(s27)
 #define casadi_s3 CASADI_PREFIX(s3)
 #define casadi_s4 CASADI_PREFIX(s4)
 #define casadi_s5 CASADI_PREFIX(s5)
@@ -221,9 +222,9 @@ static const casadi_int casadi_s2[3] = {12, 1, 1};
 static const casadi_int casadi_s3[3] = {10, 1, 1};
 static const casadi_int casadi_s6[3] = {6, 10, 1};
 static const casadi_int casadi_s14[3] = {1, 1, 1};
-static const casadi_int casadi_s22[3] = {2640, 1, 1};
-static const casadi_int casadi_s23[3] = {16, 1, 1};
-static const casadi_int casadi_s24[3] = {40, 1, 1};
+static const casadi_int casadi_s23[3] = {2640, 1, 1};
+static const casadi_int casadi_s24[3] = {16, 1, 1};
+static const casadi_int casadi_s25[3] = {40, 1, 1};
 static const casadi_real casadi_c0[55] = 
   {0., 1., 2., 3., 4., 5., 6., 7.,
   8., 9., 10., 11., 12., 13., 14., 15.,
@@ -25834,24 +25835,24 @@ CASADI_SYMBOL_EXPORT const char* paper6dof_concurrent_step_name_out(casadi_int i
 
 CASADI_SYMBOL_EXPORT const casadi_int* paper6dof_concurrent_step_sparsity_in(casadi_int i) {
   switch (i) {
-    case 0: return casadi_s22;
+    case 0: return casadi_s23;
     case 1: return casadi_s14;
     case 2: return casadi_s0;
     case 3: return casadi_s1;
     case 4: return casadi_s2;
     case 5: return casadi_s2;
     case 6: return casadi_s14;
-    case 7: return casadi_s23;
+    case 7: return casadi_s24;
     default: return 0;
   }
 }
 
 CASADI_SYMBOL_EXPORT const casadi_int* paper6dof_concurrent_step_sparsity_out(casadi_int i) {
   switch (i) {
-    case 0: return casadi_s22;
+    case 0: return casadi_s23;
     case 1: return casadi_s3;
     case 2: return casadi_s3;
-    case 3: return casadi_s24;
+    case 3: return casadi_s25;
     case 4: return casadi_s1;
     case 5: return casadi_s6;
     default: return 0;

@@ -309,7 +309,7 @@ int paper6dof_estimator_step_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, 
 #define paper6dof_estimator_step_SZ_ARG 14
 #define paper6dof_estimator_step_SZ_RES 14
 #define paper6dof_estimator_step_SZ_IW 0
-#define paper6dof_estimator_step_SZ_W 3138
+#define paper6dof_estimator_step_SZ_W 3248
 int paper6dof_qp_bounds(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
 int paper6dof_qp_bounds_checkout(void);
 void paper6dof_qp_bounds_release(int mem);

@@ -127,6 +127,7 @@ extern "C" {
 #define casadi_s24 CASADI_PREFIX(s24)
 #define casadi_s25 CASADI_PREFIX(s25)
 #define casadi_s26 CASADI_PREFIX(s26)
+#define casadi_s27 CASADI_PREFIX(s27)
 #define casadi_s3 CASADI_PREFIX(s3)
 #define casadi_s4 CASADI_PREFIX(s4)
 #define casadi_s5 CASADI_PREFIX(s5)
@@ -230,7 +231,7 @@ static const casadi_int casadi_s14[3] = {1, 1, 1};
 static const casadi_int casadi_s15[3] = {21, 1, 1};
 static const casadi_int casadi_s16[3] = {80, 1, 1};
 static const casadi_int casadi_s17[3] = {5, 1, 1};
-static const casadi_int casadi_s21[3] = {9, 1, 1};
+static const casadi_int casadi_s22[3] = {9, 1, 1};
 static const casadi_real casadi_zeros[2640] = 
   {0.f};
 
@@ -3203,7 +3204,7 @@ CASADI_SYMBOL_EXPORT const casadi_int* paper6dof_controller_qp_step_sparsity_out
   switch (i) {
     case 0: return casadi_s15;
     case 1: return casadi_s1;
-    case 2: return casadi_s21;
+    case 2: return casadi_s22;
     case 3: return casadi_s13;
     case 4: return casadi_s5;
     case 5: return casadi_s1;
