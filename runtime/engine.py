@@ -91,7 +91,8 @@ def _prepare(model: Model, scenario: Scenario, out, every: int, csv: bool, rows:
     form = estimator.form
     recorder = Recorder(model, scenario, h_true, qb0[3:7], sink, steps + 1 if out is None else simulation.CHUNK_ROWS,
                         (form.row_count, form.size) if rows else None,
-                        truth_in_form(form, h_true, L0) if rows else None)
+                        truth_in_form(form, h_true, L0) if rows else None,
+                        simulation.fisher_information(model, scenario, sensors, h_true, L0))
     return _Run(h_true, qb0, theta0, nu0, sensors, controller, estimator, recorder, P0, L0)
 
 

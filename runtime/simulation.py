@@ -33,7 +33,9 @@ import numpy as np
 
 from runtime.controller import Command, Controller, attitude_error_deg
 from spacecl.errors import ScenarioError, SimulationDiverged, SimulationInterrupted
-from runtime.estimator import EstimatorStep, make_estimator, unpack_symmetric
+from runtime.crlb import FisherInformation
+from runtime.estimator import EstimatorStep, make_estimator, prior_sigma, unpack_symmetric
+from runtime.forms import ReducedForm
 from runtime.model import Model
 from runtime.plant import Plant, capture_velocity, momentum_about_com
 from runtime.preflight import check_run
@@ -90,7 +92,7 @@ def simulate(model: Model, scenario: Scenario, progress: bool = False, out: str 
     actuators = _Actuators(scenario, n, dt)
     sink = MemorySink() if out is None else SeriesWriter(out, model.parameter_names, every, csv, steps + 1)
     recorder = Recorder(model, scenario, h_true, controller.q_d, sink, steps + 1 if out is None else CHUNK_ROWS,
-                        (form.row_count, form.size), x_true)
+                        (form.row_count, form.size), x_true, fisher_information(model, scenario, sensors, h_true, L0))
     log, j = recorder.log, 0      # row j of the current chunk is step k
     bar = progress_bar(steps, progress)
     clock = time.perf_counter
@@ -177,6 +179,18 @@ def simulate(model: Model, scenario: Scenario, progress: bool = False, out: str 
     return finish(steps + 1)
 
 
+def fisher_information(model: Model, scenario: Scenario, sensors: SensorSuite, h_true: np.ndarray,
+                       L0: np.ndarray) -> FisherInformation | None:
+    """The accumulator of the run's Cramer-Rao bound (runtime/crlb.py): the reduced rows at the true states, with
+    the information law's prior; None for the other forms (the summary's h_crlb_sigma is then null)."""
+    if scenario.estimator.form != "reduced":
+        return None
+    form = ReducedForm(model)
+    x0 = form.from_h(scenario.estimator.initial * h_true)
+    return FisherInformation(model, truth_in_form(form, h_true, L0), sensors.error_covariance(),
+                             scenario.estimator.residual_floor, 1.0 / prior_sigma(form, x0, scenario.estimator) ** 2)
+
+
 def truth_in_form(form, h_true: np.ndarray, L0: np.ndarray) -> np.ndarray:
     """The truth in the form's unknowns: h* and the form's constants (L about the system CoM)."""
     x_true = form.from_h(h_true)
@@ -255,8 +269,10 @@ class Recorder:
     the next chunk. With `x_true` (the truth in the form's unknowns) the chunk's regressor residual is computed."""
 
     def __init__(self, model: Model, scenario: Scenario, h_true: np.ndarray, q_d: np.ndarray, sink, capacity: int,
-                 row_shape: tuple[int, int] | None = None, x_true: np.ndarray | None = None):
+                 row_shape: tuple[int, int] | None = None, x_true: np.ndarray | None = None,
+                 fisher: FisherInformation | None = None):
         self.model, self.h_true, self.q_d, self.dt = model, h_true, q_d, scenario.dt
+        self.fisher = fisher
         self.sink, self.capacity, self.row_shape, self.x_true = sink, capacity, row_shape, x_true
         self.stats = RunStatistics(model, scenario)
         self.start = 0           # the run's index of the chunk's first row
@@ -270,6 +286,8 @@ class Recorder:
                 self.log.regressor_residual(rows, self.x_true)
             chunk = self.log.series(self.model, rows, self.h_true, self.q_d, self.dt, self.start)
             self.stats.add(chunk)
+            if self.fisher is not None:
+                self.fisher.add(self.log.x[:rows], chunk["rejected"] == -1)
             del chunk["h_covariance"]          # the summary's (h_nees); 55 columns a row are not written
             self.sink.append(chunk, last)
             self.start += rows
@@ -440,6 +458,7 @@ def make_result(model: Model, scenario: Scenario, h_true, recorder: Recorder, se
     limits = model.limits.to_dict()
     summary = recorder.stats.summary(wall)
     summary["h_nees"] = nees(np.array(summary["h_final"]), h_true, recorder.stats.sigma["h_covariance"])
+    summary["h_crlb_sigma"] = None if recorder.fisher is None else recorder.fisher.h_sigma()
     summary.update(_identification_summary(series, model, scenario, estimator, rejected, L0, P0, recorder.sink.every))
     return SimulationResult(series, summary, scenario.to_dict(), h_true, model.parameter_names, limits)
 

@@ -79,3 +79,22 @@ def test_identified_means_every_sigma_within_one_percent_of_its_scale(paper_mode
     one_out[7] = 1.01 * IDENTIFIED_SHARE * scale[7]
     assert identification_verdict(h, one_out)["identified"] is False
     assert identification_verdict(h, np.full(10, np.nan))["identified"] is False     # no covariance (concurrent)
+
+
+def test_the_cramer_rao_bound_of_the_runs_data(paper_model, monkeypatch):
+    """h_crlb_sigma: the Fisher information of the true rows at the true states under the sensor covariance
+    (with the prior). On a nominal run the information law's h_sigma is at the bound (its covariance is that
+    information at the estimate) and every error within 6 of it; the strided sum is the full one to 1 % (0.46 %
+    measured at 60 s); the forms without reduced rows give none."""
+    from runtime import crlb
+    s = simulate(paper_model, NOMINAL.replace(duration=60.0)).summary
+    bound, sigma = np.array(s["h_crlb_sigma"]), np.array(s["h_sigma"])
+    assert np.all((0.8 < sigma / bound) & (sigma / bound < 1.25))
+    assert np.all(np.abs(np.array(s["h_final"]) - paper_model.h_true) <= 6.0 * bound)
+    monkeypatch.setattr(crlb, "STRIDE", 1)
+    full = np.array(simulate(paper_model, NOMINAL.replace(duration=60.0)).summary["h_crlb_sigma"])
+    np.testing.assert_allclose(bound, full, rtol=1e-2)
+    quiet = simulate(paper_model, NOMINAL.replace(duration=30.0, controller={"amplitude": 0.0})).summary
+    assert min(np.array(quiet["h_crlb_sigma"]) / parameter_scale(paper_model.h_true)) > 0.01     # no information
+    derivative = simulate(paper_model, NOMINAL.replace(duration=2.0, estimator={"form": "derivative"})).summary
+    assert derivative["h_crlb_sigma"] is None

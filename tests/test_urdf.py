@@ -313,3 +313,25 @@ def test_a_package_url_reaches_an_installed_wheels_share_folder(no_ros_paths):
     names its URDFs as package://example-robot-data/robots/..."""
     relative = PUBLIC["ur5"][0]
     assert urdf_path(f"package://example-robot-data/robots/{relative}", Path("model.toml")) == robot_urdf(relative)
+
+
+ARMS = {"kinova_jaco2": "kinova_sat", "panda": "panda_sat", "ur5": "ur5_sat"}
+
+
+@pytest.mark.parametrize("scenario", sorted(ARMS))
+def test_the_real_arm_scenarios_take_the_urdfs_limits_and_capture_inside_them(scenario):
+    """scenarios/<arm>.toml on scenarios/models/<model>.toml (package:// URDFs of example-robot-data): the limits
+    as the URDF has them, no override; the capture pose inside them (check_model refuses one outside)."""
+    robot_urdf("panda_description/urdf/panda.urdf")          # skips without example-robot-data
+    from runtime.scenario import check_model, load_scenario
+    from spacecl.paths import SCENARIOS_DIR
+    spec = load_model(SCENARIOS_DIR / "models" / f"{ARMS[scenario]}.toml")
+    limits = [b.limits for b in spec.bodies[1:]]
+    if scenario == "panda":
+        assert (limits[3].lower, limits[3].upper, limits[5].lower, limits[5].upper) == (-3.0718, -0.0698, -0.0175,
+                                                                                        3.7525)
+        assert [lim.effort for lim in limits] == [87.0] * 4 + [12.0] * 3
+    if scenario == "kinova_jaco2":
+        assert [np.isinf(lim.upper) for lim in limits] == [True, False, False, True, False, True]   # continuous
+        assert (limits[1].lower, limits[1].upper) == (0.820304748437, 5.46288055874)
+    check_model(load_scenario(SCENARIOS_DIR / f"{scenario}.toml"), spec, scenario)
