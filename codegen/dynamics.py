@@ -319,6 +319,11 @@ def base_response(frames: BodyFrames, sym: Symbols, H: ca.SX, c: ca.SX, ddtheta:
     return dnu, (ca.mtimes(H, dnu) + c)[6:]
 
 
+def torque_drive(tau: ca.SX, effort: ca.SX) -> tuple[ca.SX, ca.SX]:
+    """(tau, tau clipped at the effort limits): min(max(tau_i, -effort_i), effort_i), an infinite effort no clip."""
+    return tau, ca.fmin(ca.fmax(tau, -effort), effort)
+
+
 def forward_dynamics(H: ca.SX, c: ca.SX, tau: ca.SX) -> ca.SX:
     """dnu = H^-1 ([0; tau] - c): the free-floating response to joint torques (zero external wrench)."""
     return ldl_solve(H, ca.vertcat(ca.SX.zeros(6), tau) - c)

@@ -96,6 +96,10 @@ FUNCTIONS = (
                 "One sample of the sensors (qb, theta, nu as measured) from the true state and the sample's errors "
                 "(star tracker, gyro, encoders, tachometers or differenced encoders, relative navigation); "
                 "encoder_next: this sample's encoder reading; vectors laid out as manifest.layouts says"),
+    FunctionDoc("torque_drive", ("qb", "theta", "nu", "ddtheta", "h", "effort"), ("tau_cmd", "tau_applied"),
+                "The torque drive: tau_cmd = the joint torques of base_response that make the joint accelerations "
+                "ddtheta at the state and estimate h (computed torque), tau_applied = tau_cmd clipped at the effort "
+                "limits, |tau_applied_i| <= effort_i (inf: no limit)"),
 )
 
 # CasADi Function options: common-subexpression elimination shrinks the generated C.
@@ -128,7 +132,7 @@ def build(spec: ModelSpec) -> SymbolicModel:
     hr = ca.SX.sym("hr", 10)
     known_mass = identification.known_mass(spec)
     inputs = {"qb": sym.qb, "theta": sym.theta, "nu": sym.nu, "dnu": sym.dnu, "h": sym.h, "hr": hr,
-              "ddtheta": ddtheta, "tau": tau}
+              "ddtheta": ddtheta, "tau": tau, "effort": ca.SX.sym("effort", spec.n)}
     momentum_regressor = identification.momentum_regressor(chain)
     reduced_regressor = identification.reduced_regressor(chain, sym)
     outputs = {
@@ -145,6 +149,7 @@ def build(spec: ModelSpec) -> SymbolicModel:
         "base_response": dynamics.base_response(frames, sym, H, c, ddtheta),
         "forward_dynamics": (dynamics.forward_dynamics(H, c, tau),),
     }
+    outputs["torque_drive"] = dynamics.torque_drive(outputs["base_response"][1], inputs["effort"])
     functions = {  # dense outputs: the C writes every entry, column-major, structural zeros included
         doc.name: ca.Function(f"{spec.name}_{doc.name}", [inputs[i] for i in doc.inputs],
                               [ca.densify(out) for out in outputs[doc.name]], list(doc.inputs), list(doc.outputs),

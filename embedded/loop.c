@@ -7,6 +7,12 @@
  * The estimator is LOOP_ESTIMATOR: estimator_step (the information law on the reduced form) or concurrent_step
  * (concurrent learning or the gradient law on the derivative form; LOOP_CONCURRENT is 1).
  *
+ * With LOOP_TORQUE 1 (the torque drive) the controller's accelerations become joint torques between the
+ * controller and the plant step: the generated torque_drive at the last accepted sample with h_control (the
+ * computed torque tau_cmd, and tau_applied, clipped at loop_effort), and plant_step_torque advances the plant
+ * under tau_applied; before any sample was accepted both torques are zero. The rows then carry both after the
+ * estimator's diagnostics.
+ *
  * Step k, as runtime/simulation.py runs it: the sensors sample the state (LOOP_NOISE 0: the state itself; 1: the
  * generated sensor_sample on the sample's errors, which loop_input() reads from the file that Python wrote, the
  * very errors the default engine draws); the information law screens and updates with the sample before the
@@ -37,10 +43,17 @@
 #define CONTROLLER FN(LOOP_CONTROLLER)
 #define ESTIMATOR FN(LOOP_ESTIMATOR)
 #define MAX2(a, b) ((a) > (b) ? (a) : (b))
-#define WORK_W MAX2(MAX2(MAX2(FN(plant_step_SZ_W), CAT(ESTIMATOR, SZ_W)), CAT(CONTROLLER, SZ_W)), \
-                    FN(sensor_sample_SZ_W))
-#define WORK_IW MAX2(MAX2(MAX2(FN(plant_step_SZ_IW), CAT(ESTIMATOR, SZ_IW)), CAT(CONTROLLER, SZ_IW)), \
-                     FN(sensor_sample_SZ_IW))
+#if LOOP_TORQUE
+#define PLANT FN(plant_step_torque)
+#define DRIVE_W MAX2(FN(torque_drive_SZ_W), FN(plant_step_torque_SZ_W))
+#define DRIVE_IW MAX2(FN(torque_drive_SZ_IW), FN(plant_step_torque_SZ_IW))
+#else
+#define PLANT FN(plant_step)
+#define DRIVE_W FN(plant_step_SZ_W)
+#define DRIVE_IW FN(plant_step_SZ_IW)
+#endif
+#define WORK_W MAX2(MAX2(MAX2(DRIVE_W, CAT(ESTIMATOR, SZ_W)), CAT(CONTROLLER, SZ_W)), FN(sensor_sample_SZ_W))
+#define WORK_IW MAX2(MAX2(MAX2(DRIVE_IW, CAT(ESTIMATOR, SZ_IW)), CAT(CONTROLLER, SZ_IW)), FN(sensor_sample_SZ_IW))
 #define S_QB (sample)
 #define S_THETA (sample + 7)
 #define S_NU (sample + 7 + LOOP_N)
@@ -78,7 +91,17 @@ static casadi_real sample[13 + 2 * LOOP_N];
 #if LOOP_NOISE
 static casadi_real errors[LOOP_SENSOR_ERRORS], encoder[LOOP_N], encoder_next[LOOP_N];
 #endif
+#if LOOP_TORQUE
+static casadi_real tau_cmd[LOOP_N], tau_applied[LOOP_N];
+static casadi_real accepted[13 + 2 * LOOP_N];   /* the last accepted sample */
+static int any_accepted;
+#endif
 static casadi_real row[LOOP_ROW];
+#if LOOP_TORQUE
+#define DRIVE(usable) drive(usable)
+#else
+#define DRIVE(usable) (void)0
+#endif
 
 static void copy(casadi_real *to, const casadi_real *from, int count) {
   int i;
@@ -144,12 +167,40 @@ static int measure(void) {
   return 1;
 }
 
+#if LOOP_TORQUE
+/* The torque drive: the sample `usable` becomes the last accepted one; the computed torque for ddtheta at the last
+ * accepted sample with h_control, and that torque clipped at the effort limits (zero torques before any). */
+static void drive(casadi_real usable) {
+  const casadi_real *arg[FN(torque_drive_SZ_ARG)];
+  casadi_real *res[FN(torque_drive_SZ_RES)];
+  int i;
+  if (usable > 0) {
+    copy(accepted, sample, 13 + 2 * LOOP_N);
+    any_accepted = 1;
+  }
+  if (!any_accepted) {
+    for (i = 0; i < LOOP_N; ++i) tau_cmd[i] = tau_applied[i] = 0;
+    return;
+  }
+  arg[0] = accepted; arg[1] = accepted + 7; arg[2] = accepted + 7 + LOOP_N; arg[3] = ddtheta; arg[4] = h_control;
+  arg[5] = loop_effort;
+  res[0] = tau_cmd; res[1] = tau_applied;
+  FN(torque_drive)(arg, res, iw, w, 0);
+}
+#endif
+
+/* One plant step under the command: ddtheta, or with the torque drive tau_applied. */
 static void plant(void) {
   const casadi_real *arg[FN(plant_step_SZ_ARG)];
   casadi_real *res[FN(plant_step_SZ_RES)];
-  arg[0] = qb; arg[1] = theta; arg[2] = nu; arg[3] = ddtheta; arg[4] = loop_h_true; arg[5] = &loop_dt;
+  arg[0] = qb; arg[1] = theta; arg[2] = nu; arg[4] = loop_h_true; arg[5] = &loop_dt;
+#if LOOP_TORQUE
+  arg[3] = tau_applied;
+#else
+  arg[3] = ddtheta;
+#endif
   res[0] = qb_next; res[1] = theta_next; res[2] = nu_next; res[3] = dnu;
-  FN(plant_step)(arg, res, iw, w, 0);
+  PLANT(arg, res, iw, w, 0);
 }
 
 static void advance(void) {
@@ -176,6 +227,9 @@ void loop_begin(void) {
   for (at = 0; at < 13 + 2 * LOOP_N; ++at) sample[at] = 0;    /* no sample yet: nothing of a previous run */
   for (at = 0; at < 6 + LOOP_N; ++at) dnu[at] = 0;
   for (at = 0; at < 3; ++at) L_next[at] = (casadi_real)NAN;   /* the derivative form has no L */
+#if LOOP_TORQUE
+  any_accepted = 0;
+#endif
   estimator(0.0, 0.0);                     /* no sample: the outputs of the initial state */
   commit_estimator();
   k = 0;
@@ -194,23 +248,27 @@ int loop_rows(long count) {
     at = put(at, sample, 13 + 2 * LOOP_N);
     at = put(at, h, 10); at = put(at, L, 3); at = put(at, h_control, 10);
     if (k == LOOP_STEPS) {
-      at = put_nan(at, LOOP_N + 6 + LOOP_N + LOOP_CTL_DIAG + LOOP_EST_DIAG + 3 * LOOP_CLOCKS + LOOP_USED_ROWS);
+      at = put_nan(at, LOOP_N + 6 + LOOP_N + LOOP_CTL_DIAG + LOOP_EST_DIAG + 2 * LOOP_N * LOOP_TORQUE
+                       + 3 * LOOP_CLOCKS + LOOP_USED_ROWS);
       loop_output(row, at);
       continue;
     }
 #if LOOP_CONCURRENT
     TIMED(0, controller(t, 1.0));
-    TIMED(2, plant());
+    TIMED(2, DRIVE(1.0); plant());
     TIMED(1, estimator(t, 1.0));
 #else
     TIMED(1, estimator(t, 1.0));
     TIMED(0, controller(t, est_diag[LOOP_EST_OUTLIER] > 0 ? 0.0 : 1.0));
-    TIMED(2, plant());
+    TIMED(2, DRIVE(est_diag[LOOP_EST_OUTLIER] > 0 ? 0.0 : 1.0); plant());
 #endif
     advance();
     commit_estimator();
     at = put(at, ddtheta, LOOP_N); at = put(at, dnu, 6 + LOOP_N);
     at = put(at, ctl_diag, LOOP_CTL_DIAG); at = put(at, est_diag, LOOP_EST_DIAG);
+#if LOOP_TORQUE
+    at = put(at, tau_cmd, LOOP_N); at = put(at, tau_applied, LOOP_N);
+#endif
 #if LOOP_CLOCKS
     at = put(at, clocks, 3);
 #endif

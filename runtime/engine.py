@@ -10,7 +10,8 @@ the stepwise loop calls) whose data Python sets, run a piece of PIECE_ROWS rows 
 the data into loop_data.h/.c, build an executable and read its rows from a file.
 
 What the loop covers today: sensors with noise (any preset, tachometers or differenced encoders) but without
-faults, the acceleration drive, the information law on the reduced form or concurrent learning and the
+faults, either drive (joint accelerations, or the torque drive: the generated torque_drive's computed torque at
+the last accepted sample, clipped at the effort limits, into plant_step_torque), the information law on the reduced form or concurrent learning and the
 gradient law on the derivative form, the pseudoinverse priority and the generated bounded QP. The loop calls
 the steps the stepwise loop calls (sensor_sample, estimator_step or concurrent_step, controller_step or
 controller_qp_step, named in loop_data.h); the sensor errors are drawn here by the stepwise loop's SensorSuite,
@@ -72,6 +73,8 @@ class _Run(NamedTuple):
     recorder: Recorder
     P0: np.ndarray
     L0: np.ndarray
+    torque: bool            # the torque drive
+    effort: np.ndarray      # its effort limits (inf: none), the model's
 
 
 def _prepare(model: Model, scenario: Scenario, out, every: int, csv: bool, rows: bool) -> _Run:
@@ -91,8 +94,9 @@ def _prepare(model: Model, scenario: Scenario, out, every: int, csv: bool, rows:
     form = estimator.form
     recorder = Recorder(model, scenario, h_true, qb0[3:7], sink, steps + 1 if out is None else simulation.CHUNK_ROWS,
                         (form.row_count, form.size) if rows else None,
-                        truth_in_form(form, h_true, L0) if rows else None)
-    return _Run(h_true, qb0, theta0, nu0, sensors, controller, estimator, recorder, P0, L0)
+                        truth_in_form(form, h_true, L0) if rows else None, torque=scenario.drive == "torque")
+    return _Run(h_true, qb0, theta0, nu0, sensors, controller, estimator, recorder, P0, L0,
+                scenario.drive == "torque", np.array(model.limits.effort))
 
 
 def simulate_engine(model: Model, scenario: Scenario, engine: str, out: str | Path | None = None, every: int = 1,
@@ -112,7 +116,7 @@ def simulate_engine(model: Model, scenario: Scenario, engine: str, out: str | Pa
         encoder0 = _write_errors(work, run.sensors, scenario.steps, run.theta0, real)
         _write_data(work, model, real, scenario.steps, scenario.dt, run, encoder0)
         launch = _run_host if engine == "c" else lambda *args: _run_board(*args, *BOARDS[engine])
-        chunks, wall = launch(work, model, run.controller, run.estimator, simulation.CHUNK_ROWS)
+        chunks, wall = launch(work, model, run, simulation.CHUNK_ROWS)
         reader = _Reader(model, scenario, run, stop_on_failure=real == "double")
         for rows in chunks:
             if not reader.take(rows):
@@ -183,7 +187,7 @@ class _Reader:
         self.filled = 0          # rows of the recorder's current chunk
         self.stopped: str | None = None     # why the run stopped
         self.concurrent = _kind(run.estimator) == "concurrent"
-        self.layout = _RowLayout(model, run.controller, run.estimator, in_process=run.recorder.row_shape is not None)
+        self.layout = _RowLayout(model, run, in_process=run.recorder.row_shape is not None)
         self.counted = {"failed": ("failed",), "alarm": ("alarm",), "outlier": ("outlier",),
                         "projected": ("projected", "updated" if self.concurrent else "accepted")}
         self.counts = dict.fromkeys(self.counted, 0)
@@ -362,8 +366,6 @@ def not_covered(scenario: Scenario) -> str | None:
     """What of the scenario the C loop does not run ("KEY: why"), or None when it runs all of it."""
     if scenario.faults != type(scenario.faults)():
         return "faults: the C loop runs without faults"
-    if scenario.drive != "acceleration":
-        return "drive: the C loop drives the joints by acceleration"
     law = (scenario.estimator.law, scenario.estimator.form)
     if law not in (("information", "reduced"), ("concurrent", "derivative"), ("gradient", "derivative")):
         return (f"estimator: the C loop runs the information law on the reduced form or concurrent learning and the "
@@ -379,13 +381,17 @@ class _RowLayout:
     """The blocks of one row of the loop after its step index, in embedded/loop.c's order (name -> columns); the
     in-process library's rows end with the step's clocks and the identification rows used (A column-major, b)."""
 
-    def __init__(self, model: Model, controller: Controller, estimator, in_process: bool):
+    def __init__(self, model: Model, run: _Run, in_process: bool):
+        controller, estimator = run.controller, run.estimator
         layouts, n, kind = model.manifest["layouts"], model.n, _kind(estimator)
+        self.torque = run.torque
         self.controller_layout, self.estimator_layout = layouts[controller.diagnostics], layouts[f"{kind}_diagnostics"]
         form = estimator.form
         self.used_shape = (form.row_count, form.size) if in_process else None
         blocks = [("x", 13 + 2 * n), ("meas", 13 + 2 * n), ("h", 10), ("L", 3), ("h_control", 10), ("ddtheta", n),
                   ("dnu", 6 + n), ("ctl", _size(self.controller_layout)), ("est", _size(self.estimator_layout))]
+        if run.torque:
+            blocks += [("tau_cmd", n), ("tau_applied", n)]
         if in_process:
             blocks += [("clocks", 3), ("A", form.row_count * form.size), ("b", form.row_count)]
         self.blocks, at = {}, 1
@@ -403,6 +409,8 @@ def _size(layout: list[dict]) -> int:
 
 
 def _literal(value: float, real: str) -> str:
+    if np.isinf(value):           # an effort without a limit (math.h's constants: C has no inf literal)
+        return ("-" if value < 0 else "") + ("HUGE_VALF" if real == "float" else "HUGE_VAL")
     if real == "float":
         return f"{np.float32(value)!r}".replace("np.float32(", "").rstrip(")") + "f"
     return repr(float(value))
@@ -429,7 +437,7 @@ def _header(model: Model, run: _Run, steps: int | None = None) -> tuple[str, int
     controller, estimator, sensors = run.controller, run.estimator, run.sensors
     name, kind = model.name, _kind(estimator)
     layouts = model.manifest["layouts"]
-    row = _RowLayout(model, controller, estimator, in_process=steps is None)
+    row = _RowLayout(model, run, in_process=steps is None)
     diag = {f["name"]: f["offset"] for f in layouts[f"{kind}_diagnostics"]}
     used = diag["updated" if kind == "concurrent" else "accepted"]
     rows_a, rows_b = (row.blocks["A"].stop - row.blocks["A"].start, row.used_shape[0]) if steps is None else (0, 0)
@@ -443,7 +451,7 @@ def _header(model: Model, run: _Run, steps: int | None = None) -> tuple[str, int
               f"#define LOOP_CTL_DIAG {_size(row.controller_layout)}",
               f"#define LOOP_EST_OUTLIER {diag.get('outlier', -1)}", f"#define LOOP_EST_USED {used}",
               f"#define LOOP_USED_ROWS {rows_a + rows_b}", f"#define LOOP_ROWS_B {rows_b}",
-              f"#define LOOP_CLOCKS {int(steps is None)}",
+              f"#define LOOP_CLOCKS {int(steps is None)}", f"#define LOOP_TORQUE {int(run.torque)}",
               f"#define LOOP_NOISE {int(not sensors.exact)}",
               f"#define LOOP_SENSOR_ERRORS {_size(layouts['sensor_errors'])}", f"#define LOOP_ROW {row.width}"]
     const = "const " if steps is not None else ""
@@ -460,10 +468,13 @@ def _header(model: Model, run: _Run, steps: int | None = None) -> tuple[str, int
 def _arrays(run: _Run, encoder0: np.ndarray) -> dict[str, np.ndarray]:
     """The loop's data arrays for a run (their sizes declared in loop_data.h: `_header`)."""
     estimator, controller = run.estimator, run.controller
-    return {"loop_h_true": run.h_true, "loop_qb0": run.qb0, "loop_theta0": run.theta0, "loop_nu0": run.nu0,
-            "loop_est_state0": estimator._fn.inputs[0], "loop_est_p": estimator._fn.inputs[-1],
-            "loop_ctl_state0": controller._step.inputs[0], "loop_ctl_p": controller._step.inputs[7],
-            "loop_sensor_p": run.sensors.parameters, "loop_encoder0": encoder0}
+    arrays = {"loop_h_true": run.h_true, "loop_qb0": run.qb0, "loop_theta0": run.theta0, "loop_nu0": run.nu0,
+              "loop_est_state0": estimator._fn.inputs[0], "loop_est_p": estimator._fn.inputs[-1],
+              "loop_ctl_state0": controller._step.inputs[0], "loop_ctl_p": controller._step.inputs[7],
+              "loop_sensor_p": run.sensors.parameters, "loop_encoder0": encoder0}
+    if run.torque:
+        arrays["loop_effort"] = run.effort        # the torque drive's effort limits (inf: none)
+    return arrays
 
 
 def _data_source(header: str) -> str:
@@ -479,14 +490,14 @@ def _write_data(work: Path, model: Model, real: str, steps: int, dt: float, run:
     path = str(work / "loop_errors.bin")
     if '"' in path or "\\" in path:
         raise LibraryError(f"the temporary folder {work} has a quote or a backslash in its name")
-    body = ['#include "loop_data.h"', f"const casadi_real loop_dt = {_literal(dt, real)};",
+    body = ["#include <math.h>", '#include "loop_data.h"', f"const casadi_real loop_dt = {_literal(dt, real)};",
             f'const char loop_errors_path[] = "{path}";']
     for key, value in _arrays(run, encoder0).items():
         body.append(f"const casadi_real {key}[{len(value)}] = {{{', '.join(_literal(v, real) for v in value)}}};")
     (work / "loop_data.c").write_text("\n".join(body + [""]))
 
 
-def _run_host(work: Path, model: Model, controller: Controller, estimator, chunk: int):
+def _run_host(work: Path, model: Model, run: _Run, chunk: int):
     """Build the loop against the cached library the default engine runs, run it; its rows (an iterator of
     arrays of `chunk` rows, read from its file) and the run's wall time (the executable's, the build not
     included)."""
@@ -500,12 +511,12 @@ def _run_host(work: Path, model: Model, controller: Controller, estimator, chunk
     rows = work / "loop_rows.bin"
     start = time.perf_counter()
     with rows.open("wb") as out:      # a file, not a pipe: reading a pipe's 20 MB while it runs cost 0.17 s of 0.6
-        run = subprocess.run([str(exe)], stdout=out, stderr=subprocess.PIPE)
+        ran = subprocess.run([str(exe)], stdout=out, stderr=subprocess.PIPE)
     wall = time.perf_counter() - start
-    if run.returncode != 0:
-        why = " (it ran out of sensor errors: loop_errors.bin is shorter than the run)" if run.returncode == 3 else ""
-        raise LibraryError(f"the C loop exited with {run.returncode}{why}: {run.stderr.decode()[-2000:]}")
-    return _row_chunks(rows, _RowLayout(model, controller, estimator, in_process=False).width, chunk), wall
+    if ran.returncode != 0:
+        why = " (it ran out of sensor errors: loop_errors.bin is shorter than the run)" if ran.returncode == 3 else ""
+        raise LibraryError(f"the C loop exited with {ran.returncode}{why}: {ran.stderr.decode()[-2000:]}")
+    return _row_chunks(rows, _RowLayout(model, run, in_process=False).width, chunk), wall
 
 
 def _row_chunks(path: Path, width: int, chunk: int):
@@ -517,7 +528,7 @@ def _row_chunks(path: Path, width: int, chunk: int):
             yield rows.reshape(-1, width)
 
 
-def _run_board(work: Path, model: Model, controller: Controller, estimator, chunk: int, board_name: str,
+def _run_board(work: Path, model: Model, run: _Run, chunk: int, board_name: str,
                real: str):
     """Cross-build the loop for a board and precision, run it under QEMU; its rows (as doubles, in chunks of
     `chunk` rows of QEMU's output, which is read whole: a board's run is short) and QEMU's wall time (the build
@@ -565,6 +576,8 @@ def _fill(log: RawLog, at: int, rows: np.ndarray, layout: _RowLayout, concurrent
     c = _fields(blocks["ctl"], layout.controller_layout)
     e = _fields(blocks["est"], layout.estimator_layout)
     log.applied[at:] = log.ddtheta[at:]            # no actuator faults
+    if layout.torque:
+        log.tau_cmd[at:], log.tau_applied[at:] = blocks["tau_cmd"], blocks["tau_applied"]
     zero = np.where(np.isnan(c["damped"]), np.nan, 0.0)      # NaN on the final row, as the stepwise loop logs
     d = log.d[at:]
     if concurrent:      # what GeneratedConcurrent's report gives the stepwise loop's log

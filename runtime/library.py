@@ -233,11 +233,15 @@ class CFunction:
         if array.shape != shape and not (len(shape) == 1 and array.shape == shape + (1,)):
             raise ShapeError(f"{self.name}: argument '{name}' must have shape {shape}, got {array.shape}")
         array = array.reshape(shape)
-        if not np.isfinite(array).all():
-            bad = np.flatnonzero(~np.isfinite(array))
+        ok = np.isfinite(array) | (array == math.inf) if name in UNBOUNDED_INPUTS else np.isfinite(array)
+        if not ok.all():
+            bad = np.flatnonzero(~ok)
             raise NonFiniteError(f"{self.name}: argument '{name}' has a non-finite entry at index {bad[0]} "
                                  f"({array.flat[bad[0]]})")
         return array
+
+
+UNBOUNDED_INPUTS = ("effort",)    # inputs that take +inf (no limit): the torque drive's effort limits
 
 
 def _packed(shapes: tuple[tuple[int, ...], ...]) -> tuple[np.ndarray, tuple[np.ndarray, ...]]:

@@ -34,7 +34,7 @@ UNITS = {
     "t": "s", "h": "parameter_units", "h_bar": "1", "d": "parameter_units", "param_error": "1",
     "h_sigma": "parameter_units", "L_sigma": "N m s",
     "L_estimate": "N m s", "measured_qb": "m | 1", "measured_theta": "rad", "measured_nu": "m/s | rad/s",
-    "ddtheta_applied": "rad/s^2", "rejected": "index in rejection_reasons (-1: accepted)", "outlier_distance": "sigma",
+    "ddtheta_applied": "rad/s^2", "tau_cmd": "N m", "tau_applied": "N m", "rejected": "index in rejection_reasons (-1: accepted)", "outlier_distance": "sigma",
     "projected": "1", "well_posed": "1",
     "lambda_min": "1", "p_used": "1", "xi2": "units of z (absolute) or 1 (relative)", "attitude_deg": "deg", "qb": "m | 1", "theta": "rad",
     "dtheta": "rad/s", "ddtheta_cmd": "rad/s^2", "dw_b": "rad/s^2", "momentum": "N s | N m s",

@@ -11,7 +11,7 @@ A run that diverges (SimulationDiverged) or is interrupted (Ctrl-C: SimulationIn
 logged, with summary["stopped"] = "diverged" or "interrupted" (None for a complete run).
 
 This module's loop steps the run in Python, one generated call per step and part. When the scenario is one the
-C loop covers (no faults, the acceleration drive, the generated estimators and QP), `simulate` hands the same run
+C loop covers (no faults, the generated estimators and QP; either drive), `simulate` hands the same run
 to that loop instead, in this process (runtime/engine.py): the same calls in the same order, made from C, the
 rows read back a piece at a time into the same Recorder; `stepwise=True` keeps this module's loop.
 
@@ -86,11 +86,12 @@ def simulate(model: Model, scenario: Scenario, progress: bool = False, out: str 
     form = estimator.form
     P0, L0 = momentum_about_com(model, h_true, plant.qb, plant.theta, plant.nu)
     x_true = truth_in_form(form, h_true, L0)
-    inverse = model.workspace().base_response
+    drive = model.workspace().torque_drive      # the torque drive's computed torque and effort clip
+    drive.inputs[5][:] = model.limits.effort
     actuators = _Actuators(scenario, n, dt)
     sink = MemorySink() if out is None else SeriesWriter(out, model.parameter_names, every, csv, steps + 1)
     recorder = Recorder(model, scenario, h_true, controller.q_d, sink, steps + 1 if out is None else CHUNK_ROWS,
-                        (form.row_count, form.size), x_true)
+                        (form.row_count, form.size), x_true, torque=scenario.drive == "torque")
     log, j = recorder.log, 0      # row j of the current chunk is step k
     bar = progress_bar(steps, progress)
     clock = time.perf_counter
@@ -137,7 +138,7 @@ def simulate(model: Model, scenario: Scenario, progress: bool = False, out: str 
             u = log.applied[j] = actuators.apply(t, cmd.ddtheta, dtheta)
             if torque:
                 last = sample if reason is None else accepted
-                u = _torque(inverse, last, u, estimator.h_control) if last is not None else np.zeros(n)
+                u = _torque(drive, last, u, estimator.h_control, log.tau_cmd[j], log.tau_applied[j])
             dnu = plant.step(u)
             c3 = clock()
             info = estimator.commit(dnu)
@@ -217,12 +218,21 @@ class _Actuators:
         return u
 
 
-def _torque(inverse, sample, ddtheta, h_hat) -> np.ndarray:
-    """Computed torque for the accelerations u with the consistent estimate at the last accepted sample."""
-    for buffer, value in zip(inverse.inputs, (sample.qb, sample.theta, sample.nu, ddtheta, h_hat)):
+def _torque(drive, sample, ddtheta, h_hat, tau_cmd: np.ndarray, tau_applied: np.ndarray) -> np.ndarray:
+    """The torque drive (the generated torque_drive, its effort input set): the computed torque for the
+    accelerations ddtheta with the consistent estimate h_hat at the last accepted sample into tau_cmd, and that
+    torque clipped at the effort limits into tau_applied, which it returns; zero torques before any sample was
+    accepted (embedded/loop.c does the same)."""
+    if sample is None:
+        tau_cmd[:] = 0.0
+        tau_applied[:] = 0.0
+        return tau_applied
+    for buffer, value in zip(drive.inputs, (sample.qb, sample.theta, sample.nu, ddtheta, h_hat)):
         buffer[:] = value
-    inverse.call_unchecked()
-    return inverse.outputs[1].copy()
+    drive.call_unchecked()
+    tau_cmd[:] = drive.outputs[0]
+    tau_applied[:] = drive.outputs[1]
+    return tau_applied
 
 
 def progress_bar(steps: int, enabled: bool):
@@ -254,12 +264,13 @@ class Recorder:
     the next chunk. With `x_true` (the truth in the form's unknowns) the chunk's regressor residual is computed."""
 
     def __init__(self, model: Model, scenario: Scenario, h_true: np.ndarray, q_d: np.ndarray, sink, capacity: int,
-                 row_shape: tuple[int, int] | None = None, x_true: np.ndarray | None = None):
+                 row_shape: tuple[int, int] | None = None, x_true: np.ndarray | None = None, torque: bool = False):
         self.model, self.h_true, self.q_d, self.dt = model, h_true, q_d, scenario.dt
+        self.torque = torque     # the torque drive: the log keeps the commanded and applied torques
         self.sink, self.capacity, self.row_shape, self.x_true = sink, capacity, row_shape, x_true
         self.stats = RunStatistics(model, scenario)
         self.start = 0           # the run's index of the chunk's first row
-        self.log = RawLog(capacity, model.n, row_shape)
+        self.log = RawLog(capacity, model.n, row_shape, torque)
 
     def flush(self, rows: int, last: bool = False) -> "RawLog":
         """Hand on the chunk's first `rows` rows; Ctrl-C and SIGTERM wait until it is done (a flush interrupted
@@ -272,15 +283,16 @@ class Recorder:
             self.sink.append(chunk, last)
             self.start += rows
             if not last:
-                self.log = RawLog(self.capacity, self.model.n, self.row_shape)
+                self.log = RawLog(self.capacity, self.model.n, self.row_shape, self.torque)
         return self.log
 
 
 class RawLog:
     """Preallocated raw logs; the per-step channels start as NaN so that the final row stays NaN. With `row_shape`
-    (rows, unknowns of the form) it keeps each step's identification rows A x = b (NaN: no rows that step)."""
+    (rows, unknowns of the form) it keeps each step's identification rows A x = b (NaN: no rows that step); with
+    `torque` (the torque drive) the commanded and the applied joint torques."""
 
-    def __init__(self, rows: int, n: int, row_shape: tuple[int, int] | None = None):
+    def __init__(self, rows: int, n: int, row_shape: tuple[int, int] | None = None, torque: bool = False):
         self.x = np.zeros((rows, 13 + 2 * n))       # (qb, theta, nu)
         self.meas = np.full((rows, 13 + 2 * n), np.nan)   # the measured (qb, theta, nu); NaN: no sample
         self.h = np.zeros((rows, 10))
@@ -293,6 +305,9 @@ class RawLog:
         self.L_sigma = np.full((rows, 3), np.nan)      # and L
         self.scalars = np.full((rows, len(SCALARS)), np.nan)
         self.per_step = self.scalars[:, :_RESIDUAL]      # what the loop writes each step (a view)
+        self.tau_cmd = self.tau_applied = None
+        if torque:
+            self.tau_cmd, self.tau_applied = np.full((rows, n), np.nan), np.full((rows, n), np.nan)
         self.A = self.b = None
         if row_shape is not None:     # each A column-major, as the generated steps give it
             self.A = np.full((rows, row_shape[1], row_shape[0]), np.nan).transpose(0, 2, 1)
@@ -329,6 +344,8 @@ class RawLog:
             "momentum": _momentum(model, x, h_true), "L_estimate": self.L[:rows],
             "measured_qb": meas[:, 0:7], "measured_theta": meas[:, 7:7 + n], "measured_nu": meas[:, 7 + n:],
         }
+        if self.tau_cmd is not None:
+            series["tau_cmd"], series["tau_applied"] = self.tau_cmd[:rows], self.tau_applied[:rows]
         for j, name in enumerate(SCALARS):
             series[name] = self.scalars[:rows, j] * (1e6 if name.endswith("_us") else 1.0)
         return series
@@ -492,6 +509,7 @@ class RunStatistics:
     def __init__(self, model: Model, scenario: Scenario):
         lim = model.limits
         self.limits = (lim.lower, lim.upper, lim.rate, lim.acceleration)
+        self.effort, self.torque = lim.effort, False    # torque: the rows carry the torque drive's torques
         self.tol, self.dt = limit_tolerance(scenario), scenario.dt
         self.rows = 0
         self.last_above = dict.fromkeys(self.THRESHOLDS, -1)   # the last row with an error above the threshold
@@ -499,7 +517,7 @@ class RunStatistics:
         self.sigma = {"h_sigma": np.full(10, math.nan), "L_sigma": np.full(3, math.nan)}   # 1-sigma (NaN: none)
         self.maxima = {}                                       # name -> running maximum (NaN ignored)
         self.sums = dict.fromkeys(list(self.COUNTS) + ["outside_position", "outside_rate", "outside_accel", "below",
-                                                       "steps", "plant", "estimator", "controller"], 0.0)
+                                                       "steps", "plant", "estimator", "controller", "clipped"], 0.0)
         self.momentum0 = None
         self.attitude, self.controller_us = [], []
 
@@ -549,6 +567,8 @@ class RunStatistics:
         if self.momentum0 is None:
             self.momentum0 = s["momentum"][0]
         self._max("momentum_drift", np.abs(s["momentum"] - self.momentum0).ravel(), nan=True)
+        if "tau_cmd" in s:
+            self._add_torques(s["tau_cmd"][step])
         sums = self.sums
         for key, name in self.COUNTS.items():
             sums[key] += float(np.nansum(s[name]))
@@ -562,6 +582,27 @@ class RunStatistics:
         timed = s["controller_us"][step]
         self.controller_us.append(timed[~np.isnan(timed)])        # the C executables have no clock: none
         self.rows += rows
+
+    def _add_torques(self, tau: np.ndarray) -> None:
+        """The torque drive's commanded torques of the chunk's steps: per-joint maxima of |tau_cmd|, the largest
+        excess over the effort limits, the steps clipped (some |tau_cmd_i| > effort_i: its applied torque differs)."""
+        self.torque = True
+        if not len(tau):
+            return
+        magnitude = np.abs(tau)
+        peak = magnitude.max(axis=0)          # NaN for a joint whose torque went NaN
+        self.maxima["torque"] = np.maximum(self.maxima.get("torque", peak), peak)
+        self._max("excess_effort", np.maximum(magnitude - self.effort, 0.0).ravel())
+        self.sums["clipped"] += int(np.sum((magnitude > self.effort).any(axis=1)))
+
+    def torque_summary(self) -> dict:
+        """The torque drive's figures (none under the acceleration drive)."""
+        if not self.torque:
+            return {}
+        m = self.maxima
+        return {"joint_torque_max_nm": np.asarray(m.get("torque", np.full(len(self.effort), math.nan))).tolist(),
+                "joint_effort_violation_max_nm": m.get("excess_effort", 0.0),
+                "joint_effort_clipped_s": self.sums["clipped"] * self.dt}
 
     def _time_within(self, name: str) -> float | None:
         """The first time after which every parameter error stays below the threshold (None if it never does)."""
@@ -598,6 +639,7 @@ class RunStatistics:
             "joint_time_outside_position_s": sums["outside_position"] * dt,
             "joint_time_outside_rate_s": sums["outside_rate"] * dt,
             "joint_time_outside_accel_s": sums["outside_accel"] * dt,
+            **self.torque_summary(),
             "limit_tolerance": self.tol,
             "lambda_min_theta_min": -m["minus_lambda_min"] if "minus_lambda_min" in m else None,
             "momentum_drift_max": m.get("momentum_drift", math.nan),

@@ -164,7 +164,7 @@ def test_the_m4f_board_in_float_stays_finite_and_bounded(paper_model, preset):
 
 
 @pytest.mark.parametrize("change, key", [
-    ({"faults": {"nan_at": [1.0]}}, "faults"), ({"drive": "torque"}, "drive"),
+    ({"faults": {"nan_at": [1.0]}}, "faults"),
     ({"estimator": {"form": "momentum"}}, "estimator"), ({"controller": {"prioritization": "qp", "qp_solver": "clarabel"}}, "qp_solver"),
 ])
 def test_what_the_loop_does_not_cover_is_refused_by_name(paper_model, change, key):
@@ -181,7 +181,7 @@ def test_simulate_cli_takes_the_engine(tmp_path, paper_model):
 
 
 @pytest.mark.parametrize("change, key", [
-    ({"faults": {"nan_at": [1.0]}}, "faults"), ({"drive": "torque"}, "drive"),
+    ({"faults": {"nan_at": [1.0]}}, "faults"),
     ({"estimator": {"form": "momentum"}}, "estimator"), ({"controller": {"prioritization": "qp", "qp_solver": "clarabel"}}, "qp_solver"),
 ])
 def test_what_the_c_loop_does_not_cover_the_default_engine_steps_in_python(paper_model, change, key):

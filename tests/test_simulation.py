@@ -208,7 +208,7 @@ def _failing_loop(monkeypatch, model, scenario, step: int) -> None:
     row may, that it projected and raised an alarm: the stepwise loop counts neither)."""
     rows = engine._LoopLibrary.rows
     run = engine._prepare(model, scenario, None, 1, True, rows=True)
-    layout = engine._RowLayout(model, run.controller, run.estimator, in_process=True)
+    layout = engine._RowLayout(model, run, in_process=True)
     flags = [layout.blocks["est"].start + f["offset"] for f in layout.estimator_layout
              if f["name"] in ("failed", "projected", "alarm")]
 

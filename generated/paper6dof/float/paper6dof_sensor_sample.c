@@ -100,6 +100,7 @@ extern "C" {
 #define casadi_f61 CASADI_PREFIX(f61)
 #define casadi_f62 CASADI_PREFIX(f62)
 #define casadi_f63 CASADI_PREFIX(f63)
+#define casadi_f64 CASADI_PREFIX(f64)
 #define casadi_f7 CASADI_PREFIX(f7)
 #define casadi_f8 CASADI_PREFIX(f8)
 #define casadi_f9 CASADI_PREFIX(f9)
@@ -577,7 +578,6 @@ CASADI_SYMBOL_EXPORT int paper6dof_sensor_sample_work_bytes(casadi_int *sz_arg, 
   if (sz_w) *sz_w = 0*sizeof(casadi_real);
   return 0;
 }
-
 
 #ifdef __cplusplus
 } /* extern "C" */

@@ -1,0 +1,104 @@
+"""The torque drive (issue 22, item 3): the generated torque_drive (computed torque at the last accepted sample
+with h_control, clipped at the effort limits) against a numpy oracle on the model's generated H and c; the C loop
+(in process and the host executable) equal to the stepwise loop to the last bit with and without binding effort
+limits; the applied torque within the limits; the summary's torque figures."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from runtime.engine import simulate_engine
+from runtime.model import JointLimits
+from runtime.scenario import Scenario
+from runtime.simulation import simulate
+from conftest import PAPER, assert_same_run, random_state
+from test_engine import NOT_LOGGED, NOT_SUMMARIZED
+
+# paper6dof's commanded torques over the first 3 s reach about [4.2, 4.5, 25, 15, 4.2, 37] N m (both scenarios
+# below): these limits bind on joints 1, 2, 4 and 6.
+BINDING = np.array([3.0, 3.0, 1e6, 10.0, 1e6, 30.0])
+NONE = np.full(6, np.inf)
+SCENARIOS = {"noise-free, concurrent": PAPER.replace(duration=3.0, drive="torque"),
+             "nominal sensors, information law": Scenario().replace(duration=3.0, drive="torque")}
+
+
+def with_effort(model, effort):
+    """The model with other effort limits (the torque drive takes them as an input: no new library)."""
+    lim = model.limits
+    return dataclasses.replace(model, limits=JointLimits(lim.lower, lim.upper, lim.rate, lim.acceleration,
+                                                         np.asarray(effort, float)))
+
+
+def oracle(model, qb, theta, nu, ddtheta, h, effort):
+    """Computed torque by numpy from the generated H and c: the base rows H_bb a_b + H_bm ddtheta + c_b = 0 give
+    the base's acceleration a_b, the joint rows tau = H_mb a_b + H_mm ddtheta + c_m; then the clip at effort."""
+    H, c = model.dynamics(qb, theta, nu, h)
+    a_b = -np.linalg.solve(H[:6, :6], H[:6, 6:] @ ddtheta + c[:6])
+    tau = H[6:, :6] @ a_b + H[6:, 6:] @ ddtheta + c[6:]
+    return tau, np.clip(tau, -effort, effort)
+
+
+def test_generated_torque_drive_matches_the_numpy_oracle(paper_model):
+    rng = np.random.default_rng(22)
+    n, h = paper_model.n, paper_model.h_true
+    bound_seen = 0
+    for _ in range(20):
+        qb, theta, nu = random_state(rng, n)
+        ddtheta = rng.normal(scale=0.5, size=n)
+        tau_ref, _ = oracle(paper_model, qb, theta, nu, ddtheta, h, NONE)
+        effort = np.where(rng.random(n) < 0.5, np.inf, np.abs(tau_ref) * rng.uniform(0.3, 1.5, n))
+        tau_cmd, tau_applied = paper_model.torque_drive(qb, theta, nu, ddtheta, h, effort)
+        _, applied_ref = oracle(paper_model, qb, theta, nu, ddtheta, h, effort)
+        scale = np.abs(tau_ref).max()
+        assert np.abs(tau_cmd - tau_ref).max() <= 1e-10 * scale
+        assert np.abs(tau_applied - applied_ref).max() <= 1e-10 * scale
+        assert np.array_equal(tau_applied, np.clip(tau_cmd, -effort, effort))        # the clip itself: exact
+        assert (np.abs(tau_applied) <= effort).all()
+        bound_seen += int((np.abs(tau_cmd) > effort).sum())
+        free, _ = paper_model.torque_drive(qb, theta, nu, ddtheta, h, NONE)
+        assert np.array_equal(free, tau_cmd)
+        assert np.array_equal(paper_model.torque_drive(qb, theta, nu, ddtheta, h, NONE)[1], tau_cmd)   # inf: no clip
+    assert bound_seen > 10
+
+
+@pytest.mark.parametrize("how", ["in-process", "c"])
+@pytest.mark.parametrize("effort", [NONE, BINDING], ids=["no effort limits", "binding effort limits"])
+@pytest.mark.parametrize("case", list(SCENARIOS))
+def test_the_c_loop_runs_the_torque_drive_as_the_stepwise_loop(paper_model, case, effort, how):
+    model, scenario = with_effort(paper_model, effort), SCENARIOS[case]
+    ours = simulate(model, scenario) if how == "in-process" else simulate_engine(model, scenario, "c")
+    theirs = simulate(model, scenario, stepwise=True)
+    assert ours.summary["loop"] == "c" and theirs.summary["loop"] == "python"
+    assert_same_run(ours, theirs, NOT_LOGGED[how], NOT_SUMMARIZED[how])     # every channel's bits
+    assert np.isfinite(ours.series["tau_applied"][:-1]).all()
+    clipped = ours.summary["joint_effort_clipped_s"]
+    assert (clipped > 0.5) if effort is BINDING else clipped == 0.0
+
+
+@pytest.mark.parametrize("case", list(SCENARIOS))
+def test_the_applied_torque_never_exceeds_the_effort_limits(paper_model, case):
+    result = simulate(with_effort(paper_model, BINDING), SCENARIOS[case])
+    cmd, applied = result.series["tau_cmd"][:-1], result.series["tau_applied"][:-1]
+    assert (np.abs(applied) <= BINDING).all()
+    assert np.array_equal(applied, np.clip(cmd, -BINDING, BINDING))
+    assert (np.abs(cmd) > BINDING).any(axis=0)[[0, 1, 3, 5]].all()      # the limits did bind
+    assert np.isnan(result.series["tau_cmd"][-1]).all() and np.isnan(result.series["tau_applied"][-1]).all()
+
+
+def test_the_summary_reports_the_torques_and_the_time_clipped(paper_model):
+    scenario = SCENARIOS["noise-free, concurrent"]
+    result = simulate(with_effort(paper_model, BINDING), scenario)
+    s, cmd = result.summary, result.series["tau_cmd"][:-1]
+    assert s["joint_torque_max_nm"] == np.abs(cmd).max(axis=0).tolist()
+    assert s["joint_effort_violation_max_nm"] == float(np.maximum(np.abs(cmd) - BINDING, 0.0).max())
+    assert s["joint_effort_violation_max_nm"] > 5.0       # joint 6: about 37 N m against 30
+    assert s["joint_effort_clipped_s"] == pytest.approx((np.abs(cmd) > BINDING).any(axis=1).sum() * scenario.dt)
+    free = simulate(paper_model, scenario).summary
+    assert free["joint_effort_violation_max_nm"] == 0.0 and free["joint_effort_clipped_s"] == 0.0
+    assert free["joint_torque_max_nm"] != s["joint_torque_max_nm"]      # the clipped torques drove another run
+    assert "tau_cmd" in result.series and result.series.keys() >= {"tau_applied"}
+    acceleration = simulate(paper_model, scenario.replace(drive="acceleration"))
+    assert "joint_torque_max_nm" not in acceleration.summary and "tau_cmd" not in acceleration.series
