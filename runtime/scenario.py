@@ -268,7 +268,8 @@ class Scenario:
                        usual=(1e-3, 0.05))
     seed: Int = key(0, "", "seed of the sensor noise", ge=0)
     drive: Literal["acceleration", "torque"] = key(
-        "acceleration", "", "plant input: ZOH joint accelerations, or torques")
+        "acceleration", "", "plant input: ZOH joint accelerations, or the estimated model's torques for them "
+        "clipped at the effort limits")
     truth: Truth = field(default_factory=Truth)
     sensors: Sensors = field(default_factory=Sensors)
     capture: Capture = field(default_factory=Capture)

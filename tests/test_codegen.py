@@ -41,6 +41,7 @@ ISSUE_SIGNATURES = {   # the calling order users and the runtime rely on
     "parameters_from_reduced": (["hr"], ["h"]),
     "momentum_sensitivity": (["qb", "theta", "nu"], ["dy", "dPhi"]),
     "reduced_sensitivity": (["qb", "theta", "nu"], ["dyr", "dPsir"]),
+    "torque_drive": (["qb", "theta", "nu", "ddtheta", "h", "effort"], ["tau_cmd", "tau_applied"]),
 }
 
 
@@ -50,6 +51,7 @@ def random_inputs(rng, names, n, h, hr=None, manifest=None):
     qb, theta, nu = random_state(rng, n)
     pool = {"qb": qb, "theta": theta, "nu": nu, "dnu": rng.normal(size=6 + n), "h": h, "hr": hr, "h_hat": h,
             "ddtheta": rng.normal(size=n), "tau": rng.normal(size=n), "dt": np.array([0.01]),
+            "effort": np.where(np.arange(n) % 2 == 0, 0.5, np.inf),      # the torque drive's: some bind, some none
             **cross.qp_inputs(rng, n), **(example_inputs(manifest, rng.permutation(qb[3:7])) if manifest else {})}
     return [pool[name] for name in names]
 
