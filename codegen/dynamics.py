@@ -320,8 +320,10 @@ def base_response(frames: BodyFrames, sym: Symbols, H: ca.SX, c: ca.SX, ddtheta:
 
 
 def torque_drive(tau: ca.SX, effort: ca.SX) -> tuple[ca.SX, ca.SX]:
-    """(tau, tau clipped at the effort limits): min(max(tau_i, -effort_i), effort_i), an infinite effort no clip."""
-    return tau, ca.fmin(ca.fmax(tau, -effort), effort)
+    """(tau, tau clipped at the effort limits): sign(tau_i) effort_i where |tau_i| > effort_i, else tau_i (an
+    infinite effort no clip; a NaN torque stays NaN, as numpy's clip keeps it, where fmin/fmax would make it
+    -effort_i)."""
+    return tau, ca.if_else(ca.fabs(tau) > effort, ca.sign(tau) * effort, tau)
 
 
 def forward_dynamics(H: ca.SX, c: ca.SX, tau: ca.SX) -> ca.SX:

@@ -64,6 +64,18 @@ def test_generated_torque_drive_matches_the_numpy_oracle(paper_model):
     assert bound_seen > 10
 
 
+def test_a_nan_torque_stays_nan_after_the_clip(paper_model):
+    """fmin/fmax would make a NaN torque -effort, a finite push from nothing: the clip keeps it NaN (so the plant's
+    state goes NaN and the run stops as diverged)."""
+    fn = paper_model.workspace().torque_drive
+    qb, theta, nu = random_state(np.random.default_rng(3), paper_model.n)
+    for buffer, value in zip(fn.inputs, (qb, theta, nu, np.r_[np.nan, np.zeros(5)], paper_model.h_true,
+                                         np.r_[1.0, np.full(5, np.inf)])):
+        buffer[:] = value
+    fn.call_unchecked()
+    assert np.isnan(fn.outputs[0]).any() and np.array_equal(np.isnan(fn.outputs[1]), np.isnan(fn.outputs[0]))
+
+
 @pytest.mark.parametrize("how", ["in-process", "c"])
 @pytest.mark.parametrize("effort", [NONE, BINDING], ids=["no effort limits", "binding effort limits"])
 @pytest.mark.parametrize("case", list(SCENARIOS))

@@ -194,6 +194,7 @@ static void spacecl_sincos(double x, double* s, double* c) {
 #define casadi_s7 CASADI_PREFIX(s7)
 #define casadi_s8 CASADI_PREFIX(s8)
 #define casadi_s9 CASADI_PREFIX(s9)
+#define casadi_sign CASADI_PREFIX(sign)
 #define casadi_sq CASADI_PREFIX(sq)
 #define casadi_vfmax CASADI_PREFIX(vfmax)
 #define casadi_zeros CASADI_PREFIX(zeros)

@@ -135,6 +135,7 @@ extern "C" {
 #define casadi_s7 CASADI_PREFIX(s7)
 #define casadi_s8 CASADI_PREFIX(s8)
 #define casadi_s9 CASADI_PREFIX(s9)
+#define casadi_sign CASADI_PREFIX(sign)
 #define casadi_sq CASADI_PREFIX(sq)
 #define casadi_vfmax CASADI_PREFIX(vfmax)
 #define casadi_zeros CASADI_PREFIX(zeros)
@@ -156,21 +157,12 @@ extern "C" {
 
 static casadi_real casadi_sq(casadi_real x) { return x*x;}
 
-static casadi_real casadi_fmax(casadi_real x, casadi_real y) {
+static casadi_real casadi_fabs(casadi_real x) {
 /* Pre-c99 compatibility */
 #if __STDC_VERSION__ < 199901L
-  return x>y ? x : y;
+  return x>0 ? x : -x;
 #else
-  return fmaxf(x, y);
-#endif
-}
-
-static casadi_real casadi_fmin(casadi_real x, casadi_real y) {
-/* Pre-c99 compatibility */
-#if __STDC_VERSION__ < 199901L
-  return x<y ? x : y;
-#else
-  return fminf(x, y);
+  return fabsf(x);
 #endif
 }
 
@@ -183,6 +175,8 @@ static casadi_real casadi_fmin(casadi_real x, casadi_real y) {
 #ifndef casadi_inf
   #define casadi_inf INFINITY
 #endif
+
+static casadi_real casadi_sign(casadi_real x) { return x<0 ? -1 : x>0 ? 1 : x;}
 
 static const casadi_int casadi_s0[3] = {7, 1, 1};
 static const casadi_int casadi_s1[3] = {6, 1, 1};
@@ -2418,35 +2412,65 @@ static int casadi_f64(const casadi_real** arg, casadi_real** res, casadi_int* iw
   a222=(a222+a170);
   if (res[0]!=0) res[0][5]=a222;
   a170=arg[5]? arg[5][0] : 0;
-  a202=(-a170);
-  a069=casadi_fmax(a069,a202);
-  a069=casadi_fmin(a069,a170);
-  if (res[1]!=0) res[1][0]=a069;
-  a069=arg[5]? arg[5][1] : 0;
-  a170=(-a069);
-  a206=casadi_fmax(a206,a170);
-  a206=casadi_fmin(a206,a069);
-  if (res[1]!=0) res[1][1]=a206;
-  a206=arg[5]? arg[5][2] : 0;
-  a069=(-a206);
-  a108=casadi_fmax(a108,a069);
-  a108=casadi_fmin(a108,a206);
-  if (res[1]!=0) res[1][2]=a108;
-  a108=arg[5]? arg[5][3] : 0;
-  a206=(-a108);
-  a232=casadi_fmax(a232,a206);
-  a232=casadi_fmin(a232,a108);
-  if (res[1]!=0) res[1][3]=a232;
-  a232=arg[5]? arg[5][4] : 0;
-  a108=(-a232);
-  a026=casadi_fmax(a026,a108);
-  a026=casadi_fmin(a026,a232);
-  if (res[1]!=0) res[1][4]=a026;
-  a026=arg[5]? arg[5][5] : 0;
-  a232=(-a026);
-  a222=casadi_fmax(a222,a232);
-  a222=casadi_fmin(a222,a026);
-  if (res[1]!=0) res[1][5]=a222;
+  a202=casadi_fabs(a069);
+  a202=(a170<a202);
+  a165=casadi_sign(a069);
+  a165=(a165*a170);
+  a165=(a202?a165:0);
+  a202=(!a202);
+  a202=(a202?a069:0);
+  a165=(a165+a202);
+  if (res[1]!=0) res[1][0]=a165;
+  a165=arg[5]? arg[5][1] : 0;
+  a202=casadi_fabs(a206);
+  a202=(a165<a202);
+  a069=casadi_sign(a206);
+  a069=(a069*a165);
+  a069=(a202?a069:0);
+  a202=(!a202);
+  a202=(a202?a206:0);
+  a069=(a069+a202);
+  if (res[1]!=0) res[1][1]=a069;
+  a069=arg[5]? arg[5][2] : 0;
+  a202=casadi_fabs(a108);
+  a202=(a069<a202);
+  a206=casadi_sign(a108);
+  a206=(a206*a069);
+  a206=(a202?a206:0);
+  a202=(!a202);
+  a202=(a202?a108:0);
+  a206=(a206+a202);
+  if (res[1]!=0) res[1][2]=a206;
+  a206=arg[5]? arg[5][3] : 0;
+  a202=casadi_fabs(a232);
+  a202=(a206<a202);
+  a108=casadi_sign(a232);
+  a108=(a108*a206);
+  a108=(a202?a108:0);
+  a202=(!a202);
+  a202=(a202?a232:0);
+  a108=(a108+a202);
+  if (res[1]!=0) res[1][3]=a108;
+  a108=arg[5]? arg[5][4] : 0;
+  a202=casadi_fabs(a026);
+  a202=(a108<a202);
+  a232=casadi_sign(a026);
+  a232=(a232*a108);
+  a232=(a202?a232:0);
+  a202=(!a202);
+  a202=(a202?a026:0);
+  a232=(a232+a202);
+  if (res[1]!=0) res[1][4]=a232;
+  a232=arg[5]? arg[5][5] : 0;
+  a202=casadi_fabs(a222);
+  a202=(a232<a202);
+  a026=casadi_sign(a222);
+  a026=(a026*a232);
+  a026=(a202?a026:0);
+  a202=(!a202);
+  a202=(a202?a222:0);
+  a026=(a026+a202);
+  if (res[1]!=0) res[1][5]=a026;
   return 0;
 }
 
