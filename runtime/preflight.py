@@ -47,10 +47,11 @@ def check_output(out: Path) -> None:
         raise ScenarioError(f"--out {out}: cannot write there ({err.strerror or err})") from None
 
 
-def log_bytes_per_step(n: int) -> int:
-    """Bytes one step adds to the preallocated logs (the largest identification rows: the momentum form's)."""
+def log_bytes_per_step(n: int, torque: bool = False) -> int:
+    """Bytes one step adds to the preallocated logs (the largest identification rows: the momentum form's; with
+    `torque`, the torque drive's two torques)."""
     from runtime.simulation import RawLog
-    log = RawLog(1, n, (6, 13))
+    log = RawLog(1, n, (6, 13), torque)
     return sum(a.nbytes for a in vars(log).values() if isinstance(a, np.ndarray) and a.base is None) + \
         log.A.base.nbytes
 
@@ -60,7 +61,7 @@ def check_memory(scenario: Scenario, n: int, available: int | None = None, strea
     available = _available_memory() if available is None else available
     if available is None:
         return
-    need = (STREAMED_BYTES if streamed else RESULT_FACTOR * log_bytes_per_step(n)) * (scenario.steps + 1)
+    need = (STREAMED_BYTES if streamed else RESULT_FACTOR * log_bytes_per_step(n, scenario.drive == "torque")) * (scenario.steps + 1)
     if need > MEMORY_SHARE * available:
         raise ScenarioError(
             f"duration = {scenario.duration:g} s at dt = {scenario.dt:g} s is {scenario.steps:,} steps, whose logs and "

@@ -55,6 +55,8 @@ def test_the_memory_estimate_is_the_logs_allocation_and_refuses_what_does_not_fi
     allocated = sum(a.nbytes for a in (log.x, log.meas, log.h, log.L, log.applied, log.ddtheta, log.dnu, log.d,
                                        log.h_sigma, log.L_sigma, log.scalars, log.b)) + log.A.base.nbytes
     assert preflight.log_bytes_per_step(n) * rows == allocated
+    torque = RawLog(rows, n, (6, 13), torque=True)       # the torque drive's logs add its two torques
+    assert preflight.log_bytes_per_step(n, torque=True) * rows == allocated + torque.tau_cmd.nbytes * 2
     long = Scenario().replace(duration=1e5)
     preflight.check_memory(long, n, available=1000 * 2**30)
     with pytest.raises(ScenarioError, match=r"duration = 100000 s at dt = 0.01 s is 10,000,000 steps.* GiB"):
