@@ -319,6 +319,13 @@ def base_response(frames: BodyFrames, sym: Symbols, H: ca.SX, c: ca.SX, ddtheta:
     return dnu, (ca.mtimes(H, dnu) + c)[6:]
 
 
+def torque_drive(tau: ca.SX, effort: ca.SX) -> tuple[ca.SX, ca.SX]:
+    """(tau, tau clipped at the effort limits): sign(tau_i) effort_i where |tau_i| > effort_i, else tau_i (an
+    infinite effort no clip; a NaN torque stays NaN, as numpy's clip keeps it, where fmin/fmax would make it
+    -effort_i)."""
+    return tau, ca.if_else(ca.fabs(tau) > effort, ca.sign(tau) * effort, tau)
+
+
 def forward_dynamics(H: ca.SX, c: ca.SX, tau: ca.SX) -> ca.SX:
     """dnu = H^-1 ([0; tau] - c): the free-floating response to joint torques (zero external wrench)."""
     return ldl_solve(H, ca.vertcat(ca.SX.zeros(6), tau) - c)
