@@ -38,5 +38,5 @@ def test_the_quick_benchmarks_print_their_table(script, tmp_path):
     assert done.returncode == 0, done.stderr[-2000:]
     assert "|---" in done.stdout, done.stdout[-2000:]
     assert not list(tmp_path.iterdir())
-    if os.environ.get("CI"):     # .ci/run installs the ARM toolchain: a column left out there is a failure
-        assert "left out" not in done.stdout, done.stdout[:2000]
+    if os.environ.get("CI"):     # .ci/run installs the ARM toolchain: its column left out there is a failure
+        assert "not on PATH" not in done.stdout, done.stdout[:2000]     # (DAQP is the [bench] extra's: optional)
