@@ -17,6 +17,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import linalg
 
+from runtime.estimator import residual_covariance
 from runtime.forms import ReducedForm
 from runtime.model import Model
 from runtime.sensors import Sample
@@ -43,9 +44,7 @@ class FisherInformation:
                 continue
             x = states[index]
             rows = self.form.rows(Sample(0.0, x[:7], x[7:7 + n], x[7 + n:]))
-            G = rows.dA @ self.x_true - rows.db                       # (ne, rows)
-            floor = self.floor * (1.0 + np.abs(rows.b))
-            S = G.T @ self.covariance @ G + np.diag(floor * floor)
+            S = residual_covariance(rows, self.x_true, self.covariance, self.floor)
             self.info += STRIDE * rows.A.T @ np.linalg.solve(S, rows.A)
 
     def h_sigma(self) -> list[float] | None:

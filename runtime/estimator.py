@@ -292,15 +292,13 @@ class InformationLaw:
         sample: S the residual covariance, S_w the one the weights use (time-correlated errors inflated)."""
         if self._sample is not None and self._sample[0] is rows:
             return self._sample[1:]
-        floor = self.config.residual_floor * (1.0 + np.abs(rows.b))
-        S = np.diag(floor * floor)
-        S_w = S.copy()
+        noisy = rows.dA is not None and self._CT.shape[0]
+        floor = self.config.residual_floor
+        S = residual_covariance(rows, self.x if noisy else None, self._covariance, floor)
+        S_w = residual_covariance(rows, self.x if noisy else None, self._weight_covariance, floor)
         dA = db = None
-        if rows.dA is not None and self._CT.shape[0]:
+        if noisy:
             ne, r, p = rows.dA.shape
-            G = rows.dA @ self.x - rows.db              # d residual / d e: (ne, rows)
-            S += G.T @ self._covariance @ G
-            S_w += G.T @ self._weight_covariance @ G
             dA = (self._CT @ rows.dA.reshape(ne, r * p)).reshape(-1, r, p)
             db = self._CT @ rows.db
         self._sample = (rows, S, S_w, dA, db)
@@ -359,6 +357,18 @@ class InformationLaw:
         self._chol, self._scale = chol, scale
         self.x = scale * lapack.dpotrs(chol, scale * v, lower=1)[0]
         return EstimatorStep(lambda_min=math.nan, p_used=0, xi2=xi2, d=self._ones, well_posed=bool(self.well_posed))
+
+
+def residual_covariance(rows: Rows, x: np.ndarray | None, covariance: np.ndarray, residual_floor: float
+                        ) -> np.ndarray:
+    """S = G Sigma G^T + floor^2 of one sample's rows, G[:, j] = dA_j x - db_j (d residual / d e_j) at x, floor =
+    residual_floor (1 + |b|) per row; the floor alone for x None (no sensitivity, or noise-free sensors)."""
+    floor = residual_floor * (1.0 + np.abs(rows.b))
+    S = np.diag(floor * floor)
+    if x is not None:
+        G = rows.dA @ x - rows.db                   # (ne, rows)
+        S += G.T @ covariance @ G
+    return S
 
 
 def pack_symmetric(A: np.ndarray) -> np.ndarray:

@@ -44,15 +44,9 @@ from runtime.scenario import SENSOR_FIELDS, Scenario, joint_poses, truth_paramet
 from runtime.sensors import REJECTION_REASONS, SensorSuite, screen
 
 ATTITUDE_THRESHOLD_DEG = 2e-4     # the paper's "less than 0.0002 deg most of the time"
-LIMIT_TOL = {"position": 1e-4, "rate": 1e-6, "acceleration": 1e-6}   # "outside a limit" means beyond it by more
-
-
-def limit_tolerance(scenario: Scenario) -> dict[str, float]:
-    """How far beyond a joint limit the true joint counts as outside it: LIMIT_TOL, whatever the sensors (the
-    QP's bounds lie bound_margin_sigma sigmas of the measurement inside the limits, so that the true joints keep
-    them; `scenario` is kept for the callers)."""
-    del scenario
-    return dict(LIMIT_TOL)
+# "outside a limit": the true joint beyond it by more, whatever the sensors (the QP's bounds lie bound_margin_sigma
+# sigmas of the measurement inside the limits, so that the true joints keep them)
+LIMIT_TOL = {"position": 1e-4, "rate": 1e-6, "acceleration": 1e-6}
 
 
 def simulate(model: Model, scenario: Scenario, progress: bool = False, out: str | Path | None = None,
@@ -548,7 +542,7 @@ class RunStatistics:
         lim = model.limits
         self.limits = (lim.lower, lim.upper, lim.rate, lim.acceleration)
         self.effort, self.torque = lim.effort, False    # torque: the rows carry the torque drive's torques
-        self.tol, self.dt = limit_tolerance(scenario), scenario.dt
+        self.tol, self.dt = dict(LIMIT_TOL), scenario.dt
         self.rows = 0
         self.last_above = dict.fromkeys(self.THRESHOLDS, -1)   # the last row with an error above the threshold
         self.last = None                                       # the last row's (param_error, h)
