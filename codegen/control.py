@@ -16,7 +16,8 @@ discs, `certainly_definite`); otherwise Lambda_2 = 0, as the sweeps would find (
 law's time: 1.8 us with them, 0.9 us without; no closed-loop run makes Hbo indefinite).
 Joint task (Eq. 30): bound = ddtheta_d + f (k_1 (dtheta_d - dtheta) + k_2 (theta_d - theta)), f =
 joint_feedback, about the joints' home pose: theta_d,i = home_i + (capture_i - home_i) beta(t) + (1 - beta(t)) A_i
-sin(2 pi harmonic_i t / T), with beta the quintic blend from 1 at t = 0 to 0 at home_time (and after: 0; beta = 0
+(sin(2 pi harmonic_i t / T) + f_i(t)), f_i a Fourier series in 2 pi / T (`fourier_series`, the excitation
+designed for the arm: runtime/excitation.py; 0 by default), with beta the quintic blend from 1 at t = 0 to 0 at home_time (and after: 0; beta = 0
 throughout for home_time = 0, and with home = capture = 0 this is the paper's A_i sin(2 pi i t / T) to the bit).
 It starts at the capture pose at rest (beta' = beta'' = 0 at both ends).
 Priority (Eq. 32-33): ddtheta = bound + Hbmo^T (Hbmo Hbmo^T + rho^2 E)^-1 (b - Hbmo bound), rho = 0 while the
@@ -49,7 +50,7 @@ import casadi as ca
 
 from codegen import linalg
 from codegen.layout import (CONTROLLER_DIAGNOSTICS, CONTROLLER_PARAMETERS, CONTROLLER_QP_DIAGNOSTICS,
-                            CONTROLLER_STATE)
+                            CONTROLLER_STATE, FOURIER_TERMS, dimensions)
 
 COMMAND_CEILING = 1e30   # rad/s^2: a command beyond it (or NaN) is not issued (module docstring); a float's range
 DEFINITE_MARGIN = 1e-3   # certainly_definite: how far right of 0 (relative) Hbo's Gershgorin discs must lie
@@ -91,10 +92,33 @@ def homing_blend(t, home_time) -> tuple[ca.SX, ca.SX, ca.SX]:
     return ca.if_else(inside, beta, 0.0), ca.if_else(inside, dbeta, 0.0), ca.if_else(inside, ddbeta, 0.0)
 
 
+def fourier_series(t, a, b, period, n: int) -> tuple[ca.SX, ca.SX, ca.SX]:
+    """f_i, f_i', f_i'' of f_i = sum_k a_ik sin(k w_0 t) + b_ik (cos(k w_0 t) - 1), w_0 = 2 pi / period, k = 1..K
+    (K = FOURIER_TERMS; a, b joint-major, n K each): the excitation design's series (runtime/excitation.py), 0 at
+    t = 0. sin(k x), cos(k x) by the angle-addition recurrence from sin x, cos x: two libm calls for every joint and
+    term (zero coefficients add exact zeros: the paper's reference keeps its bits)."""
+    K, w0 = FOURIER_TERMS, 2 * math.pi / period
+    x = w0 * t
+    s1, c1 = ca.sin(x), ca.cos(x)
+    sk, ck = s1, c1
+    f, df, ddf = ca.SX.zeros(n), ca.SX.zeros(n), ca.SX.zeros(n)
+    for k in range(1, K + 1):
+        if k > 1:
+            sk, ck = sk * c1 + ck * s1, ck * c1 - sk * s1
+        wk = k * w0
+        ak, bk = a[k - 1::K], b[k - 1::K]
+        f += ak * sk + bk * (ck - 1.0)
+        df += wk * (ak * ck - bk * sk)
+        ddf -= wk * wk * (ak * sk + bk * ck)
+    return f, df, ddf
+
+
 def joint_task_reference(t, P: dict) -> tuple[ca.SX, ca.SX, ca.SX]:
     """theta_d, dtheta_d, ddtheta_d of the joint task (Eq. 30 about theta_home, from theta_capture: module
-    docstring) from the controller parameters P."""
+    docstring) from the controller parameters P: the paper's sinusoids plus the Fourier series."""
     s, ds, dds = joint_reference(t, P["amplitude"], P["period"], P["harmonic"])
+    f, df, ddf = fourier_series(t, P["fourier_sin"], P["fourier_cos"], P["period"], P["amplitude"].numel())
+    s, ds, dds = s + f, ds + df, dds + ddf
     beta, dbeta, ddbeta = homing_blend(t, P["home_time"])
     d, keep = P["theta_capture"] - P["theta_home"], 1.0 - beta
     return (P["theta_home"] + d * beta + keep * s, d * dbeta + keep * ds - dbeta * s,
@@ -187,7 +211,7 @@ class _Step:
     """The MX inputs of a controller step and `law` called on them, with Hbo, Hbmo, cbo at the clipped h_hat."""
 
     def __init__(self, attitude_dynamics: ca.Function, law: ca.Function, n: int):
-        dims = {"n": n}
+        dims = dimensions(n)
         self.state = ca.MX.sym("state", CONTROLLER_STATE.size(dims))
         self.p = ca.MX.sym("p", CONTROLLER_PARAMETERS.size(dims))
         self.t, self.usable = ca.MX.sym("t"), ca.MX.sym("usable")
@@ -228,7 +252,7 @@ def controller_law(name: str, n: int) -> ca.Function:
     the pseudoinverse command of Eq. (32)-(33) and the tasks of Eq. (28) (b) and Eq. (30) (bound). MX: Lambda_2
     from `negative_part_switch` (the Jacobi sweeps only for an Hbo not certainly positive definite), the rest
     the SX function <name>_core."""
-    dims = {"n": n}
+    dims = dimensions(n)
     inputs = [ca.MX.sym("state", CONTROLLER_STATE.size(dims)), ca.MX.sym("t"), ca.MX.sym("qb", 7),
               ca.MX.sym("theta", n), ca.MX.sym("nu", 6 + n), ca.MX.sym("Hbo", 3, 3), ca.MX.sym("Hbmo", 3, n),
               ca.MX.sym("cbo", 3), ca.MX.sym("p", CONTROLLER_PARAMETERS.size(dims))]
@@ -246,7 +270,7 @@ def controller_law(name: str, n: int) -> ca.Function:
 def _law_core(name: str, n: int) -> ca.Function:
     """controller_law given Lambda_2, SX: (state, t, qb, theta, nu, Hbo, Hbmo, cbo, Lambda2, p) -> (command, b,
     bound, sigma_3, damped)."""
-    dims = {"n": n}
+    dims = dimensions(n)
     state = ca.SX.sym("state", CONTROLLER_STATE.size(dims))
     p = ca.SX.sym("p", CONTROLLER_PARAMETERS.size(dims))
     t = ca.SX.sym("t")
@@ -271,7 +295,7 @@ def controller_commit(name: str, n: int) -> ca.Function:
     """The command issued and the state after it, SX: (state, t, nu, command, usable, p) -> (state_next, ddtheta).
     From a usable sample ddtheta = command; without one the last command for fault_hold s, then braking (module
     docstring). The state keeps ddtheta as `last` and dead-reckons `rates` with it."""
-    dims = {"n": n}
+    dims = dimensions(n)
     state = ca.SX.sym("state", CONTROLLER_STATE.size(dims))
     p = ca.SX.sym("p", CONTROLLER_PARAMETERS.size(dims))
     t, usable, nu, command = ca.SX.sym("t"), ca.SX.sym("usable"), ca.SX.sym("nu", 6 + n), ca.SX.sym("command", n)

@@ -206,9 +206,10 @@ def window_sample(name: str, n: int) -> ca.Function:
     ddtheta, dt) -> (qb, theta, nu): at the centre c = k - RATE_HALF of the last RATE_WINDOW samples (the window's
     RATE_WINDOW - 1 earlier ones, oldest first, and this sample's theta) and of the RATE_WINDOW - 1 accelerations
     commanded between them (the window's and ddtheta, the last: held over [t_k-1, t_k]). qb and (v_b, w_b) are the
-    centre sample's; the joint angles and rates the least-squares line through the encoder angles less the commanded
-    accelerations' part (codegen/layout.py `rate_window`), exact when the joints realise the commands (the
-    acceleration drive). Their errors, of variances sigma_e^2 / 21 and sigma_e^2 / (770 dt^2) for 21 samples
+    centre sample's; the joint angles and rates the least-squares parabola through the encoder angles less the
+    commanded accelerations' part (codegen/layout.py `rate_window`), exact when the joints realise the commands up to
+    an acceleration constant over the window. Their errors, of variances 0.108 sigma_e^2 and sigma_e^2 / (770 dt^2)
+    for 21 samples
     (differencing: 2 sigma_e^2 / dt^2, correlated with the angle's sigma_e^2), are uncorrelated: the rows carry
     tachometer-like errors (nominal sensors: 1.1e-4 rad/s against 4.2e-3)."""
     wt, wu = ca.SX.sym("window_theta", (RATE_WINDOW - 1) * n), ca.SX.sym("window_u", (RATE_WINDOW - 2) * n)

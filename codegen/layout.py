@@ -61,11 +61,15 @@ class Layout:
 RETURN_TIME = 1.0
 
 
+FOURIER_TERMS = 5      # harmonics k = 1..K of the joint reference's Fourier series (base frequency 2 pi / period)
+
+
 def dimensions(n: int) -> dict[str, int]:
     """The sizes the layouts name: joints n, measurement errors ne = 12 + 2n, unknowns x = 13 of the reduced form
     (hr and L_c), xp = 13 * 14 / 2 (a symmetric 13x13 packed: its upper triangle column by column, (0,0), (0,1),
-    (1,1), (0,2), ...), nv = 6 + n velocities and the estimator's encoder window (wt, wu, wq, wv: below)."""
-    return {"n": n, "ne": 12 + 2 * n, "x": 13, "xp": 91, "nv": 6 + n, "wt": (RATE_WINDOW - 1) * n,
+    (1,1), (0,2), ...), nv = 6 + n velocities, the estimator's encoder window (wt, wu, wq, wv: below) and nf =
+    FOURIER_TERMS n coefficients of the joint reference's Fourier series (joint-major: joint i's k-th at i K + k)."""
+    return {"n": n, "nf": FOURIER_TERMS * n, "ne": 12 + 2 * n, "x": 13, "xp": 91, "nv": 6 + n, "wt": (RATE_WINDOW - 1) * n,
             "wu": (RATE_WINDOW - 2) * n, "wq": RATE_HALF * 7, "wv": RATE_HALF * (6 + n)}
 
 
@@ -142,6 +146,10 @@ CONTROLLER_PARAMETERS = Layout((
                                     "over this time (quintic; 0: no blend, the paper's reference)"),
     Field("period", 1, "s", 100.0, "T of w_i = 2 pi harmonic_i / T (Eq. 30: harmonic_i = i, T_i = T / i)"),
     Field("harmonic", "n", "1", None, "harmonic_i of w_i (the run sets them; the paper's: 1, 2, ..., n)"),
+    Field("fourier_sin", "nf", "rad", 0.0, "a_ik of the reference's Fourier series sum_k a_ik sin(k w_0 t) + b_ik "
+                                           "(cos(k w_0 t) - 1), w_0 = 2 pi / period, k = 1..FOURIER_TERMS, added "
+                                           "to A_i sin(w_i t) (0: the paper's reference)"),
+    Field("fourier_cos", "nf", "rad", 0.0, "b_ik of the same series"),
     Field("joint_feedback", 1, "1", 1.0, "1: Eq. (30) with feedback; 0: the reference acceleration alone"),
     Field("sigma_min", 1, "kg m^2", 1e-2, "Hbmo singular value below which the pseudoinverse is damped"),
     Field("inv_mass_floor", 1, "1/kg", 1e-4, "1/m of the estimate is used at least at this value"),
@@ -207,13 +215,19 @@ def rate_window() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
 
     With the accelerations known, theta(t_c + j dt) = theta_c + j dt omega_c + D_j exactly, D_j = dt^2 sum_i
     K_ji u_(c+i) (K_ji = j - i - 1/2 for 0 <= i < j, i - j + 1/2 for j <= i < 0); the estimates are the
-    least-squares line through theta_m,(c+j) - D_j: a_j = 1/W, b_j = j / sum j^2. Their errors, of variances
-    sigma_e^2 / W and sigma_e^2 / (dt^2 sum j^2), are uncorrelated (sum j = 0)."""
+    least-squares parabola through theta_m,(c+j) - D_j at the centre: a_j = (S4 - j^2 S2) / (W S4 - S2^2), b_j =
+    j / S2 (S2 = sum j^2, S4 = sum j^4; b is also the line's). The parabola leaves the estimates unbiased by an
+    acceleration the commands miss that is constant over the window (the torque drive's: the estimated model's
+    torques do not realise the command exactly), which moves the line's angle by dt^2 S2 / (2 W) per rad/s^2
+    (1.8e-3 rad at dt = 0.01 s); it costs the angle's variance, sigma_e^2 |a|^2 = 0.108 sigma_e^2 against 1 / W =
+    0.048 (W = 21). The errors, of variances sigma_e^2 |a|^2 and sigma_e^2 / (dt^2 S2), are uncorrelated (a
+    even, b odd in j)."""
     j = np.arange(-RATE_HALF, RATE_HALF + 1, dtype=float)
     i = np.arange(-RATE_HALF, RATE_HALF, dtype=float)
     J, I = np.meshgrid(j, i, indexing="ij")
     K = np.where((I >= 0) & (I < J), J - I - 0.5, 0.0) + np.where((I >= J) & (I < 0), I - J + 0.5, 0.0)
-    a, b = np.full(RATE_WINDOW, 1.0 / RATE_WINDOW), j / (j @ j)
+    j2, j4 = j @ j, j**2 @ j**2
+    a, b = (j4 - j**2 * j2) / (RATE_WINDOW * j4 - j2 * j2), j / j2
     return a, b, a @ K, b @ K
 
 

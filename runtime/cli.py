@@ -27,6 +27,7 @@ typical use:
                                (--solvers generated clarabel: the QP by both solvers)
   spacecl noise-study --out out/noise                            identification per sensor level (long)
   spacecl campaign campaigns/pinv_vs_qp.toml --out out/campaign  Monte Carlo over drawn targets (resumable)
+  spacecl excite scenarios/ur5.toml --out scenarios/ur5_excited.toml   an excitation designed for the arm
   spacecl keys                 every key of the input files: type, unit, range, default
 """
 
@@ -185,6 +186,32 @@ def _parser() -> argparse.ArgumentParser:
     camp.add_argument("--quiet", action="store_true", help="no progress bar")
     camp.set_defaults(run=_campaign)
 
+    exc = sub.add_parser("excite", help="design the joint reference's Fourier series that best identifies the target",
+                         description="Design for SCENARIO the Fourier series of the joint reference ([controller] "
+                                     "fourier_sin, fourier_cos) whose predicted run (the closed loop at the prior "
+                                     "mean, the scenario's sensors, drive and prioritization) gives the smallest "
+                                     "largest relative Cramer-Rao sigma, within every true limit, the attitude "
+                                     "bound and the QP's attitude task (CMA-ES, docs/excitation.md). Writes the "
+                                     "scenario with the design to --out (comments kept) and prints what the design "
+                                     "predicts against the reference it replaces.")
+    exc.add_argument("scenario", type=Path, metavar="SCENARIO.toml")
+    exc.add_argument("--out", type=Path, required=True, metavar="FILE.toml",
+                     help="the scenario file written with the design (may be SCENARIO itself)")
+    exc.add_argument("--window", type=float, default=40.0, metavar="S", help="the predicted run's length (40 s)")
+    exc.add_argument("--period", type=float, default=None, metavar="S",
+                     help="the series' base period (default: half the window)")
+    exc.add_argument("--terms", type=int, default=2, metavar="K", help="harmonics per joint, 1..5 (2)")
+    exc.add_argument("--evaluations", type=int, default=800, metavar="N", help="predicted runs at most (800)")
+    exc.add_argument("--attitude-bound", type=float, default=0.01, metavar="DEG",
+                     help="the predicted run's base attitude bound (0.01 deg)")
+    exc.add_argument("--spread", type=float, default=1.5, metavar="S",
+                     help="the design must keep its bounds over the whole run with the target at the prior mean h0, "
+                          "h0 x S and h0 / S, the estimate starting at h0 (1.5; 1: h0 alone)")
+    exc.add_argument("--seed", type=int, default=0, help="CMA-ES's seed (0)")
+    exc.add_argument("--jobs", type=int, default=None, metavar="N", help="worker processes (default: the CPUs)")
+    exc.add_argument("--quiet", action="store_true", help="no progress bar")
+    exc.set_defaults(run=_excite)
+
     keys = sub.add_parser("keys", help="print every key of the model, scenario and campaign files",
                           description="Print the key reference of docs/inputs.md (every key of the model file, of a "
                                       "model file naming a URDF, of the scenario and campaign files: type, unit, "
@@ -287,6 +314,34 @@ def _compare(args) -> int:
     compare(load_scenario(args.scenario), args.out, progress=not args.quiet, label=args.scenario.stem,
             solvers=tuple(dict.fromkeys(args.solvers)))
     print((args.out / "comparison.md").read_text())
+    return 0
+
+
+def _excite(args) -> int:
+    from runtime.excitation import design, write_design
+    from runtime.model import Model
+    from runtime.scenario import load_scenario
+    if args.window <= 0 or (args.period is not None and args.period <= 0) or args.evaluations < 1 or \
+            args.attitude_bound <= 0 or (args.jobs is not None and args.jobs < 1):
+        print("spacecl excite: error: --window, --period, --attitude-bound must be positive, --evaluations and "
+              "--jobs at least 1", file=sys.stderr)
+        return 2
+    if args.out.suffix != ".toml":
+        print(f"spacecl excite: error: --out {args.out}: a scenario file (.toml)", file=sys.stderr)
+        return 2
+    scenario = load_scenario(args.scenario)
+    model = Model.load(scenario.model)
+    result = design(model, scenario, window=args.window, period=args.period, terms=args.terms,
+                    evaluations=args.evaluations, attitude_bound=args.attitude_bound, spread=args.spread,
+                    seed=args.seed,
+                    workers=args.jobs, progress=not args.quiet)
+    write_design(args.scenario, args.out, result)
+    for label, e in (("the scenario's reference", result.before), ("the design", result.result)):
+        passes = "within every bound" if e.excess == 0 else f"passes the {', '.join(e.passed)}"
+        print(f"{label}: largest relative Cramer-Rao sigma {e.sigma:.3g} at {result.window:g} s, {passes}")
+    print(f"over the whole {scenario.duration:g} s with the target at h0 and h0 x {args.spread:g}^+-1: largest "
+          f"relative Cramer-Rao sigma {result.whole.sigma:.3g}, within every bound")
+    print(f"wrote {args.out} ({result.evaluations} predicted runs)")
     return 0
 
 

@@ -24,10 +24,10 @@ from operator import itemgetter
 
 import numpy as np
 
-from codegen.layout import field_slices, joint_limit_parameters, vector
+from codegen.layout import FOURIER_TERMS, field_slices, joint_limit_parameters, vector
 from runtime.model import Model
 from runtime.qp import BoundedQP
-from runtime.scenario import ControllerConfig, Scenario, Sensors, joint_poses
+from runtime.scenario import ControllerConfig, Scenario, Sensors, fourier_coefficients, joint_poses
 from runtime.sensors import Sample
 from spacecl.errors import InputWarning, ScenarioError
 
@@ -61,56 +61,92 @@ HOME_SHARE = 0.9         # the automatic home_time keeps the blended reference w
 
 class JointReference(NamedTuple):
     """The joint task's reference (codegen.control.joint_task_reference): its centre, the capture pose it starts
-    from, the blend time between them and the sinusoids' amplitudes and harmonics."""
+    from, the blend time between them, the sinusoids' amplitudes and harmonics, and the Fourier series'
+    coefficients (n x FOURIER_TERMS each, zeros without one)."""
 
     home: np.ndarray
     capture: np.ndarray
     home_time: float
     amplitude: np.ndarray
     harmonic: np.ndarray
+    fourier_sin: np.ndarray
+    fourier_cos: np.ndarray
 
 
 def joint_reference(model: Model, scenario: Scenario) -> JointReference:
     """The joint reference of a run (Eq. 30 about theta_home, from the capture pose: codegen/control.py) for the
     model's joints. The automatic amplitude (`amplitude` none) is pi/4, less where a joint's limits need it: at
-    most REFERENCE_SHARE of the room between theta_home and each position limit, of its rate limit / w_i and of
-    its acceleration limit / w_i^2. A given amplitude whose reference passes a limit is legal (the QP bounds the
-    joints, the pseudoinverse does not) and warned about, naming the joint. The automatic home_time
-    (`home_time_for`) is 0 when the capture pose is theta_home."""
+    most REFERENCE_SHARE of the room left by the Fourier series (its extent over a period, `series_extent`)
+    between theta_home and each position limit, of its rate limit / w_i and of its acceleration limit / w_i^2;
+    with a Fourier series (`spacecl excite`) the file gives amplitude = 0. A reference that passes a limit is
+    legal (the QP bounds the joints, the pseudoinverse does not) and warned about, naming the joint. The automatic
+    home_time (`home_time_for`) is 0 when the capture pose is theta_home."""
     config, n, lim = scenario.controller, model.n, model.limits
     home, capture = joint_poses(scenario, lim.lower, lim.upper)
     harmonic = np.arange(1.0, n + 1.0) if config.harmonics is None else _per_joint(config.harmonics, n, "harmonics")
+    a, b = (fourier_coefficients(getattr(config, name), n, name) for name in ("fourier_sin", "fourier_cos"))
+    extent = series_extent(a, b, config.period)           # (position, rate, acceleration) of the series, n each
     w = 2 * math.pi * harmonic / config.period
     room = np.minimum(lim.upper - home, home - lim.lower)
-    reach = np.minimum(room, np.minimum(lim.rate / w, lim.acceleration / w**2))   # A_i at the first limit
+    reach = np.maximum(np.minimum(room - extent[0], np.minimum((lim.rate - extent[1]) / w,
+                                                               (lim.acceleration - extent[2]) / w**2)), 0.0)
     if config.amplitude is None:
         amplitude = np.minimum(math.pi / 4, REFERENCE_SHARE * reach)
     else:
         amplitude = _per_joint(config.amplitude, n, "amplitude")
-        beyond = np.flatnonzero(amplitude > reach)
-        if beyond.size:
-            warnings.warn("controller.amplitude: the joint reference passes the model's limits (position, rate or "
-                          "acceleration) at " + "; ".join(f"joint {i + 1}: {amplitude[i]:.3g} rad at w = "
-                                                          f"{w[i]:.3g} rad/s, within them up to {reach[i]:.3g} rad"
-                                                          for i in beyond), InputWarning, stacklevel=3)
+    span = (amplitude + extent[0], amplitude * w + extent[1], amplitude * w**2 + extent[2])
+    beyond = np.flatnonzero((span[0] > room) | (span[1] > lim.rate) | (span[2] > lim.acceleration))
+    if beyond.size:
+        warnings.warn("controller: the joint reference (amplitude, fourier_sin, fourier_cos) passes the model's "
+                      "limits at " + "; ".join(f"joint {i + 1}: {span[0][i]:.3g} rad, {span[1][i]:.3g} rad/s, "
+                                               f"{span[2][i]:.3g} rad/s^2 against {room[i]:.3g}, {lim.rate[i]:.3g}, "
+                                               f"{lim.acceleration[i]:.3g}" for i in beyond), InputWarning,
+                      stacklevel=3)
     home_time = config.home_time
     if home_time is None:
-        home_time = home_time_for(np.abs(capture - home), amplitude, w, lim.rate, lim.acceleration)
-    return JointReference(home, capture, float(home_time), amplitude, harmonic)
+        home_time = home_time_for(np.abs(capture - home), *span, lim.rate, lim.acceleration)
+    return JointReference(home, capture, float(home_time), amplitude, harmonic, a, b)
 
 
-def home_time_for(distance, amplitude, w, rate, acceleration) -> float:
+def fourier_basis(period: float, t: np.ndarray, derivative: int = 0) -> np.ndarray:
+    """The basis of the reference's Fourier series (codegen.control.fourier_series) at the times t: rows t, columns
+    (a_1..a_K, b_1..b_K) of the series' `derivative`-th derivative (0, 1 or 2), sin(k w_0 t) and cos(k w_0 t) - 1 and
+    their derivatives, w_0 = 2 pi / period."""
+    w = 2 * math.pi * np.arange(1, FOURIER_TERMS + 1) / period
+    x = np.outer(t, w)
+    s, c = np.sin(x), np.cos(x)
+    if derivative == 0:
+        return np.hstack([s, c - 1.0])
+    if derivative == 1:
+        return np.hstack([w * c, -w * s])
+    return np.hstack([-w**2 * s, -w**2 * c])
+
+
+SERIES_GRID = 64        # points per period of the highest harmonic at which series_extent evaluates a series
+
+
+def series_extent(a: np.ndarray, b: np.ndarray, period: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The largest |f_i|, |f_i'|, |f_i''| over a period of each joint's series (rows of a and b), on a grid of
+    SERIES_GRID points per period of its highest harmonic (within 0.5 % of the maxima, which lie between grid
+    points)."""
+    t = np.linspace(0.0, period, SERIES_GRID * FOURIER_TERMS, endpoint=False)
+    c = np.hstack([a, b]).T
+    return tuple(np.abs(fourier_basis(period, t, d) @ c).max(axis=0) for d in range(3))
+
+
+def home_time_for(distance, position, rate_span, accel_span, rate, acceleration) -> float:
     """The shortest blend time T whose reference keeps HOME_SHARE of every joint's rate and acceleration limits
     (0 when no joint moves between the capture pose and theta_home). With the quintic blend beta (max |beta'| =
-    1.875 / T, max |beta''| = 5.7735 / T^2) the reference of codegen.control.joint_task_reference is bounded by
-    |dtheta_d| <= 1.875 (d + A) / T + A w and |ddtheta_d| <= 5.7735 (d + A) / T^2 + 3.75 A w / T + A w^2; the share
-    left to the blend is at least a tenth of each limit."""
+    1.875 / T, max |beta''| = 5.7735 / T^2) and the reference s about home bounded by |s| <= P, |s'| <= V, |s''| <= A
+    (position, rate_span, accel_span), the reference of codegen.control.joint_task_reference is bounded by
+    |dtheta_d| <= 1.875 (d + P) / T + V and |ddtheta_d| <= 5.7735 (d + P) / T^2 + 3.75 V / T + A; the share left to
+    the blend is at least a tenth of each limit."""
     if not np.any(distance > 0.0):
         return 0.0
-    span = distance + amplitude
-    rate_room = np.maximum(HOME_SHARE * rate - amplitude * w, 0.1 * rate)
-    accel_room = np.maximum(HOME_SHARE * acceleration - amplitude * w**2, 0.1 * acceleration)
-    a2, a1 = 5.7735 * span, 3.75 * amplitude * w             # a2 u^2 + a1 u <= accel_room, u = 1 / T
+    span = distance + position
+    rate_room = np.maximum(HOME_SHARE * rate - rate_span, 0.1 * rate)
+    accel_room = np.maximum(HOME_SHARE * acceleration - accel_span, 0.1 * acceleration)
+    a2, a1 = 5.7735 * span, 3.75 * rate_span                 # a2 u^2 + a1 u <= accel_room, u = 1 / T
     u = 2.0 * accel_room / (a1 + np.sqrt(a1 * a1 + 4.0 * a2 * accel_room))
     return float(np.max(np.maximum(1.875 * span / rate_room, 1.0 / u)))
 
@@ -149,7 +185,8 @@ def controller_parameters(model: Model, scenario: Scenario, q_desired: np.ndarra
                   acceleration_limit=model.limits.acceleration, rate_limit=model.limits.rate,
                   **joint_limit_parameters(model.limits.lower, model.limits.upper), position_margin=position_margin,
                   rate_margin=rate_margin, amplitude=ref.amplitude, harmonic=ref.harmonic, theta_home=ref.home,
-                  theta_capture=ref.capture, home_time=ref.home_time)
+                  theta_capture=ref.capture, home_time=ref.home_time, fourier_sin=ref.fourier_sin.ravel(),
+                  fourier_cos=ref.fourier_cos.ravel())
     return vector(entries, values)
 
 

@@ -21,7 +21,8 @@ from typing import Annotated, Literal
 import numpy as np
 from pydantic import BeforeValidator, Field, model_validator
 
-from codegen.layout import CAPACITY, CONCURRENT_PARAMETERS, CONTROLLER_PARAMETERS, ESTIMATOR_PARAMETERS, Layout
+from codegen.layout import (CAPACITY, CONCURRENT_PARAMETERS, CONTROLLER_PARAMETERS, ESTIMATOR_PARAMETERS,
+                            FOURIER_TERMS, Layout)
 from codegen.schema import (Bool, FieldError, Identifier, Int, Real, key, read_toml, table, unusual, validate,
                             vector)
 from codegen.spec import MASS_RANGE, ModelSpec, body_problem, inertia_from_parameters, inertia_problem, load_model
@@ -60,6 +61,8 @@ Angles = Annotated[tuple[Annotated[Real, Field(ge=-MAX_JOINT_ANGLE, le=MAX_JOINT
                    BeforeValidator(_one_or_list)]
 Amplitudes = Annotated[tuple[Annotated[Real, Field(ge=0, le=2 * math.pi)], ...], BeforeValidator(_one_or_list)]
 Harmonics = Annotated[tuple[Harmonic, ...], BeforeValidator(_one_or_list)]
+Coefficients = Annotated[tuple[tuple[Annotated[Real, Field(ge=-2 * math.pi, le=2 * math.pi)], ...], ...],
+                         Field(max_length=64)]     # one row per joint, of at most FOURIER_TERMS (checked by the run)
 
 
 @table(ScenarioError, "truth")
@@ -247,6 +250,11 @@ class ControllerConfig:
     harmonics: Harmonics | None = key(
         None, "1", "harmonic_i of w_i = 2 pi harmonic_i / period: one number for every joint or a list, one per "
         "joint; none: 1, 2, ..., n (the paper)")
+    fourier_sin: Coefficients | None = key(
+        None, "rad", "a_ik of the Fourier series added to the reference, sum_k a_ik sin(k w_0 t) + b_ik (cos(k w_0 t) - "
+        f"1), w_0 = 2 pi / period: one list per joint of at most FOURIER_TERMS = {FOURIER_TERMS} numbers (k = 1, "
+        "2, ...); none: zeros. Written by `spacecl excite` (docs/excitation.md)")
+    fourier_cos: Coefficients | None = key(None, "rad", "b_ik of the same series, as fourier_sin")
     sigma_min: Real = _layout(CONTROLLER_PARAMETERS, "sigma_min", gt=0)
     inv_mass_floor: Real = _layout(CONTROLLER_PARAMETERS, "inv_mass_floor", gt=0, le=1.0 / MASS_RANGE[0])
     qp_slack_weight: Real = _layout(CONTROLLER_PARAMETERS, "qp_slack_weight", gt=0)
@@ -345,7 +353,25 @@ def check_model(scenario: Scenario, spec: ModelSpec, where: str = "scenario") ->
                             f"has {spec.n})")
     limits = [body.limits for body in spec.bodies[1:]]
     joint_poses(scenario, np.array([lim.lower for lim in limits]), np.array([lim.upper for lim in limits]), where)
+    for name in ("fourier_sin", "fourier_cos"):
+        fourier_coefficients(getattr(scenario.controller, name), spec.n, name, where)
     truth_parameters(scenario, spec.h_true, where)
+
+
+def fourier_coefficients(rows, n: int, name: str, where: str = "scenario") -> np.ndarray:
+    """A Fourier coefficient key ([controller] fourier_sin or fourier_cos) as n x FOURIER_TERMS, rows padded with
+    zeros; zeros for none; ScenarioError for another count of rows or a row of more than FOURIER_TERMS."""
+    out = np.zeros((n, FOURIER_TERMS))
+    if rows is None:
+        return out
+    if len(rows) != n:
+        raise ScenarioError(f"{where}: controller.{name}: one list per joint of the model ({n}), got {len(rows)}")
+    for i, row in enumerate(rows):
+        if len(row) > FOURIER_TERMS:
+            raise ScenarioError(f"{where}: controller.{name}: joint {i + 1} has {len(row)} coefficients, at most "
+                                f"FOURIER_TERMS = {FOURIER_TERMS}")
+        out[i, :len(row)] = row
+    return out
 
 
 def joint_poses(scenario: Scenario, lower: np.ndarray, upper: np.ndarray, where: str = "scenario"

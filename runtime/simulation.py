@@ -178,12 +178,16 @@ def simulate(model: Model, scenario: Scenario, progress: bool = False, out: str 
 def fisher_information(model: Model, scenario: Scenario, sensors: SensorSuite, h_true: np.ndarray,
                        L0: np.ndarray) -> FisherInformation | None:
     """The accumulator of the run's Cramer-Rao bound (runtime/crlb.py): the reduced rows at the true states, with
-    the information law's prior; None for the other forms (the summary's h_crlb_sigma is then null)."""
+    the information law's prior; None for the other forms (the summary's h_crlb_sigma is then null). The rows'
+    errors are those of the sample they are built from: with differenced encoders the encoder window's
+    (SensorSuite.window_covariances: one sample's differenced rates have 2 / |b|^2 = 1540 times its rate variance)."""
     if scenario.estimator.form != "reduced":
         return None
     form = ReducedForm(model)
     x0 = form.from_h(scenario.estimator.initial * h_true)
-    return FisherInformation(model, truth_in_form(form, h_true, L0), sensors.error_covariance(),
+    window = sensors.window_covariances()
+    covariance = sensors.error_covariance() if window is None else window[0]
+    return FisherInformation(model, truth_in_form(form, h_true, L0), covariance,
                              scenario.estimator.residual_floor, 1.0 / prior_sigma(form, x0, scenario.estimator) ** 2)
 
 

@@ -83,6 +83,20 @@ def test_reference_trajectories():
     np.testing.assert_allclose(ddtheta_d.ravel(), -w ** 2 * theta_d.ravel(), rtol=1e-12)
 
 
+def test_the_fourier_series_and_its_derivatives():
+    """f_i = sum_k a_ik sin(k w0 t) + b_ik (cos(k w0 t) - 1), its first and second derivatives, each harmonic
+    evaluated directly (the generated series uses the angle-addition recurrence); 0 at t = 0."""
+    a, b = (np.sin(np.arange(30.0) * c).reshape(6, 5) for c in (0.7, 1.3))
+    f = sx(lambda t: control.fourier_series(t, ca.DM(a.ravel()), ca.DM(b.ravel()), 7.0, 6), (1, 1))
+    w0, t = 2 * np.pi / 7.0, 12.5
+    k = np.arange(1, 6)
+    s, c = np.sin(k * w0 * t), np.cos(k * w0 * t)
+    expected = (a @ s + b @ (c - 1), a @ (k * w0 * c) - b @ (k * w0 * s), -a @ ((k * w0)**2 * s) - b @ ((k * w0)**2 * c))
+    for got, want in zip(f(t), expected):
+        np.testing.assert_allclose(np.ravel(got), want, rtol=1e-12, atol=1e-13 * np.abs(want).max())
+    assert not np.any(np.ravel(f(0.0)[0]))
+
+
 def _reference_velocity(q, w, q_d, k1, k2, step=1e-6):
     """(deta_ref, s) from the definitions: delta_eps = -vec(q (x) q_d^*), its rate by a central difference of
     the attitude rotated about the inertial w (q(t) = (cos, sin w/|w|) (x) q)."""
@@ -282,6 +296,7 @@ def _oracle_replay(model, scenario, q_d, steps, log) -> list[Command]:
     return out
 
 
+FOURIER = tuple([[0.03 * np.sin(3.0 * i + k + c) for k in range(5)] for i in range(6)] for c in (0.0, 1.0))
 RUNS = {
     "paper": PAPER.replace(duration=5.0),
     "no feedback": PAPER.replace(duration=3.0, controller={"joint_feedback": False}),
@@ -295,6 +310,9 @@ RUNS = {
     "bent capture, homing": PAPER.replace(duration=4.0, capture={"theta": [0.4, -0.6, 0.9, -0.2, 0.5, -0.8]},
                                           controller={"theta_home": [0.1, -0.2, 0.3, 0.0, 0.2, -0.3],
                                                       "amplitude": 0.3}),
+    "Fourier series, homing": PAPER.replace(duration=4.0, capture={"theta": [0.4, -0.6, 0.9, -0.2, 0.5, -0.8]},
+                                            controller={"amplitude": 0.0, "period": 8.0, "fourier_sin": FOURIER[0],
+                                                        "fourier_cos": FOURIER[1]}),
 }
 
 
@@ -352,8 +370,8 @@ def test_the_joint_reference_keeps_within_each_joints_limits(paper_model):
     assert np.all(amplitude <= share * lim.upper) and np.all(amplitude * w <= share * lim.rate)
     assert np.all(amplitude * w**2 <= share * lim.acceleration) and np.all(amplitude <= math.pi / 4)
     assert amplitude[0] == math.pi / 4 and amplitude[5] == pytest.approx(REFERENCE_SHARE * lim.rate[5] / w[5])
-    with pytest.warns(InputWarning, match=r"passes the model's limits .* at joint 1: 1.2 rad at w = 0.0628 rad/s, "
-                                          r"within them up to 1.05 rad; joint 2: .*; joint 6: 1.2 rad at w = 0.377"):
+    with pytest.warns(InputWarning, match=r"passes the model's limits at joint 1: 1.2 rad, 0.0754 rad/s, 0.00474 "
+                                          r"rad/s\^2 against 1.05, .*; joint 2: .*; joint 6: 1.2 rad, 0.452 rad/s"):
         joint_reference(paper_model, PAPER.replace(controller={"amplitude": 1.2}))
     with pytest.raises(ScenarioError, match=r"controller.harmonics: one number or 6 .* got 2"):
         joint_reference(paper_model, PAPER.replace(controller={"harmonics": [1.0, 2.0]}))

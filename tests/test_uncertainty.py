@@ -98,3 +98,14 @@ def test_the_cramer_rao_bound_of_the_runs_data(paper_model, monkeypatch):
     assert min(np.array(quiet["h_crlb_sigma"]) / parameter_scale(paper_model.h_true)) > 0.01     # no information
     derivative = simulate(paper_model, NOMINAL.replace(duration=2.0, estimator={"form": "derivative"})).summary
     assert derivative["h_crlb_sigma"] is None
+
+
+def test_the_bound_of_an_encoder_only_run_is_the_windows(paper_model):
+    """With encoder-only rates the rows are built at the encoder window's sample, whose rate errors have 1 / 1540
+    the variance of one differenced sample's: the bound takes the window's covariance, so the information law's
+    h_sigma is at it (0.91-1.02 measured at 60 s; with the differenced covariance it was 1/39 of it) and every
+    error within 6 of it."""
+    s = simulate(paper_model, NOMINAL.replace(duration=60.0, sensors={"joint_rate_source": "encoders"})).summary
+    bound, sigma = np.array(s["h_crlb_sigma"]), np.array(s["h_sigma"])
+    assert np.all((0.8 < sigma / bound) & (sigma / bound < 1.25))
+    assert np.all(np.abs(np.array(s["h_final"]) - paper_model.h_true) <= 6.0 * bound)

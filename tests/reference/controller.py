@@ -95,6 +95,11 @@ class ReactionlessController:
         A, w = ref.amplitude, 2 * np.pi * ref.harmonic / self.config.period      # 2 pi / T_i
         phase = np.multiply.outer(t, w)
         s = np.stack([A * np.sin(phase), A * w * np.cos(phase), -A * w * w * np.sin(phase)])
+        for k in range(ref.fourier_sin.shape[1]):       # the Fourier series, each harmonic's sin and cos directly
+            a, b, wk = ref.fourier_sin[:, k], ref.fourier_cos[:, k], 2 * np.pi * (k + 1) / self.config.period
+            x = np.multiply.outer(t, np.full(len(a), wk))
+            s = s + np.stack([a * np.sin(x) + b * (np.cos(x) - 1), wk * (a * np.cos(x) - b * np.sin(x)),
+                              -wk * wk * (a * np.sin(x) + b * np.cos(x))])
         beta = np.zeros((3, np.size(t), 1))
         if ref.home_time > 0:
             x = np.clip(np.reshape(t, (-1, 1)) / ref.home_time, 0.0, 1.0)

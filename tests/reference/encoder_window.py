@@ -3,7 +3,7 @@ and rate at the centre of a window of encoder readings, knowing the acceleration
 
 Derived another way than codegen/layout.py `rate_window` (closed-form weights): the commanded accelerations' part of
 each reading is found by running the double integrator step by step from the centre (forwards and backwards, with
-zero angle and rate there), and the line through what is left is fitted by numpy's least squares."""
+zero angle and rate there), and the parabola through what is left is fitted by numpy's least squares."""
 
 from __future__ import annotations
 
@@ -30,11 +30,11 @@ def commanded_part(commands: np.ndarray, dt: float) -> np.ndarray:
 
 
 def window_fit(angles: np.ndarray, commands: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """(angle, rate) at the centre of the window: the least-squares line through the readings (W, n) less the
+    """(angle, rate) at the centre of the window: the least-squares parabola through the readings (W, n) less the
     commanded part."""
     steps = len(angles)
     tau = (np.arange(steps) - steps // 2) * dt
-    design = np.column_stack([np.ones(steps), tau])
+    design = np.column_stack([np.ones(steps), tau, tau * tau])
     coefficients, *_ = np.linalg.lstsq(design, angles - commanded_part(commands, dt), rcond=None)
     return coefficients[0], coefficients[1]
 
