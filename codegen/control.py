@@ -15,8 +15,8 @@ eigendecomposition of Hbo (codegen/linalg.py), run only when Hbo is not certainl
 discs, `certainly_definite`); otherwise Lambda_2 = 0, as the sweeps would find (a Switch: the sweeps were half the
 law's time: 1.8 us with them, 0.9 us without; no closed-loop run makes Hbo indefinite).
 Joint task (Eq. 30): bound = ddtheta_d + f (k_1 (dtheta_d - dtheta) + k_2 (theta_d - theta)), f =
-joint_feedback, about the joints' home pose: theta_d,i = home_i + (capture_i - home_i) beta(t) + (1 - beta(t)) A_i
-(sin(2 pi harmonic_i t / T) + f_i(t)), f_i a Fourier series in 2 pi / T (`fourier_series`, the excitation
+joint_feedback, about the joints' home pose: theta_d,i = home_i + (capture_i - home_i) beta(t) + (1 - beta(t))
+(A_i sin(2 pi harmonic_i t / T) + f_i(t)), f_i a Fourier series in 2 pi / T (`fourier_series`, the excitation
 designed for the arm: runtime/excitation.py; 0 by default), with beta the quintic blend from 1 at t = 0 to 0 at home_time (and after: 0; beta = 0
 throughout for home_time = 0, and with home = capture = 0 this is the paper's A_i sin(2 pi i t / T) to the bit).
 It starts at the capture pose at rest (beta' = beta'' = 0 at both ends).
@@ -95,8 +95,8 @@ def homing_blend(t, home_time) -> tuple[ca.SX, ca.SX, ca.SX]:
 def fourier_series(t, a, b, period, n: int) -> tuple[ca.SX, ca.SX, ca.SX]:
     """f_i, f_i', f_i'' of f_i = sum_k a_ik sin(k w_0 t) + b_ik (cos(k w_0 t) - 1), w_0 = 2 pi / period, k = 1..K
     (K = FOURIER_TERMS; a, b joint-major, n K each): the excitation design's series (runtime/excitation.py), 0 at
-    t = 0. sin(k x), cos(k x) by the angle-addition recurrence from sin x, cos x: two libm calls for every joint and
-    term (zero coefficients add exact zeros: the paper's reference keeps its bits)."""
+    t = 0. sin(k x), cos(k x) by the angle-addition recurrence from sin x, cos x: two libm calls for all joints and
+    terms (zero coefficients add exact zeros: the paper's reference keeps its bits)."""
     K, w0 = FOURIER_TERMS, 2 * math.pi / period
     x = w0 * t
     s1, c1 = ca.sin(x), ca.cos(x)

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import math
+import os
 import signal
 import sys
 import time
@@ -201,7 +203,8 @@ def _parser() -> argparse.ArgumentParser:
     exc.add_argument("--period", type=float, default=None, metavar="S",
                      help="the series' base period (default: half the window)")
     exc.add_argument("--terms", type=int, default=2, metavar="K", help="harmonics per joint, 1..5 (2)")
-    exc.add_argument("--evaluations", type=int, default=800, metavar="N", help="predicted runs at most (800)")
+    exc.add_argument("--evaluations", type=int, default=800, metavar="N",
+                     help="the search's predicted runs (800; CMA-ES ends at a whole generation, up to ~15 more)")
     exc.add_argument("--attitude-bound", type=float, default=0.01, metavar="DEG",
                      help="the predicted run's base attitude bound (0.01 deg)")
     exc.add_argument("--spread", type=float, default=1.5, metavar="S",
@@ -321,13 +324,22 @@ def _excite(args) -> int:
     from runtime.excitation import design, write_design
     from runtime.model import Model
     from runtime.scenario import load_scenario
-    if args.window <= 0 or (args.period is not None and args.period <= 0) or args.evaluations < 1 or \
-            args.attitude_bound <= 0 or (args.jobs is not None and args.jobs < 1):
-        print("spacecl excite: error: --window, --period, --attitude-bound must be positive, --evaluations and "
-              "--jobs at least 1", file=sys.stderr)
-        return 2
-    if args.out.suffix != ".toml":
-        print(f"spacecl excite: error: --out {args.out}: a scenario file (.toml)", file=sys.stderr)
+    from runtime.excitation import SPREAD_RANGE
+    from codegen.layout import FOURIER_TERMS
+    spans = [args.window] + ([] if args.period is None else [args.period])
+    problems = [text for bad, text in (
+        (not all(v > 0 and math.isfinite(v) for v in spans), "--window and --period must be positive and finite"),
+        (not args.attitude_bound > 0, "--attitude-bound must be positive"),
+        (not 1 <= args.terms <= FOURIER_TERMS, f"--terms must be 1..{FOURIER_TERMS}"),
+        (not SPREAD_RANGE[0] <= args.spread <= SPREAD_RANGE[1], f"--spread must be {SPREAD_RANGE[0]:g}.."
+         f"{SPREAD_RANGE[1]:g}"),
+        (args.evaluations < 1 or (args.jobs is not None and args.jobs < 1), "--evaluations and --jobs must be at "
+         "least 1"),
+        (args.out.suffix != ".toml", f"--out {args.out}: a scenario file (.toml)"),
+        (not args.out.parent.is_dir() or not os.access(args.out.parent, os.W_OK),
+         f"--out {args.out}: its folder {args.out.parent} is not a folder this user can write to")) if bad]
+    if problems:
+        print(f"spacecl excite: error: {problems[0]}", file=sys.stderr)
         return 2
     scenario = load_scenario(args.scenario)
     model = Model.load(scenario.model)

@@ -42,9 +42,11 @@ START_AMPLITUDE = 0.5   # rad: the start's amplitude on every joint
 START_STEP = 0.1        # rad: CMA-ES's initial step (the closed loop's criterion is rugged: larger steps, tried at
                         # 0.3 and from amplitudes of 1 rad, found nothing better than the start in 600 runs)
 SLACK_BOUND = 1e-6      # N m: the QP's attitude-task slack beyond which the reference asks what the base cannot give
-COMMENT = "# excitation by `spacecl excite`"    # how write_design's comments begin (replaced on a rewrite)
+COMMENT = "# excitation by `spacecl excite`"    # how write_design's comments begin (": predicted" ones replaced on
+                                                # a rewrite, ": replaced" ones, the reference it replaced, kept)
 PENALTY = 10.0          # added to the criterion's log10 for a predicted run that passes a true limit or stops
 SPREAD = 1.5            # verification_scenarios: the targets h0, h0 x SPREAD, h0 / SPREAD a design must keep its bounds with
+SPREAD_RANGE = (1.0, 10.0)
 VERIFIED = 16           # the best designs over the window kept, the first of them within every bound over the whole
                         # duration chosen (a reference periodic over the window drifts in the null space: the
                         # Panda's best over 40 s turned the base 0.054 deg and made the QP relax its attitude task
@@ -158,13 +160,15 @@ def design(model: Model, scenario: Scenario, window: float = 40.0, period: float
     with the base within attitude_bound deg: the series' base period `period` (default: half the window, so that
     the predicted run holds the blend from the capture pose and then whole periods), `terms` harmonics per joint,
     at most `evaluations` predicted runs of CMA-ES from `_Space.start`, in `workers` processes (default: the
-    CPUs). Of the VERIFIED best (the start among them), the first whose verification_scenarios (the whole duration,
-    targets about the prior mean) keep every bound is chosen; DesignFailed when none does."""
+    CPUs). Of the VERIFIED best designs over the window (the start competes with the search's) within every bound
+    there, the first whose verification_scenarios (the whole duration, targets about the prior mean) keep the true
+    limits and the attitude bound is chosen; DesignFailed when none does. CMA-ES stops after a whole generation: the search's runs may pass
+    `evaluations` by up to a population."""
     import cma
     if not 1 <= terms <= FOURIER_TERMS:
         raise ScenarioError(f"excite: terms must be 1..{FOURIER_TERMS}, got {terms}")
-    if not 1.0 <= spread <= 10.0:
-        raise ScenarioError(f"excite: spread must be 1..10, got {spread:g}")
+    if not SPREAD_RANGE[0] <= spread <= SPREAD_RANGE[1]:
+        raise ScenarioError(f"excite: spread must be {SPREAD_RANGE[0]:g}..{SPREAD_RANGE[1]:g}, got {spread:g}")
     period = float(window / 2.0 if period is None else period)
     predicted = prior_scenario(scenario, model, window)
     space = _Space(model, predicted, period, terms, attitude_bound)
@@ -187,9 +191,10 @@ def design(model: Model, scenario: Scenario, window: float = 40.0, period: float
                 bar.set_postfix(best=f"{ranked[0][0].sigma:.3g}")
         if bar is not None:
             bar.close()
+        ranked = [entry for entry in ranked if entry[0].excess == 0] or ranked[:1]    # within the window's bounds
         checks = judge_whole(model, [space.coefficients(z) for _, _, z in ranked],
                              verification_scenarios(scenario, model, spread), space, judge.runs)
-    chosen = next((i for i, check in enumerate(checks) if check.excess == 0), None)
+    chosen = next((i for i, check in enumerate(checks) if check.excess == 0 and ranked[i][0].excess == 0), None)
     if chosen is None:
         raise DesignFailed(f"excite: none of the {len(ranked)} best designs over {window:g} s keeps every bound over "
                            f"the scenario's {scenario.duration:g} s with the targets h0 and h0 x {spread:g}^+-1 (the least excess: "
@@ -242,9 +247,11 @@ def judge_whole(model: Model, coefficients: list, runs: list[Scenario], space: "
     return out + [Evaluation(math.inf, math.inf, ("not run",))] * (len(coefficients) - len(out))
 
 
-def _run_value(scenario: Scenario) -> Evaluation:
+def _run_value(run: Scenario) -> Evaluation:
+    """A verification run: its true limits and its base attitude after 10 s are judged, not the QP's slack (what
+    the slack costs is the attitude; the search's window already keeps the task unrelaxed at the prior)."""
     model, _, space = _JOB
-    return evaluate(model, scenario, space.attitude_bound, slack=False)
+    return evaluate(model, run, space.attitude_bound, slack=False)
 
 
 @contextmanager
@@ -291,7 +298,7 @@ def write_design(source: str | Path, target: str | Path, design: Design) -> None
     import tomlkit
     source, target = Path(source), Path(target)
     lines = source.read_text(encoding="utf-8-sig").splitlines(keepends=True)
-    document = tomlkit.parse("".join(line for line in lines if not line.lstrip().startswith(COMMENT)))
+    document = tomlkit.parse("".join(line for line in lines if not line.lstrip().startswith(COMMENT + ": predicted")))
     table = document.get("controller")
     if table is None:
         table = tomlkit.table()

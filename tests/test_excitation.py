@@ -118,8 +118,10 @@ def test_a_design_improves_on_its_start_writes_the_scenario_and_predicts_what_it
     again = excitation.evaluate(paper_model, excitation.prior_scenario(written, paper_model, 6.0), 0.01)
     assert again.sigma == pytest.approx(one.result.sigma, rel=1e-3)
 
-    excitation.write_design(out, out, one)          # a rewrite replaces the design and its comment
-    assert out.read_text().count("excitation by `spacecl excite`") == 1 and load_scenario(out) == written
+    excitation.write_design(out, out, one)     # a rewrite replaces the design and its comment, keeps the record
+    rewritten = out.read_text()
+    assert rewritten.count("excitation by `spacecl excite`: predicted") == 1 and "replaced amplitude = 0.4" in rewritten
+    assert load_scenario(out) == written
 
 
 def test_a_design_that_does_not_load_leaves_the_target_alone(paper_model, short, tmp_path):
@@ -138,12 +140,53 @@ def test_a_design_that_does_not_load_leaves_the_target_alone(paper_model, short,
         assert target.read_text() == "# mine\n" + SHORT and not list(tmp_path.glob("*.partial.toml"))
 
 
+@pytest.mark.parametrize("arguments, message", [
+    (["--out", "x.txt"], "a scenario file (.toml)"),
+    (["--out", "missing/x.toml"], "is not a folder this user can write to"),
+    (["--window", "-1"], "--window and --period must be positive and finite"),
+    (["--window", "nan"], "--window and --period must be positive and finite"),
+    (["--period", "inf"], "--window and --period must be positive and finite"),
+    (["--attitude-bound", "nan"], "--attitude-bound must be positive"),
+    (["--terms", "6"], "--terms must be 1..5"),
+    (["--spread", "0.5"], "--spread must be 1..10"),
+    (["--evaluations", "0"], "--evaluations and --jobs must be at least 1")])
+def test_the_command_line_refuses_bad_options_before_the_design(short, tmp_path, capsys, monkeypatch, arguments,
+                                                                message):
+    """Each refused with exit 2 and a message naming the option, before any predicted run."""
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(excitation, "design", lambda *a, **k: pytest.fail("the design ran"))
+    out = [] if "--out" in arguments else ["--out", "x.toml"]
+    assert main(["excite", str(short), *out, *arguments]) == 2
+    assert message in capsys.readouterr().err
+
+
 def test_the_command_line(short, tmp_path, capsys):
-    assert main(["excite", str(short), "--out", str(tmp_path / "x.txt")]) == 2
-    assert "a scenario file (.toml)" in capsys.readouterr().err
-    assert main(["excite", str(short), "--out", str(tmp_path / "x.toml"), "--window", "-1"]) == 2
     assert main(["excite", str(short), "--out", str(tmp_path / "x.toml"), "--window", "4", "--period", "2",
                  "--terms", "1", "--evaluations", "8", "--jobs", "1", "--quiet"]) == 0
     out = capsys.readouterr().out
     assert "the design: largest relative Cramer-Rao sigma" in out and "the scenario's reference" in out
     assert load_scenario(tmp_path / "x.toml").controller.fourier_sin is not None
+
+
+def test_the_verification_runs_bracket_the_prior(paper_model, short):
+    """verification_scenarios: the target at h0, h0 x spread and h0 / spread, the estimate starting at h0 in each;
+    judge_whole runs each design's three and stops at the first design within every bound in all of them."""
+    scenario = load_scenario(short)
+    h0 = 0.8 * truth_parameters(scenario, paper_model.h_true)
+    runs = excitation.verification_scenarios(scenario, paper_model, 1.5)
+    assert [run.duration for run in runs] == [30.0] * 3
+    for run, s in zip(runs, (1.0, 1.5, 1 / 1.5)):
+        np.testing.assert_allclose(truth_parameters(run, paper_model.h_true), s * h0, rtol=1e-12)
+        np.testing.assert_allclose(run.estimator.initial * truth_parameters(run, paper_model.h_true), h0, rtol=1e-12)
+    assert len(excitation.verification_scenarios(scenario, paper_model, 1.0)) == 1
+    space = excitation._Space(paper_model, scenario, 3.0, 1, 0.01)
+    passes, fails = excitation.Evaluation(0.1, 0.0), excitation.Evaluation(0.1, 0.5, ("rate limit",))
+    batches, seen = iter([[fails, passes, passes], [passes, passes, passes]]), []
+
+    def judge_runs(batch):
+        seen.append([np.round(run.estimator.initial, 6) for run in batch])
+        return next(batches)
+    designs = [space.coefficients(space.start())] * 3
+    checks = excitation.judge_whole(paper_model, designs, runs, space, judge_runs)
+    assert seen == [[1.0, 0.666667, 1.5]] * 2
+    assert checks[1].excess == 0.0 and checks[2].passed == ("not run",) and checks[0].passed == ("rate limit",)

@@ -451,9 +451,10 @@ def test_asymmetric_limits_captured_bent_the_qp_keeps_the_true_joints_inside(pap
     assert s["identified"] and s["t_converge"] is not None and max(s["param_error_final"]) < 2e-3
 
 
-@pytest.mark.xfail(strict=True, reason="the nominal thresholds need an excitation fitted to the arm (issue 22, "
-                   "item 8): the QP rides the limits of these ranges; over seeds 0-9, 1 % from 11-29 s (4 after "
-                   "20 s), 3.0e-4 .. 1.1e-3 at 200 s; seed 3 misses both")
+@pytest.mark.xfail(strict=True, reason="the QP rides the limits of these ranges with the paper's reference: over "
+                   "seeds 0-9, 1 % from 11-29 s (4 after 20 s), 3.0e-4 .. 1.1e-3 at 200 s; seed 3 misses both. "
+                   "runtime/excitation.design finds no excitation for this arm whose verification runs (h0 x "
+                   "1.5^+-1) keep the 0.01 deg attitude bound (least excess 9.0)")
 def test_asymmetric_limits_captured_bent_meet_the_identification_thresholds(paper_model):
     model = with_limits(paper_model, *ASYMMETRIC)
     s = simulate(model, Scenario().replace(seed=3, capture={"theta": BENT},
