@@ -454,7 +454,8 @@ def test_asymmetric_limits_captured_bent_the_qp_keeps_the_true_joints_inside(pap
 @pytest.mark.xfail(strict=True, reason="the QP rides the limits of these ranges with the paper's reference: over "
                    "seeds 0-9, 1 % from 11-29 s (4 after 20 s), 3.0e-4 .. 1.1e-3 at 200 s; seed 3 misses both. "
                    "runtime/excitation.design finds no excitation for this arm whose verification runs (h0 x "
-                   "1.5^+-1) keep the 0.01 deg attitude bound (least excess 9.0)")
+                   "1.5^+-1) keep the 0.01 deg attitude bound (least excess 9.0); at 0.1 deg the one it finds does "
+                   "worse (seeds 0-9: 1 % from 15.5-29.9 s, 4.9e-4 .. 2.9e-3 at 200 s)")
 def test_asymmetric_limits_captured_bent_meet_the_identification_thresholds(paper_model):
     model = with_limits(paper_model, *ASYMMETRIC)
     s = simulate(model, Scenario().replace(seed=3, capture={"theta": BENT},

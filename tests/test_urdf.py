@@ -335,3 +335,28 @@ def test_the_real_arm_scenarios_take_the_urdfs_limits_and_capture_inside_them(sc
         assert [np.isinf(lim.upper) for lim in limits] == [True, False, False, True, False, True]   # continuous
         assert (limits[1].lower, limits[1].upper) == (0.820304748437, 5.46288055874)
     check_model(load_scenario(SCENARIOS_DIR / f"{scenario}.toml"), spec, scenario)
+
+
+@pytest.mark.parametrize("scenario", ["panda_excited", "ur5_excited"])
+def test_the_designed_excitation_meets_the_real_arm_thresholds(scenario, tmp_path_factory):
+    """scenarios/<arm>_excited.toml (`spacecl excite`, docs/excitation.md) on its model generated here: with the QP
+    under the torque drive, encoder-only rates and nominal sensors, 200 s, seed 0, every true limit is held and every
+    error is below 1 % from 20 s and below 1e-3 at 200 s. With the scenarios' own reference neither arm met both
+    (1 % from 9.6 and 33.5 s, 1.4e-3 and 7.4e-4). Seeds 0-4 in docs/arms.md: the UR5's seed 2 reaches 1 % at
+    21.4 s."""
+    robot_urdf("panda_description/urdf/panda.urdf")          # skips without example-robot-data
+    from runtime.model import Model
+    from runtime.scenario import load_scenario
+    from runtime.simulation import simulate
+    from spacecl.paths import SCENARIOS_DIR
+    excited = load_scenario(SCENARIOS_DIR / f"{scenario}.toml")
+    model_file = SCENARIOS_DIR / "models" / f"{excited.model}.toml"
+    out = tmp_path_factory.mktemp("generated")
+    emit.write(load_model(model_file), emit.source_label(model_file), out)
+    s = simulate(Model.load(excited.model, generated_dir=out), excited).summary
+    assert excited.drive == "torque" and excited.sensors.joint_rate_source == "encoders"
+    assert excited.controller.prioritization == "qp" and excited.controller.fourier_sin is not None
+    assert s["t_converge"] is not None and s["t_converge"] <= 20.0 and s["param_error_final_max"] < 1e-3
+    for key in ("joint_limit_violation_max_rad", "joint_rate_violation_max", "joint_accel_violation_max",
+                "joint_effort_violation_max_nm"):
+        assert s[key] == 0.0, key
