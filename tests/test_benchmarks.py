@@ -17,7 +17,8 @@ SHORT = {"bench_simulation.py": ["--rounds", "1", "--duration", "0.5", "--calls"
          "bench_prioritization.py": ["--steps", "20", "--passes", "1"],
          "bench_qp_step.py": ["--steps", "20"],
          "bench_qp_solvers.py": ["--steps", "20", "--random", "2"],
-         "bench_memory.py": ["--long", "1"]}
+         "bench_memory.py": ["--long", "1"],
+         "bench_excite.py": ["--rounds", "1", "--evaluations", "8", "--window", "4"]}
 
 
 def _run(script: str, *args: str, cwd=TESTS.parent) -> subprocess.CompletedProcess:
