@@ -70,13 +70,19 @@ class Design(NamedTuple):
     whole: Evaluation           # the worst of the design's verification_scenarios (no excess)
 
 
+def target_at(scenario: Scenario, model: Model, s: float) -> Scenario:
+    """`scenario` with the target at h0 x s, h0 = initial x truth the prior mean, and the estimate starting at h0
+    (initial = 1 / s)."""
+    h = s * scenario.estimator.initial * truth_parameters(scenario, model.h_true)
+    truth = {"mass": 1.0 / h[0], "com": list(h[1:4]), "inertia": list(h[4:10])}
+    return scenario.replace(truth=truth, estimator={"initial": 1.0 / s})
+
+
 def prior_scenario(scenario: Scenario, model: Model, window: float) -> Scenario:
     """The predicted run: `scenario` over `window` s with the target at the prior mean h0 = initial x truth, so that
     the estimator starts at the truth and the loop moves as it would with the prior's model."""
-    h0 = scenario.estimator.initial * truth_parameters(scenario, model.h_true)
-    truth = {"mass": 1.0 / h0[0], "com": list(h0[1:4]), "inertia": list(h0[4:10])}
     steps = max(1, round(window / scenario.dt))
-    return scenario.replace(duration=steps * scenario.dt, truth=truth, estimator={"initial": 1.0})
+    return target_at(scenario, model, 1.0).replace(duration=steps * scenario.dt)
 
 
 class Evaluation(NamedTuple):
@@ -224,13 +230,7 @@ def verification_scenarios(scenario: Scenario, model: Model, spread: float = SPR
     """The runs a design must keep every bound in: the scenario's whole duration with the estimate starting at the
     prior mean h0 and the target at h0, h0 x spread and h0 / spread (a truth the prior misjudges, as the initial
     estimate's factor does; spread = 1: the prior mean alone)."""
-    h0 = scenario.estimator.initial * truth_parameters(scenario, model.h_true)
-    out = []
-    for s in dict.fromkeys((1.0, spread, 1.0 / spread)):
-        h = s * h0
-        truth = {"mass": 1.0 / h[0], "com": list(h[1:4]), "inertia": list(h[4:10])}
-        out.append(scenario.replace(truth=truth, estimator={"initial": 1.0 / s}))
-    return out
+    return [target_at(scenario, model, s) for s in dict.fromkeys((1.0, spread, 1.0 / spread))]
 
 
 def judge_whole(model: Model, coefficients: list, runs: list[Scenario], space: "_Space", judge_runs
