@@ -87,7 +87,8 @@ def fixed_inputs(manifest: dict, h: np.ndarray, seed: int = 80) -> dict[str, lis
             "nu": f32(rng.normal(scale=0.3, size=6 + n)), "dnu": f32(rng.normal(size=6 + n)), "h": f32(h),
             "hr": f32(_reduced(f32(h), manifest["parameters"]["known_mass"])),
             "ddtheta": f32(rng.normal(size=n)), "tau": f32(rng.normal(size=n)), "dt": f32([0.01]), "h_hat": f32(h),
-            "effort": f32(np.full(n, 20.0)), **qp_inputs(rng, n, f32)}
+            "effort": f32(np.full(n, 20.0)), "h_sigma": f32(0.05 * np.abs(h)), "h_prior": f32(1.25 * h),
+            "confidence": f32([0.1]), **qp_inputs(rng, n, f32)}
     pool.update({name: f32(value) for name, value in example_inputs(manifest, quat[::-1]).items()})
     return {e["short"]: [pool[p["name"]] for p in e["inputs"]] for e in manifest["functions"]}
 

@@ -33,6 +33,7 @@ from __future__ import annotations
 import casadi as ca
 
 from codegen.dynamics import Chain, Symbols, _parallel_axis, _tensor
+from codegen.layout import COM_SCALE_FLOOR
 from codegen.spatial import joint_rotation, skew
 from codegen.spec import INERTIA_ENTRIES, ModelSpec
 
@@ -199,3 +200,24 @@ def _inertia_map(w: ca.SX) -> ca.SX:
     return ca.vertcat(ca.horzcat(w[0], w[1], w[2], zero, zero, zero),
                       ca.horzcat(zero, w[0], zero, w[1], w[2], zero),
                       ca.horzcat(zero, zero, w[0], zero, w[1], w[2]))
+
+
+def identification_scale(h: ca.SX) -> ca.SX:
+    """The scale each parameter of h is known against (the summary's identification_scale, runtime.simulation.
+    parameter_scale): |1/m|, |a| for the CoM entries (at least COM_SCALE_FLOOR), |tr(I)|/3 for the inertia ones."""
+    com = ca.fmax(ca.norm_2(h[1:4]), COM_SCALE_FLOOR)
+    inertia = ca.fabs(h[4] + h[7] + h[9]) / 3
+    return ca.vertcat(ca.fabs(h[0]), com, com, com, *([inertia] * 6))
+
+
+def drive_model(h: ca.SX, h_sigma: ca.SX, h_prior: ca.SX, confidence: ca.SX) -> tuple[ca.SX, ca.SX]:
+    """(h_drive, confident): the model the torque drive computes its torques with. The estimate h once every
+    h_sigma_i is within `confidence` of its identification_scale(h)_i, the prior mean h_prior before; a NaN sigma
+    (a law without a covariance: concurrent, gradient) leaves the estimate. With the estimate throughout, the Kinova
+    holding a target of 1.5 x the prior's mass diverged at 6.1 s: its first well-posed estimate, 1/m = 3.1 +- 13
+    for 0.033, gave the torques of a 0.3 kg target (tests/test_urdf.py)."""
+    scale = identification_scale(h)
+    unsure = ca.SX(0)
+    for i in range(10):
+        unsure = ca.logic_or(unsure, h_sigma[i] > confidence * scale[i])       # NaN compares false
+    return ca.if_else(unsure, h_prior, h), 1 - unsure

@@ -61,6 +61,12 @@ class Layout:
 RETURN_TIME = 1.0
 
 
+COM_SCALE_FLOOR = 1e-3  # m: the CoM entries' scale is |a|, at least this (a CoM at the joint is measured against 1 mm)
+DRIVE_CONFIDENCE = 1.0  # the torque drive's model is the estimate once every h_sigma is within this share of its scale
+                        # (1: an estimate not known to its own size, 1/m = 3.1 +- 13, is not used; 0.1 and 0.3 also
+                        # kept the Kinova from diverging but slowed the UR5's and the Panda's own runs to 1 %: 33.5 ->
+                        # 37.5 s and 9.6 -> 13.4 s at 0.1, where 1 leaves them to the bit)
+
 FOURIER_TERMS = 5      # harmonics k = 1..K of the joint reference's Fourier series (base frequency 2 pi / period)
 
 

@@ -96,6 +96,10 @@ FUNCTIONS = (
                 "One sample of the sensors (qb, theta, nu as measured) from the true state and the sample's errors "
                 "(star tracker, gyro, encoders, tachometers or differenced encoders, relative navigation); "
                 "encoder_next: this sample's encoder reading; vectors laid out as manifest.layouts says"),
+    FunctionDoc("drive_model", ("h", "h_sigma", "h_prior", "confidence"), ("h_drive", "confident"),
+                "The torque drive's model: h_drive = h once every h_sigma_i <= confidence x its scale (|1/m|, |a| at "
+                "least 1 mm, |tr I|/3), else h_prior (the prior mean); a NaN sigma (no covariance) keeps h; confident "
+                "0/1"),
     FunctionDoc("torque_drive", ("qb", "theta", "nu", "ddtheta", "h", "effort"), ("tau_cmd", "tau_applied"),
                 "The torque drive: tau_cmd = the joint torques of base_response that make the joint accelerations "
                 "ddtheta at the state and estimate h (computed torque), tau_applied = tau_cmd clipped at the effort "
@@ -132,7 +136,8 @@ def build(spec: ModelSpec) -> SymbolicModel:
     hr = ca.SX.sym("hr", 10)
     known_mass = identification.known_mass(spec)
     inputs = {"qb": sym.qb, "theta": sym.theta, "nu": sym.nu, "dnu": sym.dnu, "h": sym.h, "hr": hr,
-              "ddtheta": ddtheta, "tau": tau, "effort": ca.SX.sym("effort", spec.n)}
+              "ddtheta": ddtheta, "tau": tau, "effort": ca.SX.sym("effort", spec.n), "h_sigma": ca.SX.sym("h_sigma", 10),
+              "h_prior": ca.SX.sym("h_prior", 10), "confidence": ca.SX.sym("confidence")}
     momentum_regressor = identification.momentum_regressor(chain)
     reduced_regressor = identification.reduced_regressor(chain, sym)
     outputs = {
@@ -149,6 +154,8 @@ def build(spec: ModelSpec) -> SymbolicModel:
         "base_response": dynamics.base_response(frames, sym, H, c, ddtheta),
         "forward_dynamics": (dynamics.forward_dynamics(H, c, tau),),
     }
+    outputs["drive_model"] = identification.drive_model(sym.h, inputs["h_sigma"], inputs["h_prior"],
+                                                         inputs["confidence"])
     outputs["torque_drive"] = dynamics.torque_drive(outputs["base_response"][1], inputs["effort"])
     functions = {  # dense outputs: the C writes every entry, column-major, structural zeros included
         doc.name: ca.Function(f"{spec.name}_{doc.name}", [inputs[i] for i in doc.inputs],

@@ -8,9 +8,12 @@
  * (concurrent learning or the gradient law on the derivative form; LOOP_CONCURRENT is 1).
  *
  * With LOOP_TORQUE 1 (the torque drive) the controller's accelerations become joint torques between the
- * controller and the plant step: the generated torque_drive at the last accepted sample with h_control (the
- * computed torque tau_cmd, and tau_applied, clipped at loop_effort), and plant_step_torque advances the plant
- * under tau_applied; before any sample was accepted both torques are zero. The rows then carry both after the
+ * controller and the plant step: the generated drive_model chooses the model, h_control once every parameter's
+ * h_sigma (the estimator's diagnostics at LOOP_EST_SIGMA; NaN for the concurrent step: no covariance) is within
+ * loop_drive_confidence of its scale, else h_prior (h_control of the initial state, before any data); the
+ * generated torque_drive at the last accepted sample with that model gives the computed torque tau_cmd, and
+ * tau_applied, clipped at loop_effort; plant_step_torque advances the plant under tau_applied. Before any sample
+ * was accepted both torques are zero. The rows then carry both after the
  * estimator's diagnostics.
  *
  * Step k, as runtime/simulation.py runs it: the sensors sample the state (LOOP_NOISE 0: the state itself; 1: the
@@ -45,8 +48,8 @@
 #define MAX2(a, b) ((a) > (b) ? (a) : (b))
 #if LOOP_TORQUE
 #define PLANT FN(plant_step_torque)
-#define DRIVE_W MAX2(FN(torque_drive_SZ_W), FN(plant_step_torque_SZ_W))
-#define DRIVE_IW MAX2(FN(torque_drive_SZ_IW), FN(plant_step_torque_SZ_IW))
+#define DRIVE_W MAX2(MAX2(FN(torque_drive_SZ_W), FN(plant_step_torque_SZ_W)), FN(drive_model_SZ_W))
+#define DRIVE_IW MAX2(MAX2(FN(torque_drive_SZ_IW), FN(plant_step_torque_SZ_IW)), FN(drive_model_SZ_IW))
 #else
 #define PLANT FN(plant_step)
 #define DRIVE_W FN(plant_step_SZ_W)
@@ -94,6 +97,7 @@ static casadi_real errors[LOOP_SENSOR_ERRORS], encoder[LOOP_N], encoder_next[LOO
 #if LOOP_TORQUE
 static casadi_real tau_cmd[LOOP_N], tau_applied[LOOP_N];
 static casadi_real accepted[13 + 2 * LOOP_N];   /* the last accepted sample */
+static casadi_real h_prior[10], h_sigma[10], h_drive[10], drive_confident;   /* drive_model's inputs, outputs */
 static int any_accepted;
 #endif
 static casadi_real row[LOOP_ROW];
@@ -169,10 +173,11 @@ static int measure(void) {
 
 #if LOOP_TORQUE
 /* The torque drive: the sample `usable` becomes the last accepted one; the computed torque for ddtheta at the last
- * accepted sample with h_control, and that torque clipped at the effort limits (zero torques before any). */
+ * accepted sample with drive_model's choice of h_control or h_prior, and that torque clipped at the effort limits
+ * (zero torques before any). */
 static void drive(casadi_real usable) {
-  const casadi_real *arg[FN(torque_drive_SZ_ARG)];
-  casadi_real *res[FN(torque_drive_SZ_RES)];
+  const casadi_real *arg[MAX2(FN(torque_drive_SZ_ARG), FN(drive_model_SZ_ARG))];
+  casadi_real *res[MAX2(FN(torque_drive_SZ_RES), FN(drive_model_SZ_RES))];
   int i;
   if (usable > 0) {
     copy(accepted, sample, 13 + 2 * LOOP_N);
@@ -182,7 +187,10 @@ static void drive(casadi_real usable) {
     for (i = 0; i < LOOP_N; ++i) tau_cmd[i] = tau_applied[i] = 0;
     return;
   }
-  arg[0] = accepted; arg[1] = accepted + 7; arg[2] = accepted + 7 + LOOP_N; arg[3] = ddtheta; arg[4] = h_control;
+  arg[0] = h_control; arg[1] = h_sigma; arg[2] = h_prior; arg[3] = loop_drive_confidence;
+  res[0] = h_drive; res[1] = &drive_confident;
+  FN(drive_model)(arg, res, iw, w, 0);
+  arg[0] = accepted; arg[1] = accepted + 7; arg[2] = accepted + 7 + LOOP_N; arg[3] = ddtheta; arg[4] = h_drive;
   arg[5] = loop_effort;
   res[0] = tau_cmd; res[1] = tau_applied;
   FN(torque_drive)(arg, res, iw, w, 0);
@@ -212,6 +220,9 @@ static void commit_estimator(void) {
   est_next = est_state;
   est_state = committed;
   copy(h, h_next, 10); copy(h_control, h_control_next, 10); copy(L, L_next, 3);
+#if LOOP_TORQUE && LOOP_EST_SIGMA >= 0
+  copy(h_sigma, est_diag + LOOP_EST_SIGMA, 10);    /* the committed estimate's */
+#endif
 }
 
 static long k;     /* the next row */
@@ -232,6 +243,12 @@ void loop_begin(void) {
 #endif
   estimator(0.0, 0.0);                     /* no sample: the outputs of the initial state */
   commit_estimator();
+#if LOOP_TORQUE
+  copy(h_prior, h_control, 10);            /* the prior mean, as the controller takes it */
+#if LOOP_EST_SIGMA < 0
+  for (at = 0; at < 10; ++at) h_sigma[at] = (casadi_real)NAN;     /* no covariance: drive_model keeps h_control */
+#endif
+#endif
   k = 0;
 }
 

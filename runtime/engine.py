@@ -75,6 +75,7 @@ class _Run(NamedTuple):
     L0: np.ndarray
     torque: bool            # the torque drive
     effort: np.ndarray      # its effort limits (inf: none), the model's
+    confidence: float       # its drive_model's confidence (scenario.drive_confidence)
 
 
 def _prepare(model: Model, scenario: Scenario, out, every: int, csv: bool, rows: bool) -> _Run:
@@ -98,7 +99,7 @@ def _prepare(model: Model, scenario: Scenario, out, every: int, csv: bool, rows:
                         simulation.fisher_information(model, scenario, sensors, h_true, L0),
                         torque=scenario.drive == "torque")
     return _Run(h_true, qb0, theta0, nu0, sensors, controller, estimator, recorder, P0, L0,
-                scenario.drive == "torque", np.array(model.limits.effort))
+                scenario.drive == "torque", np.array(model.limits.effort), scenario.drive_confidence)
 
 
 def simulate_engine(model: Model, scenario: Scenario, engine: str, out: str | Path | None = None, every: int = 1,
@@ -453,6 +454,7 @@ def _header(model: Model, run: _Run, steps: int | None = None) -> tuple[str, int
               f"#define LOOP_CTL_STATE {_size(layouts['controller_state'])}",
               f"#define LOOP_CTL_DIAG {_size(row.controller_layout)}",
               f"#define LOOP_EST_OUTLIER {diag.get('outlier', -1)}", f"#define LOOP_EST_USED {used}",
+              f"#define LOOP_EST_SIGMA {diag.get('h_sigma', -1)}",
               f"#define LOOP_USED_ROWS {rows_a + rows_b}", f"#define LOOP_ROWS_B {rows_b}",
               f"#define LOOP_CLOCKS {int(steps is None)}", f"#define LOOP_TORQUE {int(run.torque)}",
               f"#define LOOP_NOISE {int(not sensors.exact)}",
@@ -477,6 +479,7 @@ def _arrays(run: _Run, encoder0: np.ndarray) -> dict[str, np.ndarray]:
               "loop_sensor_p": run.sensors.parameters, "loop_encoder0": encoder0}
     if run.torque:
         arrays["loop_effort"] = run.effort        # the torque drive's effort limits (inf: none)
+        arrays["loop_drive_confidence"] = np.array([run.confidence])    # its drive_model's
     return arrays
 
 

@@ -22,7 +22,7 @@ import numpy as np
 from pydantic import BeforeValidator, Field, model_validator
 
 from codegen.layout import (CAPACITY, CONCURRENT_PARAMETERS, CONTROLLER_PARAMETERS, ESTIMATOR_PARAMETERS,
-                            FOURIER_TERMS, Layout)
+                            DRIVE_CONFIDENCE, FOURIER_TERMS, Layout)
 from codegen.schema import (Bool, FieldError, Identifier, Int, Real, key, read_toml, table, unusual, validate,
                             vector)
 from codegen.spec import MASS_RANGE, ModelSpec, body_problem, inertia_from_parameters, inertia_problem, load_model
@@ -278,6 +278,10 @@ class Scenario:
     drive: Literal["acceleration", "torque"] = key(
         "acceleration", "", "plant input: ZOH joint accelerations, or the estimated model's torques for them "
         "clipped at the effort limits")
+    drive_confidence: Real = key(
+        DRIVE_CONFIDENCE, "1", "torque drive: its torques are the estimate's once every h_sigma is within this share "
+        "of the parameter's identification_scale, the prior mean's before (codegen.identification.drive_model)",
+        gt=0, le=1e6)
     truth: Truth = field(default_factory=Truth)
     sensors: Sensors = field(default_factory=Sensors)
     capture: Capture = field(default_factory=Capture)

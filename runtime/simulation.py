@@ -31,6 +31,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from codegen.layout import COM_SCALE_FLOOR
 from runtime.controller import Command, Controller, attitude_error_deg
 from spacecl.errors import ScenarioError, SimulationDiverged, SimulationInterrupted
 from runtime.crlb import FisherInformation
@@ -82,8 +83,7 @@ def simulate(model: Model, scenario: Scenario, progress: bool = False, out: str 
     form = estimator.form
     P0, L0 = momentum_about_com(model, h_true, plant.qb, plant.theta, plant.nu)
     x_true = truth_in_form(form, h_true, L0)
-    drive = model.workspace().torque_drive      # the torque drive's computed torque and effort clip
-    drive.inputs[5][:] = model.limits.effort
+    drive = _Drive(model, scenario, estimator.h_control)
     actuators = _Actuators(scenario, n, dt)
     sink = MemorySink() if out is None else SeriesWriter(out, model.parameter_names, every, csv, steps + 1)
     recorder = Recorder(model, scenario, h_true, controller.q_d, sink, steps + 1 if out is None else CHUNK_ROWS,
@@ -135,7 +135,7 @@ def simulate(model: Model, scenario: Scenario, progress: bool = False, out: str 
             u = log.applied[j] = actuators.apply(t, cmd.ddtheta, dtheta)
             if torque:
                 last = sample if reason is None else accepted
-                u = _torque(drive, last, u, estimator.h_control, log.tau_cmd[j], log.tau_applied[j])
+                u = drive.torques(last, u, estimator, log.tau_cmd[j], log.tau_applied[j])
             dnu = plant.step(u)
             c3 = clock()
             info = estimator.commit(dnu)
@@ -232,21 +232,34 @@ class _Actuators:
         return u
 
 
-def _torque(drive, sample, ddtheta, h_hat, tau_cmd: np.ndarray, tau_applied: np.ndarray) -> np.ndarray:
-    """The torque drive (the generated torque_drive, its effort input set): the computed torque for the
-    accelerations ddtheta with the consistent estimate h_hat at the last accepted sample into tau_cmd, and that
-    torque clipped at the effort limits into tau_applied, which it returns; zero torques before any sample was
-    accepted (embedded/loop.c does the same)."""
-    if sample is None:
-        tau_cmd[:] = 0.0
-        tau_applied[:] = 0.0
+class _Drive:
+    """The torque drive (embedded/loop.c does the same): the generated drive_model's choice between the estimate
+    and the prior mean (the estimator's h_control before any data), then torque_drive's computed torque for the
+    commanded accelerations at the last accepted sample, clipped at the effort limits."""
+
+    def __init__(self, model: Model, scenario: Scenario, h_prior: np.ndarray):
+        workspace = model.workspace()
+        self.model, self.torque = workspace.drive_model, workspace.torque_drive
+        self.model.inputs[2][:] = h_prior
+        self.model.inputs[3][:] = scenario.drive_confidence
+        self.torque.inputs[5][:] = model.limits.effort
+
+    def torques(self, sample, ddtheta, estimator, tau_cmd: np.ndarray, tau_applied: np.ndarray) -> np.ndarray:
+        """tau_applied (returned) and tau_cmd for ddtheta with the estimator's h_control and h_sigma; zero torques
+        before any sample was accepted."""
+        if sample is None:
+            tau_cmd[:] = 0.0
+            tau_applied[:] = 0.0
+            return tau_applied
+        self.model.inputs[0][:] = estimator.h_control
+        self.model.inputs[1][:] = estimator.h_sigma
+        self.model.call_unchecked()
+        for buffer, value in zip(self.torque.inputs, (sample.qb, sample.theta, sample.nu, ddtheta, self.model.outputs[0])):
+            buffer[:] = value
+        self.torque.call_unchecked()
+        tau_cmd[:] = self.torque.outputs[0]
+        tau_applied[:] = self.torque.outputs[1]
         return tau_applied
-    for buffer, value in zip(drive.inputs, (sample.qb, sample.theta, sample.nu, ddtheta, h_hat)):
-        buffer[:] = value
-    drive.call_unchecked()
-    tau_cmd[:] = drive.outputs[0]
-    tau_applied[:] = drive.outputs[1]
-    return tau_applied
 
 
 def progress_bar(steps: int, enabled: bool):
@@ -388,9 +401,6 @@ def _momentum(model: Model, x: np.ndarray, h_true: np.ndarray) -> np.ndarray:
         call()
         out[k] = momentum
     return out
-
-
-COM_SCALE_FLOOR = 1e-3   # m: a CoM at the joint (|a*| = 0) measures the CoM errors against 1 mm
 
 
 def parameter_scale(h_true: np.ndarray) -> np.ndarray:

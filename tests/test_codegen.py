@@ -42,6 +42,7 @@ ISSUE_SIGNATURES = {   # the calling order users and the runtime rely on
     "momentum_sensitivity": (["qb", "theta", "nu"], ["dy", "dPhi"]),
     "reduced_sensitivity": (["qb", "theta", "nu"], ["dyr", "dPsir"]),
     "torque_drive": (["qb", "theta", "nu", "ddtheta", "h", "effort"], ["tau_cmd", "tau_applied"]),
+    "drive_model": (["h", "h_sigma", "h_prior", "confidence"], ["h_drive", "confident"]),
 }
 
 
@@ -52,6 +53,8 @@ def random_inputs(rng, names, n, h, hr=None, manifest=None):
     pool = {"qb": qb, "theta": theta, "nu": nu, "dnu": rng.normal(size=6 + n), "h": h, "hr": hr, "h_hat": h,
             "ddtheta": rng.normal(size=n), "tau": rng.normal(size=n), "dt": np.array([0.01]),
             "effort": np.where(np.arange(n) % 2 == 0, 0.5, np.inf),      # the torque drive's: some bind, some none
+            **({} if h is None else {"h_sigma": 0.05 * np.abs(h), "h_prior": 1.25 * h}),         # drive_model's
+            "confidence": np.array([0.1]),
             **cross.qp_inputs(rng, n), **(example_inputs(manifest, rng.permutation(qb[3:7])) if manifest else {})}
     return [pool[name] for name in names]
 

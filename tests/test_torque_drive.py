@@ -1,7 +1,9 @@
 """The torque drive (issue 22, item 3): the generated torque_drive (computed torque at the last accepted sample
-with h_control, clipped at the effort limits) against a numpy oracle on the model's generated H and c; the C loop
-(in process and the host executable) equal to the stepwise loop to the last bit with and without binding effort
-limits; the applied torque within the limits; the summary's torque figures."""
+with drive_model's choice of h_control or the prior mean, clipped at the effort limits) against a numpy oracle on
+the model's generated H and c; drive_model against the summary's parameter scales; the C loop (in process and the
+host executable) equal to the stepwise loop to the last bit with and without binding effort limits; the prior
+mean in the drive until the estimate is confident; the applied torque within the limits; the summary's torque
+figures."""
 
 from __future__ import annotations
 
@@ -13,7 +15,7 @@ import pytest
 from runtime.engine import simulate_engine
 from runtime.model import JointLimits
 from runtime.scenario import Scenario
-from runtime.simulation import simulate
+from runtime.simulation import parameter_scale, simulate
 from conftest import PAPER, assert_same_run, random_state
 from test_engine import NOT_LOGGED, NOT_SUMMARIZED
 
@@ -114,3 +116,74 @@ def test_the_summary_reports_the_torques_and_the_time_clipped(paper_model):
     assert "tau_cmd" in result.series and result.series.keys() >= {"tau_applied"}
     acceleration = simulate(paper_model, scenario.replace(drive="acceleration"))
     assert "joint_torque_max_nm" not in acceleration.summary and "tau_cmd" not in acceleration.series
+
+
+def _drive_model(model, h, h_sigma, h_prior, confidence):
+    fn = model.workspace().drive_model          # unchecked: a NaN sigma is an input it takes
+    for buffer, value in zip(fn.inputs, (h, h_sigma, h_prior, confidence)):
+        buffer[:] = value
+    fn.call_unchecked()
+    return fn.outputs[0].copy(), float(fn.outputs[1][0])
+
+
+def test_the_drive_model_is_the_estimate_once_every_sigma_is_within_its_share_of_the_scale(paper_model):
+    """drive_model against parameter_scale (the summary's identification_scale): the estimate exactly when every
+    h_sigma_i <= confidence x scale_i (the boundary included), else the prior; a NaN sigma keeps the estimate."""
+    rng = np.random.default_rng(7)
+    h_prior = paper_model.h_true * 1.3
+    chosen = {True: 0, False: 0}
+    for trial in range(200):
+        h = paper_model.h_true * rng.uniform(0.5, 1.5, 10)
+        if trial % 7 == 0:
+            h[1:4] = rng.normal(scale=1e-5, size=3)              # a CoM at the joint: the 1 mm floor
+        confidence = rng.choice([0.01, 0.1, 0.5])
+        scale = parameter_scale(h)
+        share = rng.uniform(0.2, 1.05, 10) if trial % 2 else rng.uniform(0.2, 0.99, 10)
+        sigma = share * confidence * scale
+        confident = bool(np.all(sigma <= confidence * scale))
+        h_drive, flag = _drive_model(paper_model, h, sigma, h_prior, confidence)
+        assert flag == float(confident)
+        assert np.array_equal(h_drive, h if confident else h_prior)
+        chosen[confident] += 1
+        edge = sigma.copy()
+        edge[trial % 10] = confidence * scale[trial % 10]          # on the boundary: within
+        h_edge, flag_edge = _drive_model(paper_model, h, np.minimum(edge, confidence * scale), h_prior, confidence)
+        assert flag_edge == 1.0 and np.array_equal(h_edge, h)
+    assert min(chosen.values()) > 30                                  # both choices tried
+    h_nan, flag_nan = _drive_model(paper_model, paper_model.h_true, np.full(10, np.nan), h_prior, 0.1)
+    assert flag_nan == 1.0 and np.array_equal(h_nan, paper_model.h_true)   # no covariance: the estimate
+
+
+def _prior_torques(model, result, h_prior):
+    """tau_cmd of every row but the last had the drive used h_prior at the row's sample and command."""
+    s = result.series
+    out = []
+    for k in range(len(s["t"]) - 1):
+        qb, theta, nu = s["measured_qb"][k], s["measured_theta"][k], s["measured_nu"][k]
+        out.append(model.torque_drive(qb, theta, nu, s["ddtheta_applied"][k], h_prior, NONE).tau_cmd)
+    return np.array(out)
+
+
+def test_the_torque_drive_takes_the_prior_mean_until_the_estimate_is_confident(paper_model):
+    """Nominal sensors, information law, 5 s, drive_confidence 0.01 (this arm's estimate is at 1.7 % when its data
+    become well posed, at 2.87 s, so that the default 1 changes nothing here): the drive's torques are the prior mean's (the estimator's h_control
+    before any data) up to the first step whose estimate has every h_sigma within drive_confidence of its scale,
+    and the estimate's from there on; drive_confidence = 1e6 keeps the estimate throughout, as without the gate."""
+    scenario = SCENARIOS["nominal sensors, information law"].replace(duration=5.0, drive_confidence=0.01)
+    gated, free = simulate(paper_model, scenario), simulate(paper_model, scenario.replace(drive_confidence=1e6))
+    for result in (gated, free):      # every sample accepted, no projection: the drive's h_control is the row's h
+        assert result.summary["projections"] == 0 and np.all(result.series["rejected"][:-1] < 0)
+    s = gated.series
+    h_prior = s["h"][0]                                          # no data yet: the prior mean
+    tau, prior = s["tau_cmd"][:-1], _prior_torques(paper_model, gated, h_prior)
+    # row k's drive has row k's estimate h and its sigma, the series' h_sigma of row k - 1 (logged after the commit)
+    scales = np.array([parameter_scale(h) for h in s["h"][1:-1]])
+    confident = np.all(s["h_sigma"][:-2] <= scenario.drive_confidence * scales, axis=1)
+    switch = 1 + int(np.argmax(confident))
+    assert confident[switch - 1] and 1 < switch < len(tau) - 50, switch    # the switch falls inside the run
+    np.testing.assert_allclose(tau[:switch], prior[:switch], rtol=1e-12, atol=1e-9)
+    assert np.all(np.abs(tau[switch:] - prior[switch:]).max(axis=1) > 1e-9)    # the estimate's, not the prior's
+    posed = int(np.argmax(free.series["well_posed"][:-1] > 0))
+    assert 0 < posed < switch                     # ungated, the estimate drove from well posed on: a difference
+    free_prior = _prior_torques(paper_model, free, h_prior)
+    assert np.abs(free.series["tau_cmd"][posed + 1:switch] - free_prior[posed + 1:switch]).max() > 1e-6

@@ -360,3 +360,28 @@ def test_the_designed_excitation_meets_the_real_arm_thresholds(scenario, tmp_pat
     for key in ("joint_limit_violation_max_rad", "joint_rate_violation_max", "joint_accel_violation_max",
                 "joint_effort_violation_max_nm"):
         assert s[key] == 0.0, key
+
+
+def test_a_heavier_target_than_the_prior_no_longer_diverges_the_kinova_under_the_torque_drive(tmp_path_factory):
+    """scenarios/kinova_jaco2.toml (a 4.8 kg arm, a 20 kg prior target) with the target at h0 / 1.5 (1.5 x the mass)
+    and the estimate starting at h0: its first well-posed estimate, 1/m = 3.1 +- 13 for 0.033, made the torque
+    drive's computed torques those of a 0.3 kg target and the run diverged at 6.14 s. The drive now takes the prior
+    mean until every h_sigma is within drive_confidence (1) of its scale: the run finishes (drive_confidence
+    = 1e6, the estimate throughout, still diverges)."""
+    robot_urdf("panda_description/urdf/panda.urdf")          # skips without example-robot-data
+    from runtime.excitation import target_at
+    from runtime.model import Model
+    from runtime.scenario import load_scenario
+    from runtime.simulation import simulate
+    from spacecl.errors import SimulationDiverged
+    from spacecl.paths import SCENARIOS_DIR
+    scenario = load_scenario(SCENARIOS_DIR / "kinova_jaco2.toml")
+    model_file = SCENARIOS_DIR / "models" / f"{scenario.model}.toml"
+    out = tmp_path_factory.mktemp("generated")
+    emit.write(load_model(model_file), emit.source_label(model_file), out)
+    model = Model.load(scenario.model, generated_dir=out)
+    heavier = target_at(scenario, model, 1 / 1.5).replace(duration=12.0)
+    s = simulate(model, heavier).summary
+    assert s["stopped"] is None and s["param_error_final_max"] < 1.0        # 0.24 at 12 s, 0.068 at 60 s
+    with pytest.raises(SimulationDiverged):
+        simulate(model, heavier.replace(drive_confidence=1e6))

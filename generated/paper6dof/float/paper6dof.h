@@ -436,6 +436,24 @@ int paper6dof_sensor_sample_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, c
 #define paper6dof_sensor_sample_SZ_RES 2
 #define paper6dof_sensor_sample_SZ_IW 0
 #define paper6dof_sensor_sample_SZ_W 0
+int paper6dof_drive_model(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
+int paper6dof_drive_model_checkout(void);
+void paper6dof_drive_model_release(int mem);
+void paper6dof_drive_model_incref(void);
+void paper6dof_drive_model_decref(void);
+casadi_int paper6dof_drive_model_n_in(void);
+casadi_int paper6dof_drive_model_n_out(void);
+casadi_real paper6dof_drive_model_default_in(casadi_int i);
+const char* paper6dof_drive_model_name_in(casadi_int i);
+const char* paper6dof_drive_model_name_out(casadi_int i);
+const casadi_int* paper6dof_drive_model_sparsity_in(casadi_int i);
+const casadi_int* paper6dof_drive_model_sparsity_out(casadi_int i);
+int paper6dof_drive_model_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+int paper6dof_drive_model_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+#define paper6dof_drive_model_SZ_ARG 4
+#define paper6dof_drive_model_SZ_RES 2
+#define paper6dof_drive_model_SZ_IW 0
+#define paper6dof_drive_model_SZ_W 0
 int paper6dof_torque_drive(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
 int paper6dof_torque_drive_checkout(void);
 void paper6dof_torque_drive_release(int mem);
