@@ -33,8 +33,10 @@ step holds as without a usable sample and says so (non_finite).
 
 is the same step with the priority of Eq. (32)-(33) (the attitude task Hbmo ddtheta = b of Eq. 28 first, the
 joint task ddtheta = bound of Eq. 30 second) given to the bounded QP of codegen/qp.py instead: from a usable
-sample, qp_step on (Hbmo, b, bound) with the joint bounds at the sample's theta, dtheta (p's limits, each
-position_margin and rate_margin inside them, braking, qp_slack_weight, qp_rel_tol); its command is issued when it converged, else the pseudoinverse command clipped
+sample, the QP of qp_step on (Hbmo, b, bound) with the joint bounds at the sample's theta, dtheta (p's limits, each
+position_margin and rate_margin inside them, braking, qp_slack_weight, qp_rel_tol); with qp_effort its command is
+moved towards the zero-torque acceleration until every joint torque at h_hat is within effort_limit
+(codegen.qp.effort_scaling); its command is issued when it converged, else the pseudoinverse command clipped
 into the joint bounds of qp_bounds (counted: qp_fallback; unclipped, a pseudoinverse command of a task the joints
 cannot meet reached 170x the acceleration limit). Both steps are MX calls of generated functions, so each equation is in one place:
 attitude_dynamics, `law` (Eq. 19-33 with the pseudoinverse, the SX function <model>_controller_law), the QP
@@ -180,10 +182,11 @@ def controller_step(name: str, attitude_dynamics: ca.Function, law: ca.Function,
 
 
 def controller_qp_step(name: str, attitude_dynamics: ca.Function, law: ca.Function, commit: ca.Function,
-                       qp_step: ca.Function, qp_bounds: ca.Function, n: int) -> ca.Function:
+                       qp_solve: ca.Function, qp_bounds: ca.Function, effort: ca.Function, n: int) -> ca.Function:
     """The Function `name` of the module docstring (INPUTS -> QP_OUTPUTS): `law`'s tasks, b (Eq. 28) and bound
-    (Eq. 30), to `qp_step` (codegen.qp.qp_step: the priority of Eq. 32-33 within the joint bounds; INPUTS ->
-    ddtheta, slack, converged, bound_conflict, iterations), its command issued through `commit` when it
+    (Eq. 30), to `qp_solve` (codegen.qp.qp_solve: the priority of Eq. 32-33 within the joint bounds of `qp_bounds`,
+    the calls qp_step makes), its command (scaled within the effort limits by `effort`, codegen.qp.effort_switch,
+    when p's qp_effort is 1) issued through `commit` when it
     converged from a usable sample, else `law`'s pseudoinverse command (Eq. 32-33) clipped into the joint bounds
     of `qp_bounds` (codegen.qp.qp_bounds). Whether a command is issued is judged on the unclipped one (a
     non-finite pseudoinverse command is held, not clipped into a finite one)."""
@@ -191,14 +194,14 @@ def controller_qp_step(name: str, attitude_dynamics: ca.Function, law: ca.Functi
     P = step.P
     limits = (P["position_lower"] + P["position_margin"], P["position_upper"] - P["position_margin"],
               P["rate_limit"] - P["rate_margin"], P["acceleration_limit"], P["dt"])
-    u, slack, converged, conflict, iterations = qp_step(
-        step.Hbmo, step.b, step.bound, step.theta, step.nu[6:], *limits, P["qp_slack_weight"], P["braking"],
-        P["qp_rel_tol"])
-    lo, hi, _ = qp_bounds(step.theta, step.nu[6:], *limits, P["braking"])
+    lo, hi, conflict = qp_bounds(step.theta, step.nu[6:], *limits, P["braking"])
+    u, slack, converged, iterations = qp_solve(step.Hbmo, step.b, step.bound, lo, hi, P["qp_slack_weight"],
+                                               P["qp_rel_tol"])
     ok = step.usable > 0
     solved, fallback = ca.logic_and(ok, converged), ca.logic_and(ok, 1 - converged)
     issued = step.issued(ca.if_else(solved, u, step.command))
-    command = ca.if_else(solved, u, ca.fmin(ca.fmax(step.command, lo), hi))
+    command, _ = effort(P["qp_effort"], step.qb, step.theta, step.nu, step.h, P["effort_limit"], lo, hi,
+                        ca.if_else(solved, u, ca.fmin(ca.fmax(step.command, lo), hi)))
     state_next, ddtheta = commit(step.state, step.t, step.nu, command, issued, step.p)
     diagnostics = step.pinv_diagnostics(ca.logic_and(fallback, issued), issued)
     diagnostics.update(qp_slack=ca.if_else(solved, ca.mmax(ca.fabs(slack)), 0), qp_fallback=fallback,
@@ -219,7 +222,7 @@ class _Step:
         self.nu, h_hat = ca.MX.sym("nu", 6 + n), ca.MX.sym("h_hat", 10)
         self.inputs = [self.state, self.t, self.qb, self.theta, self.nu, h_hat, self.usable, self.p]
         self.P = {k: self.p[v] for k, v in CONTROLLER_PARAMETERS.slices(dims).items()}
-        h = ca.vertcat(ca.fmax(h_hat[0], self.P["inv_mass_floor"]), h_hat[1:])
+        self.h = h = ca.vertcat(ca.fmax(h_hat[0], self.P["inv_mass_floor"]), h_hat[1:])
         Hbo, self.Hbmo, cbo = attitude_dynamics(self.qb, self.theta, self.nu, h)
         self.command, self.b, self.bound, self.sigma, self.damped, self.indefinite = law(
             self.state, self.t, self.qb, self.theta, self.nu, Hbo, self.Hbmo, cbo, self.p)

@@ -237,6 +237,11 @@ def translation_units(name: str, text: str) -> list[tuple[str, str]]:
     wrapper = re.compile(rf"^CASADI_SYMBOL_EXPORT int ({name}_\w+){re.escape(_SIGNATURE)}\{{\n"
                          r"  return (casadi_f\d+)\(arg, res, iw, w, mem\);\n\}", re.MULTILINE)
     public = {core: function for section in sections for function, core in wrapper.findall(section)}
+    for i, section in enumerate(sections):
+        for function, core in wrapper.findall(section):
+            if defined.get(core) != i:     # its core emitted earlier, as another public function's dependency
+                raise RuntimeError(f"{function}: its wrapper is not in its core's section; add it to "
+                                   "codegen.symbolic.FUNCTIONS before the functions that call it")
     if len(public) != len(re.findall(rf"^CASADI_SYMBOL_EXPORT int {name}_\w+\(const casadi_real\*\* arg", text,
                                      re.MULTILINE)):
         raise RuntimeError(f"CasADi {ca.__version__} output: a public function that is no wrapper of its core; "

@@ -97,6 +97,7 @@ def field_slices(entries: list[dict]) -> dict[str, slice]:
 
 
 UNBOUNDED_POSITION = 1e30   # rad: the C parameters' position limit of an unbounded joint (finite in float too)
+NO_EFFORT = 1e30            # N m: the C parameters' effort limit of a joint without one (finite in float too)
 
 
 def joint_limit_parameters(lower, upper) -> dict[str, np.ndarray]:
@@ -123,7 +124,8 @@ def example_inputs(manifest: dict, q_d: np.ndarray) -> dict[str, np.ndarray]:
                 **joint_limit_parameters(limits["lower"], limits["upper"]), "rate_limit": limits["rate"],
                 "qp_slack_weight": 1.0, "qp_rel_tol": 1e-3,      # as codegen.cross.qp_inputs (see there)
                 "theta_home": 0.1 * np.sin(np.arange(1.0, n + 1.0)), "theta_capture": 0.2 * np.cos(np.arange(n)),
-                "home_time": 2.0, "position_margin": np.full(n, 1e-3), "rate_margin": np.full(n, 1e-3)}),
+                "home_time": 2.0, "position_margin": np.full(n, 1e-3), "rate_margin": np.full(n, 1e-3),
+                "effort_limit": np.full(n, 20.0), "qp_effort": 1.0}),
             "estimator_state": vector(layouts["estimator_state"], {"x": x0}),
             "concurrent_state": vector(layouts["concurrent_state"], {"h": x0[:10]}),
             "concurrent_p": vector(layouts["concurrent_parameters"], {}),
@@ -173,6 +175,10 @@ CONTROLLER_PARAMETERS = Layout((
                                               "limits (the run sets it from the sensors' sigma)"),
     Field("rate_margin", "n", "rad/s", 0.0, "the QP keeps the measured joint rates this far inside their rate "
                                             "limits (the run sets it from the sensors' sigma)"),
+    Field("effort_limit", "n", "N m", None, "joint effort limits (the model's, 1e30: none; the QP with qp_effort "
+                                            "only)"),
+    Field("qp_effort", 1, "1", 0.0, "1: the QP's bounds keep every joint torque at the estimate within effort_limit "
+                                    "(codegen.qp.effort_bounds)"),
     Field("qp_slack_weight", 1, "(rad/s^2)^2/(N m)", 1e5, "QP: weight w of the L1 slack on the attitude task"),
     Field("qp_rel_tol", 1, "1", 1e-14, "QP: tolerance of the dual optimality test relative to the round-off "
                                        "scale of the dual gradient (codegen/qp.py); in single precision 1e-14 is "

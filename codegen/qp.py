@@ -27,13 +27,16 @@ The converged flag is the dual optimality test: |g_i| <= tol for free lambda_i, 
 for lambda_i at +-w, with tol = rel_tol (|b| + |A| (|t| + |u| + |A| |lambda|)) (max norms), the size of
 the round-off in g. Once converged, lambda is kept.
 
-The joint bounds are runtime.qp.joint_bounds in closed form (sqrt, min, max).
+The joint bounds are runtime.qp.joint_bounds in closed form (sqrt, min, max). With effort limits the solution
+is then moved towards the zero-torque acceleration until every joint torque (the torque drive's, at the
+controller's estimate) is within its effort (`effort_scaling`): the QP's box stays a box and its dual unchanged.
 """
 
 from __future__ import annotations
 
 import casadi as ca
 
+from codegen import linalg
 from codegen.layout import RETURN_TIME
 
 ITERATIONS = 15              # dual Newton iterations (the most seen: 9)
@@ -82,6 +85,39 @@ def joint_bounds(theta, dtheta, dt, lower, upper, rate, acceleration, braking):
         hi.append(ca.if_else(conflict, collapsed, u_hi))
         conflicts.append(conflict)
     return ca.vertcat(*lo), ca.vertcat(*hi), _any(conflicts)
+
+
+def effort_scaling(Hs, cs, effort, lo, hi, u) -> tuple[ca.SX, ca.SX]:
+    """(u, scaled): the command u moved towards the zero-torque acceleration u0 = -Hs^-1 cs until every joint
+    torque tau = Hs u + cs is within its effort: u0 + lam (u - u0), lam = min(1, min_i effort_i / |tau_i|) (tau is
+    linear along the segment, tau(u0) = 0), then clipped into [lo, hi] (where u0 is outside them the clip may
+    pass an effort again; the position and rate bounds come first). u unchanged where every torque is within
+    its effort (scaled = 0): the QP's solution is kept whenever the efforts allow it."""
+    n = u.numel()
+    u0 = linalg.ldl_solve(Hs, -cs)
+    tau = ca.mtimes(Hs, u) + cs
+    lam = ca.SX(1.0)
+    for i in range(n):
+        lam = ca.fmin(lam, ca.if_else(ca.fabs(tau[i]) > effort[i], effort[i] / ca.fabs(tau[i]), 1.0))
+    scaled = lam < 1.0
+    moved = _clip(u0 + lam * (u - u0), lo, hi)
+    return ca.if_else(scaled, moved, u), scaled
+
+
+def effort_switch(name: str, joint_dynamics: ca.Function, n: int) -> ca.Function:
+    """(on, qb, theta, nu, h, effort, lo, hi, u) -> (u, scaled): `effort_scaling` with Hs, cs of `joint_dynamics` at
+    (qb, theta, nu, h) when `on`, else u and 0 (a Switch: the C computes Hs only when the effort limits are asked
+    for)."""
+    qb, theta, nu, h = ca.MX.sym("qb", 7), ca.MX.sym("theta", n), ca.MX.sym("nu", 6 + n), ca.MX.sym("h", 10)
+    effort, lo, hi, u = ca.MX.sym("effort", n), ca.MX.sym("lo", n), ca.MX.sym("hi", n), ca.MX.sym("u", n)
+    inputs = [qb, theta, nu, h, effort, lo, hi, u]
+    Hs, cs = joint_dynamics(qb, theta, nu, h)
+    sx = [ca.SX.sym("Hs", n, n), ca.SX.sym("cs", n), ca.SX.sym("effort", n), ca.SX.sym("lo", n), ca.SX.sym("hi", n),
+          ca.SX.sym("u", n)]
+    scale = ca.Function(f"{name}_scaling", sx, list(effort_scaling(*sx)), {"cse": True})
+    on = ca.Function(f"{name}_on", inputs, scale(Hs, cs, effort, lo, hi, u))
+    off = ca.Function(f"{name}_off", inputs, [u, ca.MX(0)])
+    return ca.Function.if_else(name, on, off)
 
 
 def _any(flags):

@@ -54,6 +54,9 @@ FUNCTIONS = (
                 "Base-attitude sub-dynamics 0 = Hbo dw_b + Hbmo ddtheta + cbo (Eq. 23-24)"),
     FunctionDoc("base_response", ("qb", "theta", "nu", "ddtheta", "h"), ("dnu", "tau"),
                 "dnu = (dv_b, dw_b, ddtheta) for commanded joint accelerations, and the torques tau (Eq. 21)"),
+    FunctionDoc("joint_dynamics", ("qb", "theta", "nu", "h"), ("Hs", "cs"),
+                "The joint torques of base_response as tau = Hs ddtheta + cs (Hs = H_mm - H_mb H_bb^-1 H_bm, the "
+                "arm's inertia with the base free, symmetric positive definite; cs the torques at ddtheta = 0)"),
     FunctionDoc("forward_dynamics", ("qb", "theta", "nu", "tau", "h"), ("dnu",),
                 "dnu = H^-1 ([0; tau] - c), the torque-driven free-floating response"),
     FunctionDoc("plant_step", ("qb", "theta", "nu", "ddtheta", "h", "dt"), ("qb_next", "theta_next", "nu_next", "dnu"),
@@ -154,6 +157,8 @@ def build(spec: ModelSpec) -> SymbolicModel:
         "base_response": dynamics.base_response(frames, sym, H, c, ddtheta),
         "forward_dynamics": (dynamics.forward_dynamics(H, c, tau),),
     }
+    tau_of = outputs["base_response"][1]
+    outputs["joint_dynamics"] = (ca.jacobian(tau_of, ddtheta), ca.substitute(tau_of, ddtheta, ca.SX.zeros(spec.n)))
     outputs["drive_model"] = identification.drive_model(sym.h, inputs["h_sigma"], inputs["h_prior"],
                                                          inputs["confidence"])
     outputs["torque_drive"] = dynamics.torque_drive(outputs["base_response"][1], inputs["effort"])
@@ -179,9 +184,9 @@ def build(spec: ModelSpec) -> SymbolicModel:
     solve = qp.qp_solve(spec.n, f"{spec.name}_qp_solve", iteration)
     functions.update(qp_bounds=bounds, qp_iteration=iteration, qp_solve=solve,
                      qp_step=qp.qp_step(spec.n, f"{spec.name}_qp_step", bounds, solve))
+    effort = qp.effort_switch(f"{spec.name}_qp_effort", functions["joint_dynamics"], spec.n)
     functions["controller_qp_step"] = control.controller_qp_step(
-        f"{spec.name}_controller_qp_step", functions["attitude_dynamics"], law, commit, functions["qp_step"], bounds,
-        spec.n)
+        f"{spec.name}_controller_qp_step", functions["attitude_dynamics"], law, commit, solve, bounds, effort, spec.n)
     functions["concurrent_step"] = concurrent.concurrent_step(f"{spec.name}_concurrent_step", functions["regressor"],
                                                               spec.n)
     functions["sensor_sample"] = measurement.sensor_sample(f"{spec.name}_sensor_sample", spec.n)

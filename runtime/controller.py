@@ -24,7 +24,7 @@ from operator import itemgetter
 
 import numpy as np
 
-from codegen.layout import FOURIER_TERMS, field_slices, joint_limit_parameters, vector
+from codegen.layout import FOURIER_TERMS, NO_EFFORT, field_slices, joint_limit_parameters, vector
 from runtime.model import Model
 from runtime.qp import BoundedQP
 from runtime.scenario import ControllerConfig, Scenario, Sensors, fourier_coefficients, joint_poses
@@ -186,7 +186,8 @@ def controller_parameters(model: Model, scenario: Scenario, q_desired: np.ndarra
                   **joint_limit_parameters(model.limits.lower, model.limits.upper), position_margin=position_margin,
                   rate_margin=rate_margin, amplitude=ref.amplitude, harmonic=ref.harmonic, theta_home=ref.home,
                   theta_capture=ref.capture, home_time=ref.home_time, fourier_sin=ref.fourier_sin.ravel(),
-                  fourier_cos=ref.fourier_cos.ravel())
+                  fourier_cos=ref.fourier_cos.ravel(), effort_limit=np.where(np.isfinite(model.limits.effort), model.limits.effort, NO_EFFORT),
+                  qp_effort=float(config.qp_effort))
     return vector(entries, values)
 
 

@@ -258,11 +258,21 @@ class ControllerConfig:
     sigma_min: Real = _layout(CONTROLLER_PARAMETERS, "sigma_min", gt=0)
     inv_mass_floor: Real = _layout(CONTROLLER_PARAMETERS, "inv_mass_floor", gt=0, le=1.0 / MASS_RANGE[0])
     qp_slack_weight: Real = _layout(CONTROLLER_PARAMETERS, "qp_slack_weight", gt=0)
+    qp_effort: Bool = _layout(CONTROLLER_PARAMETERS, "qp_effort", bool,
+                              "QP: its bounds keep every joint torque at the estimate within the model's effort "
+                              "limits (an inner box of the torque limits: codegen.qp.effort_bounds)")
     qp_max_iter: Int = key(50, "", "Clarabel's iteration limit; beyond it the step falls back to pinv", ge=1, le=10**4)
     qp_rel_tol: Real = _layout(CONTROLLER_PARAMETERS, "qp_rel_tol", gt=0, lt=1.0)
     qp_braking: Real = _layout(CONTROLLER_PARAMETERS, "braking", doc="braking deceleration, as a fraction of the "
                                "acceleration limit (fault braking; the QP's braking curve)", gt=0, le=1.0)
     fault_hold: Real = _layout(CONTROLLER_PARAMETERS, "fault_hold", ge=0, le=MAX_DURATION)
+
+    @model_validator(mode="after")
+    def _effort(self):
+        if self.qp_effort and (self.prioritization != "qp" or self.qp_solver != "generated"):
+            raise FieldError(("qp_effort",), f"needs prioritization = \"qp\" and qp_solver = \"generated\" (got "
+                                             f"{self.prioritization!r}, {self.qp_solver!r})")
+        return self
 
 
 @table(ScenarioError)

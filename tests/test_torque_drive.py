@@ -24,7 +24,9 @@ from test_engine import NOT_LOGGED, NOT_SUMMARIZED
 BINDING = np.array([3.0, 3.0, 1e6, 10.0, 1e6, 30.0])
 NONE = np.full(6, np.inf)
 SCENARIOS = {"noise-free, concurrent": PAPER.replace(duration=3.0, drive="torque"),
-             "nominal sensors, information law": Scenario().replace(duration=3.0, drive="torque")}
+             "nominal sensors, information law": Scenario().replace(duration=3.0, drive="torque"),
+             "nominal sensors, QP within the efforts": Scenario().replace(
+                 duration=3.0, drive="torque", controller={"prioritization": "qp", "qp_effort": True})}
 
 
 def with_effort(model, effort):
@@ -89,10 +91,11 @@ def test_the_c_loop_runs_the_torque_drive_as_the_stepwise_loop(paper_model, case
     assert_same_run(ours, theirs, NOT_LOGGED[how], NOT_SUMMARIZED[how])     # every channel's bits
     assert np.isfinite(ours.series["tau_applied"][:-1]).all()
     clipped = ours.summary["joint_effort_clipped_s"]
-    assert (clipped > 0.5) if effort is BINDING else clipped == 0.0
+    if "within the efforts" not in case:             # there the commands are scaled within them (clipped less)
+        assert (clipped > 0.5) if effort is BINDING else clipped == 0.0
 
 
-@pytest.mark.parametrize("case", list(SCENARIOS))
+@pytest.mark.parametrize("case", list(SCENARIOS)[:2])
 def test_the_applied_torque_never_exceeds_the_effort_limits(paper_model, case):
     result = simulate(with_effort(paper_model, BINDING), SCENARIOS[case])
     cmd, applied = result.series["tau_cmd"][:-1], result.series["tau_applied"][:-1]
@@ -187,3 +190,88 @@ def test_the_torque_drive_takes_the_prior_mean_until_the_estimate_is_confident(p
     assert 0 < posed < switch                     # ungated, the estimate drove from well posed on: a difference
     free_prior = _prior_torques(paper_model, free, h_prior)
     assert np.abs(free.series["tau_cmd"][posed + 1:switch] - free_prior[posed + 1:switch]).max() > 1e-6
+
+
+def test_the_generated_joint_dynamics_are_the_torque_drives_torques_as_an_affine_map(paper_model):
+    """joint_dynamics' Hs, cs against the numpy oracle's Schur complement of the generated H (Hs = H_mm - H_mb
+    H_bb^-1 H_bm, cs = c_m - H_mb H_bb^-1 c_b) and against torque_drive: tau = Hs ddtheta + cs."""
+    rng = np.random.default_rng(23)
+    n = paper_model.n
+    for _ in range(10):
+        qb, theta, nu = random_state(rng, n)
+        h = paper_model.h_true * rng.uniform(0.5, 1.5, 10)
+        H, c = paper_model.dynamics(qb, theta, nu, h)
+        Hs, cs = paper_model.joint_dynamics(qb, theta, nu, h)
+        K = H[6:, :6] @ np.linalg.inv(H[:6, :6])
+        np.testing.assert_allclose(Hs, H[6:, 6:] - K @ H[:6, 6:], rtol=1e-11, atol=1e-11 * np.abs(Hs).max())
+        np.testing.assert_allclose(cs, c[6:] - K @ c[:6], rtol=1e-11, atol=1e-11 * np.abs(cs).max())
+        assert np.array_equal(Hs, Hs.T) or np.abs(Hs - Hs.T).max() <= 1e-13 * np.abs(Hs).max()
+        assert np.linalg.eigvalsh(0.5 * (Hs + Hs.T)).min() > 0
+        ddtheta = rng.normal(size=n)
+        tau, _ = paper_model.torque_drive(qb, theta, nu, ddtheta, h, NONE)
+        np.testing.assert_allclose(Hs @ ddtheta + cs, tau, rtol=1e-11, atol=1e-11 * np.abs(tau).max())
+
+
+def _effort_scaling(Hs, cs, effort, lo, hi, u):
+    import casadi as ca
+    from codegen import qp
+    n = len(u)
+    sx = [ca.SX.sym("Hs", n, n), ca.SX.sym("cs", n), ca.SX.sym("effort", n), ca.SX.sym("lo", n), ca.SX.sym("hi", n),
+          ca.SX.sym("u", n)]
+    out = ca.Function("f", sx, list(qp.effort_scaling(*sx)))(Hs, cs, effort, lo, hi, u)
+    return np.array(out[0]).ravel(), float(out[1])
+
+
+def test_the_effort_scaling_keeps_the_command_when_it_can_and_the_torques_within_the_efforts_when_not():
+    """codegen.qp.effort_scaling on random SPD Hs: a command whose torques are within the efforts comes back
+    unchanged (bit for bit); otherwise it moves along the segment to the zero-torque acceleration u0 = -Hs^-1 cs
+    until the tightest torque is at its effort, and every torque is within its effort (u0 inside the bounds)."""
+    rng = np.random.default_rng(31)
+    kept = moved = 0
+    for _ in range(300):
+        n = 6
+        G = rng.normal(size=(n, n))
+        Hs = G @ G.T + 0.1 * np.eye(n)
+        cs = rng.normal(size=n)
+        u0 = -np.linalg.solve(Hs, cs)
+        lo, hi = u0 - rng.uniform(0.5, 3.0, n), u0 + rng.uniform(0.5, 3.0, n)
+        u = rng.uniform(lo, hi)
+        tau = Hs @ u + cs
+        effort = np.abs(tau) * rng.uniform(0.6, 2.0, n)
+        effort[rng.random(n) < 0.3] = 1e30                       # no limit on some joints
+        out, scaled = _effort_scaling(Hs, cs, effort, lo, hi, u)
+        if np.all(np.abs(tau) <= effort):
+            assert scaled == 0.0 and np.array_equal(out, u)
+            kept += 1
+            continue
+        moved += 1
+        lam = np.min(effort / np.abs(tau))
+        assert scaled == 1.0 and 0 < lam < 1
+        np.testing.assert_allclose(out, u0 + lam * (u - u0), rtol=1e-9, atol=1e-9)
+        torques = Hs @ out + cs
+        assert np.all(np.abs(torques) <= effort * (1 + 1e-9))
+        assert np.isclose(np.max(np.abs(torques) / effort), 1.0, rtol=1e-9)      # the tightest one at its effort
+        assert np.all(out >= lo) and np.all(out <= hi)
+    assert kept > 20 and moved > 20                               # both cases tried
+
+
+def test_with_qp_effort_the_commanded_torques_stay_within_the_efforts(paper_model):
+    """The paper arm with 50 N m on every joint, nominal sensors, the QP, the torque drive, 200 s: without qp_effort
+    the commanded torques pass 50 N m (clipped for 0.01 s of 200 s); with it every commanded torque is within the
+    efforts (the drive and the scaling use the same estimate once it is confident, from its first well-posed
+    step on this arm) and nothing is clipped."""
+    model = with_effort(paper_model, np.full(6, 50.0))
+    scenario = Scenario().replace(drive="torque", controller={"prioritization": "qp"})
+    plain = simulate(model, scenario)
+    within = simulate(model, scenario.replace(controller={"prioritization": "qp", "qp_effort": True}))
+    assert np.abs(plain.series["tau_cmd"][:-1]).max() > 50.0 and plain.summary["joint_effort_clipped_s"] > 0
+    assert np.abs(within.series["tau_cmd"][:-1]).max() <= 50.0 * (1 + 1e-9)
+    assert within.summary["joint_effort_clipped_s"] == 0.0
+
+
+def test_qp_effort_needs_the_generated_qp():
+    from runtime.scenario import scenario_from_dict
+    from spacecl.errors import ScenarioError
+    for controller in ({"qp_effort": True}, {"qp_effort": True, "prioritization": "qp", "qp_solver": "clarabel"}):
+        with pytest.raises(ScenarioError, match=r"controller\.qp_effort: needs prioritization = \"qp\" and qp_solver"):
+            scenario_from_dict({"controller": controller})

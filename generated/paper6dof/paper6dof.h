@@ -220,6 +220,24 @@ int paper6dof_base_response_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, c
 #define paper6dof_base_response_SZ_RES 2
 #define paper6dof_base_response_SZ_IW 0
 #define paper6dof_base_response_SZ_W 0
+int paper6dof_joint_dynamics(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
+int paper6dof_joint_dynamics_checkout(void);
+void paper6dof_joint_dynamics_release(int mem);
+void paper6dof_joint_dynamics_incref(void);
+void paper6dof_joint_dynamics_decref(void);
+casadi_int paper6dof_joint_dynamics_n_in(void);
+casadi_int paper6dof_joint_dynamics_n_out(void);
+casadi_real paper6dof_joint_dynamics_default_in(casadi_int i);
+const char* paper6dof_joint_dynamics_name_in(casadi_int i);
+const char* paper6dof_joint_dynamics_name_out(casadi_int i);
+const casadi_int* paper6dof_joint_dynamics_sparsity_in(casadi_int i);
+const casadi_int* paper6dof_joint_dynamics_sparsity_out(casadi_int i);
+int paper6dof_joint_dynamics_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+int paper6dof_joint_dynamics_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+#define paper6dof_joint_dynamics_SZ_ARG 4
+#define paper6dof_joint_dynamics_SZ_RES 2
+#define paper6dof_joint_dynamics_SZ_IW 0
+#define paper6dof_joint_dynamics_SZ_W 0
 int paper6dof_forward_dynamics(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
 int paper6dof_forward_dynamics_checkout(void);
 void paper6dof_forward_dynamics_release(int mem);
@@ -291,7 +309,7 @@ int paper6dof_controller_step_work_bytes(casadi_int *sz_arg, casadi_int* sz_res,
 #define paper6dof_controller_step_SZ_ARG 27
 #define paper6dof_controller_step_SZ_RES 17
 #define paper6dof_controller_step_SZ_IW 0
-#define paper6dof_controller_step_SZ_W 437
+#define paper6dof_controller_step_SZ_W 444
 int paper6dof_estimator_step(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
 int paper6dof_estimator_step_checkout(void);
 void paper6dof_estimator_step_release(int mem);
@@ -396,10 +414,10 @@ const casadi_int* paper6dof_controller_qp_step_sparsity_in(casadi_int i);
 const casadi_int* paper6dof_controller_qp_step_sparsity_out(casadi_int i);
 int paper6dof_controller_qp_step_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
 int paper6dof_controller_qp_step_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
-#define paper6dof_controller_qp_step_SZ_ARG 62
-#define paper6dof_controller_qp_step_SZ_RES 30
+#define paper6dof_controller_qp_step_SZ_ARG 49
+#define paper6dof_controller_qp_step_SZ_RES 25
 #define paper6dof_controller_qp_step_SZ_IW 0
-#define paper6dof_controller_qp_step_SZ_W 479
+#define paper6dof_controller_qp_step_SZ_W 474
 int paper6dof_concurrent_step(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
 int paper6dof_concurrent_step_checkout(void);
 void paper6dof_concurrent_step_release(int mem);

@@ -102,7 +102,12 @@ extern "C" {
 #define casadi_f63 CASADI_PREFIX(f63)
 #define casadi_f64 CASADI_PREFIX(f64)
 #define casadi_f65 CASADI_PREFIX(f65)
+#define casadi_f66 CASADI_PREFIX(f66)
+#define casadi_f67 CASADI_PREFIX(f67)
+#define casadi_f68 CASADI_PREFIX(f68)
+#define casadi_f69 CASADI_PREFIX(f69)
 #define casadi_f7 CASADI_PREFIX(f7)
+#define casadi_f70 CASADI_PREFIX(f70)
 #define casadi_f8 CASADI_PREFIX(f8)
 #define casadi_f9 CASADI_PREFIX(f9)
 #define casadi_fabs CASADI_PREFIX(fabs)
@@ -130,6 +135,7 @@ extern "C" {
 #define casadi_s25 CASADI_PREFIX(s25)
 #define casadi_s26 CASADI_PREFIX(s26)
 #define casadi_s27 CASADI_PREFIX(s27)
+#define casadi_s28 CASADI_PREFIX(s28)
 #define casadi_s3 CASADI_PREFIX(s3)
 #define casadi_s4 CASADI_PREFIX(s4)
 #define casadi_s5 CASADI_PREFIX(s5)
@@ -188,9 +194,9 @@ static casadi_real casadi_fmax(casadi_real x, casadi_real y) {
 #endif
 
 static const casadi_int casadi_s3[3] = {10, 1, 1};
-static const casadi_int casadi_s14[3] = {1, 1, 1};
+static const casadi_int casadi_s15[3] = {1, 1, 1};
 /* paper6dof_drive_model:(h[10],h_sigma[10],h_prior[10],confidence)->(h_drive[10],confident) */
-static int casadi_f64(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f69(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10;
   a00=0.;
@@ -310,7 +316,7 @@ static int casadi_f64(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_drive_model(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f64(arg, res, iw, w, mem);
+  return casadi_f69(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_drive_model_checkout(void) {
@@ -360,7 +366,7 @@ CASADI_SYMBOL_EXPORT const casadi_int* paper6dof_drive_model_sparsity_in(casadi_
     case 0: return casadi_s3;
     case 1: return casadi_s3;
     case 2: return casadi_s3;
-    case 3: return casadi_s14;
+    case 3: return casadi_s15;
     default: return 0;
   }
 }
@@ -368,7 +374,7 @@ CASADI_SYMBOL_EXPORT const casadi_int* paper6dof_drive_model_sparsity_in(casadi_
 CASADI_SYMBOL_EXPORT const casadi_int* paper6dof_drive_model_sparsity_out(casadi_int i) {
   switch (i) {
     case 0: return casadi_s3;
-    case 1: return casadi_s14;
+    case 1: return casadi_s15;
     default: return 0;
   }
 }

@@ -102,7 +102,12 @@ extern "C" {
 #define casadi_f63 CASADI_PREFIX(f63)
 #define casadi_f64 CASADI_PREFIX(f64)
 #define casadi_f65 CASADI_PREFIX(f65)
+#define casadi_f66 CASADI_PREFIX(f66)
+#define casadi_f67 CASADI_PREFIX(f67)
+#define casadi_f68 CASADI_PREFIX(f68)
+#define casadi_f69 CASADI_PREFIX(f69)
 #define casadi_f7 CASADI_PREFIX(f7)
+#define casadi_f70 CASADI_PREFIX(f70)
 #define casadi_f8 CASADI_PREFIX(f8)
 #define casadi_f9 CASADI_PREFIX(f9)
 #define casadi_fabs CASADI_PREFIX(fabs)
@@ -130,6 +135,7 @@ extern "C" {
 #define casadi_s25 CASADI_PREFIX(s25)
 #define casadi_s26 CASADI_PREFIX(s26)
 #define casadi_s27 CASADI_PREFIX(s27)
+#define casadi_s28 CASADI_PREFIX(s28)
 #define casadi_s3 CASADI_PREFIX(s3)
 #define casadi_s4 CASADI_PREFIX(s4)
 #define casadi_s5 CASADI_PREFIX(s5)
@@ -217,11 +223,11 @@ static const casadi_int casadi_s1[3] = {6, 1, 1};
 static const casadi_int casadi_s2[3] = {12, 1, 1};
 static const casadi_int casadi_s3[3] = {10, 1, 1};
 static const casadi_int casadi_s5[3] = {3, 1, 1};
-static const casadi_int casadi_s14[3] = {1, 1, 1};
-static const casadi_int casadi_s18[3] = {650, 1, 1};
-static const casadi_int casadi_s19[3] = {98, 1, 1};
-static const casadi_int casadi_s20[3] = {76, 1, 1};
-static const casadi_int casadi_s21[3] = {3, 13, 1};
+static const casadi_int casadi_s15[3] = {1, 1, 1};
+static const casadi_int casadi_s19[3] = {650, 1, 1};
+static const casadi_int casadi_s20[3] = {98, 1, 1};
+static const casadi_int casadi_s21[3] = {76, 1, 1};
+static const casadi_int casadi_s22[3] = {3, 13, 1};
 static const casadi_real casadi_zeros[2640] = 
   {0.};
 
@@ -230,7 +236,7 @@ int paper6dof_reduced_regressor(const casadi_real** arg, casadi_real** res, casa
 int paper6dof_reduced_sensitivity(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
 
 /* paper6dof_estimator_step_window:(window_theta[120],window_u[114],window_qb[70],window_nu[120],theta[6],ddtheta[6],dt)->(qb_c[7],theta_c[6],nu_c[12]) */
-static int casadi_f30(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f31(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a000, a001, a002, a003, a004, a005, a006, a007, a008, a009, a010, a011;
   casadi_real a012, a013, a014, a015, a016, a017, a018, a019, a020, a021, a022, a023;
@@ -1695,7 +1701,7 @@ static int casadi_f30(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_estimator_step_core:(i0[650],i1[3],i2[3x10],i3[3x24],i4[30x24],i5,i6[98])->(o0[650],o1[10],o2[10],o3[3],o4[76],o5[3x13],o6[3]) */
-static int casadi_f31(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f32(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a0000, a0001, a0002, a0003, a0004, a0005, a0006, a0007, a0008, a0009, a0010, a0011;
   casadi_real a0012, a0013, a0014, a0015, a0016, a0017, a0018, a0019, a0020, a0021, a0022, a0023;
@@ -30330,7 +30336,7 @@ static int casadi_f31(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_estimator_step_projection_check:(i0[10],i1,i2)->(o0[10],o1,o2) */
-static int casadi_f32(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f33(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12;
@@ -30401,7 +30407,7 @@ static int casadi_f32(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_estimator_step_projection_keep:(i0[10],i1)->(o0[7]) */
-static int casadi_f34(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f35(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a0;
   a0=arg[0]? arg[0][4] : 0;
@@ -30422,7 +30428,7 @@ static int casadi_f34(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_estimator_step_projection_clip:(i0[10],i1)->(o0[7]) */
-static int casadi_f35(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f36(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
@@ -31198,18 +31204,18 @@ static int casadi_f35(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_estimator_step_projection_switch:(i0,i1[10],i2)->(o0[7]) */
-static int casadi_f33(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f34(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   if (arg[0] ? casadi_to_int(*arg[0]) : 0) {
-    if (casadi_f35(arg+1, res, iw, w, 0)) return 1;
+    if (casadi_f36(arg+1, res, iw, w, 0)) return 1;
   } else {
-    if (casadi_f34(arg+1, res, iw, w, 0)) return 1;
+    if (casadi_f35(arg+1, res, iw, w, 0)) return 1;
   }
   return 0;
 }
 
 /* paper6dof_estimator_step:(estimator_state[650],qb[7],theta[6],nu[12],usable,ddtheta[6],estimator_p[98])->(estimator_state_next[650],h[10],h_control[10],L[3],estimator_diagnostics[76],A[3x13],b[3]) */
-static int casadi_f29(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f30(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_int i;
   casadi_real **res1=res+7, *rr, w01, w03, *w08=w+1266, *w09=w+1272, *w10=w+1278, *w11=w+1285, *w12=w+1291, *w13=w+1303, *w14=w+1310, *w15=w+1317;
@@ -31238,7 +31244,7 @@ static int casadi_f29(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[0]=w10;
   res1[1]=w11;
   res1[2]=w12;
-  if (casadi_f30(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f31(arg1, res1, iw, w, 0)) return 1;
   for (i=0, rr=w10, cs=w10; i<7; ++i) (*rr++)  = (w01?cs[i]:0);
   w03 = (! w01 );
   casadi_copy(arg[1], 7, w13);
@@ -31290,7 +31296,7 @@ static int casadi_f29(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[4]=w28;
   res1[5]=w29;
   res1[6]=w30;
-  if (casadi_f31(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f32(arg1, res1, iw, w, 0)) return 1;
   for (rr=w31, cs=w25+0; cs!=w25+224; cs+=1) *rr++ = *cs;
   casadi_copy(w31, 224, res[0]);
   w03 = wr00[224];
@@ -31303,13 +31309,13 @@ static int casadi_f29(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[0]=w33;
   res1[1]=(&w34);
   res1[2]=(&w35);
-  if (casadi_f32(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f33(arg1, res1, iw, w, 0)) return 1;
   w34 = (! w34 );
   arg1[0]=(&w34);
   arg1[1]=w26;
   arg1[2]=(&w32);
   res1[0]=w10;
-  if (casadi_f33(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f34(arg1, res1, iw, w, 0)) return 1;
   for (rr=(&w34), cs=w10+6; cs!=w10+7; cs+=1) *rr++ = *cs;
   w35  = (w35||w34);
   w01  = (w01&&w35);
@@ -31357,7 +31363,7 @@ static int casadi_f29(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_estimator_step(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f29(arg, res, iw, w, mem);
+  return casadi_f30(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_estimator_step_checkout(void) {
@@ -31412,25 +31418,25 @@ CASADI_SYMBOL_EXPORT const char* paper6dof_estimator_step_name_out(casadi_int i)
 
 CASADI_SYMBOL_EXPORT const casadi_int* paper6dof_estimator_step_sparsity_in(casadi_int i) {
   switch (i) {
-    case 0: return casadi_s18;
+    case 0: return casadi_s19;
     case 1: return casadi_s0;
     case 2: return casadi_s1;
     case 3: return casadi_s2;
-    case 4: return casadi_s14;
+    case 4: return casadi_s15;
     case 5: return casadi_s1;
-    case 6: return casadi_s19;
+    case 6: return casadi_s20;
     default: return 0;
   }
 }
 
 CASADI_SYMBOL_EXPORT const casadi_int* paper6dof_estimator_step_sparsity_out(casadi_int i) {
   switch (i) {
-    case 0: return casadi_s18;
+    case 0: return casadi_s19;
     case 1: return casadi_s3;
     case 2: return casadi_s3;
     case 3: return casadi_s5;
-    case 4: return casadi_s20;
-    case 5: return casadi_s21;
+    case 4: return casadi_s21;
+    case 5: return casadi_s22;
     case 6: return casadi_s5;
     default: return 0;
   }

@@ -102,7 +102,12 @@ extern "C" {
 #define casadi_f63 CASADI_PREFIX(f63)
 #define casadi_f64 CASADI_PREFIX(f64)
 #define casadi_f65 CASADI_PREFIX(f65)
+#define casadi_f66 CASADI_PREFIX(f66)
+#define casadi_f67 CASADI_PREFIX(f67)
+#define casadi_f68 CASADI_PREFIX(f68)
+#define casadi_f69 CASADI_PREFIX(f69)
 #define casadi_f7 CASADI_PREFIX(f7)
+#define casadi_f70 CASADI_PREFIX(f70)
 #define casadi_f8 CASADI_PREFIX(f8)
 #define casadi_f9 CASADI_PREFIX(f9)
 #define casadi_fabs CASADI_PREFIX(fabs)
@@ -130,6 +135,7 @@ extern "C" {
 #define casadi_s25 CASADI_PREFIX(s25)
 #define casadi_s26 CASADI_PREFIX(s26)
 #define casadi_s27 CASADI_PREFIX(s27)
+#define casadi_s28 CASADI_PREFIX(s28)
 #define casadi_s3 CASADI_PREFIX(s3)
 #define casadi_s4 CASADI_PREFIX(s4)
 #define casadi_s5 CASADI_PREFIX(s5)
@@ -188,9 +194,9 @@ static casadi_real casadi_fmin(casadi_real x, casadi_real y) {
 #endif
 
 static const casadi_int casadi_s1[3] = {6, 1, 1};
-static const casadi_int casadi_s14[3] = {1, 1, 1};
+static const casadi_int casadi_s15[3] = {1, 1, 1};
 /* paper6dof_qp_bounds:(theta[6],dtheta[6],lower[6],upper[6],rate[6],acceleration[6],dt,braking)->(lo[6],hi[6],bound_conflict) */
-static int casadi_f36(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f37(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
@@ -763,7 +769,7 @@ static int casadi_f36(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_qp_bounds(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f36(arg, res, iw, w, mem);
+  return casadi_f37(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_qp_bounds_checkout(void) {
@@ -821,8 +827,8 @@ CASADI_SYMBOL_EXPORT const casadi_int* paper6dof_qp_bounds_sparsity_in(casadi_in
     case 3: return casadi_s1;
     case 4: return casadi_s1;
     case 5: return casadi_s1;
-    case 6: return casadi_s14;
-    case 7: return casadi_s14;
+    case 6: return casadi_s15;
+    case 7: return casadi_s15;
     default: return 0;
   }
 }
@@ -831,7 +837,7 @@ CASADI_SYMBOL_EXPORT const casadi_int* paper6dof_qp_bounds_sparsity_out(casadi_i
   switch (i) {
     case 0: return casadi_s1;
     case 1: return casadi_s1;
-    case 2: return casadi_s14;
+    case 2: return casadi_s15;
     default: return 0;
   }
 }

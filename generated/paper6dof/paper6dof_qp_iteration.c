@@ -102,7 +102,12 @@ extern "C" {
 #define casadi_f63 CASADI_PREFIX(f63)
 #define casadi_f64 CASADI_PREFIX(f64)
 #define casadi_f65 CASADI_PREFIX(f65)
+#define casadi_f66 CASADI_PREFIX(f66)
+#define casadi_f67 CASADI_PREFIX(f67)
+#define casadi_f68 CASADI_PREFIX(f68)
+#define casadi_f69 CASADI_PREFIX(f69)
 #define casadi_f7 CASADI_PREFIX(f7)
+#define casadi_f70 CASADI_PREFIX(f70)
 #define casadi_f8 CASADI_PREFIX(f8)
 #define casadi_f9 CASADI_PREFIX(f9)
 #define casadi_fabs CASADI_PREFIX(fabs)
@@ -130,6 +135,7 @@ extern "C" {
 #define casadi_s25 CASADI_PREFIX(s25)
 #define casadi_s26 CASADI_PREFIX(s26)
 #define casadi_s27 CASADI_PREFIX(s27)
+#define casadi_s28 CASADI_PREFIX(s28)
 #define casadi_s3 CASADI_PREFIX(s3)
 #define casadi_s4 CASADI_PREFIX(s4)
 #define casadi_s5 CASADI_PREFIX(s5)
@@ -199,9 +205,9 @@ static casadi_real casadi_fmin(casadi_real x, casadi_real y) {
 static const casadi_int casadi_s1[3] = {6, 1, 1};
 static const casadi_int casadi_s5[3] = {3, 1, 1};
 static const casadi_int casadi_s13[3] = {3, 6, 1};
-static const casadi_int casadi_s14[3] = {1, 1, 1};
+static const casadi_int casadi_s15[3] = {1, 1, 1};
 /* paper6dof_qp_iteration:(Hbmo[3x6],b[3],target[6],lo[6],hi[6],w,rel_tol,lam[3],taken)->(lam_next[3],taken_next,ddtheta[6],slack[3],converged) */
-static int casadi_f37(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f38(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
@@ -1895,7 +1901,7 @@ static int casadi_f37(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_qp_iteration(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f37(arg, res, iw, w, mem);
+  return casadi_f38(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_qp_iteration_checkout(void) {
@@ -1955,10 +1961,10 @@ CASADI_SYMBOL_EXPORT const casadi_int* paper6dof_qp_iteration_sparsity_in(casadi
     case 2: return casadi_s1;
     case 3: return casadi_s1;
     case 4: return casadi_s1;
-    case 5: return casadi_s14;
-    case 6: return casadi_s14;
+    case 5: return casadi_s15;
+    case 6: return casadi_s15;
     case 7: return casadi_s5;
-    case 8: return casadi_s14;
+    case 8: return casadi_s15;
     default: return 0;
   }
 }
@@ -1966,10 +1972,10 @@ CASADI_SYMBOL_EXPORT const casadi_int* paper6dof_qp_iteration_sparsity_in(casadi
 CASADI_SYMBOL_EXPORT const casadi_int* paper6dof_qp_iteration_sparsity_out(casadi_int i) {
   switch (i) {
     case 0: return casadi_s5;
-    case 1: return casadi_s14;
+    case 1: return casadi_s15;
     case 2: return casadi_s1;
     case 3: return casadi_s5;
-    case 4: return casadi_s14;
+    case 4: return casadi_s15;
     default: return 0;
   }
 }

@@ -102,7 +102,12 @@ extern "C" {
 #define casadi_f63 CASADI_PREFIX(f63)
 #define casadi_f64 CASADI_PREFIX(f64)
 #define casadi_f65 CASADI_PREFIX(f65)
+#define casadi_f66 CASADI_PREFIX(f66)
+#define casadi_f67 CASADI_PREFIX(f67)
+#define casadi_f68 CASADI_PREFIX(f68)
+#define casadi_f69 CASADI_PREFIX(f69)
 #define casadi_f7 CASADI_PREFIX(f7)
+#define casadi_f70 CASADI_PREFIX(f70)
 #define casadi_f8 CASADI_PREFIX(f8)
 #define casadi_f9 CASADI_PREFIX(f9)
 #define casadi_fabs CASADI_PREFIX(fabs)
@@ -130,6 +135,7 @@ extern "C" {
 #define casadi_s25 CASADI_PREFIX(s25)
 #define casadi_s26 CASADI_PREFIX(s26)
 #define casadi_s27 CASADI_PREFIX(s27)
+#define casadi_s28 CASADI_PREFIX(s28)
 #define casadi_s3 CASADI_PREFIX(s3)
 #define casadi_s4 CASADI_PREFIX(s4)
 #define casadi_s5 CASADI_PREFIX(s5)
@@ -193,7 +199,7 @@ static void casadi_clear(casadi_real* x, casadi_int n) {
 static const casadi_int casadi_s1[3] = {6, 1, 1};
 static const casadi_int casadi_s5[3] = {3, 1, 1};
 static const casadi_int casadi_s13[3] = {3, 6, 1};
-static const casadi_int casadi_s14[3] = {1, 1, 1};
+static const casadi_int casadi_s15[3] = {1, 1, 1};
 static const casadi_real casadi_zeros[2640] = 
   {0.};
 
@@ -201,7 +207,7 @@ static const casadi_real casadi_zeros[2640] =
 int paper6dof_qp_iteration(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
 
 /* paper6dof_qp_solve_continue_advance:(i0[3x6],i1[3],i2[6],i3[6],i4[6],i5,i6,i7[3],i8,i9[6],i10[3],i11)->(o0[3],o1,o2[6],o3[3],o4) */
-static int casadi_f40(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f41(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real **res1=res+5, *w01=w+98, *w02=w+101, *w03=w+107, *w04=w+113, w05, w06, *w07=w+119, w08, *w09=w+122, w10, *w11=w+125;
   casadi_real *w12=w+131, w13;
@@ -239,7 +245,7 @@ static int casadi_f40(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_qp_solve_continue_keep:(i0[3x6],i1[3],i2[6],i3[6],i4[6],i5,i6,i7[3],i8,i9[6],i10[3],i11)->(o0[3],o1,o2[6],o3[3],o4) */
-static int casadi_f41(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f42(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real *w0=w+0, w1, *w2=w+3;
   casadi_copy(arg[7], 3, w0);
@@ -256,18 +262,18 @@ static int casadi_f41(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_qp_solve_continue:(i0,i1[3x6],i2[3],i3[6],i4[6],i5[6],i6,i7,i8[3],i9,i10[6],i11[3],i12)->(o0[3],o1,o2[6],o3[3],o4) */
-static int casadi_f39(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f40(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   if (arg[0] ? casadi_to_int(*arg[0]) : 0) {
-    if (casadi_f41(arg+1, res, iw, w, 0)) return 1;
+    if (casadi_f42(arg+1, res, iw, w, 0)) return 1;
   } else {
-    if (casadi_f40(arg+1, res, iw, w, 0)) return 1;
+    if (casadi_f41(arg+1, res, iw, w, 0)) return 1;
   }
   return 0;
 }
 
 /* paper6dof_qp_solve:(Hbmo[3x6],b[3],target[6],lo[6],hi[6],w,rel_tol)->(ddtheta[6],slack[3],converged,iterations) */
-static int casadi_f38(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f39(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real **res1=res+4, *w01=w+157, *w02=w+160, *w03=w+166, *w04=w+172, w05, w06, *w07=w+178, w08, *w09=w+181, w10, *w11=w+184;
   casadi_real *w12=w+190, w13, *w14=w+193, *w15=w+199, w16;
@@ -314,7 +320,7 @@ static int casadi_f38(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[2]=w14;
   res1[3]=w15;
   res1[4]=(&w16);
-  if (casadi_f39(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f40(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=(&w16);
   arg1[1]=wr00;
   arg1[2]=w01;
@@ -333,7 +339,7 @@ static int casadi_f38(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[2]=w11;
   res1[3]=w12;
   res1[4]=(&w10);
-  if (casadi_f39(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f40(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=(&w10);
   arg1[1]=wr00;
   arg1[2]=w01;
@@ -352,7 +358,7 @@ static int casadi_f38(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[2]=w14;
   res1[3]=w15;
   res1[4]=(&w08);
-  if (casadi_f39(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f40(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=(&w08);
   arg1[1]=wr00;
   arg1[2]=w01;
@@ -371,7 +377,7 @@ static int casadi_f38(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[2]=w11;
   res1[3]=w12;
   res1[4]=(&w13);
-  if (casadi_f39(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f40(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=(&w13);
   arg1[1]=wr00;
   arg1[2]=w01;
@@ -390,7 +396,7 @@ static int casadi_f38(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[2]=w14;
   res1[3]=w15;
   res1[4]=(&w16);
-  if (casadi_f39(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f40(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=(&w16);
   arg1[1]=wr00;
   arg1[2]=w01;
@@ -409,7 +415,7 @@ static int casadi_f38(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[2]=w11;
   res1[3]=w12;
   res1[4]=(&w10);
-  if (casadi_f39(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f40(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=(&w10);
   arg1[1]=wr00;
   arg1[2]=w01;
@@ -428,7 +434,7 @@ static int casadi_f38(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[2]=w14;
   res1[3]=w15;
   res1[4]=(&w08);
-  if (casadi_f39(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f40(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=(&w08);
   arg1[1]=wr00;
   arg1[2]=w01;
@@ -447,7 +453,7 @@ static int casadi_f38(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[2]=w11;
   res1[3]=w12;
   res1[4]=(&w13);
-  if (casadi_f39(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f40(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=(&w13);
   arg1[1]=wr00;
   arg1[2]=w01;
@@ -466,7 +472,7 @@ static int casadi_f38(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[2]=w14;
   res1[3]=w15;
   res1[4]=(&w16);
-  if (casadi_f39(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f40(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=(&w16);
   arg1[1]=wr00;
   arg1[2]=w01;
@@ -485,7 +491,7 @@ static int casadi_f38(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[2]=w11;
   res1[3]=w12;
   res1[4]=(&w10);
-  if (casadi_f39(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f40(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=(&w10);
   arg1[1]=wr00;
   arg1[2]=w01;
@@ -504,7 +510,7 @@ static int casadi_f38(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[2]=w14;
   res1[3]=w15;
   res1[4]=(&w08);
-  if (casadi_f39(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f40(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=(&w08);
   arg1[1]=wr00;
   arg1[2]=w01;
@@ -523,7 +529,7 @@ static int casadi_f38(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[2]=w11;
   res1[3]=w12;
   res1[4]=(&w13);
-  if (casadi_f39(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f40(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=(&w13);
   arg1[1]=wr00;
   arg1[2]=w01;
@@ -542,7 +548,7 @@ static int casadi_f38(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[2]=w14;
   res1[3]=w15;
   res1[4]=(&w16);
-  if (casadi_f39(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f40(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=(&w16);
   arg1[1]=wr00;
   arg1[2]=w01;
@@ -561,7 +567,7 @@ static int casadi_f38(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[2]=w11;
   res1[3]=w12;
   res1[4]=(&w10);
-  if (casadi_f39(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f40(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=(&w10);
   arg1[1]=wr00;
   arg1[2]=w01;
@@ -580,7 +586,7 @@ static int casadi_f38(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[2]=w14;
   res1[3]=w07;
   res1[4]=(&w08);
-  if (casadi_f39(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f40(arg1, res1, iw, w, 0)) return 1;
   casadi_copy(w14, 6, res[0]);
   casadi_copy(w07, 3, res[1]);
   if (res[2]) res[2][0] = w08;
@@ -592,7 +598,7 @@ static int casadi_f38(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_qp_solve(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f38(arg, res, iw, w, mem);
+  return casadi_f39(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_qp_solve_checkout(void) {
@@ -649,8 +655,8 @@ CASADI_SYMBOL_EXPORT const casadi_int* paper6dof_qp_solve_sparsity_in(casadi_int
     case 2: return casadi_s1;
     case 3: return casadi_s1;
     case 4: return casadi_s1;
-    case 5: return casadi_s14;
-    case 6: return casadi_s14;
+    case 5: return casadi_s15;
+    case 6: return casadi_s15;
     default: return 0;
   }
 }
@@ -659,8 +665,8 @@ CASADI_SYMBOL_EXPORT const casadi_int* paper6dof_qp_solve_sparsity_out(casadi_in
   switch (i) {
     case 0: return casadi_s1;
     case 1: return casadi_s5;
-    case 2: return casadi_s14;
-    case 3: return casadi_s14;
+    case 2: return casadi_s15;
+    case 3: return casadi_s15;
     default: return 0;
   }
 }

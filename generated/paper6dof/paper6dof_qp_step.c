@@ -102,7 +102,12 @@ extern "C" {
 #define casadi_f63 CASADI_PREFIX(f63)
 #define casadi_f64 CASADI_PREFIX(f64)
 #define casadi_f65 CASADI_PREFIX(f65)
+#define casadi_f66 CASADI_PREFIX(f66)
+#define casadi_f67 CASADI_PREFIX(f67)
+#define casadi_f68 CASADI_PREFIX(f68)
+#define casadi_f69 CASADI_PREFIX(f69)
 #define casadi_f7 CASADI_PREFIX(f7)
+#define casadi_f70 CASADI_PREFIX(f70)
 #define casadi_f8 CASADI_PREFIX(f8)
 #define casadi_f9 CASADI_PREFIX(f9)
 #define casadi_fabs CASADI_PREFIX(fabs)
@@ -130,6 +135,7 @@ extern "C" {
 #define casadi_s25 CASADI_PREFIX(s25)
 #define casadi_s26 CASADI_PREFIX(s26)
 #define casadi_s27 CASADI_PREFIX(s27)
+#define casadi_s28 CASADI_PREFIX(s28)
 #define casadi_s3 CASADI_PREFIX(s3)
 #define casadi_s4 CASADI_PREFIX(s4)
 #define casadi_s5 CASADI_PREFIX(s5)
@@ -186,7 +192,7 @@ static void casadi_copy(const casadi_real* x, casadi_int n, casadi_real* y) {
 static const casadi_int casadi_s1[3] = {6, 1, 1};
 static const casadi_int casadi_s5[3] = {3, 1, 1};
 static const casadi_int casadi_s13[3] = {3, 6, 1};
-static const casadi_int casadi_s14[3] = {1, 1, 1};
+static const casadi_int casadi_s15[3] = {1, 1, 1};
 static const casadi_real casadi_zeros[2640] = 
   {0.};
 
@@ -195,7 +201,7 @@ int paper6dof_qp_bounds(const casadi_real** arg, casadi_real** res, casadi_int* 
 int paper6dof_qp_solve(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
 
 /* paper6dof_qp_step:(Hbmo[3x6],b[3],target[6],theta[6],dtheta[6],lower[6],upper[6],rate[6],acceleration[6],dt,w,braking,rel_tol)->(ddtheta[6],slack[3],converged,bound_conflict,iterations) */
-static int casadi_f42(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f43(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real **res1=res+5, *w01=w+226, *w02=w+229, *w03=w+235, *w04=w+241, *w05=w+247, *w06=w+253, *w07=w+259, *w08=w+265, w09, w10, *w11=w+271;
   casadi_real *w12=w+277, w13, *w14=w+283, w15, w16;
@@ -246,7 +252,7 @@ static int casadi_f42(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_qp_step(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f42(arg, res, iw, w, mem);
+  return casadi_f43(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_qp_step_checkout(void) {
@@ -314,10 +320,10 @@ CASADI_SYMBOL_EXPORT const casadi_int* paper6dof_qp_step_sparsity_in(casadi_int 
     case 6: return casadi_s1;
     case 7: return casadi_s1;
     case 8: return casadi_s1;
-    case 9: return casadi_s14;
-    case 10: return casadi_s14;
-    case 11: return casadi_s14;
-    case 12: return casadi_s14;
+    case 9: return casadi_s15;
+    case 10: return casadi_s15;
+    case 11: return casadi_s15;
+    case 12: return casadi_s15;
     default: return 0;
   }
 }
@@ -326,9 +332,9 @@ CASADI_SYMBOL_EXPORT const casadi_int* paper6dof_qp_step_sparsity_out(casadi_int
   switch (i) {
     case 0: return casadi_s1;
     case 1: return casadi_s5;
-    case 2: return casadi_s14;
-    case 3: return casadi_s14;
-    case 4: return casadi_s14;
+    case 2: return casadi_s15;
+    case 3: return casadi_s15;
+    case 4: return casadi_s15;
     default: return 0;
   }
 }

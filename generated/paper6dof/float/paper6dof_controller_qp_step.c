@@ -102,7 +102,12 @@ extern "C" {
 #define casadi_f63 CASADI_PREFIX(f63)
 #define casadi_f64 CASADI_PREFIX(f64)
 #define casadi_f65 CASADI_PREFIX(f65)
+#define casadi_f66 CASADI_PREFIX(f66)
+#define casadi_f67 CASADI_PREFIX(f67)
+#define casadi_f68 CASADI_PREFIX(f68)
+#define casadi_f69 CASADI_PREFIX(f69)
 #define casadi_f7 CASADI_PREFIX(f7)
+#define casadi_f70 CASADI_PREFIX(f70)
 #define casadi_f8 CASADI_PREFIX(f8)
 #define casadi_f9 CASADI_PREFIX(f9)
 #define casadi_fabs CASADI_PREFIX(fabs)
@@ -130,6 +135,7 @@ extern "C" {
 #define casadi_s25 CASADI_PREFIX(s25)
 #define casadi_s26 CASADI_PREFIX(s26)
 #define casadi_s27 CASADI_PREFIX(s27)
+#define casadi_s28 CASADI_PREFIX(s28)
 #define casadi_s3 CASADI_PREFIX(s3)
 #define casadi_s4 CASADI_PREFIX(s4)
 #define casadi_s5 CASADI_PREFIX(s5)
@@ -230,21 +236,22 @@ static const casadi_int casadi_s2[3] = {12, 1, 1};
 static const casadi_int casadi_s3[3] = {10, 1, 1};
 static const casadi_int casadi_s5[3] = {3, 1, 1};
 static const casadi_int casadi_s13[3] = {3, 6, 1};
-static const casadi_int casadi_s14[3] = {1, 1, 1};
-static const casadi_int casadi_s15[3] = {21, 1, 1};
-static const casadi_int casadi_s16[3] = {140, 1, 1};
-static const casadi_int casadi_s17[3] = {5, 1, 1};
-static const casadi_int casadi_s22[3] = {9, 1, 1};
+static const casadi_int casadi_s15[3] = {1, 1, 1};
+static const casadi_int casadi_s16[3] = {21, 1, 1};
+static const casadi_int casadi_s17[3] = {147, 1, 1};
+static const casadi_int casadi_s18[3] = {5, 1, 1};
+static const casadi_int casadi_s23[3] = {9, 1, 1};
 static const casadi_real casadi_zeros[2640] = 
   {0.f};
 
 /* Public functions of the other units that this one calls */
 int paper6dof_attitude_dynamics(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
+int paper6dof_joint_dynamics(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
 int paper6dof_qp_bounds(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
-int paper6dof_qp_step(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
+int paper6dof_qp_solve(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
 
 /* paper6dof_controller_law_definite:(Hbo[3x3])->(definite) */
-static int casadi_f23(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f24(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13;
@@ -302,7 +309,7 @@ static int casadi_f23(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_controller_law_lambda2_jacobi:(i0[3x3],i1)->(o0[3x3],o1) */
-static int casadi_f25(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f26(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
@@ -1137,7 +1144,7 @@ static int casadi_f25(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_controller_law_lambda2_definite:(i0[3x3],i1)->(o0[3x3],o1) */
-static int casadi_f26(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f27(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a0;
   a0=0.f;
@@ -1155,18 +1162,18 @@ static int casadi_f26(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_controller_law_lambda2:(i0,i1[3x3],i2)->(o0[3x3],o1) */
-static int casadi_f24(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f25(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   if (arg[0] ? casadi_to_int(*arg[0]) : 0) {
-    if (casadi_f26(arg+1, res, iw, w, 0)) return 1;
+    if (casadi_f27(arg+1, res, iw, w, 0)) return 1;
   } else {
-    if (casadi_f25(arg+1, res, iw, w, 0)) return 1;
+    if (casadi_f26(arg+1, res, iw, w, 0)) return 1;
   }
   return 0;
 }
 
-/* paper6dof_controller_law_core:(state[21],t,qb[7],theta[6],nu[12],Hbo[3x3],Hbmo[3x6],cbo[3],Lambda2[3x3],p[140])->(command[6],b[3],bound[6],sigma,damped) */
-static int casadi_f27(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+/* paper6dof_controller_law_core:(state[21],t,qb[7],theta[6],nu[12],Hbo[3x3],Hbmo[3x6],cbo[3],Lambda2[3x3],p[147])->(command[6],b[3],bound[6],sigma,damped) */
+static int casadi_f28(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a000, a001, a002, a003, a004, a005, a006, a007, a008, a009, a010, a011;
   casadi_real a012, a013, a014, a015, a016, a017, a018, a019, a020, a021, a022, a023;
@@ -2953,8 +2960,8 @@ static int casadi_f27(const casadi_real** arg, casadi_real** res, casadi_int* iw
   return 0;
 }
 
-/* paper6dof_controller_law:(state[21],t,qb[7],theta[6],nu[12],Hbo[3x3],Hbmo[3x6],cbo[3],p[140])->(command[6],b[3],bound[6],sigma,damped,hbo_indefinite) */
-static int casadi_f22(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+/* paper6dof_controller_law:(state[21],t,qb[7],theta[6],nu[12],Hbo[3x3],Hbmo[3x6],cbo[3],p[147])->(command[6],b[3],bound[6],sigma,damped,hbo_indefinite) */
+static int casadi_f23(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real **res1=res+6, w01, *w02=w+104, *w03=w+111, *w07=w+117, w08, w10, *w11=w+120, w12, *w13=w+129, *w14=w+135, *w15=w+138;
   const casadi_real **arg1=arg+9, *wr00, *wr04, *wr05, *wr06, *wr09;
@@ -2968,7 +2975,7 @@ static int casadi_f22(const casadi_real** arg, casadi_real** res, casadi_int* iw
   casadi_copy(arg[7], 3, w07);
   arg1[0]=wr05;
   res1[0]=(&w08);
-  if (casadi_f23(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f24(arg1, res1, iw, w, 0)) return 1;
   wr09 = arg[8] ? arg[8] : casadi_zeros;
   w10 = wr09[7];
   arg1[0]=(&w08);
@@ -2976,7 +2983,7 @@ static int casadi_f22(const casadi_real** arg, casadi_real** res, casadi_int* iw
   arg1[2]=(&w10);
   res1[0]=w11;
   res1[1]=(&w12);
-  if (casadi_f24(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f25(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=wr00;
   arg1[1]=(&w01);
   arg1[2]=w02;
@@ -2992,7 +2999,7 @@ static int casadi_f22(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[2]=w15;
   res1[3]=(&w08);
   res1[4]=(&w10);
-  if (casadi_f27(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f28(arg1, res1, iw, w, 0)) return 1;
   casadi_copy(w13, 6, res[0]);
   casadi_copy(w14, 3, res[1]);
   casadi_copy(w15, 6, res[2]);
@@ -3002,8 +3009,8 @@ static int casadi_f22(const casadi_real** arg, casadi_real** res, casadi_int* iw
   return 0;
 }
 
-/* paper6dof_controller_commit:(state[21],t,nu[12],command[6],usable,p[140])->(state_next[21],ddtheta[6]) */
-static int casadi_f28(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+/* paper6dof_controller_commit:(state[21],t,nu[12],command[6],usable,p[147])->(state_next[21],ddtheta[6]) */
+static int casadi_f29(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20;
@@ -3227,12 +3234,12 @@ static int casadi_f28(const casadi_real** arg, casadi_real** res, casadi_int* iw
   return 0;
 }
 
-/* paper6dof_controller_step:(controller_state[21],t,qb[7],theta[6],nu[12],h_hat[10],usable,controller_p[140])->(controller_state_next[21],ddtheta[6],controller_diagnostics[5],Hbmo[3x6],b[3],bound[6]) */
-static int casadi_f21(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+/* paper6dof_controller_step:(controller_state[21],t,qb[7],theta[6],nu[12],h_hat[10],usable,controller_p[147])->(controller_state_next[21],ddtheta[6],controller_diagnostics[5],Hbmo[3x6],b[3],bound[6]) */
+static int casadi_f22(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_int i;
-  casadi_real **res1=res+6, *rr, w01, *w03=w+348, *w04=w+355, *w05=w+361, w06, w08, *w09=w+371, *w10=w+380, *w11=w+398, *w12=w+401;
-  casadi_real *w13=w+407, *w14=w+410, w15, w16, w17, w18, w19, w20, *w21=w+416;
+  casadi_real **res1=res+6, *rr, w01, *w03=w+355, *w04=w+362, *w05=w+368, w06, w08, *w09=w+378, *w10=w+387, *w11=w+405, *w12=w+408;
+  casadi_real *w13=w+414, *w14=w+417, w15, w16, w17, w18, w19, w20, *w21=w+423;
   const casadi_real **arg1=arg+8, *cs, *wr00, *wr02, *wr05, *wr07, *wr09;
   wr00 = arg[0] ? arg[0] : casadi_zeros;
   w01 = arg[1] ? arg[1][0] : 0;
@@ -3271,7 +3278,7 @@ static int casadi_f21(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[3]=(&w06);
   res1[4]=(&w08);
   res1[5]=(&w15);
-  if (casadi_f22(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f23(arg1, res1, iw, w, 0)) return 1;
   w16 = 0.f;
   w17 = arg[6] ? arg[6][0] : 0;
   w16  = (w16<w17);
@@ -3315,7 +3322,7 @@ static int casadi_f21(const casadi_real** arg, casadi_real** res, casadi_int* iw
   arg1[5]=wr07;
   res1[0]=w21;
   res1[1]=w04;
-  if (casadi_f28(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f29(arg1, res1, iw, w, 0)) return 1;
   casadi_copy(w21, 21, res[0]);
   casadi_copy(w04, 6, res[1]);
   w06  = (w16?w06:0);
@@ -3345,7 +3352,7 @@ static int casadi_f21(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_controller_step(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f21(arg, res, iw, w, mem);
+  return casadi_f22(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_controller_step_checkout(void) {
@@ -3400,23 +3407,23 @@ CASADI_SYMBOL_EXPORT const char* paper6dof_controller_step_name_out(casadi_int i
 
 CASADI_SYMBOL_EXPORT const casadi_int* paper6dof_controller_step_sparsity_in(casadi_int i) {
   switch (i) {
-    case 0: return casadi_s15;
-    case 1: return casadi_s14;
+    case 0: return casadi_s16;
+    case 1: return casadi_s15;
     case 2: return casadi_s0;
     case 3: return casadi_s1;
     case 4: return casadi_s2;
     case 5: return casadi_s3;
-    case 6: return casadi_s14;
-    case 7: return casadi_s16;
+    case 6: return casadi_s15;
+    case 7: return casadi_s17;
     default: return 0;
   }
 }
 
 CASADI_SYMBOL_EXPORT const casadi_int* paper6dof_controller_step_sparsity_out(casadi_int i) {
   switch (i) {
-    case 0: return casadi_s15;
+    case 0: return casadi_s16;
     case 1: return casadi_s1;
-    case 2: return casadi_s17;
+    case 2: return casadi_s18;
     case 3: return casadi_s13;
     case 4: return casadi_s5;
     case 5: return casadi_s1;
@@ -3428,7 +3435,7 @@ CASADI_SYMBOL_EXPORT int paper6dof_controller_step_work(casadi_int *sz_arg, casa
   if (sz_arg) *sz_arg = 27;
   if (sz_res) *sz_res = 17;
   if (sz_iw) *sz_iw = 0;
-  if (sz_w) *sz_w = 437;
+  if (sz_w) *sz_w = 444;
   return 0;
 }
 
@@ -3436,203 +3443,705 @@ CASADI_SYMBOL_EXPORT int paper6dof_controller_step_work_bytes(casadi_int *sz_arg
   if (sz_arg) *sz_arg = 27*sizeof(const casadi_real*);
   if (sz_res) *sz_res = 17*sizeof(casadi_real*);
   if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
-  if (sz_w) *sz_w = 437*sizeof(casadi_real);
+  if (sz_w) *sz_w = 444*sizeof(casadi_real);
   return 0;
 }
 
-/* paper6dof_controller_qp_step:(controller_state[21],t,qb[7],theta[6],nu[12],h_hat[10],usable,controller_p[140])->(controller_state_next[21],ddtheta[6],controller_qp_diagnostics[9],Hbmo[3x6],b[3],bound[6]) */
-static int casadi_f43(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+/* paper6dof_qp_effort_off:(i0[7],i1[6],i2[12],i3[10],i4[6],i5[6],i6[6],i7[6])->(o0[6],o1) */
+static int casadi_f46(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  (void)arg; (void)iw; (void)w; (void)mem;
+  casadi_real *w0=w+0, w1;
+  casadi_copy(arg[7], 6, w0);
+  casadi_copy(w0, 6, res[0]);
+  w1 = 0.f;
+  if (res[1]) res[1][0] = w1;
+  return 0;
+}
+
+/* paper6dof_qp_effort_scaling:(i0[6x6],i1[6],i2[6],i3[6],i4[6],i5[6])->(o0[6],o1) */
+static int casadi_f48(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  (void)arg; (void)iw; (void)w; (void)mem;
+  casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
+  casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
+  casadi_real a24, a25, a26, a27, a28, a29, a30, a31, a32, a33, a34, a35;
+  casadi_real a36, a37, a38, a39, a40;
+  a00=1.f;
+  a01=arg[2]? arg[2][0] : 0;
+  a02=arg[0]? arg[0][0] : 0;
+  a03=arg[5]? arg[5][0] : 0;
+  a04=(a02*a03);
+  a05=arg[0]? arg[0][6] : 0;
+  a06=arg[5]? arg[5][1] : 0;
+  a05=(a05*a06);
+  a04=(a04+a05);
+  a05=arg[0]? arg[0][12] : 0;
+  a07=arg[5]? arg[5][2] : 0;
+  a05=(a05*a07);
+  a04=(a04+a05);
+  a05=arg[0]? arg[0][18] : 0;
+  a08=arg[5]? arg[5][3] : 0;
+  a05=(a05*a08);
+  a04=(a04+a05);
+  a05=arg[0]? arg[0][24] : 0;
+  a09=arg[5]? arg[5][4] : 0;
+  a05=(a05*a09);
+  a04=(a04+a05);
+  a05=arg[0]? arg[0][30] : 0;
+  a10=arg[5]? arg[5][5] : 0;
+  a05=(a05*a10);
+  a04=(a04+a05);
+  a05=arg[1]? arg[1][0] : 0;
+  a04=(a04+a05);
+  a04=casadi_fabs(a04);
+  a11=(a01<a04);
+  a01=(a01/a04);
+  a01=(a11?a01:0);
+  a11=(!a11);
+  a11=(a11?a00:0);
+  a01=(a01+a11);
+  a01=casadi_fmin(a00,a01);
+  a11=arg[2]? arg[2][1] : 0;
+  a04=arg[0]? arg[0][1] : 0;
+  a12=(a04*a03);
+  a13=arg[0]? arg[0][7] : 0;
+  a14=(a13*a06);
+  a12=(a12+a14);
+  a14=arg[0]? arg[0][13] : 0;
+  a14=(a14*a07);
+  a12=(a12+a14);
+  a14=arg[0]? arg[0][19] : 0;
+  a14=(a14*a08);
+  a12=(a12+a14);
+  a14=arg[0]? arg[0][25] : 0;
+  a14=(a14*a09);
+  a12=(a12+a14);
+  a14=arg[0]? arg[0][31] : 0;
+  a14=(a14*a10);
+  a12=(a12+a14);
+  a14=arg[1]? arg[1][1] : 0;
+  a12=(a12+a14);
+  a12=casadi_fabs(a12);
+  a15=(a11<a12);
+  a11=(a11/a12);
+  a11=(a15?a11:0);
+  a15=(!a15);
+  a15=(a15?a00:0);
+  a11=(a11+a15);
+  a01=casadi_fmin(a01,a11);
+  a11=arg[2]? arg[2][2] : 0;
+  a15=arg[0]? arg[0][2] : 0;
+  a12=(a15*a03);
+  a16=arg[0]? arg[0][8] : 0;
+  a17=(a16*a06);
+  a12=(a12+a17);
+  a17=arg[0]? arg[0][14] : 0;
+  a18=(a17*a07);
+  a12=(a12+a18);
+  a18=arg[0]? arg[0][20] : 0;
+  a18=(a18*a08);
+  a12=(a12+a18);
+  a18=arg[0]? arg[0][26] : 0;
+  a18=(a18*a09);
+  a12=(a12+a18);
+  a18=arg[0]? arg[0][32] : 0;
+  a18=(a18*a10);
+  a12=(a12+a18);
+  a18=arg[1]? arg[1][2] : 0;
+  a12=(a12+a18);
+  a12=casadi_fabs(a12);
+  a19=(a11<a12);
+  a11=(a11/a12);
+  a11=(a19?a11:0);
+  a19=(!a19);
+  a19=(a19?a00:0);
+  a11=(a11+a19);
+  a01=casadi_fmin(a01,a11);
+  a11=arg[2]? arg[2][3] : 0;
+  a19=arg[0]? arg[0][3] : 0;
+  a12=(a19*a03);
+  a20=arg[0]? arg[0][9] : 0;
+  a21=(a20*a06);
+  a12=(a12+a21);
+  a21=arg[0]? arg[0][15] : 0;
+  a22=(a21*a07);
+  a12=(a12+a22);
+  a22=arg[0]? arg[0][21] : 0;
+  a23=(a22*a08);
+  a12=(a12+a23);
+  a23=arg[0]? arg[0][27] : 0;
+  a23=(a23*a09);
+  a12=(a12+a23);
+  a23=arg[0]? arg[0][33] : 0;
+  a23=(a23*a10);
+  a12=(a12+a23);
+  a23=arg[1]? arg[1][3] : 0;
+  a12=(a12+a23);
+  a12=casadi_fabs(a12);
+  a24=(a11<a12);
+  a11=(a11/a12);
+  a11=(a24?a11:0);
+  a24=(!a24);
+  a24=(a24?a00:0);
+  a11=(a11+a24);
+  a01=casadi_fmin(a01,a11);
+  a11=arg[2]? arg[2][4] : 0;
+  a24=arg[0]? arg[0][4] : 0;
+  a12=(a24*a03);
+  a25=arg[0]? arg[0][10] : 0;
+  a26=(a25*a06);
+  a12=(a12+a26);
+  a26=arg[0]? arg[0][16] : 0;
+  a27=(a26*a07);
+  a12=(a12+a27);
+  a27=arg[0]? arg[0][22] : 0;
+  a28=(a27*a08);
+  a12=(a12+a28);
+  a28=arg[0]? arg[0][28] : 0;
+  a29=(a28*a09);
+  a12=(a12+a29);
+  a29=arg[0]? arg[0][34] : 0;
+  a29=(a29*a10);
+  a12=(a12+a29);
+  a29=arg[1]? arg[1][4] : 0;
+  a12=(a12+a29);
+  a12=casadi_fabs(a12);
+  a30=(a11<a12);
+  a11=(a11/a12);
+  a11=(a30?a11:0);
+  a30=(!a30);
+  a30=(a30?a00:0);
+  a11=(a11+a30);
+  a01=casadi_fmin(a01,a11);
+  a11=arg[2]? arg[2][5] : 0;
+  a30=arg[0]? arg[0][5] : 0;
+  a12=(a30*a03);
+  a31=arg[0]? arg[0][11] : 0;
+  a32=(a31*a06);
+  a12=(a12+a32);
+  a32=arg[0]? arg[0][17] : 0;
+  a33=(a32*a07);
+  a12=(a12+a33);
+  a33=arg[0]? arg[0][23] : 0;
+  a34=(a33*a08);
+  a12=(a12+a34);
+  a34=arg[0]? arg[0][29] : 0;
+  a35=(a34*a09);
+  a12=(a12+a35);
+  a35=arg[0]? arg[0][35] : 0;
+  a36=(a35*a10);
+  a12=(a12+a36);
+  a36=arg[1]? arg[1][5] : 0;
+  a12=(a12+a36);
+  a12=casadi_fabs(a12);
+  a37=(a11<a12);
+  a11=(a11/a12);
+  a11=(a37?a11:0);
+  a37=(!a37);
+  a37=(a37?a00:0);
+  a11=(a11+a37);
+  a01=casadi_fmin(a01,a11);
+  a00=(a01<a00);
+  a11=(a05/a02);
+  a04=(a04/a02);
+  a37=(a04*a05);
+  a37=(a37-a14);
+  a14=casadi_sq(a04);
+  a14=(a14*a02);
+  a13=(a13-a14);
+  a14=(a37/a13);
+  a24=(a24/a02);
+  a12=(a24*a04);
+  a12=(a12*a02);
+  a25=(a25-a12);
+  a25=(a25/a13);
+  a30=(a30/a02);
+  a12=(a30*a24);
+  a12=(a12*a02);
+  a38=(a30*a04);
+  a38=(a38*a02);
+  a31=(a31-a38);
+  a31=(a31/a13);
+  a38=(a31*a25);
+  a38=(a38*a13);
+  a12=(a12+a38);
+  a15=(a15/a02);
+  a38=(a30*a15);
+  a38=(a38*a02);
+  a39=(a15*a04);
+  a39=(a39*a02);
+  a16=(a16-a39);
+  a16=(a16/a13);
+  a39=(a31*a16);
+  a39=(a39*a13);
+  a38=(a38+a39);
+  a32=(a32-a38);
+  a38=casadi_sq(a15);
+  a38=(a38*a02);
+  a39=casadi_sq(a16);
+  a39=(a39*a13);
+  a38=(a38+a39);
+  a17=(a17-a38);
+  a32=(a32/a17);
+  a38=(a24*a15);
+  a38=(a38*a02);
+  a39=(a25*a16);
+  a39=(a39*a13);
+  a38=(a38+a39);
+  a26=(a26-a38);
+  a26=(a26/a17);
+  a38=(a32*a26);
+  a38=(a38*a17);
+  a12=(a12+a38);
+  a19=(a19/a02);
+  a38=(a30*a19);
+  a38=(a38*a02);
+  a39=(a19*a04);
+  a39=(a39*a02);
+  a20=(a20-a39);
+  a20=(a20/a13);
+  a39=(a31*a20);
+  a39=(a39*a13);
+  a38=(a38+a39);
+  a39=(a19*a15);
+  a39=(a39*a02);
+  a40=(a20*a16);
+  a40=(a40*a13);
+  a39=(a39+a40);
+  a21=(a21-a39);
+  a21=(a21/a17);
+  a39=(a32*a21);
+  a39=(a39*a17);
+  a38=(a38+a39);
+  a33=(a33-a38);
+  a38=casadi_sq(a19);
+  a38=(a38*a02);
+  a39=casadi_sq(a20);
+  a39=(a39*a13);
+  a38=(a38+a39);
+  a39=casadi_sq(a21);
+  a39=(a39*a17);
+  a38=(a38+a39);
+  a22=(a22-a38);
+  a33=(a33/a22);
+  a38=(a24*a19);
+  a38=(a38*a02);
+  a39=(a25*a20);
+  a39=(a39*a13);
+  a38=(a38+a39);
+  a39=(a26*a21);
+  a39=(a39*a17);
+  a38=(a38+a39);
+  a27=(a27-a38);
+  a27=(a27/a22);
+  a38=(a33*a27);
+  a38=(a38*a22);
+  a12=(a12+a38);
+  a34=(a34-a12);
+  a12=casadi_sq(a24);
+  a12=(a12*a02);
+  a38=casadi_sq(a25);
+  a38=(a38*a13);
+  a12=(a12+a38);
+  a38=casadi_sq(a26);
+  a38=(a38*a17);
+  a12=(a12+a38);
+  a38=casadi_sq(a27);
+  a38=(a38*a22);
+  a12=(a12+a38);
+  a28=(a28-a12);
+  a34=(a34/a28);
+  a12=(a31*a37);
+  a38=(a30*a05);
+  a12=(a12-a38);
+  a38=(a16*a37);
+  a39=(a15*a05);
+  a38=(a38-a39);
+  a18=(a18+a38);
+  a38=(a32*a18);
+  a12=(a12-a38);
+  a38=(a20*a37);
+  a39=(a19*a05);
+  a38=(a38-a39);
+  a39=(a21*a18);
+  a38=(a38-a39);
+  a23=(a23+a38);
+  a38=(a33*a23);
+  a12=(a12-a38);
+  a37=(a25*a37);
+  a05=(a24*a05);
+  a37=(a37-a05);
+  a05=(a26*a18);
+  a37=(a37-a05);
+  a05=(a27*a23);
+  a37=(a37-a05);
+  a29=(a29+a37);
+  a37=(a34*a29);
+  a12=(a12-a37);
+  a36=(a36+a12);
+  a12=casadi_sq(a30);
+  a12=(a12*a02);
+  a02=casadi_sq(a31);
+  a02=(a02*a13);
+  a12=(a12+a02);
+  a02=casadi_sq(a32);
+  a02=(a02*a17);
+  a12=(a12+a02);
+  a02=casadi_sq(a33);
+  a02=(a02*a22);
+  a12=(a12+a02);
+  a02=casadi_sq(a34);
+  a02=(a02*a28);
+  a12=(a12+a02);
+  a35=(a35-a12);
+  a36=(a36/a35);
+  a34=(a34*a36);
+  a29=(a29/a28);
+  a34=(a34-a29);
+  a25=(a25*a34);
+  a18=(a18/a17);
+  a26=(a26*a34);
+  a23=(a23/a22);
+  a27=(a27*a34);
+  a33=(a33*a36);
+  a27=(a27-a33);
+  a23=(a23+a27);
+  a21=(a21*a23);
+  a26=(a26-a21);
+  a32=(a32*a36);
+  a26=(a26-a32);
+  a18=(a18+a26);
+  a16=(a16*a18);
+  a20=(a20*a23);
+  a16=(a16+a20);
+  a25=(a25-a16);
+  a31=(a31*a36);
+  a25=(a25-a31);
+  a14=(a14-a25);
+  a04=(a04*a14);
+  a15=(a15*a18);
+  a04=(a04-a15);
+  a19=(a19*a23);
+  a04=(a04-a19);
+  a24=(a24*a34);
+  a04=(a04+a24);
+  a30=(a30*a36);
+  a04=(a04-a30);
+  a11=(a11+a04);
+  a04=(a03+a11);
+  a04=(a01*a04);
+  a04=(a04-a11);
+  a11=arg[3]? arg[3][0] : 0;
+  a04=casadi_fmax(a04,a11);
+  a11=arg[4]? arg[4][0] : 0;
+  a04=casadi_fmin(a04,a11);
+  a04=(a00?a04:0);
+  a11=(!a00);
+  a03=(a11?a03:0);
+  a04=(a04+a03);
+  if (res[0]!=0) res[0][0]=a04;
+  a04=(a06-a14);
+  a04=(a01*a04);
+  a14=(a14+a04);
+  a04=arg[3]? arg[3][1] : 0;
+  a14=casadi_fmax(a14,a04);
+  a04=arg[4]? arg[4][1] : 0;
+  a14=casadi_fmin(a14,a04);
+  a14=(a00?a14:0);
+  a06=(a11?a06:0);
+  a14=(a14+a06);
+  if (res[0]!=0) res[0][1]=a14;
+  a14=(a07+a18);
+  a14=(a01*a14);
+  a14=(a14-a18);
+  a18=arg[3]? arg[3][2] : 0;
+  a14=casadi_fmax(a14,a18);
+  a18=arg[4]? arg[4][2] : 0;
+  a14=casadi_fmin(a14,a18);
+  a14=(a00?a14:0);
+  a07=(a11?a07:0);
+  a14=(a14+a07);
+  if (res[0]!=0) res[0][2]=a14;
+  a14=(a08+a23);
+  a14=(a01*a14);
+  a14=(a14-a23);
+  a23=arg[3]? arg[3][3] : 0;
+  a14=casadi_fmax(a14,a23);
+  a23=arg[4]? arg[4][3] : 0;
+  a14=casadi_fmin(a14,a23);
+  a14=(a00?a14:0);
+  a08=(a11?a08:0);
+  a14=(a14+a08);
+  if (res[0]!=0) res[0][3]=a14;
+  a14=(a09-a34);
+  a14=(a01*a14);
+  a34=(a34+a14);
+  a14=arg[3]? arg[3][4] : 0;
+  a34=casadi_fmax(a34,a14);
+  a14=arg[4]? arg[4][4] : 0;
+  a34=casadi_fmin(a34,a14);
+  a34=(a00?a34:0);
+  a09=(a11?a09:0);
+  a34=(a34+a09);
+  if (res[0]!=0) res[0][4]=a34;
+  a34=(a10+a36);
+  a01=(a01*a34);
+  a01=(a01-a36);
+  a36=arg[3]? arg[3][5] : 0;
+  a01=casadi_fmax(a01,a36);
+  a36=arg[4]? arg[4][5] : 0;
+  a01=casadi_fmin(a01,a36);
+  a01=(a00?a01:0);
+  a11=(a11?a10:0);
+  a01=(a01+a11);
+  if (res[0]!=0) res[0][5]=a01;
+  if (res[1]!=0) res[1][0]=a00;
+  return 0;
+}
+
+/* paper6dof_qp_effort_on:(i0[7],i1[6],i2[12],i3[10],i4[6],i5[6],i6[6],i7[6])->(o0[6],o1) */
+static int casadi_f47(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  (void)arg; (void)iw; (void)w; (void)mem;
+  casadi_real **res1=res+2, *w00=w+233, *w01=w+240, *w04=w+246, *w05=w+282, *w06=w+288, *w07=w+294, *w08=w+300, *w09=w+306, w10;
+  const casadi_real **arg1=arg+8, *wr02, *wr03;
+  casadi_copy(arg[0], 7, w00);
+  casadi_copy(arg[1], 6, w01);
+  wr02 = arg[2] ? arg[2] : casadi_zeros;
+  wr03 = arg[3] ? arg[3] : casadi_zeros;
+  arg1[0]=w00;
+  arg1[1]=w01;
+  arg1[2]=wr02;
+  arg1[3]=wr03;
+  res1[0]=w04;
+  res1[1]=w05;
+  if (paper6dof_joint_dynamics(arg1, res1, iw, w, 0)) return 1;
+  casadi_copy(arg[4], 6, w01);
+  casadi_copy(arg[5], 6, w06);
+  casadi_copy(arg[6], 6, w07);
+  casadi_copy(arg[7], 6, w08);
+  arg1[0]=w04;
+  arg1[1]=w05;
+  arg1[2]=w01;
+  arg1[3]=w06;
+  arg1[4]=w07;
+  arg1[5]=w08;
+  res1[0]=w09;
+  res1[1]=(&w10);
+  if (casadi_f48(arg1, res1, iw, w, 0)) return 1;
+  casadi_copy(w09, 6, res[0]);
+  if (res[1]) res[1][0] = w10;
+  return 0;
+}
+
+/* paper6dof_qp_effort:(i0,i1[7],i2[6],i3[12],i4[10],i5[6],i6[6],i7[6],i8[6])->(o0[6],o1) */
+static int casadi_f45(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  (void)arg; (void)iw; (void)w; (void)mem;
+  if (arg[0] ? casadi_to_int(*arg[0]) : 0) {
+    if (casadi_f47(arg+1, res, iw, w, 0)) return 1;
+  } else {
+    if (casadi_f46(arg+1, res, iw, w, 0)) return 1;
+  }
+  return 0;
+}
+
+/* paper6dof_controller_qp_step:(controller_state[21],t,qb[7],theta[6],nu[12],h_hat[10],usable,controller_p[147])->(controller_state_next[21],ddtheta[6],controller_qp_diagnostics[9],Hbmo[3x6],b[3],bound[6]) */
+static int casadi_f44(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_int i;
-  casadi_real **res1=res+6, *rr, w01, w03, w04, *w05=w+348, *w06=w+355, *w07=w+361, w08, w10, *w11=w+371, *w12=w+380;
-  casadi_real *w13=w+398, *w14=w+401, *w15=w+407, *w16=w+410, w17, *w18=w+416, *w19=w+422, *w20=w+428, *w21=w+434, w23, w24, w25;
-  casadi_real w26, *w27=w+440, w28, w29, w30, *w32=w+446, *w33=w+452, w34, *w35=w+458;
-  const casadi_real **arg1=arg+8, *cr, *cs, *wr00, *wr02, *wr07, *wr09, *wr11, *wr18, *wr19, *wr20, *wr21;
-  const casadi_real *wr22, *wr31;
+  casadi_real **res1=res+6, *rr, w01, w04, *w05=w+355, *w06=w+362, *w07=w+368, w08, w09, *w10=w+378, *w12=w+387, *w13=w+393;
+  casadi_real *w14=w+399, *w15=w+405, *w16=w+411, *w17=w+417, *w18=w+423, w19, *w20=w+429, *w21=w+447, *w22=w+450, w23, w24, w25;
+  casadi_real w26, w27, w28, w29, w30, w31, *w32=w+453;
+  const casadi_real **arg1=arg+8, *cr, *cs, *wr00, *wr02, *wr03, *wr07, *wr10, *wr11, *wr12, *wr13, *wr14;
+  const casadi_real *wr15, *wr16;
   wr00 = arg[0] ? arg[0] : casadi_zeros;
   w01 = arg[1] ? arg[1][0] : 0;
   wr02 = arg[4] ? arg[4] : casadi_zeros;
-  w03 = 0.f;
-  w04 = arg[6] ? arg[6][0] : 0;
-  w03  = (w03<w04);
+  wr03 = arg[7] ? arg[7] : casadi_zeros;
+  w04 = wr03[144];
   casadi_copy(arg[2], 7, w05);
   casadi_copy(arg[3], 6, w06);
   wr07 = arg[5] ? arg[5] : casadi_zeros;
   w08 = wr07[0];
-  wr09 = arg[7] ? arg[7] : casadi_zeros;
-  w10 = wr09[99];
-  w08  = casadi_fmax(w08,w10);
-  wr11 = wr07+1;
+  w09 = wr03[99];
+  w08  = casadi_fmax(w08,w09);
+  wr10 = wr07+1;
   rr=w07;
   *rr++ = w08;
-  for (i=0, cs=wr11; i<9; ++i) *rr++ = *cs++;
+  for (i=0, cs=wr10; i<9; ++i) *rr++ = *cs++;
+  wr11 = wr03+138;
+  wr12 = wr02+6;
+  wr13 = wr03+108;
+  wr14 = wr03+126;
+  for (i=0, rr=w13, cr=wr13, cs=wr14; i<6; ++i) (*rr++)  = ((*cr++)+(*cs++));
+  wr15 = wr03+114;
+  for (i=0, rr=w15, cr=wr15, cs=wr14; i<6; ++i) (*rr++)  = ((*cr++)-(*cs++));
+  wr14 = wr03+120;
+  wr16 = wr03+132;
+  for (i=0, rr=w14, cr=wr14, cs=wr16; i<6; ++i) (*rr++)  = ((*cr++)-(*cs++));
+  wr16 = wr03+102;
+  w08 = wr03[0];
+  w09 = wr03[101];
+  arg1[0]=w06;
+  arg1[1]=wr12;
+  arg1[2]=w13;
+  arg1[3]=w15;
+  arg1[4]=w14;
+  arg1[5]=wr16;
+  arg1[6]=(&w08);
+  arg1[7]=(&w09);
+  res1[0]=w17;
+  res1[1]=w18;
+  res1[2]=(&w19);
+  if (paper6dof_qp_bounds(arg1, res1, iw, w, 0)) return 1;
+  w08 = 0.f;
+  w09 = arg[6] ? arg[6][0] : 0;
+  w08  = (w08<w09);
   arg1[0]=w05;
   arg1[1]=w06;
   arg1[2]=wr02;
   arg1[3]=w07;
-  res1[0]=w11;
-  res1[1]=w12;
-  res1[2]=w13;
+  res1[0]=w10;
+  res1[1]=w20;
+  res1[2]=w21;
   if (paper6dof_attitude_dynamics(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=wr00;
   arg1[1]=(&w01);
   arg1[2]=w05;
   arg1[3]=w06;
   arg1[4]=wr02;
-  arg1[5]=w11;
-  arg1[6]=w12;
-  arg1[7]=w13;
-  arg1[8]=wr09;
-  res1[0]=w14;
-  res1[1]=w15;
-  res1[2]=w16;
-  res1[3]=(&w08);
-  res1[4]=(&w10);
-  res1[5]=(&w17);
-  if (casadi_f22(arg1, res1, iw, w, 0)) return 1;
-  wr18 = wr02+6;
-  wr19 = wr09+108;
-  wr20 = wr09+126;
-  for (i=0, rr=w19, cr=wr19, cs=wr20; i<6; ++i) (*rr++)  = ((*cr++)+(*cs++));
-  wr21 = wr09+114;
-  for (i=0, rr=w21, cr=wr21, cs=wr20; i<6; ++i) (*rr++)  = ((*cr++)-(*cs++));
-  wr20 = wr09+120;
-  wr22 = wr09+132;
-  for (i=0, rr=w20, cr=wr20, cs=wr22; i<6; ++i) (*rr++)  = ((*cr++)-(*cs++));
-  wr22 = wr09+102;
-  w23 = wr09[0];
-  w24 = wr09[138];
-  w25 = wr09[101];
-  w26 = wr09[139];
-  arg1[0]=w12;
-  arg1[1]=w15;
-  arg1[2]=w16;
-  arg1[3]=w06;
-  arg1[4]=wr18;
-  arg1[5]=w19;
-  arg1[6]=w21;
-  arg1[7]=w20;
-  arg1[8]=wr22;
-  arg1[9]=(&w23);
-  arg1[10]=(&w24);
-  arg1[11]=(&w25);
-  arg1[12]=(&w26);
-  res1[0]=w27;
-  res1[1]=w13;
+  arg1[5]=w10;
+  arg1[6]=w20;
+  arg1[7]=w21;
+  arg1[8]=wr03;
+  res1[0]=w12;
+  res1[1]=w22;
+  res1[2]=w13;
+  res1[3]=(&w23);
+  res1[4]=(&w24);
+  res1[5]=(&w25);
+  if (casadi_f23(arg1, res1, iw, w, 0)) return 1;
+  w26 = wr03[145];
+  w27 = wr03[146];
+  arg1[0]=w20;
+  arg1[1]=w22;
+  arg1[2]=w13;
+  arg1[3]=w17;
+  arg1[4]=w18;
+  arg1[5]=(&w26);
+  arg1[6]=(&w27);
+  res1[0]=w15;
+  res1[1]=w21;
   res1[2]=(&w28);
   res1[3]=(&w29);
-  res1[4]=(&w30);
-  if (paper6dof_qp_step(arg1, res1, iw, w, 0)) return 1;
-  w24  = (w03&&w28);
-  for (i=0, rr=w18, cs=w27; i<6; ++i) (*rr++)  = (w24?cs[i]:0);
-  w26 = (! w24 );
-  wr31 = wr02+6;
-  arg1[0]=w06;
-  arg1[1]=wr31;
-  arg1[2]=w19;
-  arg1[3]=w21;
-  arg1[4]=w20;
-  arg1[5]=wr22;
-  arg1[6]=(&w23);
-  arg1[7]=(&w25);
-  res1[0]=w32;
-  res1[1]=w33;
-  res1[2]=0;
-  if (paper6dof_qp_bounds(arg1, res1, iw, w, 0)) return 1;
-  for (i=0, rr=w32, cr=w14, cs=w32; i<6; ++i) (*rr++)  = casadi_fmax((*cr++),(*cs++));
-  for (i=0, rr=w32, cr=w32, cs=w33; i<6; ++i) (*rr++)  = casadi_fmin((*cr++),(*cs++));
-  for (i=0, rr=w32, cs=w32; i<6; ++i) (*rr++)  = (w26?cs[i]:0);
-  for (i=0, rr=w18, cs=w32; i<6; ++i) (*rr++) += (*cs++);
-  w26 = 0.f;
-  w26  = (w26<w04);
-  w23 = 1.f;
-  for (i=0, rr=w27, cs=w27; i<6; ++i) (*rr++)  = (w24?cs[i]:0);
-  w25 = (! w24 );
-  for (i=0, rr=w14, cs=w14; i<6; ++i) (*rr++)  = (w25?cs[i]:0);
-  for (i=0, rr=w27, cs=w14; i<6; ++i) (*rr++) += (*cs++);
-  for (rr=(&w25), cs=w27+0; cs!=w27+1; cs+=1) *rr++ = *cs;
-  w25 = casadi_fabs( w25 );
-  w34 = 1.0000000000000000e+30f;
-  w25  = (w25<w34);
-  w23  = (w23&&w25);
-  for (rr=(&w25), cs=w27+1; cs!=w27+2; cs+=1) *rr++ = *cs;
-  w25 = casadi_fabs( w25 );
-  w34 = 1.0000000000000000e+30f;
-  w25  = (w25<w34);
-  w23  = (w23&&w25);
-  for (rr=(&w25), cs=w27+2; cs!=w27+3; cs+=1) *rr++ = *cs;
-  w25 = casadi_fabs( w25 );
-  w34 = 1.0000000000000000e+30f;
-  w25  = (w25<w34);
-  w23  = (w23&&w25);
-  for (rr=(&w25), cs=w27+3; cs!=w27+4; cs+=1) *rr++ = *cs;
-  w25 = casadi_fabs( w25 );
-  w34 = 1.0000000000000000e+30f;
-  w25  = (w25<w34);
-  w23  = (w23&&w25);
-  for (rr=(&w25), cs=w27+4; cs!=w27+5; cs+=1) *rr++ = *cs;
-  w25 = casadi_fabs( w25 );
-  w34 = 1.0000000000000000e+30f;
-  w25  = (w25<w34);
-  w23  = (w23&&w25);
-  for (rr=(&w25), cs=w27+5; cs!=w27+6; cs+=1) *rr++ = *cs;
-  w25 = casadi_fabs( w25 );
-  w34 = 1.0000000000000000e+30f;
-  w25  = (w25<w34);
-  w23  = (w23&&w25);
-  w26  = (w26&&w23);
+  if (paper6dof_qp_solve(arg1, res1, iw, w, 0)) return 1;
+  w26  = (w08&&w28);
+  for (i=0, rr=w14, cs=w15; i<6; ++i) (*rr++)  = (w26?cs[i]:0);
+  w27 = (! w26 );
+  for (i=0, rr=w16, cr=w12, cs=w17; i<6; ++i) (*rr++)  = casadi_fmax((*cr++),(*cs++));
+  for (i=0, rr=w16, cr=w16, cs=w18; i<6; ++i) (*rr++)  = casadi_fmin((*cr++),(*cs++));
+  for (i=0, rr=w16, cs=w16; i<6; ++i) (*rr++)  = (w27?cs[i]:0);
+  for (i=0, rr=w14, cs=w16; i<6; ++i) (*rr++) += (*cs++);
+  arg1[0]=(&w04);
+  arg1[1]=w05;
+  arg1[2]=w06;
+  arg1[3]=wr02;
+  arg1[4]=w07;
+  arg1[5]=wr11;
+  arg1[6]=w17;
+  arg1[7]=w18;
+  arg1[8]=w14;
+  res1[0]=w16;
+  res1[1]=0;
+  if (casadi_f45(arg1, res1, iw, w, 0)) return 1;
+  w04 = 0.f;
+  w04  = (w04<w09);
+  w27 = 1.f;
+  for (i=0, rr=w15, cs=w15; i<6; ++i) (*rr++)  = (w26?cs[i]:0);
+  w30 = (! w26 );
+  for (i=0, rr=w12, cs=w12; i<6; ++i) (*rr++)  = (w30?cs[i]:0);
+  for (i=0, rr=w15, cs=w12; i<6; ++i) (*rr++) += (*cs++);
+  for (rr=(&w30), cs=w15+0; cs!=w15+1; cs+=1) *rr++ = *cs;
+  w30 = casadi_fabs( w30 );
+  w31 = 1.0000000000000000e+30f;
+  w30  = (w30<w31);
+  w27  = (w27&&w30);
+  for (rr=(&w30), cs=w15+1; cs!=w15+2; cs+=1) *rr++ = *cs;
+  w30 = casadi_fabs( w30 );
+  w31 = 1.0000000000000000e+30f;
+  w30  = (w30<w31);
+  w27  = (w27&&w30);
+  for (rr=(&w30), cs=w15+2; cs!=w15+3; cs+=1) *rr++ = *cs;
+  w30 = casadi_fabs( w30 );
+  w31 = 1.0000000000000000e+30f;
+  w30  = (w30<w31);
+  w27  = (w27&&w30);
+  for (rr=(&w30), cs=w15+3; cs!=w15+4; cs+=1) *rr++ = *cs;
+  w30 = casadi_fabs( w30 );
+  w31 = 1.0000000000000000e+30f;
+  w30  = (w30<w31);
+  w27  = (w27&&w30);
+  for (rr=(&w30), cs=w15+4; cs!=w15+5; cs+=1) *rr++ = *cs;
+  w30 = casadi_fabs( w30 );
+  w31 = 1.0000000000000000e+30f;
+  w30  = (w30<w31);
+  w27  = (w27&&w30);
+  for (rr=(&w30), cs=w15+5; cs!=w15+6; cs+=1) *rr++ = *cs;
+  w30 = casadi_fabs( w30 );
+  w31 = 1.0000000000000000e+30f;
+  w30  = (w30<w31);
+  w27  = (w27&&w30);
+  w04  = (w04&&w27);
   arg1[0]=wr00;
   arg1[1]=(&w01);
   arg1[2]=wr02;
-  arg1[3]=w18;
-  arg1[4]=(&w26);
-  arg1[5]=wr09;
-  res1[0]=w35;
-  res1[1]=w27;
-  if (casadi_f28(arg1, res1, iw, w, 0)) return 1;
-  casadi_copy(w35, 21, res[0]);
-  casadi_copy(w27, 6, res[1]);
+  arg1[3]=w16;
+  arg1[4]=(&w04);
+  arg1[5]=wr03;
+  res1[0]=w32;
+  res1[1]=w15;
+  if (casadi_f29(arg1, res1, iw, w, 0)) return 1;
+  casadi_copy(w32, 21, res[0]);
+  casadi_copy(w15, 6, res[1]);
   w01 = 1.f;
   w01 -= w28;
-  w01  = (w03&&w01);
-  w28  = (w01&&w26);
-  w08  = (w28?w08:0);
-  w25 = (! w28 );
-  w34 = casadi_nan;
-  w25  = (w25?w34:0);
-  w08 += w25;
-  if (res[2]) res[2][0] = w08;
-  w28  = (w28&&w10);
+  w01  = (w08&&w01);
+  w28  = (w01&&w04);
+  w23  = (w28?w23:0);
+  w30 = (! w28 );
+  w31 = casadi_nan;
+  w30  = (w30?w31:0);
+  w23 += w30;
+  if (res[2]) res[2][0] = w23;
+  w28  = (w28&&w24);
   if (res[2]) res[2][1] = w28;
   w28 = 0.f;
-  w28  = (w28<w04);
-  w28  = (w28&&w17);
+  w28  = (w28<w09);
+  w28  = (w28&&w25);
   if (res[2]) res[2][2] = w28;
   w28 = 1.f;
-  w28 -= w26;
+  w28 -= w04;
   if (res[2]) res[2][3] = w28;
   w28 = 0.f;
-  w28  = (w28<w04);
-  w23 = (! w23 );
-  w28  = (w28&&w23);
+  w28  = (w28<w09);
+  w27 = (! w27 );
+  w28  = (w28&&w27);
   if (res[2]) res[2][4] = w28;
-  for (i=0, rr=w13, cs=w13; i<3; ++i) *rr++ = casadi_fabs( *cs++ );
-  w28 = casadi_mmax(w13, 3, 1);
-  w24  = (w24?w28:0);
-  if (res[2]) res[2][5] = w24;
+  for (i=0, rr=w21, cs=w21; i<3; ++i) *rr++ = casadi_fabs( *cs++ );
+  w28 = casadi_mmax(w21, 3, 1);
+  w26  = (w26?w28:0);
+  if (res[2]) res[2][5] = w26;
   if (res[2]) res[2][6] = w01;
-  w29  = (w03&&w29);
-  if (res[2]) res[2][7] = w29;
-  w03  = (w03?w30:0);
-  if (res[2]) res[2][8] = w03;
-  casadi_copy(w12, 18, res[3]);
-  casadi_copy(w15, 3, res[4]);
-  casadi_copy(w16, 6, res[5]);
+  w19  = (w08&&w19);
+  if (res[2]) res[2][7] = w19;
+  w08  = (w08?w29:0);
+  if (res[2]) res[2][8] = w08;
+  casadi_copy(w20, 18, res[3]);
+  casadi_copy(w22, 3, res[4]);
+  casadi_copy(w13, 6, res[5]);
   return 0;
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_controller_qp_step(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f43(arg, res, iw, w, mem);
+  return casadi_f44(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_controller_qp_step_checkout(void) {
@@ -3687,23 +4196,23 @@ CASADI_SYMBOL_EXPORT const char* paper6dof_controller_qp_step_name_out(casadi_in
 
 CASADI_SYMBOL_EXPORT const casadi_int* paper6dof_controller_qp_step_sparsity_in(casadi_int i) {
   switch (i) {
-    case 0: return casadi_s15;
-    case 1: return casadi_s14;
+    case 0: return casadi_s16;
+    case 1: return casadi_s15;
     case 2: return casadi_s0;
     case 3: return casadi_s1;
     case 4: return casadi_s2;
     case 5: return casadi_s3;
-    case 6: return casadi_s14;
-    case 7: return casadi_s16;
+    case 6: return casadi_s15;
+    case 7: return casadi_s17;
     default: return 0;
   }
 }
 
 CASADI_SYMBOL_EXPORT const casadi_int* paper6dof_controller_qp_step_sparsity_out(casadi_int i) {
   switch (i) {
-    case 0: return casadi_s15;
+    case 0: return casadi_s16;
     case 1: return casadi_s1;
-    case 2: return casadi_s22;
+    case 2: return casadi_s23;
     case 3: return casadi_s13;
     case 4: return casadi_s5;
     case 5: return casadi_s1;
@@ -3712,18 +4221,18 @@ CASADI_SYMBOL_EXPORT const casadi_int* paper6dof_controller_qp_step_sparsity_out
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_controller_qp_step_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
-  if (sz_arg) *sz_arg = 62;
-  if (sz_res) *sz_res = 30;
+  if (sz_arg) *sz_arg = 49;
+  if (sz_res) *sz_res = 25;
   if (sz_iw) *sz_iw = 0;
-  if (sz_w) *sz_w = 479;
+  if (sz_w) *sz_w = 474;
   return 0;
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_controller_qp_step_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
-  if (sz_arg) *sz_arg = 62*sizeof(const casadi_real*);
-  if (sz_res) *sz_res = 30*sizeof(casadi_real*);
+  if (sz_arg) *sz_arg = 49*sizeof(const casadi_real*);
+  if (sz_res) *sz_res = 25*sizeof(casadi_real*);
   if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
-  if (sz_w) *sz_w = 479*sizeof(casadi_real);
+  if (sz_w) *sz_w = 474*sizeof(casadi_real);
   return 0;
 }
 

@@ -102,7 +102,12 @@ extern "C" {
 #define casadi_f63 CASADI_PREFIX(f63)
 #define casadi_f64 CASADI_PREFIX(f64)
 #define casadi_f65 CASADI_PREFIX(f65)
+#define casadi_f66 CASADI_PREFIX(f66)
+#define casadi_f67 CASADI_PREFIX(f67)
+#define casadi_f68 CASADI_PREFIX(f68)
+#define casadi_f69 CASADI_PREFIX(f69)
 #define casadi_f7 CASADI_PREFIX(f7)
+#define casadi_f70 CASADI_PREFIX(f70)
 #define casadi_f8 CASADI_PREFIX(f8)
 #define casadi_f9 CASADI_PREFIX(f9)
 #define casadi_fabs CASADI_PREFIX(fabs)
@@ -130,6 +135,7 @@ extern "C" {
 #define casadi_s25 CASADI_PREFIX(s25)
 #define casadi_s26 CASADI_PREFIX(s26)
 #define casadi_s27 CASADI_PREFIX(s27)
+#define casadi_s28 CASADI_PREFIX(s28)
 #define casadi_s3 CASADI_PREFIX(s3)
 #define casadi_s4 CASADI_PREFIX(s4)
 #define casadi_s5 CASADI_PREFIX(s5)
@@ -189,7 +195,7 @@ static const casadi_int casadi_s0[3] = {7, 1, 1};
 static const casadi_int casadi_s1[3] = {6, 1, 1};
 static const casadi_int casadi_s2[3] = {12, 1, 1};
 static const casadi_int casadi_s3[3] = {10, 1, 1};
-static const casadi_int casadi_s14[3] = {1, 1, 1};
+static const casadi_int casadi_s15[3] = {1, 1, 1};
 static const casadi_real casadi_zeros[2640] = 
   {0.f};
 
@@ -197,7 +203,7 @@ static const casadi_real casadi_zeros[2640] =
 int paper6dof_forward_dynamics(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
 
 /* paper6dof_plant_step_torque_slope:(x[25],dnu[12])->(k[25]) */
-static int casadi_f18(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f19(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10;
   a00=arg[0]? arg[0][13] : 0;
@@ -283,7 +289,7 @@ static int casadi_f18(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_plant_step_torque_stage:(x[25],k[25],c)->(x_stage[25]) */
-static int casadi_f19(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f20(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a0, a1, a2;
   a0=arg[0]? arg[0][0] : 0;
@@ -416,7 +422,7 @@ static int casadi_f19(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_plant_step_torque_combine:(x[25],k1[25],k2[25],k3[25],k4[25],dt)->(qb_next[7],theta_next[6],nu_next[12]) */
-static int casadi_f20(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f21(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a0, a1, a2, a3, a4, a5, a6, a7;
   a0=arg[0]? arg[0][0] : 0;
@@ -763,7 +769,7 @@ static int casadi_f20(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_plant_step_torque:(qb[7],theta[6],nu[12],tau[6],h[10],dt)->(qb_next[7],theta_next[6],nu_next[12],dnu[12]) */
-static int casadi_f17(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f18(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_int i;
   casadi_real **res1=res+4, *rr, *w00=w+155, *w01=w+162, *w02=w+168, *w03=w+180, *w04=w+205, *w06=w+211, *w07=w+223, w08, w09, *w10=w+248;
@@ -788,7 +794,7 @@ static int casadi_f17(const casadi_real** arg, casadi_real** res, casadi_int* iw
   arg1[0]=w03;
   arg1[1]=w06;
   res1[0]=w07;
-  if (casadi_f18(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f19(arg1, res1, iw, w, 0)) return 1;
   w08 = arg[5] ? arg[5][0] : 0;
   w09 = 2.f;
   w09  = (w08/w09);
@@ -796,7 +802,7 @@ static int casadi_f17(const casadi_real** arg, casadi_real** res, casadi_int* iw
   arg1[1]=w07;
   arg1[2]=(&w09);
   res1[0]=w10;
-  if (casadi_f19(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f20(arg1, res1, iw, w, 0)) return 1;
   for (rr=w00, cs=w10+0; cs!=w10+7; cs+=1) *rr++ = *cs;
   for (rr=w01, cs=w10+7; cs!=w10+13; cs+=1) *rr++ = *cs;
   for (rr=w02, cs=w10+13; cs!=w10+25; cs+=1) *rr++ = *cs;
@@ -810,14 +816,14 @@ static int casadi_f17(const casadi_real** arg, casadi_real** res, casadi_int* iw
   arg1[0]=w10;
   arg1[1]=w11;
   res1[0]=w12;
-  if (casadi_f18(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f19(arg1, res1, iw, w, 0)) return 1;
   w09 = 2.f;
   w09  = (w08/w09);
   arg1[0]=w03;
   arg1[1]=w12;
   arg1[2]=(&w09);
   res1[0]=w10;
-  if (casadi_f19(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f20(arg1, res1, iw, w, 0)) return 1;
   for (rr=w00, cs=w10+0; cs!=w10+7; cs+=1) *rr++ = *cs;
   for (rr=w01, cs=w10+7; cs!=w10+13; cs+=1) *rr++ = *cs;
   for (rr=w11, cs=w10+13; cs!=w10+25; cs+=1) *rr++ = *cs;
@@ -831,12 +837,12 @@ static int casadi_f17(const casadi_real** arg, casadi_real** res, casadi_int* iw
   arg1[0]=w10;
   arg1[1]=w02;
   res1[0]=w13;
-  if (casadi_f18(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f19(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=w03;
   arg1[1]=w13;
   arg1[2]=(&w08);
   res1[0]=w10;
-  if (casadi_f19(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f20(arg1, res1, iw, w, 0)) return 1;
   for (rr=w00, cs=w10+0; cs!=w10+7; cs+=1) *rr++ = *cs;
   for (rr=w01, cs=w10+7; cs!=w10+13; cs+=1) *rr++ = *cs;
   for (rr=w02, cs=w10+13; cs!=w10+25; cs+=1) *rr++ = *cs;
@@ -850,7 +856,7 @@ static int casadi_f17(const casadi_real** arg, casadi_real** res, casadi_int* iw
   arg1[0]=w10;
   arg1[1]=w11;
   res1[0]=w14;
-  if (casadi_f18(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f19(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=w03;
   arg1[1]=w07;
   arg1[2]=w12;
@@ -860,7 +866,7 @@ static int casadi_f17(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[0]=w00;
   res1[1]=w01;
   res1[2]=w11;
-  if (casadi_f20(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f21(arg1, res1, iw, w, 0)) return 1;
   casadi_copy(w00, 7, res[0]);
   casadi_copy(w01, 6, res[1]);
   casadi_copy(w11, 12, res[2]);
@@ -869,7 +875,7 @@ static int casadi_f17(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_plant_step_torque(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f17(arg, res, iw, w, mem);
+  return casadi_f18(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_plant_step_torque_checkout(void) {
@@ -925,7 +931,7 @@ CASADI_SYMBOL_EXPORT const casadi_int* paper6dof_plant_step_torque_sparsity_in(c
     case 2: return casadi_s2;
     case 3: return casadi_s1;
     case 4: return casadi_s3;
-    case 5: return casadi_s14;
+    case 5: return casadi_s15;
     default: return 0;
   }
 }
