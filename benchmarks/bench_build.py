@@ -26,7 +26,7 @@ sys.path.insert(0, str(ROOT))
 
 from benchmarks.bench_simulation import cpu_model  # noqa: E402
 from codegen import emit  # noqa: E402
-from codegen.spec import load_model  # noqa: E402
+from codegen.model_file import load_model  # noqa: E402
 from runtime.library import COMPILE_FLAGS, build_library, compiler  # noqa: E402
 from spacecl import paths  # noqa: E402
 

@@ -26,7 +26,7 @@ sys.path.insert(0, str(ROOT))
 
 from benchmarks.bench_simulation import cpu_model  # noqa: E402
 from codegen import cross, emit, symbolic  # noqa: E402
-from codegen.spec import load_model  # noqa: E402
+from codegen.model_file import load_model  # noqa: E402
 from runtime.library import COMPILE_FLAGS, build_library  # noqa: E402
 from runtime.model import Model  # noqa: E402
 from spacecl import paths  # noqa: E402

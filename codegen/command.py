@@ -28,7 +28,7 @@ def run(args: argparse.Namespace) -> int:
     files, --check covers every folder of generated/: those of codegen/models/ and any other with a manifest
     (against its model file when that is in the project, else its files against the manifest's hashes)."""
     from codegen import emit
-    from codegen.spec import load_model
+    from codegen.model_file import load_model
     out = Path(args.out or paths.GENERATED_DIR)
     done = set()
     for path in args.models or emit.model_files():

@@ -21,13 +21,12 @@ import hashlib
 import json
 import math
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Annotated, Any
 
 import numpy as np
 from pydantic import BeforeValidator, WithJsonSchema, model_validator
 
-from codegen.schema import FieldError, Identifier, Real, Text, key, read_toml, table, validate, vector
+from codegen.schema import FieldError, Identifier, Real, Text, key, table, validate, vector
 from spacecl.errors import ModelError
 
 PARAMETER_NAMES = ("inv_mass", "a_x", "a_y", "a_z", "I_xx", "I_xy", "I_xz", "I_yy", "I_yz", "I_zz")
@@ -295,16 +294,6 @@ class ModelFile:
             raise FieldError(("bodies",), f"the arm has no length (the links' sum of |a| + |b| is {length:.3g} m, "
                              f"under {MIN_ARM_LENGTH:g} m): its joints coincide, so moving them moves no mass")
         return self
-
-
-def load_model(path: str | Path) -> ModelSpec:
-    """Read and validate a model file; raises ModelError naming the file, body and field. A file naming a `urdf`
-    has its bodies made from the URDF (codegen.urdf) and then the same checks."""
-    data = read_toml(path, ModelError, "model")
-    if "urdf" not in data:
-        return model_from_dict(data, where=str(path))
-    from codegen.urdf import model_data     # here: codegen.urdf builds on this module's schema
-    return model_from_dict(model_data(data, Path(path)), where=f"{path} (bodies made from {data['urdf']})")
 
 
 def model_from_dict(data: dict, where: str = "<model>") -> ModelSpec:

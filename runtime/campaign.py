@@ -30,7 +30,8 @@ import numpy as np
 from pydantic import model_validator
 
 from codegen.schema import FieldError, Int, Real, Text, key, read_toml, table, validate, vector
-from codegen.spec import MASS_RANGE, body_problem, load_model
+from codegen.model_file import load_model
+from codegen.spec import MASS_RANGE, body_problem
 from runtime.scenario import (MAX_RATE, SENSOR_PRESETS, ControllerConfig, EstimatorConfig, Scenario, check_model,
                               load_scenario, scenario_from_dict)
 from spacecl.errors import MissingDependency, ScenarioError, SimulationDiverged

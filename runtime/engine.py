@@ -49,9 +49,10 @@ from runtime.preflight import check_run
 from runtime.scenario import Scenario, truth_parameters
 from runtime.sensors import REJECTION_REASONS, SensorSuite
 from runtime.results import MemorySink, SeriesWriter, SimulationResult, deferred_interrupts
-from runtime import simulation
-from runtime.simulation import (SCALARS, EstimatorEnd, RawLog, Recorder, divergence, divergence_bound, initial_state,
-                                make_result, progress_bar, truth_in_form)
+from runtime import recording
+from runtime.recording import SCALARS, RawLog, Recorder, progress_bar
+from runtime.run_start import fisher_information, initial_state, truth_in_form
+from runtime.run_summary import EstimatorEnd, divergence, divergence_bound, make_result
 from spacecl.errors import LibraryError, ScenarioError, SimulationDiverged, SimulationInterrupted
 from spacecl.paths import CACHE_DIR, EMBEDDED_DIR, cache_lock
 
@@ -93,10 +94,10 @@ def _prepare(model: Model, scenario: Scenario, out, every: int, csv: bool, rows:
     P0, L0 = momentum_about_com(model, h_true, qb0, theta0, nu0)
     sink = MemorySink() if out is None else SeriesWriter(out, model.parameter_names, every, csv, steps + 1)
     form = estimator.form
-    recorder = Recorder(model, scenario, h_true, qb0[3:7], sink, steps + 1 if out is None else simulation.CHUNK_ROWS,
+    recorder = Recorder(model, scenario, h_true, qb0[3:7], sink, steps + 1 if out is None else recording.CHUNK_ROWS,
                         (form.row_count, form.size) if rows else None,
                         truth_in_form(form, h_true, L0) if rows else None,
-                        simulation.fisher_information(model, scenario, sensors, h_true, L0),
+                        fisher_information(model, scenario, sensors, h_true, L0),
                         torque=scenario.drive == "torque")
     return _Run(h_true, qb0, theta0, nu0, sensors, controller, estimator, recorder, P0, L0,
                 scenario.drive == "torque", np.array(model.limits.effort), scenario.drive_confidence)
@@ -119,7 +120,7 @@ def simulate_engine(model: Model, scenario: Scenario, engine: str, out: str | Pa
         encoder0 = _write_errors(work, run.sensors, scenario.steps, run.theta0, real)
         _write_data(work, model, real, scenario.steps, scenario.dt, run, encoder0)
         launch = _run_host if engine == "c" else lambda *args: _run_board(*args, *BOARDS[engine])
-        chunks, wall = launch(work, model, run, simulation.CHUNK_ROWS)
+        chunks, wall = launch(work, model, run, recording.CHUNK_ROWS)
         reader = _Reader(model, scenario, run, stop_on_failure=real == "double")
         for rows in chunks:
             if not reader.take(rows):
@@ -142,7 +143,7 @@ def simulate_in_process(model: Model, scenario: Scenario, progress: bool = False
     loop = _LoopLibrary.load(model, _header(model, run))
     total, sensors = scenario.steps + 1, run.sensors
     reader = _Reader(model, scenario, run, stop_on_failure=True)
-    buffer = np.empty((min(PIECE_ROWS, simulation.CHUNK_ROWS, total), loop.row))     # no more than a chunk
+    buffer = np.empty((min(PIECE_ROWS, recording.CHUNK_ROWS, total), loop.row))     # no more than a chunk
     bar = progress_bar(scenario.steps, progress)
 
     def piece(errors: np.ndarray | None) -> None:
@@ -427,7 +428,7 @@ def _write_errors(work: Path, sensors: SensorSuite, steps: int, theta0: np.ndarr
     if sensors.exact:
         return np.zeros(sensors.n)
     with open(work / "loop_errors.bin", "wb") as f:      # a chunk at a time: the draws are the same
-        chunk = simulation.CHUNK_ROWS
+        chunk = recording.CHUNK_ROWS
         for start in range(0, steps + 1, chunk):
             sensors.errors(min(chunk, steps + 1 - start)).astype(
                 np.float32 if real == "float" else np.float64).tofile(f)

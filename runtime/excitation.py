@@ -35,8 +35,9 @@ from codegen.layout import FOURIER_TERMS
 from runtime.controller import REFERENCE_SHARE, series_extent
 from runtime.model import Model
 from runtime.scenario import Scenario, joint_poses, load_scenario, truth_parameters
-from runtime.simulation import SimulationDiverged, parameter_scale, simulate
-from spacecl.errors import InputWarning, ScenarioError
+from runtime.run_summary import parameter_scale
+from runtime.simulation import simulate
+from spacecl.errors import InputWarning, ScenarioError, SimulationDiverged
 
 START_AMPLITUDE = 0.5   # rad: the start's amplitude on every joint
 START_STEP = 0.1        # rad: CMA-ES's initial step (the closed loop's criterion is rugged: larger steps, tried at

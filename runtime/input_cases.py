@@ -17,7 +17,8 @@ import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
-from codegen.spec import load_model, model_from_dict
+from codegen.model_file import load_model
+from codegen.spec import model_from_dict
 from runtime.scenario import load_scenario
 from spacecl.errors import InputWarning, ModelError, ScenarioError
 from spacecl.paths import MODELS_DIR

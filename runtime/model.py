@@ -168,7 +168,7 @@ def _check_model_file(manifest: dict, folder: Path) -> None:
     source = PACKAGE_ROOT / manifest["source"]
     if not source.is_file():
         return
-    from codegen.spec import load_model   # pure Python, no CasADi
+    from codegen.model_file import load_model  # pure Python, no CasADi
     current = load_model(source).model_hash
     if current != manifest["model_hash"]:
         raise StaleLibraryError(f"generated/{manifest['model']} was generated from an older {manifest['source']}; "

@@ -2,7 +2,7 @@
 logs will take, and the control step dt against the sampled closed loop's stability.
 
 - Output (`check_output`): --out must be a folder that can be created and written (not an existing file).
-- Memory (`check_memory`): a run kept in memory preallocates its logs (runtime/simulation.py RawLog), one row per
+- Memory (`check_memory`): a run kept in memory preallocates its logs (runtime/recording.py RawLog), one row per
   step; a run streamed to --out holds one chunk of them and the summary's quantile columns (STREAMED_BYTES a
   step). A run that would take more than MEMORY_SHARE of the memory available now is refused, naming the steps.
   (Its disk is checked once the first chunk is written, from that chunk's size: runtime/results.py.)
@@ -50,7 +50,7 @@ def check_output(out: Path) -> None:
 def log_bytes_per_step(n: int, torque: bool = False) -> int:
     """Bytes one step adds to the preallocated logs (the largest identification rows: the momentum form's; with
     `torque`, the torque drive's two torques)."""
-    from runtime.simulation import RawLog
+    from runtime.recording import RawLog
     log = RawLog(1, n, (6, 13), torque)
     return sum(a.nbytes for a in vars(log).values() if isinstance(a, np.ndarray) and a.base is None) + \
         log.A.base.nbytes

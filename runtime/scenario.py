@@ -25,7 +25,8 @@ from codegen.layout import (CAPACITY, CONCURRENT_PARAMETERS, CONTROLLER_PARAMETE
                             DRIVE_CONFIDENCE, FOURIER_TERMS, Layout)
 from codegen.schema import (Bool, FieldError, Identifier, Int, Real, key, read_toml, table, unusual, validate,
                             vector)
-from codegen.spec import MASS_RANGE, ModelSpec, body_problem, inertia_from_parameters, inertia_problem, load_model
+from codegen.model_file import load_model
+from codegen.spec import MASS_RANGE, ModelSpec, body_problem, inertia_from_parameters, inertia_problem
 from codegen.spec import parameters_from_body
 from spacecl.errors import InputWarning, ScenarioError
 from spacecl.paths import MODELS_DIR

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from codegen import emit
-from codegen.spec import ModelSpec, load_model, model_from_dict
+from codegen.model_file import load_model
+from codegen.spec import ModelSpec, model_from_dict
 from codegen.symbolic import SymbolicModel, build
 from runtime.model import Model
 from runtime.scenario import load_scenario

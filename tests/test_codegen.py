@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from codegen import cross, emit
-from codegen.spec import load_model
+from codegen.model_file import load_model
 from codegen.layout import example_inputs
 from conftest import ARM3_TOML, PAPER_TOML, random_state, relative_error, runtime_model, symbolic_model
 from runtime.cli import main as cli

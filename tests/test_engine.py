@@ -15,7 +15,7 @@ from runtime.cli import main as cli
 from runtime import engine
 from runtime.engine import simulate_engine
 from runtime.scenario import Scenario
-from runtime import simulation
+from runtime import recording, simulation
 from runtime.simulation import simulate
 from spacecl.errors import ScenarioError
 from conftest import CLOCKS, PAPER, assert_same_run
@@ -109,7 +109,7 @@ def test_a_c_run_streamed_to_its_folder_equals_the_c_run_in_memory(paper_model, 
     differenced run, with its outlier test at 1e-4 sigma, has outliers and alarms) give the in-memory run's result."""
     scenario = NOISY_RUNS[run]
     whole = _c_loop(paper_model, scenario, how)
-    monkeypatch.setattr(simulation, "CHUNK_ROWS", chunk)
+    monkeypatch.setattr(recording, "CHUNK_ROWS", chunk)
     monkeypatch.setattr(engine, "PIECE_ROWS", 33)
     streamed = (simulate(paper_model, scenario, out=tmp_path, every=7) if how == "in-process"
                 else simulate_engine(paper_model, scenario, "c", out=tmp_path, every=7))
@@ -144,7 +144,7 @@ def test_the_m7_board_in_double_computes_what_the_host_computes(paper_model, tmp
     require_cross_tools()
     short = NOISY_RUNS["high, differenced encoders"].replace(duration=0.3)
     host = simulate_engine(paper_model, short, "c")
-    monkeypatch.setattr(simulation, "CHUNK_ROWS", 7)
+    monkeypatch.setattr(recording, "CHUNK_ROWS", 7)
     board = simulate_engine(paper_model, short, "qemu-m7", out=tmp_path)
     for name in ("qb", "theta", "dtheta", "measured_qb", "measured_nu", "h", "L_estimate", "ddtheta_cmd", "dw_b",
                  "sigma_min"):

@@ -10,7 +10,8 @@ import pytest
 from runtime import preflight
 from runtime.cli import main as cli
 from runtime.scenario import Scenario
-from runtime.simulation import RawLog, simulate
+from runtime.recording import RawLog
+from runtime.simulation import simulate
 from spacecl.errors import InputWarning, ScenarioError, SimulationDiverged
 
 # an attitude-limited and a joint-limited gain set: the rule must find the bound of either loop

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from conftest import PAPER, interrupt_plant
-from runtime import results, simulation
+from runtime import recording, results, run_summary
 from runtime.results import SimulationResult
 from runtime.cli import main as cli
 from runtime.simulation import simulate
@@ -33,7 +33,7 @@ def in_memory(paper_model):
 
 
 def test_a_streamed_run_equals_the_run_in_memory(paper_model, in_memory, tmp_path, monkeypatch):
-    monkeypatch.setattr(simulation, "CHUNK_ROWS", 257)        # 1201 rows: 5 parts, the last one short
+    monkeypatch.setattr(recording, "CHUNK_ROWS", 257)        # 1201 rows: 5 parts, the last one short
     streamed = simulate(paper_model, NOISY, out=tmp_path)
     assert len(list((tmp_path / "series").glob("part-*.npz"))) == 5
     assert _untimed(streamed.summary) == _untimed(in_memory.summary)
@@ -52,7 +52,7 @@ def test_a_streamed_run_equals_the_run_in_memory(paper_model, in_memory, tmp_pat
 
 def test_every_keeps_the_multiples_and_the_last_row_and_the_summary_counts_every_step(paper_model, in_memory,
                                                                                        tmp_path, monkeypatch):
-    monkeypatch.setattr(simulation, "CHUNK_ROWS", 100)        # strides across chunk boundaries
+    monkeypatch.setattr(recording, "CHUNK_ROWS", 100)        # strides across chunk boundaries
     thinned = simulate(paper_model, NOISY, out=tmp_path, every=7, csv=False)
     t = thinned.series["t"]
     expected = np.append(np.arange(0, 1201, 7), 1200) * NOISY.dt
@@ -75,7 +75,7 @@ def test_saving_a_result_in_memory_with_every(in_memory, tmp_path):
 
 
 def test_an_interrupted_streamed_run_keeps_its_parts(paper_model, tmp_path, monkeypatch):
-    monkeypatch.setattr(simulation, "CHUNK_ROWS", 40)
+    monkeypatch.setattr(recording, "CHUNK_ROWS", 40)
     interrupt_plant(monkeypatch, 100)
     with pytest.raises(SimulationInterrupted) as err:
         simulate(paper_model, PAPER.replace(duration=20.0), out=tmp_path, stepwise=True)
@@ -86,7 +86,7 @@ def test_an_interrupted_streamed_run_keeps_its_parts(paper_model, tmp_path, monk
 
 
 def test_a_disk_too_small_for_the_run_is_refused_after_the_first_part(paper_model, tmp_path, monkeypatch):
-    monkeypatch.setattr(simulation, "CHUNK_ROWS", 100)
+    monkeypatch.setattr(recording, "CHUNK_ROWS", 100)
     free = type("Usage", (), {"free": 200_000})
     monkeypatch.setattr(results.shutil, "disk_usage", lambda path: free)
     with pytest.raises(OutputError, match=r"series need about .* GiB more at \d+ bytes a row.*--every N"):
@@ -107,7 +107,7 @@ def _failing_write(monkeypatch, call: int, error: OSError) -> None:
 
 
 def test_a_failed_write_names_the_file_and_the_complete_parts(paper_model, tmp_path, monkeypatch):
-    monkeypatch.setattr(simulation, "CHUNK_ROWS", 50)
+    monkeypatch.setattr(recording, "CHUNK_ROWS", 50)
     _failing_write(monkeypatch, 3, OSError(errno.ENOSPC, "No space left on device"))
     with pytest.raises(OutputError, match=r"could not write .*part-00002.npz \(No space left on device\)"
                                           r"; parts 0..1 in .*series are complete"):
@@ -128,7 +128,7 @@ def test_a_streamed_runs_memory_does_not_grow_with_its_duration(paper_model, tmp
     """Peak Python-heap memory (numpy's buffers included) of a 3 s and a 30 s streamed run with 100-step chunks:
     the longer run holds ten times the rows but only its summary's quantile columns more (16 bytes a step). In
     memory, the same 30 s run needs ~10x the 3 s one's."""
-    monkeypatch.setattr(simulation, "CHUNK_ROWS", 100)
+    monkeypatch.setattr(recording, "CHUNK_ROWS", 100)
     simulate(paper_model, PAPER.replace(duration=30.0), out=tmp_path / "warm", csv=False)   # one-time work (a loop
     # library built, a cache filled) out of the measurement: a 30 s run once peaked 3.9 MB above a 3 s one
     short, long = _peak_bytes(paper_model, 3.0, tmp_path / "a"), _peak_bytes(paper_model, 30.0, tmp_path / "b")
@@ -150,7 +150,7 @@ def test_the_statistics_of_chunks_are_those_of_the_whole_run(paper_model, in_mem
     s["param_error"][:1100], s["param_error"][1100:] = 0.5, 0.002
 
     def summary(cuts):
-        stats = simulation.RunStatistics(paper_model, NOISY)
+        stats = run_summary.RunStatistics(paper_model, NOISY)
         for a, b in zip([0, *cuts], [*cuts, rows]):
             stats.add({name: values[a:b] for name, values in s.items()})
         return stats.summary(0.0)
@@ -180,7 +180,7 @@ def test_ctrl_c_during_a_chunks_write_waits_for_it(paper_model, tmp_path, monkey
     computed the piece of rows 100..149 that came, and keeps it whole."""
     import os
     import signal
-    monkeypatch.setattr(simulation, "CHUNK_ROWS", 50)
+    monkeypatch.setattr(recording, "CHUNK_ROWS", 50)
     save, sent = np.savez_compressed, {"n": 0}
 
     def interrupting(f, **arrays):
@@ -204,7 +204,7 @@ def test_ctrl_c_during_a_chunks_write_waits_for_it(paper_model, tmp_path, monkey
 
 
 def test_an_interrupt_at_a_chunk_boundary_keeps_the_last_row(paper_model, tmp_path, monkeypatch):
-    monkeypatch.setattr(simulation, "CHUNK_ROWS", 50)
+    monkeypatch.setattr(recording, "CHUNK_ROWS", 50)
     interrupt_plant(monkeypatch, 100)                 # rows 0..99 kept: the run ends on the second chunk's last row
     with pytest.raises(SimulationInterrupted) as err:
         simulate(paper_model, PAPER.replace(duration=5.0), out=tmp_path, every=7, stepwise=True)
@@ -215,7 +215,7 @@ def test_a_second_run_into_a_folder_leaves_nothing_of_the_first(paper_model, tmp
     simulate(paper_model, PAPER.replace(duration=1.0), out=tmp_path).save(tmp_path)
     simulate(paper_model, PAPER.replace(duration=1.0), out=tmp_path, every=10, csv=False).save(tmp_path)
     assert not (tmp_path / "series.csv").exists() and len(SimulationResult.load(tmp_path).series["t"]) == 11
-    monkeypatch.setattr(simulation, "CHUNK_ROWS", 20)
+    monkeypatch.setattr(recording, "CHUNK_ROWS", 20)
     _failing_write(monkeypatch, 2, OSError(errno.EIO, "Input/output error"))
     with pytest.raises(OutputError):
         simulate(paper_model, PAPER.replace(duration=1.0), out=tmp_path)
@@ -238,7 +238,7 @@ def test_a_state_that_went_nan_has_nan_maxima_in_any_chunking(paper_model, in_me
     s["attitude_deg"][-3:] = np.nan
     s["momentum"][-3:] = np.nan
     for cuts in ([], [600]):
-        stats = simulation.RunStatistics(paper_model, NOISY)
+        stats = run_summary.RunStatistics(paper_model, NOISY)
         for a, b in zip([0, *cuts], [*cuts, len(s["t"])]):
             stats.add({name: values[a:b] for name, values in s.items()})
         summary = stats.summary(0.0)

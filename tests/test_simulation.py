@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from runtime import engine, simulation
+from runtime import engine, run_summary, simulation
 from runtime.cli import main as cli
 from spacecl.errors import SimulationDiverged, SimulationInterrupted
 from conftest import PAPER, assert_same_run, interrupt_loop, interrupt_plant, with_limits
@@ -410,7 +410,7 @@ def test_the_qp_holds_the_true_joints_not_only_the_measured_ones(paper_model, ru
     bare = simulate(paper_model, scenario.replace(controller={"bound_margin_sigma": 0.0})).summary
     assert bare["joint_limit_violation_max_rad"] > 30 * TRUE_EXCESS     # measured: 1.1e-4 and 1.3e-4 rad
     assert bare["joint_limit_violation_measured_max_rad"] > bare["joint_limit_violation_max_rad"] / 2
-    assert s["limit_tolerance"] == simulation.LIMIT_TOL    # no sensor allowance
+    assert s["limit_tolerance"] == run_summary.LIMIT_TOL    # no sensor allowance
 
 
 def test_the_qp_margins_follow_the_sensors(paper_model):

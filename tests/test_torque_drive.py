@@ -15,7 +15,8 @@ import pytest
 from runtime.engine import simulate_engine
 from runtime.model import JointLimits
 from runtime.scenario import Scenario
-from runtime.simulation import parameter_scale, simulate
+from runtime.run_summary import parameter_scale
+from runtime.simulation import simulate
 from conftest import PAPER, assert_same_run, random_state
 from test_engine import NOT_LOGGED, NOT_SUMMARIZED
 

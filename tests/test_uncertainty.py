@@ -9,7 +9,8 @@ import pytest
 
 from runtime.estimator import OUTLIER_BURST
 from runtime.scenario import Scenario
-from runtime.simulation import IDENTIFIED_SHARE, identification_verdict, parameter_scale, simulate
+from runtime.run_summary import IDENTIFIED_SHARE, identification_verdict, parameter_scale
+from runtime.simulation import simulate
 from spacecl.errors import SimulationDiverged
 
 NOMINAL = Scenario()        # nominal sensors, the information law on the reduced form, 200 s

@@ -23,7 +23,8 @@ import numpy as np
 import pytest
 
 from codegen import command, emit
-from codegen.spec import load_model, model_from_dict
+from codegen.model_file import load_model
+from codegen.spec import model_from_dict
 from codegen.urdf import find_package, model_data, urdf_path
 from conftest import TESTS, chain_dict, random_state, symbolic_model
 from test_identification import free_motion, split, test_momentum_conserved as momentum_conserved
