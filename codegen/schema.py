@@ -9,17 +9,21 @@ that is legal but unusual (outside a key's `usual` range) is reported by `unusua
 
 from __future__ import annotations
 
+import codecs
 import dataclasses
 import functools
 import math
 import re
 import tomllib
+import warnings
 from pathlib import Path
 from typing import Annotated, Any
 
 import pydantic.dataclasses
 from pydantic import AfterValidator, BeforeValidator, ConfigDict, Field, Strict, StrictBool, StrictInt, StrictStr
 from pydantic import TypeAdapter, ValidationError
+
+from spacecl.errors import InputWarning
 
 Real = Annotated[float, Strict()]      # an integer or a float; never a string or a boolean (finite: CONFIG)
 Int = StrictInt
@@ -88,19 +92,28 @@ def table(error: type[Exception], section: str = ""):
 
 
 def read_toml(path: str | Path, error: type[Exception], kind: str) -> dict:
-    """A TOML file as plain data; `error` names the file when it is missing, a directory, too large, binary,
-    not UTF-8 or not TOML (never a traceback)."""
+    """A TOML file as plain data; `error` names the file when it is missing, a directory, not a regular file, too
+    large, binary, not UTF-8, not TOML, nested beyond the parser's depth or holding an integer of more than
+    Python's 4300 digits (never a traceback)."""
     path = Path(path)
     text = read_text(path, error, kind, "TOML")
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
         raise error(f"{path}: not valid TOML: {err}") from None
+    except RecursionError:
+        raise error(f"{path}: not a {kind} file: its arrays or tables nest deeper than the TOML reader goes") from None
+    except ValueError as err:          # int('9' * 5001): Python's limit on integer digits
+        raise error(f"{path}: not valid TOML: {err}") from None
 
 
 def read_text(path: Path, error: type[Exception], kind: str, syntax: str, max_bytes: int = MAX_FILE_BYTES) -> str:
     """A text file's contents; `error` names the file when it is missing, a directory, larger than max_bytes,
-    binary or not UTF-8 (`kind`: what the file is, `syntax`: its language, for the messages)."""
+    binary or not UTF-8 (`kind`: what the file is, `syntax`: its language, for the messages), or not a regular
+    file (a FIFO or a device would block the read, or never end). A UTF-8 byte order mark is skipped, with an
+    InputWarning."""
+    if path.exists() and not path.is_dir() and not path.is_file():
+        raise error(f"{path}: not a regular file (a FIFO, socket or device), not a {kind} file")
     try:
         with path.open("rb") as stream:
             raw = stream.read(max_bytes + 1)
@@ -114,8 +127,10 @@ def read_text(path: Path, error: type[Exception], kind: str, syntax: str, max_by
         raise error(f"{path}: larger than {max_bytes} bytes: not a {kind} file")
     if b"\0" in raw:
         raise error(f"{path}: a binary file (NUL byte at offset {raw.index(0)}), not a {kind} file ({syntax} text)")
+    if raw.startswith(codecs.BOM_UTF8):
+        warnings.warn(InputWarning(f"{path}: starts with a UTF-8 byte order mark (skipped)"), stacklevel=2)
     try:
-        return raw.decode("utf-8")
+        return raw.decode("utf-8-sig")
     except UnicodeDecodeError as err:
         raise error(f"{path}: not UTF-8 text (byte 0x{raw[err.start]:02x} at offset {err.start}); a {kind} file "
                     f"is {syntax} in UTF-8") from None

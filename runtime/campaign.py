@@ -16,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import dataclasses
+import io
 import itertools
 import json
 import logging
@@ -34,6 +35,7 @@ from codegen.model_file import load_model
 from codegen.spec import MASS_RANGE, body_problem
 from runtime.scenario import (MAX_RATE, SENSOR_PRESETS, ControllerConfig, EstimatorConfig, Scenario, check_model,
                               load_scenario, scenario_from_dict)
+from runtime.results import write_atomically
 from spacecl.errors import MissingDependency, ScenarioError, SimulationDiverged
 from spacecl.paths import MODELS_DIR
 
@@ -346,11 +348,14 @@ def header(factors) -> list[str]:
 
 
 def read_runs(path: Path, factors) -> list[dict]:
-    """The rows of a runs.csv with their types (an empty cell is None); a truncated last line is dropped."""
+    """The rows of a runs.csv with their types (an empty cell is None); a truncated last line (no line end: cut
+    mid-field, or mid-row) is dropped."""
     if not path.is_file():
         return []
     with open(path, newline="") as f:
-        lines = list(csv.reader(f))
+        text = f.read()
+    complete = text if text.endswith("\n") else text[:text.rfind("\n") + 1]
+    lines = list(csv.reader(io.StringIO(complete, newline="")))
     names = ["index", *factors, *COLUMNS]
     if not lines or lines[0] != header(factors):
         raise ScenarioError(f"{path}: not the runs table of this campaign (its header differs)")
@@ -406,7 +411,7 @@ def run_campaign(campaign: Campaign, out_dir: str | Path, jobs: int | None = Non
                 writer.writerow([_cell(row[n]) for n in ("index", *factors, *COLUMNS)])
                 table_file.flush()
                 name = run_name(row["index"], tuple(row[f] for f in factors))
-                (out / "runs" / f"{name}.json").write_text(json.dumps(
+                write_atomically(out / "runs" / f"{name}.json", json.dumps(
                     {"run": row, "units": {**COLUMNS, "index": ""}, "scenario": scenario}, indent=1) + "\n")
                 rows.append(row)
                 if bar is not None:
@@ -624,7 +629,7 @@ def write_report(campaign: Campaign, rows: list[dict], out: Path) -> dict:
               "duration_s": campaign.base.duration, "cells": cells, "paired": paired(campaign, rows),
               "units": {**{m: label for m, label in METRICS.items()}, "rates": "fraction of the cell's runs"},
               "bootstrap": {"samples": BOOTSTRAP_SAMPLES, "seed": BOOTSTRAP_SEED}}
-    (out / "campaign.json").write_text(json.dumps(report, indent=2, sort_keys=True) + "\n")
+    write_atomically(out / "campaign.json", json.dumps(report, indent=2, sort_keys=True) + "\n")
     _plot_cdf(campaign, rows, out / "cdf.png")
     (out / "report.md").write_text(render(report))
     return report

@@ -80,6 +80,13 @@ def _version() -> str:
         return "(not installed)"
 
 
+def _out_path(text: str) -> Path:
+    """An --out argument: a path, not empty (Path('') is the working folder, which a run would fill)."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError("an empty path; name the output folder (e.g. out/run)")
+    return Path(text)
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="spacecl", description=DESCRIPTION,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -106,7 +113,7 @@ def _parser() -> argparse.ArgumentParser:
                                      "while the run goes: its memory does not grow with the duration) and "
                                      "DIR/series.csv ('name [unit]' headers), and PNG plots.")
     sim.add_argument("scenario", type=Path, metavar="SCENARIO.toml")
-    sim.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder (created)")
+    sim.add_argument("--out", type=_out_path, required=True, metavar="DIR", help="output folder (created)")
     sim.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     sim.add_argument("--quiet", action="store_true", help="no progress bar")
     sim.add_argument("--every", type=int, default=1, metavar="N",
@@ -130,7 +137,7 @@ def _parser() -> argparse.ArgumentParser:
                                      "DIR/report.md with every claim of Section 5 beside what was measured "
                                      "(each judged on the run and on a twin whose initial estimate differs by "
                                      "1e-12: a verdict that differs rests on round-off).")
-    rep.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder (created)")
+    rep.add_argument("--out", type=_out_path, required=True, metavar="DIR", help="output folder (created)")
     rep.add_argument("--no-series", action="store_true", help="write summaries and plots only (no NPZ/CSV)")
     rep.add_argument("--duration", type=float, default=None, metavar="S",
                      help="simulate S seconds instead of the scenarios' 200 (a quick look; the claims need 200)")
@@ -142,7 +149,7 @@ def _parser() -> argparse.ArgumentParser:
                                       "DIR/qp/ (generated solver), DIR/qp-clarabel/, DIR/comparison.md, "
                                       "DIR/comparison.json and overlay plots.")
     cmp_.add_argument("scenario", type=Path, metavar="SCENARIO.toml")
-    cmp_.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder (created)")
+    cmp_.add_argument("--out", type=_out_path, required=True, metavar="DIR", help="output folder (created)")
     cmp_.add_argument("--solvers", nargs="+", default=["generated"], choices=["generated", "clarabel"],
                       help="the QP runs: 'generated' (controller_qp_step, the default) and/or 'clarabel' (Python)")
     cmp_.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -156,7 +163,7 @@ def _parser() -> argparse.ArgumentParser:
                                        "(one row per run), DIR/study.json, DIR/report.md (tables and the issue's "
                                        "thresholds) and DIR/final_error.png. The full study (4 x 4 x 2 x 5 = 160 "
                                        "runs of 200 s) took 3 min on this 2-core machine.")
-    noise.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder (created)")
+    noise.add_argument("--out", type=_out_path, required=True, metavar="DIR", help="output folder (created)")
     noise.add_argument("--seeds", type=int, default=5, metavar="N", help="seeds per cell (default 5)")
     noise.add_argument("--duration", type=float, default=200.0, metavar="S", help="seconds per run (default 200)")
     noise.add_argument("--levels", nargs="+", default=list(MAIN_LEVELS), choices=list(LEVELS),
@@ -176,7 +183,7 @@ def _parser() -> argparse.ArgumentParser:
                                       "and DIR/replay/<run>.toml for the worst runs. Rerunning skips the runs "
                                       "recorded in DIR (resume after Ctrl-C).")
     camp.add_argument("campaign", type=Path, metavar="CAMPAIGN.toml")
-    camp.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder (created; resumed)")
+    camp.add_argument("--out", type=_out_path, required=True, metavar="DIR", help="output folder (created; resumed)")
     camp.add_argument("--jobs", type=int, default=None, metavar="N",
                       help="worker processes of the pool or of --scheduler local (default: all cores)")
     camp.add_argument("--scheduler", default=None, metavar="ADDRESS",
@@ -197,7 +204,7 @@ def _parser() -> argparse.ArgumentParser:
                                      "scenario with the design to --out (comments kept) and prints what the design "
                                      "predicts against the reference it replaces.")
     exc.add_argument("scenario", type=Path, metavar="SCENARIO.toml")
-    exc.add_argument("--out", type=Path, required=True, metavar="FILE.toml",
+    exc.add_argument("--out", type=_out_path, required=True, metavar="FILE.toml",
                      help="the scenario file written with the design (may be SCENARIO itself)")
     exc.add_argument("--window", type=float, default=40.0, metavar="S", help="the predicted run's length (40 s)")
     exc.add_argument("--period", type=float, default=None, metavar="S",
@@ -248,11 +255,12 @@ def _simulate(args) -> int:
     from spacecl.errors import ScenarioError, SimulationDiverged, SimulationInterrupted
     from runtime.model import Model
     from runtime.scenario import load_scenario
-    from runtime.preflight import check_output
+    from runtime.preflight import check_every, check_output
     from runtime.simulation import simulate
     if args.stepwise and args.engine != "python":
         raise ScenarioError(f"--stepwise: the {args.engine} engine runs the whole loop in C; drop one of the two")
     scenario = load_scenario(args.scenario)
+    check_every(args.every)
     check_output(args.out)
     model = Model.load(scenario.model)
     try:

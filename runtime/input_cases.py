@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import copy
 import math
+import os
 import re
 import tomllib
 import warnings
@@ -24,7 +25,7 @@ from spacecl.errors import InputWarning, ModelError, ScenarioError
 from spacecl.paths import MODELS_DIR
 
 DELETE = object()
-DIRECTORY, MISSING = "<a directory>", "<no such file>"
+DIRECTORY, MISSING, FIFO = "<a directory>", "<no such file>", "<a FIFO>"
 MODEL_FILE = "paper6dof.toml"
 
 
@@ -32,7 +33,7 @@ MODEL_FILE = "paper6dof.toml"
 class Case:
     what: str
     kind: str                 # "model" or "scenario"
-    given: dict | str | bytes  # model data edits, or the file's text or bytes (or DIRECTORY, MISSING)
+    given: dict | str | bytes  # model data edits, or the file's text or bytes (or DIRECTORY, MISSING, FIFO)
     field: str                # the key named after the file ("" for the file itself)
     file: str = ""            # the file the message names, when not the one given (a URDF case's model file)
     model: str = ""           # a URDF case's model file (default URDF_MODEL)
@@ -175,6 +176,7 @@ CASES = [
     # the model file itself
     Case("no such file", M, MISSING, ""),
     Case("a directory", M, DIRECTORY, ""),
+    Case("a FIFO (a read would block)", M, FIFO, ""),
     Case("a binary file (PNG)", M, b"\x89PNG\r\n\x1a\n\0\0\0\rIHDR", ""),
     Case("not UTF-8 (Latin-1 text)", M, "name = \"mod\xe8le\"\n".encode("latin-1"), ""),
     Case("not TOML", M, "name = paper6dof\n[[bodies]\n", ""),
@@ -292,12 +294,21 @@ CASES = [
     Case("comments only (legal: every default)", S, "# nothing here\n", ""),
     Case("no such file", S, MISSING, ""),
     Case("a directory", S, DIRECTORY, ""),
+    Case("a FIFO (a read would block)", S, FIFO, ""),
+    Case("arrays nested 1000 deep", S, "[a]\nx = " + "[" * 1000 + "]" * 1000, ""),
+    Case("a seed of 5001 digits", S, "seed = " + "9" * 5001, ""),
+    Case("a UTF-8 byte order mark (legal: skipped, warned)", S, b"\xef\xbb\xbfduration = 1.0\n", ""),
+    Case("fault_hold = 1e6 s", S, "[controller]\nfault_hold = 1e6", "controller.fault_hold"),
+    Case("fault_hold = 2 s (legal, unusual)", S, "[controller]\nfault_hold = 2.0", "controller.fault_hold"),
+    Case("amplitude: 2 numbers for 6 joints", S, "[controller]\namplitude = [0.1, 0.2]", "controller.amplitude"),
+    Case("harmonics: 2 numbers for 6 joints", S, "[controller]\nharmonics = [1, 2]", "controller.harmonics"),
     Case("a binary file (gzip)", S, b"\x1f\x8b\x08\x00\x00\x00\x00\x00\x00\x03", ""),
     Case("not UTF-8 (Latin-1 text)", S, "# caf\xe9\ndt = 0.01\n".encode("latin-1"), ""),
     Case("not TOML", S, "duration = [\n", ""),
     Case("2 MB file", S, "# padding\n" * 200_000, ""),
     # a model file naming a URDF: the URDF file, its chain, the limits
     Case("no such URDF file", U, MISSING, ""),
+    Case("the URDF a FIFO", U, FIFO, ""),
     Case("a binary URDF file (gzip)", U, b"\x1f\x8b\x08\x00\x00\x00\x00\x00\x00\x03", ""),
     Case("URDF not XML", U, '<robot name="arm"><link name="a">', ""),
     Case("URDF of another format (SDF)", U, '<sdf version="1.6"><model name="arm"/></sdf>', ""),
@@ -355,6 +366,8 @@ def _load(case: Case, folder: Path) -> None:
     path = folder / (URDF_FILE if case.kind == U else file_name(case))
     if case.given == DIRECTORY:
         path.mkdir()
+    elif case.given == FIFO:
+        os.mkfifo(path)
     elif case.given != MISSING:
         path.write_bytes(case.given if isinstance(case.given, bytes) else case.given.encode())
     if case.kind == U:

@@ -135,7 +135,8 @@ def _shown(case: Case) -> str:
         return f"{file_name(case)}: {len(given)} bytes of whitespace and comments" if given else \
             f"{file_name(case)}: empty"
     lines = given.splitlines()
-    return "; ".join(lines) if len(lines) <= 3 else f"{lines[0]} (x {len(lines):,} lines)"
+    text = "; ".join(lines) if len(lines) <= 3 else f"{lines[0]} (x {len(lines):,} lines)"
+    return text if len(text) <= 160 else f"{text[:40]}... ({len(text):,} characters)"
 
 
 def _toml(value) -> str:

@@ -19,26 +19,31 @@ logs will take, and the control step dt against the sampled closed loop's stabil
 
 from __future__ import annotations
 
+import math
 import warnings
 from pathlib import Path
 
 import numpy as np
 
-from runtime.scenario import Scenario
+from runtime.scenario import MAX_STEPS, Scenario
 from spacecl.errors import InputWarning, ScenarioError
 
 MEMORY_SHARE = 0.5      # of MemAvailable that one run's logs and result may take
 RESULT_FACTOR = 3.0     # the result's series, the CSV's stacked columns and the logs, against the logs alone
 STREAMED_BYTES = 16     # a streamed run's memory per step: the attitude and controller-time columns of the summary
 SAMPLING_WARN = 0.5     # rate x dt above which the sampled loop is warned about
+DT_MARGIN = 0.9         # dt may be at most this share of the largest dt at which the sampled loops are stable: the
+                        # margin for what this model of the loops leaves out (the paper's gains, limit 0.16 s, 200 s
+                        # runs noise-free and nominal: 0.153 s held, 0.156 s diverged at 189 s and 24 s, 0.1599 s
+                        # at 12 s)
 
 
 def check_output(out: Path) -> None:
     """Refuse (ScenarioError) an --out that is an existing file or cannot be created and written."""
     out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise ScenarioError(f"--out {out}: is an existing file, not a folder")
     try:
+        if out.exists() and not out.is_dir():
+            raise ScenarioError(f"--out {out}: is an existing file, not a folder")
         out.mkdir(parents=True, exist_ok=True)
         probe = out / ".spacecl-write-test"
         probe.write_bytes(b"")
@@ -89,14 +94,16 @@ def sampled_radius(scenario: Scenario, dt: float | None = None) -> dict[str, flo
 
 
 def check_sampling(scenario: Scenario) -> None:
-    """Refuse a dt that makes a sampled loop unstable (naming the largest stable dt); warn if a loop is fast against
-    the sampling."""
+    """Refuse a dt beyond DT_MARGIN of the largest dt at which the sampled loops are stable (naming the loop, its
+    spectral radius and the bound); warn if a loop is fast against the sampling."""
     radius = sampled_radius(scenario)
     unstable = [name for name, r in radius.items() if r >= 1.0]
-    if unstable:
-        raise ScenarioError(f"dt = {scenario.dt:g} s: the sampled {unstable[0]} loop diverges (spectral radius "
-                            f"{radius[unstable[0]]:.3g} >= 1); with these gains dt must stay below "
-                            f"{_largest_stable_dt(scenario):.3g} s")
+    limit = _largest_stable_dt(scenario)
+    if unstable or scenario.dt > DT_MARGIN * limit:
+        name = unstable[0] if unstable else max(radius, key=radius.get)
+        raise ScenarioError(f"dt = {scenario.dt:g} s: the sampled {name} loop diverges or nearly so (spectral "
+                            f"radius {radius[name]:.3g}, stable below {limit:.3g} s); with these gains dt must stay "
+                            f"below {DT_MARGIN:g} x {limit:.3g} = {DT_MARGIN * limit:.3g} s")
     rates = {name: _fastest_root(k1, k2) for name, (k1, k2) in _loops(scenario).items()}
     name, rate = max(rates.items(), key=lambda item: item[1])
     if rate * scenario.dt > SAMPLING_WARN:
@@ -105,15 +112,21 @@ def check_sampling(scenario: Scenario) -> None:
                                    f"sampled loop behaves unlike its continuous design"), stacklevel=2)
 
 
+def check_every(every) -> None:
+    """Refuse (ScenarioError) a row stride that is not a whole number from 1 to MAX_STEPS (one beyond the run's
+    steps keeps its first and last rows)."""
+    if not (isinstance(every, int) and 1 <= every <= MAX_STEPS):
+        raise ScenarioError(f"--every {every}: keep every N-th step, N a whole number from 1 to {MAX_STEPS:.0e}")
+
+
 def check_run(scenario: Scenario, n: int, out: Path | None = None, every: int = 1) -> None:
     """Everything a run needs that can be checked before its first step (sampling, memory; with `out`, a run
     streamed there: the folder and the row stride `every`)."""
     check_sampling(scenario)
     check_memory(scenario, n, streamed=out is not None)
     if out is not None:
+        check_every(every)
         check_output(out)
-        if not (isinstance(every, int) and every >= 1):
-            raise ScenarioError(f"--every {every}: keep every N-th step, N a whole number of at least 1")
 
 
 def _fastest_root(k1: float, k2: float) -> float:
@@ -122,11 +135,18 @@ def _fastest_root(k1: float, k2: float) -> float:
 
 
 def _largest_stable_dt(scenario: Scenario) -> float:
-    """The largest dt below the scenario's at which every sampled loop is stable (bisection)."""
+    """The largest dt at which every sampled loop is stable (bracketed by doubling from the scenario's, then
+    bisection; inf when every dt up to 1e3 s is)."""
+    def stable(dt):
+        return max(sampled_radius(scenario, dt).values()) < 1.0
     lo, hi = 0.0, scenario.dt
+    while stable(hi):
+        lo, hi = hi, 2.0 * hi
+        if hi > 1e3:
+            return math.inf
     for _ in range(60):
         mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if max(sampled_radius(scenario, mid).values()) < 1.0 else (lo, mid)
+        lo, hi = (mid, hi) if stable(mid) else (lo, mid)
     return lo
 
 

@@ -151,6 +151,20 @@ class FileSeries(Mapping):
             yield {name: array[keep] for name, array in chunk.items()}
 
 
+def write_atomically(path: Path, text: str) -> None:
+    """`text` into `path` whole or not at all: written to a temporary file beside it, then renamed over it (a full
+    disk or an interrupt leaves the old file, or none, never a truncated one); an OSError is an OutputError that
+    names the file."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        with open(tmp, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except OSError as err:
+        tmp.unlink(missing_ok=True)
+        raise OutputError(f"could not write {path} ({err.strerror or err}); nothing of it was written") from None
+
+
 class SeriesWriter:
     """Writes a run's series into `folder`, a chunk at a time: series/part-NNNNN.npz and, with `csv`, series.csv.
     `every` keeps the rows whose index in the run is a multiple of it, and the run's last row (`append(...,
@@ -272,7 +286,7 @@ class SimulationResult:
         meta = {"summary": self.summary, "scenario": self.scenario, "h_true": self.h_true.tolist(),
                 "parameter_units": dict(zip(self.parameter_names, PARAMETER_UNITS)),
                 "parameter_names": list(self.parameter_names), "limits": self.limits, "units": UNITS}
-        (out / "summary.json").write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
+        write_atomically(out / "summary.json", json.dumps(meta, indent=2, sort_keys=True) + "\n")
         return out
 
     @staticmethod

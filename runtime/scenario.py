@@ -34,6 +34,7 @@ from spacecl.paths import MODELS_DIR
 MAX_DURATION = 1e6      # s (11.6 days); whether a run fits in memory is not checked here
 MAX_STEPS = 10**8       # duration / dt
 MAX_RATE = 10.0         # rad/s: a capture tumbling faster is not a post-capture state
+FAULT_HOLD_MAX = 10.0   # s: a command held longer, with the joints unobserved, is no hold (1e6 s left them at 17 rad)
 GAINS = (0.01, 1e3)     # 1/s, 1/s^2: the usual range of the controller's gains (the paper's: 5 and 10)
 SIGMA_MAX = 1.0         # sensor 1-sigma, in its SI unit: beyond it a sensor measures nothing
 
@@ -266,7 +267,7 @@ class ControllerConfig:
     qp_rel_tol: Real = _layout(CONTROLLER_PARAMETERS, "qp_rel_tol", gt=0, lt=1.0)
     qp_braking: Real = _layout(CONTROLLER_PARAMETERS, "braking", doc="braking deceleration, as a fraction of the "
                                "acceleration limit (fault braking; the QP's braking curve)", gt=0, le=1.0)
-    fault_hold: Real = _layout(CONTROLLER_PARAMETERS, "fault_hold", ge=0, le=MAX_DURATION)
+    fault_hold: Real = _layout(CONTROLLER_PARAMETERS, "fault_hold", ge=0, le=FAULT_HOLD_MAX, usual=(0.0, 1.0))
 
     @model_validator(mode="after")
     def _effort(self):
@@ -357,8 +358,8 @@ def scenario_from_dict(data: dict, where: str = "<scenario>") -> Scenario:
 
 
 def check_model(scenario: Scenario, spec: ModelSpec, where: str = "scenario") -> None:
-    """What depends on the model: one joint rate per joint, a capture pose and home inside the limits, a locked
-    joint that exists, a plausible truth."""
+    """What depends on the model: one joint rate per joint, amplitudes and harmonics for every joint or one per
+    joint, a capture pose and home inside the limits, a locked joint that exists, a plausible truth."""
     rates, lock = scenario.capture.joint_rates, scenario.faults.joint_lock
     if rates is not None and len(rates) != spec.n:
         raise ScenarioError(f"{where}: capture.joint_rates: model {spec.name} has {spec.n} joints, got {len(rates)} "
@@ -368,6 +369,11 @@ def check_model(scenario: Scenario, spec: ModelSpec, where: str = "scenario") ->
                             f"has {spec.n})")
     limits = [body.limits for body in spec.bodies[1:]]
     joint_poses(scenario, np.array([lim.lower for lim in limits]), np.array([lim.upper for lim in limits]), where)
+    for name in ("amplitude", "harmonics"):
+        values = getattr(scenario.controller, name)
+        if values is not None and not isinstance(values, (int, float)) and len(values) not in (1, spec.n):
+            raise ScenarioError(f"{where}: controller.{name}: one number or {spec.n} (one per joint of model "
+                                f"{spec.name}), got {len(values)}")
     for name in ("fourier_sin", "fourier_cos"):
         fourier_coefficients(getattr(scenario.controller, name), spec.n, name, where)
     truth_parameters(scenario, spec.h_true, where)

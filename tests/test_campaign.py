@@ -302,3 +302,21 @@ def test_the_uncertainty_table_counts_the_runs_within_the_nees_bound():
     assert (u["runs"], u["identified"], u["nees_within"], u["nees_median"], u["nees_worst"]) == \
         (3, 2, 2, 12.0, NEES_BOUND + 1.0)
     assert _uncertainty([])["nees_median"] is None
+
+
+def test_a_row_cut_mid_field_is_dropped_though_it_has_every_field(tmp_path):
+    """runs.csv's last row without its line end (a crash inside the last field): its field count is complete, its
+    last number is not; read_runs drops it. The same row with its line end is read."""
+    from runtime.campaign import COLUMNS, write_runs
+    names = ["index", "prioritization", *COLUMNS]
+    row = {n: None for n in names} | {"index": 3, "prioritization": "qp", "status": "ok"}
+    path = tmp_path / "runs.csv"
+    write_runs(path, [row | {"index": 1}], ("prioritization",))
+    whole = path.read_text()
+    cells = ["3", "qp", *["" for _ in COLUMNS]]
+    cells[names.index("status")] = "ok"
+    cells[-1] = "0.00012"                                   # the last column's value, cut from 0.000123
+    path.write_text(whole + ",".join(cells))
+    assert [r["index"] for r in read_runs(path, ("prioritization",))] == [1]
+    path.write_text(whole + ",".join(cells) + "\r\n")
+    assert [r["index"] for r in read_runs(path, ("prioritization",))] == [1, 3]

@@ -77,3 +77,16 @@ def test_out_must_be_a_writable_folder(tmp_path, capsys):
     scenario.write_text("duration = 1.0\n")
     assert cli(["simulate", str(scenario), "--out", str(existing), "--quiet", "--no-plots"]) == 1
     assert "is an existing file" in capsys.readouterr().err and existing.read_text() == "x"
+    long_name = tmp_path / ("x" * 300)       # beyond NAME_MAX (255): the OS refuses even to look it up
+    with pytest.raises(ScenarioError, match=r"--out .*x{300}: cannot write there \(File name too long\)"):
+        preflight.check_output(long_name)
+
+
+def test_an_empty_out_is_refused_not_the_working_folder(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "s.toml").write_text("duration = 1.0\n")
+    with pytest.raises(SystemExit) as stop:
+        cli(["simulate", "s.toml", "--out", "", "--quiet", "--no-plots"])
+    assert stop.value.code == 2
+    assert "argument --out: an empty path" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s.toml"]

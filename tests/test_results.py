@@ -115,6 +115,29 @@ def test_a_failed_write_names_the_file_and_the_complete_parts(paper_model, tmp_p
     assert sorted(p.name for p in (tmp_path / "series").glob("*.npz")) == ["part-00000.npz", "part-00001.npz"]
 
 
+def test_a_full_disk_at_summary_json_leaves_no_truncated_one(paper_model, tmp_path, monkeypatch, capsys):
+    """summary.json is written beside itself and renamed: a write that fails (a full disk) names the file, raises
+    OutputError (the CLI: an error line, exit 1, no traceback) and leaves no summary.json, whole or cut (the run's
+    start removed the previous run's: none may pass for this one), and no temporary file."""
+    path = tmp_path / "s.toml"
+    path.write_text("duration = 1.0\n")
+    out = tmp_path / "run"
+    assert cli(["simulate", str(path), "--out", str(out), "--quiet", "--no-plots"]) == 0
+    real = results.os.replace
+
+    def full(src, dst):
+        if str(dst).endswith("summary.json"):
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(src, dst)
+    monkeypatch.setattr(results.os, "replace", full)
+    path.write_text("duration = 2.0\n")
+    assert cli(["simulate", str(path), "--out", str(out), "--quiet", "--no-plots"]) == 1
+    err = capsys.readouterr().err
+    assert f"could not write {out / 'summary.json'} (No space left on device)" in err and "Traceback" not in err
+    assert not (out / "summary.json").exists() and not list(out.glob(".summary.json*"))
+    assert len(list((out / "series").glob("part-*.npz"))) == 1          # the run's series itself is complete
+
+
 def _peak_bytes(paper_model, duration: float, out) -> int:
     tracemalloc.start()
     try:
@@ -165,6 +188,10 @@ def test_the_cli_streams_thins_and_refuses_a_bad_every(paper_model, tmp_path, ca
     path.write_text("duration = 3.0\n")
     assert cli(["simulate", str(path), "--out", str(tmp_path / "bad"), "--every", "0", "--quiet"]) == 1
     assert "--every 0: keep every N-th step" in capsys.readouterr().err
+    huge = str(10**30)                       # beyond numpy's int64: refused before anything is written
+    assert cli(["simulate", str(path), "--out", str(tmp_path / "huge"), "--every", huge, "--quiet"]) == 1
+    assert f"--every {huge}: keep every N-th step, N a whole number from 1 to 1e+08" in capsys.readouterr().err
+    assert not (tmp_path / "huge").exists() and not (tmp_path / "bad").exists()
     out = tmp_path / "run"
     assert cli(["simulate", str(path), "--out", str(out), "--every", "10", "--no-csv", "--quiet", "--no-plots"]) == 0
     loaded = SimulationResult.load(out)
