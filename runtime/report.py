@@ -149,7 +149,7 @@ def _screening(r: SimulationResult):
 
 PLOTS = {
     "parameters": (_parameters, "identified parameters (solid) and true values (dashed)"),
-    "parameter_errors": (_parameter_errors, "parameter errors, normalized as in summary.json"),
+    "parameter_errors": (_parameter_errors, "parameter errors |h - h*| / param_error_scale (summary.json: |1/m*|, |a*| at least 1 mm, tr(I*)/3)"),
     "auxiliary": (_auxiliary, "auxiliary (scaled) parameters h_bar = D^-1 h, Eq. (17)"),
     "lambda_min": (_lambda_min, "minimum eigenvalue of Theta_bar (Condition 1)"),
     "momentum": (_momentum_estimate, "estimated angular momentum (solid) and its true value (dashed)"),

@@ -116,6 +116,7 @@ def make_result(model: Model, scenario: Scenario, h_true, recorder, series, wall
     limits = model.limits.to_dict()
     summary = recorder.stats.summary(wall)
     summary["h_nees"] = nees(np.array(summary["h_final"]), h_true, recorder.stats.sigma["h_covariance"])
+    summary["param_error_scale"] = parameter_scale(h_true).tolist()    # param_error = |h - h*| / this, per entry
     summary["h_crlb_sigma"] = None if recorder.fisher is None else recorder.fisher.h_sigma()
     summary.update(_identification_summary(series, model, scenario, estimator, rejected, L0, P0, recorder.sink.every))
     return SimulationResult(series, summary, scenario.to_dict(), h_true, model.parameter_names, limits)

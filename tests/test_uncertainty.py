@@ -110,3 +110,13 @@ def test_the_bound_of_an_encoder_only_run_is_the_windows(paper_model):
     bound, sigma = np.array(s["h_crlb_sigma"]), np.array(s["h_sigma"])
     assert np.all((0.8 < sigma / bound) & (sigma / bound < 1.25))
     assert np.all(np.abs(np.array(s["h_final"]) - paper_model.h_true) <= 6.0 * bound)
+
+
+def test_the_summary_carries_the_scales_that_normalise_its_errors(paper_model):
+    """summary.param_error_scale is parameter_scale(h*), and param_error_final is |h_final - h*| over it."""
+    from runtime.scenario import Scenario
+    s = simulate(paper_model, Scenario().replace(duration=2.0)).summary
+    h_true = np.array(paper_model.h_true)
+    assert s["param_error_scale"] == parameter_scale(h_true).tolist()
+    np.testing.assert_allclose(s["param_error_final"], np.abs(np.array(s["h_final"]) - h_true) /
+                               np.array(s["param_error_scale"]), rtol=1e-15)
