@@ -363,10 +363,10 @@ def test_the_designed_excitation_meets_the_real_arm_thresholds(scenario, tmp_pat
         assert s[key] == 0.0, key
 
 
-def test_a_heavier_target_than_the_prior_no_longer_diverges_the_kinova_under_the_torque_drive(tmp_path_factory):
+def test_a_heavier_target_than_the_prior_finishes_on_the_kinova_under_the_torque_drive(tmp_path_factory):
     """scenarios/kinova_jaco2.toml (a 4.8 kg arm, a 20 kg prior target) with the target at h0 / 1.5 (1.5 x the mass)
     and the estimate starting at h0: its first well-posed estimate, 1/m = 3.1 +- 13 for 0.033, made the torque
-    drive's computed torques those of a 0.3 kg target and the run diverged at 6.14 s. The drive now takes the prior
+    drive's computed torques those of a 0.3 kg target and the run diverges at 6.14 s. The drive takes the prior
     mean until every h_sigma is within drive_confidence (1) of its scale: the run finishes (drive_confidence
     = 1e6, the estimate throughout, still diverges)."""
     robot_urdf("panda_description/urdf/panda.urdf")          # skips without example-robot-data
