@@ -34,6 +34,17 @@ typical use:
 """
 
 
+_HELD = []     # the output folders' locks this command holds (runtime.preflight.lock_output), released at its end
+
+
+def _output(out: Path) -> None:
+    """--out checked (runtime.preflight.check_output) and locked for this command: a second run into it while
+    this one writes is refused."""
+    from runtime.preflight import check_output, lock_output
+    check_output(out)
+    _HELD.append(lock_output(out))
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
@@ -53,6 +64,11 @@ def main(argv: list[str] | None = None) -> int:
         return INTERRUPTED
     finally:
         signal.signal(signal.SIGTERM, previous)
+        while _HELD:
+            handle = _HELD.pop()
+            if handle is not None:       # the lock file goes with the command (an output folder keeps the results)
+                Path(handle.name).unlink(missing_ok=True)
+                handle.close()
 
 
 INTERRUPTED = 130     # the shell's exit status of a command stopped by SIGINT
@@ -255,13 +271,13 @@ def _simulate(args) -> int:
     from spacecl.errors import ScenarioError, SimulationDiverged, SimulationInterrupted
     from runtime.model import Model
     from runtime.scenario import load_scenario
-    from runtime.preflight import check_every, check_output
+    from runtime.preflight import check_every
     from runtime.simulation import simulate
     if args.stepwise and args.engine != "python":
         raise ScenarioError(f"--stepwise: the {args.engine} engine runs the whole loop in C; drop one of the two")
     scenario = load_scenario(args.scenario)
     check_every(args.every)
-    check_output(args.out)
+    _output(args.out)
     model = Model.load(scenario.model)
     try:
         if args.engine == "python":
@@ -307,8 +323,7 @@ def _save_and_plot(result, out: Path, title: str | None, quiet: bool, csv: bool 
 
 
 def _reproduce(args) -> int:
-    from runtime.preflight import check_output
-    check_output(args.out)
+    _output(args.out)
     from runtime.reproduce import reproduce, verdict
     claims = reproduce(args.out, write_series=not args.no_series, duration=args.duration)
     for claim in claims:
@@ -318,8 +333,7 @@ def _reproduce(args) -> int:
 
 
 def _compare(args) -> int:
-    from runtime.preflight import check_output
-    check_output(args.out)
+    _output(args.out)
     from runtime.reproduce import compare
     from runtime.scenario import load_scenario
     compare(load_scenario(args.scenario), args.out, progress=not args.quiet, label=args.scenario.stem,
@@ -366,8 +380,7 @@ def _excite(args) -> int:
 
 
 def _noise_study(args) -> int:
-    from runtime.preflight import check_output
-    check_output(args.out)
+    _output(args.out)
     from runtime.study import noise_study
     if args.seeds < 1 or args.duration <= 0:
         print("spacecl noise-study: error: --seeds must be >= 1 and --duration positive", file=sys.stderr)
@@ -384,9 +397,8 @@ def _noise_study(args) -> int:
 
 def _campaign(args) -> int:
     from runtime.campaign import load_campaign, run_campaign
-    from runtime.preflight import check_output
     campaign = load_campaign(args.campaign, runs=args.runs, duration=args.duration)
-    check_output(args.out)
+    _output(args.out)
     try:
         report = run_campaign(campaign, args.out, jobs=args.jobs, progress=not args.quiet,
                               scheduler=args.scheduler)

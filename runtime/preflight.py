@@ -52,6 +52,27 @@ def check_output(out: Path) -> None:
         raise ScenarioError(f"--out {out}: cannot write there ({err.strerror or err})") from None
 
 
+LOCK_NAME = ".spacecl-run.lock"    # in an output folder: held (POSIX flock) by the command writing there
+
+
+def lock_output(out: Path):
+    """Take the output folder's lock for the calling command (POSIX flock on out/LOCK_NAME, released when the
+    returned file is closed, or the process ends: a crashed run leaves nothing locked); ScenarioError when another
+    process holds it (a second run into a folder a run is writing). None where flock is not available."""
+    try:
+        import fcntl
+    except ImportError:
+        return None
+    handle = open(Path(out) / LOCK_NAME, "w")
+    try:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        handle.close()
+        raise ScenarioError(f"--out {out}: another spacecl run is writing there (it holds {LOCK_NAME}); wait for "
+                            "it to end or name another folder") from None
+    return handle
+
+
 def log_bytes_per_step(n: int, torque: bool = False) -> int:
     """Bytes one step adds to the preallocated logs (the largest identification rows: the momentum form's; with
     `torque`, the torque drive's two torques)."""

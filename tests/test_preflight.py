@@ -90,3 +90,22 @@ def test_an_empty_out_is_refused_not_the_working_folder(tmp_path, capsys, monkey
     assert stop.value.code == 2
     assert "argument --out: an empty path" in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["s.toml"]
+
+
+def test_a_second_run_into_a_folder_a_run_is_writing_is_refused(tmp_path, capsys):
+    """The output folder's lock (runtime.preflight.lock_output): while one command holds it, `spacecl simulate`
+    into the same folder is refused naming it, and writes nothing there; once released the run goes through and
+    leaves no lock file behind."""
+    scenario = tmp_path / "s.toml"
+    scenario.write_text("duration = 1.0\n")
+    out = tmp_path / "run"
+    out.mkdir()
+    held = preflight.lock_output(out)
+    try:
+        assert cli(["simulate", str(scenario), "--out", str(out), "--quiet", "--no-plots"]) == 1
+        assert f"--out {out}: another spacecl run is writing there" in capsys.readouterr().err
+        assert sorted(p.name for p in out.iterdir()) == [preflight.LOCK_NAME]
+    finally:
+        held.close()
+    assert cli(["simulate", str(scenario), "--out", str(out), "--quiet", "--no-plots"]) == 0
+    assert (out / "summary.json").is_file() and not (out / preflight.LOCK_NAME).exists()
