@@ -117,11 +117,11 @@ def sampled_radius(scenario: Scenario, dt: float | None = None) -> dict[str, flo
 def check_sampling(scenario: Scenario) -> None:
     """Refuse a dt beyond DT_MARGIN of the largest dt at which the sampled loops are stable (naming the loop, its
     spectral radius and the bound); warn if a loop is fast against the sampling."""
-    radius = sampled_radius(scenario)
-    unstable = [name for name, r in radius.items() if r >= 1.0]
-    limit = _largest_stable_dt(scenario)
-    if unstable or scenario.dt > DT_MARGIN * limit:
-        name = unstable[0] if unstable else max(radius, key=radius.get)
+    # a sampled PD loop is stable on an interval of dt: dt is within DT_MARGIN of its end when dt / DT_MARGIN is in it
+    beyond = sampled_radius(scenario, scenario.dt / DT_MARGIN)
+    if max(beyond.values()) >= 1.0:
+        radius, limit = sampled_radius(scenario), _largest_stable_dt(scenario)
+        name = max(beyond, key=beyond.get)
         raise ScenarioError(f"dt = {scenario.dt:g} s: the sampled {name} loop diverges or nearly so (spectral "
                             f"radius {radius[name]:.3g}, stable below {limit:.3g} s); with these gains dt must stay "
                             f"below {DT_MARGIN:g} x {limit:.3g} = {DT_MARGIN * limit:.3g} s")

@@ -195,9 +195,9 @@ class _Drive:
 
     def __init__(self, model: Model, scenario: Scenario, h_prior: np.ndarray):
         workspace = model.workspace()
-        self.model, self.torque = workspace.drive_model, workspace.torque_drive
-        self.model.inputs[2][:] = h_prior
-        self.model.inputs[3][:] = scenario.drive_confidence
+        self.choice, self.torque = workspace.drive_model, workspace.torque_drive
+        self.choice.inputs[2][:] = h_prior
+        self.choice.inputs[3][:] = scenario.drive_confidence
         self.torque.inputs[5][:] = model.limits.effort
 
     def torques(self, sample, ddtheta, estimator, tau_cmd: np.ndarray, tau_applied: np.ndarray) -> np.ndarray:
@@ -207,10 +207,11 @@ class _Drive:
             tau_cmd[:] = 0.0
             tau_applied[:] = 0.0
             return tau_applied
-        self.model.inputs[0][:] = estimator.h_control
-        self.model.inputs[1][:] = estimator.h_sigma
-        self.model.call_unchecked()
-        for buffer, value in zip(self.torque.inputs, (sample.qb, sample.theta, sample.nu, ddtheta, self.model.outputs[0])):
+        self.choice.inputs[0][:] = estimator.h_control
+        self.choice.inputs[1][:] = estimator.h_sigma
+        self.choice.call_unchecked()
+        h_drive = self.choice.outputs[0]
+        for buffer, value in zip(self.torque.inputs, (sample.qb, sample.theta, sample.nu, ddtheta, h_drive)):
             buffer[:] = value
         self.torque.call_unchecked()
         tau_cmd[:] = self.torque.outputs[0]
