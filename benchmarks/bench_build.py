@@ -25,9 +25,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from benchmarks.bench_simulation import cpu_model  # noqa: E402
-from codegen import emit  # noqa: E402
-from codegen.model_file import load_model  # noqa: E402
-from runtime.library import COMPILE_FLAGS, build_library, compiler  # noqa: E402
+from spacecl.codegen import emit  # noqa: E402
+from spacecl.codegen.model_file import load_model  # noqa: E402
+from spacecl.runtime.library import COMPILE_FLAGS, build_library, compiler  # noqa: E402
 from spacecl import paths  # noqa: E402
 
 MODELS = (ROOT / "tests" / "models" / "arm7_sat.toml", paths.MODELS_DIR / "paper6dof.toml")

@@ -36,8 +36,8 @@ from pathlib import Path
 
 import distributed
 
-from runtime.campaign import COLUMNS, QUIET_CLUSTER, load_campaign, read_runs, run_campaign, write_report
-from runtime.model import Model
+from spacecl.runtime.campaign import COLUMNS, QUIET_CLUSTER, load_campaign, read_runs, run_campaign, write_report
+from spacecl.runtime.model import Model
 
 
 def _cpu() -> str:

@@ -34,8 +34,8 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 
 from benchmarks.bench_simulation import cpu_model  # noqa: E402
-from codegen import emit, symbolic  # noqa: E402
-from codegen.model_file import load_model  # noqa: E402
+from spacecl.codegen import emit, symbolic  # noqa: E402
+from spacecl.codegen.model_file import load_model  # noqa: E402
 from conftest import chain_dict, random_state  # noqa: E402
 from spacecl import paths  # noqa: E402
 from spacecl.paths import CACHE_DIR  # noqa: E402

@@ -27,11 +27,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from codegen import cross  # noqa: E402
+from spacecl.codegen import cross  # noqa: E402
 from spacecl.paths import GENERATED_DIR, read_manifest  # noqa: E402
-from runtime.engine import simulate_engine  # noqa: E402
-from runtime.model import Model  # noqa: E402
-from runtime.scenario import load_scenario  # noqa: E402
+from spacecl.runtime.engine import simulate_engine  # noqa: E402
+from spacecl.runtime.model import Model  # noqa: E402
+from spacecl.runtime.scenario import load_scenario  # noqa: E402
 
 BUILDS = (("M4F float", "float", "mps2-an386"), ("M4F double", "double", "mps2-an386"),
           ("M7 double", "double", "mps2-an500"))

@@ -26,9 +26,9 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from bench_build import commit  # noqa: E402
 from bench_qp_solvers import cpu_model  # noqa: E402
-from runtime import excitation  # noqa: E402
-from runtime.model import Model  # noqa: E402
-from runtime.scenario import Scenario  # noqa: E402
+from spacecl.runtime import excitation  # noqa: E402
+from spacecl.runtime.model import Model  # noqa: E402
+from spacecl.runtime.scenario import Scenario  # noqa: E402
 
 
 def main() -> None:

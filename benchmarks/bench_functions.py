@@ -25,10 +25,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from benchmarks.bench_simulation import cpu_model  # noqa: E402
-from codegen import cross, emit, symbolic  # noqa: E402
-from codegen.model_file import load_model  # noqa: E402
-from runtime.library import COMPILE_FLAGS, build_library  # noqa: E402
-from runtime.model import Model  # noqa: E402
+from spacecl.codegen import cross, emit, symbolic  # noqa: E402
+from spacecl.codegen.model_file import load_model  # noqa: E402
+from spacecl.runtime.library import COMPILE_FLAGS, build_library  # noqa: E402
+from spacecl.runtime.model import Model  # noqa: E402
 from spacecl import paths  # noqa: E402
 
 RUNTIME_FLAGS = [f for f in COMPILE_FLAGS if f not in ("-fPIC", "-shared", "-std=c99")]

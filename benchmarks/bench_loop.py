@@ -33,9 +33,9 @@ from benchmarks.bench_simulation import cpu_model  # noqa: E402
 _BUILD = r"""
 import sys, tempfile
 from pathlib import Path
-import runtime.engine as engine
-from runtime.model import Model
-from runtime.scenario import load_scenario
+import spacecl.runtime.engine as engine
+from spacecl.runtime.model import Model
+from spacecl.runtime.scenario import load_scenario
 
 class Kept:
     def __init__(self, *args, **kwargs):

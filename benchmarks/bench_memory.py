@@ -26,7 +26,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from benchmarks.bench_simulation import cpu_model  # noqa: E402
-from runtime.results import SimulationResult  # noqa: E402
+from spacecl.runtime.results import SimulationResult  # noqa: E402
 
 
 def _rss_kib(pid: int) -> int | None:
@@ -45,8 +45,8 @@ def run(duration: float, out: Path, csv: bool, every: int, engine: str) -> dict:
     paper = (ROOT / "scenarios" / "paper_80pct.toml").read_text()
     assert "\nduration = 200.0" in paper
     scenario.write_text(paper.replace("\nduration = 200.0", f"\nduration = {duration}"))
-    command = [sys.executable, "-m", "runtime.cli", "simulate", str(scenario), "--out", str(out), "--no-plots",
-               "--quiet", "--every", str(every), "--engine", engine] + ([] if csv else ["--no-csv"])
+    command = [sys.executable, "-m", "spacecl.runtime.cli", "simulate", str(scenario), "--out", str(out), "--no-plots",
+               "--quiet", "--every", str(every), "--engine", engine] + (["--csv"] if csv else [])
     start = time.perf_counter()
     process = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     samples = []          # (seconds since start, RSS KiB)

@@ -16,10 +16,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from runtime.model import Model  # noqa: E402
-from runtime.qp import BoundedQP  # noqa: E402
-from runtime.scenario import Scenario  # noqa: E402
-from runtime.simulation import simulate  # noqa: E402
+from spacecl.runtime.model import Model  # noqa: E402
+from spacecl.runtime.qp import BoundedQP  # noqa: E402
+from spacecl.runtime.scenario import Scenario  # noqa: E402
+from spacecl.runtime.simulation import simulate  # noqa: E402
 from tests.reference.controller import damped_pinv  # noqa: E402
 
 

@@ -35,11 +35,11 @@ sys.path.insert(0, str(ROOT))
 
 sys.path.insert(0, str(ROOT / "benchmarks"))
 from bench_prioritization import recorded_tasks  # noqa: E402
-from codegen import qp as qp_codegen  # noqa: E402
-from runtime.library import CFunction  # noqa: E402
-from runtime.model import Model  # noqa: E402
-from runtime.qp import BoundedQP, joint_bounds  # noqa: E402
-from runtime.scenario import Scenario, load_scenario  # noqa: E402
+from spacecl.codegen import qp as qp_codegen  # noqa: E402
+from spacecl.runtime.library import CFunction  # noqa: E402
+from spacecl.runtime.model import Model  # noqa: E402
+from spacecl.runtime.qp import BoundedQP, joint_bounds  # noqa: E402
+from spacecl.runtime.scenario import Scenario, load_scenario  # noqa: E402
 
 DT = 0.01
 REL_TOL = 1e-14
@@ -83,7 +83,7 @@ def reference(n: int, w: float) -> BoundedQP:
 
 def solve_bounds(qp: BoundedQP, A, b, t, lo, hi):
     """BoundedQP.solve with the bounds given (its joint_bounds bypassed): (u, slack) or None."""
-    import runtime.qp as runtime_qp
+    import spacecl.runtime.qp as runtime_qp
     original = runtime_qp.joint_bounds
     runtime_qp.joint_bounds = lambda *args: (list(lo), list(hi), False)
     try:

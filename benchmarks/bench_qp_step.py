@@ -26,9 +26,9 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from bench_qp_solvers import DT, compile_function, cpu_model, load_tasks  # noqa: E402
-from codegen import qp  # noqa: E402
-from runtime.model import Model  # noqa: E402
-from runtime.scenario import Scenario  # noqa: E402
+from spacecl.codegen import qp  # noqa: E402
+from spacecl.runtime.model import Model  # noqa: E402
+from spacecl.runtime.scenario import Scenario  # noqa: E402
 
 
 def variant(n: int, short_circuit: bool):

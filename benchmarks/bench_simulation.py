@@ -32,11 +32,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from runtime import model as model_module  # noqa: E402
-from runtime.engine import simulate_engine  # noqa: E402
-from runtime.model import Model  # noqa: E402
-from runtime.scenario import Scenario, load_scenario  # noqa: E402
-from runtime.simulation import simulate  # noqa: E402
+from spacecl.runtime import model as model_module  # noqa: E402
+from spacecl.runtime.engine import simulate_engine  # noqa: E402
+from spacecl.runtime.model import Model  # noqa: E402
+from spacecl.runtime.scenario import Scenario, load_scenario  # noqa: E402
+from spacecl.runtime.simulation import simulate  # noqa: E402
 
 PAPER = load_scenario(ROOT / "scenarios" / "paper_80pct.toml")
 NOISE_FREE = load_scenario(ROOT / "scenarios" / "noise_free.toml")

@@ -1,4 +1,4 @@
-"""The codegen command, shared by `spacecl codegen` and `python -m codegen`: its arguments and its job.
+"""The codegen command, shared by `spacecl codegen` and `python -m spacecl.codegen`: its arguments and its job.
 
 CasADi is imported only when the job runs, so that building the CLI's parser stays light.
 """
@@ -27,8 +27,8 @@ def run(args: argparse.Namespace) -> int:
     """Write (or check) generated/<model>/ for each model file; StaleGeneratedError when --check fails. Without model
     files, --check covers every folder of generated/: those of codegen/models/ and any other with a manifest
     (against its model file when that is in the project, else its files against the manifest's hashes)."""
-    from codegen import emit
-    from codegen.model_file import load_model
+    from spacecl.codegen import emit
+    from spacecl.codegen.model_file import load_model
     out = Path(args.out or paths.GENERATED_DIR)
     done = set()
     for path in args.models or emit.model_files():

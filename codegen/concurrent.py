@@ -47,9 +47,9 @@ from __future__ import annotations
 
 import casadi as ca
 
-from codegen import linalg
-from codegen.estimation import consistent_parameters_switch
-from codegen.layout import (CAPACITY, CONCURRENT_DIAGNOSTICS, CONCURRENT_PARAMETERS, CONCURRENT_STATE,
+from spacecl.codegen import linalg
+from spacecl.codegen.estimation import consistent_parameters_switch
+from spacecl.codegen.layout import (CAPACITY, CONCURRENT_DIAGNOSTICS, CONCURRENT_PARAMETERS, CONCURRENT_STATE,
                             PARAMETER_COUNT, dimensions)
 
 INPUTS = ("concurrent_state", "t", "qb", "theta", "nu", "dnu", "usable", "concurrent_p")

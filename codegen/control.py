@@ -50,8 +50,8 @@ import math
 
 import casadi as ca
 
-from codegen import linalg
-from codegen.layout import (CONTROLLER_DIAGNOSTICS, CONTROLLER_PARAMETERS, CONTROLLER_QP_DIAGNOSTICS,
+from spacecl.codegen import linalg
+from spacecl.codegen.layout import (CONTROLLER_DIAGNOSTICS, CONTROLLER_PARAMETERS, CONTROLLER_QP_DIAGNOSTICS,
                             CONTROLLER_STATE, FOURIER_TERMS, dimensions)
 
 COMMAND_CEILING = 1e30   # rad/s^2: a command beyond it (or NaN) is not issued (module docstring); a float's range

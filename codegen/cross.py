@@ -22,8 +22,8 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from codegen import identification
-from codegen.layout import example_inputs
+from spacecl.codegen import identification
+from spacecl.codegen.layout import example_inputs
 from spacecl.paths import CACHE_DIR, EMBEDDED_DIR, GENERATED_DIR, c_sources, cache_lock, read_manifest
 
 GCC, QEMU = "arm-none-eabi-gcc", "qemu-system-arm"

@@ -14,9 +14,9 @@ from dataclasses import dataclass
 
 import casadi as ca
 
-from codegen.linalg import ldl_solve
-from codegen.spatial import axis_rotation, in_parent, joint_rotation, quaternion_rate, quaternion_to_rotation, skew
-from codegen.spec import INERTIA_ENTRIES, ModelSpec
+from spacecl.codegen.linalg import ldl_solve
+from spacecl.codegen.spatial import axis_rotation, in_parent, joint_rotation, quaternion_rate, quaternion_to_rotation, skew
+from spacecl.codegen.spec import INERTIA_ENTRIES, ModelSpec
 
 
 @dataclass(frozen=True)

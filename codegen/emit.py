@@ -25,8 +25,8 @@ from pathlib import Path
 
 import casadi as ca
 
-from codegen import concurrent, identification, layout, symbolic
-from codegen.spec import PARAMETER_NAMES, PARAMETER_UNITS, ModelSpec
+from spacecl.codegen import concurrent, identification, layout, symbolic
+from spacecl.codegen.spec import PARAMETER_NAMES, PARAMETER_UNITS, ModelSpec
 from spacecl.errors import StaleGeneratedError
 from spacecl.paths import GENERATED_DIR, MODELS_DIR, PACKAGE_ROOT
 

@@ -48,8 +48,8 @@ import math
 
 import casadi as ca
 
-from codegen import linalg
-from codegen.layout import (ESTIMATOR_DIAGNOSTICS, ESTIMATOR_PARAMETERS, ESTIMATOR_STATE, RATE_HALF, RATE_WINDOW,
+from spacecl.codegen import linalg
+from spacecl.codegen.layout import (ESTIMATOR_DIAGNOSTICS, ESTIMATOR_PARAMETERS, ESTIMATOR_STATE, RATE_HALF, RATE_WINDOW,
                             dimensions, rate_window)
 
 INPUTS = ("estimator_state", "qb", "theta", "nu", "usable", "ddtheta", "estimator_p")

@@ -32,10 +32,10 @@ from __future__ import annotations
 
 import casadi as ca
 
-from codegen.dynamics import Chain, Symbols, _parallel_axis, _tensor
-from codegen.layout import COM_SCALE_FLOOR
-from codegen.spatial import joint_rotation, skew
-from codegen.spec import INERTIA_ENTRIES, ModelSpec
+from spacecl.codegen.dynamics import Chain, Symbols, _parallel_axis, _tensor
+from spacecl.codegen.layout import COM_SCALE_FLOOR
+from spacecl.codegen.spatial import joint_rotation, skew
+from spacecl.codegen.spec import INERTIA_ENTRIES, ModelSpec
 
 REDUCED_PARAMETER_NAMES = ("mu", "c_x", "c_y", "c_z", "J_xx", "J_xy", "J_xz", "J_yy", "J_yz", "J_zz")
 REDUCED_PARAMETER_UNITS = ("kg", "kg m", "kg m", "kg m") + ("kg m^2",) * 6

@@ -16,8 +16,8 @@ from __future__ import annotations
 
 import casadi as ca
 
-from codegen.layout import SENSOR_ERRORS, SENSOR_PARAMETERS, dimensions
-from codegen.spatial import quaternion_to_rotation
+from spacecl.codegen.layout import SENSOR_ERRORS, SENSOR_PARAMETERS, dimensions
+from spacecl.codegen.spatial import quaternion_to_rotation
 
 INPUTS = ("qb", "theta", "nu", "sensor_errors", "encoder", "sensor_p")
 OUTPUTS = ("sample", "encoder_next")

@@ -5,9 +5,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from codegen.schema import read_toml
-from codegen.spec import ModelSpec, model_from_dict
-from codegen.urdf import model_data
+from spacecl.codegen.schema import read_toml
+from spacecl.codegen.spec import ModelSpec, model_from_dict
+from spacecl.codegen.urdf import model_data
 from spacecl.errors import ModelError
 
 

@@ -36,8 +36,8 @@ from __future__ import annotations
 
 import casadi as ca
 
-from codegen import linalg
-from codegen.layout import RETURN_TIME
+from spacecl.codegen import linalg
+from spacecl.codegen.layout import RETURN_TIME
 
 ITERATIONS = 15              # dual Newton iterations (the most seen: 9)
 REGULARIZATION = 1e-13       # pivot floor of the 3x3 LDL^T, relative to trace(A A^T)

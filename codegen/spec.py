@@ -26,7 +26,7 @@ from typing import Annotated, Any
 import numpy as np
 from pydantic import BeforeValidator, WithJsonSchema, model_validator
 
-from codegen.schema import FieldError, Identifier, Real, Text, key, table, validate, vector
+from spacecl.codegen.schema import FieldError, Identifier, Real, Text, key, table, validate, vector
 from spacecl.errors import ModelError
 
 PARAMETER_NAMES = ("inv_mass", "a_x", "a_y", "a_z", "I_xx", "I_xy", "I_xz", "I_yy", "I_yz", "I_zz")

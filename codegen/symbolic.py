@@ -10,10 +10,10 @@ from dataclasses import dataclass
 
 import casadi as ca
 
-from codegen import concurrent, control, dynamics, estimation, identification, measurement, qp
-from codegen.dynamics import BodyFrames, Chain, Symbols
-from codegen.spatial import quaternion_rate
-from codegen.spec import ModelSpec
+from spacecl.codegen import concurrent, control, dynamics, estimation, identification, measurement, qp
+from spacecl.codegen.dynamics import BodyFrames, Chain, Symbols
+from spacecl.codegen.spatial import quaternion_rate
+from spacecl.codegen.spec import ModelSpec
 
 
 @dataclass(frozen=True)

@@ -42,8 +42,8 @@ from pathlib import Path
 import numpy as np
 from pydantic import model_validator
 
-from codegen.schema import FieldError, Identifier, Real, Text, key, read_text, table, validate, vector
-from codegen.spec import MASS_RANGE, UNBOUNDED, Matrix3, OptionalPosition, body_problem, rpy_matrix
+from spacecl.codegen.schema import FieldError, Identifier, Real, Text, key, read_text, table, validate, vector
+from spacecl.codegen.spec import MASS_RANGE, UNBOUNDED, Matrix3, OptionalPosition, body_problem, rpy_matrix
 from spacecl.errors import ModelError
 
 MAX_URDF_BYTES = 16 << 20          # a URDF with inline meshes can be large; its kinematics are a few kB

@@ -30,12 +30,12 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import model_validator
 
-from codegen.schema import FieldError, Int, Real, Text, key, read_toml, table, validate, vector
-from codegen.model_file import load_model
-from codegen.spec import MASS_RANGE, body_problem
-from runtime.scenario import (MAX_RATE, SENSOR_PRESETS, ControllerConfig, EstimatorConfig, Scenario, check_model,
+from spacecl.codegen.schema import FieldError, Int, Real, Text, key, read_toml, table, validate, vector
+from spacecl.codegen.model_file import load_model
+from spacecl.codegen.spec import MASS_RANGE, body_problem
+from spacecl.runtime.scenario import (MAX_RATE, SENSOR_PRESETS, ControllerConfig, EstimatorConfig, Scenario, check_model,
                               load_scenario, scenario_from_dict)
-from runtime.results import write_atomically
+from spacecl.runtime.results import write_atomically
 from spacecl.errors import MissingDependency, ScenarioError, SimulationDiverged
 from spacecl.paths import MODELS_DIR
 
@@ -304,8 +304,8 @@ def run_name(index: int, levels: tuple) -> str:
 def run_one(scenario: dict, index: int, levels: tuple, factors: tuple, draw: Draw) -> dict:
     """One run as a row: the draw, then the summary's subset; a run that diverges or raises is a row with its
     status ("diverged", "error") and reason."""
-    from runtime.model import load_cached
-    from runtime.simulation import simulate
+    from spacecl.runtime.model import load_cached
+    from spacecl.runtime.simulation import simulate
     row = {"index": index, **dict(zip(factors, levels)), "status": "ok", "reason": "", "seed": scenario["seed"],
            "mass": draw.mass, "initial": draw.initial, "sensors": draw.sensors,
            "base_rate": None if draw.base_rate is None else float(np.linalg.norm(draw.base_rate)),
@@ -388,7 +388,7 @@ def run_campaign(campaign: Campaign, out_dir: str | Path, jobs: int | None = Non
     of DIR/campaign.json. `scheduler`: None (a process pool of `jobs` workers), "local" (a Dask LocalCluster of
     `jobs` workers) or a dask.distributed scheduler's address. Ctrl-C stops the workers and raises
     KeyboardInterrupt; the finished runs are kept."""
-    from runtime.model import load_cached
+    from spacecl.runtime.model import load_cached
     if scheduler is not None:
         _distributed()                             # a missing dask: said before anything is written
     out = Path(out_dir)

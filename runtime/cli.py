@@ -11,7 +11,7 @@ import time
 import warnings
 from pathlib import Path
 
-from codegen import command as codegen_command
+from spacecl.codegen import command as codegen_command
 from spacecl.errors import InputWarning, SpaceclError
 
 DESCRIPTION = """\
@@ -40,7 +40,7 @@ _HELD = []     # the output folders' locks this command holds (runtime.preflight
 def _output(out: Path) -> None:
     """--out checked (runtime.preflight.check_output) and locked for this command: a second run into it while
     this one writes is refused."""
-    from runtime.preflight import check_output, lock_output
+    from spacecl.runtime.preflight import check_output, lock_output
     check_output(out)
     _HELD.append(lock_output(out))
 
@@ -125,16 +125,18 @@ def _parser() -> argparse.ArgumentParser:
 
     sim = sub.add_parser("simulate", help="run one scenario: summary, time series and plots",
                          description="Run the closed loop of a scenario file (every key: docs/inputs.md) "
-                                     "and write DIR/summary.json, the time series as DIR/series/part-*.npz (streamed "
-                                     "while the run goes: its memory does not grow with the duration) and "
-                                     "DIR/series.csv ('name [unit]' headers), and PNG plots.")
+                                     "and write DIR/summary.json, the time series as DIR/series/part-*.parquet (streamed "
+                                     "while the run goes: its memory does not grow with the duration; one table "
+                                     "to pandas, polars or DuckDB, units in the schema), and PNG plots.")
     sim.add_argument("scenario", type=Path, metavar="SCENARIO.toml")
     sim.add_argument("--out", type=_out_path, required=True, metavar="DIR", help="output folder (created)")
     sim.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     sim.add_argument("--quiet", action="store_true", help="no progress bar")
     sim.add_argument("--every", type=int, default=1, metavar="N",
                      help="keep every N-th step of the time series (and the last); the summary counts every step")
-    sim.add_argument("--no-csv", action="store_true", help="write the time series as NPZ parts only")
+    sim.add_argument("--csv", action="store_true",
+                     help="also write the time series as DIR/series.csv ('name [unit]' headers; slower, larger)")
+    sim.add_argument("--no-csv", action="store_true", help=argparse.SUPPRESS)   # the default now; still accepted
     sim.add_argument("--engine", default="python", choices=("python", "c", "qemu-m7", "qemu-m4f"),
                      help="who runs the loop: python (default; Python reads the scenario, draws the noise and logs, "
                           "the generated steps run in C, by the C loop in this process when it covers the scenario), "
@@ -171,7 +173,7 @@ def _parser() -> argparse.ArgumentParser:
     cmp_.add_argument("--quiet", action="store_true", help="no progress bars")
     cmp_.set_defaults(run=_compare)
 
-    from runtime.study import ESTIMATORS, LEVELS, MAIN_ESTIMATORS, MAIN_LEVELS, PRIORITIZATIONS
+    from spacecl.runtime.study import ESTIMATORS, LEVELS, MAIN_ESTIMATORS, MAIN_LEVELS, PRIORITIZATIONS
     noise = sub.add_parser("noise-study", help="identification and attitude per sensor level, estimator and "
                                                "prioritization, over seeds",
                            description="Run the default scenario for every sensor preset, estimator (form/law) "
@@ -247,13 +249,13 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _keys(args) -> int:
-    from runtime.inputs import keys_section
+    from spacecl.runtime.inputs import keys_section
     print("\n".join(keys_section()))
     return 0
 
 
 def _build(args) -> int:
-    from runtime.library import build_library
+    from spacecl.runtime.library import build_library
     from spacecl.paths import GENERATED_DIR
     generated = args.generated or GENERATED_DIR
     names = args.models or sorted(p.parent.name for p in generated.glob("*/manifest.json"))
@@ -269,10 +271,10 @@ def _build(args) -> int:
 
 def _simulate(args) -> int:
     from spacecl.errors import ScenarioError, SimulationDiverged, SimulationInterrupted
-    from runtime.model import Model
-    from runtime.scenario import load_scenario
-    from runtime.preflight import check_every
-    from runtime.simulation import simulate
+    from spacecl.runtime.model import Model
+    from spacecl.runtime.scenario import load_scenario
+    from spacecl.runtime.preflight import check_every
+    from spacecl.runtime.simulation import simulate
     if args.stepwise and args.engine != "python":
         raise ScenarioError(f"--stepwise: the {args.engine} engine runs the whole loop in C; drop one of the two")
     scenario = load_scenario(args.scenario)
@@ -282,17 +284,17 @@ def _simulate(args) -> int:
     try:
         if args.engine == "python":
             result = simulate(model, scenario, progress=not args.quiet, out=args.out, every=args.every,
-                              csv=not args.no_csv, stepwise=args.stepwise)
+                              csv=args.csv, stepwise=args.stepwise)
         else:
-            from runtime.engine import simulate_engine
+            from spacecl.runtime.engine import simulate_engine
             result = simulate_engine(model, scenario, args.engine, out=args.out, every=args.every,
-                                     csv=not args.no_csv)
+                                     csv=args.csv)
     except (SimulationDiverged, SimulationInterrupted) as err:
         if err.result is not None:
-            err.result.save(args.out, csv=not args.no_csv, every=args.every)
+            err.result.save(args.out, csv=args.csv, every=args.every)
             print(f"spacecl simulate: what was logged until then is in {args.out}", file=sys.stderr)
         raise
-    _save_and_plot(result, args.out, None if args.no_plots else args.scenario.stem, args.quiet, not args.no_csv,
+    _save_and_plot(result, args.out, None if args.no_plots else args.scenario.stem, args.quiet, args.csv,
                    args.every)
     s = result.summary
     momentum = f", L error {s['L_error']:.1e} N m s" if s["L_error"] is not None else ""
@@ -307,15 +309,15 @@ def _simulate(args) -> int:
 PLOT_ROWS = 50_000   # the plots of a longer run read every k-th row of its series
 
 
-def _save_and_plot(result, out: Path, title: str | None, quiet: bool, csv: bool = True, every: int = 1) -> None:
+def _save_and_plot(result, out: Path, title: str | None, quiet: bool, csv: bool = False, every: int = 1) -> None:
     """result.save(out), then its plots unless `title` is None, with a progress bar (on a terminal only)."""
     from tqdm import tqdm
-    from runtime.results import FileSeries, SimulationResult
+    from spacecl.runtime.results import FileSeries, SimulationResult
     with tqdm(total=2 if title is not None else 1, desc="saving", disable=True if quiet else None, leave=False) as bar:
         result.save(out, csv=csv, every=every)
         bar.update()
         if title is not None:
-            from runtime.report import plot_result
+            from spacecl.runtime.report import plot_result
             bar.set_description("plotting")
             every_plotted = -(-FileSeries(out).rows // PLOT_ROWS)
             plot_result(SimulationResult.load(out, every=every_plotted), out, title=title)
@@ -324,7 +326,7 @@ def _save_and_plot(result, out: Path, title: str | None, quiet: bool, csv: bool 
 
 def _reproduce(args) -> int:
     _output(args.out)
-    from runtime.reproduce import reproduce, verdict
+    from spacecl.runtime.reproduce import reproduce, verdict
     claims = reproduce(args.out, write_series=not args.no_series, duration=args.duration)
     for claim in claims:
         print(f"[{verdict(claim, 'holds', 'does not hold')}] {claim.claim}: {claim.measured}")
@@ -334,8 +336,8 @@ def _reproduce(args) -> int:
 
 def _compare(args) -> int:
     _output(args.out)
-    from runtime.reproduce import compare
-    from runtime.scenario import load_scenario
+    from spacecl.runtime.reproduce import compare
+    from spacecl.runtime.scenario import load_scenario
     compare(load_scenario(args.scenario), args.out, progress=not args.quiet, label=args.scenario.stem,
             solvers=tuple(dict.fromkeys(args.solvers)))
     print((args.out / "comparison.md").read_text())
@@ -343,11 +345,11 @@ def _compare(args) -> int:
 
 
 def _excite(args) -> int:
-    from runtime.excitation import design, write_design
-    from runtime.model import Model
-    from runtime.scenario import load_scenario
-    from runtime.excitation import SPREAD_RANGE
-    from codegen.layout import FOURIER_TERMS
+    from spacecl.runtime.excitation import design, write_design
+    from spacecl.runtime.model import Model
+    from spacecl.runtime.scenario import load_scenario
+    from spacecl.runtime.excitation import SPREAD_RANGE
+    from spacecl.codegen.layout import FOURIER_TERMS
     spans = [args.window] + ([] if args.period is None else [args.period])
     problems = [text for bad, text in (
         (not all(v > 0 and math.isfinite(v) for v in spans), "--window and --period must be positive and finite"),
@@ -381,7 +383,7 @@ def _excite(args) -> int:
 
 def _noise_study(args) -> int:
     _output(args.out)
-    from runtime.study import noise_study
+    from spacecl.runtime.study import noise_study
     if args.seeds < 1 or args.duration <= 0:
         print("spacecl noise-study: error: --seeds must be >= 1 and --duration positive", file=sys.stderr)
         return 2
@@ -396,7 +398,7 @@ def _noise_study(args) -> int:
 
 
 def _campaign(args) -> int:
-    from runtime.campaign import load_campaign, run_campaign
+    from spacecl.runtime.campaign import load_campaign, run_campaign
     campaign = load_campaign(args.campaign, runs=args.runs, duration=args.duration)
     _output(args.out)
     try:

@@ -24,11 +24,11 @@ from operator import itemgetter
 
 import numpy as np
 
-from codegen.layout import FOURIER_TERMS, NO_EFFORT, field_slices, joint_limit_parameters, vector
-from runtime.model import Model
-from runtime.qp import BoundedQP
-from runtime.scenario import ControllerConfig, Scenario, Sensors, fourier_coefficients, joint_poses
-from runtime.sensors import Sample
+from spacecl.codegen.layout import FOURIER_TERMS, NO_EFFORT, field_slices, joint_limit_parameters, vector
+from spacecl.runtime.model import Model
+from spacecl.runtime.qp import BoundedQP
+from spacecl.runtime.scenario import ControllerConfig, Scenario, Sensors, fourier_coefficients, joint_poses
+from spacecl.runtime.sensors import Sample
 from spacecl.errors import InputWarning, ScenarioError
 
 

@@ -17,10 +17,10 @@ from __future__ import annotations
 import numpy as np
 from scipy import linalg
 
-from runtime.estimator import residual_covariance
-from runtime.forms import ReducedForm
-from runtime.model import Model
-from runtime.sensors import Sample
+from spacecl.runtime.estimator import residual_covariance
+from spacecl.runtime.forms import ReducedForm
+from spacecl.runtime.model import Model
+from spacecl.runtime.sensors import Sample
 
 STRIDE = 10      # samples: one in STRIDE enters, weighted STRIDE
 

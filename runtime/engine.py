@@ -40,19 +40,19 @@ from typing import NamedTuple
 
 import numpy as np
 
-from runtime.controller import Controller
-from runtime.estimator import GeneratedConcurrent, GeneratedEstimator, make_estimator
-from runtime.library import COMPILE_FLAGS, compiler
-from runtime.model import Model
-from runtime.plant import momentum_about_com
-from runtime.preflight import check_run
-from runtime.scenario import Scenario, truth_parameters
-from runtime.sensors import REJECTION_REASONS, SensorSuite
-from runtime.results import MemorySink, SeriesWriter, SimulationResult, deferred_interrupts
-from runtime import recording
-from runtime.recording import SCALARS, RawLog, Recorder, progress_bar
-from runtime.run_start import fisher_information, initial_state, truth_in_form
-from runtime.run_summary import EstimatorEnd, divergence, divergence_bound, make_result
+from spacecl.runtime.controller import Controller
+from spacecl.runtime.estimator import GeneratedConcurrent, GeneratedEstimator, make_estimator
+from spacecl.runtime.library import COMPILE_FLAGS, compiler
+from spacecl.runtime.model import Model
+from spacecl.runtime.plant import momentum_about_com
+from spacecl.runtime.preflight import check_run
+from spacecl.runtime.scenario import Scenario, truth_parameters
+from spacecl.runtime.sensors import REJECTION_REASONS, SensorSuite
+from spacecl.runtime.results import MemorySink, SeriesWriter, SimulationResult, deferred_interrupts
+from spacecl.runtime import recording
+from spacecl.runtime.recording import SCALARS, RawLog, Recorder, progress_bar
+from spacecl.runtime.run_start import fisher_information, initial_state, truth_in_form
+from spacecl.runtime.run_summary import EstimatorEnd, divergence, divergence_bound, make_result
 from spacecl.errors import LibraryError, ScenarioError, SimulationDiverged, SimulationInterrupted
 from spacecl.paths import CACHE_DIR, EMBEDDED_DIR, cache_lock
 
@@ -104,7 +104,7 @@ def _prepare(model: Model, scenario: Scenario, out, every: int, csv: bool, rows:
 
 
 def simulate_engine(model: Model, scenario: Scenario, engine: str, out: str | Path | None = None, every: int = 1,
-                    csv: bool = True) -> SimulationResult:
+                    csv: bool = False) -> SimulationResult:
     """Run `scenario` with the C loop of `engine` ("c", "qemu-m7", "qemu-m4f"); `out`, `every` and `csv` as for
     runtime.simulation.simulate: with `out` the loop's rows are read back a chunk at a time and streamed there."""
     if engine not in ENGINES[1:]:
@@ -131,7 +131,7 @@ def simulate_engine(model: Model, scenario: Scenario, engine: str, out: str | Pa
 
 
 def simulate_in_process(model: Model, scenario: Scenario, progress: bool = False, out: str | Path | None = None,
-                        every: int = 1, csv: bool = True) -> SimulationResult:
+                        every: int = 1, csv: bool = False) -> SimulationResult:
     """Run `scenario` (which the C loop must cover: `not_covered`) by the C loop in this process, PIECE_ROWS rows a
     call; the arguments, the result, SimulationDiverged and SimulationInterrupted as runtime.simulation.simulate's,
     every logged channel the same to the last bit but the per-step clocks (the C loop's own, around each call)."""
@@ -540,7 +540,7 @@ def _run_board(work: Path, model: Model, run: _Run, chunk: int, board_name: str,
     """Cross-build the loop for a board and precision, run it under QEMU; its rows (as doubles, in chunks of
     `chunk` rows of QEMU's output, which is read whole: a board's run is short) and QEMU's wall time (the build
     not included)."""
-    from codegen import cross
+    from spacecl.codegen import cross
     board = cross.BOARDS[board_name]
     src = cross.source_folder(model.name, real, model.folder.parent)
     objects = [cross.model_object(model.name, real, board, model.folder.parent),

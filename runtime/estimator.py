@@ -49,11 +49,11 @@ import math
 import numpy as np
 from scipy.linalg import lapack
 
-from codegen.spec import inertia_from_parameters
-from codegen.layout import field_slices, vector
-from runtime.forms import MU_FLOOR, DataForm, DerivativeForm, ReducedForm, Rows, make_form
-from runtime.model import Model
-from runtime.scenario import EstimatorConfig
+from spacecl.codegen.spec import inertia_from_parameters
+from spacecl.codegen.layout import field_slices, vector
+from spacecl.runtime.forms import MU_FLOOR, DataForm, DerivativeForm, ReducedForm, Rows, make_form
+from spacecl.runtime.model import Model
+from spacecl.runtime.scenario import EstimatorConfig
 from spacecl.errors import ScenarioError
 
 Z_FLOOR = 1e-12

@@ -31,12 +31,12 @@ from typing import NamedTuple
 
 import numpy as np
 
-from codegen.layout import FOURIER_TERMS
-from runtime.controller import REFERENCE_SHARE, series_extent
-from runtime.model import Model
-from runtime.scenario import Scenario, joint_poses, load_scenario, truth_parameters
-from runtime.run_summary import parameter_scale
-from runtime.simulation import simulate
+from spacecl.codegen.layout import FOURIER_TERMS
+from spacecl.runtime.controller import REFERENCE_SHARE, series_extent
+from spacecl.runtime.model import Model
+from spacecl.runtime.scenario import Scenario, joint_poses, load_scenario, truth_parameters
+from spacecl.runtime.run_summary import parameter_scale
+from spacecl.runtime.simulation import simulate
 from spacecl.errors import InputWarning, ScenarioError, SimulationDiverged
 
 START_AMPLITUDE = 0.5   # rad: the start's amplitude on every joint

@@ -18,8 +18,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from runtime.model import Model
-from runtime.sensors import Sample
+from spacecl.runtime.model import Model
+from spacecl.runtime.sensors import Sample
 
 MU_FLOOR = 1e-9          # reduced form: mu is mapped back to h with at least this times M_k
 

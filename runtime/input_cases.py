@@ -18,9 +18,9 @@ import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
-from codegen.model_file import load_model
-from codegen.spec import model_from_dict
-from runtime.scenario import load_scenario
+from spacecl.codegen.model_file import load_model
+from spacecl.codegen.spec import model_from_dict
+from spacecl.runtime.scenario import load_scenario
 from spacecl.errors import InputWarning, ModelError, ScenarioError
 from spacecl.paths import MODELS_DIR
 

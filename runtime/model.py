@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from spacecl.errors import ModelError, StaleLibraryError
-from runtime.library import CFunction, load_library
+from spacecl.runtime.library import CFunction, load_library
 from spacecl.paths import CACHE_DIR, GENERATED_DIR, MODELS_DIR, PACKAGE_ROOT, read_manifest, regenerate_command
 
 QUATERNION_TOL = 1e-6   # |norm(q) - 1| accepted by the checked calls
@@ -168,7 +168,7 @@ def _check_model_file(manifest: dict, folder: Path) -> None:
     source = PACKAGE_ROOT / manifest["source"]
     if not source.is_file():
         return
-    from codegen.model_file import load_model  # pure Python, no CasADi
+    from spacecl.codegen.model_file import load_model  # pure Python, no CasADi
     current = load_model(source).model_hash
     if current != manifest["model_hash"]:
         raise StaleLibraryError(f"generated/{manifest['model']} was generated from an older {manifest['source']}; "

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from runtime.model import Model
+from spacecl.runtime.model import Model
 
 
 class Plant:

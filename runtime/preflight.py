@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.scenario import MAX_STEPS, Scenario
+from spacecl.runtime.scenario import MAX_STEPS, Scenario
 from spacecl.errors import InputWarning, ScenarioError
 
 MEMORY_SHARE = 0.5      # of MemAvailable that one run's logs and result may take
@@ -76,7 +76,7 @@ def lock_output(out: Path):
 def log_bytes_per_step(n: int, torque: bool = False) -> int:
     """Bytes one step adds to the preallocated logs (the largest identification rows: the momentum form's; with
     `torque`, the torque drive's two torques)."""
-    from runtime.recording import RawLog
+    from spacecl.runtime.recording import RawLog
     log = RawLog(1, n, (6, 13), torque)
     return sum(a.nbytes for a in vars(log).values() if isinstance(a, np.ndarray) and a.base is None) + \
         log.A.base.nbytes

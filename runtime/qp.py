@@ -38,7 +38,7 @@ import clarabel
 import numpy as np
 import scipy.sparse as sp
 
-from codegen.layout import RETURN_TIME
+from spacecl.codegen.layout import RETURN_TIME
 
 ACCEPTED = (clarabel.SolverStatus.Solved, clarabel.SolverStatus.AlmostSolved)
 

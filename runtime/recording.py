@@ -7,14 +7,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from runtime.controller import Command, attitude_error_deg
-from runtime.crlb import FisherInformation
-from runtime.estimator import EstimatorStep
-from runtime.model import Model
-from runtime.results import deferred_interrupts
-from runtime.run_summary import RunStatistics, momentum_of_states, parameter_scale
-from runtime.scenario import Scenario
-from runtime.sensors import REJECTION_REASONS
+from spacecl.runtime.controller import Command, attitude_error_deg
+from spacecl.runtime.crlb import FisherInformation
+from spacecl.runtime.estimator import EstimatorStep
+from spacecl.runtime.model import Model
+from spacecl.runtime.results import deferred_interrupts
+from spacecl.runtime.run_summary import RunStatistics, momentum_of_states, parameter_scale
+from spacecl.runtime.scenario import Scenario
+from spacecl.runtime.sensors import REJECTION_REASONS
 
 def progress_bar(steps: int, enabled: bool):
     if not enabled:

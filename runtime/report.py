@@ -19,8 +19,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from runtime.results import SimulationResult  # noqa: E402
-from runtime.run_summary import ATTITUDE_THRESHOLD_DEG  # noqa: E402
+from spacecl.runtime.results import SimulationResult  # noqa: E402
+from spacecl.runtime.run_summary import ATTITUDE_THRESHOLD_DEG  # noqa: E402
 
 LABELS = ("1/m", "a_x", "a_y", "a_z", "I_xx", "I_xy", "I_xz", "I_yy", "I_yz", "I_zz")
 UNITS = ("1/kg", "m", "m", "m", "kg m²", "kg m²", "kg m²", "kg m²", "kg m²", "kg m²")

@@ -21,11 +21,11 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.model import Model
-from runtime.report import LABELS, comparison, plot_comparison, plot_result
-from runtime.scenario import Scenario, load_scenario
-from runtime.results import SimulationResult
-from runtime.simulation import simulate
+from spacecl.runtime.model import Model
+from spacecl.runtime.report import LABELS, comparison, plot_comparison, plot_result
+from spacecl.runtime.scenario import Scenario, load_scenario
+from spacecl.runtime.results import SimulationResult
+from spacecl.runtime.simulation import simulate
 from spacecl.paths import SCENARIOS_DIR
 
 LAMBDA_FLOOR = 1e-10   # below this Thetabar is singular to working accuracy (its largest eigenvalues: ~1 to 1e7)

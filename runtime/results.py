@@ -2,15 +2,18 @@
 
 Layout of a result folder:
 - `summary.json`: the summary, the scenario, h*, the units of every series;
-- `series/part-NNNNN.npz`: the time series in row chunks (each part a complete NPZ of every series, written
-  to a temporary name and renamed, so a run that is killed leaves complete parts only);
-- `series.csv` (optional): the same rows, one column per entry, `name [unit]` headers.
+- `series/part-NNNNN.parquet`: the time series in row chunks, one column per entry (`theta[2]`, `h[inv_m]`; a
+  scalar series is one column of its own name), float64, the unit of each column in its field's metadata
+  (`unit`), the series' shapes in the schema's (`spacecl.series`). Each part is written under a hidden name and
+  renamed, so it is complete the moment it appears, and a run that is killed leaves complete parts only;
+- `series.csv` (with `--csv`): the same rows, one column per entry, `name [unit]` headers.
 
-A run with `--out` streams its chunks into the folder as it goes (runtime/simulation.py), so its memory does not
-grow with its duration; `SimulationResult.series` then reads a series from the parts when it is asked for
-(`FileSeries`). NPZ parts because each one is complete the moment it is renamed (a Parquet or HDF5 file is
-readable only once closed, or needs a journal), and because numpy alone reads them: `np.load(part)[name]`, or
-`SimulationResult.load(folder).series[name]` for the whole run.
+The folder series/ is one table to any Parquet reader: `pandas.read_parquet(DIR / "series")`,
+`polars.read_parquet(DIR / "series/*.parquet")`, DuckDB's `read_parquet('DIR/series/*.parquet')`. Within the
+project, `SimulationResult.load(DIR).series[name]` gives a series as one array (first axis time), read from the
+parts when asked for (`FileSeries`). A run with `--out` streams its chunks into the folder as it goes
+(runtime/simulation.py), so its memory does not grow with its duration. Folders written as NPZ parts
+(`series/part-NNNNN.npz`) or as one `series.npz` are still read.
 """
 
 from __future__ import annotations
@@ -26,8 +29,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
 
-from codegen.spec import PARAMETER_UNITS
+from spacecl.codegen.spec import PARAMETER_UNITS
 from spacecl.errors import OutputError
 
 UNITS = {
@@ -43,6 +48,9 @@ UNITS = {
     "controller_us": "us", "estimator_us": "us", "plant_us": "us",
 }
 _PER_PARAMETER = ("h", "h_bar", "d", "param_error", "h_sigma")    # series whose columns are the entries of h
+# zstd without dictionaries: a chunk of the paper run (142 columns, 20,001 rows) in 0.05 s and 16 MB, the size of
+# the zlib NPZ (0.61 s); snappy 0.03 s and 17 MB; none 0.02 s and 23 MB (benchmarks/bench_results.py)
+COMPRESSION = "zstd"
 
 
 @contextlib.contextmanager
@@ -111,17 +119,33 @@ class FileSeries(Mapping):
 
     def __init__(self, folder: str | Path, every: int = 1):
         self.folder, self.every = Path(folder), int(every)
-        self.parts = sorted((self.folder / "series").glob("part-*.npz"))
-        if not self.parts and (self.folder / "series.npz").is_file():
-            self.parts = [self.folder / "series.npz"]      # a folder of the layout before the parts (one file)
+        self.parts = sorted((self.folder / "series").glob("part-*.parquet"))
+        self._npz = not self.parts
+        if self._npz:       # a folder written as NPZ parts, or as one series.npz before them
+            self.parts = sorted((self.folder / "series").glob("part-*.npz"))
+            if not self.parts and (self.folder / "series.npz").is_file():
+                self.parts = [self.folder / "series.npz"]
         if not self.parts:
-            raise OutputError(f"{self.folder}: no series/part-*.npz (was the run saved without its series?)")
-        with np.load(self.parts[0]) as first:
-            self._names = [name for name in first.files if name != "h_true"]   # h_true: in the old series.npz
+            raise OutputError(f"{self.folder}: no series/part-*.parquet (was the run saved without its series?)")
+        self._shapes = self._read_shapes(self.parts[0])
+
+    def _read_shapes(self, path: Path) -> dict[str, tuple[list[str], tuple[int, ...]]]:
+        """name -> (its columns, the shape of one row) from the first part; an OutputError names a part that is
+        not one of a result folder."""
+        try:
+            if self._npz:
+                with np.load(path) as first:      # h_true: in the old series.npz
+                    return {name: ([name], first[name].shape[1:]) for name in first.files if name != "h_true"}
+            meta = json.loads(pq.read_schema(path).metadata[SCHEMA_KEY])
+        except (OSError, ValueError, KeyError, TypeError, pa.ArrowException) as err:
+            raise OutputError(f"{path}: not a part of a spacecl result ({err})") from None
+        return {name: (entry["columns"], tuple(entry["shape"])) for name, entry in meta.items()}
 
     @property
     def rows(self) -> int:
         """The rows the parts hold (before `every`)."""
+        if not self._npz:
+            return sum(pq.ParquetFile(path).metadata.num_rows for path in self.parts)
         total = 0
         for path in self.parts:
             with np.load(path) as part:
@@ -129,26 +153,67 @@ class FileSeries(Mapping):
         return total
 
     def __getitem__(self, name: str) -> np.ndarray:
-        if name not in self._names:
+        if name not in self._shapes:
             raise KeyError(name)
         return np.concatenate([chunk[name] for chunk in self.chunks([name])])
 
     def __iter__(self):
-        return iter(self._names)
+        return iter(self._shapes)
 
     def __len__(self) -> int:
-        return len(self._names)
+        return len(self._shapes)
 
     def chunks(self, names=None) -> Iterator[dict[str, np.ndarray]]:
         """The parts in order, each a dict of the series `names` (default: all), thinned by `every`."""
         start = 0
         for path in self.parts:
-            with np.load(path) as part:
-                chunk = {name: part[name] for name in (names or self._names)}
+            chunk = self._read_part(path, list(names or self._shapes))
             rows = len(next(iter(chunk.values())))
             keep = slice((-start) % self.every, None, self.every)
             start += rows
             yield {name: array[keep] for name, array in chunk.items()}
+
+    def _read_part(self, path: Path, names: list[str]) -> dict[str, np.ndarray]:
+        if self._npz:
+            with np.load(path) as part:
+                return {name: part[name] for name in names}
+        table = pq.read_table(path, columns=[column for name in names for column in self._shapes[name][0]])
+        chunk = {}
+        for name in names:
+            columns, shape = self._shapes[name]
+            values = [table.column(column).to_numpy() for column in columns]
+            chunk[name] = values[0] if not shape else np.stack(values, axis=1).reshape(-1, *shape)
+        return chunk
+
+
+SCHEMA_KEY = b"spacecl.series"     # a part's schema metadata: {name: {"columns": [...], "shape": [...]}}
+
+
+def series_table(chunk: dict[str, np.ndarray], parameter_names: tuple[str, ...]) -> pa.Table:
+    """A chunk of series as one Arrow table: a column per entry (float64), its unit in the field's metadata, the
+    series' shapes in the schema's."""
+    fields, columns, shapes = [], [], {}
+    for name, array in chunk.items():
+        flat = np.ascontiguousarray(array.reshape(len(array), -1).T, dtype=np.float64)   # one entry a row
+        labels = _labels(name, array, parameter_names)
+        shapes[name] = {"columns": labels, "shape": list(array.shape[1:])}
+        for j, label in enumerate(labels):
+            fields.append(pa.field(label, pa.float64(), metadata={"unit": _unit(name, j)}))
+            columns.append(flat[j])
+    schema = pa.schema(fields, metadata={SCHEMA_KEY: json.dumps(shapes)})
+    return pa.Table.from_arrays(columns, schema=schema)
+
+
+def _labels(name: str, array: np.ndarray, parameter_names: tuple[str, ...]) -> list[str]:
+    """The column names of a series: its name, or `name[entry]` (h's entries by parameter name)."""
+    if array.ndim == 1:
+        return [name]
+    width = int(np.prod(array.shape[1:]))
+    return [f"{name}[{parameter_names[j] if name in _PER_PARAMETER else j}]" for j in range(width)]
+
+
+def _unit(name: str, j: int) -> str:
+    return PARAMETER_UNITS[j] if UNITS.get(name) == "parameter_units" else UNITS.get(name, "")
 
 
 def write_atomically(path: Path, text: str) -> None:
@@ -166,12 +231,12 @@ def write_atomically(path: Path, text: str) -> None:
 
 
 class SeriesWriter:
-    """Writes a run's series into `folder`, a chunk at a time: series/part-NNNNN.npz and, with `csv`, series.csv.
+    """Writes a run's series into `folder`, a chunk at a time: series/part-NNNNN.parquet and, with `csv`, series.csv.
     `every` keeps the rows whose index in the run is a multiple of it, and the run's last row (`append(...,
     last=True)`). An OSError is an OutputError that names the file and says which parts are complete. With the
     run's `rows`, the first part's size tells whether the whole run fits on the disk: if not, OutputError then."""
 
-    def __init__(self, folder: str | Path, parameter_names: tuple[str, ...], every: int = 1, csv: bool = True,
+    def __init__(self, folder: str | Path, parameter_names: tuple[str, ...], every: int = 1, csv: bool = False,
                  rows: int | None = None):
         self.folder, self.every, self.csv, self.rows = Path(folder), int(every), csv, rows
         self.parameter_names = parameter_names
@@ -196,13 +261,14 @@ class SeriesWriter:
             self._write({name: array[keep] for name, array in chunk.items()})
 
     def _write(self, chunk: dict[str, np.ndarray]) -> None:
-        path = self.folder / "series" / f"part-{self.parts:05d}.npz"
+        path = self.folder / "series" / f"part-{self.parts:05d}.parquet"
+        tmp = path.with_name(f".{path.name}.tmp")     # hidden: Parquet readers of the folder skip it
         try:
-            with open(path.with_suffix(".tmp"), "wb") as f:
-                np.savez_compressed(f, **chunk)
-            os.replace(path.with_suffix(".tmp"), path)
+            pq.write_table(series_table(chunk, self.parameter_names), tmp, compression=COMPRESSION,
+                           use_dictionary=False)
+            os.replace(tmp, path)
         except OSError as err:
-            path.with_suffix(".tmp").unlink(missing_ok=True)
+            tmp.unlink(missing_ok=True)
             raise OutputError(f"could not write {path} ({err.strerror or err}); parts 0..{self.parts - 1} in "
                               f"{path.parent} are complete") from None
         try:
@@ -223,7 +289,7 @@ class SeriesWriter:
         if remaining > free:
             raise OutputError(f"{self.folder}: the run's series need about {remaining / 2**30:.1f} GiB more at "
                               f"{written / kept:.0f} bytes a row, and {free / 2**30:.1f} GiB are free: keep fewer "
-                              f"rows (--every N), drop the CSV (--no-csv) or write elsewhere")
+                              f"rows (--every N), write no CSV (no --csv) or write elsewhere")
 
     def series(self) -> "FileSeries":
         return FileSeries(self.folder)
@@ -236,20 +302,14 @@ class SeriesWriter:
             np.savetxt(f, np.hstack(columns), fmt="%.10g", delimiter=",")
 
     def _headers(self, chunk: dict[str, np.ndarray]) -> list[str]:
-        headers = []
-        for name, array in chunk.items():
-            width = int(np.prod(array.shape[1:]))
-            for j in range(width):
-                label = name if array.ndim == 1 else \
-                    f"{name}[{self.parameter_names[j] if name in _PER_PARAMETER else j}]"
-                unit = PARAMETER_UNITS[j] if UNITS.get(name) == "parameter_units" else UNITS.get(name, "")
-                headers.append(f"{label} [{unit}]")
-        return headers
+        return [f"{label} [{_unit(name, j)}]" for name, array in chunk.items()
+                for j, label in enumerate(_labels(name, array, self.parameter_names))]
 
 
 def _remove_previous(folder: Path) -> None:
     """A previous run's summary and series in `folder` removed: none may pass for the run written now."""
-    for old in [*(folder / "series").glob("part-*"), folder / "series.npz", folder / "series.csv",
+    for old in [*(folder / "series").glob("part-*"), *(folder / "series").glob(".part-*"), folder / "series.npz",
+                folder / "series.csv",
                 folder / "summary.json"]:
         old.unlink(missing_ok=True)
 
@@ -266,7 +326,7 @@ class SimulationResult:
     parameter_names: tuple[str, ...]
     limits: dict = field(default_factory=dict)
 
-    def save(self, out_dir: str | Path, series: bool = True, csv: bool = True, every: int = 1) -> Path:
+    def save(self, out_dir: str | Path, series: bool = True, csv: bool = False, every: int = 1) -> Path:
         """Write summary.json (with the scenario and units) and, with `series`, the series (series/ parts and,
         with `csv`, series.csv; every every-th row and the last); series already streamed into `out_dir` are left
         as they are."""

@@ -6,13 +6,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from runtime.crlb import FisherInformation
-from runtime.estimator import prior_sigma
-from runtime.forms import ReducedForm
-from runtime.model import Model
-from runtime.plant import capture_velocity
-from runtime.scenario import Scenario, joint_poses
-from runtime.sensors import SensorSuite
+from spacecl.runtime.crlb import FisherInformation
+from spacecl.runtime.estimator import prior_sigma
+from spacecl.runtime.forms import ReducedForm
+from spacecl.runtime.model import Model
+from spacecl.runtime.plant import capture_velocity
+from spacecl.runtime.scenario import Scenario, joint_poses
+from spacecl.runtime.sensors import SensorSuite
 from spacecl.errors import ScenarioError
 
 def fisher_information(model: Model, scenario: Scenario, sensors: SensorSuite, h_true: np.ndarray,

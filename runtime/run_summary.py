@@ -10,11 +10,11 @@ from typing import NamedTuple
 
 import numpy as np
 
-from codegen.layout import COM_SCALE_FLOOR
-from runtime.estimator import unpack_symmetric
-from runtime.model import Model
-from runtime.results import SimulationResult
-from runtime.scenario import SENSOR_FIELDS, Scenario
+from spacecl.codegen.layout import COM_SCALE_FLOOR
+from spacecl.runtime.estimator import unpack_symmetric
+from spacecl.runtime.model import Model
+from spacecl.runtime.results import SimulationResult
+from spacecl.runtime.scenario import SENSOR_FIELDS, Scenario
 
 ATTITUDE_THRESHOLD_DEG = 2e-4     # the paper's "less than 0.0002 deg most of the time"
 # "outside a limit": the true joint beyond it by more, whatever the sensors (the QP's bounds lie bound_margin_sigma

@@ -21,13 +21,13 @@ from typing import Annotated, Literal
 import numpy as np
 from pydantic import BeforeValidator, Field, model_validator
 
-from codegen.layout import (CAPACITY, CONCURRENT_PARAMETERS, CONTROLLER_PARAMETERS, ESTIMATOR_PARAMETERS,
+from spacecl.codegen.layout import (CAPACITY, CONCURRENT_PARAMETERS, CONTROLLER_PARAMETERS, ESTIMATOR_PARAMETERS,
                             DRIVE_CONFIDENCE, FOURIER_TERMS, Layout)
-from codegen.schema import (Bool, FieldError, Identifier, Int, Real, key, read_toml, table, unusual, validate,
+from spacecl.codegen.schema import (Bool, FieldError, Identifier, Int, Real, key, read_toml, table, unusual, validate,
                             vector)
-from codegen.model_file import load_model
-from codegen.spec import MASS_RANGE, ModelSpec, body_problem, inertia_from_parameters, inertia_problem
-from codegen.spec import parameters_from_body
+from spacecl.codegen.model_file import load_model
+from spacecl.codegen.spec import MASS_RANGE, ModelSpec, body_problem, inertia_from_parameters, inertia_problem
+from spacecl.codegen.spec import parameters_from_body
 from spacecl.errors import InputWarning, ScenarioError
 from spacecl.paths import MODELS_DIR
 

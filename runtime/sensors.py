@@ -25,8 +25,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from codegen.layout import rate_window, vector
-from runtime.scenario import Faults, Sensors
+from spacecl.codegen.layout import rate_window, vector
+from spacecl.runtime.scenario import Faults, Sensors
 
 NOISE_BLOCK = 1000       # samples whose noise is drawn at once (the same sequence as one draw per sample)
 

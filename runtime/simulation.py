@@ -30,23 +30,23 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime import recording
-from runtime.controller import Controller
-from runtime.estimator import make_estimator
-from runtime.model import Model
-from runtime.plant import Plant, momentum_about_com
-from runtime.preflight import check_run
-from runtime.recording import NO_UPDATE, REJECTED, Recorder, progress_bar
-from runtime.results import MemorySink, SeriesWriter, SimulationResult
-from runtime.run_start import fisher_information, initial_state, truth_in_form
-from runtime.run_summary import divergence, divergence_bound, estimator_end, make_result
-from runtime.scenario import Scenario, truth_parameters
-from runtime.sensors import REJECTION_REASONS, SensorSuite, screen
+from spacecl.runtime import recording
+from spacecl.runtime.controller import Controller
+from spacecl.runtime.estimator import make_estimator
+from spacecl.runtime.model import Model
+from spacecl.runtime.plant import Plant, momentum_about_com
+from spacecl.runtime.preflight import check_run
+from spacecl.runtime.recording import NO_UPDATE, REJECTED, Recorder, progress_bar
+from spacecl.runtime.results import MemorySink, SeriesWriter, SimulationResult
+from spacecl.runtime.run_start import fisher_information, initial_state, truth_in_form
+from spacecl.runtime.run_summary import divergence, divergence_bound, estimator_end, make_result
+from spacecl.runtime.scenario import Scenario, truth_parameters
+from spacecl.runtime.sensors import REJECTION_REASONS, SensorSuite, screen
 from spacecl.errors import ScenarioError, SimulationDiverged, SimulationInterrupted
 
 
 def simulate(model: Model, scenario: Scenario, progress: bool = False, out: str | Path | None = None,
-             every: int = 1, csv: bool = True, stepwise: bool = False) -> SimulationResult:
+             every: int = 1, csv: bool = False, stepwise: bool = False) -> SimulationResult:
     """Run `scenario` on `model`; raises SimulationDiverged (with the partial result) on a non-finite state.
 
     Without `out` the series stay in memory. With `out` they stream into that result folder (runtime/results.py)
@@ -59,7 +59,7 @@ def simulate(model: Model, scenario: Scenario, progress: bool = False, out: str 
     C loop's time the generated calls alone). summary["loop"] says which loop ran ("c" or "python")."""
     if scenario.model != model.name:
         raise ScenarioError(f"scenario is for model {scenario.model!r}, but model {model.name!r} was given")
-    from runtime import engine      # engine builds on this module's logs and results
+    from spacecl.runtime import engine      # engine builds on this module's logs and results
     if not stepwise and engine.not_covered(scenario) is None:
         return engine.simulate_in_process(model, scenario, progress, out, every, csv)
     check_run(scenario, model.n, out, every)

@@ -56,9 +56,9 @@ def cases(levels=MAIN_LEVELS, estimators=MAIN_ESTIMATORS, prioritizations=PRIORI
 
 def run_case(case: tuple, duration: float) -> dict:
     """One run of the study as a row of COLUMNS."""
-    from runtime.model import load_cached
-    from runtime.scenario import Scenario
-    from runtime.simulation import simulate
+    from spacecl.runtime.model import load_cached
+    from spacecl.runtime.scenario import Scenario
+    from spacecl.runtime.simulation import simulate
     level, estimator, prioritization, seed = case
     scenario = Scenario(duration=duration, seed=seed).replace(
         sensors=LEVELS[level], estimator=ESTIMATORS[estimator], controller={"prioritization": prioritization})
@@ -88,7 +88,7 @@ def noise_study(out_dir: str | Path, seeds: int = 5, duration: float = 200.0, le
                 progress: bool = True) -> dict:
     """Run the study, write DIR/runs.csv, DIR/study.json, DIR/report.md and DIR/final_error.png; returns the
     study's JSON content."""
-    from runtime.model import Model
+    from spacecl.runtime.model import Model
     Model.load()                      # build the library once, before the workers load it
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

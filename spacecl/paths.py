@@ -13,7 +13,15 @@ from pathlib import Path
 
 from spacecl.errors import LibraryError
 
-PACKAGE_ROOT = Path(__file__).resolve().parents[1]
+
+def _root() -> Path:
+    """The folder holding codegen/, generated/, embedded/ and scenarios/: the repository's top level (spacecl/ is
+    one of its folders), or, in a non-editable install, the installed spacecl/ itself, where they are data."""
+    here = Path(__file__).resolve().parent
+    return here if (here / "codegen").is_dir() else here.parent
+
+
+PACKAGE_ROOT = _root()
 MODELS_DIR = PACKAGE_ROOT / "codegen" / "models"
 GENERATED_DIR = Path(os.environ.get("SPACECL_GENERATED", PACKAGE_ROOT / "generated"))
 EMBEDDED_DIR = PACKAGE_ROOT / "embedded"

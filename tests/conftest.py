@@ -9,12 +9,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from codegen import emit
-from codegen.model_file import load_model
-from codegen.spec import ModelSpec, model_from_dict
-from codegen.symbolic import SymbolicModel, build
-from runtime.model import Model
-from runtime.scenario import load_scenario
+from spacecl.codegen import emit
+from spacecl.codegen.model_file import load_model
+from spacecl.codegen.spec import ModelSpec, model_from_dict
+from spacecl.codegen.symbolic import SymbolicModel, build
+from spacecl.runtime.model import Model
+from spacecl.runtime.scenario import load_scenario
 from spacecl import paths
 
 TESTS = Path(__file__).resolve().parent
@@ -128,7 +128,7 @@ def relative_error(ours: np.ndarray, theirs: np.ndarray) -> float:
 def interrupt_plant(monkeypatch, after: int) -> dict:
     """Ctrl-C (KeyboardInterrupt) in the plant's step after `after` steps; the returned counter can be reset
     (`calls["n"] = 0`) to interrupt a second run."""
-    from runtime import plant
+    from spacecl.runtime import plant
     step, calls = plant.Plant.step, {"n": 0}
 
     def interrupted(self, u):
@@ -143,7 +143,7 @@ def interrupt_plant(monkeypatch, after: int) -> dict:
 def interrupt_loop(monkeypatch, after: int) -> dict:
     """Ctrl-C (KeyboardInterrupt) between two calls of the in-process C loop, after `after` rows (its pieces made
     `after` rows long); the returned counter can be reset (`calls["n"] = 0`) to interrupt a second run."""
-    from runtime import engine
+    from spacecl.runtime import engine
     rows, calls = engine._LoopLibrary.rows, {"n": 0}
 
     def interrupted(self, count, out, errors):
@@ -176,7 +176,7 @@ def assert_same_run(ours, theirs, not_logged=CLOCKS, not_summarized=()) -> None:
 def with_limits(model: Model, lower, upper) -> Model:
     """The model with other position limits (the controller takes them as parameters: no new library)."""
     import dataclasses
-    from runtime.model import JointLimits
+    from spacecl.runtime.model import JointLimits
     lim = model.limits
     return dataclasses.replace(model, limits=JointLimits(np.asarray(lower, float), np.asarray(upper, float),
                                                          lim.rate, lim.acceleration, lim.effort))

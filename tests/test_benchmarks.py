@@ -18,6 +18,7 @@ SHORT = {"bench_simulation.py": ["--rounds", "1", "--duration", "0.5", "--calls"
          "bench_qp_step.py": ["--steps", "20"],
          "bench_qp_solvers.py": ["--steps", "20", "--random", "2"],
          "bench_memory.py": ["--long", "1"],
+         "bench_results.py": ["--rounds", "1", "--duration", "1"],
          "bench_excite.py": ["--rounds", "1", "--evaluations", "8", "--window", "4"]}
 
 

@@ -13,11 +13,11 @@ import distributed
 import numpy as np
 import pytest
 
-import runtime.simulation
-from codegen.spec import body_problem
-from runtime.campaign import QUIET_CLUSTER, TIMING, load_campaign, read_runs, run_campaign
-from runtime.cli import main as cli
-from runtime.scenario import load_scenario
+from spacecl.runtime import simulation
+from spacecl.codegen.spec import body_problem
+from spacecl.runtime.campaign import QUIET_CLUSTER, TIMING, load_campaign, read_runs, run_campaign
+from spacecl.runtime.cli import main as cli
+from spacecl.runtime.scenario import load_scenario
 from spacecl.errors import ScenarioError, SimulationDiverged
 
 CAMPAIGN = """
@@ -60,14 +60,14 @@ def _results(rows):
 def _counting(monkeypatch, fail=None):
     """Count simulate's calls; `fail(call_number, scenario)` may raise instead of running."""
     calls = []
-    real = runtime.simulation.simulate
+    real = simulation.simulate
 
     def simulate(model, scenario, progress=False):
         calls.append(scenario.seed)
         if fail is not None:
             fail(len(calls), scenario)
         return real(model, scenario, progress)
-    monkeypatch.setattr(runtime.simulation, "simulate", simulate)
+    monkeypatch.setattr(simulation, "simulate", simulate)
     return calls
 
 
@@ -295,7 +295,7 @@ def test_scheduler_without_dask_names_the_extra(tmp_path, monkeypatch, capsys):
 
 
 def test_the_uncertainty_table_counts_the_runs_within_the_nees_bound():
-    from runtime.campaign import NEES_BOUND, _uncertainty
+    from spacecl.runtime.campaign import NEES_BOUND, _uncertainty
     rows = [{"h_nees": 5.0, "identified": 1}, {"h_nees": NEES_BOUND + 1.0, "identified": 1},
             {"h_nees": 12.0, "identified": 0}, {"h_nees": None, "identified": None}]
     u = _uncertainty(rows)
@@ -307,7 +307,7 @@ def test_the_uncertainty_table_counts_the_runs_within_the_nees_bound():
 def test_a_row_cut_mid_field_is_dropped_though_it_has_every_field(tmp_path):
     """runs.csv's last row without its line end (a crash inside the last field): its field count is complete, its
     last number is not; read_runs drops it. The same row with its line end is read."""
-    from runtime.campaign import COLUMNS, write_runs
+    from spacecl.runtime.campaign import COLUMNS, write_runs
     names = ["index", "prioritization", *COLUMNS]
     row = {n: None for n in names} | {"index": 3, "prioritization": "qp", "status": "ok"}
     path = tmp_path / "runs.csv"

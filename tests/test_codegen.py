@@ -14,13 +14,13 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from codegen import cross, emit
-from codegen.model_file import load_model
-from codegen.layout import example_inputs
+from spacecl.codegen import cross, emit
+from spacecl.codegen.model_file import load_model
+from spacecl.codegen.layout import example_inputs
 from conftest import ARM3_TOML, PAPER_TOML, random_state, relative_error, runtime_model, symbolic_model
-from runtime.cli import main as cli
+from spacecl.runtime.cli import main as cli
 from spacecl.errors import StaleGeneratedError
-from runtime.library import BUILD_LOG, COMPILE_FLAGS, CFunction, compiler, library_path
+from spacecl.runtime.library import BUILD_LOG, COMPILE_FLAGS, CFunction, compiler, library_path
 from spacecl import paths
 from spacecl.paths import read_manifest
 

@@ -18,8 +18,8 @@ import math
 import numpy as np
 import pytest
 
-from runtime import simulation
-from runtime.estimator import ConcurrentLaw, GeneratedConcurrent, Identifier
+from spacecl.runtime import simulation
+from spacecl.runtime.estimator import ConcurrentLaw, GeneratedConcurrent, Identifier
 from spacecl.errors import ScenarioError
 from tests.conftest import PAPER
 
@@ -208,7 +208,7 @@ def test_of_equally_far_points_the_lower_slots_are_used(paper_model, monkeypatch
     """Eq. (13)'s choice among ties, by both branches of the generated selection (p <= 1: the first of the
     largest distance; p > 1: the rank of every point): a full stack whose slots 3, 7 and 11 hold the same Psi, far
     from the sample's; p = p_low (xi2 never above its threshold) points are used, the lowest slots first."""
-    from codegen.layout import field_slices
+    from spacecl.codegen.layout import field_slices
     last, _ = _recorded_calls(paper_model, BASE, monkeypatch)[-1]
     layouts = paper_model.manifest["layouts"]
     fields, params = field_slices(layouts["concurrent_state"]), field_slices(layouts["concurrent_parameters"])
@@ -232,7 +232,7 @@ def stack_capacity(config):
 
 
 def _diag_slices(model):
-    from codegen.layout import field_slices
+    from spacecl.codegen.layout import field_slices
     return field_slices(model.manifest["layouts"]["concurrent_diagnostics"]).items()
 
 
@@ -242,7 +242,7 @@ def test_a_stack_larger_than_generated_is_refused(paper_model):
 
 
 def test_the_paper_runs_through_the_generated_step(paper_model):
-    from runtime.estimator import make_estimator
+    from spacecl.runtime.estimator import make_estimator
     est = make_estimator(paper_model, PAPER.estimator, np.zeros((24, 24)), paper_model.h_true, 0.01, 1e-4)
     assert isinstance(est, GeneratedConcurrent)
 
@@ -255,7 +255,7 @@ def test_the_paper_runs_through_the_generated_step(paper_model):
 def test_the_step_gives_the_consistent_estimate(paper_model, h0):
     """h_control of the concurrent step (codegen/estimation.py consistent_parameters, by Jacobi in the C) against
     the numpy projection (runtime/estimator.py, LAPACK's eigh), from the step's no-sample call at the start."""
-    from runtime.estimator import consistent_parameters
+    from spacecl.runtime.estimator import consistent_parameters
     h0 = np.array(h0)
     law = GeneratedConcurrent(paper_model, BASE.estimator, None, h0, BASE.dt, BASE.controller.inv_mass_floor)
     expected, projected = consistent_parameters(h0, BASE.controller.inv_mass_floor)

@@ -16,13 +16,13 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from codegen import control
+from spacecl.codegen import control
 from conftest import PAPER, random_state
 from tests.reference.controller import ReactionlessController, damped_pinv
-from runtime import simulation
-from runtime.controller import REFERENCE_SHARE, Command, Controller, attitude_error_deg, joint_reference
-from runtime.scenario import ControllerConfig
-from runtime.sensors import Sample
+from spacecl.runtime import simulation
+from spacecl.runtime.controller import REFERENCE_SHARE, Command, Controller, attitude_error_deg, joint_reference
+from spacecl.runtime.scenario import ControllerConfig
+from spacecl.runtime.sensors import Sample
 from spacecl.errors import InputWarning, ScenarioError
 
 DT = 0.01

@@ -14,12 +14,12 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 
 from bench_qp_solvers import random_instances, tight_clarabel  # noqa: E402
-from codegen import qp  # noqa: E402
-from codegen.layout import field_slices  # noqa: E402
+from spacecl.codegen import qp  # noqa: E402
+from spacecl.codegen.layout import field_slices  # noqa: E402
 from conftest import PAPER  # noqa: E402
-from runtime import simulation  # noqa: E402
-from runtime.controller import Controller, controller_parameters  # noqa: E402
-from runtime.scenario import Scenario  # noqa: E402
+from spacecl.runtime import simulation  # noqa: E402
+from spacecl.runtime.controller import Controller, controller_parameters  # noqa: E402
+from spacecl.runtime.scenario import Scenario  # noqa: E402
 
 DT = 0.01
 # joints started at and near their rate limit (0.5 rad/s): the QP's bounds are active from the first step, and the
@@ -136,7 +136,7 @@ def test_the_runtime_controller_runs_the_generated_step_alone(paper_model, recor
     p = _parameters(paper_model)
     ctl = Controller(paper_model, RECORDED, np.array([1.0, 0.0, 0.0, 0.0]))
     assert ctl.function == "controller_qp_step"
-    from runtime.sensors import Sample
+    from spacecl.runtime.sensors import Sample
     slacks = 0
     for state, t, qb, theta, nu, h_hat, usable in recorded:
         ctl._step.inputs[0][:] = state

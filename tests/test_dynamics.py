@@ -11,9 +11,9 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from codegen.dynamics import BodyFrames, Symbols
-from codegen.model_file import load_model
-from codegen.spec import model_from_dict
+from spacecl.codegen.dynamics import BodyFrames, Symbols
+from spacecl.codegen.model_file import load_model
+from spacecl.codegen.spec import model_from_dict
 from conftest import ARM3_TOML, PAPER_TOML, TESTS, chain_dict, random_state, spec_from_chain, symbolic_model
 from tests.reference.inertial_dynamics import inertial_dynamics
 from tests.reference.pinocchio_ref import PinocchioChain, numpy_kinetic_energy, numpy_momentum, paper6dof_chain

@@ -14,7 +14,7 @@ import subprocess
 import numpy as np
 import pytest
 
-from codegen import cross, emit
+from spacecl.codegen import cross, emit
 from conftest import relative_error
 from spacecl.errors import StaleGeneratedError
 from spacecl import paths

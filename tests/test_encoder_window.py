@@ -9,11 +9,11 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from codegen.estimation import window_sample
-from codegen.layout import RATE_HALF, RATE_WINDOW
-from runtime.scenario import Faults, Scenario, Sensors
-from runtime.sensors import Sample, SensorSuite
-from runtime.simulation import simulate
+from spacecl.codegen.estimation import window_sample
+from spacecl.codegen.layout import RATE_HALF, RATE_WINDOW
+from spacecl.runtime.scenario import Faults, Scenario, Sensors
+from spacecl.runtime.sensors import Sample, SensorSuite
+from spacecl.runtime.simulation import simulate
 from tests.reference import encoder_window
 
 N, DT = 6, 0.01

@@ -11,12 +11,12 @@ import json
 import numpy as np
 import pytest
 
-from runtime.cli import main as cli
-from runtime import engine
-from runtime.engine import simulate_engine
-from runtime.scenario import Scenario
-from runtime import recording, simulation
-from runtime.simulation import simulate
+from spacecl.runtime.cli import main as cli
+from spacecl.runtime import engine
+from spacecl.runtime.engine import simulate_engine
+from spacecl.runtime.scenario import Scenario
+from spacecl.runtime import recording, simulation
+from spacecl.runtime.simulation import simulate
 from spacecl.errors import ScenarioError
 from conftest import CLOCKS, PAPER, assert_same_run
 from test_embedded import require_cross_tools
@@ -113,7 +113,7 @@ def test_a_c_run_streamed_to_its_folder_equals_the_c_run_in_memory(paper_model, 
     monkeypatch.setattr(engine, "PIECE_ROWS", 33)
     streamed = (simulate(paper_model, scenario, out=tmp_path, every=7) if how == "in-process"
                 else simulate_engine(paper_model, scenario, "c", out=tmp_path, every=7))
-    assert len(list((tmp_path / "series").glob("part-*.npz"))) == -(-(scenario.steps + 1) // chunk)
+    assert len(list((tmp_path / "series").glob("part-*.parquet"))) == -(-(scenario.steps + 1) // chunk)
     kept = np.r_[np.arange(0, scenario.steps + 1, 7), scenario.steps][:-1 if scenario.steps % 7 == 0 else None]
     # the linear-momentum test averages the kept rows, chunk by chunk; every other entry counts every step
     momentum_test = ("wall_time_s", "time_share", "P_estimate", "P_estimate_sigma", "linear_momentum_detected",

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from scipy.linalg import expm
 
-from runtime.estimator import ConcurrentLaw, HistoryStack
-from runtime.forms import Rows
-from runtime.scenario import EstimatorConfig
+from spacecl.runtime.estimator import ConcurrentLaw, HistoryStack
+from spacecl.runtime.forms import Rows
+from spacecl.runtime.scenario import EstimatorConfig
 
 H_STAR = np.array([1 / 30, -0.27, 0.0, 0.43, 13.98, -0.69, 0.13, 16.78, 0.51, 14.05])
 DT = 0.01

@@ -9,12 +9,12 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from codegen import estimation
-from codegen.layout import RATE_WINDOW
-from runtime import simulation
-from runtime.estimator import GeneratedEstimator, Identifier, consistent_parameters, unpack_symmetric
-from runtime.scenario import Scenario
-from runtime.sensors import Sample
+from spacecl.codegen import estimation
+from spacecl.codegen.layout import RATE_WINDOW
+from spacecl.runtime import simulation
+from spacecl.runtime.estimator import GeneratedEstimator, Identifier, consistent_parameters, unpack_symmetric
+from spacecl.runtime.scenario import Scenario
+from spacecl.runtime.sensors import Sample
 from tests.reference import encoder_window
 
 # The two solve the same normal equations by different factorizations: they differ by round-off times the

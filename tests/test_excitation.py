@@ -8,11 +8,11 @@ import math
 import numpy as np
 import pytest
 
-from codegen.layout import FOURIER_TERMS
-from runtime import excitation
-from runtime.cli import main
-from runtime.controller import REFERENCE_SHARE, fourier_basis, joint_reference, series_extent
-from runtime.scenario import load_scenario, truth_parameters
+from spacecl.codegen.layout import FOURIER_TERMS
+from spacecl.runtime import excitation
+from spacecl.runtime.cli import main
+from spacecl.runtime.controller import REFERENCE_SHARE, fourier_basis, joint_reference, series_extent
+from spacecl.runtime.scenario import load_scenario, truth_parameters
 from spacecl.errors import ScenarioError
 from tests.conftest import PAPER
 

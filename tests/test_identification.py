@@ -18,8 +18,8 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from codegen.model_file import load_model
-from codegen.spec import INERTIA_ENTRIES
+from spacecl.codegen.model_file import load_model
+from spacecl.codegen.spec import INERTIA_ENTRIES
 from conftest import TESTS, random_state, runtime_model, symbolic_model
 from spacecl.paths import MODELS_DIR
 from tests.reference.regressor_ad import regressor_by_ad

@@ -7,12 +7,12 @@ import dataclasses
 
 import numpy as np
 
-from codegen.spec import inertia_from_parameters
+from spacecl.codegen.spec import inertia_from_parameters
 from scipy.linalg import lapack
 
-from runtime.estimator import INERTIA_MARGIN, InformationLaw, _above_margin, consistent_parameters
-from runtime.forms import Rows
-from runtime.scenario import EstimatorConfig
+from spacecl.runtime.estimator import INERTIA_MARGIN, InformationLaw, _above_margin, consistent_parameters
+from spacecl.runtime.forms import Rows
+from spacecl.runtime.scenario import EstimatorConfig
 
 X_STAR = np.array([2.0, -1.0, 0.5, 3.0])
 P, R, NE = 4, 3, 5
@@ -161,7 +161,7 @@ def test_the_consistency_check_accepts_what_lapack_accepts():
 def test_only_short_bursts_are_outliers_a_long_run_is_a_mismatch(paper_model):
     """Up to OUTLIER_BURST consecutive samples beyond the threshold are rejected; after that they are used and
     counted as residual alarms (the estimate, not the samples, is wrong), so the estimator cannot lock out."""
-    from runtime.estimator import OUTLIER_BURST, Identifier
+    from spacecl.runtime.estimator import OUTLIER_BURST, Identifier
     ident = Identifier(paper_model, EstimatorConfig(), np.eye(24) * 1e-8, paper_model.h_true, 0.01, 1e-4)
     limit = ident.config.outlier_sigma
     assert not ident.is_outlier(limit / 2) and not ident.is_outlier(float("nan"))

@@ -1,12 +1,12 @@
 """Every bad input of runtime/input_cases.py is refused or warned with a message that names the file and the
-key, never a traceback; docs/inputs.md (keys, rules, the cases' table) is what `python -m runtime.inputs` writes."""
+key, never a traceback; docs/inputs.md (keys, rules, the cases' table) is what `python -m spacecl.runtime.inputs` writes."""
 
 from __future__ import annotations
 
 import pytest
 
-from runtime import cli, inputs
-from runtime.input_cases import CASES, file_name, run
+from spacecl.runtime import cli, inputs
+from spacecl.runtime.input_cases import CASES, file_name, run
 
 
 @pytest.mark.parametrize("case", CASES, ids=[f"{c.kind}: {c.what}" for c in CASES])

@@ -11,7 +11,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from codegen import linalg
+from spacecl.codegen import linalg
 
 EPS = np.finfo(float).eps
 

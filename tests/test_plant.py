@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from conftest import random_state
-from runtime.plant import Plant
+from spacecl.runtime.plant import Plant
 from test_identification import quaternion_rate
 
 STEP_TOL = 1e-13     # generated step against the numpy RK4, relative to the state's scale

@@ -7,11 +7,11 @@ import warnings
 
 import pytest
 
-from runtime import preflight
-from runtime.cli import main as cli
-from runtime.scenario import Scenario
-from runtime.recording import RawLog
-from runtime.simulation import simulate
+from spacecl.runtime import preflight
+from spacecl.runtime.cli import main as cli
+from spacecl.runtime.scenario import Scenario
+from spacecl.runtime.recording import RawLog
+from spacecl.runtime.simulation import simulate
 from spacecl.errors import InputWarning, ScenarioError, SimulationDiverged
 
 # an attitude-limited and a joint-limited gain set: the rule must find the bound of either loop

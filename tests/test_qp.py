@@ -9,13 +9,13 @@ import dataclasses
 import numpy as np
 import pytest
 
-from runtime.controller import Controller
-from runtime.sensors import Sample
+from spacecl.runtime.controller import Controller
+from spacecl.runtime.sensors import Sample
 from tests.reference.controller import damped_pinv
-from runtime.qp import BoundedQP, joint_bounds
+from spacecl.runtime.qp import BoundedQP, joint_bounds
 from conftest import PAPER
-from runtime.scenario import ControllerConfig
-from runtime.simulation import simulate
+from spacecl.runtime.scenario import ControllerConfig
+from spacecl.runtime.simulation import simulate
 from test_controller import at_rest_momentum_state
 
 DT = 0.01
@@ -147,7 +147,7 @@ def test_closed_loop_qp_keeps_the_limits(paper_model, solver):
 def test_compare_writes_the_table_and_overlays(tmp_path, capsys):
     import json
 
-    from runtime.cli import main as cli
+    from spacecl.runtime.cli import main as cli
     path = tmp_path / "short.toml"
     path.write_text("duration = 3.0\n")
     assert cli(["compare", str(path), "--out", str(tmp_path / "cmp"), "--quiet", "--solvers", "generated",
@@ -170,7 +170,7 @@ def test_compare_writes_the_table_and_overlays(tmp_path, capsys):
 def test_a_joint_measured_beyond_its_limit_returns_gently():
     """Encoder noise puts a joint that rides its limit a few 1e-5 rad beyond it every other sample; the bound
     then asks for a return at excess / RETURN_TIME, not within one step (which cost the base 0.3 deg)."""
-    from runtime.qp import RETURN_TIME
+    from spacecl.runtime.qp import RETURN_TIME
     lower, upper, rate, acceleration = (a.tolist() for a in ASYMMETRIC)
     excess = 3e-5
     theta = np.array([upper[0] + excess, lower[1] - excess, -1.0, -1.0, 1.0, 0.7])

@@ -17,8 +17,8 @@ from bench_prioritization import recorded_tasks  # noqa: E402
 from bench_qp_solvers import random_instances, reference, solve_bounds  # noqa: E402
 from conftest import PAPER  # noqa: E402
 from tests.reference.controller import damped_pinv  # noqa: E402
-from runtime.qp import joint_bounds  # noqa: E402
-from runtime.scenario import ControllerConfig  # noqa: E402
+from spacecl.runtime.qp import joint_bounds  # noqa: E402
+from spacecl.runtime.scenario import ControllerConfig  # noqa: E402
 
 DT = 0.01
 W = ControllerConfig().qp_slack_weight

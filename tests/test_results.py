@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 
 from conftest import PAPER, interrupt_plant
-from runtime import recording, results, run_summary
-from runtime.results import SimulationResult
-from runtime.cli import main as cli
-from runtime.simulation import simulate
+from spacecl.runtime import recording, results, run_summary
+from spacecl.runtime.results import SimulationResult
+from spacecl.runtime.cli import main as cli
+from spacecl.runtime.simulation import simulate
 from spacecl.errors import OutputError, SimulationInterrupted
 
 NOISY = PAPER.replace(duration=12.0, sensors={"preset": "nominal"})
@@ -34,12 +34,12 @@ def in_memory(paper_model):
 
 def test_a_streamed_run_equals_the_run_in_memory(paper_model, in_memory, tmp_path, monkeypatch):
     monkeypatch.setattr(recording, "CHUNK_ROWS", 257)        # 1201 rows: 5 parts, the last one short
-    streamed = simulate(paper_model, NOISY, out=tmp_path)
-    assert len(list((tmp_path / "series").glob("part-*.npz"))) == 5
+    streamed = simulate(paper_model, NOISY, out=tmp_path, csv=True)
+    assert len(list((tmp_path / "series").glob("part-*.parquet"))) == 5
     assert _untimed(streamed.summary) == _untimed(in_memory.summary)
     # the linear-momentum test sums its rows chunk by chunk: the same to round-off
     np.testing.assert_allclose(streamed.summary["P_estimate"], in_memory.summary["P_estimate"], rtol=1e-12)
-    streamed.save(tmp_path)
+    streamed.save(tmp_path, csv=True)
     loaded = SimulationResult.load(tmp_path)
     assert set(loaded.series) == set(in_memory.series)
     for name in (name for name in in_memory.series if not name.endswith("_us")):     # not the step times
@@ -91,28 +91,28 @@ def test_a_disk_too_small_for_the_run_is_refused_after_the_first_part(paper_mode
     monkeypatch.setattr(results.shutil, "disk_usage", lambda path: free)
     with pytest.raises(OutputError, match=r"series need about .* GiB more at \d+ bytes a row.*--every N"):
         simulate(paper_model, PAPER.replace(duration=20.0), out=tmp_path)
-    assert [p.name for p in (tmp_path / "series").iterdir()] == ["part-00000.npz"]
+    assert [p.name for p in (tmp_path / "series").iterdir()] == ["part-00000.parquet"]
 
 
 def _failing_write(monkeypatch, call: int, error: OSError) -> None:
     """The `call`-th part written raises `error` (a disk that filled up, an I/O error)."""
-    save, writes = np.savez_compressed, {"n": 0}
+    save, writes = results.pq.write_table, {"n": 0}
 
-    def failing(f, **arrays):
+    def failing(table, where, **options):
         writes["n"] += 1
         if writes["n"] == call:
             raise error
-        save(f, **arrays)
-    monkeypatch.setattr(results.np, "savez_compressed", failing)
+        save(table, where, **options)
+    monkeypatch.setattr(results.pq, "write_table", failing)
 
 
 def test_a_failed_write_names_the_file_and_the_complete_parts(paper_model, tmp_path, monkeypatch):
     monkeypatch.setattr(recording, "CHUNK_ROWS", 50)
     _failing_write(monkeypatch, 3, OSError(errno.ENOSPC, "No space left on device"))
-    with pytest.raises(OutputError, match=r"could not write .*part-00002.npz \(No space left on device\)"
+    with pytest.raises(OutputError, match=r"could not write .*part-00002.parquet \(No space left on device\)"
                                           r"; parts 0..1 in .*series are complete"):
         simulate(paper_model, PAPER.replace(duration=5.0), out=tmp_path)
-    assert sorted(p.name for p in (tmp_path / "series").glob("*.npz")) == ["part-00000.npz", "part-00001.npz"]
+    assert sorted(p.name for p in (tmp_path / "series").iterdir()) == ["part-00000.parquet", "part-00001.parquet"]
 
 
 def test_a_full_disk_at_summary_json_leaves_no_truncated_one(paper_model, tmp_path, monkeypatch, capsys):
@@ -135,7 +135,7 @@ def test_a_full_disk_at_summary_json_leaves_no_truncated_one(paper_model, tmp_pa
     err = capsys.readouterr().err
     assert f"could not write {out / 'summary.json'} (No space left on device)" in err and "Traceback" not in err
     assert not (out / "summary.json").exists() and not list(out.glob(".summary.json*"))
-    assert len(list((out / "series").glob("part-*.npz"))) == 1          # the run's series itself is complete
+    assert len(list((out / "series").glob("part-*.parquet"))) == 1      # the run's series itself is complete
 
 
 def _peak_bytes(paper_model, duration: float, out) -> int:
@@ -193,7 +193,7 @@ def test_the_cli_streams_thins_and_refuses_a_bad_every(paper_model, tmp_path, ca
     assert f"--every {huge}: keep every N-th step, N a whole number from 1 to 1e+08" in capsys.readouterr().err
     assert not (tmp_path / "huge").exists() and not (tmp_path / "bad").exists()
     out = tmp_path / "run"
-    assert cli(["simulate", str(path), "--out", str(out), "--every", "10", "--no-csv", "--quiet", "--no-plots"]) == 0
+    assert cli(["simulate", str(path), "--out", str(out), "--every", "10", "--quiet", "--no-plots"]) == 0
     loaded = SimulationResult.load(out)
     np.testing.assert_allclose(loaded.series["t"], np.arange(0, 301, 10) * 0.01)
     assert not (out / "series.csv").exists() and loaded.summary["steps"] == 300
@@ -208,21 +208,21 @@ def test_ctrl_c_during_a_chunks_write_waits_for_it(paper_model, tmp_path, monkey
     import os
     import signal
     monkeypatch.setattr(recording, "CHUNK_ROWS", 50)
-    save, sent = np.savez_compressed, {"n": 0}
+    save, sent = results.pq.write_table, {"n": 0}
 
-    def interrupting(f, **arrays):
+    def interrupting(table, where, **options):
         sent["n"] += 1
         if sent["n"] == 2:
             os.kill(os.getpid(), signal.SIGINT)
-        save(f, **arrays)
-    monkeypatch.setattr(results.np, "savez_compressed", interrupting)
+        save(table, where, **options)
+    monkeypatch.setattr(results.pq, "write_table", interrupting)
     previous = signal.signal(signal.SIGINT, signal.default_int_handler)     # Python's own, whatever ran before
     try:
         with pytest.raises(SimulationInterrupted) as err:
-            simulate(paper_model, PAPER.replace(duration=5.0), out=tmp_path, stepwise=stepwise)
+            simulate(paper_model, PAPER.replace(duration=5.0), out=tmp_path, stepwise=stepwise, csv=True)
     finally:
         signal.signal(signal.SIGINT, previous)
-    err.value.result.save(tmp_path)
+    err.value.result.save(tmp_path, csv=True)
     loaded = SimulationResult.load(tmp_path)
     rows = len(loaded.series["t"])
     assert rows == kept and loaded.summary["steps"] == rows          # a control step a row, counted once
@@ -239,8 +239,8 @@ def test_an_interrupt_at_a_chunk_boundary_keeps_the_last_row(paper_model, tmp_pa
 
 
 def test_a_second_run_into_a_folder_leaves_nothing_of_the_first(paper_model, tmp_path, monkeypatch):
-    simulate(paper_model, PAPER.replace(duration=1.0), out=tmp_path).save(tmp_path)
-    simulate(paper_model, PAPER.replace(duration=1.0), out=tmp_path, every=10, csv=False).save(tmp_path)
+    simulate(paper_model, PAPER.replace(duration=1.0), out=tmp_path, csv=True).save(tmp_path, csv=True)
+    simulate(paper_model, PAPER.replace(duration=1.0), out=tmp_path, every=10).save(tmp_path)
     assert not (tmp_path / "series.csv").exists() and len(SimulationResult.load(tmp_path).series["t"]) == 11
     monkeypatch.setattr(recording, "CHUNK_ROWS", 20)
     _failing_write(monkeypatch, 2, OSError(errno.EIO, "Input/output error"))
@@ -248,7 +248,7 @@ def test_a_second_run_into_a_folder_leaves_nothing_of_the_first(paper_model, tmp
         simulate(paper_model, PAPER.replace(duration=1.0), out=tmp_path)
     with pytest.raises(OutputError, match="cannot read summary.json"):     # not the first run's summary
         SimulationResult.load(tmp_path)
-    assert not list((tmp_path / "series").glob("*.tmp"))
+    assert not list((tmp_path / "series").glob(".*tmp"))
 
 
 def test_every_beyond_the_run_keeps_the_momentum_tests_window(paper_model, tmp_path):
@@ -282,3 +282,50 @@ def test_a_folder_of_the_earlier_layout_loads(in_memory, tmp_path):
     old = SimulationResult.load(tmp_path / "old")
     assert set(old.series) == set(in_memory.series)
     np.testing.assert_array_equal(old.series["h"], in_memory.series["h"])
+
+
+def test_the_series_folder_is_one_table_to_pandas_polars_and_duckdb(paper_model, in_memory, tmp_path, monkeypatch):
+    """The parts of a streamed run, read by three Parquet readers as one table: every row of the run in order, a
+    column per entry (h's by parameter name), the values those of the run, the unit in each field's metadata."""
+    import duckdb
+    import pandas
+    import polars
+    import pyarrow.parquet as pq
+    monkeypatch.setattr(recording, "CHUNK_ROWS", 257)
+    simulate(paper_model, NOISY, out=tmp_path)
+    series = tmp_path / "series"
+    frame = pandas.read_parquet(series)
+    np.testing.assert_array_equal(frame["t"], in_memory.series["t"])
+    np.testing.assert_array_equal(frame["theta[2]"], in_memory.series["theta"][:, 2])
+    np.testing.assert_array_equal(frame["h[I_xy]"], in_memory.series["h"][:, paper_model.parameter_names.index("I_xy")])
+    assert frame.shape[1] == sum(int(np.prod(a.shape[1:])) for a in in_memory.series.values())
+    table = polars.read_parquet(series / "*.parquet")
+    np.testing.assert_array_equal(table["qb[6]"].to_numpy(), in_memory.series["qb"][:, 6])
+    [(rows, last)] = duckdb.sql(f"SELECT count(*), max(t) FROM read_parquet('{series}/*.parquet')").fetchall()
+    assert rows == len(in_memory.series["t"]) and last == in_memory.series["t"][-1]
+    schema = pq.read_schema(series / "part-00000.parquet")
+    units = {name: schema.field(name).metadata[b"unit"].decode() for name in ("t", "theta[0]", "h[inv_mass]",
+                                                                             "h[a_x]", "attitude_deg")}
+    assert units == {"t": "s", "theta[0]": "rad", "h[inv_mass]": "1/kg", "h[a_x]": "m", "attitude_deg": "deg"}
+
+
+def test_a_folder_of_npz_parts_still_loads_and_a_foreign_part_is_refused(in_memory, tmp_path):
+    """Result folders written as NPZ parts load as before; a series/ part that is not a spacecl one is refused
+    naming it."""
+    in_memory.save(tmp_path / "new")
+    old = tmp_path / "old"
+    (old / "series").mkdir(parents=True)
+    (old / "summary.json").write_text((tmp_path / "new" / "summary.json").read_text())
+    series = dict(in_memory.series)
+    for j, rows in enumerate((slice(0, 500), slice(500, None))):
+        np.savez_compressed(old / "series" / f"part-{j:05d}.npz", **{k: v[rows] for k, v in series.items()})
+    loaded = SimulationResult.load(old)
+    assert set(loaded.series) == set(series) and loaded.series.rows == len(series["t"])
+    np.testing.assert_array_equal(loaded.series["measured_nu"], series["measured_nu"])
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    foreign = tmp_path / "foreign"
+    (foreign / "series").mkdir(parents=True)
+    pq.write_table(pa.table({"t": [0.0]}), foreign / "series" / "part-00000.parquet")
+    with pytest.raises(OutputError, match=r"part-00000.parquet: not a part of a spacecl result"):
+        results.FileSeries(foreign)

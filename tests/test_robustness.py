@@ -7,9 +7,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from runtime import plant as plant_module
-from runtime.scenario import Scenario
-from runtime.simulation import simulate
+from spacecl.runtime import plant as plant_module
+from spacecl.runtime.scenario import Scenario
+from spacecl.runtime.simulation import simulate
 
 
 @pytest.mark.parametrize("prioritization", ["pinv", "qp"])
@@ -69,7 +69,7 @@ def test_faults_are_screened_counted_and_survived(paper_model):
 
 
 def test_zero_quaternion_samples_are_refused_without_aborting(paper_model, monkeypatch):
-    from runtime import sensors
+    from spacecl.runtime import sensors
     measure = sensors.SensorSuite.measure
 
     def zero_quaternion(self, t, qb, theta, nu, out=None):

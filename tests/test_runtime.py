@@ -12,8 +12,8 @@ import pytest
 
 from conftest import random_state
 from spacecl.errors import LibraryError, ModelError, NonFiniteError, ShapeError, StaleLibraryError
-from runtime.library import BUILD_LOG, build_library, library_path
-from runtime.model import Model
+from spacecl.runtime.library import BUILD_LOG, build_library, library_path
+from spacecl.runtime.model import Model
 from spacecl import paths
 from spacecl.paths import c_sources, read_manifest
 
@@ -153,7 +153,7 @@ def test_generated_folder_older_than_model_file_is_refused(tmp_path, arm3_genera
     root = tmp_path / "project"               # a project whose model file was edited after generation
     (root / "tests" / "models").mkdir(parents=True)
     (root / "tests" / "models" / "arm3.toml").write_text(ARM3_TOML.read_text().replace("mass = 150.0", "mass = 151.0"))
-    monkeypatch.setattr("runtime.model.PACKAGE_ROOT", root)
+    monkeypatch.setattr("spacecl.runtime.model.PACKAGE_ROOT", root)
     with pytest.raises(StaleLibraryError, match=r"generated from an older tests/models/arm3.toml; run `spacecl codegen tests/models/arm3.toml --out "):
         Model.load("arm3", generated_dir=arm3_generated, cache_dir=tmp_path / "cache")
     assert not (tmp_path / "cache").exists(), "refused after compiling"
@@ -186,7 +186,7 @@ def test_concurrent_builds_compile_once(generated_copy, monkeypatch):
     cc.chmod(0o755)
     monkeypatch.setenv("CC", str(cc))
     folder, cache = generated_copy / "generated" / "paper6dof", generated_copy / "cache"
-    code = f"from runtime.library import build_library; print(build_library({str(folder)!r}, {str(cache)!r}))"
+    code = f"from spacecl.runtime.library import build_library; print(build_library({str(folder)!r}, {str(cache)!r}))"
     workers = [subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True,
                                 cwd=paths.PACKAGE_ROOT) for _ in range(3)]
     built = {worker.communicate()[0].strip() for worker in workers}
@@ -203,6 +203,6 @@ def test_the_plots_without_matplotlib_name_the_extra(monkeypatch):
     import sys
     from spacecl.errors import MissingDependency
     monkeypatch.setitem(sys.modules, "matplotlib", None)       # as if not installed
-    monkeypatch.delitem(sys.modules, "runtime.report", raising=False)
+    monkeypatch.delitem(sys.modules, "spacecl.runtime.report", raising=False)
     with pytest.raises(MissingDependency, match=r"pip install 'spacecl\[plots\]' \(or run with --no-plots\)"):
-        importlib.import_module("runtime.report")
+        importlib.import_module("spacecl.runtime.report")

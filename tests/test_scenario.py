@@ -7,12 +7,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from codegen.layout import CONTROLLER_PARAMETERS
-from runtime.cli import main as cli
+from spacecl.codegen.layout import CONTROLLER_PARAMETERS
+from spacecl.runtime.cli import main as cli
 from spacecl.errors import ModelError, ScenarioError
-from runtime.model import Model
+from spacecl.runtime.model import Model
 from spacecl.paths import SCENARIOS_DIR
-from runtime.scenario import (ControllerConfig, EstimatorConfig, Scenario, check_model, joint_poses, load_scenario,
+from spacecl.runtime.scenario import (ControllerConfig, EstimatorConfig, Scenario, check_model, joint_poses, load_scenario,
                               truth_parameters)
 
 

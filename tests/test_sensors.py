@@ -6,10 +6,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from codegen.layout import vector
-from runtime import sensors
-from runtime.scenario import SENSOR_PRESETS, Faults, Sensors
-from runtime.sensors import Sample, SensorSuite, quaternion_multiply, screen
+from spacecl.codegen.layout import vector
+from spacecl.runtime import sensors
+from spacecl.runtime.scenario import SENSOR_PRESETS, Faults, Sensors
+from spacecl.runtime.sensors import Sample, SensorSuite, quaternion_multiply, screen
 from tests.reference.sensors import rotation, sample as oracle_sample
 
 N, DT = 6, 0.01

@@ -8,14 +8,14 @@ import json
 import numpy as np
 import pytest
 
-from runtime import engine, run_summary, simulation
-from runtime.cli import main as cli
+from spacecl.runtime import engine, run_summary, simulation
+from spacecl.runtime.cli import main as cli
 from spacecl.errors import SimulationDiverged, SimulationInterrupted
 from conftest import PAPER, assert_same_run, interrupt_loop, interrupt_plant, with_limits
-from runtime.scenario import Scenario, load_scenario
+from spacecl.runtime.scenario import Scenario, load_scenario
 from spacecl import paths
-from runtime.results import SimulationResult
-from runtime.simulation import simulate
+from spacecl.runtime.results import SimulationResult
+from spacecl.runtime.simulation import simulate
 
 TIMING_KEYS = {"wall_time_s", "controller_step_us_median", "controller_step_us_p99", "time_share"}
 TIMING_SERIES = {"controller_us", "estimator_us", "plant_us"}
@@ -185,7 +185,7 @@ def test_divergence_stops_with_a_clear_error_and_keeps_the_log(paper_model, tmp_
 
 def _failing_commit(monkeypatch, step: int) -> None:
     """The stepwise estimator's update of step `step` fails (the commit after that step's plant step raises)."""
-    from runtime.estimator import GeneratedConcurrent, GeneratedEstimator
+    from spacecl.runtime.estimator import GeneratedConcurrent, GeneratedEstimator
     plant_steps = {"n": 0}
 
     def counted(self, u):
@@ -275,9 +275,9 @@ def test_a_signal_during_the_first_piece_keeps_that_piece(paper_model, monkeypat
 def test_save_load_and_cli_outputs(paper_model, tmp_path):
     path = tmp_path / "short.toml"
     path.write_text("duration = 2.0\n")
-    assert cli(["simulate", str(path), "--out", str(tmp_path / "run"), "--quiet"]) == 0
+    assert cli(["simulate", str(path), "--out", str(tmp_path / "run"), "--quiet", "--csv"]) == 0
     out = tmp_path / "run"
-    for name in ("summary.json", "series/part-00000.npz", "series.csv", "parameters.png", "parameter_errors.png",
+    for name in ("summary.json", "series/part-00000.parquet", "series.csv", "parameters.png", "parameter_errors.png",
                  "momentum.png", "screening.png", "base_attitude.png", "joints.png"):   # the default law's plots
         assert (out / name).is_file(), name
     header = (out / "series.csv").read_text().splitlines()[0].split(",")
@@ -317,11 +317,11 @@ def test_reproduce_writes_the_report(tmp_path, capsys):
 def test_a_verdict_that_its_twin_does_not_share_is_flagged():
     """runtime/reproduce.py: a claim judged otherwise on the twin run (initial estimate x (1 + 1e-12)) is reported
     as steered by round-off, with the twin's measurement; agreeing verdicts read as one."""
-    from runtime.reproduce import Claim, verdict
+    from spacecl.runtime.reproduce import Claim, verdict
     assert verdict(Claim("s", "c", "m", True, "t", True)) == "yes"
     assert verdict(Claim("s", "c", "m", False, "t", False)) == "**no**"
     assert verdict(Claim("s", "c", "m", False, "t", True)) == "**no**; yes in the twin: steered by round-off"
-    from runtime.reproduce import _steered
+    from spacecl.runtime.reproduce import _steered
     run = {"param_error_final_max": 1e-5, "t_converge": 44.9, "joint_abs_max_rad": [2.24]}
     assert _steered(run, dict(run, param_error_final_max=1.9e-5)) == ""
     assert "largest final error" in _steered(run, dict(run, param_error_final_max=2.1e-5))
@@ -374,7 +374,7 @@ def test_sigterm_stops_a_run_and_leaves_a_readable_result(tmp_path, stepwise, du
     path = tmp_path / "long.toml"
     path.write_text(f"duration = {duration}\n[sensors]\npreset = \"none\"\n")
     out = tmp_path / "out"
-    process = subprocess.Popen([sys.executable, "-m", "runtime.cli", "simulate", str(path), "--out", str(out),
+    process = subprocess.Popen([sys.executable, "-m", "spacecl.runtime.cli", "simulate", str(path), "--out", str(out),
                                 "--no-plots", *(["--stepwise"] * stepwise)], stderr=subprocess.PIPE, text=True)
     while not out.is_dir() and process.poll() is None:
         time.sleep(0.05)
@@ -416,7 +416,7 @@ def test_the_qp_holds_the_true_joints_not_only_the_measured_ones(paper_model, ru
 def test_the_qp_margins_follow_the_sensors(paper_model):
     """position_margin = k (sigma_theta + dt sigma_dtheta), rate_margin = k sigma_dtheta; sqrt(2) sigma_theta / dt
     for differenced encoders; none noise-free (the paper's runs unchanged)."""
-    from runtime.controller import bound_margins
+    from spacecl.runtime.controller import bound_margins
     nominal = Scenario()
     s = nominal.sensors
     position, rate = bound_margins(paper_model, nominal.controller, s, nominal.dt)

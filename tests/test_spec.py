@@ -9,8 +9,8 @@ import tomllib
 import numpy as np
 import pytest
 
-from codegen.model_file import load_model
-from codegen.spec import inertia_from_parameters, model_from_dict, parameters_from_body
+from spacecl.codegen.model_file import load_model
+from spacecl.codegen.spec import inertia_from_parameters, model_from_dict, parameters_from_body
 from conftest import PAPER_TOML
 from spacecl.errors import ModelError
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 import csv
 import json
 
-from runtime.cli import main as cli
+from spacecl.runtime.cli import main as cli
 
 
 def test_noise_study_writes_runs_tables_and_checks(tmp_path, capsys):

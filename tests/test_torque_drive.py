@@ -12,11 +12,11 @@ import dataclasses
 import numpy as np
 import pytest
 
-from runtime.engine import simulate_engine
-from runtime.model import JointLimits
-from runtime.scenario import Scenario
-from runtime.run_summary import parameter_scale
-from runtime.simulation import simulate
+from spacecl.runtime.engine import simulate_engine
+from spacecl.runtime.model import JointLimits
+from spacecl.runtime.scenario import Scenario
+from spacecl.runtime.run_summary import parameter_scale
+from spacecl.runtime.simulation import simulate
 from conftest import PAPER, assert_same_run, random_state
 from test_engine import NOT_LOGGED, NOT_SUMMARIZED
 
@@ -215,7 +215,7 @@ def test_the_generated_joint_dynamics_are_the_torque_drives_torques_as_an_affine
 
 def _effort_scaling(Hs, cs, effort, lo, hi, u):
     import casadi as ca
-    from codegen import qp
+    from spacecl.codegen import qp
     n = len(u)
     sx = [ca.SX.sym("Hs", n, n), ca.SX.sym("cs", n), ca.SX.sym("effort", n), ca.SX.sym("lo", n), ca.SX.sym("hi", n),
           ca.SX.sym("u", n)]
@@ -271,7 +271,7 @@ def test_with_qp_effort_the_commanded_torques_stay_within_the_efforts(paper_mode
 
 
 def test_qp_effort_needs_the_generated_qp():
-    from runtime.scenario import scenario_from_dict
+    from spacecl.runtime.scenario import scenario_from_dict
     from spacecl.errors import ScenarioError
     for controller in ({"qp_effort": True}, {"qp_effort": True, "prioritization": "qp", "qp_solver": "clarabel"}):
         with pytest.raises(ScenarioError, match=r"controller\.qp_effort: needs prioritization = \"qp\" and qp_solver"):

@@ -7,10 +7,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from runtime.estimator import OUTLIER_BURST
-from runtime.scenario import Scenario
-from runtime.run_summary import IDENTIFIED_SHARE, identification_verdict, parameter_scale
-from runtime.simulation import simulate
+from spacecl.runtime.estimator import OUTLIER_BURST
+from spacecl.runtime.scenario import Scenario
+from spacecl.runtime.run_summary import IDENTIFIED_SHARE, identification_verdict, parameter_scale
+from spacecl.runtime.simulation import simulate
 from spacecl.errors import SimulationDiverged
 
 NOMINAL = Scenario()        # nominal sensors, the information law on the reduced form, 200 s
@@ -87,7 +87,7 @@ def test_the_cramer_rao_bound_of_the_runs_data(paper_model, monkeypatch):
     (with the prior). On a nominal run the information law's h_sigma is at the bound (its covariance is that
     information at the estimate) and every error within 6 of it; the strided sum is the full one to 1 % (0.46 %
     measured at 60 s); the forms without reduced rows give none."""
-    from runtime import crlb
+    from spacecl.runtime import crlb
     s = simulate(paper_model, NOMINAL.replace(duration=60.0)).summary
     bound, sigma = np.array(s["h_crlb_sigma"]), np.array(s["h_sigma"])
     assert np.all((0.8 < sigma / bound) & (sigma / bound < 1.25))
@@ -114,7 +114,7 @@ def test_the_bound_of_an_encoder_only_run_is_the_windows(paper_model):
 
 def test_the_summary_carries_the_scales_that_normalise_its_errors(paper_model):
     """summary.param_error_scale is parameter_scale(h*), and param_error_final is |h_final - h*| over it."""
-    from runtime.scenario import Scenario
+    from spacecl.runtime.scenario import Scenario
     s = simulate(paper_model, Scenario().replace(duration=2.0)).summary
     h_true = np.array(paper_model.h_true)
     assert s["param_error_scale"] == parameter_scale(h_true).tolist()

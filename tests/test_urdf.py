@@ -22,10 +22,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from codegen import command, emit
-from codegen.model_file import load_model
-from codegen.spec import model_from_dict
-from codegen.urdf import find_package, model_data, urdf_path
+from spacecl.codegen import command, emit
+from spacecl.codegen.model_file import load_model
+from spacecl.codegen.spec import model_from_dict
+from spacecl.codegen.urdf import find_package, model_data, urdf_path
 from conftest import TESTS, chain_dict, random_state, symbolic_model
 from test_identification import free_motion, split, test_momentum_conserved as momentum_conserved
 from spacecl.errors import ModelError, StaleGeneratedError
@@ -324,7 +324,7 @@ def test_the_real_arm_scenarios_take_the_urdfs_limits_and_capture_inside_them(sc
     """scenarios/<arm>.toml on scenarios/models/<model>.toml (package:// URDFs of example-robot-data): the limits
     as the URDF has them, no override; the capture pose inside them (check_model refuses one outside)."""
     robot_urdf("panda_description/urdf/panda.urdf")          # skips without example-robot-data
-    from runtime.scenario import check_model, load_scenario
+    from spacecl.runtime.scenario import check_model, load_scenario
     from spacecl.paths import SCENARIOS_DIR
     spec = load_model(SCENARIOS_DIR / "models" / f"{ARMS[scenario]}.toml")
     limits = [b.limits for b in spec.bodies[1:]]
@@ -346,9 +346,9 @@ def test_the_designed_excitation_meets_the_real_arm_thresholds(scenario, tmp_pat
     (1 % from 9.6 and 33.5 s, 1.4e-3 and 7.4e-4). Seeds 0-4 in docs/arms.md: the UR5's seed 2 reaches 1 % at
     21.4 s."""
     robot_urdf("panda_description/urdf/panda.urdf")          # skips without example-robot-data
-    from runtime.model import Model
-    from runtime.scenario import load_scenario
-    from runtime.simulation import simulate
+    from spacecl.runtime.model import Model
+    from spacecl.runtime.scenario import load_scenario
+    from spacecl.runtime.simulation import simulate
     from spacecl.paths import SCENARIOS_DIR
     excited = load_scenario(SCENARIOS_DIR / f"{scenario}.toml")
     model_file = SCENARIOS_DIR / "models" / f"{excited.model}.toml"
@@ -370,10 +370,10 @@ def test_a_heavier_target_than_the_prior_finishes_on_the_kinova_under_the_torque
     mean until every h_sigma is within drive_confidence (1) of its scale: the run finishes (drive_confidence
     = 1e6, the estimate throughout, still diverges)."""
     robot_urdf("panda_description/urdf/panda.urdf")          # skips without example-robot-data
-    from runtime.excitation import target_at
-    from runtime.model import Model
-    from runtime.scenario import load_scenario
-    from runtime.simulation import simulate
+    from spacecl.runtime.excitation import target_at
+    from spacecl.runtime.model import Model
+    from spacecl.runtime.scenario import load_scenario
+    from spacecl.runtime.simulation import simulate
     from spacecl.errors import SimulationDiverged
     from spacecl.paths import SCENARIOS_DIR
     scenario = load_scenario(SCENARIOS_DIR / "kinova_jaco2.toml")

@@ -33,10 +33,10 @@ import math
 import numpy as np
 from scipy.linalg import lapack
 
-from runtime.controller import Command, joint_reference, qp_limits
-from runtime.model import Model
-from runtime.qp import BoundedQP
-from runtime.scenario import Scenario
+from spacecl.runtime.controller import Command, joint_reference, qp_limits
+from spacecl.runtime.model import Model
+from spacecl.runtime.qp import BoundedQP
+from spacecl.runtime.scenario import Scenario
 
 
 def attitude_error(q, q_d) -> np.ndarray:

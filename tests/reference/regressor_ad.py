@@ -8,9 +8,9 @@ from __future__ import annotations
 
 import casadi as ca
 
-from codegen.dynamics import Chain, Symbols
-from codegen.identification import momentum_regressor
-from codegen.spec import ModelSpec
+from spacecl.codegen.dynamics import Chain, Symbols
+from spacecl.codegen.identification import momentum_regressor
+from spacecl.codegen.spec import ModelSpec
 
 
 def time_derivative(expr: ca.SX, sym: Symbols) -> ca.SX:
