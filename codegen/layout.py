@@ -140,10 +140,10 @@ def example_inputs(manifest: dict, q_d: np.ndarray) -> dict[str, np.ndarray]:
 CONTROLLER_PARAMETERS = Layout((
     Field("dt", 1, "s", 0.01, "control step (the command is held over it)"),
     Field("q_d", 4, "1", None, "desired base attitude (eta, eps); the run sets the attitude at capture"),
-    Field("k_o1", 1, "1/s", 5.0, "K_o1 of eta_ref = K_o1 delta_eps (Eq. 20)"),
+    Field("k_o1", 1, "1/s", 5.0, "K_o1 of eta_ref = K_o1 delta_eps (Eq. 19)"),
     Field("k_o2", 1, "1/s", 10.0, "K_o2 of deta_ref (Eq. 20)"),
-    Field("xi3", 1, "kg m^2", 1e-5, "xi_3 of Lambda_2 (Eq. 27)"),
-    Field("xi4", 1, "kg m^2/s", 0.1, "xi_4 of Lambda_1 = Hbo/2 + xi_4 E (Eq. 26)"),
+    Field("xi3", 1, "kg m^2", 1e-5, "xi_3 of Lambda_2 (Eq. 26)"),
+    Field("xi4", 1, "kg m^2/s", 0.1, "xi_4 of Lambda_1 = Hbo/2 + xi_4 E (after Eq. 28)"),
     Field("k_theta1", 1, "1/s", 5.0, "k_1 of the joint task (Eq. 30)"),
     Field("k_theta2", 1, "1/s^2", 10.0, "k_2 of the joint task (Eq. 30)"),
     Field("amplitude", "n", "rad", math.pi / 4, "A_i of theta_d,i = home_i + A_i sin(w_i t), w_i = 2 pi harmonic_i "

@@ -2,7 +2,7 @@
 
 Against hand-computed cases: Eq. (28) makes the true base obey Hbo ds/dt = -Lambda_1 s, the joint task stays in
 the null space, the damping switches exactly at sigma_min, Lambda_2 is the negative part of Hbo with the
-sign of Eq. (27), the fault hold repeats then brakes. Against the oracle (tests/reference/controller.py, the
+sign of Eq. (26), the fault hold repeats then brakes. Against the oracle (tests/reference/controller.py, the
 numpy controller the runtime ran before): every command of recorded closed-loop runs, with and without
 sensor noise, faults, joint feedback, and with estimates that make Hbo indefinite.
 """
@@ -162,7 +162,7 @@ def test_damping_switches_at_sigma_min_exactly(ratio):
 
 
 def test_lambda_2_is_the_negative_part_of_hbo():
-    """Lambda_2 = sum over zeta_i < 0 of (xi_3 - zeta_i) mu_i mu_i^T (Eq. 27), by numpy's eigh here."""
+    """Lambda_2 = sum over zeta_i < 0 of (xi_3 - zeta_i) mu_i mu_i^T (Eq. 26), by numpy's eigh here."""
     rng = np.random.default_rng(66)
     xi3 = 1e-5
     part = sx(lambda H: control.negative_part(H, xi3), (3, 3))
