@@ -36,7 +36,9 @@ from pathlib import Path
 
 import distributed
 
-from spacecl.runtime.campaign import COLUMNS, QUIET_CLUSTER, load_campaign, read_runs, run_campaign, write_report
+from spacecl.runtime.campaign import COLUMNS, QUIET_CLUSTER, read_runs, run_campaign
+from spacecl.runtime.campaign_file import load_campaign
+from spacecl.runtime.campaign_report import write_report
 from spacecl.runtime.model import Model
 
 

@@ -267,7 +267,7 @@ def main() -> None:
     libraries = {}
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        # <model>_dynamics.c: the translation unit of <model>_dynamics (codegen/emit.py translation_units)
+        # <model>_dynamics.c: the translation unit of <model>_dynamics (codegen/c_units.py translation_units)
         sources = {"generated": folder / f"{args.model}_dynamics.c", "H and c apart": apart_source(spec, tmp)}
         if args.baseline:
             old = tmp / "baseline"

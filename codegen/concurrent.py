@@ -56,7 +56,7 @@ INPUTS = ("concurrent_state", "t", "qb", "theta", "nu", "dnu", "usable", "concur
 OUTPUTS = ("concurrent_state_next", "h", "h_control", "concurrent_diagnostics", "z", "Psi")
 INVERSE_SHIFT, INVERSE_FLOOR, INVERSE_STEPS = 1e-12, 1e-30, 2     # runtime/estimator.py inverse_iteration
 ROWS = 6
-RECORDED = ("gram", "rhs", "psi", "order")     # the stack's fields, written at the recording slot (codegen/emit.py)
+RECORDED = ("gram", "rhs", "psi", "order")    # the stack's fields, written at the recording slot (codegen/c_patches.py)
 
 
 def concurrent_step(name: str, regressor: ca.Function, n: int) -> ca.Function:

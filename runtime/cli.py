@@ -194,7 +194,7 @@ def _parser() -> argparse.ArgumentParser:
     noise.set_defaults(run=_noise_study)
 
     camp = sub.add_parser("campaign", help="Monte Carlo runs over drawn targets, guesses, sensors, crossed factors",
-                          description="Run a campaign file (runtime/campaign.py): N draws of target, initial guess, "
+                          description="Run a campaign file (runtime/campaign_file.py): N draws of target, initial guess, "
                                       "sensors, capture rate and noise seed, each crossed with the factor levels "
                                       "(a process pool, or a Dask cluster with --scheduler). Writes DIR/runs.csv "
                                       "(one row per run, appended as each finishes), DIR/runs/<run>.json, DIR/report.md, DIR/campaign.json, DIR/cdf.png "
@@ -398,7 +398,8 @@ def _noise_study(args) -> int:
 
 
 def _campaign(args) -> int:
-    from spacecl.runtime.campaign import load_campaign, run_campaign
+    from spacecl.runtime.campaign import run_campaign
+    from spacecl.runtime.campaign_file import load_campaign
     campaign = load_campaign(args.campaign, runs=args.runs, duration=args.duration)
     _output(args.out)
     try:

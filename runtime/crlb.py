@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import linalg
 
-from spacecl.runtime.estimator import residual_covariance
+from spacecl.runtime.numpy_laws import residual_covariance
 from spacecl.runtime.forms import ReducedForm
 from spacecl.runtime.model import Model
 from spacecl.runtime.sensors import Sample

@@ -36,22 +36,20 @@ import tempfile
 import threading
 import time
 from pathlib import Path
-from typing import NamedTuple
 
 import numpy as np
 
-from spacecl.runtime.controller import Controller
-from spacecl.runtime.estimator import GeneratedConcurrent, GeneratedEstimator, make_estimator
+from spacecl.runtime.estimates import GENERATED_STEPS, generated_pairs
+from spacecl.runtime.generated_estimators import GeneratedConcurrent
 from spacecl.runtime.library import COMPILE_FLAGS, compiler
 from spacecl.runtime.model import Model
-from spacecl.runtime.plant import momentum_about_com
 from spacecl.runtime.preflight import check_run
-from spacecl.runtime.scenario import Scenario, truth_parameters
+from spacecl.runtime.scenario import Scenario
 from spacecl.runtime.sensors import REJECTION_REASONS, SensorSuite
-from spacecl.runtime.results import MemorySink, SeriesWriter, SimulationResult, deferred_interrupts
+from spacecl.runtime.results import SimulationResult, deferred_interrupts
 from spacecl.runtime import recording
-from spacecl.runtime.recording import SCALARS, RawLog, Recorder, progress_bar
-from spacecl.runtime.run_start import fisher_information, initial_state, truth_in_form
+from spacecl.runtime.recording import SCALARS, RawLog, progress_bar
+from spacecl.runtime.run_start import RunStart, start_run
 from spacecl.runtime.run_summary import EstimatorEnd, divergence, divergence_bound, make_result
 from spacecl.errors import LibraryError, ScenarioError, SimulationDiverged, SimulationInterrupted
 from spacecl.paths import CACHE_DIR, EMBEDDED_DIR, cache_lock
@@ -59,48 +57,6 @@ from spacecl.paths import CACHE_DIR, EMBEDDED_DIR, cache_lock
 ENGINES = ("python", "c", "qemu-m7", "qemu-m4f")   # runtime/cli.py offers the same
 BOARDS = {"qemu-m7": ("mps2-an500", "double"), "qemu-m4f": ("mps2-an386", "float")}
 PIECE_ROWS = 1000       # rows of one in-process loop call (at most): Ctrl-C and the progress bar act between calls
-
-
-class _Run(NamedTuple):
-    """What a run of the C loop starts from, made as the stepwise loop makes it."""
-
-    h_true: np.ndarray
-    qb0: np.ndarray
-    theta0: np.ndarray
-    nu0: np.ndarray
-    sensors: SensorSuite
-    controller: Controller
-    estimator: GeneratedConcurrent | GeneratedEstimator
-    recorder: Recorder
-    P0: np.ndarray
-    L0: np.ndarray
-    torque: bool            # the torque drive
-    effort: np.ndarray      # its effort limits (inf: none), the model's
-    confidence: float       # its drive_model's confidence (scenario.drive_confidence)
-
-
-def _prepare(model: Model, scenario: Scenario, out, every: int, csv: bool, rows: bool) -> _Run:
-    """The run's objects and its recorder (in memory, or streaming to `out`); with `rows`, the recorder keeps the
-    identification rows for the regressor residual, as the stepwise loop's does."""
-    dt, steps = scenario.dt, scenario.steps
-    h_true = truth_parameters(scenario, model.h_true)
-    qb0, theta0, nu0 = initial_state(model, scenario, h_true)
-    sensors = SensorSuite(model, scenario.sensors, scenario.faults, dt, np.random.default_rng(scenario.seed),
-                          nu0[6:].copy())     # as the stepwise loop makes it: the same draws
-    controller = Controller(model, scenario, qb0[3:7].copy())
-    estimator = make_estimator(model, scenario.estimator, sensors.error_covariance(),   # generated: `not_covered`
-                               scenario.estimator.initial * h_true, dt, scenario.controller.inv_mass_floor,
-                               sensors.weight_covariance(), sensors.window_covariances())
-    P0, L0 = momentum_about_com(model, h_true, qb0, theta0, nu0)
-    sink = MemorySink() if out is None else SeriesWriter(out, model.parameter_names, every, csv, steps + 1)
-    form = estimator.form
-    recorder = Recorder(model, scenario, h_true, qb0[3:7], sink, steps + 1 if out is None else recording.CHUNK_ROWS,
-                        (form.row_count, form.size) if rows else None,
-                        truth_in_form(form, h_true, L0) if rows else None,
-                        fisher_information(model, scenario, sensors, h_true, L0),
-                        torque=scenario.drive == "torque")
-    return _Run(h_true, qb0, theta0, nu0, sensors, controller, estimator, recorder, P0, L0,
-                scenario.drive == "torque", np.array(model.limits.effort), scenario.drive_confidence)
 
 
 def simulate_engine(model: Model, scenario: Scenario, engine: str, out: str | Path | None = None, every: int = 1,
@@ -113,7 +69,7 @@ def simulate_engine(model: Model, scenario: Scenario, engine: str, out: str | Pa
     if why is not None:
         raise ScenarioError(f"--engine c/qemu: {why}")
     check_run(scenario, model.n, out, every)
-    run = _prepare(model, scenario, out, every, csv, rows=False)
+    run = start_run(model, scenario, out, every, csv, rows=False)
     real = BOARDS[engine][1] if engine in BOARDS else "double"
     with tempfile.TemporaryDirectory(prefix="spacecl-loop-") as tmp:
         work = Path(tmp)
@@ -139,7 +95,7 @@ def simulate_in_process(model: Model, scenario: Scenario, progress: bool = False
     if why is not None:
         raise ScenarioError(f"the in-process C loop: {why}")
     check_run(scenario, model.n, out, every)
-    run = _prepare(model, scenario, out, every, csv, rows=True)
+    run = start_run(model, scenario, out, every, csv, rows=True)
     loop = _LoopLibrary.load(model, _header(model, run))
     total, sensors = scenario.steps + 1, run.sensors
     reader = _Reader(model, scenario, run, stop_on_failure=True)
@@ -185,7 +141,7 @@ class _Reader:
     step before, whose update made it) and, with `stop_on_failure`, after a failed estimator update (the stepwise
     loop raises in it). `result` makes the SimulationResult, raising SimulationDiverged if the run stopped."""
 
-    def __init__(self, model: Model, scenario: Scenario, run: _Run, stop_on_failure: bool):
+    def __init__(self, model: Model, scenario: Scenario, run: RunStart, stop_on_failure: bool):
         self.model, self.scenario, self.run, self.stop_on_failure = model, scenario, run, stop_on_failure
         self.seen = 0            # rows taken
         self.filled = 0          # rows of the recorder's current chunk
@@ -313,7 +269,7 @@ class _LoopLibrary:
                 cls._loaded[path] = cls(path, row)
             return cls._loaded[path]
 
-    def start(self, scenario: Scenario, run: _Run, encoder0: np.ndarray) -> None:
+    def start(self, scenario: Scenario, run: RunStart, encoder0: np.ndarray) -> None:
         """Set the run's data and its state before row 0."""
         ctypes.c_long.in_dll(self.lib, "loop_steps").value = scenario.steps
         ctypes.c_double.in_dll(self.lib, "loop_dt").value = scenario.dt
@@ -372,9 +328,9 @@ def not_covered(scenario: Scenario) -> str | None:
     if scenario.faults != type(scenario.faults)():
         return "faults: the C loop runs without faults"
     law = (scenario.estimator.law, scenario.estimator.form)
-    if law not in (("information", "reduced"), ("concurrent", "derivative"), ("gradient", "derivative")):
-        return (f"estimator: the C loop runs the information law on the reduced form or concurrent learning and the "
-                f"gradient law on the derivative form, not {law[0]!r} on {law[1]!r}")
+    if law not in GENERATED_STEPS:
+        steps = "; ".join(generated_pairs(step) for step in dict.fromkeys(GENERATED_STEPS.values()))
+        return f"estimator: the C loop runs {steps}, not {law[0]!r} on {law[1]!r}"
     controller = scenario.controller
     if controller.prioritization == "qp" and controller.qp_solver != "generated":
         return (f"controller.qp_solver: the C loop runs the generated QP (\"generated\"), not {controller.qp_solver!r} "
@@ -386,7 +342,7 @@ class _RowLayout:
     """The blocks of one row of the loop after its step index, in embedded/loop.c's order (name -> columns); the
     in-process library's rows end with the step's clocks and the identification rows used (A column-major, b)."""
 
-    def __init__(self, model: Model, run: _Run, in_process: bool):
+    def __init__(self, model: Model, run: RunStart, in_process: bool):
         controller, estimator = run.controller, run.estimator
         layouts, n, kind = model.manifest["layouts"], model.n, _kind(estimator)
         self.torque = run.torque
@@ -435,7 +391,7 @@ def _write_errors(work: Path, sensors: SensorSuite, steps: int, theta0: np.ndarr
     return sensors.initial_encoder(theta0) if sensors.differenced else np.zeros(sensors.n)
 
 
-def _header(model: Model, run: _Run, steps: int | None = None) -> tuple[str, int]:
+def _header(model: Model, run: RunStart, steps: int | None = None) -> tuple[str, int]:
     """loop_data.h of a run and the width of the loop's rows. With `steps` (an executable) its data are constants
     (`_write_data`); without (the in-process library) they are variables the runtime sets, and the rows carry the
     identification rows used."""
@@ -471,7 +427,7 @@ def _header(model: Model, run: _Run, steps: int | None = None) -> tuple[str, int
     return "\n".join(header + ["#endif", ""]), row.width
 
 
-def _arrays(run: _Run, encoder0: np.ndarray) -> dict[str, np.ndarray]:
+def _arrays(run: RunStart, encoder0: np.ndarray) -> dict[str, np.ndarray]:
     """The loop's data arrays for a run (their sizes declared in loop_data.h: `_header`)."""
     estimator, controller = run.estimator, run.controller
     arrays = {"loop_h_true": run.h_true, "loop_qb0": run.qb0, "loop_theta0": run.theta0, "loop_nu0": run.nu0,
@@ -490,7 +446,7 @@ def _data_source(header: str) -> str:
     return "\n".join(['#include "loop_data.h"', *declared, ""])
 
 
-def _write_data(work: Path, model: Model, real: str, steps: int, dt: float, run: _Run, encoder0: np.ndarray) -> None:
+def _write_data(work: Path, model: Model, real: str, steps: int, dt: float, run: RunStart, encoder0: np.ndarray) -> None:
     """loop_data.h and loop_data.c of an executable: the run's data as constants."""
     header, _ = _header(model, run, steps)
     (work / "loop_data.h").write_text(header)
@@ -504,7 +460,7 @@ def _write_data(work: Path, model: Model, real: str, steps: int, dt: float, run:
     (work / "loop_data.c").write_text("\n".join(body + [""]))
 
 
-def _run_host(work: Path, model: Model, run: _Run, chunk: int):
+def _run_host(work: Path, model: Model, run: RunStart, chunk: int):
     """Build the loop against the cached library the default engine runs, run it; its rows (an iterator of
     arrays of `chunk` rows, read from its file) and the run's wall time (the executable's, the build not
     included)."""
@@ -535,7 +491,7 @@ def _row_chunks(path: Path, width: int, chunk: int):
             yield rows.reshape(-1, width)
 
 
-def _run_board(work: Path, model: Model, run: _Run, chunk: int, board_name: str,
+def _run_board(work: Path, model: Model, run: RunStart, chunk: int, board_name: str,
                real: str):
     """Cross-build the loop for a board and precision, run it under QEMU; its rows (as doubles, in chunks of
     `chunk` rows of QEMU's output, which is read whole: a board's run is short) and QEMU's wall time (the build

@@ -9,7 +9,7 @@ import numpy as np
 
 from spacecl.runtime.controller import Command, attitude_error_deg
 from spacecl.runtime.crlb import FisherInformation
-from spacecl.runtime.estimator import EstimatorStep
+from spacecl.runtime.estimates import EstimatorStep
 from spacecl.runtime.model import Model
 from spacecl.runtime.results import deferred_interrupts
 from spacecl.runtime.run_summary import RunStatistics, momentum_of_states, parameter_scale

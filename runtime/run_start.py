@@ -1,19 +1,71 @@
-"""What a run starts from, the same for the stepwise loop (runtime/simulation.py) and the C loop
-(runtime/engine.py): the state at the capture, the truth in the estimator form's unknowns and the accumulator of
-the run's Cramer-Rao bound."""
+"""What a run starts from, made once for the stepwise loop (runtime/simulation.py) and the C loop
+(runtime/engine.py) alike (`start_run`): the truth, the state at the capture, the sensors with the run's draws,
+the controller, the estimator, the momentum at the capture and the recorder of the logs; and the pieces of it, the
+state at the capture, the truth in the estimator form's unknowns and the accumulator of the run's Cramer-Rao
+bound."""
 
 from __future__ import annotations
 
 import numpy as np
 
+from typing import NamedTuple
+
+from spacecl.runtime import recording
+from spacecl.runtime.controller import Controller
 from spacecl.runtime.crlb import FisherInformation
-from spacecl.runtime.estimator import prior_sigma
+from spacecl.runtime.estimates import prior_sigma
+from spacecl.runtime.estimator import make_estimator
 from spacecl.runtime.forms import ReducedForm
 from spacecl.runtime.model import Model
-from spacecl.runtime.plant import capture_velocity
-from spacecl.runtime.scenario import Scenario, joint_poses
+from spacecl.runtime.plant import capture_velocity, momentum_about_com
+from spacecl.runtime.recording import Recorder
+from spacecl.runtime.results import MemorySink, SeriesWriter
+from spacecl.runtime.scenario import Scenario, joint_poses, truth_parameters
 from spacecl.runtime.sensors import SensorSuite
 from spacecl.errors import ScenarioError
+
+
+class RunStart(NamedTuple):
+    """What a run starts from: made by `start_run`, the same for either loop."""
+
+    h_true: np.ndarray
+    qb0: np.ndarray
+    theta0: np.ndarray
+    nu0: np.ndarray
+    sensors: SensorSuite
+    controller: Controller
+    estimator: object        # runtime/estimator.py make_estimator: a generated step, or the numpy laws
+    recorder: Recorder
+    P0: np.ndarray
+    L0: np.ndarray
+    torque: bool            # the torque drive
+    effort: np.ndarray      # its effort limits (inf: none), the model's
+    confidence: float       # its drive_model's confidence (scenario.drive_confidence)
+
+
+def start_run(model: Model, scenario: Scenario, out, every: int, csv: bool, rows: bool) -> RunStart:
+    """The run's objects and its recorder (in memory, or streaming to `out`, every every-th row, with `csv` the
+    CSV). The sensors draw from `scenario.seed` in the order of the run's samples, whichever loop steps it. With
+    `rows` the recorder keeps the identification rows for the regressor residual (the C executable keeps none)."""
+    dt, steps = scenario.dt, scenario.steps
+    h_true = truth_parameters(scenario, model.h_true)
+    qb0, theta0, nu0 = initial_state(model, scenario, h_true)
+    sensors = SensorSuite(model, scenario.sensors, scenario.faults, dt, np.random.default_rng(scenario.seed),
+                          nu0[6:].copy())
+    controller = Controller(model, scenario, qb0[3:7].copy())
+    estimator = make_estimator(model, scenario.estimator, sensors.error_covariance(),
+                               scenario.estimator.initial * h_true, dt, scenario.controller.inv_mass_floor,
+                               sensors.weight_covariance(), sensors.window_covariances())
+    P0, L0 = momentum_about_com(model, h_true, qb0, theta0, nu0)
+    sink = MemorySink() if out is None else SeriesWriter(out, model.parameter_names, every, csv, steps + 1)
+    form = estimator.form
+    recorder = Recorder(model, scenario, h_true, controller.q_d, sink,
+                        steps + 1 if out is None else recording.CHUNK_ROWS,
+                        (form.row_count, form.size) if rows else None,
+                        truth_in_form(form, h_true, L0) if rows else None,
+                        fisher_information(model, scenario, sensors, h_true, L0), torque=scenario.drive == "torque")
+    return RunStart(h_true, qb0, theta0, nu0, sensors, controller, estimator, recorder, P0, L0,
+                    scenario.drive == "torque", np.array(model.limits.effort), scenario.drive_confidence)
 
 def fisher_information(model: Model, scenario: Scenario, sensors: SensorSuite, h_true: np.ndarray,
                        L0: np.ndarray) -> FisherInformation | None:

@@ -11,7 +11,7 @@ from typing import NamedTuple
 import numpy as np
 
 from spacecl.codegen.layout import COM_SCALE_FLOOR
-from spacecl.runtime.estimator import unpack_symmetric
+from spacecl.runtime.estimates import unpack_symmetric
 from spacecl.runtime.model import Model
 from spacecl.runtime.results import SimulationResult
 from spacecl.runtime.scenario import SENSOR_FIELDS, Scenario

@@ -255,7 +255,7 @@ def screen(sample: Sample | None, last: Sample | None, noisy: bool) -> str | Non
     """Why a sample cannot be used (a REJECTION_REASONS entry), or None: no sample, a NaN or infinite channel,
     a quaternion that is not unit (zero included), a time stamp not newer than the last accepted sample's, or
     (with noisy sensors, which never repeat a reading) the very same readings again: a frozen sensor. The
-    outlier test needs the estimator (runtime/estimator.py)."""
+    outlier test needs the estimator (runtime/numpy_laws.py, runtime/generated_estimators.py)."""
     if sample is None:
         return "dropout"
     qb = sample.qb.tolist()

@@ -30,18 +30,15 @@ from pathlib import Path
 
 import numpy as np
 
-from spacecl.runtime import recording
-from spacecl.runtime.controller import Controller
-from spacecl.runtime.estimator import make_estimator
 from spacecl.runtime.model import Model
-from spacecl.runtime.plant import Plant, momentum_about_com
+from spacecl.runtime.plant import Plant
 from spacecl.runtime.preflight import check_run
-from spacecl.runtime.recording import NO_UPDATE, REJECTED, Recorder, progress_bar
-from spacecl.runtime.results import MemorySink, SeriesWriter, SimulationResult
-from spacecl.runtime.run_start import fisher_information, initial_state, truth_in_form
+from spacecl.runtime.recording import NO_UPDATE, REJECTED, progress_bar
+from spacecl.runtime.results import SimulationResult
+from spacecl.runtime.run_start import start_run
 from spacecl.runtime.run_summary import divergence, divergence_bound, estimator_end, make_result
-from spacecl.runtime.scenario import Scenario, truth_parameters
-from spacecl.runtime.sensors import REJECTION_REASONS, SensorSuite, screen
+from spacecl.runtime.scenario import Scenario
+from spacecl.runtime.sensors import REJECTION_REASONS, screen
 from spacecl.errors import ScenarioError, SimulationDiverged, SimulationInterrupted
 
 
@@ -64,26 +61,16 @@ def simulate(model: Model, scenario: Scenario, progress: bool = False, out: str 
         return engine.simulate_in_process(model, scenario, progress, out, every, csv)
     check_run(scenario, model.n, out, every)
     n, dt, steps = model.n, scenario.dt, scenario.steps
-    h_true = truth_parameters(scenario, model.h_true)
-    rng = np.random.default_rng(scenario.seed)
-    qb0, theta0, nu0 = initial_state(model, scenario, h_true)
-    plant = Plant(model, h_true, dt, scenario.drive, qb0=qb0, theta0=theta0, nu0=nu0)
-    sensors = SensorSuite(model, scenario.sensors, scenario.faults, dt, rng, plant.nu[6:].copy())
-    controller = Controller(model, scenario, plant.qb[3:7].copy())
+    run = start_run(model, scenario, out, every, csv, rows=True)
+    h_true, sensors, controller, estimator, recorder = run.h_true, run.sensors, run.controller, run.estimator, \
+        run.recorder
+    plant = Plant(model, h_true, dt, scenario.drive, qb0=run.qb0, theta0=run.theta0, nu0=run.nu0)
     h0 = scenario.estimator.initial * h_true
     far = divergence_bound(scenario, h0)       # divergence(): checked each step
-    estimator = make_estimator(model, scenario.estimator, sensors.error_covariance(),
-                               h0, dt, scenario.controller.inv_mass_floor,
-                               sensors.weight_covariance(), sensors.window_covariances())
-    form = estimator.form
-    P0, L0 = momentum_about_com(model, h_true, plant.qb, plant.theta, plant.nu)
-    x_true = truth_in_form(form, h_true, L0)
+    P0, L0 = run.P0, run.L0
     drive = _Drive(model, scenario, estimator.h_control)
     actuators = _Actuators(scenario, n, dt)
-    sink = MemorySink() if out is None else SeriesWriter(out, model.parameter_names, every, csv, steps + 1)
-    recorder = Recorder(model, scenario, h_true, controller.q_d, sink, steps + 1 if out is None else recording.CHUNK_ROWS,
-                        (form.row_count, form.size), x_true,
-                        fisher_information(model, scenario, sensors, h_true, L0), torque=scenario.drive == "torque")
+    sink = recorder.sink
     log, j = recorder.log, 0      # row j of the current chunk is step k
     bar = progress_bar(steps, progress)
     clock = time.perf_counter

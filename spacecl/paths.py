@@ -44,7 +44,7 @@ def read_manifest(folder: Path) -> dict:
 
 def c_sources(manifest: dict, real: str = "double") -> list[str]:
     """The C translation units of a generated folder, relative to it, sorted: `<model>.c` and `<model>_<function>.c`
-    (codegen/emit.py `translation_units`) for double, the same below float/ for float. A build compiles each on its
+    (codegen/c_units.py `translation_units`) for double, the same below float/ for float. A build compiles each on its
     own (none includes another; `<model>.h` declares what they define) and links the objects."""
     folder = "float/" if real == "float" else ""
     return sorted(name for name in manifest["files"]

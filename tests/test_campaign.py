@@ -15,7 +15,8 @@ import pytest
 
 from spacecl.runtime import simulation
 from spacecl.codegen.spec import body_problem
-from spacecl.runtime.campaign import QUIET_CLUSTER, TIMING, load_campaign, read_runs, run_campaign
+from spacecl.runtime.campaign import QUIET_CLUSTER, TIMING, read_runs, run_campaign
+from spacecl.runtime.campaign_file import load_campaign
 from spacecl.runtime.cli import main as cli
 from spacecl.runtime.scenario import load_scenario
 from spacecl.errors import ScenarioError, SimulationDiverged
@@ -295,7 +296,7 @@ def test_scheduler_without_dask_names_the_extra(tmp_path, monkeypatch, capsys):
 
 
 def test_the_uncertainty_table_counts_the_runs_within_the_nees_bound():
-    from spacecl.runtime.campaign import NEES_BOUND, _uncertainty
+    from spacecl.runtime.campaign_report import NEES_BOUND, _uncertainty
     rows = [{"h_nees": 5.0, "identified": 1}, {"h_nees": NEES_BOUND + 1.0, "identified": 1},
             {"h_nees": 12.0, "identified": 0}, {"h_nees": None, "identified": None}]
     u = _uncertainty(rows)

@@ -14,7 +14,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from spacecl.codegen import cross, emit
+from spacecl.codegen import c_patches, cross, emit
 from spacecl.codegen.model_file import load_model
 from spacecl.codegen.layout import example_inputs
 from conftest import ARM3_TOML, PAPER_TOML, random_state, relative_error, runtime_model, symbolic_model
@@ -187,7 +187,7 @@ def test_strict_c99_build_with_only_libm(any_spec, request):
 
 
 def test_the_split_build_computes_what_the_one_file_computes(paper_model, paper_spec, tmp_path):
-    """The translation units (codegen/emit.py `translation_units`) hold every function once, and the runtime's
+    """The translation units (codegen/c_units.py `translation_units`) hold every function once, and the runtime's
     library built from them gives, bit for bit, the outputs of the one file CasADi wrote (`emit.one_file`), compiled
     here at -O0 (its bits are those of -O2 without FMA: runtime/library.py), on every function's fixed inputs."""
     units = {name: (paper_model.folder / name).read_text() for name in paths.c_sources(paper_model.manifest)}
@@ -311,7 +311,7 @@ def test_portable_sine_and_cosine_are_within_one_ulp(tmp_path):
     and cos)."""
     import ctypes
     from mpmath import mp
-    block = Path(emit.__file__).with_name("portable_trig.c").read_text()
+    block = Path(c_patches.__file__).with_name("portable_trig.c").read_text()
     (tmp_path / "t.c").write_text("#include <math.h>\n" + block + """
 void vsin(const double* x, double* y, long n) { long i; for (i = 0; i < n; ++i) y[i] = spacecl_sin(x[i]); }
 void vcos(const double* x, double* y, long n) { long i; for (i = 0; i < n; ++i) y[i] = spacecl_cos(x[i]); }
@@ -359,30 +359,30 @@ void vsincos(const double* x, double* s, double* c, long n) {
 
 
 def test_the_in_place_check_refuses_a_read_of_an_entry_already_written():
-    """codegen/emit.py `_check_in_place` on the concurrent step's C: the generated body passes; moved so that it
+    """codegen/c_patches.py `_check_in_place` on the concurrent step's C: the generated body passes; moved so that it
     reads an entry of its state after writing it into its output (a scalar read, a copy from an alias, the state
     passed to a call), it is refused."""
     text = (paths.GENERATED_DIR / "paper6dof" / "paper6dof_concurrent_step.c").read_text()
     start = text.rindex("\nstatic int casadi_f", 0, text.index("    if (res[0]+"))
     body = text[start:text.index("\n}\n", start)]
-    emit._check_in_place(body)
+    c_patches._check_in_place(body)
     size, start = re.findall(r"  if \(res\[0\]\) casadi_copy\(\w+, (\d+), res\[0\]\+(\d+)\);\n", body)[-1]
     last_write = int(start) + int(size) - 1
     state = re.search(r"(wr\d+) = arg\[0\]", body).group(1)
     alias = re.search(rf"(wr\d+) = {state}\+10;", body).group(1)     # the grams' field, written first
     for read in (f"  w01 = {state}[{last_write}];", f"  casadi_copy({alias}, 55, w40);", f"  arg1[0]={state};"):
         with pytest.raises(RuntimeError, match="cannot run in place"):
-            emit._check_in_place(body + "\n" + read)
+            c_patches._check_in_place(body + "\n" + read)
     # the grams' slot copy alone (its field's skipped copy taken out) marks the field written too
     skipped = re.search(rf"    if \(res\[0\]\+10 != {alias}\) casadi_copy\({alias}, \d+, res\[0\]\+10\);\n", body)
     slot_only = body[:skipped.start()] + body[skipped.end():]
-    emit._check_in_place(slot_only)
+    c_patches._check_in_place(slot_only)
     with pytest.raises(RuntimeError, match="cannot run in place"):
-        emit._check_in_place(slot_only + f"\n  w01 = {state}[1000];")
+        c_patches._check_in_place(slot_only + f"\n  w01 = {state}[1000];")
 
 
 def test_sine_and_cosine_of_one_variable_share_one_call():
-    """codegen/emit.py `_fused_sine_cosine`: a sine and a later cosine of one variable become one spacecl_sincos
+    """codegen/c_patches.py `_fused_sine_cosine`: a sine and a later cosine of one variable become one spacecl_sincos
     call (the other result kept until its line), in either order; not when the variable is assigned in between,
     nor from a call that overwrites its own argument."""
     body = ("static int casadi_f0(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, "
@@ -391,7 +391,7 @@ def test_sine_and_cosine_of_one_variable_share_one_call():
             "  a3=spacecl_sin(a2);\n  a2=(a2+a1);\n  a1=spacecl_cos(a2);\n"     # a2 changes in between
             "  a3=spacecl_sin(a3);\n  a0=spacecl_cos(a3);\n"                    # the sine overwrote a3
             "  return 0;\n}\n")
-    fused = emit._fused_sine_cosine(body)
+    fused = c_patches._fused_sine_cosine(body)
     assert "  casadi_real sc0;\n" in fused
     assert "  spacecl_sincos(a0, &sc0, &a1);\n  a2=a1;\n  a0=sc0;\n" in fused
     assert "  a3=spacecl_sin(a2);\n  a2=(a2+a1);\n  a1=spacecl_cos(a2);\n" in fused
@@ -427,14 +427,14 @@ static int casadi_f0(const casadi_real** arg, casadi_real** res, casadi_int* iw,
 
 
 def test_a_slot_write_becomes_one_copy_at_the_slot_offset_and_odd_output_is_refused():
-    """codegen/emit.py `_direct_slot_writes` on a function in CasADi's form (a 2-entry slot of a 4-entry field at
+    """codegen/c_patches.py `_direct_slot_writes` on a function in CasADi's form (a 2-entry slot of a 4-entry field at
     offset 2, then a 1-entry order field): the field's write becomes one copy of the slot at 2 + 2 slot, for a slot
     in the field only; the 1-entry write stays a scatter. Refused: index constants other than 0..size-1, and C that
     reads the index vector it no longer fills."""
-    out = emit._direct_slot_writes(_SLOT_WRITES, 2)
+    out = c_patches._direct_slot_writes(_SLOT_WRITES, 2)
     assert "    i=(casadi_int)w01;\n    if (i>=0 && i<=2) casadi_copy(w05, 2, res[0]+2+i);\n" in out
     assert "if (i>=0 && i<2) res[0][6+i] = *cs; }" in out and "w04[i]" not in out
     with pytest.raises(RuntimeError, match="indices are not 0..2-1"):
-        emit._direct_slot_writes(_SLOT_WRITES.replace("{0., 1.}", "{1., 0.}"), 2)
+        c_patches._direct_slot_writes(_SLOT_WRITES.replace("{0., 1.}", "{1., 0.}"), 2)
     with pytest.raises(RuntimeError, match="reads w03 after a stack slot write"):
-        emit._direct_slot_writes(_SLOT_WRITES.replace("  return 0;", "  w01 = w03[1];\n  return 0;"), 2)
+        c_patches._direct_slot_writes(_SLOT_WRITES.replace("  return 0;", "  w01 = w03[1];\n  return 0;"), 2)

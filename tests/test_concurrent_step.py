@@ -1,5 +1,5 @@
-"""The generated concurrent step (codegen/concurrent.py, run as C through runtime/estimator.py GeneratedConcurrent)
-against the numpy concurrent law (runtime/estimator.py ConcurrentLaw + HistoryStack, the oracle), every step of
+"""The generated concurrent step (codegen/concurrent.py, run as C through runtime/generated_estimators.py GeneratedConcurrent)
+against the numpy concurrent law (runtime/numpy_laws.py ConcurrentLaw + HistoryStack, the oracle), every step of
 recorded closed-loop runs (the paper's runs, shortened, and variants of their options).
 
 Same numerics by design (compared to round-off): the data (z, Psi, W, D), xi2, which stored points are used
@@ -19,8 +19,10 @@ import numpy as np
 import pytest
 
 from spacecl.runtime import simulation
-from spacecl.runtime.estimator import ConcurrentLaw, GeneratedConcurrent, Identifier
+from spacecl.runtime.generated_estimators import GeneratedConcurrent
+from spacecl.runtime.numpy_laws import ConcurrentLaw, Identifier
 from spacecl.errors import ScenarioError
+from spacecl.runtime import run_start
 from tests.conftest import PAPER
 
 _a = np.logspace(-8, 8, 200001)
@@ -53,7 +55,7 @@ class _Recorder(GeneratedConcurrent):
 
 def _recorded(model, scenario, monkeypatch):
     _Recorder.log = []
-    monkeypatch.setattr(simulation, "make_estimator", lambda *args: _Recorder(*args))
+    monkeypatch.setattr(run_start, "make_estimator", lambda *args: _Recorder(*args))
     simulation.simulate(model, scenario, stepwise=True)     # the loop that calls the patched estimator
     return _Recorder.log
 
@@ -177,14 +179,14 @@ def _recorded_calls(model, scenario, monkeypatch) -> list:
                 return status
             monkeypatch.setattr(fn, "call_unchecked", recorded)
 
-    monkeypatch.setattr(simulation, "make_estimator", lambda *args: _Calls(*args))
+    monkeypatch.setattr(run_start, "make_estimator", lambda *args: _Calls(*args))
     simulation.simulate(model, scenario, stepwise=True)     # the loop that calls the patched estimator
     return calls
 
 
 @pytest.mark.parametrize("run", ["paper max_min_eig", "max_min_eig, p_high 5", "differenced", "capacity 6"])
 def test_the_step_called_in_place_gives_the_same_bits(paper_model, monkeypatch, run):
-    """embedded/loop.c calls the concurrent step with its state output the state input itself (codegen/emit.py
+    """embedded/loop.c calls the concurrent step with its state output the state input itself (codegen/c_patches.py
     skips the copy of the stack then, and checks the C for it). Every call of a recorded run (the rule deciding and
     replacing, the sums over several points, differenced samples, fewer slots) replayed in place: the same bits in
     every output."""
@@ -254,8 +256,8 @@ def test_the_paper_runs_through_the_generated_step(paper_model):
 ])
 def test_the_step_gives_the_consistent_estimate(paper_model, h0):
     """h_control of the concurrent step (codegen/estimation.py consistent_parameters, by Jacobi in the C) against
-    the numpy projection (runtime/estimator.py, LAPACK's eigh), from the step's no-sample call at the start."""
-    from spacecl.runtime.estimator import consistent_parameters
+    the numpy projection (runtime/estimates.py, LAPACK's eigh), from the step's no-sample call at the start."""
+    from spacecl.runtime.estimates import consistent_parameters
     h0 = np.array(h0)
     law = GeneratedConcurrent(paper_model, BASE.estimator, None, h0, BASE.dt, BASE.controller.inv_mass_floor)
     expected, projected = consistent_parameters(h0, BASE.controller.inv_mass_floor)

@@ -24,6 +24,7 @@ from spacecl.runtime.controller import REFERENCE_SHARE, Command, Controller, att
 from spacecl.runtime.scenario import ControllerConfig
 from spacecl.runtime.sensors import Sample
 from spacecl.errors import InputWarning, ScenarioError
+from spacecl.runtime import run_start
 
 DT = 0.01
 Q_D = np.array([1.0, 0.0, 0.0, 0.0])
@@ -320,7 +321,7 @@ RUNS = {
 def test_every_command_of_a_recorded_run_equals_the_oracle(paper_model, monkeypatch, run):
     scenario = RUNS[run]
     _Recorder.log = []
-    monkeypatch.setattr(simulation, "Controller", _Recorder)
+    monkeypatch.setattr(run_start, "Controller", _Recorder)
     result = simulation.simulate(paper_model, scenario, stepwise=True)     # the loop that calls the patched class
     log = _Recorder.log
     q_d = result.series["qb"][0, 3:7]
@@ -342,8 +343,9 @@ def test_estimates_that_make_hbo_indefinite_give_the_oracle_command(paper_model)
     _Recorder.log = []
     run = simulation.simulate
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(simulation, "Controller", _Recorder)
-        run(model, PAPER.replace(duration=1.0))
+        mp.setattr(run_start, "Controller", _Recorder)
+        run(model, PAPER.replace(duration=1.0), stepwise=True)      # the loop that calls the patched class
+    assert len(_Recorder.log) == 100
     bad = model.h_true.copy()
     bad[4:10] = -60.0 * np.array([1, 0, 0, 1, 0, 1])
     log = [(t, smp, bad * (1 + 0.01 * np.sin(t)), None) for t, smp, _, _ in _Recorder.log]

@@ -20,6 +20,7 @@ from conftest import PAPER  # noqa: E402
 from spacecl.runtime import simulation  # noqa: E402
 from spacecl.runtime.controller import Controller, controller_parameters  # noqa: E402
 from spacecl.runtime.scenario import Scenario  # noqa: E402
+from spacecl.runtime import run_start
 
 DT = 0.01
 # joints started at and near their rate limit (0.5 rad/s): the QP's bounds are active from the first step, and the
@@ -47,7 +48,7 @@ def recorded(paper_model):
     sample's values (the step must ignore them)."""
     _Recorder.log = []
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(simulation, "Controller", _Recorder)
+        mp.setattr(run_start, "Controller", _Recorder)
         simulation.simulate(paper_model, RECORDED)
     steps, last = [], None
     for state, t, smp, h_hat in _Recorder.log:

@@ -18,6 +18,7 @@ from spacecl.runtime.scenario import Scenario
 from spacecl.runtime import recording, simulation
 from spacecl.runtime.simulation import simulate
 from spacecl.errors import ScenarioError
+from spacecl.runtime.run_start import start_run
 from conftest import CLOCKS, PAPER, assert_same_run
 from test_embedded import require_cross_tools
 
@@ -226,7 +227,7 @@ def test_runs_in_threads_take_turns_at_the_in_process_loop(paper_model):
 def test_the_in_process_loop_is_built_once_clean_and_kept(paper_model):
     """Built into the model's cache folder with the strict warnings and none of them (its log: the command alone),
     loaded again from there; another variant (the QP step) is another library."""
-    run = engine._prepare(paper_model, PAPER, None, 1, True, rows=True)
+    run = start_run(paper_model, PAPER, None, 1, True, rows=True)
     loop = engine._LoopLibrary.load(paper_model, engine._header(paper_model, run))
     path = engine.Path(loop.lib._name)
     assert path.parent == paper_model.library.parent and path.is_file()
@@ -234,7 +235,7 @@ def test_the_in_process_loop_is_built_once_clean_and_kept(paper_model):
     assert "-Wall" in command and "-pedantic" in command and warnings == ""
     again = engine._LoopLibrary.load(paper_model, engine._header(paper_model, run))
     assert again is loop
-    qp = engine._prepare(paper_model, PAPER.replace(controller={"prioritization": "qp"}), None, 1, True, rows=True)
+    qp = start_run(paper_model, PAPER.replace(controller={"prioritization": "qp"}), None, 1, True, rows=True)
     other = engine._LoopLibrary.load(paper_model, engine._header(paper_model, qp))
     assert engine.Path(other.lib._name) != path
     files = dict(paper_model.manifest["files"], **{"paper6dof.h": "0" * 64})      # a regenerated model, same path
@@ -258,7 +259,7 @@ def test_a_loop_call_beyond_the_run_is_an_error_not_a_silent_stop(paper_model):
     lock failed) are refused, not returned as zero rows that the reader would wait on."""
     scenario = PAPER.replace(duration=0.05)
     simulate(paper_model, scenario)
-    run = engine._prepare(paper_model, scenario, None, 1, True, rows=True)
+    run = start_run(paper_model, scenario, None, 1, True, rows=True)
     loop = engine._LoopLibrary.load(paper_model, engine._header(paper_model, run))
     with pytest.raises(engine.LibraryError, match="wrote 0 rows where the run has 1 more"):
         loop.rows(1, np.empty((1, loop.row)), None)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy.linalg import expm
 
-from spacecl.runtime.estimator import ConcurrentLaw, HistoryStack
+from spacecl.runtime.numpy_laws import ConcurrentLaw, HistoryStack
 from spacecl.runtime.forms import Rows
 from spacecl.runtime.scenario import EstimatorConfig
 

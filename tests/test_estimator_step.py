@@ -1,5 +1,5 @@
-"""The generated estimator step (codegen/estimation.py, run as C through runtime/estimator.py) against the
-numpy information law (runtime/estimator.py InformationLaw + Identifier, the oracle): every step of recorded
+"""The generated estimator step (codegen/estimation.py, run as C through runtime/generated_estimators.py) against the
+numpy information law (runtime/numpy_laws.py InformationLaw + Identifier, the oracle): every step of recorded
 closed-loop runs with nominal sensors, faults, outlier bursts, forgetting and no compensation; and the
 consistency projection against the numpy one on non-physical estimates."""
 
@@ -12,9 +12,12 @@ import pytest
 from spacecl.codegen import estimation
 from spacecl.codegen.layout import RATE_WINDOW
 from spacecl.runtime import simulation
-from spacecl.runtime.estimator import GeneratedEstimator, Identifier, consistent_parameters, unpack_symmetric
+from spacecl.runtime.estimates import consistent_parameters, unpack_symmetric
+from spacecl.runtime.generated_estimators import GeneratedEstimator
+from spacecl.runtime.numpy_laws import Identifier
 from spacecl.runtime.scenario import Scenario
 from spacecl.runtime.sensors import Sample
+from spacecl.runtime import run_start
 from tests.reference import encoder_window
 
 # The two solve the same normal equations by different factorizations: they differ by round-off times the
@@ -51,7 +54,7 @@ class _Recorder(GeneratedEstimator):
 
 def _recorded(model, scenario: Scenario, monkeypatch):
     _Recorder.log = []
-    monkeypatch.setattr(simulation, "make_estimator", lambda *args: _Recorder(*args))
+    monkeypatch.setattr(run_start, "make_estimator", lambda *args: _Recorder(*args))
     result = simulation.simulate(model, scenario, stepwise=True)     # the loop that calls the patched estimator
     return result, _Recorder.log
 

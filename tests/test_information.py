@@ -10,7 +10,8 @@ import numpy as np
 from spacecl.codegen.spec import inertia_from_parameters
 from scipy.linalg import lapack
 
-from spacecl.runtime.estimator import INERTIA_MARGIN, InformationLaw, _above_margin, consistent_parameters
+from spacecl.runtime.estimates import INERTIA_MARGIN, _above_margin, consistent_parameters
+from spacecl.runtime.numpy_laws import InformationLaw
 from spacecl.runtime.forms import Rows
 from spacecl.runtime.scenario import EstimatorConfig
 
@@ -161,7 +162,8 @@ def test_the_consistency_check_accepts_what_lapack_accepts():
 def test_only_short_bursts_are_outliers_a_long_run_is_a_mismatch(paper_model):
     """Up to OUTLIER_BURST consecutive samples beyond the threshold are rejected; after that they are used and
     counted as residual alarms (the estimate, not the samples, is wrong), so the estimator cannot lock out."""
-    from spacecl.runtime.estimator import OUTLIER_BURST, Identifier
+    from spacecl.runtime.estimates import OUTLIER_BURST
+    from spacecl.runtime.numpy_laws import Identifier
     ident = Identifier(paper_model, EstimatorConfig(), np.eye(24) * 1e-8, paper_model.h_true, 0.01, 1e-4)
     limit = ident.config.outlier_sigma
     assert not ident.is_outlier(limit / 2) and not ident.is_outlier(float("nan"))

@@ -16,6 +16,7 @@ from spacecl.runtime.scenario import Scenario, load_scenario
 from spacecl import paths
 from spacecl.runtime.results import SimulationResult
 from spacecl.runtime.simulation import simulate
+from spacecl.runtime import run_start
 
 TIMING_KEYS = {"wall_time_s", "controller_step_us_median", "controller_step_us_p99", "time_share"}
 TIMING_SERIES = {"controller_us", "estimator_us", "plant_us"}
@@ -66,7 +67,7 @@ def test_the_regressor_residual_is_that_of_each_steps_rows(paper_model, monkeypa
     """The channel, computed after the run from the logged rows, is ||A x* - b|| / ||b|| of the rows each step used
     (recorded as its commit made them), NaN where a step used none; x* the truth in the form's unknowns."""
     recorded, made = [], []
-    make = simulation.make_estimator
+    make = run_start.make_estimator
 
     def recording(*args):
         estimator = make(*args)
@@ -82,7 +83,7 @@ def test_the_regressor_residual_is_that_of_each_steps_rows(paper_model, monkeypa
         made.append(estimator)
         return estimator
 
-    monkeypatch.setattr(simulation, "make_estimator", recording)
+    monkeypatch.setattr(run_start, "make_estimator", recording)
     result = simulate(paper_model, scenario, stepwise=True)     # the loop that calls the spy
     x_true = made[0].form.from_h(result.h_true)
     x_true[10:] = result.summary["L_true"][:len(x_true) - 10]
@@ -185,7 +186,7 @@ def test_divergence_stops_with_a_clear_error_and_keeps_the_log(paper_model, tmp_
 
 def _failing_commit(monkeypatch, step: int) -> None:
     """The stepwise estimator's update of step `step` fails (the commit after that step's plant step raises)."""
-    from spacecl.runtime.estimator import GeneratedConcurrent, GeneratedEstimator
+    from spacecl.runtime.generated_estimators import GeneratedConcurrent, GeneratedEstimator
     plant_steps = {"n": 0}
 
     def counted(self, u):
@@ -207,7 +208,7 @@ def _failing_loop(monkeypatch, model, scenario, step: int) -> None:
     """The in-process C loop's row of step `step` says that its estimator update failed (and, as a failed update's
     row may, that it projected and raised an alarm: the stepwise loop counts neither)."""
     rows = engine._LoopLibrary.rows
-    run = engine._prepare(model, scenario, None, 1, True, rows=True)
+    run = run_start.start_run(model, scenario, None, 1, True, rows=True)
     layout = engine._RowLayout(model, run, in_process=True)
     flags = [layout.blocks["est"].start + f["offset"] for f in layout.estimator_layout
              if f["name"] in ("failed", "projected", "alarm")]

@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from spacecl.runtime.estimator import OUTLIER_BURST
+from spacecl.runtime.estimates import OUTLIER_BURST
 from spacecl.runtime.scenario import Scenario
 from spacecl.runtime.run_summary import IDENTIFIED_SHARE, identification_verdict, parameter_scale
 from spacecl.runtime.simulation import simulate
