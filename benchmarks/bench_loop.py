@@ -31,11 +31,17 @@ from benchmarks.bench_simulation import cpu_model  # noqa: E402
 
 # Run inside the build's own tree: one simulate_engine call whose loop folder is kept; prints the folder.
 _BUILD = r"""
-import sys, tempfile
+import importlib, sys, tempfile
 from pathlib import Path
-import spacecl.runtime.engine as engine
-from spacecl.runtime.model import Model
-from spacecl.runtime.scenario import load_scenario
+tree = Path.cwd()
+prefix = ""
+if "spacecl.runtime" in (tree / "runtime" / "cli.py").read_text():    # one package over the folders
+    import spacecl
+    spacecl.__path__.append(str(tree))        # spacecl.runtime, spacecl.codegen: this tree's folders
+    prefix = "spacecl."
+engine = importlib.import_module(prefix + "runtime.engine")
+Model = importlib.import_module(prefix + "runtime.model").Model
+load_scenario = importlib.import_module(prefix + "runtime.scenario").load_scenario
 
 class Kept:
     def __init__(self, *args, **kwargs):

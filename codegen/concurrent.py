@@ -8,7 +8,7 @@ derivative form z = Psi h, as one pure function that Python and the target both 
 of codegen/estimation.py, which the estimator step applies too)
 
 with the vectors of codegen/layout.py (CONCURRENT_STATE, CONCURRENT_PARAMETERS, CONCURRENT_DIAGNOSTICS). The
-numpy ConcurrentLaw + HistoryStack of runtime/estimator.py is the reference; this step differs from it by
+numpy ConcurrentLaw + HistoryStack of runtime/numpy_laws.py is the reference; this step differs from it by
 design in two places, both bounded and unrolled (no LAPACK, no data-dependent loop):
 
 - The update is backward Euler, (E + gamma dt Thetabar) hbar+ = hbar + gamma dt bbar, through an unrolled 10x10
@@ -54,7 +54,7 @@ from spacecl.codegen.layout import (CAPACITY, CONCURRENT_DIAGNOSTICS, CONCURRENT
 
 INPUTS = ("concurrent_state", "t", "qb", "theta", "nu", "dnu", "usable", "concurrent_p")
 OUTPUTS = ("concurrent_state_next", "h", "h_control", "concurrent_diagnostics", "z", "Psi")
-INVERSE_SHIFT, INVERSE_FLOOR, INVERSE_STEPS = 1e-12, 1e-30, 2     # runtime/estimator.py inverse_iteration
+INVERSE_SHIFT, INVERSE_FLOOR, INVERSE_STEPS = 1e-12, 1e-30, 2     # tests/reference/concurrent_numerics.py inverse_iteration
 ROWS = 6
 RECORDED = ("gram", "rhs", "psi", "order")    # the stack's fields, written at the recording slot (codegen/c_patches.py)
 

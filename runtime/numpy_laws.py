@@ -1,5 +1,5 @@
 """The identification laws in numpy, on the rows A x = b of a data form (runtime/forms.py): what the runtime runs for
-the (law, form) pairs without a generated step (runtime/estimator.py GENERATED_STEPS), and the oracle of those with
+the (law, form) pairs without a generated step (runtime/estimates.py GENERATED_STEPS), and the oracle of those with
 one.
 
 - "information" (the default): weighted recursive least squares, the limit of an unbounded history stack;
@@ -58,9 +58,8 @@ from spacecl.runtime.scenario import EstimatorConfig
 class HistoryStack:
     """Bounded store of past data points: W_k (6x10), zbar_k (6), their Gram terms and raw Psi_k."""
 
-    def __init__(self, capacity: int, rule: str, size: int = 10, rows: int = 6, bounded: bool = False):
-        self.capacity, self.rule, self.bounded = capacity, rule, bounded
-        self.vector = np.zeros(size)                     # bounded max_min_eig: warm start (the weakest direction)
+    def __init__(self, capacity: int, rule: str, size: int = 10, rows: int = 6):
+        self.capacity, self.rule = capacity, rule
         self.last_selected = np.zeros(0, dtype=np.int64)  # slots used by the last past_terms
         self.gram = np.zeros((capacity, size, size))     # W_k^T W_k
         self.rhs = np.zeros((capacity, size))            # W_k^T zbar_k
@@ -84,7 +83,7 @@ class HistoryStack:
         elif self.rule == "fifo":
             slot = int(np.argmin(self.order))
         else:
-            slot = self._bounded_replacement(gram, d) if self.bounded else self._best_replacement(gram, d)
+            slot = self._replacement(gram, d)
             if slot < 0:
                 return False
         self.gram[slot], self.rhs[slot], self.psi[slot] = gram, rhs, psi.ravel()
@@ -95,7 +94,7 @@ class HistoryStack:
         self._last = psi.copy()
         return True
 
-    def _best_replacement(self, gram: np.ndarray, d: np.ndarray) -> int:
+    def _replacement(self, gram: np.ndarray, d: np.ndarray) -> int:
         """The slot whose replacement by `gram` maximizes lambda_min of the scaled stack, or -1 if none helps."""
         scale = np.outer(d, d)
         total = self.total_gram
@@ -104,22 +103,6 @@ class HistoryStack:
         current = lapack.dsyev(total * scale, compute_v=0)[0][0]
         slot = int(np.argmax(best))
         return slot if best[slot] > current else -1
-
-    def _bounded_replacement(self, gram: np.ndarray, d: np.ndarray) -> int:
-        """The generated step's rule (codegen/concurrent.py), in numpy: the weakest direction v of the scaled stack S
-        by inverse iteration (warm-started), the slot k of least u^T G_k u (u = D v: its contribution along v),
-        replaced if lambda_min of S - D (G_k - G) D (inverse iteration from v) beats lambda_min(S); -1 if not."""
-        scale = np.outer(d, d)
-        S = self.total_gram * scale
-        v, lam = inverse_iteration(S, self.vector)
-        u = d * v
-        slot = int(np.argmin(np.einsum("i,kij,j->k", u, self.gram, u)))
-        w, lam_new = inverse_iteration(S - (self.gram[slot] - gram) * scale, v)
-        if lam_new > lam:
-            self.vector = w
-            return slot
-        self.vector = v
-        return -1
 
     def past_terms(self, psi: np.ndarray, p: int, xi1: float, how: str) -> tuple[np.ndarray, np.ndarray, int]:
         """(sum W_k^T W_k, sum W_k^T zbar_k, count) over up to p stored points satisfying Eq. (13) against Psi.
@@ -149,13 +132,12 @@ class HistoryStack:
 class ConcurrentLaw:
     """Per-run concurrent-learning state (Eq. 8, or Eq. 7 without a stack): the estimate x and the stack."""
 
-    def __init__(self, config: EstimatorConfig, x0: np.ndarray, dt: float, rows: int, implicit: bool = False,
-                 bounded: bool = False):
-        """implicit: backward Euler instead of the exact step; bounded: the generated step's max_min_eig rule
-        (both what codegen/concurrent.py computes; the defaults are the reference numerics)."""
-        self.config, self.dt, self.implicit = config, dt, implicit
+    stack_class = HistoryStack
+
+    def __init__(self, config: EstimatorConfig, x0: np.ndarray, dt: float, rows: int):
+        self.config, self.dt = config, dt
         self.x = np.array(x0, dtype=float)
-        self.stack = (HistoryStack(config.capacity, config.stack, len(x0), rows, bounded)
+        self.stack = (self.stack_class(config.capacity, config.stack, len(x0), rows)
                       if config.law == "concurrent" else None)
 
     def update(self, rows: Rows) -> EstimatorStep:
@@ -183,45 +165,27 @@ class ConcurrentLaw:
                 rhs += past_rhs
             if has_data:
                 self.stack.offer(W, zbar, Psi, d, cfg.xi1)
-        self.terms = (gram, rhs, d)    # this step's Theta_w, its right-hand side and D (for the tests)
-        if self.implicit:      # backward Euler: (E + gamma dt Thetabar) hbar+ = hbar + gamma dt bbar
-            theta = gram * (d[:, None] * d)
-            gdt = cfg.gamma * self.dt
-            self.x = d * np.linalg.solve(np.eye(size) + gdt * theta, self.x / d + gdt * (d * rhs))
-            lam0 = np.linalg.eigvalsh(theta)[0]
-            return EstimatorStep(lambda_min=max(float(lam0), 0.0), p_used=used, xi2=xi2, d=d, well_posed=True)
+        lam0 = self.integrate(gram, rhs, d)
+        return EstimatorStep(lambda_min=max(lam0, 0.0), p_used=used, xi2=xi2, d=d, well_posed=True)
+
+    def integrate(self, gram: np.ndarray, rhs: np.ndarray, d: np.ndarray) -> float:
+        """x over one step of Eq. (8) with this step's Theta_w (`gram`), its right-hand side and D, exactly;
+        returns lambda_min(Thetabar)."""
         lam, V, info = lapack.dsyev(gram * (d[:, None] * d))     # Thetabar = D Theta_w D
         if info != 0:
             raise FloatingPointError(f"eigendecomposition of Thetabar failed (LAPACK dsyev info {info})")
         # exact step: c <- e^{-rate} c + (1 - e^{-rate}) / lambda V^T bbar, rate = gamma dt lambda; the gain
         # -expm1(-rate) gamma dt / rate tends to gamma dt as lambda -> 0 (lambda below 0 is round-off on a PSD matrix)
-        gdt = cfg.gamma * self.dt
+        gdt = self.config.gamma * self.dt
         rate = np.maximum(lam * gdt, 1e-300)
         em = np.expm1(-rate)
         c = (V.T @ (self.x / d)) * (1.0 + em) - (em * gdt / rate) * (V.T @ (d * rhs))
         self.x = d * (V @ c)
-        return EstimatorStep(lambda_min=max(float(lam[0]), 0.0), p_used=used, xi2=xi2, d=d, well_posed=True)
+        return float(lam[0])
 
     def outlier_distance(self, rows: Rows) -> float:
         """No residual model: the paper's law screens no outliers (NaN)."""
         return math.nan
-
-
-INVERSE_SHIFT, INVERSE_FLOOR, INVERSE_STEPS = 1e-12, 1e-30, 2
-
-
-def inverse_iteration(S: np.ndarray, start: np.ndarray, steps: int = INVERSE_STEPS) -> tuple[np.ndarray, float]:
-    """(v, v^T S v): `steps` inverse iterations on S + s E (s = INVERSE_SHIFT tr S + INVERSE_FLOOR: positive
-    definite for a positive semidefinite S) from `start` (all ones if it is zero); v has unit norm and the
-    Rayleigh quotient is an upper bound of lambda_min(S). What codegen/concurrent.py unrolls."""
-    size = len(start)
-    v = start if np.any(start != 0.0) else np.ones(size)
-    shifted = S + (INVERSE_SHIFT * np.trace(S) + INVERSE_FLOOR) * np.eye(size)
-    for _ in range(steps):
-        v = np.linalg.solve(shifted, v)
-        v = v / np.abs(v).max()
-        v = v / math.sqrt(v @ v)
-    return v, float(v @ S @ v)
 
 
 class InformationLaw:

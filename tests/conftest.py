@@ -15,6 +15,7 @@ from spacecl.codegen.spec import ModelSpec, model_from_dict
 from spacecl.codegen.symbolic import SymbolicModel, build
 from spacecl.runtime.model import Model
 from spacecl.runtime.scenario import load_scenario
+from spacecl.runtime import loop_library
 from spacecl import paths
 
 TESTS = Path(__file__).resolve().parent
@@ -144,7 +145,7 @@ def interrupt_loop(monkeypatch, after: int) -> dict:
     """Ctrl-C (KeyboardInterrupt) between two calls of the in-process C loop, after `after` rows (its pieces made
     `after` rows long); the returned counter can be reset (`calls["n"] = 0`) to interrupt a second run."""
     from spacecl.runtime import engine
-    rows, calls = engine._LoopLibrary.rows, {"n": 0}
+    rows, calls = loop_library.LoopLibrary.rows, {"n": 0}
 
     def interrupted(self, count, out, errors):
         calls["n"] += 1
@@ -152,7 +153,7 @@ def interrupt_loop(monkeypatch, after: int) -> dict:
             raise KeyboardInterrupt
         return rows(self, count, out, errors)
     monkeypatch.setattr(engine, "PIECE_ROWS", after)
-    monkeypatch.setattr(engine._LoopLibrary, "rows", interrupted)
+    monkeypatch.setattr(loop_library.LoopLibrary, "rows", interrupted)
     return calls
 
 

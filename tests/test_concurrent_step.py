@@ -4,7 +4,8 @@ recorded closed-loop runs (the paper's runs, shortened, and variants of their op
 
 Same numerics by design (compared to round-off): the data (z, Psi, W, D), xi2, which stored points are used
 (the slots, not only their number), the recordings and the stack's contents, slot by slot; with the oracle's
-backward Euler (`implicit=True`) and its numpy copy of the bounded max_min_eig rule (`bounded=True`), the estimate.
+backward Euler and its numpy copy of the bounded max_min_eig rule (tests/reference/concurrent_numerics.py), the
+estimate.
 Different by design: the exact exponential step of the oracle's default numerics; from the same estimate and data,
 in the scaled coordinates hbar = h / D and the eigenbasis of Thetabar, backward Euler moves each component by
 a / (1 + a) where the exact step moves it by 1 - exp(-a) (a = gamma dt lambda >= 0): their difference is at
@@ -18,12 +19,12 @@ import math
 import numpy as np
 import pytest
 
-from spacecl.runtime import simulation
-from spacecl.runtime.generated_estimators import GeneratedConcurrent
-from spacecl.runtime.numpy_laws import ConcurrentLaw, Identifier
 from spacecl.errors import ScenarioError
-from spacecl.runtime import run_start
+from spacecl.runtime import run_start, simulation
+from spacecl.runtime.generated_estimators import GeneratedConcurrent
+from spacecl.runtime.numpy_laws import Identifier
 from tests.conftest import PAPER
+from tests.reference.concurrent_numerics import GeneratedNumerics
 
 _a = np.logspace(-8, 8, 200001)
 EULER_GAP = float(np.max(np.abs(1 - _a / ((1 + _a) * -np.expm1(-_a)))))    # 0.2289...
@@ -102,7 +103,7 @@ def test_every_step_of_a_recorded_run_equals_the_oracle(paper_model, monkeypatch
     model, config, *_ = _Recorder.args
     oracle = Identifier(*_Recorder.args)
     dt = scenario.dt
-    oracle.law = ConcurrentLaw(config, oracle.law.x, dt, 6, implicit=True, bounded=True)
+    oracle.law = GeneratedNumerics(config, oracle.law.x, dt, 6)
     law, stack = oracle.law, oracle.law.stack
     slices = dict(_diag_slices(paper_model))
     slots = slices["selected"].stop - slices["selected"].start

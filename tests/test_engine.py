@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,8 +18,9 @@ from spacecl.runtime.engine import simulate_engine
 from spacecl.runtime.scenario import Scenario
 from spacecl.runtime import recording, simulation
 from spacecl.runtime.simulation import simulate
-from spacecl.errors import ScenarioError
+from spacecl.errors import LibraryError, ScenarioError
 from spacecl.runtime.run_start import start_run
+from spacecl.runtime import loop_data, loop_library
 from conftest import CLOCKS, PAPER, assert_same_run
 from test_embedded import require_cross_tools
 
@@ -228,20 +230,20 @@ def test_the_in_process_loop_is_built_once_clean_and_kept(paper_model):
     """Built into the model's cache folder with the strict warnings and none of them (its log: the command alone),
     loaded again from there; another variant (the QP step) is another library."""
     run = start_run(paper_model, PAPER, None, 1, True, rows=True)
-    loop = engine._LoopLibrary.load(paper_model, engine._header(paper_model, run))
-    path = engine.Path(loop.lib._name)
+    loop = loop_library.LoopLibrary.load(paper_model, loop_data.loop_header(paper_model, run))
+    path = Path(loop.lib._name)
     assert path.parent == paper_model.library.parent and path.is_file()
     command, warnings = path.with_suffix(".log").read_text().split("\n", 1)
     assert "-Wall" in command and "-pedantic" in command and warnings == ""
-    again = engine._LoopLibrary.load(paper_model, engine._header(paper_model, run))
+    again = loop_library.LoopLibrary.load(paper_model, loop_data.loop_header(paper_model, run))
     assert again is loop
     qp = start_run(paper_model, PAPER.replace(controller={"prioritization": "qp"}), None, 1, True, rows=True)
-    other = engine._LoopLibrary.load(paper_model, engine._header(paper_model, qp))
-    assert engine.Path(other.lib._name) != path
+    other = loop_library.LoopLibrary.load(paper_model, loop_data.loop_header(paper_model, qp))
+    assert Path(other.lib._name) != path
     files = dict(paper_model.manifest["files"], **{"paper6dof.h": "0" * 64})      # a regenerated model, same path
     regenerated = dataclasses.replace(paper_model, manifest=dict(paper_model.manifest, files=files))
-    built = engine._LoopLibrary.load(regenerated, engine._header(regenerated, run))
-    assert engine.Path(built.lib._name) not in (path, engine.Path(other.lib._name))
+    built = loop_library.LoopLibrary.load(regenerated, loop_data.loop_header(regenerated, run))
+    assert Path(built.lib._name) not in (path, Path(other.lib._name))
 
 
 def test_stepwise_is_an_option_of_the_default_engine_only(tmp_path, paper_model, capsys):
@@ -260,8 +262,8 @@ def test_a_loop_call_beyond_the_run_is_an_error_not_a_silent_stop(paper_model):
     scenario = PAPER.replace(duration=0.05)
     simulate(paper_model, scenario)
     run = start_run(paper_model, scenario, None, 1, True, rows=True)
-    loop = engine._LoopLibrary.load(paper_model, engine._header(paper_model, run))
-    with pytest.raises(engine.LibraryError, match="wrote 0 rows where the run has 1 more"):
+    loop = loop_library.LoopLibrary.load(paper_model, loop_data.loop_header(paper_model, run))
+    with pytest.raises(LibraryError, match="wrote 0 rows where the run has 1 more"):
         loop.rows(1, np.empty((1, loop.row)), None)
 
 

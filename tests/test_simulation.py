@@ -17,6 +17,7 @@ from spacecl import paths
 from spacecl.runtime.results import SimulationResult
 from spacecl.runtime.simulation import simulate
 from spacecl.runtime import run_start
+from spacecl.runtime import loop_data, loop_library
 
 TIMING_KEYS = {"wall_time_s", "controller_step_us_median", "controller_step_us_p99", "time_share"}
 TIMING_SERIES = {"controller_us", "estimator_us", "plant_us"}
@@ -153,14 +154,14 @@ def _diverging_plant(monkeypatch, after: int = 150) -> None:
 
 def _diverging_loop(monkeypatch, after: int = 150) -> None:
     """The in-process C loop's rows after step `after` with NaN velocities (what the plant's NaN gives them)."""
-    rows, n = engine._LoopLibrary.rows, 6
+    rows, n = loop_library.LoopLibrary.rows, 6
 
     def failing(self, count, out, errors):
         written = rows(self, count, out, errors)
         late = np.flatnonzero(out[:written, 0] > after)
         out[late, 1 + 7 + n:1 + 13 + 2 * n] = np.nan      # the row's true nu (after its step index and qb, theta)
         return written
-    monkeypatch.setattr(engine._LoopLibrary, "rows", failing)
+    monkeypatch.setattr(loop_library.LoopLibrary, "rows", failing)
 
 
 @pytest.mark.parametrize("stepwise", [True, False], ids=["stepwise", "in-process C loop"])
@@ -207,9 +208,9 @@ def _failing_commit(monkeypatch, step: int) -> None:
 def _failing_loop(monkeypatch, model, scenario, step: int) -> None:
     """The in-process C loop's row of step `step` says that its estimator update failed (and, as a failed update's
     row may, that it projected and raised an alarm: the stepwise loop counts neither)."""
-    rows = engine._LoopLibrary.rows
+    rows = loop_library.LoopLibrary.rows
     run = run_start.start_run(model, scenario, None, 1, True, rows=True)
-    layout = engine._RowLayout(model, run, in_process=True)
+    layout = loop_data.RowLayout(model, run, in_process=True)
     flags = [layout.blocks["est"].start + f["offset"] for f in layout.estimator_layout
              if f["name"] in ("failed", "projected", "alarm")]
 
@@ -217,7 +218,7 @@ def _failing_loop(monkeypatch, model, scenario, step: int) -> None:
         written = rows(self, count, out, errors)
         out[np.flatnonzero(out[:written, 0] == step)[:, None], flags] = 1.0
         return written
-    monkeypatch.setattr(engine._LoopLibrary, "rows", failing)
+    monkeypatch.setattr(loop_library.LoopLibrary, "rows", failing)
 
 
 STOPPED_RUNS = {"concurrent": PAPER.replace(duration=3.0),
@@ -257,13 +258,13 @@ def test_a_signal_during_the_first_piece_keeps_that_piece(paper_model, monkeypat
     kept, not with nothing to show."""
     import os
     import signal
-    rows = engine._LoopLibrary.rows
+    rows = loop_library.LoopLibrary.rows
 
     def interrupted(self, count, out, errors):
         os.kill(os.getpid(), signal.SIGINT)
         return rows(self, count, out, errors)
     monkeypatch.setattr(engine, "PIECE_ROWS", 30)
-    monkeypatch.setattr(engine._LoopLibrary, "rows", interrupted)
+    monkeypatch.setattr(loop_library.LoopLibrary, "rows", interrupted)
     previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         with pytest.raises(SimulationInterrupted, match="30 rows kept") as err:
