@@ -1,5 +1,5 @@
 /* The closed loop in C alone: plant step + estimator step + controller step of generated/<model>/, for a
- * scenario that Python has written into loop_data.h / loop_data.c (`runtime/engine.py`), or set in them (the
+ * scenario that Python has written into loop_data.h / loop_data.c (`runtime/loop_data.py`), or set in them (the
  * in-process library). The controller step is LOOP_CONTROLLER of loop_data.h: controller_step (pseudoinverse)
  * or controller_qp_step (bounded QP); both take the same inputs and give the same outputs but for the size of
  * their diagnostics (LOOP_CTL_DIAG).

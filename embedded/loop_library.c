@@ -1,5 +1,5 @@
 /* The closed loop as a library of the host's Python runtime: the default engine runs embedded/loop.c in its own
- * process this way when the C loop covers the scenario (runtime/engine.py, `simulate_in_process`). Built with
+ * process this way when the C loop covers the scenario (runtime/engine.py `simulate_in_process`, runtime/loop_library.py). Built with
  * LOOP_LIBRARY (no main) against a loop_data.h whose data are variables that Python sets before loop_begin(), and
  * with LOOP_CLOCKS (each step's parts timed by loop_clock()); rows go into the caller's buffer, the sensor errors
  * come from the caller's buffer. The loop's state is static:

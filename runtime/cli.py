@@ -134,9 +134,10 @@ def _parser() -> argparse.ArgumentParser:
     sim.add_argument("--quiet", action="store_true", help="no progress bar")
     sim.add_argument("--every", type=int, default=1, metavar="N",
                      help="keep every N-th step of the time series (and the last); the summary counts every step")
-    sim.add_argument("--csv", action="store_true",
+    csv = sim.add_mutually_exclusive_group()
+    csv.add_argument("--csv", action="store_true",
                      help="also write the time series as DIR/series.csv ('name [unit]' headers; slower, larger)")
-    sim.add_argument("--no-csv", action="store_true", help=argparse.SUPPRESS)   # the default now; still accepted
+    csv.add_argument("--no-csv", action="store_true", help=argparse.SUPPRESS)   # the default; still accepted
     sim.add_argument("--engine", default="python", choices=("python", "c", "qemu-m7", "qemu-m4f"),
                      help="who runs the loop: python (default; Python reads the scenario, draws the noise and logs, "
                           "the generated steps run in C, by the C loop in this process when it covers the scenario), "
@@ -156,7 +157,7 @@ def _parser() -> argparse.ArgumentParser:
                                      "(each judged on the run and on a twin whose initial estimate differs by "
                                      "1e-12: a verdict that differs rests on round-off).")
     rep.add_argument("--out", type=_out_path, required=True, metavar="DIR", help="output folder (created)")
-    rep.add_argument("--no-series", action="store_true", help="write summaries and plots only (no NPZ/CSV)")
+    rep.add_argument("--no-series", action="store_true", help="write summaries and plots only (no time series parts)")
     rep.add_argument("--duration", type=float, default=None, metavar="S",
                      help="simulate S seconds instead of the scenarios' 200 (a quick look; the claims need 200)")
     rep.set_defaults(run=_reproduce)

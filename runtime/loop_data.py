@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from spacecl.runtime.generated_estimators import GeneratedConcurrent
+from spacecl.runtime.estimates import GENERATED_STEPS
 from spacecl.runtime.model import Model
 from spacecl.runtime.sensors import SensorSuite
 from spacecl.runtime import recording
@@ -18,8 +18,9 @@ from spacecl.errors import LibraryError
 
 
 def step_kind(estimator) -> str:
-    """The generated step an estimator runs: "concurrent" (concurrent_step) or "estimator" (estimator_step)."""
-    return "concurrent" if isinstance(estimator, GeneratedConcurrent) else "estimator"
+    """The generated step an estimator runs (GENERATED_STEPS): "concurrent" (concurrent_step) or "estimator"
+    (estimator_step)."""
+    return GENERATED_STEPS[(estimator.config.law, estimator.config.form)]
 
 
 class RowLayout:

@@ -14,7 +14,7 @@ from spacecl.runtime.sensors import REJECTION_REASONS
 from spacecl.runtime.results import SimulationResult
 from spacecl.runtime.recording import SCALARS, RawLog
 from spacecl.runtime.run_start import RunStart
-from spacecl.runtime.run_summary import EstimatorEnd, divergence, divergence_bound, make_result
+from spacecl.runtime.run_summary import EstimatorEnd, divergence, make_result
 from spacecl.errors import LibraryError, SimulationDiverged
 from spacecl.runtime.loop_data import RowLayout, step_kind
 
@@ -86,8 +86,8 @@ class Reader:
             failed = np.flatnonzero(diagnostic_fields(blocks["est"], self.layout.estimator_layout)["failed"] > 0)
         else:
             failed = np.array([], dtype=int)
-        h0 = self.scenario.estimator.initial * self.run.h_true
-        away = np.abs(blocks["h"] - h0) > divergence_bound(self.scenario, h0)
+        h0 = self.run.h0
+        away = np.abs(blocks["h"] - h0) > self.run.far
         far = away.any(axis=1)
         bad |= far
         first_bad = int(np.argmax(bad)) if bad.any() else len(rows)

@@ -2,7 +2,7 @@
 
 Layout of a result folder:
 - `summary.json`: the summary, the scenario, h*, the units of every series;
-- `series/part-NNNNN.parquet`: the time series in row chunks, one column per entry (`theta[2]`, `h[inv_m]`; a
+- `series/part-NNNNN.parquet`: the time series in row chunks, one column per entry (`theta[2]`, `h[inv_mass]`; a
   scalar series is one column of its own name), float64, the unit of each column in its field's metadata
   (`unit`), the series' shapes in the schema's (`spacecl.series`). Each part is written under a hidden name and
   renamed, so it is complete the moment it appears, and a run that is killed leaves complete parts only;
@@ -194,7 +194,8 @@ def series_table(chunk: dict[str, np.ndarray], parameter_names: tuple[str, ...])
     series' shapes in the schema's."""
     fields, columns, shapes = [], [], {}
     for name, array in chunk.items():
-        flat = np.ascontiguousarray(array.reshape(len(array), -1).T, dtype=np.float64)   # one entry a row
+        width = int(np.prod(array.shape[1:]))
+        flat = np.ascontiguousarray(array.reshape(len(array), width).T, dtype=np.float64)   # one entry a row
         labels = _labels(name, array, parameter_names)
         shapes[name] = {"columns": labels, "shape": list(array.shape[1:])}
         for j, label in enumerate(labels):
@@ -269,8 +270,8 @@ class SeriesWriter:
             os.replace(tmp, path)
         except OSError as err:
             tmp.unlink(missing_ok=True)
-            raise OutputError(f"could not write {path} ({err.strerror or err}); parts 0..{self.parts - 1} in "
-                              f"{path.parent} are complete") from None
+            done = f"parts 0..{self.parts - 1} in {path.parent} are complete" if self.parts else "no part is complete"
+            raise OutputError(f"could not write {path} ({err.strerror or err}); {done}") from None
         try:
             if self.csv:
                 self._csv(chunk)

@@ -6,9 +6,9 @@ bound."""
 
 from __future__ import annotations
 
-import numpy as np
-
 from typing import NamedTuple
+
+import numpy as np
 
 from spacecl.runtime import recording
 from spacecl.runtime.controller import Controller
@@ -18,8 +18,8 @@ from spacecl.runtime.estimator import make_estimator
 from spacecl.runtime.forms import ReducedForm
 from spacecl.runtime.model import Model
 from spacecl.runtime.plant import capture_velocity, momentum_about_com
-from spacecl.runtime.recording import Recorder
 from spacecl.runtime.results import MemorySink, SeriesWriter
+from spacecl.runtime.run_summary import divergence_bound
 from spacecl.runtime.scenario import Scenario, joint_poses, truth_parameters
 from spacecl.runtime.sensors import SensorSuite
 from spacecl.errors import ScenarioError
@@ -35,12 +35,14 @@ class RunStart(NamedTuple):
     sensors: SensorSuite
     controller: Controller
     estimator: object        # runtime/estimator.py make_estimator: a generated step, or the numpy laws
-    recorder: Recorder
+    recorder: recording.Recorder
     P0: np.ndarray
     L0: np.ndarray
     torque: bool            # the torque drive
     effort: np.ndarray      # its effort limits (inf: none), the model's
     confidence: float       # its drive_model's confidence (scenario.drive_confidence)
+    h0: np.ndarray          # the initial estimate, the prior mean
+    far: np.ndarray         # run_summary.divergence_bound at h0: an estimate beyond it has diverged
 
 
 def start_run(model: Model, scenario: Scenario, out, every: int, csv: bool, rows: bool) -> RunStart:
@@ -53,19 +55,21 @@ def start_run(model: Model, scenario: Scenario, out, every: int, csv: bool, rows
     sensors = SensorSuite(model, scenario.sensors, scenario.faults, dt, np.random.default_rng(scenario.seed),
                           nu0[6:].copy())
     controller = Controller(model, scenario, qb0[3:7].copy())
+    h0 = scenario.estimator.initial * h_true
     estimator = make_estimator(model, scenario.estimator, sensors.error_covariance(),
-                               scenario.estimator.initial * h_true, dt, scenario.controller.inv_mass_floor,
+                               h0, dt, scenario.controller.inv_mass_floor,
                                sensors.weight_covariance(), sensors.window_covariances())
     P0, L0 = momentum_about_com(model, h_true, qb0, theta0, nu0)
     sink = MemorySink() if out is None else SeriesWriter(out, model.parameter_names, every, csv, steps + 1)
     form = estimator.form
-    recorder = Recorder(model, scenario, h_true, controller.q_d, sink,
+    recorder = recording.Recorder(model, scenario, h_true, controller.q_d, sink,
                         steps + 1 if out is None else recording.CHUNK_ROWS,
                         (form.row_count, form.size) if rows else None,
                         truth_in_form(form, h_true, L0) if rows else None,
                         fisher_information(model, scenario, sensors, h_true, L0), torque=scenario.drive == "torque")
     return RunStart(h_true, qb0, theta0, nu0, sensors, controller, estimator, recorder, P0, L0,
-                    scenario.drive == "torque", np.array(model.limits.effort), scenario.drive_confidence)
+                    scenario.drive == "torque", np.array(model.limits.effort), scenario.drive_confidence,
+                    h0, divergence_bound(scenario, h0))
 
 def fisher_information(model: Model, scenario: Scenario, sensors: SensorSuite, h_true: np.ndarray,
                        L0: np.ndarray) -> FisherInformation | None:

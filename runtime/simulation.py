@@ -36,7 +36,7 @@ from spacecl.runtime.preflight import check_run
 from spacecl.runtime.recording import NO_UPDATE, REJECTED, progress_bar
 from spacecl.runtime.results import SimulationResult
 from spacecl.runtime.run_start import start_run
-from spacecl.runtime.run_summary import divergence, divergence_bound, estimator_end, make_result
+from spacecl.runtime.run_summary import divergence, estimator_end, make_result
 from spacecl.runtime.scenario import Scenario
 from spacecl.runtime.sensors import REJECTION_REASONS, screen
 from spacecl.errors import ScenarioError, SimulationDiverged, SimulationInterrupted
@@ -65,8 +65,7 @@ def simulate(model: Model, scenario: Scenario, progress: bool = False, out: str 
     h_true, sensors, controller, estimator, recorder = run.h_true, run.sensors, run.controller, run.estimator, \
         run.recorder
     plant = Plant(model, h_true, dt, scenario.drive, qb0=run.qb0, theta0=run.theta0, nu0=run.nu0)
-    h0 = scenario.estimator.initial * h_true
-    far = divergence_bound(scenario, h0)       # divergence(): checked each step
+    h0, far = run.h0, run.far       # divergence(): checked each step
     P0, L0 = run.P0, run.L0
     drive = _Drive(model, scenario, estimator.h_control)
     actuators = _Actuators(scenario, n, dt)

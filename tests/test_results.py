@@ -329,3 +329,18 @@ def test_a_folder_of_npz_parts_still_loads_and_a_foreign_part_is_refused(in_memo
     pq.write_table(pa.table({"t": [0.0]}), foreign / "series" / "part-00000.parquet")
     with pytest.raises(OutputError, match=r"part-00000.parquet: not a part of a spacecl result"):
         results.FileSeries(foreign)
+
+
+def test_a_chunk_without_rows_is_a_table_without_rows():
+    """series_table of a chunk with no rows (every series of any shape): the columns and their shapes kept."""
+    chunk = {"t": np.zeros(0), "theta": np.zeros((0, 6)), "cube": np.zeros((0, 2, 3))}
+    table = results.series_table(chunk, tuple(f"p{j}" for j in range(10)))
+    assert table.num_rows == 0 and table.num_columns == 1 + 6 + 6
+
+
+def test_csv_and_no_csv_together_are_refused(tmp_path, capsys):
+    path = tmp_path / "s.toml"
+    path.write_text("duration = 0.5\n")
+    with pytest.raises(SystemExit):
+        cli(["simulate", str(path), "--out", str(tmp_path / "run"), "--csv", "--no-csv", "--quiet", "--no-plots"])
+    assert "not allowed with argument" in capsys.readouterr().err and not (tmp_path / "run").exists()

@@ -33,12 +33,12 @@ extern "C" {
 #define casadi_int long long int
 #endif
 
-/* Portable sine and cosine (inserted by codegen/emit.py into the double variant, from codegen/portable_trig.c):
+/* Portable sine and cosine (inserted by codegen/c_patches.py into the double variant, from codegen/portable_trig.c):
  * the same bits on every IEEE-754 double target compiled with -ffp-contract=off (glibc on the host, newlib on the
  * Cortex-M7, ...), so that a double build reproduces the host's numbers exactly. Argument reduction by x - k pi/2 in three parts
  * (exact products for |k| < 2^20), then the minimax kernels of FreeBSD's msun (k_sin.c, k_cos.c); at most 1 ulp
  * from the true value for |x| <= 1e6 rad; beyond that, libm's sin and cos. spacecl_sincos gives both of an angle with
- * one reduction and the same bits as spacecl_sin and spacecl_cos (codegen/emit.py calls it where the generated C
+ * one reduction and the same bits as spacecl_sin and spacecl_cos (codegen/c_patches.py calls it where the generated C
  * takes the sine and the cosine of one variable, and drops the functions it does not call).
  * The kernels' coefficients: Copyright (C) 1993 by Sun Microsystems, Inc. All rights reserved. Developed at
  * SunPro, a Sun Microsystems, Inc. business. Permission to use, copy, modify, and distribute this software is
