@@ -151,7 +151,47 @@ def load_library(folder: Path, build: bool = True, cache_dir: Path = CACHE_DIR,
     except OSError as err:
         raise LibraryError(f"{path}: cannot be loaded ({err}); run `spacecl build {model}`") from None
     _check_library_hash(lib, manifest, path)
+    for entry in manifest["functions"]:
+        _check_signature(lib, entry, path)
     return lib, manifest
+
+
+_CASADI_INT = ctypes.c_longlong       # casadi_int of the generated C (`long long int`)
+
+
+def _check_signature(lib: ctypes.CDLL, entry: dict, path: Path) -> None:
+    """Refuse (LibraryError, naming the function) a manifest entry the compiled function does not agree with: its
+    port counts and dense shapes (CasADi's `_n_in`/`_n_out`/`_sparsity_in`/`_sparsity_out`) and work sizes no
+    smaller than the function's own `_work` (the runtime allocates the manifest's: a smaller one would let the C
+    write past its buffers)."""
+    name = entry["name"]
+    try:
+        where = f"{path}: {name}"
+        for kind, ports in (("in", entry["inputs"]), ("out", entry["outputs"])):
+            count = getattr(lib, f"{name}_n_{kind}")
+            count.restype, count.argtypes = _CASADI_INT, []
+            if count() != len(ports):
+                raise LibraryError(f"{where}: the manifest lists {len(ports)} {kind}puts, the library has {count()}")
+            sparsity = getattr(lib, f"{name}_sparsity_{kind}")
+            sparsity.restype, sparsity.argtypes = ctypes.POINTER(_CASADI_INT), [_CASADI_INT]
+            for i, port in enumerate(ports):
+                s = sparsity(i)
+                shape = port["shape"]
+                if [s[0], s[1]] != shape[:2] or s[2] != 1:      # s[2] == 1: CasADi's mark of a dense pattern
+                    raise LibraryError(f"{where}: {kind}put {port['name']!r} is {s[0]}x{s[1]}"
+                                       f"{'' if s[2] == 1 else ' (sparse)'} in the library, {shape[0]}x{shape[1]} "
+                                       "dense in the manifest")
+        work = getattr(lib, f"{name}_work")
+        work.restype = ctypes.c_int
+        sizes = [_CASADI_INT() for _ in range(4)]
+        work(*map(ctypes.byref, sizes))
+        needed = dict(zip(("sz_arg", "sz_res", "sz_iw", "sz_w"), (size.value for size in sizes)))
+    except AttributeError as err:
+        raise LibraryError(f"{path}: {name}: not in the library ({err}); run `spacecl build`") from None
+    short = {key: value for key, value in needed.items() if not entry["work"].get(key, -1) >= value}
+    if short:
+        raise LibraryError(f"{path}: {name}: the manifest's work sizes {entry['work']} are smaller than the "
+                           f"library's {needed} ({', '.join(short)}); regenerate the folder with `spacecl codegen`")
 
 
 def _check_library_hash(lib: ctypes.CDLL, manifest: dict, path: Path) -> None:

@@ -29,6 +29,9 @@ SCENARIOS_DIR = PACKAGE_ROOT / "scenarios"
 CACHE_DIR = Path(os.environ.get("SPACECL_CACHE", Path.home() / ".cache" / "spacecl"))
 
 
+MANIFEST_KEYS = ("model", "model_hash", "files", "functions", "layouts", "source")    # what the runtime reads
+
+
 def read_manifest(folder: Path) -> dict:
     """The manifest of a generated folder; LibraryError says how to create it when it is missing."""
     folder = Path(folder)
@@ -39,7 +42,15 @@ def read_manifest(folder: Path) -> dict:
                else f"regenerate it with `spacecl codegen MODEL.toml{_out_option(folder)}` from the model file that "
                     f"makes it (no {model.relative_to(PACKAGE_ROOT)} here)")
         raise LibraryError(f"{path}: missing; {how}")
-    return json.loads(path.read_text())
+    try:
+        manifest = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, ValueError) as err:
+        raise LibraryError(f"{path}: not a readable manifest ({err}); regenerate the folder with `spacecl codegen`")
+    if not isinstance(manifest, dict) or not all(key in manifest for key in MANIFEST_KEYS):
+        missing = [key for key in MANIFEST_KEYS if not isinstance(manifest, dict) or key not in manifest]
+        raise LibraryError(f"{path}: not a spacecl manifest (no {', '.join(missing)}); regenerate the folder with "
+                           "`spacecl codegen`")
+    return manifest
 
 
 def c_sources(manifest: dict, real: str = "double") -> list[str]:
