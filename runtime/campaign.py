@@ -110,13 +110,13 @@ def _cell(value) -> str:
 
 
 def write_runs(path: Path, rows: list[dict], factors) -> None:
-    """runs.csv anew (sorted rows), through a temporary file so that an interrupt leaves the old one whole."""
-    tmp = path.with_suffix(".tmp")
-    with open(tmp, "w", newline="") as f:
-        writer = csv.writer(f)
-        writer.writerow(header(factors))
-        writer.writerows([[_cell(r[n]) for n in ("index", *factors, *COLUMNS)] for r in rows])
-    tmp.replace(path)
+    """runs.csv anew (sorted rows), whole or not at all (results.write_atomically): an interrupt or a full disk
+    leaves the old one."""
+    text = io.StringIO(newline="")
+    writer = csv.writer(text)
+    writer.writerow(header(factors))
+    writer.writerows([[_cell(r[n]) for n in ("index", *factors, *COLUMNS)] for r in rows])
+    write_atomically(path, text.getvalue())
 
 
 def run_campaign(campaign: Campaign, out_dir: str | Path, jobs: int | None = None, progress: bool = True,

@@ -221,14 +221,20 @@ def write_atomically(path: Path, text: str) -> None:
     """`text` into `path` whole or not at all: written to a temporary file beside it, then renamed over it (a full
     disk or an interrupt leaves the old file, or none, never a truncated one); an OSError is an OutputError that
     names the file."""
+    replace_atomically(path, lambda tmp: tmp.write_text(text), "nothing of it was written")
+
+
+def replace_atomically(path: Path, write, lost: str) -> None:
+    """`write(tmp)` into a hidden temporary file beside `path` (Parquet readers of a folder skip it), then renamed
+    over `path`; an OSError removes the temporary file and is an OutputError naming `path`, then `lost` (what
+    the failure leaves)."""
     tmp = path.with_name(f".{path.name}.tmp")
     try:
-        with open(tmp, "w") as f:
-            f.write(text)
+        write(tmp)
         os.replace(tmp, path)
     except OSError as err:
         tmp.unlink(missing_ok=True)
-        raise OutputError(f"could not write {path} ({err.strerror or err}); nothing of it was written") from None
+        raise OutputError(f"could not write {path} ({err.strerror or err}); {lost}") from None
 
 
 class SeriesWriter:
@@ -263,15 +269,10 @@ class SeriesWriter:
 
     def _write(self, chunk: dict[str, np.ndarray]) -> None:
         path = self.folder / "series" / f"part-{self.parts:05d}.parquet"
-        tmp = path.with_name(f".{path.name}.tmp")     # hidden: Parquet readers of the folder skip it
-        try:
-            pq.write_table(series_table(chunk, self.parameter_names), tmp, compression=COMPRESSION,
-                           use_dictionary=False)
-            os.replace(tmp, path)
-        except OSError as err:
-            tmp.unlink(missing_ok=True)
-            done = f"parts 0..{self.parts - 1} in {path.parent} are complete" if self.parts else "no part is complete"
-            raise OutputError(f"could not write {path} ({err.strerror or err}); {done}") from None
+        table = series_table(chunk, self.parameter_names)
+        done = f"parts 0..{self.parts - 1} in {path.parent} are complete" if self.parts else "no part is complete"
+        replace_atomically(path, lambda tmp: pq.write_table(table, tmp, compression=COMPRESSION,
+                                                            use_dictionary=False), done)
         try:
             if self.csv:
                 self._csv(chunk)
