@@ -94,14 +94,17 @@ def fixed(c_text: str, functions: Sequence[ca.Function]) -> str:
     return _unrolled_copy(c_text.replace(_NAN_DEFINE, _NAN_TYPED))
 
 
-def with_banner_and_hash(c_text: str, h_text: str, spec: ModelSpec, source: str) -> tuple[str, str]:
-    """The C and the header with the banner on top (`source` is the model file's label) and `<model>_model_hash()`
-    defined in the C and declared in the header, both before the closing extern "C" block."""
+def with_banner_and_hash(c_text: str, h_text: str, spec: ModelSpec, source: str,
+                         manifest_digest: str) -> tuple[str, str]:
+    """The C and the header with the banner on top (`source` is the model file's label), `<model>_model_hash()`
+    and `<model>_manifest_digest()` (`manifest_digest`: spacecl/manifest_schema.py `digest_text`) defined in the C
+    and declared in the header, all before the closing extern "C" block."""
     banner = _banner(spec, source)
-    hash_fn = f'const char* {spec.name}_model_hash(void)'
-    c_text = _append_before_closing(banner + c_text,
-                                    f'CASADI_SYMBOL_EXPORT {hash_fn} {{ return "{spec.model_hash}"; }}\n\n')
-    h_text = _append_before_closing(banner + h_text, f"{hash_fn};\n")
+    functions = {f"const char* {spec.name}_model_hash(void)": spec.model_hash,
+                 f"const char* {spec.name}_manifest_digest(void)": manifest_digest}
+    c_text = _append_before_closing(banner + c_text, "".join(
+        f'CASADI_SYMBOL_EXPORT {fn} {{ return "{text}"; }}\n\n' for fn, text in functions.items()))
+    h_text = _append_before_closing(banner + h_text, "".join(f"{fn};\n" for fn in functions))
     return c_text, h_text
 
 

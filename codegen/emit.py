@@ -15,6 +15,7 @@ from pathlib import Path
 
 import casadi as ca
 
+from spacecl import manifest_schema
 from spacecl.codegen import c_patches, c_units, manifest, symbolic
 from spacecl.codegen.spec import ModelSpec
 from spacecl.errors import StaleGeneratedError
@@ -33,19 +34,24 @@ def model_files() -> list[Path]:
 def render(spec: ModelSpec, source: str) -> dict[str, bytes]:
     """Every file of generated/<model>/ as bytes, keyed by file name; `source` is the model file's label."""
     model = symbolic.build(spec)
+    content = manifest.content(model, source, CODEGEN_OPTIONS)
     files = {}
-    for name, text in one_file(spec, source, model).items():
+    for name, text in one_file(spec, source, model, content).items():
         units = c_units.translation_units(spec.name, text) if name.endswith(".c") else [(Path(name).name, text)]
         files.update({f"{Path(name).parent / unit}".removeprefix("./"): c.encode() for unit, c in units})
-    files.update(manifest.documents(model, source, files, CODEGEN_OPTIONS))
+    files.update(manifest.documents(model, content, files))
     return files
 
 
-def one_file(spec: ModelSpec, source: str, model: symbolic.SymbolicModel | None = None) -> dict[str, str]:
+def one_file(spec: ModelSpec, source: str, model: symbolic.SymbolicModel | None = None,
+             content: dict | None = None) -> dict[str, str]:
     """The C of both variants as one file each, before `translation_units` splits them: `<model>.c`, `<model>.h`,
-    `float/<model>.c`, `float/<model>.h` (the split build's numbers are this file's: tests/test_codegen.py)."""
+    `float/<model>.c`, `float/<model>.h` (the split build's numbers are this file's: tests/test_codegen.py).
+    `content` is the manifest but its files (`manifest.content`), whose digest the C carries."""
     model = model or symbolic.build(spec)
-    c_text, h_text = c_patches.with_banner_and_hash(*_casadi_sources(model), spec, source)
+    content = content or manifest.content(model, source, CODEGEN_OPTIONS)
+    c_text, h_text = c_patches.with_banner_and_hash(*_casadi_sources(model), spec, source,
+                                                    manifest_schema.digest_text(content))
     return {f"{spec.name}.c": c_patches.portable_trigonometry(c_text), f"{spec.name}.h": h_text,
             f"float/{spec.name}.c": c_patches.single_precision(c_text),
             f"float/{spec.name}.h": c_patches.single_precision(h_text)}

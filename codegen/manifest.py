@@ -2,7 +2,7 @@
 
 The manifest gives the generator (CasADi's version and options), the model's dimensions, parameters, joint limits
 and bodies, every function's inputs, outputs and work sizes, the layouts of the steps' vectors (LAYOUTS) and the
-sha256 of every C file; the README says, from the manifest, how to build and call the C and what accuracy to expect.
+sha256 of every C file (the C carries a digest of the rest: `<model>_manifest_digest()`); the README says, from the manifest, how to build and call the C and what accuracy to expect.
 """
 
 from __future__ import annotations
@@ -12,10 +12,10 @@ import json
 
 import casadi as ca
 
+from spacecl import manifest_schema
 from spacecl.codegen import identification, layout, symbolic
 from spacecl.codegen.spec import PARAMETER_NAMES, PARAMETER_UNITS
-
-FORMAT_VERSION = 2
+from spacecl.manifest_schema import FORMAT_VERSION
 
 # The vectors of the generated steps (state, parameters, diagnostics), described in the manifest.
 LAYOUTS = {"controller_state": layout.CONTROLLER_STATE, "controller_parameters": layout.CONTROLLER_PARAMETERS,
@@ -27,18 +27,19 @@ LAYOUTS = {"controller_state": layout.CONTROLLER_STATE, "controller_parameters":
            "sensor_parameters": layout.SENSOR_PARAMETERS}
 
 
-def documents(model: symbolic.SymbolicModel, source: str, files: dict[str, bytes],
-              codegen_options: dict) -> dict[str, bytes]:
-    """manifest.json and README.md of generated/<model>/ as bytes, keyed by file name: `source` is the model file's
-    label, `files` the C files (the manifest lists their sha256), `codegen_options` CasADi's code-generation
-    options."""
-    manifest = _manifest(model, source, files, codegen_options)
+def documents(model: symbolic.SymbolicModel, content: dict, files: dict[str, bytes]) -> dict[str, bytes]:
+    """manifest.json and README.md of generated/<model>/ as bytes, keyed by file name: `content` is `content()`'s
+    manifest, `files` the C files (the manifest adds their sha256). The manifest is checked against the schema the
+    runtime reads it with (spacecl/manifest_schema.py)."""
+    manifest = {**content, "files": {name: hashlib.sha256(data).hexdigest() for name, data in sorted(files.items())}}
+    manifest_schema.validate(manifest, f"generated/{model.spec.name}/manifest.json")
     return {"manifest.json": (json.dumps(manifest, indent=2, sort_keys=True) + "\n").encode(),
             "README.md": _readme(model, manifest).encode()}
 
 
-def _manifest(model: symbolic.SymbolicModel, source: str, files: dict[str, bytes],
-              codegen_options: dict) -> dict:
+def content(model: symbolic.SymbolicModel, source: str, codegen_options: dict) -> dict:
+    """The manifest but its "files" (the C carries this part's digests: manifest_schema.digest_text): `source` is
+    the model file's label, `codegen_options` CasADi's code-generation options."""
     spec = model.spec
     limits = [b.limits for b in spec.bodies[1:]]
     return {
@@ -60,7 +61,6 @@ def _manifest(model: symbolic.SymbolicModel, source: str, files: dict[str, bytes
         "bodies": spec.to_dict()["bodies"],
         "functions": [_function_entry(doc, fn) for doc, fn in zip(symbolic.FUNCTIONS, model.functions)],
         "layouts": {name: table.describe(layout.dimensions(spec.n)) for name, table in LAYOUTS.items()},
-        "files": {name: hashlib.sha256(data).hexdigest() for name, data in sorted(files.items())},
     }
 
 

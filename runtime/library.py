@@ -1,10 +1,12 @@
 """generated/<model>/ -> a compiled shared library in a cache, loaded with ctypes, wrapped per function.
 
 The cache key is the sha256 of the generated sources and the compile command, so a regenerated model is
-rebuilt on first use and an old build is never picked up. Loading checks three things and refuses with
-`StaleLibraryError` (saying which command fixes it): the sources match the sha256 in the manifest, the
-library's `<model>_model_hash()` matches the manifest, and the model file the manifest names (when it is
-there) still has that hash.
+rebuilt on first use and an old build is never picked up. Loading refuses with `StaleLibraryError` or
+`LibraryError` (naming the file, the function or the key, and the command that fixes it) a manifest that fails its
+schema (spacecl/manifest_schema.py), sources that differ from the sha256 in the manifest, a library whose
+`<model>_model_hash()` differs from the manifest's, a function whose ports, shapes or work sizes differ from the
+manifest's entry, and a manifest whose other sections differ from the digest the library carries
+(`<model>_manifest_digest()`). The model file the manifest names (when it is there) must still have that hash.
 
 Each `CFunction` owns preallocated input, output and work buffers. `__call__` checks shapes and
 finiteness before anything reaches C; `call_unchecked()` is the hot-loop path that evaluates whatever the
@@ -30,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from spacecl import manifest_schema
 from spacecl.errors import LibraryError, NonFiniteError, ShapeError, StaleLibraryError
 from spacecl.paths import CACHE_DIR, c_sources, cache_lock, read_manifest, regenerate_command
 # -march=native (x86-64): the library is built on the machine that runs it, and the step functions took
@@ -153,6 +156,7 @@ def load_library(folder: Path, build: bool = True, cache_dir: Path = CACHE_DIR,
     _check_library_hash(lib, manifest, path)
     for entry in manifest["functions"]:
         _check_signature(lib, entry, path)
+    _check_manifest_digest(lib, manifest, folder, path)
     return lib, manifest
 
 
@@ -206,6 +210,24 @@ def _check_library_hash(lib: ctypes.CDLL, manifest: dict, path: Path) -> None:
     if built != manifest["model_hash"]:
         raise StaleLibraryError(f"{path}: built for model hash {built[:12]}..., but generated/{model} has "
                                 f"{manifest['model_hash'][:12]}...; run `spacecl build {model}`")
+
+
+def _check_manifest_digest(lib: ctypes.CDLL, manifest: dict, folder: Path, path: Path) -> None:
+    """Refuse a manifest whose sections (h_true, layouts, limits, ...) differ from the ones the library was generated
+    with (`<model>_manifest_digest()`, spacecl/manifest_schema.py), naming the keys that differ."""
+    model = manifest["model"]
+    fix = f"run {regenerate_command(manifest['source'], folder)}"
+    try:
+        fn = getattr(lib, f"{model}_manifest_digest")
+        fn.restype, fn.argtypes = ctypes.c_char_p, []
+        built = manifest_schema.parse_digest_text(fn().decode("ascii", errors="replace"))
+    except (AttributeError, ValueError) as err:
+        raise StaleLibraryError(f"{path}: no manifest digest ({err}); {fix}") from None
+    own = manifest_schema.section_digests(manifest)
+    edited = sorted(key for key in set(built) | set(own) if built.get(key) != own.get(key))
+    if edited:
+        raise StaleLibraryError(f"{folder / 'manifest.json'}: {', '.join(edited)} differ from what the library was "
+                                f"generated with (edited by hand?); {fix}")
 
 
 class CFunction:

@@ -11,6 +11,7 @@ import json
 import os
 from pathlib import Path
 
+from spacecl import manifest_schema
 from spacecl.errors import LibraryError
 
 
@@ -29,11 +30,11 @@ SCENARIOS_DIR = PACKAGE_ROOT / "scenarios"
 CACHE_DIR = Path(os.environ.get("SPACECL_CACHE", Path.home() / ".cache" / "spacecl"))
 
 
-MANIFEST_KEYS = ("model", "model_hash", "files", "functions", "layouts", "source")    # what the runtime reads
 
 
 def read_manifest(folder: Path) -> dict:
-    """The manifest of a generated folder; LibraryError says how to create it when it is missing."""
+    """The manifest of a generated folder, checked against its schema (spacecl/manifest_schema.py); LibraryError
+    says how to create it when it is missing, and names the key when it is malformed."""
     folder = Path(folder)
     path = folder / "manifest.json"
     if not path.is_file():
@@ -46,11 +47,7 @@ def read_manifest(folder: Path) -> dict:
         manifest = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, ValueError) as err:
         raise LibraryError(f"{path}: not a readable manifest ({err}); regenerate the folder with `spacecl codegen`")
-    if not isinstance(manifest, dict) or not all(key in manifest for key in MANIFEST_KEYS):
-        missing = [key for key in MANIFEST_KEYS if not isinstance(manifest, dict) or key not in manifest]
-        raise LibraryError(f"{path}: not a spacecl manifest (no {', '.join(missing)}); regenerate the folder with "
-                           "`spacecl codegen`")
-    return manifest
+    return manifest_schema.validate(manifest, path)
 
 
 def c_sources(manifest: dict, real: str = "double") -> list[str]:

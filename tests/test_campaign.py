@@ -172,6 +172,11 @@ def test_failing_runs_recorded_not_fatal(tmp_path, monkeypatch):
     assert cells["prioritization=qp"]["worst"][0]["run"] == "0000-qp"
     assert report["paired"][0]["pairs"] == 1
     assert "RuntimeError: solver exploded" in (tmp_path / "out" / "report.md").read_text()
+    calls = _counting(monkeypatch)          # resumed: a failed run is a result (the same draw fails the same way)
+    run_campaign(campaign, tmp_path / "out", jobs=1, progress=False)
+    assert calls == []
+    again = {(r["index"], r["prioritization"]): r for r in read_runs(tmp_path / "out" / "runs.csv", ("prioritization",))}
+    assert _results(again.values()) == _results(rows.values())
 
 
 def test_target_draws_are_physical_bodies(tmp_path):

@@ -58,6 +58,7 @@ def _recorded(model, scenario, monkeypatch):
     _Recorder.log = []
     monkeypatch.setattr(run_start, "make_estimator", lambda *args: _Recorder(*args))
     simulation.simulate(model, scenario, stepwise=True)     # the loop that calls the patched estimator
+    assert len(_Recorder.log) == scenario.steps     # every step went through the recorder
     return _Recorder.log
 
 

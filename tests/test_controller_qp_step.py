@@ -49,7 +49,8 @@ def recorded(paper_model):
     _Recorder.log = []
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(run_start, "Controller", _Recorder)
-        simulation.simulate(paper_model, RECORDED)
+        simulation.simulate(paper_model, RECORDED, stepwise=True)      # the loop that calls the patched class
+    assert len(_Recorder.log) == RECORDED.steps            # every step went through the recorder
     steps, last = [], None
     for state, t, smp, h_hat in _Recorder.log:
         last = smp or last

@@ -1,15 +1,17 @@
 """The runtime checks what it loads against the manifest: a generated folder whose manifest was edited (a work
-size, a port's shape, the JSON itself) is refused with a message naming the file and the function, before any
-call (a work size too small let the C write past its buffers: SIGSEGV or heap corruption)."""
+size, a port's shape, h_true, a layout offset, the JSON itself) is refused with a message naming the file and the
+function or key, before any call (a work size too small let the C write past its buffers: SIGSEGV or heap
+corruption; an edited h_true or offset changed results silently)."""
 
 from __future__ import annotations
 
+import functools
 import json
 import shutil
 
 import pytest
 
-from spacecl.errors import LibraryError
+from spacecl.errors import LibraryError, StaleLibraryError
 from spacecl.runtime.model import Model
 from spacecl.paths import GENERATED_DIR
 
@@ -54,11 +56,74 @@ def test_a_shape_the_library_does_not_have_is_refused(copied):
         Model.load("paper6dof", generated_dir=generated)
 
 
-@pytest.mark.parametrize("text, message", [("{not json", "not a readable manifest"),
-                                           ("[1, 2]", "not a spacecl manifest"),
-                                           ('{"model": "paper6dof"}', r"not a spacecl manifest \(no model_hash")])
+@pytest.mark.parametrize("text, message", [
+    ("{not json", "not a readable manifest"),
+    ("[1, 2]", r"not a spacecl manifest: \(top\): Input should be a valid dictionary"),
+    ('{"model": "paper6dof"}', r"not a spacecl manifest: format_version: Field required; .* \(and 9 more\)")])
 def test_a_malformed_manifest_is_refused_naming_it(copied, text, message):
     generated, _, path = copied
     path.write_text(text)
     with pytest.raises(LibraryError, match=rf"manifest.json: {message}"):
         Model.load("paper6dof", generated_dir=generated)
+
+
+@pytest.mark.parametrize("change, where", [
+    (lambda m: _function(m, "dynamics")["work"].update(sz_w="170"), r"functions\.0\.work\.sz_w: Input should be a valid integer"),
+    (lambda m: _function(m, "dynamics")["outputs"][0].update(shape=[12, 0]), r"functions\.0\.outputs\.0\.shape\.1: .*greater than or equal to 1"),
+    (lambda m: m["layouts"]["estimator_state"][1].update(offset=-13), r"layouts\.estimator_state\.1\.offset: .*greater than or equal to 0"),
+    (lambda m: m["parameters"]["h_true"].__setitem__(0, None), r"parameters\.h_true\.0: Input should be a valid"),
+    (lambda m: m.update(format_version=3), r"format_version: Input should be 2"),
+    (lambda m: m.update(extra=1), r"extra: Extra inputs are not permitted"),
+    (lambda m: m["files"].update({"paper6dof.c": "00"}), r"files\.paper6dof\.c: String should match pattern"),
+])
+def test_a_manifest_outside_its_schema_is_refused_naming_the_key(copied, change, where):
+    generated, edit, _ = copied
+    edit(change)
+    with pytest.raises(LibraryError, match=rf"manifest.json: not a spacecl manifest: {where}"):
+        Model.load("paper6dof", generated_dir=generated)
+
+
+@pytest.mark.parametrize("change, keys", [
+    (lambda m: m["parameters"]["h_true"].__setitem__(0, 0.05), "parameters"),
+    (lambda m: m["layouts"]["estimator_state"][1].update(offset=14), "layouts"),
+    (lambda m: m["joint_limits"]["upper"].__setitem__(2, 2.0), "joint_limits"),
+    (lambda m: _function(m, "estimator_step")["work"].update(sz_w=10 ** 12), "functions"),
+    (lambda m: (m["bodies"][6].update(mass=31.0), m.update(description="x")), "bodies, description"),
+])
+def test_an_edited_manifest_is_refused_naming_what_differs(copied, change, keys):
+    """Edits the signature checks cannot see (h_true, a layout offset, a limit, a larger work size) differ from the
+    digest the library carries of the manifest it was generated with."""
+    generated, edit, _ = copied
+    edit(change)
+    with pytest.raises(StaleLibraryError, match=rf"manifest.json: {keys} differ from what the library was generated"):
+        Model.load("paper6dof", generated_dir=generated)
+
+
+def _numeric_leaves(value, path=()):
+    """(path, number) of every number in a parsed JSON value."""
+    if isinstance(value, dict):
+        for key, item in value.items():
+            yield from _numeric_leaves(item, path + (key,))
+    elif isinstance(value, list):
+        for i, item in enumerate(value):
+            yield from _numeric_leaves(item, path + (i,))
+    elif isinstance(value, (int, float)) and not isinstance(value, bool):
+        yield path, value
+
+
+def test_no_number_of_the_manifest_can_be_edited_unnoticed(copied):
+    """Every 9th number of the manifest (a few hundred: work sizes, shapes, offsets, limits, masses, h_true, ...),
+    one at a time, plus one: each edit is refused with a spacecl error, none reaches a call."""
+    generated, edit, path = copied
+    original = path.read_text()
+    leaves = list(_numeric_leaves(json.loads(original)))[::9]
+    assert len(leaves) > 100
+    for where, number in leaves:
+        def change(manifest, where=where, number=number):
+            container = functools.reduce(lambda node, key: node[key], where[:-1], manifest)
+            container[where[-1]] = number + 1
+        edit(change)
+        with pytest.raises(LibraryError):
+            Model.load("paper6dof", generated_dir=generated)
+        path.write_text(original)
+    assert Model.load("paper6dof", generated_dir=generated).n == 6

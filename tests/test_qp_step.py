@@ -129,3 +129,23 @@ def test_joint_bounds_equal_runtime(paper_model, braking):
         np.testing.assert_allclose(ours.lo, lo, rtol=0, atol=1e-12)
         np.testing.assert_allclose(ours.hi, hi, rtol=0, atol=1e-12)
         assert bool(ours.bound_conflict) == conflict
+
+
+@pytest.mark.parametrize("times", [30.0, 300.0])
+def test_the_qp_does_not_stop_short_of_its_tolerance(paper_model, times):
+    """A task residual at lambda = 0 of `times` its stopping tolerance (rel_tol (|b| + |A| (|t| + |u|)), the
+    module docstring of codegen/qp.py) is not accepted: one more Newton step removes it, and the command is the
+    exact minimum-norm correction t + A^T (A A^T)^-1 (b - A t) (no bound active) to round-off."""
+    rng = np.random.default_rng(7)
+    lim, rel_tol = paper_model.limits, 1e-14
+    for _ in range(10):
+        A = rng.normal(scale=20.0, size=(3, 6))
+        target = rng.normal(scale=0.2, size=6)
+        tol = rel_tol * (np.abs(A @ target).max() + np.abs(A).max() * 2 * np.abs(target).max())
+        direction = rng.normal(size=3)
+        b = A @ target + times * tol * direction / np.abs(direction).max()
+        ours = paper_model.qp_solve(A, b, target, -lim.acceleration, lim.acceleration, [W], [rel_tol])
+        exact = target + A.T @ np.linalg.solve(A @ A.T, b - A @ target)
+        assert ours.converged == 1.0 and ours.iterations == 1.0
+        assert np.abs(A @ ours.ddtheta - b).max() <= tol
+        np.testing.assert_allclose(ours.ddtheta, exact, rtol=0, atol=1e-15)

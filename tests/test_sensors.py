@@ -206,3 +206,41 @@ def test_the_sample_is_written_into_the_row_it_is_given(paper_model):
     np.testing.assert_array_equal(rows[0], np.concatenate([first.qb, first.theta, first.nu]))
     assert samples[2] is samples[1] and np.array_equal(rows[2], rows[1])      # stale
     assert samples[3] is None and np.isnan(rows[3]).all()                     # dropout
+
+
+def _screened(**changes):
+    """screen() of a sample one step after an accepted one, with `changes` (a time stamp, or an entry of qb /
+    theta / nu set: (index, value)), from noisy sensors."""
+    rng = np.random.default_rng(3)
+    qb, theta, nu = state(rng)
+    last = Sample(1.0, qb, theta, nu)
+    new = {"t": 1.01, "qb": qb.copy(), "theta": theta + 1e-4, "nu": nu + 1e-4}
+    for name, change in changes.items():
+        if name == "t":
+            new["t"] = change
+        else:
+            new[name][change[0]] = change[1]
+    return screen(Sample(**new), last, noisy=True)
+
+
+@pytest.mark.parametrize("changes, reason", [
+    ({}, None),
+    ({"t": 1.0}, "stale"),                       # the last sample's time stamp, new readings
+    ({"t": 0.99}, "stale"),                      # older
+    ({"qb": (4, float("nan"))}, "non_finite"),   # NaN in the quaternion only: NaN passes every norm comparison
+    ({"qb": (3, float("inf"))}, "non_finite"),
+    ({"qb": (0, float("nan"))}, "non_finite"),
+    ({"theta": (2, float("nan"))}, "non_finite"),
+    ({"nu": (7, float("-inf"))}, "non_finite"),
+    ({"qb": (3, 0.0)}, "quaternion"),            # norm 1 - qb[3]^2 away from 1
+])
+def test_each_rejection_reason_of_one_sample(changes, reason):
+    assert _screened(**changes) == reason
+
+
+def test_a_zero_or_doubled_quaternion_is_refused():
+    rng = np.random.default_rng(4)
+    qb, theta, nu = state(rng)
+    for quat in (np.zeros(4), 2.0 * qb[3:7], qb[3:7] * (1 + 2e-3)):
+        assert screen(Sample(1.0, np.r_[qb[:3], quat], theta, nu), None, noisy=True) == "quaternion"
+    assert screen(Sample(1.0, np.r_[qb[:3], qb[3:7] * (1 + 5e-4)], theta, nu), None, noisy=True) is None

@@ -184,6 +184,8 @@ CASADI_SYMBOL_EXPORT int paper6dof__casadi_real_size(void) { return (int) sizeof
 
 CASADI_SYMBOL_EXPORT const char* paper6dof_model_hash(void) { return "45e58abdbad0d73574d227fc9f672054d17d6e4814a81397bdb25418d05182f0"; }
 
+CASADI_SYMBOL_EXPORT const char* paper6dof_manifest_digest(void) { return "bodies=aed76d8b593b0cdf description=665ed730e80f79f4 dimensions=8eacdf2defe3e393 format_version=d4735e3a265e16ee functions=49e52a00be1c5f23 generator=4800b486b697b19f joint_limits=b29e36c0a1fcde0d layouts=002bb4efeb0a3197 model=cfc57fac046fb63e model_hash=d7a251c15dc21c71 parameters=9cd1a2a32517fa0b source=1f98e0bd67466f27"; }
+
 #ifdef __cplusplus
 } /* extern "C" */
 #endif

@@ -494,6 +494,7 @@ void paper6dof__casadi_version(int* major, int* minor, int* patch);
 int paper6dof__casadi_int_size(void);
 int paper6dof__casadi_real_size(void);
 const char* paper6dof_model_hash(void);
+const char* paper6dof_manifest_digest(void);
 #ifdef __cplusplus
 } /* extern "C" */
 #endif
