@@ -117,7 +117,15 @@ def example_inputs(manifest: dict, q_d: np.ndarray) -> dict[str, np.ndarray]:
     layouts, n, limits = manifest["layouts"], manifest["dimensions"]["n"], manifest["joint_limits"]
     ne = 12 + 2 * n
     x0 = np.r_[manifest["parameters"]["h_true"], np.zeros(3)]
-    return {"controller_state": vector(layouts["controller_state"], {}), "t": np.array([1.25]),
+    sample = np.r_[0.1, -0.2, 0.3, q_d, 0.3 * np.sin(np.arange(1.0, n + 1.0)), 0.01 * np.cos(np.arange(6.0 + n))]
+    lock = np.zeros(n)
+    lock[n // 2] = 1.0
+    return {"sample": sample, "present": np.array([1.0]), "last_t": np.array([1.24]), "has_last": np.array([1.0]),
+            "last_sample": sample + 1e-4, "screen_p": vector(layouts["screen_parameters"], {}),
+            "previous_t": np.array([1.24]), "previous": sample - 1e-4, "has_previous": np.array([1.0]),
+            "fault": np.array([4.0]), "command": np.linspace(-0.5, 0.5, n), "dtheta": np.linspace(0.2, -0.1, n),
+            "fault_p": vector(layouts["fault_parameters"], {"accel_limit": 0.3, "lock": lock, "lock_time": 1.0}),
+            "controller_state": vector(layouts["controller_state"], {}), "t": np.array([1.25]),
             "usable": np.array([1.0]),
             "controller_p": vector(layouts["controller_parameters"], {
                 "harmonic": np.arange(1.0, n + 1.0), "q_d": q_d, "acceleration_limit": limits["acceleration"],
@@ -382,4 +390,24 @@ SENSOR_PARAMETERS = Layout((
     Field("attitude_noise", 1, "1", 1.0, "1: the star tracker turns q by its error; 0: q exact, the gyro error "
                                          "added in the inertial frame"),
     Field("differenced", 1, "1", 0.0, "1: joint rates are differenced encoder readings; 0: tachometers"),
+))
+
+# Screening a sample before the steps use it (codegen/screening.py `sample_screen`), and the faults a simulation
+# injects (`sensor_fault`, `actuator_faults`: what a test campaign does to the sensors and actuators, not flight code).
+SCREEN_PARAMETERS = Layout((
+    Field("quaternion_tol", 1, "1", 1e-3, "|norm(q) - 1| of the sample's quaternion beyond which it is refused"),
+    Field("max_reading", 1, "1", 1e30, "|x| of any channel beyond which the sample is refused as non-finite (NaN "
+                                       "and inf fail it too); representable in float"),
+    Field("noisy", 1, "1", 1.0, "1: noisy sensors never repeat a reading, so the very same readings again are a "
+                                "frozen sensor (stale); 0: noise-free, a repeat is legal"),
+))
+REJECTION_REASONS = ("dropout", "non_finite", "quaternion", "stale", "outlier")   # the screen's codes: their index
+FAULT_CODES = ("none", "dropout", "stale", "nan", "outlier")                        # sensor_fault's `fault` input
+FAULT_PARAMETERS = Layout((
+    Field("outlier_size", 1, "rad | rad/s | m | m/s", 0.05, "added to every channel of an outlier sample (the "
+                                                            "quaternion turned by it about the base x axis)"),
+    Field("accel_limit", 1, "rad/s^2", None, "the actuators saturate the applied accelerations (inf: no limit)"),
+    Field("lock", "n", "1", 0.0, "1: the joint locks at lock_time and stays locked"),
+    Field("lock_time", 1, "s", None, "when the locked joint stops (inf: no lock)"),
+    Field("dt", 1, "s", 0.01, "step (a locked joint's rate is zeroed over one step)"),
 ))

@@ -24,7 +24,8 @@ LAYOUTS = {"controller_state": layout.CONTROLLER_STATE, "controller_parameters":
            "estimator_parameters": layout.ESTIMATOR_PARAMETERS, "estimator_diagnostics": layout.ESTIMATOR_DIAGNOSTICS,
            "concurrent_state": layout.CONCURRENT_STATE, "concurrent_parameters": layout.CONCURRENT_PARAMETERS,
            "concurrent_diagnostics": layout.CONCURRENT_DIAGNOSTICS, "sensor_errors": layout.SENSOR_ERRORS,
-           "sensor_parameters": layout.SENSOR_PARAMETERS}
+           "sensor_parameters": layout.SENSOR_PARAMETERS, "screen_parameters": layout.SCREEN_PARAMETERS,
+           "fault_parameters": layout.FAULT_PARAMETERS}
 
 
 def documents(model: symbolic.SymbolicModel, content: dict, files: dict[str, bytes]) -> dict[str, bytes]:

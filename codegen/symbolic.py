@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import casadi as ca
 
-from spacecl.codegen import concurrent, control, dynamics, estimation, identification, measurement, qp
+from spacecl.codegen import concurrent, control, dynamics, estimation, identification, measurement, qp, screening
 from spacecl.codegen.dynamics import BodyFrames, Chain, Symbols
 from spacecl.codegen.spatial import quaternion_rate
 from spacecl.codegen.spec import ModelSpec
@@ -99,6 +99,17 @@ FUNCTIONS = (
                 "One sample of the sensors (qb, theta, nu as measured) from the true state and the sample's errors "
                 "(star tracker, gyro, encoders, tachometers or differenced encoders, relative navigation); "
                 "encoder_next: this sample's encoder reading; vectors laid out as manifest.layouts says"),
+    FunctionDoc("sample_screen", screening.SCREEN_INPUTS, screening.SCREEN_OUTPUTS,
+                "The verdict on one sample against the last accepted one: -1 usable, else the index in "
+                "REJECTION_REASONS of dropout, non_finite (NaN, inf, beyond max_reading), quaternion (|norm(q) - 1| > "
+                "quaternion_tol) or stale (a time stamp not newer, or a frozen noisy sensor); screen_p as "
+                "manifest.layouts.screen_parameters says"),
+    FunctionDoc("sensor_fault", screening.FAULT_INPUTS, screening.FAULT_OUTPUTS,
+                "A simulation's sensor fault on one sample (fault: 0 none, 1 dropout, 2 stale, 3 nan, 4 outlier): NaN, "
+                "the previous sample and its time stamp, or outlier_size added to every channel"),
+    FunctionDoc("actuator_faults", screening.ACTUATOR_INPUTS, screening.ACTUATOR_OUTPUTS,
+                "A simulation's actuator faults: the commanded accelerations saturated at accel_limit, a locked "
+                "joint's rate held at 0 from lock_time on"),
     FunctionDoc("drive_model", ("h", "h_sigma", "h_prior", "confidence"), ("h_drive", "confident"),
                 "The torque drive's model: h_drive = h once every h_sigma_i <= confidence x its scale (|1/m|, |a| at "
                 "least 1 mm, |tr I|/3), else h_prior (the prior mean); a NaN sigma (no covariance) keeps h; confident "
@@ -190,6 +201,9 @@ def build(spec: ModelSpec) -> SymbolicModel:
     functions["concurrent_step"] = concurrent.concurrent_step(f"{spec.name}_concurrent_step", functions["regressor"],
                                                               spec.n)
     functions["sensor_sample"] = measurement.sensor_sample(f"{spec.name}_sensor_sample", spec.n)
+    functions["sample_screen"] = screening.sample_screen(f"{spec.name}_sample_screen", spec.n)
+    functions["sensor_fault"] = screening.sensor_fault(f"{spec.name}_sensor_fault", spec.n)
+    functions["actuator_faults"] = screening.actuator_faults(f"{spec.name}_actuator_faults", spec.n)
     functions = tuple(functions[doc.name] for doc in FUNCTIONS)
     return SymbolicModel(spec, functions)
 

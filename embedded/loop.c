@@ -18,13 +18,17 @@
  *
  * Step k, as runtime/simulation.py runs it: the sensors sample the state (LOOP_NOISE 0: the state itself; 1: the
  * generated sensor_sample on the sample's errors, which loop_input() reads from the file that Python wrote, the
- * very errors the default engine draws); the information law screens and updates with the sample before the
- * controller step (whose outlier verdict it gives: without a usable sample the controller holds); the controller
- * step commands the joints with the estimate of before this sample; the plant advances by one RK4 step under
- * that command; the concurrent step updates with the sample and the plant's accelerations over the step (the
- * information law's update is committed then too). No sensor faults, so no other screening (runtime/engine.py
- * refuses them). Each row written is (k, truth qb theta nu, the sample qb theta nu, h, L, h_control, then
- * ddtheta, dnu, controller and estimator diagnostics of step k, with LOOP_CLOCKS the seconds its controller,
+ * very errors the default engine draws); with LOOP_FAULTS the step's fault code comes first in that input, and the
+ * generated sensor_fault applies it (dropout, stale, NaN, outlier); the generated sample_screen gives its verdict
+ * against the last accepted sample (-1 usable, else the REJECTION_REASONS index); the information law screens
+ * and updates with a usable sample before the controller step (whose outlier verdict it gives: without a usable
+ * sample the controller holds); the controller step commands the joints with the estimate of before this
+ * sample; with LOOP_FAULTS the generated actuator_faults saturate that command and hold a locked joint; the plant
+ * advances by one RK4 step under the applied command; the concurrent step updates with the sample and the
+ * plant's accelerations over the step (the information law's update is committed then too). A step that gets
+ * no usable sample keeps the last one it took, as the stepwise loop's steps keep their inputs. Each row written
+ * is (k, truth qb theta nu, the sample qb theta nu, h, L, h_control, then ddtheta, dnu, controller and estimator
+ * diagnostics of step k, the applied accelerations and the screen's verdict, with LOOP_CLOCKS the seconds its controller,
  * estimator and plant steps took, and with LOOP_USED_ROWS the identification rows (A, then b) the estimator used,
  * NaN when it used none; the final row has NaN there), through loop_output()
  * (loop_host.c: binary on stdout; loop_target.c: semihosting hex; loop_library.c: the caller's buffer).
@@ -55,11 +59,12 @@
 #define DRIVE_W FN(plant_step_SZ_W)
 #define DRIVE_IW FN(plant_step_SZ_IW)
 #endif
-#define WORK_W MAX2(MAX2(MAX2(DRIVE_W, CAT(ESTIMATOR, SZ_W)), CAT(CONTROLLER, SZ_W)), FN(sensor_sample_SZ_W))
-#define WORK_IW MAX2(MAX2(MAX2(DRIVE_IW, CAT(ESTIMATOR, SZ_IW)), CAT(CONTROLLER, SZ_IW)), FN(sensor_sample_SZ_IW))
-#define S_QB (sample)
-#define S_THETA (sample + 7)
-#define S_NU (sample + 7 + LOOP_N)
+#define SCREEN_W MAX2(MAX2(FN(sample_screen_SZ_W), FN(sensor_fault_SZ_W)), FN(actuator_faults_SZ_W))
+#define SCREEN_IW MAX2(MAX2(FN(sample_screen_SZ_IW), FN(sensor_fault_SZ_IW)), FN(actuator_faults_SZ_IW))
+#define WORK_W MAX2(MAX2(MAX2(MAX2(DRIVE_W, CAT(ESTIMATOR, SZ_W)), CAT(CONTROLLER, SZ_W)), FN(sensor_sample_SZ_W)), SCREEN_W)
+#define WORK_IW MAX2(MAX2(MAX2(MAX2(DRIVE_IW, CAT(ESTIMATOR, SZ_IW)), CAT(CONTROLLER, SZ_IW)), FN(sensor_sample_SZ_IW)), \
+                     SCREEN_IW)
+#define WIDTH (13 + 2 * LOOP_N)     /* a sample (qb, theta, nu) */
 
 #if LOOP_CLOCKS
 double loop_clock(void);        /* seconds, monotonic (loop_library.c) */
@@ -90,13 +95,20 @@ static casadi_real ctl_state[LOOP_CTL_STATE], ctl_next[LOOP_CTL_STATE], ctl_diag
 static casadi_real h[10], h_control[10], h_next[10], h_control_next[10], L[3], L_next[3];
 static casadi_real A[6 * 13], b[6], Hbmo[3 * LOOP_N], task_b[3], bound[LOOP_N];   /* A, b: the rows used */
 static casadi_real ddtheta[LOOP_N], qb_next[7], theta_next[LOOP_N], nu_next[6 + LOOP_N], dnu[6 + LOOP_N];
-static casadi_real sample[13 + 2 * LOOP_N];
+static casadi_real sample[WIDTH], sample_t;       /* this step's sample and its time stamp */
+/* the screen: the last accepted sample; what the estimator and the controller step on (the last sample each
+ * took: a step without one ignores it, and is given what the stepwise loop gives it); the verdict, -1 usable */
+static casadi_real accepted_t, accepted_s[WIDTH], has_accepted, est_in[WIDTH], est_t, est_dnu[6 + LOOP_N];
+static casadi_real ctl_in[WIDTH], reason, applied[LOOP_N];
+#if LOOP_FAULTS
+static casadi_real fault, previous_t, previous[WIDTH], has_previous, faulty[WIDTH];   /* the sensor fault */
+#endif
 #if LOOP_NOISE
 static casadi_real errors[LOOP_SENSOR_ERRORS], encoder[LOOP_N], encoder_next[LOOP_N];
 #endif
 #if LOOP_TORQUE
 static casadi_real tau_cmd[LOOP_N], tau_applied[LOOP_N];
-static casadi_real accepted[13 + 2 * LOOP_N];   /* the last accepted sample */
+static casadi_real accepted[WIDTH];   /* the last sample the controller took */
 static casadi_real h_prior[10], h_sigma[10], h_drive[10], drive_confident;   /* drive_model's inputs, outputs */
 static int any_accepted;
 #endif
@@ -130,13 +142,22 @@ static int put_nan(int at, int count) {
 static void estimator(casadi_real t, casadi_real usable) {
   const casadi_real *arg[CAT(ESTIMATOR, SZ_ARG)];
   casadi_real *res[CAT(ESTIMATOR, SZ_RES)];
+  if (usable > 0) {
+    copy(est_in, sample, WIDTH);
+    est_t = sample_t;
 #if LOOP_CONCURRENT
-  arg[0] = est_state; arg[1] = &t; arg[2] = S_QB; arg[3] = S_THETA; arg[4] = S_NU; arg[5] = dnu; arg[6] = &usable;
-  arg[7] = loop_est_p;
+    copy(est_dnu, dnu, 6 + LOOP_N);
+#endif
+  }
+#if LOOP_CONCURRENT
+  (void)t;
+  arg[0] = est_state; arg[1] = &est_t; arg[2] = est_in; arg[3] = est_in + 7; arg[4] = est_in + 7 + LOOP_N;
+  arg[5] = est_dnu; arg[6] = &usable; arg[7] = loop_est_p;
   res[0] = est_next; res[1] = h_next; res[2] = h_control_next; res[3] = est_diag; res[4] = b; res[5] = A;
 #else
   (void)t;
-  arg[0] = est_state; arg[1] = S_QB; arg[2] = S_THETA; arg[3] = S_NU; arg[4] = &usable; arg[5] = ddtheta;
+  arg[0] = est_state; arg[1] = est_in; arg[2] = est_in + 7; arg[3] = est_in + 7 + LOOP_N; arg[4] = &usable;
+  arg[5] = ddtheta;
   arg[6] = loop_est_p;     /* ddtheta: the last step's command (the encoder window's input) */
   res[0] = est_next; res[1] = h_next; res[2] = h_control_next; res[3] = L_next; res[4] = est_diag;
   res[5] = A; res[6] = b;
@@ -148,27 +169,90 @@ static void estimator(casadi_real t, casadi_real usable) {
 static void controller(casadi_real t, casadi_real usable) {
   const casadi_real *arg[CAT(CONTROLLER, SZ_ARG)];
   casadi_real *res[CAT(CONTROLLER, SZ_RES)];
-  arg[0] = ctl_state; arg[1] = &t; arg[2] = S_QB; arg[3] = S_THETA; arg[4] = S_NU; arg[5] = h_control;
+  if (usable > 0) copy(ctl_in, sample, WIDTH);
+  arg[0] = ctl_state; arg[1] = &t; arg[2] = ctl_in; arg[3] = ctl_in + 7; arg[4] = ctl_in + 7 + LOOP_N; arg[5] = h_control;
   arg[6] = &usable; arg[7] = loop_ctl_p;
   res[0] = ctl_next; res[1] = ddtheta; res[2] = ctl_diag; res[3] = Hbmo; res[4] = task_b; res[5] = bound;
   CONTROLLER(arg, res, iw, w, 0);
   copy(ctl_state, ctl_next, LOOP_CTL_STATE);
 }
 
-/* The sensors' sample of the true state (qb, theta, nu) into `sample`; 0 when the sensor errors ran out. */
-static int measure(void) {
+#if LOOP_FAULTS
+static void inject(casadi_real t);
+#endif
+
+/* The sensors' sample of the true state (qb, theta, nu) at time t into `sample` (with LOOP_FAULTS, this step's fault
+ * code read first, then applied); 0 when the sensor inputs ran out. */
+static int measure(casadi_real t) {
 #if LOOP_NOISE
   const casadi_real *arg[FN(sensor_sample_SZ_ARG)];
   casadi_real *res[FN(sensor_sample_SZ_RES)];
+#endif
+#if LOOP_FAULTS
+  if (loop_input(&fault, 1) != 1) return 0;
+#endif
+#if LOOP_NOISE
   if (loop_input(errors, LOOP_SENSOR_ERRORS) != LOOP_SENSOR_ERRORS) return 0;
   arg[0] = qb; arg[1] = theta; arg[2] = nu; arg[3] = errors; arg[4] = encoder; arg[5] = loop_sensor_p;
   res[0] = sample; res[1] = encoder_next;
   FN(sensor_sample)(arg, res, iw, w, 0);
   copy(encoder, encoder_next, LOOP_N);
 #else
-  copy(S_QB, qb, 7); copy(S_THETA, theta, LOOP_N); copy(S_NU, nu, 6 + LOOP_N);
+  copy(sample, qb, 7); copy(sample + 7, theta, LOOP_N); copy(sample + 7 + LOOP_N, nu, 6 + LOOP_N);
+#endif
+  sample_t = t;
+#if LOOP_FAULTS
+  inject(t);
 #endif
   return 1;
+}
+
+#if LOOP_FAULTS
+/* The sensor fault of this step (`fault`, read before the errors) on the sample of time t: sensor_fault gives the
+ * sample and its time stamp; a sample that is neither a dropout nor stale is the one a later stale one repeats. */
+static void inject(casadi_real t) {
+  const casadi_real *arg[FN(sensor_fault_SZ_ARG)];
+  casadi_real *res[FN(sensor_fault_SZ_RES)];
+  arg[0] = &t; arg[1] = sample; arg[2] = &previous_t; arg[3] = previous; arg[4] = &has_previous; arg[5] = &fault;
+  arg[6] = loop_fault_p;
+  res[0] = &sample_t; res[1] = faulty;
+  FN(sensor_fault)(arg, res, iw, w, 0);
+  copy(sample, faulty, WIDTH);
+  if (fault != LOOP_FAULT_DROPOUT && fault != LOOP_FAULT_STALE) {
+    copy(previous, sample, WIDTH);
+    previous_t = t;
+    has_previous = 1;
+  }
+}
+#endif
+
+/* sample_screen's verdict on this step's sample (present unless a dropout) against the last accepted one. */
+static void screen(void) {
+  const casadi_real *arg[FN(sample_screen_SZ_ARG)];
+  casadi_real *res[FN(sample_screen_SZ_RES)];
+#if LOOP_FAULTS
+  casadi_real present = fault == LOOP_FAULT_DROPOUT ? 0 : 1;
+#else
+  casadi_real present = 1;
+#endif
+  arg[0] = &sample_t; arg[1] = sample; arg[2] = &present; arg[3] = &accepted_t; arg[4] = accepted_s;
+  arg[5] = &has_accepted; arg[6] = loop_screen_p;
+  res[0] = &reason;
+  FN(sample_screen)(arg, res, iw, w, 0);
+}
+
+/* The accelerations the joints get: actuator_faults of the command (saturation, a locked joint), or the command. */
+static void actuate(casadi_real t) {
+#if LOOP_FAULTS
+  const casadi_real *arg[FN(actuator_faults_SZ_ARG)];
+  casadi_real *res[FN(actuator_faults_SZ_RES)];
+  arg[0] = &t; arg[1] = ddtheta; arg[2] = nu + 6; arg[3] = loop_fault_p;
+  res[0] = applied;
+  FN(actuator_faults)(arg, res, iw, w, 0);
+#else
+  (void)t;
+  copy(applied, ddtheta, LOOP_N);
+#endif
 }
 
 #if LOOP_TORQUE
@@ -180,7 +264,7 @@ static void drive(casadi_real usable) {
   casadi_real *res[MAX2(FN(torque_drive_SZ_RES), FN(drive_model_SZ_RES))];
   int i;
   if (usable > 0) {
-    copy(accepted, sample, 13 + 2 * LOOP_N);
+    copy(accepted, sample, WIDTH);
     any_accepted = 1;
   }
   if (!any_accepted) {
@@ -190,14 +274,14 @@ static void drive(casadi_real usable) {
   arg[0] = h_control; arg[1] = h_sigma; arg[2] = h_prior; arg[3] = loop_drive_confidence;
   res[0] = h_drive; res[1] = &drive_confident;
   FN(drive_model)(arg, res, iw, w, 0);
-  arg[0] = accepted; arg[1] = accepted + 7; arg[2] = accepted + 7 + LOOP_N; arg[3] = ddtheta; arg[4] = h_drive;
+  arg[0] = accepted; arg[1] = accepted + 7; arg[2] = accepted + 7 + LOOP_N; arg[3] = applied; arg[4] = h_drive;
   arg[5] = loop_effort;
   res[0] = tau_cmd; res[1] = tau_applied;
   FN(torque_drive)(arg, res, iw, w, 0);
 }
 #endif
 
-/* One plant step under the command: ddtheta, or with the torque drive tau_applied. */
+/* One plant step under the command: the applied accelerations, or with the torque drive tau_applied. */
 static void plant(void) {
   const casadi_real *arg[FN(plant_step_SZ_ARG)];
   casadi_real *res[FN(plant_step_SZ_RES)];
@@ -205,7 +289,7 @@ static void plant(void) {
 #if LOOP_TORQUE
   arg[3] = tau_applied;
 #else
-  arg[3] = ddtheta;
+  arg[3] = applied;
 #endif
   res[0] = qb_next; res[1] = theta_next; res[2] = nu_next; res[3] = dnu;
   PLANT(arg, res, iw, w, 0);
@@ -235,8 +319,14 @@ void loop_begin(void) {
 #if LOOP_NOISE
   copy(encoder, loop_encoder0, LOOP_N);
 #endif
-  for (at = 0; at < 13 + 2 * LOOP_N; ++at) sample[at] = 0;    /* no sample yet: nothing of a previous run */
-  for (at = 0; at < 6 + LOOP_N; ++at) dnu[at] = 0;
+  for (at = 0; at < WIDTH; ++at)            /* no sample yet: nothing of a previous run */
+    sample[at] = accepted_s[at] = est_in[at] = ctl_in[at] = 0;
+  for (at = 0; at < 6 + LOOP_N; ++at) dnu[at] = est_dnu[at] = 0;
+  sample_t = accepted_t = has_accepted = est_t = 0;
+#if LOOP_FAULTS
+  previous_t = has_previous = 0;
+  for (at = 0; at < WIDTH; ++at) previous[at] = 0;
+#endif
   for (at = 0; at < 3; ++at) L_next[at] = (casadi_real)NAN;   /* the derivative form has no L */
 #if LOOP_TORQUE
   any_accepted = 0;
@@ -261,28 +351,38 @@ int loop_rows(long count) {
     casadi_real t = (casadi_real)k * loop_dt, k_real = (casadi_real)k;
     at = put(0, &k_real, 1);
     at = put(at, qb, 7); at = put(at, theta, LOOP_N); at = put(at, nu, 6 + LOOP_N);
-    if (!measure()) return 3;
-    at = put(at, sample, 13 + 2 * LOOP_N);
+    if (!measure(t)) return 3;
+    at = put(at, sample, WIDTH);
     at = put(at, h, 10); at = put(at, L, 3); at = put(at, h_control, 10);
     if (k == LOOP_STEPS) {
-      at = put_nan(at, LOOP_N + 6 + LOOP_N + LOOP_CTL_DIAG + LOOP_EST_DIAG + 2 * LOOP_N * LOOP_TORQUE
+      at = put_nan(at, LOOP_N + 6 + LOOP_N + LOOP_CTL_DIAG + LOOP_EST_DIAG + LOOP_N + 1 + 2 * LOOP_N * LOOP_TORQUE
                        + 3 * LOOP_CLOCKS + LOOP_USED_ROWS);
       loop_output(row, at);
       continue;
     }
+    screen();
 #if LOOP_CONCURRENT
-    TIMED(0, controller(t, 1.0));
-    TIMED(2, DRIVE(1.0); plant());
-    TIMED(1, estimator(t, 1.0));
+    TIMED(0, controller(t, reason < 0 ? 1.0 : 0.0));
+    actuate(t);
+    TIMED(2, DRIVE(reason < 0 ? 1.0 : 0.0); plant());
+    TIMED(1, estimator(t, reason < 0 ? 1.0 : 0.0));
 #else
-    TIMED(1, estimator(t, 1.0));
-    TIMED(0, controller(t, est_diag[LOOP_EST_OUTLIER] > 0 ? 0.0 : 1.0));
-    TIMED(2, DRIVE(est_diag[LOOP_EST_OUTLIER] > 0 ? 0.0 : 1.0); plant());
+    TIMED(1, estimator(t, reason < 0 ? 1.0 : 0.0));
+    if (est_diag[LOOP_EST_OUTLIER] > 0) reason = LOOP_REASON_OUTLIER;
+    TIMED(0, controller(t, reason < 0 ? 1.0 : 0.0));
+    actuate(t);
+    TIMED(2, DRIVE(reason < 0 ? 1.0 : 0.0); plant());
 #endif
     advance();
     commit_estimator();
+    if (reason < 0) {
+      copy(accepted_s, sample, WIDTH);
+      accepted_t = sample_t;
+      has_accepted = 1;
+    }
     at = put(at, ddtheta, LOOP_N); at = put(at, dnu, 6 + LOOP_N);
     at = put(at, ctl_diag, LOOP_CTL_DIAG); at = put(at, est_diag, LOOP_EST_DIAG);
+    at = put(at, applied, LOOP_N); at = put(at, &reason, 1);
 #if LOOP_TORQUE
     at = put(at, tau_cmd, LOOP_N); at = put(at, tau_applied, LOOP_N);
 #endif

@@ -143,7 +143,7 @@ def _parser() -> argparse.ArgumentParser:
                           "the generated steps run in C, by the C loop in this process when it covers the scenario), "
                           "c (the C loop as its own executable on this machine), qemu-m7 / qemu-m4f (cross-built, "
                           "under QEMU: double on mps2-an500, float on mps2-an386; use a short duration). The C loop "
-                          "covers scenarios with sensor noise (the same noise sequence) but without faults, either "
+                          "covers scenarios with sensor noise (the same noise sequence) and faults, either "
                           "drive and the generated estimators and QP (the paper's runs among them)")
     sim.add_argument("--stepwise", action="store_true",
                      help="python engine: step the loop in Python, one generated call per step and part, even where "

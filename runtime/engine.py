@@ -9,8 +9,8 @@ shared library (built once per structural variant into the model's cache folder,
 the stepwise loop calls) whose data Python sets, run a piece of PIECE_ROWS rows at a time; the C engines write
 the data into loop_data.h/.c, build an executable and read its rows from a file.
 
-What the loop covers today: sensors with noise (any preset, tachometers or differenced encoders) but without
-faults, either drive (joint accelerations, or the torque drive: the generated torque_drive's computed torque at
+What the loop covers today: sensors with noise (any preset, tachometers or differenced encoders) and the `[faults]`
+(the generated sensor_fault and actuator_faults inject them, sample_screen screens every sample), either drive (joint accelerations, or the torque drive: the generated torque_drive's computed torque at
 the last accepted sample, clipped at the effort limits, into plant_step_torque), the information law on the reduced form or concurrent learning and the
 gradient law on the derivative form, the pseudoinverse priority and the generated bounded QP. The loop calls
 the steps the stepwise loop calls (sensor_sample, estimator_step or concurrent_step, controller_step or
@@ -100,8 +100,8 @@ def simulate_in_process(model: Model, scenario: Scenario, progress: bool = False
     def piece(errors: np.ndarray | None) -> None:
         """The next rows of the run, taken; `errors`: their sensor errors (drawn here when None)."""
         count = min(len(buffer), total - reader.seen)
-        if errors is None and not sensors.exact:
-            errors = sensors.errors(count)
+        if errors is None and sensors.loop_input_width:
+            errors = sensors.loop_inputs(count)
         reader.take(buffer[:loop.rows(count, buffer, errors)])
         if bar is not None:
             bar.update(min(reader.seen, scenario.steps) - bar.n)
@@ -110,7 +110,7 @@ def simulate_in_process(model: Model, scenario: Scenario, progress: bool = False
         start = time.perf_counter()
         try:
             with deferred_interrupts():    # the start and the first piece: an interrupted run keeps its first rows
-                errors = sensors.errors(len(buffer)) if not sensors.exact else None   # before encoder0 (its noise)
+                errors = sensors.loop_inputs(len(buffer)) if sensors.loop_input_width else None   # before encoder0
                 loop.start(scenario, run, sensors.initial_encoder(run.theta0) if sensors.differenced
                            else np.zeros(model.n))
                 piece(errors)
@@ -132,8 +132,6 @@ def simulate_in_process(model: Model, scenario: Scenario, progress: bool = False
 
 def not_covered(scenario: Scenario) -> str | None:
     """What of the scenario the C loop does not run ("KEY: why"), or None when it runs all of it."""
-    if scenario.faults != type(scenario.faults)():
-        return "faults: the C loop runs without faults"
     law = (scenario.estimator.law, scenario.estimator.form)
     if law not in GENERATED_STEPS:
         steps = "; ".join(generated_pairs(step) for step in dict.fromkeys(GENERATED_STEPS.values()))

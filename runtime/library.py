@@ -303,7 +303,7 @@ class CFunction:
         return array
 
 
-UNBOUNDED_INPUTS = ("effort",)    # inputs that take +inf (no limit): the torque drive's effort limits
+UNBOUNDED_INPUTS = ("effort", "fault_p")    # inputs that take +inf (no limit): effort limits, accel_limit, lock_time
 
 
 def _packed(shapes: tuple[tuple[int, ...], ...]) -> tuple[np.ndarray, tuple[np.ndarray, ...]]:

@@ -11,7 +11,8 @@ import numpy as np
 
 from spacecl.runtime.estimates import GENERATED_STEPS
 from spacecl.runtime.model import Model
-from spacecl.runtime.sensors import SensorSuite
+from spacecl.codegen.layout import FAULT_CODES, REJECTION_REASONS
+from spacecl.runtime.sensors import SensorSuite, faulty
 from spacecl.runtime import recording
 from spacecl.runtime.run_start import RunStart
 from spacecl.errors import LibraryError
@@ -35,7 +36,8 @@ class RowLayout:
         form = estimator.form
         self.used_shape = (form.row_count, form.size) if in_process else None
         blocks = [("x", 13 + 2 * n), ("meas", 13 + 2 * n), ("h", 10), ("L", 3), ("h_control", 10), ("ddtheta", n),
-                  ("dnu", 6 + n), ("ctl", _size(self.controller_layout)), ("est", _size(self.estimator_layout))]
+                  ("dnu", 6 + n), ("ctl", _size(self.controller_layout)), ("est", _size(self.estimator_layout)),
+                  ("applied", n), ("rejected", 1)]
         if run.torque:
             blocks += [("tau_cmd", n), ("tau_applied", n)]
         if in_process:
@@ -63,15 +65,15 @@ def _literal(value: float, real: str) -> str:
 
 
 def write_errors(work: Path, sensors: SensorSuite, steps: int, theta0: np.ndarray, real: str) -> np.ndarray:
-    """The sensor errors of the run's steps + 1 samples, raw in the loop's precision, into loop_errors.bin (none
-    when the sensors report the state exactly); returns the encoder reading before the first sample (what
-    differenced rates need; zeros otherwise)."""
-    if sensors.exact:
+    """The sensor inputs of the run's steps + 1 samples (SensorSuite.loop_inputs: fault codes and errors), raw in the
+    loop's precision, into loop_errors.bin (none when the loop reads none: exact sensors, no faults); returns the
+    encoder reading before the first sample (what differenced rates need; zeros otherwise)."""
+    if not sensors.loop_input_width:
         return np.zeros(sensors.n)
     with open(work / "loop_errors.bin", "wb") as f:      # a chunk at a time: the draws are the same
         chunk = recording.CHUNK_ROWS
         for start in range(0, steps + 1, chunk):
-            sensors.errors(min(chunk, steps + 1 - start)).astype(
+            sensors.loop_inputs(min(chunk, steps + 1 - start)).astype(
                 np.float32 if real == "float" else np.float64).tofile(f)
     return sensors.initial_encoder(theta0) if sensors.differenced else np.zeros(sensors.n)
 
@@ -99,7 +101,10 @@ def loop_header(model: Model, run: RunStart, steps: int | None = None) -> tuple[
               f"#define LOOP_EST_SIGMA {diag.get('h_sigma', -1)}",
               f"#define LOOP_USED_ROWS {rows_a + rows_b}", f"#define LOOP_ROWS_B {rows_b}",
               f"#define LOOP_CLOCKS {int(steps is None)}", f"#define LOOP_TORQUE {int(run.torque)}",
-              f"#define LOOP_NOISE {int(not sensors.exact)}",
+              f"#define LOOP_NOISE {int(not sensors.exact)}", f"#define LOOP_FAULTS {int(faulty(sensors.faults))}",
+              f"#define LOOP_FAULT_DROPOUT {FAULT_CODES.index('dropout')}",
+              f"#define LOOP_FAULT_STALE {FAULT_CODES.index('stale')}",
+              f"#define LOOP_REASON_OUTLIER {REJECTION_REASONS.index('outlier')}",
               f"#define LOOP_SENSOR_ERRORS {_size(layouts['sensor_errors'])}", f"#define LOOP_ROW {row.width}"]
     const = "const " if steps is not None else ""
     if steps is None:
@@ -118,7 +123,8 @@ def loop_arrays(run: RunStart, encoder0: np.ndarray) -> dict[str, np.ndarray]:
     arrays = {"loop_h_true": run.h_true, "loop_qb0": run.qb0, "loop_theta0": run.theta0, "loop_nu0": run.nu0,
               "loop_est_state0": estimator._fn.inputs[0], "loop_est_p": estimator._fn.inputs[-1],
               "loop_ctl_state0": controller._step.inputs[0], "loop_ctl_p": controller._step.inputs[7],
-              "loop_sensor_p": run.sensors.parameters, "loop_encoder0": encoder0}
+              "loop_sensor_p": run.sensors.parameters, "loop_encoder0": encoder0,
+              "loop_screen_p": run.sensors.screen_parameters, "loop_fault_p": run.sensors.fault_parameters}
     if run.torque:
         arrays["loop_effort"] = run.effort        # the torque drive's effort limits (inf: none)
         arrays["loop_drive_confidence"] = np.array([run.confidence])    # its drive_model's

@@ -32,7 +32,8 @@ class Reader:
         self.stopped: str | None = None     # why the run stopped
         self.concurrent = step_kind(run.estimator) == "concurrent"
         self.layout = RowLayout(model, run, in_process=run.recorder.row_shape is not None)
-        self.counted = {"failed": ("failed",), "alarm": ("alarm",), "outlier": ("outlier",),
+        self.rejected = dict.fromkeys(REJECTION_REASONS, 0)     # steps whose sample the screen or the outlier test refused
+        self.counted = {"failed": ("failed",), "alarm": ("alarm",),
                         "projected": ("projected", "updated" if self.concurrent else "accepted")}
         self.counts = dict.fromkeys(self.counted, 0)
         self.end: dict[str, np.ndarray] | None = None    # h_control and L after the last row taken's step
@@ -55,9 +56,12 @@ class Reader:
                 self.filled = 0
             part = rows[:recorder.capacity - self.filled]
             fill_log(recorder.log, self.filled, part, layout, self.concurrent)
-            fields = diagnostic_fields(layout.split(part)["est"], layout.estimator_layout)
+            blocks = layout.split(part)
+            fields = diagnostic_fields(blocks["est"], layout.estimator_layout)
             for key, names in self.counted.items():
                 self.counts[key] += count_flags(fields, *names)
+            for j, reason in enumerate(REJECTION_REASONS):
+                self.rejected[reason] += int(np.sum(blocks["rejected"] == j))
             self.filled += len(part)
             self.seen += len(part)
             rows = rows[len(part):]
@@ -105,10 +109,8 @@ class Reader:
         run.recorder.flush(self.filled, last=True)
         end = EstimatorEnd(h_control=self.end["h_control"], L=None if run.estimator.L is None else self.end["L"],
                            projections=self.counts["projected"], residual_alarms=self.counts["alarm"])
-        rejected = dict.fromkeys(REJECTION_REASONS, 0)
-        rejected["outlier"] = self.counts["outlier"]
         result = make_result(self.model, scenario, run.h_true, run.recorder, run.recorder.sink.series(), wall, end,
-                             rejected, run.L0, run.P0)
+                             self.rejected, run.L0, run.P0)
         result.summary["engine"] = engine
         result.summary["loop"] = "c"
         result.summary["stopped"] = "diverged" if self.stopped is not None else stopped
@@ -144,7 +146,7 @@ def fill_log(log: RawLog, at: int, rows: np.ndarray, layout: RowLayout, concurre
             log.scalars[at:, SCALARS.index(name)] = blocks["clocks"][:, j]
     c = diagnostic_fields(blocks["ctl"], layout.controller_layout)
     e = diagnostic_fields(blocks["est"], layout.estimator_layout)
-    log.applied[at:] = log.ddtheta[at:]            # no actuator faults
+    log.applied[at:] = blocks["applied"]
     if layout.torque:
         log.tau_cmd[at:], log.tau_applied[at:] = blocks["tau_cmd"], blocks["tau_applied"]
     zero = np.where(np.isnan(c["damped"]), np.nan, 0.0)      # NaN on the final row, as the stepwise loop logs
@@ -157,10 +159,8 @@ def fill_log(log: RawLog, at: int, rows: np.ndarray, layout: RowLayout, concurre
                      "outlier_distance": np.full(k, np.nan),        # no outlier test on this form
                      "projected": np.where(np.isnan(c["damped"]), np.nan, e["projected"]),
                      "well_posed": np.where(updated, 1.0, np.nan)}
-        rejected = -1.0
     else:
         accepted = e["accepted"] > 0
-        rejected = np.where(e["outlier"] > 0, REJECTION_REASONS.index("outlier"), -1.0)
         d[accepted] = 1.0
         for name in ("h_sigma", "L_sigma", "h_covariance"):     # none on the last row
             getattr(log, name)[at:] = np.where(np.isnan(c["damped"])[:, None], np.nan, e[name])
@@ -170,7 +170,8 @@ def fill_log(log: RawLog, at: int, rows: np.ndarray, layout: RowLayout, concurre
     values = {"sigma_min": c["sigma_min"], "damped": c["damped"], "hbo_indefinite": c["hbo_indefinite"],
               "non_finite": c["non_finite"],
               "qp_slack": c.get("qp_slack", zero), "qp_fallback": c.get("qp_fallback", zero), "qp_almost": zero,
-              "qp_bound_conflict": c.get("qp_bound_conflict", zero), "rejected": zero + rejected, **estimated}
+              "qp_bound_conflict": c.get("qp_bound_conflict", zero), "rejected": zero + blocks["rejected"][:, 0],
+              **estimated}
     for j, name in enumerate(SCALARS):
         if name in values:
             log.scalars[at:, j] = values[name]

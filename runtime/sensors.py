@@ -15,7 +15,9 @@ No acceleration is measured. The measurement error vector of one sample, in the 
 sensitivities use, is e = (dr0 (3), dphi (3), dtheta (n), dv_b (3), dw_b (3), ddtheta (n)).
 
 Faults (scenario `[faults]`): a NaN sample, stale samples (the sensors repeat an old sample and its time
-stamp), dropouts (no sample: `None`) and outliers (outlier_size added to every channel).
+stamp), dropouts (no sample: `None`) and outliers (outlier_size added to every channel), made by the generated
+sensor_fault (codegen/screening.py), which the C loop runs too. `Screen` is the generated sample_screen: the
+checks a sample passes before the steps use it (tests/reference/screening.py is its oracle).
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from spacecl.codegen.layout import rate_window, vector
+from spacecl.codegen.layout import FAULT_CODES, REJECTION_REASONS, rate_window, vector
 from spacecl.runtime.scenario import Faults, Sensors
 
 NOISE_BLOCK = 1000       # samples whose noise is drawn at once (the same sequence as one draw per sample)
@@ -38,20 +40,6 @@ class Sample(NamedTuple):
     qb: np.ndarray
     theta: np.ndarray
     nu: np.ndarray
-
-
-def quaternion_multiply(p, q) -> np.ndarray:
-    """p (x) q for scalar-first quaternions (plain floats: numpy's per-call cost dominates 4-vectors)."""
-    p0, p1, p2, p3 = p
-    q0, q1, q2, q3 = q
-    return np.array([p0 * q0 - p1 * q1 - p2 * q2 - p3 * q3, p0 * q1 + q0 * p1 + p2 * q3 - p3 * q2,
-                     p0 * q2 + q0 * p2 + p3 * q1 - p1 * q3, p0 * q3 + q0 * p3 + p1 * q2 - p2 * q1])
-
-
-def small_rotation(quat, phi) -> np.ndarray:
-    """quat (x) (1, phi/2), normalized: quat turned by the small rotation phi of its own (base) frame."""
-    turned = quaternion_multiply(quat, (1.0, 0.5 * phi[0], 0.5 * phi[1], 0.5 * phi[2]))
-    return turned / math.sqrt(turned @ turned)
 
 
 class SensorSuite:
@@ -73,9 +61,15 @@ class SensorSuite:
         self._velocity_error = rng.normal(scale=self.s_vel, size=3)
         self._previous_encoder = None
         self._initial_rates = np.asarray(initial_joint_rates, dtype=float)
-        self._last: Sample | None = None
         self.exact = config.noise_free and not self.differenced     # the sample is the state, nothing drawn
-        self._faulty = bool(faults.dropout or faults.stale or faults.nan_at or faults.outlier_at)
+        self._faulty = faulty(faults)
+        self._previous_t, self._previous = None, None       # the last sample produced (what a stale one repeats)
+        self._loop_row, self._loop_previous = 0, False       # loop_inputs's next sample, and whether one was produced
+        self._fault = model.workspace().sensor_fault
+        self.fault_parameters = self._fault.inputs[6]
+        self.fault_parameters[:] = fault_parameters(model, faults, dt)
+        self.screen_parameters = vector(model.manifest["layouts"]["screen_parameters"],
+                                        {"noisy": float(not config.noise_free)})
         self._table, self._row, self._blocks = np.empty((0, 12 + 2 * n)), 0, 0
         self._encoder_noise = None
         self._fn = model.workspace().sensor_sample
@@ -143,21 +137,43 @@ class SensorSuite:
         if out is None:
             out = np.empty(13 + 2 * n)
         self._noisy(qb, theta, nu, out)     # drawn every step, so a fault does not shift the noise
-        if self._faulty:
-            faults, dt = self.faults, self.dt
-            if _within(t, faults.dropout, dt):
-                out[:] = np.nan
+        code = fault_code(self.faults, t, self.dt, self._previous_t is not None) if self._faulty else 0
+        if code:
+            fn = self._fault
+            inputs = fn.inputs
+            inputs[0][0], inputs[1][:], inputs[5][0] = t, out, code
+            if self._previous_t is not None:
+                inputs[2][0], inputs[3][:], inputs[4][0] = self._previous_t, self._previous, 1.0
+            fn.call_unchecked()
+            t_out, out[:] = float(fn.outputs[0][0]), fn.outputs[1]
+            if code == FAULT_CODES.index("dropout"):
                 return None
-            if _within(t, faults.stale, dt) and self._last is not None:
-                last = self._last
-                out[0:7], out[7:7 + n], out[7 + n:] = last.qb, last.theta, last.nu
-                return last
-            if _at(t, faults.nan_at, dt):
-                out[:] = np.nan
-            elif _at(t, faults.outlier_at, dt):
-                self._outlier(out)
-        self._last = Sample(t, out[0:7], out[7:7 + n], out[7 + n:])
-        return self._last
+            if code == FAULT_CODES.index("stale"):
+                return Sample(t_out, out[0:7], out[7:7 + n], out[7 + n:])
+        if self._faulty:          # the sample a stale one repeats (a copy: `out` is a row of the caller's log)
+            self._previous_t, self._previous = t, out.copy()
+        return Sample(t, out[0:7], out[7:7 + n], out[7 + n:])
+
+    @property
+    def loop_input_width(self) -> int:
+        """Values the C loop reads per sample (`loop_inputs`): the fault code with faults, the errors unless exact."""
+        return int(self._faulty) + (0 if self.exact else 12 + 2 * self.n)
+
+    def loop_inputs(self, count: int) -> np.ndarray:
+        """What the C loop reads for its next `count` samples, one row each: with faults their FAULT_CODES code
+        (`fault_code`, the one measure() would take), then, unless the sensors are exact, their errors (`errors`)."""
+        parts = []
+        if self._faulty:
+            codes = np.empty((count, 1))
+            for i in range(count):
+                t = self._loop_row * self.dt
+                codes[i] = fault_code(self.faults, t, self.dt, self._loop_previous)
+                self._loop_previous |= codes[i, 0] not in (FAULT_CODES.index("dropout"), FAULT_CODES.index("stale"))
+                self._loop_row += 1
+            parts.append(codes)
+        if not self.exact:
+            parts.append(self.errors(count))
+        return np.hstack(parts) if parts else np.empty((count, 0))
 
     def errors(self, count: int) -> np.ndarray:
         """The errors of the next `count` samples (rows laid out as manifest.layouts.sensor_errors), the ones measure()
@@ -229,12 +245,36 @@ class SensorSuite:
             table[:, 12 + n:] = self.s_rate * w[:, 6 + n:6 + 2 * n]
         self._table, self._row, self._blocks = table, 0, self._blocks + 1
 
-    def _outlier(self, out: np.ndarray) -> None:
-        """outlier_size added to every channel of the sample in out (the quaternion turned by it about x)."""
-        size = self.faults.outlier_size
-        out[0:3] += size
-        out[3:7] = small_rotation(out[3:7], (size, 0.0, 0.0))
-        out[7:] += size
+def faulty(faults: Faults) -> bool:
+    """The scenario injects faults: sensor faults (dropout, stale, nan_at, outlier_at) or actuator faults
+    (accel_limit, joint_lock); the C loop then reads a fault code per sample and applies actuator_faults."""
+    return bool(faults.dropout or faults.stale or faults.nan_at or faults.outlier_at
+                or faults.accel_limit is not None or faults.joint_lock is not None)
+
+
+def fault_code(faults: Faults, t: float, dt: float, has_previous: bool) -> int:
+    """The FAULT_CODES code of the sample of time t: dropout, then stale (when a sample was produced before),
+    then nan, then outlier, else none."""
+    if _within(t, faults.dropout, dt):
+        return FAULT_CODES.index("dropout")
+    if _within(t, faults.stale, dt) and has_previous:
+        return FAULT_CODES.index("stale")
+    if _at(t, faults.nan_at, dt):
+        return FAULT_CODES.index("nan")
+    if _at(t, faults.outlier_at, dt):
+        return FAULT_CODES.index("outlier")
+    return 0
+
+
+def fault_parameters(model, faults: Faults, dt: float) -> np.ndarray:
+    """The generated sensor_fault's and actuator_faults' fault_p of a scenario's faults (inf: no limit, no lock)."""
+    lock = np.zeros(model.n)
+    if faults.joint_lock is not None:
+        lock[int(faults.joint_lock[0]) - 1] = 1.0
+    return vector(model.manifest["layouts"]["fault_parameters"], {
+        "outlier_size": faults.outlier_size, "lock": lock, "dt": dt,
+        "accel_limit": math.inf if faults.accel_limit is None else faults.accel_limit,
+        "lock_time": math.inf if faults.joint_lock is None else faults.joint_lock[1]})
 
 
 def _within(t: float, intervals, dt: float) -> bool:
@@ -247,24 +287,28 @@ def _at(t: float, times, dt: float) -> bool:
     return any(abs(t - at) < 0.5 * dt for at in times)
 
 
-QUATERNION_TOL = 1e-3      # |norm(q) - 1| of a sample's quaternion beyond which the sample is refused
-REJECTION_REASONS = ("dropout", "non_finite", "quaternion", "stale", "outlier")
+class Screen:
+    """The generated sample_screen (codegen/screening.py) of a run: the verdict on each sample against the last
+    accepted one (`accept`), with the sensors' screen_parameters."""
 
+    def __init__(self, model, sensors: SensorSuite):
+        self._fn = model.workspace().sample_screen
+        self._fn.inputs[6][:] = sensors.screen_parameters
 
-def screen(sample: Sample | None, last: Sample | None, noisy: bool) -> str | None:
-    """Why a sample cannot be used (a REJECTION_REASONS entry), or None: no sample, a NaN or infinite channel,
-    a quaternion that is not unit (zero included), a time stamp not newer than the last accepted sample's, or
-    (with noisy sensors, which never repeat a reading) the very same readings again: a frozen sensor. The
-    outlier test needs the estimator (runtime/numpy_laws.py, runtime/generated_estimators.py)."""
-    if sample is None:
-        return "dropout"
-    qb = sample.qb.tolist()
-    finite = math.isfinite
-    if not (all(map(finite, qb)) and all(map(finite, sample.theta.tolist())) and all(map(finite, sample.nu.tolist()))):
-        return "non_finite"
-    if abs(math.hypot(*qb[3:7]) - 1.0) > QUATERNION_TOL:
-        return "quaternion"
-    if last is not None and (not sample.t > last.t or noisy and (sample.nu == last.nu).all()
-                             and (sample.theta == last.theta).all()):
-        return "stale"
-    return None
+    def reason(self, t: float, sample: Sample | None) -> str | None:
+        """Why the sample of step time t (None: a dropout) cannot be used, a REJECTION_REASONS entry, or None."""
+        inputs = self._fn.inputs
+        inputs[2][0] = sample is not None
+        if sample is not None:
+            inputs[0][0] = sample.t
+            inputs[1][:7], inputs[1][7:7 + len(sample.theta)], inputs[1][7 + len(sample.theta):] = \
+                sample.qb, sample.theta, sample.nu
+        self._fn.call_unchecked()
+        code = self._fn.outputs[0][0]
+        return None if code < 0 else REJECTION_REASONS[int(code)]
+
+    def accept(self, sample: Sample) -> None:
+        """The sample was used: the next ones are screened against it."""
+        inputs = self._fn.inputs
+        inputs[3][0], inputs[5][0] = sample.t, 1.0
+        inputs[4][:] = inputs[1]

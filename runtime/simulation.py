@@ -1,7 +1,7 @@
 """One closed-loop run: plant -> sensors -> screening -> controller and estimator -> plant, and its result.
 
 Step k (t_k = k dt): the sensors sample x_k (runtime/sensors.py, faults applied); the sample is screened
-(dropout, NaN, quaternion, stale time stamp, then the estimator's outlier test); the controller computes
+(the generated sample_screen: dropout, NaN, quaternion, stale time stamp; then the estimator's outlier test); the controller computes
 ddtheta_k from the sample and the consistent estimate h_k (Eq. 32 or the QP), or holds without a usable
 sample; the actuators apply it (saturation and joint lock faults); the plant advances to x_{k+1}; the
 estimator turns the accepted sample into rows and updates h_k -> h_{k+1} (with `exact_plant` accelerations,
@@ -11,7 +11,7 @@ A run that diverges (SimulationDiverged) or is interrupted (Ctrl-C: SimulationIn
 logged, with summary["stopped"] = "diverged" or "interrupted" (None for a complete run).
 
 This module's loop steps the run in Python, one generated call per step and part. When the scenario is one the
-C loop covers (no faults, the generated estimators and QP; either drive), `simulate` hands the same run
+C loop covers (the generated estimators and QP; either drive; faults or not), `simulate` hands the same run
 to that loop instead, in this process (runtime/engine.py): the same calls in the same order, made from C, the
 rows read back a piece at a time into the same Recorder; `stepwise=True` keeps this module's loop.
 
@@ -38,7 +38,7 @@ from spacecl.runtime.results import SimulationResult
 from spacecl.runtime.run_start import start_run
 from spacecl.runtime.run_summary import divergence, estimator_end, make_result
 from spacecl.runtime.scenario import Scenario
-from spacecl.runtime.sensors import REJECTION_REASONS, screen
+from spacecl.runtime.sensors import REJECTION_REASONS, Screen, fault_parameters
 from spacecl.errors import ScenarioError, SimulationDiverged, SimulationInterrupted
 
 
@@ -60,7 +60,7 @@ def simulate(model: Model, scenario: Scenario, progress: bool = False, out: str 
     if not stepwise and engine.not_covered(scenario) is None:
         return engine.simulate_in_process(model, scenario, progress, out, every, csv)
     check_run(scenario, model.n, out, every)
-    n, dt, steps = model.n, scenario.dt, scenario.steps
+    dt, steps = scenario.dt, scenario.steps
     run = start_run(model, scenario, out, every, csv, rows=True)
     h_true, sensors, controller, estimator, recorder = run.h_true, run.sensors, run.controller, run.estimator, \
         run.recorder
@@ -68,7 +68,8 @@ def simulate(model: Model, scenario: Scenario, progress: bool = False, out: str 
     h0, far = run.h0, run.far       # divergence(): checked each step
     P0, L0 = run.P0, run.L0
     drive = _Drive(model, scenario, estimator.h_control)
-    actuators = _Actuators(scenario, n, dt)
+    actuators = _Actuators(model, scenario)
+    screen = Screen(model, sensors)
     sink = recorder.sink
     log, j = recorder.log, 0      # row j of the current chunk is step k
     bar = progress_bar(steps, progress)
@@ -77,7 +78,6 @@ def simulate(model: Model, scenario: Scenario, progress: bool = False, out: str 
     k = 0
     accepted = None           # the last accepted sample
     rejected = dict.fromkeys(REJECTION_REASONS, 0)
-    noisy = not scenario.sensors.noise_free
     torque = scenario.drive == "torque"
     state = plant.state       # (qb, theta, nu), a view of the plant's C inputs
     qb, theta, nu, dtheta = plant.qb, plant.theta, plant.nu, plant.nu[6:]     # views of the same
@@ -102,7 +102,7 @@ def simulate(model: Model, scenario: Scenario, progress: bool = False, out: str 
             sample = measure(t, qb, theta, nu, out=log.meas[j])
             if k == steps:
                 break
-            reason = screen(sample, accepted, noisy)
+            reason = screen.reason(t, sample)
             c0 = clock()
             outlier, distance = estimator.screen(sample, accepted, reason is None)
             if outlier:
@@ -128,6 +128,7 @@ def simulate(model: Model, scenario: Scenario, progress: bool = False, out: str 
                 log.A[j], log.b[j] = rows.A, rows.b
             if reason is None:
                 accepted = sample
+                screen.accept(sample)
             log.ddtheta[j], log.dnu[j] = cmd.ddtheta, dnu
             if info is None:
                 update = NO_UPDATE
@@ -157,21 +158,25 @@ def simulate(model: Model, scenario: Scenario, progress: bool = False, out: str 
 
 
 class _Actuators:
-    """What the joints do with a command: the saturation and joint-lock faults (acceleration drive)."""
+    """What the joints do with a command: the generated actuator_faults (codegen/screening.py: saturation and joint
+    lock), which the C loop runs too; without those faults, the command itself."""
 
-    def __init__(self, scenario: Scenario, n: int, dt: float):
+    def __init__(self, model: Model, scenario: Scenario):
         faults = scenario.faults
-        self.dt, self.limit = dt, faults.accel_limit
-        self.lock = None if faults.joint_lock is None else (int(faults.joint_lock[0]) - 1, faults.joint_lock[1])
-        if self.lock is not None and self.lock[0] >= n:
-            raise ScenarioError(f"faults.joint_lock: joint {self.lock[0] + 1} does not exist (the model has {n})")
+        self.active = faults.accel_limit is not None or faults.joint_lock is not None
+        if faults.joint_lock is not None and int(faults.joint_lock[0]) > model.n:
+            raise ScenarioError(f"faults.joint_lock: joint {int(faults.joint_lock[0])} does not exist (the model has "
+                                f"{model.n})")
+        self._fn = model.workspace().actuator_faults
+        self._fn.inputs[3][:] = fault_parameters(model, faults, scenario.dt)
 
     def apply(self, t: float, command: np.ndarray, dtheta: np.ndarray) -> np.ndarray:
-        u = command if self.limit is None else np.clip(command, -self.limit, self.limit)
-        if self.lock is not None and t >= self.lock[1] - 0.5 * self.dt:
-            u = u.copy()
-            u[self.lock[0]] = -dtheta[self.lock[0]] / self.dt     # RK4 with u held: the rate is exactly 0 after the step
-        return u
+        if not self.active:
+            return command
+        inputs = self._fn.inputs
+        inputs[0][0], inputs[1][:], inputs[2][:] = t, command, dtheta
+        self._fn.call_unchecked()
+        return self._fn.outputs[0].copy()
 
 
 class _Drive:

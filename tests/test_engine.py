@@ -15,7 +15,7 @@ import pytest
 from spacecl.runtime.cli import main as cli
 from spacecl.runtime import engine
 from spacecl.runtime.engine import simulate_engine
-from spacecl.runtime.scenario import Scenario
+from spacecl.runtime.scenario import Scenario, load_scenario
 from spacecl.runtime import recording, simulation
 from spacecl.runtime.simulation import simulate
 from spacecl.errors import LibraryError, ScenarioError
@@ -138,6 +138,53 @@ def test_the_c_loop_runs_the_generated_qp_as_the_stepwise_loop_does(paper_model,
     assert_same_run(ours, theirs, NOT_LOGGED[how], NOT_SUMMARIZED[how])
 
 
+SENSOR_FAULTS = {"nan_at": [0.5], "stale": [[0.8, 1.2]], "dropout": [[1.5, 1.9]], "outlier_at": [2.2, 2.5]}
+FAULT_RUNS = {"sensor faults, nominal": Scenario().replace(duration=3.0, faults=SENSOR_FAULTS),
+              # stale before any sample (the first one is NaN, then repeated), a saturated actuator, a locked joint
+              "faults at the start, noise-free": NOISE_FREE.replace(duration=2.0, faults={
+                  "nan_at": [0.0], "stale": [[0.0, 0.05], [1.0, 1.3]], "accel_limit": 0.05, "joint_lock": [2, 0.5]}),
+              "actuator faults alone": Scenario().replace(duration=2.0, faults={"accel_limit": 0.05,
+                                                                              "joint_lock": [2, 1.0]}),
+              "concurrent, nominal, faults": PAPER.replace(duration=3.0, sensors={"preset": "nominal"},
+                                                           estimator={"accelerations": "differenced"},
+                                                           faults=SENSOR_FAULTS),
+              "qp, differenced encoders, faults": QP.replace(duration=3.0, sensors={
+                  "preset": "nominal", "joint_rate_source": "encoders"}, faults=SENSOR_FAULTS),
+              "torque drive, faults": Scenario().replace(duration=2.0, drive="torque", faults={
+                  "dropout": [[0.5, 0.7]], "stale": [[1.0, 1.1]], "nan_at": [1.5]})}
+
+
+@pytest.mark.parametrize("how", C_LOOPS)
+@pytest.mark.parametrize("run", sorted(FAULT_RUNS))
+def test_with_faults_the_c_loop_gives_what_the_stepwise_loop_gives(paper_model, run, how):
+    """The C loop injects the faults (generated sensor_fault, actuator_faults) and screens every sample (generated
+    sample_screen) as the stepwise loop does: every logged channel equal to the last bit, the rejections by reason
+    included; each run rejects samples."""
+    scenario = FAULT_RUNS[run]
+    ours, theirs = _c_loop(paper_model, scenario, how), simulate(paper_model, scenario, stepwise=True)
+    rejected = theirs.summary["samples_rejected_by_reason"]
+    assert sum(rejected.values()) > 0 or run == "actuator faults alone"
+    assert ours.summary["samples_rejected_by_reason"] == rejected
+    actuators = scenario.faults.accel_limit is not None or scenario.faults.joint_lock is not None
+    changed = (ours.series["ddtheta_applied"][:-1] != ours.series["ddtheta_cmd"][:-1]).any()
+    assert changed == actuators              # the actuator faults acted, and only where there are some
+    assert_same_run(ours, theirs, NOT_LOGGED[how], NOT_SUMMARIZED[how])
+
+
+def test_with_faults_the_m7_board_computes_what_the_host_computes(paper_model):
+    """Every fault in the first 0.3 s, nominal sensors: the board's loop is the host's to the last bit."""
+    require_cross_tools()
+    short = Scenario().replace(duration=0.3, faults={"nan_at": [0.05], "stale": [[0.08, 0.12]],
+                                                     "dropout": [[0.15, 0.2]], "outlier_at": [0.25],
+                                                     "joint_lock": [3, 0.1]})
+    host = simulate_engine(paper_model, short, "c")
+    board = simulate_engine(paper_model, short, "qemu-m7")
+    assert sum(host.summary["samples_rejected_by_reason"].values()) >= 10
+    assert board.summary["samples_rejected_by_reason"] == host.summary["samples_rejected_by_reason"]
+    for name in ("qb", "theta", "dtheta", "measured_qb", "measured_nu", "h", "ddtheta_cmd", "ddtheta_applied"):
+        assert np.array_equal(board.series[name], host.series[name], equal_nan=True), name
+
+
 def test_the_m7_board_in_double_computes_what_the_host_computes(paper_model, tmp_path, monkeypatch):
     """The board's loop is the host's to the last bit, with sensor noise (the errors read from the host's file by
     semihosting): the generated double C uses its own sin and cos (codegen/portable_trig.c) instead of newlib's and
@@ -167,7 +214,6 @@ def test_the_m4f_board_in_float_stays_finite_and_bounded(paper_model, preset):
 
 
 @pytest.mark.parametrize("change, key", [
-    ({"faults": {"nan_at": [1.0]}}, "faults"),
     ({"estimator": {"form": "momentum"}}, "estimator"), ({"controller": {"prioritization": "qp", "qp_solver": "clarabel"}}, "qp_solver"),
 ])
 def test_what_the_loop_does_not_cover_is_refused_by_name(paper_model, change, key):
@@ -184,7 +230,6 @@ def test_simulate_cli_takes_the_engine(tmp_path, paper_model):
 
 
 @pytest.mark.parametrize("change, key", [
-    ({"faults": {"nan_at": [1.0]}}, "faults"),
     ({"estimator": {"form": "momentum"}}, "estimator"), ({"controller": {"prioritization": "qp", "qp_solver": "clarabel"}}, "qp_solver"),
 ])
 def test_what_the_c_loop_does_not_cover_the_default_engine_steps_in_python(paper_model, change, key):
@@ -282,3 +327,15 @@ def test_the_progress_bar_ends_at_the_runs_steps(paper_model, monkeypatch, stepw
     monkeypatch.setattr(engine, "PIECE_ROWS", 37)
     simulate(paper_model, PAPER.replace(duration=2.5), progress=True, stepwise=stepwise)
     assert [b.n for b in bars] == [250]
+
+
+def test_the_sensor_faults_scenario_runs_in_the_c_loop(paper_model):
+    """scenarios/sensor_faults.toml (its NaN sample at 50 s, 10 s stale, a 10 s dropout, outliers at 100 and 120 s)
+    runs by the C loop, every logged channel and summary entry equal to the stepwise loop's."""
+    scenario = load_scenario(Path(__file__).resolve().parents[1] / "scenarios" / "sensor_faults.toml")
+    scenario = scenario.replace(duration=125.0)
+    ours, theirs = simulate(paper_model, scenario), simulate(paper_model, scenario, stepwise=True)
+    assert ours.summary["loop"] == "c" and theirs.summary["loop"] == "python"
+    assert ours.summary["samples_rejected_by_reason"] == {"dropout": 1000, "non_finite": 1, "quaternion": 0,
+                                                          "stale": 1000, "outlier": 2}
+    assert_same_run(ours, theirs, NOT_LOGGED["in-process"], ("loop",))

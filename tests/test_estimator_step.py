@@ -56,7 +56,7 @@ def _recorded(model, scenario: Scenario, monkeypatch):
     _Recorder.log = []
     monkeypatch.setattr(run_start, "make_estimator", lambda *args: _Recorder(*args))
     result = simulation.simulate(model, scenario, stepwise=True)     # the loop that calls the patched estimator
-    assert len(_Recorder.log) == scenario.steps     # every step went through the recorder
+    assert len(_Recorder.log) == scenario.steps + 1     # the initial state, then every step through the recorder
     return result, _Recorder.log
 
 

@@ -9,8 +9,9 @@ import pytest
 from spacecl.codegen.layout import vector
 from spacecl.runtime import sensors
 from spacecl.runtime.scenario import SENSOR_PRESETS, Faults, Sensors
-from spacecl.runtime.sensors import Sample, SensorSuite, quaternion_multiply, screen
-from tests.reference.sensors import rotation, sample as oracle_sample
+from spacecl.runtime.sensors import Sample, Screen, SensorSuite, fault_parameters
+from tests.reference.screening import outlier, screen
+from tests.reference.sensors import product, rotation, sample as oracle_sample
 
 N, DT = 6, 0.01
 SAMPLES = 20000
@@ -26,7 +27,7 @@ def state(rng):
 def errors(sample: Sample, qb, theta, nu) -> np.ndarray:
     """e = (dr0, dphi, dtheta, dv_b, dw_b, ddtheta) of a sample (dphi from q^* (x) q_m, base frame)."""
     conj = np.r_[qb[3], -qb[4:7]]
-    turn = quaternion_multiply(conj, sample.qb[3:7])
+    turn = product(conj, sample.qb[3:7])
     dphi = 2.0 * turn[1:] * np.sign(turn[0])
     return np.concatenate([sample.qb[0:3] - qb[0:3], dphi, sample.theta - theta, sample.nu - nu])
 
@@ -142,14 +143,40 @@ def test_faults_dropout_stale_nan_outlier(paper_model):
     suite = SensorSuite(paper_model, Sensors(preset="none"), faults, DT, rng, nu[6:])
     out = {round(k * DT, 2): suite.measure(k * DT, qb, theta, nu) for k in range(35)}
     assert np.isnan(out[0.05].qb).all() and np.isfinite(out[0.06].qb).all()
-    assert out[0.10] is out[0.09] and out[0.12] is out[0.09] and out[0.13] is not out[0.09]
+
+    def same(a, b):
+        return a.t == b.t and all(np.array_equal(x, y) for x, y in zip(a[1:], b[1:]))
+    assert same(out[0.10], out[0.09]) and same(out[0.12], out[0.09]) and out[0.13].t == pytest.approx(0.13)
     assert out[0.12].t == pytest.approx(0.09)
     assert out[0.20] is None and out[0.21] is None and out[0.22] is not None
     np.testing.assert_allclose(out[0.30].theta, theta + 0.5)
     np.testing.assert_allclose(out[0.30].nu, nu + 0.5)
+    vector = np.r_[qb, theta, nu]            # the generated outlier against the numpy oracle's
+    np.testing.assert_allclose(np.r_[out[0.30].qb, out[0.30].theta, out[0.30].nu], outlier(vector, 0.5),
+                               rtol=0, atol=1e-15)
 
 
-def test_screen_names_the_reason():
+class _BothScreens:
+    """The generated sample_screen (runtime.sensors.Screen) and the oracle on the same sample; asserts they agree
+    and returns the verdict."""
+
+    def __init__(self, model):
+        self.model = model
+
+    def __call__(self, sample, last, noisy):
+        expected = screen(sample, last, noisy)
+        suite = type("Sensors", (), {"screen_parameters": vector(
+            self.model.manifest["layouts"]["screen_parameters"], {"noisy": float(noisy)})})
+        generated = Screen(self.model, suite)
+        if last is not None:
+            generated.reason(last.t, last)
+            generated.accept(last)
+        assert generated.reason(1.0, sample) == expected, (sample, last, noisy)
+        return expected
+
+
+def test_screen_names_the_reason(paper_model):
+    screen = _BothScreens(paper_model)
     qb = np.r_[0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0]
     good = Sample(1.0, qb, np.zeros(N), np.zeros(6 + N))
     before = Sample(0.99, qb, np.ones(N), np.zeros(6 + N))
@@ -204,11 +231,26 @@ def test_the_sample_is_written_into_the_row_it_is_given(paper_model):
     first = samples[0]
     assert np.shares_memory(first.qb, rows[0]) and np.shares_memory(first.nu, rows[0])
     np.testing.assert_array_equal(rows[0], np.concatenate([first.qb, first.theta, first.nu]))
-    assert samples[2] is samples[1] and np.array_equal(rows[2], rows[1])      # stale
+    assert samples[2].t == samples[1].t and np.array_equal(rows[2], rows[1])      # stale: its time stamp too
+    assert np.shares_memory(samples[2].nu, rows[2])
     assert samples[3] is None and np.isnan(rows[3]).all()                     # dropout
 
 
-def _screened(**changes):
+@pytest.mark.parametrize("where", [0, 3, 5, 7, 13, 24])
+@pytest.mark.parametrize("value", [np.nan, np.inf, -np.inf, 1e300, -2e30])
+def test_the_generated_screen_refuses_what_is_not_a_reading(paper_model, where, value):
+    """NaN, +-inf or a value beyond max_reading (1e30) in any channel (a quaternion's included, where NaN passes
+    every norm comparison) is non_finite, as in the oracle; so is a time stamp that is not finite."""
+    screen = _BothScreens(paper_model)
+    qb = np.r_[0.1, 0.2, 0.3, 1.0, 0.0, 0.0, 0.0]
+    values = np.r_[qb, np.zeros(N), np.zeros(6 + N)]
+    values[where] = value
+    sample = Sample(1.0, values[:7], values[7:7 + N], values[7 + N:])
+    assert screen(sample, None, True) == "non_finite"
+    assert screen(Sample(value, qb, np.zeros(N), np.zeros(6 + N)), None, True) == "non_finite"
+
+
+def _screened(screen, **changes):
     """screen() of a sample one step after an accepted one, with `changes` (a time stamp, or an entry of qb /
     theta / nu set: (index, value)), from noisy sensors."""
     rng = np.random.default_rng(3)
@@ -234,13 +276,31 @@ def _screened(**changes):
     ({"nu": (7, float("-inf"))}, "non_finite"),
     ({"qb": (3, 0.0)}, "quaternion"),            # norm 1 - qb[3]^2 away from 1
 ])
-def test_each_rejection_reason_of_one_sample(changes, reason):
-    assert _screened(**changes) == reason
+def test_each_rejection_reason_of_one_sample(paper_model, changes, reason):
+    assert _screened(_BothScreens(paper_model), **changes) == reason
 
 
-def test_a_zero_or_doubled_quaternion_is_refused():
+def test_a_zero_or_doubled_quaternion_is_refused(paper_model):
+    screen = _BothScreens(paper_model)
     rng = np.random.default_rng(4)
     qb, theta, nu = state(rng)
     for quat in (np.zeros(4), 2.0 * qb[3:7], qb[3:7] * (1 + 2e-3)):
         assert screen(Sample(1.0, np.r_[qb[:3], quat], theta, nu), None, noisy=True) == "quaternion"
     assert screen(Sample(1.0, np.r_[qb[:3], qb[3:7] * (1 + 5e-4)], theta, nu), None, noisy=True) is None
+
+
+def test_the_actuator_faults_saturate_and_lock(paper_model):
+    """actuator_faults: the command clipped at accel_limit (a NaN stays NaN), the locked joint's acceleration
+    -dtheta / dt from half a step before lock_time, the other joints untouched."""
+    fn = paper_model.workspace().actuator_faults
+    p = fault_parameters(paper_model, Faults(accel_limit=0.3, joint_lock=(2.0, 1.0)), DT)
+    command, dtheta = np.array([0.5, -0.7, 0.1, np.nan, -0.2, 0.31]), np.linspace(-0.2, 0.3, N)
+
+    def applied(t, parameters):           # unchecked: a NaN command is an input here
+        for buffer, value in zip(fn.inputs, ([t], command, dtheta, parameters)):
+            buffer[:] = value
+        fn.call_unchecked()
+        return fn.outputs[0].copy()
+    np.testing.assert_array_equal(applied(0.99, p), [0.3, -0.3, 0.1, np.nan, -0.2, 0.3])
+    np.testing.assert_array_equal(applied(0.995, p), [0.3, -dtheta[1] / DT, 0.1, np.nan, -0.2, 0.3])
+    np.testing.assert_array_equal(applied(5.0, fault_parameters(paper_model, Faults(), DT)), command)

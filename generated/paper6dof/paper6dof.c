@@ -108,6 +108,9 @@ extern "C" {
 #define casadi_f69 CASADI_PREFIX(f69)
 #define casadi_f7 CASADI_PREFIX(f7)
 #define casadi_f70 CASADI_PREFIX(f70)
+#define casadi_f71 CASADI_PREFIX(f71)
+#define casadi_f72 CASADI_PREFIX(f72)
+#define casadi_f73 CASADI_PREFIX(f73)
 #define casadi_f8 CASADI_PREFIX(f8)
 #define casadi_f9 CASADI_PREFIX(f9)
 #define casadi_fabs CASADI_PREFIX(fabs)
@@ -184,7 +187,7 @@ CASADI_SYMBOL_EXPORT int paper6dof__casadi_real_size(void) { return (int) sizeof
 
 CASADI_SYMBOL_EXPORT const char* paper6dof_model_hash(void) { return "45e58abdbad0d73574d227fc9f672054d17d6e4814a81397bdb25418d05182f0"; }
 
-CASADI_SYMBOL_EXPORT const char* paper6dof_manifest_digest(void) { return "bodies=aed76d8b593b0cdf description=665ed730e80f79f4 dimensions=8eacdf2defe3e393 format_version=d4735e3a265e16ee functions=49e52a00be1c5f23 generator=4800b486b697b19f joint_limits=b29e36c0a1fcde0d layouts=002bb4efeb0a3197 model=cfc57fac046fb63e model_hash=d7a251c15dc21c71 parameters=9cd1a2a32517fa0b source=1f98e0bd67466f27"; }
+CASADI_SYMBOL_EXPORT const char* paper6dof_manifest_digest(void) { return "bodies=aed76d8b593b0cdf description=665ed730e80f79f4 dimensions=8eacdf2defe3e393 format_version=d4735e3a265e16ee functions=413ad25cb8ba1771 generator=4800b486b697b19f joint_limits=b29e36c0a1fcde0d layouts=47be04e3472a98fb model=cfc57fac046fb63e model_hash=d7a251c15dc21c71 parameters=9cd1a2a32517fa0b source=1f98e0bd67466f27"; }
 
 #ifdef __cplusplus
 } /* extern "C" */

@@ -454,6 +454,60 @@ int paper6dof_sensor_sample_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, c
 #define paper6dof_sensor_sample_SZ_RES 2
 #define paper6dof_sensor_sample_SZ_IW 0
 #define paper6dof_sensor_sample_SZ_W 0
+int paper6dof_sample_screen(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
+int paper6dof_sample_screen_checkout(void);
+void paper6dof_sample_screen_release(int mem);
+void paper6dof_sample_screen_incref(void);
+void paper6dof_sample_screen_decref(void);
+casadi_int paper6dof_sample_screen_n_in(void);
+casadi_int paper6dof_sample_screen_n_out(void);
+casadi_real paper6dof_sample_screen_default_in(casadi_int i);
+const char* paper6dof_sample_screen_name_in(casadi_int i);
+const char* paper6dof_sample_screen_name_out(casadi_int i);
+const casadi_int* paper6dof_sample_screen_sparsity_in(casadi_int i);
+const casadi_int* paper6dof_sample_screen_sparsity_out(casadi_int i);
+int paper6dof_sample_screen_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+int paper6dof_sample_screen_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+#define paper6dof_sample_screen_SZ_ARG 7
+#define paper6dof_sample_screen_SZ_RES 1
+#define paper6dof_sample_screen_SZ_IW 0
+#define paper6dof_sample_screen_SZ_W 0
+int paper6dof_sensor_fault(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
+int paper6dof_sensor_fault_checkout(void);
+void paper6dof_sensor_fault_release(int mem);
+void paper6dof_sensor_fault_incref(void);
+void paper6dof_sensor_fault_decref(void);
+casadi_int paper6dof_sensor_fault_n_in(void);
+casadi_int paper6dof_sensor_fault_n_out(void);
+casadi_real paper6dof_sensor_fault_default_in(casadi_int i);
+const char* paper6dof_sensor_fault_name_in(casadi_int i);
+const char* paper6dof_sensor_fault_name_out(casadi_int i);
+const casadi_int* paper6dof_sensor_fault_sparsity_in(casadi_int i);
+const casadi_int* paper6dof_sensor_fault_sparsity_out(casadi_int i);
+int paper6dof_sensor_fault_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+int paper6dof_sensor_fault_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+#define paper6dof_sensor_fault_SZ_ARG 7
+#define paper6dof_sensor_fault_SZ_RES 2
+#define paper6dof_sensor_fault_SZ_IW 0
+#define paper6dof_sensor_fault_SZ_W 0
+int paper6dof_actuator_faults(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
+int paper6dof_actuator_faults_checkout(void);
+void paper6dof_actuator_faults_release(int mem);
+void paper6dof_actuator_faults_incref(void);
+void paper6dof_actuator_faults_decref(void);
+casadi_int paper6dof_actuator_faults_n_in(void);
+casadi_int paper6dof_actuator_faults_n_out(void);
+casadi_real paper6dof_actuator_faults_default_in(casadi_int i);
+const char* paper6dof_actuator_faults_name_in(casadi_int i);
+const char* paper6dof_actuator_faults_name_out(casadi_int i);
+const casadi_int* paper6dof_actuator_faults_sparsity_in(casadi_int i);
+const casadi_int* paper6dof_actuator_faults_sparsity_out(casadi_int i);
+int paper6dof_actuator_faults_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+int paper6dof_actuator_faults_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+#define paper6dof_actuator_faults_SZ_ARG 4
+#define paper6dof_actuator_faults_SZ_RES 1
+#define paper6dof_actuator_faults_SZ_IW 0
+#define paper6dof_actuator_faults_SZ_W 0
 int paper6dof_drive_model(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
 int paper6dof_drive_model_checkout(void);
 void paper6dof_drive_model_release(int mem);
