@@ -24,8 +24,11 @@ Priority (Eq. 32-33): ddtheta = bound + Hbmo^T (Hbmo Hbmo^T + rho^2 E)^-1 (b - H
 smallest singular value sigma_3 of Hbmo is at least sigma_min and rho^2 = (1 - (sigma_3/sigma_min)^2) sigma_min^2
 below (variable damping: ||Hbmo^+|| <= 1/sigma_min whatever the estimate).
 Without a usable sample (usable = 0: dropout, stale, NaN, outlier; the sample's values are then ignored) the
-last command is repeated for fault_hold s, then the joints brake to rest at braking x their acceleration
-limit, with the joint rates dead-reckoned from the commands. A command that is not finite (NaN, or beyond
+last command is repeated for fault_hold s, then the joints brake at braking x their acceleration limit, with
+the joint rates dead-reckoned from the commands (corrected by each usable sample's at dt / rate_time). The
+braking is reactionless (`hold_command`): the base rows' momentum Hbo w_b + Hbmo dtheta is conserved, so the
+joints brake under the attitude task that gives the base's share of it to the arm, and the base does not turn
+(with hold_reactionless = 0 each joint brakes on its own and the base turns with what the arm leaves it). A command that is not finite (NaN, or beyond
 COMMAND_CEILING: an estimate that overflows the arithmetic, as single precision's can) is not issued either: the
 step holds as without a usable sample and says so (non_finite).
 
@@ -175,7 +178,8 @@ def controller_step(name: str, attitude_dynamics: ca.Function, law: ca.Function,
     (qb, theta, nu, h) -> (Hbo, Hbmo, cbo). Built in MX so that the C calls these functions instead of copies."""
     step = _Step(attitude_dynamics, law, n)
     issued = step.issued(step.command)
-    state_next, ddtheta = commit(step.state, step.t, step.nu, step.command, issued, step.p)
+    state_next, ddtheta = commit(step.state, step.t, step.nu, step.command, issued, step.Hbmo, step.momentum,
+                                 step.p)
     diagnostics = step.pinv_diagnostics(issued, issued)
     return ca.Function(name, step.inputs, [state_next, ddtheta, _vector(CONTROLLER_DIAGNOSTICS, diagnostics),
                                            step.Hbmo, step.b, step.bound], list(INPUTS), list(OUTPUTS))
@@ -202,7 +206,7 @@ def controller_qp_step(name: str, attitude_dynamics: ca.Function, law: ca.Functi
     issued = step.issued(ca.if_else(solved, u, step.command))
     command, _ = effort(P["qp_effort"], step.qb, step.theta, step.nu, step.h, P["effort_limit"], lo, hi,
                         ca.if_else(solved, u, ca.fmin(ca.fmax(step.command, lo), hi)))
-    state_next, ddtheta = commit(step.state, step.t, step.nu, command, issued, step.p)
+    state_next, ddtheta = commit(step.state, step.t, step.nu, command, issued, step.Hbmo, step.momentum, step.p)
     diagnostics = step.pinv_diagnostics(ca.logic_and(fallback, issued), issued)
     diagnostics.update(qp_slack=ca.if_else(solved, ca.mmax(ca.fabs(slack)), 0), qp_fallback=fallback,
                        qp_bound_conflict=ca.logic_and(ok, conflict), qp_iterations=ca.if_else(ok, iterations, 0))
@@ -224,6 +228,7 @@ class _Step:
         self.P = {k: self.p[v] for k, v in CONTROLLER_PARAMETERS.slices(dims).items()}
         self.h = h = ca.vertcat(ca.fmax(h_hat[0], self.P["inv_mass_floor"]), h_hat[1:])
         Hbo, self.Hbmo, cbo = attitude_dynamics(self.qb, self.theta, self.nu, h)
+        self.momentum = ca.mtimes(Hbo, self.nu[3:6]) + ca.mtimes(self.Hbmo, self.nu[6:])   # the base rows' (Eq. 5)
         self.command, self.b, self.bound, self.sigma, self.damped, self.indefinite = law(
             self.state, self.t, self.qb, self.theta, self.nu, Hbo, self.Hbmo, cbo, self.p)
 
@@ -295,25 +300,55 @@ def _law_core(name: str, n: int) -> ca.Function:
 
 
 def controller_commit(name: str, n: int) -> ca.Function:
-    """The command issued and the state after it, SX: (state, t, nu, command, usable, p) -> (state_next, ddtheta).
-    From a usable sample ddtheta = command; without one the last command for fault_hold s, then braking (module
-    docstring). The state keeps ddtheta as `last` and dead-reckons `rates` with it."""
+    """The command issued and the state after it, SX: (state, t, nu, command, usable, Hbmo, momentum, p) ->
+    (state_next, ddtheta). From a usable sample ddtheta = command; without one the last command for fault_hold s,
+    then braking (`hold_command`, with the last usable sample's Hbmo and the state's `momentum`: the base rows'
+    momentum Hbo w_b + Hbmo dtheta of the usable samples, averaged over momentum_time, since it is conserved). The
+    state keeps ddtheta as `last` and dead-reckons `rates` with it."""
     dims = dimensions(n)
     state = ca.SX.sym("state", CONTROLLER_STATE.size(dims))
     p = ca.SX.sym("p", CONTROLLER_PARAMETERS.size(dims))
     t, usable, nu, command = ca.SX.sym("t"), ca.SX.sym("usable"), ca.SX.sym("nu", 6 + n), ca.SX.sym("command", n)
+    Hbmo, momentum = ca.SX.sym("Hbmo", 3, n), ca.SX.sym("momentum", 3)
     S = {k: state[v] for k, v in CONTROLLER_STATE.slices(dims).items()}
     P = {k: p[v] for k, v in CONTROLLER_PARAMETERS.slices(dims).items()}
     w_b, dtheta = nu[3:6], nu[6:]
     dt, ok = P["dt"], usable > 0
     held = ca.if_else(ok, 0, S["held"] + dt)
-    brake = P["braking"] * P["acceleration_limit"]
-    braking = ca.fmin(ca.fmax(-S["rates"] / dt, -brake), brake)
+    first = ca.logic_and(ok, S["has_prev"] <= 0)
+    averaged = ca.if_else(first, momentum, ca.if_else(ok, S["momentum"] + dt / P["momentum_time"] * (
+        momentum - S["momentum"]), S["momentum"]))
+    gain = ca.fmin(dt / P["rate_time"], 1.0)
+    rates_now = ca.if_else(first, dtheta, ca.if_else(ok, S["rates"] + gain * (dtheta - S["rates"]), S["rates"]))
+    braking = hold_command(rates_now, Hbmo, averaged, P)
     ddtheta = ca.if_else(ok, command, ca.if_else(held > P["fault_hold"], braking, S["last"]))
-    rates = ca.if_else(ok, dtheta, S["rates"]) + dt * ddtheta
+    rates = rates_now + dt * ddtheta
     fresh = ca.logic_and(ok, ca.logic_and(S["has_prev"] > 0, t > S["t_prev"]))
     dw_prev = ca.if_else(fresh, (w_b - S["w_prev"]) / (t - S["t_prev"]), S["dw_prev"])
     values = {"dw_prev": dw_prev, "w_prev": ca.if_else(ok, w_b, S["w_prev"]), "t_prev": ca.if_else(ok, t, S["t_prev"]),
-              "has_prev": ca.fmax(S["has_prev"], ok), "last": ddtheta, "rates": rates, "held": held}
-    return ca.Function(name, [state, t, nu, command, usable, p], [_vector(CONTROLLER_STATE, values), ddtheta],
-                       ["state", "t", "nu", "command", "usable", "p"], ["state_next", "ddtheta"], {"cse": True})
+              "has_prev": ca.fmax(S["has_prev"], ok), "last": ddtheta, "rates": rates, "held": held,
+              "momentum": averaged}
+    return ca.Function(name, [state, t, nu, command, usable, Hbmo, momentum, p],
+                       [_vector(CONTROLLER_STATE, values), ddtheta],
+                       ["state", "t", "nu", "command", "usable", "Hbmo", "momentum", "p"], ["state_next", "ddtheta"],
+                       {"cse": True})
+
+
+def hold_command(rates, Hbmo, momentum, P: dict):
+    """The braking command of a hold (no usable sample) from the dead-reckoned joint rates: each joint towards rest
+    at `braking` x its acceleration limit; with `hold_reactionless`, the rates braked along their own direction
+    (-rates / s, s the smallest time, at least dt, that keeps every joint within its braking: so the rates' null
+    space part shrinks) as the joint task of Eq. (32)-(33) under the attitude task Hbmo ddtheta = -k_hold (Hbmo
+    rates - momentum). The base rows' momentum Hbo w_b +
+    Hbmo dtheta is conserved, so the base turns at w_b = Hbo^-1 (momentum - Hbmo dtheta): the task takes the
+    base's rate into the arm at k_hold instead of letting the base turn. Clipped at the acceleration limits."""
+    brake = P["braking"] * P["acceleration_limit"]
+    braking = ca.fmin(ca.fmax(-rates / P["dt"], -brake), brake)
+    scale = P["dt"]                   # -rates / scale: the rates' direction, each joint within its braking
+    for i in range(rates.shape[0]):
+        scale = ca.fmax(scale, ca.fabs(rates[i]) / brake[i])
+    task = -P["k_hold"] * (ca.mtimes(Hbmo, rates) - momentum)
+    reactionless, _, _ = damped_priority(Hbmo, task, -rates / scale, P["sigma_min"])
+    limit = P["acceleration_limit"]
+    reactionless = ca.fmin(ca.fmax(reactionless, -limit), limit)
+    return ca.if_else(P["hold_reactionless"] > 0, reactionless, braking)

@@ -173,6 +173,13 @@ CONTROLLER_PARAMETERS = Layout((
                                      "joints brake"),
     Field("braking", 1, "1", 0.5, "braking deceleration as a fraction of the acceleration limit (fault "
                                    "braking; the QP's braking curve)"),
+    Field("hold_reactionless", 1, "1", 1.0, "1: a hold's braking is kept reactionless (codegen.control.hold_command); "
+                                            "0: each joint brakes on its own"),
+    Field("k_hold", 1, "1/s", 5.0, "a reactionless hold takes the base's rate into the arm at this rate"),
+    Field("rate_time", 1, "s", 0.1, "time constant of the correction of the dead-reckoned joint rates by the "
+                                    "measured ones (dt: the measured ones alone)"),
+    Field("momentum_time", 1, "s", 1.0, "time constant of the controller's average of the base rows' momentum "
+                                        "(conserved: the average only takes out the sensors' noise)"),
     Field("acceleration_limit", "n", "rad/s^2", None, "joint acceleration limits (the model's)"),
     Field("position_lower", "n", "rad", None, "joint position lower limits (the model's, -1e30: unbounded; the QP "
                                               "only)"),
@@ -198,8 +205,11 @@ CONTROLLER_STATE = Layout((
     Field("t_prev", 1, "s", 0.0, "time of the last usable sample"),
     Field("has_prev", 1, "1", 0.0, "1 once a usable sample was seen"),
     Field("last", "n", "rad/s^2", 0.0, "the last command"),
-    Field("rates", "n", "rad/s", 0.0, "joint rates dead-reckoned from the commands"),
+    Field("rates", "n", "rad/s", 0.0, "joint rates dead-reckoned from the commands, corrected by the usable "
+                                      "samples' (rate_time)"),
     Field("held", 1, "s", 0.0, "time since the last usable sample"),
+    Field("momentum", 3, "N m s", 0.0, "the base rows' momentum Hbo w_b + Hbmo dtheta at the estimate, averaged "
+                                       "over the usable samples (momentum_time): what a hold keeps"),
 ))
 CONTROLLER_DIAGNOSTICS = Layout((
     Field("sigma_min", 1, "kg m^2", None, "smallest singular value of Hbmo_hat when the pseudoinverse command was "

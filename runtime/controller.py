@@ -187,7 +187,7 @@ def controller_parameters(model: Model, scenario: Scenario, q_desired: np.ndarra
                   rate_margin=rate_margin, amplitude=ref.amplitude, harmonic=ref.harmonic, theta_home=ref.home,
                   theta_capture=ref.capture, home_time=ref.home_time, fourier_sin=ref.fourier_sin.ravel(),
                   fourier_cos=ref.fourier_cos.ravel(), effort_limit=np.where(np.isfinite(model.limits.effort), model.limits.effort, NO_EFFORT),
-                  qp_effort=float(config.qp_effort))
+                  qp_effort=float(config.qp_effort), hold_reactionless=float(config.hold_reactionless))
     return vector(entries, values)
 
 

@@ -268,6 +268,13 @@ class ControllerConfig:
     qp_braking: Real = _layout(CONTROLLER_PARAMETERS, "braking", doc="braking deceleration, as a fraction of the "
                                "acceleration limit (fault braking; the QP's braking curve)", gt=0, le=1.0)
     fault_hold: Real = _layout(CONTROLLER_PARAMETERS, "fault_hold", ge=0, le=FAULT_HOLD_MAX, usual=(0.0, 1.0))
+    hold_reactionless: Bool = _layout(CONTROLLER_PARAMETERS, "hold_reactionless", bool,
+                                      "a hold's braking keeps the base still: the joints brake under the attitude "
+                                      "task of the dead-reckoned rates and the base's momentum (false: each joint "
+                                      "brakes on its own, open loop)")
+    k_hold: Real = _layout(CONTROLLER_PARAMETERS, "k_hold", gt=0, le=1e3, usual=(0.5, 50.0))
+    rate_time: Real = _layout(CONTROLLER_PARAMETERS, "rate_time", gt=0, le=100.0, usual=(0.01, 1.0))
+    momentum_time: Real = _layout(CONTROLLER_PARAMETERS, "momentum_time", gt=0, le=1e4, usual=(0.1, 100.0))
 
     @model_validator(mode="after")
     def _effort(self):

@@ -234,11 +234,11 @@ def test_indefinite_or_non_physical_estimates_keep_the_command_finite(paper_mode
 
 
 def test_without_samples_the_command_is_held_then_the_joints_brake(paper_model):
-    """fault_hold = 0.1 s: ten steps repeat the last command, then -rates/dt clipped to braking * a_max, with
-    the rates dead-reckoned from the commands."""
+    """hold_reactionless = false, fault_hold = 0.1 s: ten steps repeat the last command, then -rates/dt clipped to
+    braking * a_max, with the rates dead-reckoned from the commands."""
     model = paper_model
     qb, theta, nu = at_rest_momentum_state(model, 67)
-    ctl = controller(model)
+    ctl = controller(model, hold_reactionless=False)
     last = ctl.step(0.0, sample(qb, theta, nu), model.h_true).ddtheta
     rates = nu[6:] + DT * last
     brake = ControllerConfig().qp_braking * model.limits.acceleration
@@ -250,6 +250,36 @@ def test_without_samples_the_command_is_held_then_the_joints_brake(paper_model):
         rates = rates + DT * cmd.ddtheta
         last = cmd.ddtheta
     assert np.abs(rates).max() < 1e-12        # braked to rest
+
+
+@pytest.mark.parametrize("prioritization", ["pinv", "qp"])
+def test_a_reactionless_hold_brakes_the_joints_and_keeps_the_base_momentum_in_the_arm(paper_model, prioritization):
+    """After fault_hold, the hold brakes the joints with the base's share of the momentum kept: Hbo w_b = m - Hbmo
+    dtheta goes to 0 (m the base rows' momentum of the samples, here one sample with a base rate), the joints
+    come to rest where the base rate allows, every command within the acceleration limits; open-loop braking
+    (hold_reactionless = false) leaves the base turning."""
+    model = paper_model
+    qb, theta, nu = at_rest_momentum_state(model, 69)
+    h = model.h_true
+    H = model.dynamics(qb, theta, nu, h).H
+    nu = nu.copy()
+    nu[:6] = -np.linalg.solve(H[:6, :6], H[:6, 6:] @ nu[6:])     # P = L = 0: the captured system at rest
+    turning = np.array([2e-4, -1e-4, 1.5e-4])
+    nu[3:6] += turning                                          # then the base turning at the last sample
+    Hbo, Hbmo, _ = model.attitude_dynamics(qb, theta, nu, h)
+    momentum = Hbo @ nu[3:6] + Hbmo @ nu[6:]
+    turned = {}
+    for reactionless in (True, False):
+        ctl = controller(model, prioritization=prioritization, hold_reactionless=reactionless, fault_hold=0.0)
+        rates = nu[6:] + DT * ctl.step(0.0, sample(qb, theta, nu), h).ddtheta
+        limit = model.limits.acceleration
+        for k in range(1, 800):
+            cmd = ctl.step(k * DT, None, h)
+            assert np.all(np.abs(cmd.ddtheta) <= limit * (1 + 1e-12))
+            rates = rates + DT * cmd.ddtheta
+        turned[reactionless] = np.linalg.norm(np.linalg.solve(Hbo, momentum - Hbmo @ rates))   # the base's rate
+        assert np.abs(rates).max() < 0.05          # braked (the arm carries the base's momentum)
+    assert turned[True] < 1e-6 * np.linalg.norm(turning) and turned[False] > 0.5 * np.linalg.norm(turning)
 
 
 @pytest.mark.parametrize("prioritization", ["pinv", "qp"])
@@ -290,7 +320,7 @@ def _oracle_replay(model, scenario, q_d, steps, log) -> list[Command]:
     out = []
     for t, smp, h_hat, _ in log:
         if smp is None:
-            out.append(oracle.hold())
+            out.append(oracle.hold(h_hat))
         else:
             out.append(oracle.command(int(round(t / DT)), smp.qb, smp.theta, smp.nu, h_hat))
             oracle.observe(smp.t, smp.nu[3:6])

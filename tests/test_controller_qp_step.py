@@ -65,6 +65,15 @@ def _parameters(model, **changes):
     return p
 
 
+def _rates_now(P, S, state, nu):
+    """The joint rates a usable sample gives the state: its own at the first one, else the dead-reckoned ones
+    corrected towards them at dt / rate_time."""
+    if state[S["has_prev"]][0] <= 0:
+        return nu[6:]
+    rates = state[S["rates"]]
+    return rates + min(P["dt"][0] / P["rate_time"][0], 1.0) * (nu[6:] - rates)
+
+
 def _by_hand(model, p, state, t, qb, theta, nu, h_hat, usable):
     """controller_step, then qp_step on its tasks from a usable sample: the QP's command if it converged, else
     the pseudoinverse's clipped into qp_bounds, with `last` and `rates` of the state from the command issued."""
@@ -87,7 +96,7 @@ def _by_hand(model, p, state, t, qb, theta, nu, h_hat, usable):
         ddtheta = solved.ddtheta
         diag[0], diag[1] = np.nan, 0.0                   # sigma_min and damped: of the pseudoinverse command only
     state_next[S["last"]] = ddtheta
-    state_next[S["rates"]] = nu[6:] + P["dt"] * ddtheta
+    state_next[S["rates"]] = _rates_now(P, S, state, nu) + P["dt"] * ddtheta
     return state_next, ddtheta, diag + [np.abs(solved.slack).max() if converged else 0.0, float(not converged),
                                         float(solved.bound_conflict[0]), float(solved.iterations[0])]
 
@@ -122,13 +131,15 @@ def test_the_step_is_controller_step_and_qp_step_composed(paper_model, recorded,
 
 
 def test_the_state_keeps_the_command_issued(paper_model, recorded):
-    """`last` is the command, `rates` the sample's joint rates (the last rates while holding) plus dt times it."""
+    """`last` is the command, `rates` the sample's joint rates (filtered: `_rates_now`; the last rates while
+    holding) plus dt times it."""
     p = _parameters(paper_model)
+    P = {k: p[v] for k, v in field_slices(paper_model.manifest["layouts"]["controller_parameters"]).items()}
     S = field_slices(paper_model.manifest["layouts"]["controller_state"])
     for state, t, qb, theta, nu, h_hat, usable in recorded:
         ours = paper_model.controller_qp_step(state, [t], qb, theta, nu, h_hat, [usable], p)
         np.testing.assert_array_equal(ours.controller_state_next[S["last"]], ours.ddtheta)
-        before = nu[6:] if usable else state[S["rates"]]
+        before = _rates_now(P, S, state, nu) if usable else state[S["rates"]]
         np.testing.assert_array_equal(ours.controller_state_next[S["rates"]], before + DT * ours.ddtheta)
 
 

@@ -4,11 +4,13 @@ momentum. (The 200 s thresholds over seeds are the committed study of docs/noise
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 from spacecl.runtime import plant as plant_module
-from spacecl.runtime.scenario import Scenario
+from spacecl.runtime.scenario import Scenario, load_scenario
 from spacecl.runtime.simulation import simulate
 
 
@@ -61,9 +63,9 @@ def test_faults_are_screened_counted_and_survived(paper_model):
     assert s["samples_rejected"] == sum(by.values())
     assert s["param_error_final_max"] < 5e-3 and s["base_attitude_max_deg"] < 1.0
     t, rates = result.series["t"], result.series["dtheta"]
-    during = (t > 20.0 + 1.0) & (t < 30.0)            # the hold brakes the joints to rest during the dropout,
-    assert np.abs(rates[during]).max() < 5 * 1e-4     # to the rest it dead-reckons: within 5 sigma of the tachometer
-    np.testing.assert_array_equal(np.diff(rates[during], axis=0), 0.0)       # and commands zero once there
+    during = (t > 20.0 + 1.0) & (t < 30.0)            # the hold brakes the joints during the dropout, to the rates
+    assert np.abs(rates[during]).max() < 5 * 1e-4     # that carry the base's momentum: within 5 sigma of the tachometer
+    assert np.abs(result.series["attitude_deg"][(t >= 8.0) & (t < 30.0)]).max() < 0.05     # the base held
     rejected = result.series["rejected"]
     assert np.all(rejected[(t > 8.05) & (t < 17.95)] >= 0)
 
@@ -137,3 +139,22 @@ def test_targets_never_seen_are_identified_with_nominal_sensors(paper_model, see
     # 9 L_sigma, with the controller given the prior mean until the data are well posed; 2.96e-3 with the
     # running estimate before that): bounded here by 1e-2, the covariance's consistency is issue 22, item 6
     assert s["param_error_final_max"] < 1e-2 and s["L_error"] < L_BIAS_BOUND
+
+
+@pytest.mark.parametrize("prioritization, seed", [("pinv", 1), ("qp", 0)])
+def test_the_hold_keeps_the_base_still_through_the_stale_and_dropout_periods(paper_model, prioritization, seed):
+    """scenarios/sensor_faults.toml, 200 s (the C loop): through its 10 s stale period and its 10 s dropout the base
+    stays within 0.05 deg, and the estimate ends below the nominal 1e-3; the joints braking each on its own
+    (hold_reactionless = false) turn the base beyond it."""
+    path = Path(__file__).resolve().parents[1] / "scenarios" / "sensor_faults.toml"
+    worst = {}
+    for reactionless in (True, False):
+        scenario = load_scenario(path).replace(seed=seed, controller={
+            "prioritization": prioritization, "hold_reactionless": reactionless})
+        result = simulate(paper_model, scenario)
+        t, attitude = result.series["t"], np.abs(result.series["attitude_deg"])
+        held = ((t >= 60.0) & (t < 72.0)) | ((t >= 80.0) & (t < 92.0))     # each period and 2 s after it
+        worst[reactionless] = attitude[held].max()
+        if reactionless:
+            assert result.summary["loop"] == "c" and result.summary["param_error_final_max"] < 1e-3
+    assert worst[True] < 0.05 < worst[False]

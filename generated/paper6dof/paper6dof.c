@@ -117,6 +117,7 @@ extern "C" {
 #define casadi_fmax CASADI_PREFIX(fmax)
 #define casadi_fmin CASADI_PREFIX(fmin)
 #define casadi_mmax CASADI_PREFIX(mmax)
+#define casadi_mtimes_dense CASADI_PREFIX(mtimes_dense)
 #define casadi_s0 CASADI_PREFIX(s0)
 #define casadi_s1 CASADI_PREFIX(s1)
 #define casadi_s10 CASADI_PREFIX(s10)
@@ -138,7 +139,6 @@ extern "C" {
 #define casadi_s25 CASADI_PREFIX(s25)
 #define casadi_s26 CASADI_PREFIX(s26)
 #define casadi_s27 CASADI_PREFIX(s27)
-#define casadi_s28 CASADI_PREFIX(s28)
 #define casadi_s3 CASADI_PREFIX(s3)
 #define casadi_s4 CASADI_PREFIX(s4)
 #define casadi_s5 CASADI_PREFIX(s5)
@@ -187,7 +187,7 @@ CASADI_SYMBOL_EXPORT int paper6dof__casadi_real_size(void) { return (int) sizeof
 
 CASADI_SYMBOL_EXPORT const char* paper6dof_model_hash(void) { return "45e58abdbad0d73574d227fc9f672054d17d6e4814a81397bdb25418d05182f0"; }
 
-CASADI_SYMBOL_EXPORT const char* paper6dof_manifest_digest(void) { return "bodies=aed76d8b593b0cdf description=665ed730e80f79f4 dimensions=8eacdf2defe3e393 format_version=d4735e3a265e16ee functions=413ad25cb8ba1771 generator=4800b486b697b19f joint_limits=b29e36c0a1fcde0d layouts=47be04e3472a98fb model=cfc57fac046fb63e model_hash=d7a251c15dc21c71 parameters=9cd1a2a32517fa0b source=1f98e0bd67466f27"; }
+CASADI_SYMBOL_EXPORT const char* paper6dof_manifest_digest(void) { return "bodies=aed76d8b593b0cdf description=665ed730e80f79f4 dimensions=8eacdf2defe3e393 format_version=d4735e3a265e16ee functions=c09ac5781d50ad34 generator=4800b486b697b19f joint_limits=b29e36c0a1fcde0d layouts=d3f25f0c3a8c19f1 model=cfc57fac046fb63e model_hash=d7a251c15dc21c71 parameters=9cd1a2a32517fa0b source=1f98e0bd67466f27"; }
 
 #ifdef __cplusplus
 } /* extern "C" */

@@ -117,6 +117,7 @@ extern "C" {
 #define casadi_fmax CASADI_PREFIX(fmax)
 #define casadi_fmin CASADI_PREFIX(fmin)
 #define casadi_mmax CASADI_PREFIX(mmax)
+#define casadi_mtimes_dense CASADI_PREFIX(mtimes_dense)
 #define casadi_s0 CASADI_PREFIX(s0)
 #define casadi_s1 CASADI_PREFIX(s1)
 #define casadi_s10 CASADI_PREFIX(s10)
@@ -138,7 +139,6 @@ extern "C" {
 #define casadi_s25 CASADI_PREFIX(s25)
 #define casadi_s26 CASADI_PREFIX(s26)
 #define casadi_s27 CASADI_PREFIX(s27)
-#define casadi_s28 CASADI_PREFIX(s28)
 #define casadi_s3 CASADI_PREFIX(s3)
 #define casadi_s4 CASADI_PREFIX(s4)
 #define casadi_s5 CASADI_PREFIX(s5)
@@ -184,16 +184,16 @@ static void casadi_copy(const casadi_real* x, casadi_int n, casadi_real* y) {
 
 #define casadi_to_int(x) ((casadi_int) x)
 
-#ifndef casadi_nan
-  #define casadi_nan ((casadi_real)NAN)
-#endif
-
 static void casadi_clear(casadi_real* x, casadi_int n) {
   casadi_int i;
   if (x) {
     for (i=0; i<n; ++i) *x++ = 0;
   }
 }
+
+#ifndef casadi_nan
+  #define casadi_nan ((casadi_real)NAN)
+#endif
 
 #ifndef casadi_inf
   #define casadi_inf INFINITY

@@ -117,6 +117,7 @@ extern "C" {
 #define casadi_fmax CASADI_PREFIX(fmax)
 #define casadi_fmin CASADI_PREFIX(fmin)
 #define casadi_mmax CASADI_PREFIX(mmax)
+#define casadi_mtimes_dense CASADI_PREFIX(mtimes_dense)
 #define casadi_s0 CASADI_PREFIX(s0)
 #define casadi_s1 CASADI_PREFIX(s1)
 #define casadi_s10 CASADI_PREFIX(s10)
@@ -138,7 +139,6 @@ extern "C" {
 #define casadi_s25 CASADI_PREFIX(s25)
 #define casadi_s26 CASADI_PREFIX(s26)
 #define casadi_s27 CASADI_PREFIX(s27)
-#define casadi_s28 CASADI_PREFIX(s28)
 #define casadi_s3 CASADI_PREFIX(s3)
 #define casadi_s4 CASADI_PREFIX(s4)
 #define casadi_s5 CASADI_PREFIX(s5)
@@ -189,7 +189,7 @@ static casadi_real casadi_fabs(casadi_real x) {
 
 static const casadi_int casadi_s5[3] = {3, 1, 1};
 static const casadi_int casadi_s15[3] = {1, 1, 1};
-static const casadi_int casadi_s28[3] = {25, 1, 1};
+static const casadi_int casadi_s27[3] = {25, 1, 1};
 
 /* paper6dof_sample_screen:(t,sample[25],present,last_t,last_sample[25],has_last,screen_p[3])->(reason) */
 static int casadi_f69(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
@@ -451,10 +451,10 @@ CASADI_SYMBOL_EXPORT const char* paper6dof_sample_screen_name_out(casadi_int i) 
 CASADI_SYMBOL_EXPORT const casadi_int* paper6dof_sample_screen_sparsity_in(casadi_int i) {
   switch (i) {
     case 0: return casadi_s15;
-    case 1: return casadi_s28;
+    case 1: return casadi_s27;
     case 2: return casadi_s15;
     case 3: return casadi_s15;
-    case 4: return casadi_s28;
+    case 4: return casadi_s27;
     case 5: return casadi_s15;
     case 6: return casadi_s5;
     default: return 0;

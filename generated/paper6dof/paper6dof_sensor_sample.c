@@ -117,6 +117,7 @@ extern "C" {
 #define casadi_fmax CASADI_PREFIX(fmax)
 #define casadi_fmin CASADI_PREFIX(fmin)
 #define casadi_mmax CASADI_PREFIX(mmax)
+#define casadi_mtimes_dense CASADI_PREFIX(mtimes_dense)
 #define casadi_s0 CASADI_PREFIX(s0)
 #define casadi_s1 CASADI_PREFIX(s1)
 #define casadi_s10 CASADI_PREFIX(s10)
@@ -138,7 +139,6 @@ extern "C" {
 #define casadi_s25 CASADI_PREFIX(s25)
 #define casadi_s26 CASADI_PREFIX(s26)
 #define casadi_s27 CASADI_PREFIX(s27)
-#define casadi_s28 CASADI_PREFIX(s28)
 #define casadi_s3 CASADI_PREFIX(s3)
 #define casadi_s4 CASADI_PREFIX(s4)
 #define casadi_s5 CASADI_PREFIX(s5)
@@ -182,8 +182,8 @@ static const casadi_int casadi_s0[3] = {7, 1, 1};
 static const casadi_int casadi_s1[3] = {6, 1, 1};
 static const casadi_int casadi_s2[3] = {12, 1, 1};
 static const casadi_int casadi_s5[3] = {3, 1, 1};
-static const casadi_int casadi_s27[3] = {24, 1, 1};
-static const casadi_int casadi_s28[3] = {25, 1, 1};
+static const casadi_int casadi_s16[3] = {24, 1, 1};
+static const casadi_int casadi_s27[3] = {25, 1, 1};
 
 /* paper6dof_sensor_sample:(qb[7],theta[6],nu[12],sensor_errors[24],encoder[6],sensor_p[3])->(sample[25],encoder_next[6]) */
 static int casadi_f68(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
@@ -560,7 +560,7 @@ CASADI_SYMBOL_EXPORT const casadi_int* paper6dof_sensor_sample_sparsity_in(casad
     case 0: return casadi_s0;
     case 1: return casadi_s1;
     case 2: return casadi_s2;
-    case 3: return casadi_s27;
+    case 3: return casadi_s16;
     case 4: return casadi_s1;
     case 5: return casadi_s5;
     default: return 0;
@@ -569,7 +569,7 @@ CASADI_SYMBOL_EXPORT const casadi_int* paper6dof_sensor_sample_sparsity_in(casad
 
 CASADI_SYMBOL_EXPORT const casadi_int* paper6dof_sensor_sample_sparsity_out(casadi_int i) {
   switch (i) {
-    case 0: return casadi_s28;
+    case 0: return casadi_s27;
     case 1: return casadi_s1;
     default: return 0;
   }

@@ -17,7 +17,10 @@ Safeguards (the paper leaves them open):
   is indefinite (Lambda_2 = 0 otherwise).
 - Without a usable sample (dropout, stale, NaN, outlier) `hold` repeats the last command for `fault_hold` s,
   then brakes the joints to rest at `qp_braking` of their acceleration limit, dead-reckoning the joint rates
-  from the commands: with the joints at rest the base stays still (zero momentum).
+  from the commands (corrected by each usable sample's at dt / rate_time). With `hold_reactionless` that
+  braking, along the rates' own direction within each joint's braking, is the joint task under the attitude task Hbmo ddtheta = -k_hold (Hbmo rates - m), m the base rows'
+  momentum Hbo w_b + Hbmo dtheta averaged over the usable samples (momentum_time), Hbmo the last usable
+  sample's, clipped at the acceleration limits: the base's rate goes into the arm instead of turning it.
 - The controller evaluates the model at h_hat with 1/m clipped to at least `inv_mass_floor`: an estimate
   crossing 1/m = 0 would otherwise make Hbo_hat infinite.
 - Hbmo^+ = Hbmo^T (Hbmo Hbmo^T + rho^2 E)^-1, with rho = 0 (the exact pseudoinverse) while the smallest
@@ -77,6 +80,8 @@ class ReactionlessController:
         self._rates = np.zeros(model.n)
         self._held = 0.0
         self._brake = config.qp_braking * model.limits.acceleration
+        self._limits = model.limits
+        self._momentum, self._sample = None, None       # the averaged base momentum, the last usable sample
         self._K1, self._K2 = config.k_o1, config.k_o2
         self._qp = BoundedQP(model.n, qp_limits(model, scenario), dt, config.qp_slack_weight, config.qp_max_iter,
                              config.qp_braking) \
@@ -164,16 +169,33 @@ class ReactionlessController:
     def command(self, k: int, qb, theta, nu, h_hat) -> Command:
         """ddtheta_c at step k of the run (Eq. 32-33 or the bounded QP), remembered for `hold`."""
         cmd = self._command(k, qb, theta, nu, h_hat)
+        Hbo, Hbmo, _ = (a.copy() for a in self.attitude_terms(qb, theta, nu, h_hat))
+        self._sample = (qb.copy(), theta.copy(), nu.copy())
+        momentum = Hbo @ nu[3:6] + Hbmo @ nu[6:]
+        if self._momentum is None:                       # the first usable sample
+            self._momentum, rates = momentum, nu[6:].copy()
+        else:
+            self._momentum = self._momentum + self.dt / self.config.momentum_time * (momentum - self._momentum)
+            rates = self._rates + min(self.dt / self.config.rate_time, 1.0) * (nu[6:] - self._rates)
         self._last[:] = cmd.ddtheta
-        self._rates[:] = nu[6:] + self.dt * cmd.ddtheta
+        self._rates[:] = rates + self.dt * cmd.ddtheta
         self._held = 0.0
         return cmd
 
-    def hold(self) -> Command:
-        """The command of a step without a usable sample (module docstring)."""
+    def hold(self, h_hat) -> Command:
+        """The command of a step without a usable sample (module docstring), Hbmo at the last usable sample and
+        this step's estimate h_hat."""
         self._held += self.dt
         if self._held > self.config.fault_hold:
-            self._last[:] = np.clip(-self._rates / self.dt, -self._brake, self._brake)
+            braking = np.clip(-self._rates / self.dt, -self._brake, self._brake)
+            if self.config.hold_reactionless and self._sample is not None:
+                A = self.attitude_terms(*self._sample, h_hat)[1].copy()
+                pinv, _, _ = damped_pinv(A, self.config.sigma_min)
+                task = -self.config.k_hold * (A @ self._rates - self._momentum)
+                limit = self._limits.acceleration
+                along = -self._rates / max(self.dt, float(np.max(np.abs(self._rates) / self._brake)))
+                braking = np.clip(along + pinv @ (task - A @ along), -limit, limit)
+            self._last[:] = braking
         self._rates += self.dt * self._last
         return Command(self._last.copy(), math.nan, False, False, 0.0, False, False, False)
 

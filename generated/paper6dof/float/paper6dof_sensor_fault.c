@@ -117,6 +117,7 @@ extern "C" {
 #define casadi_fmax CASADI_PREFIX(fmax)
 #define casadi_fmin CASADI_PREFIX(fmin)
 #define casadi_mmax CASADI_PREFIX(mmax)
+#define casadi_mtimes_dense CASADI_PREFIX(mtimes_dense)
 #define casadi_s0 CASADI_PREFIX(s0)
 #define casadi_s1 CASADI_PREFIX(s1)
 #define casadi_s10 CASADI_PREFIX(s10)
@@ -138,7 +139,6 @@ extern "C" {
 #define casadi_s25 CASADI_PREFIX(s25)
 #define casadi_s26 CASADI_PREFIX(s26)
 #define casadi_s27 CASADI_PREFIX(s27)
-#define casadi_s28 CASADI_PREFIX(s28)
 #define casadi_s3 CASADI_PREFIX(s3)
 #define casadi_s4 CASADI_PREFIX(s4)
 #define casadi_s5 CASADI_PREFIX(s5)
@@ -180,7 +180,7 @@ static casadi_real casadi_sq(casadi_real x) { return x*x;}
 
 static const casadi_int casadi_s3[3] = {10, 1, 1};
 static const casadi_int casadi_s15[3] = {1, 1, 1};
-static const casadi_int casadi_s28[3] = {25, 1, 1};
+static const casadi_int casadi_s27[3] = {25, 1, 1};
 
 /* paper6dof_sensor_fault:(t,sample[25],previous_t,previous[25],has_previous,fault,fault_p[10])->(t_out,sample_out[25]) */
 static int casadi_f70(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
@@ -586,9 +586,9 @@ CASADI_SYMBOL_EXPORT const char* paper6dof_sensor_fault_name_out(casadi_int i) {
 CASADI_SYMBOL_EXPORT const casadi_int* paper6dof_sensor_fault_sparsity_in(casadi_int i) {
   switch (i) {
     case 0: return casadi_s15;
-    case 1: return casadi_s28;
+    case 1: return casadi_s27;
     case 2: return casadi_s15;
-    case 3: return casadi_s28;
+    case 3: return casadi_s27;
     case 4: return casadi_s15;
     case 5: return casadi_s15;
     case 6: return casadi_s3;
@@ -599,7 +599,7 @@ CASADI_SYMBOL_EXPORT const casadi_int* paper6dof_sensor_fault_sparsity_in(casadi
 CASADI_SYMBOL_EXPORT const casadi_int* paper6dof_sensor_fault_sparsity_out(casadi_int i) {
   switch (i) {
     case 0: return casadi_s15;
-    case 1: return casadi_s28;
+    case 1: return casadi_s27;
     default: return 0;
   }
 }
