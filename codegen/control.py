@@ -53,7 +53,7 @@ import math
 
 import casadi as ca
 
-from spacecl.codegen import linalg
+from spacecl.codegen import linalg, screening
 from spacecl.codegen.layout import (CONTROLLER_DIAGNOSTICS, CONTROLLER_PARAMETERS, CONTROLLER_QP_DIAGNOSTICS,
                             CONTROLLER_STATE, FOURIER_TERMS, dimensions)
 
@@ -219,12 +219,17 @@ class _Step:
 
     def __init__(self, attitude_dynamics: ca.Function, law: ca.Function, n: int):
         dims = dimensions(n)
-        self.state = ca.MX.sym("state", CONTROLLER_STATE.size(dims))
+        state, usable = ca.MX.sym("state", CONTROLLER_STATE.size(dims)), ca.MX.sym("usable")
         self.p = ca.MX.sym("p", CONTROLLER_PARAMETERS.size(dims))
-        self.t, self.usable = ca.MX.sym("t"), ca.MX.sym("usable")
+        self.t = ca.MX.sym("t")
         self.qb, self.theta = ca.MX.sym("qb", 7), ca.MX.sym("theta", n)
         self.nu, h_hat = ca.MX.sym("nu", 6 + n), ca.MX.sym("h_hat", 10)
-        self.inputs = [self.state, self.t, self.qb, self.theta, self.nu, h_hat, self.usable, self.p]
+        self.inputs = [state, self.t, self.qb, self.theta, self.nu, h_hat, usable, self.p]
+        size = CONTROLLER_STATE.size(dims)
+        guard = screening.step_guard(f"{law.name()}_guard", n, size, CONTROLLER_PARAMETERS.size(dims),
+                                     lambda p: ca.SX.zeros(size))         # the initial state: all zeros
+        self.state, self.usable, self.state_reset, self.input_fault = guard(state, self.qb, self.theta, self.nu,
+                                                                            usable, self.p)
         self.P = {k: self.p[v] for k, v in CONTROLLER_PARAMETERS.slices(dims).items()}
         self.h = h = ca.vertcat(ca.fmax(h_hat[0], self.P["inv_mass_floor"]), h_hat[1:])
         Hbo, self.Hbmo, cbo = attitude_dynamics(self.qb, self.theta, self.nu, h)
@@ -247,7 +252,8 @@ class _Step:
         ok = self.usable > 0
         return {"sigma_min": ca.if_else(pinv_issued, self.sigma, math.nan),
                 "damped": ca.logic_and(pinv_issued, self.damped), "hbo_indefinite": ca.logic_and(ok, self.indefinite),
-                "holding": 1 - issued, "non_finite": self.non_finite}
+                "holding": 1 - issued, "non_finite": self.non_finite, "state_reset": self.state_reset,
+                "input_fault": self.input_fault}
 
 
 def _vector(layout, values: dict):

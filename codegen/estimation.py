@@ -48,7 +48,7 @@ import math
 
 import casadi as ca
 
-from spacecl.codegen import linalg
+from spacecl.codegen import linalg, screening
 from spacecl.codegen.layout import (ESTIMATOR_DIAGNOSTICS, ESTIMATOR_PARAMETERS, ESTIMATOR_STATE, RATE_HALF, RATE_WINDOW,
                             dimensions, rate_window)
 
@@ -161,9 +161,13 @@ def estimator_step(name: str, regressor: ca.Function, sensitivity: ca.Function, 
     -> (dyr [3 x ne], dPsir [30 x ne]), from_reduced hr -> h: the model's generated reduced-form functions.
     Built in MX so that the C calls the generated regressor and sensitivity instead of copies of them."""
     dims = dimensions(n)
-    state, p = ca.MX.sym("state", ESTIMATOR_STATE.size(dims)), ca.MX.sym("p", ESTIMATOR_PARAMETERS.size(dims))
-    qb, theta, nu, usable = ca.MX.sym("qb", 7), ca.MX.sym("theta", n), ca.MX.sym("nu", 6 + n), ca.MX.sym("usable")
+    state_in, p = ca.MX.sym("state", ESTIMATOR_STATE.size(dims)), ca.MX.sym("p", ESTIMATOR_PARAMETERS.size(dims))
+    qb, theta, nu, usable_in = ca.MX.sym("qb", 7), ca.MX.sym("theta", n), ca.MX.sym("nu", 6 + n), ca.MX.sym("usable")
     ddtheta = ca.MX.sym("ddtheta", n)
+    size, x0 = ESTIMATOR_STATE.size(dims), ESTIMATOR_PARAMETERS.slices(dims)["x0"]
+    guard = screening.step_guard(f"{name}_guard", n, size, ESTIMATOR_PARAMETERS.size(dims),
+                                 lambda q: ca.vertcat(q[x0], ca.SX.zeros(size - (x0.stop - x0.start))))
+    state, usable, state_reset, input_fault = guard(state_in, qb, theta, nu, usable_in, p)
     S_ = {k: state[v] for k, v in ESTIMATOR_STATE.slices(dims).items()}
     P = {k: p[v] for k, v in ESTIMATOR_PARAMETERS.slices(dims).items()}
     # the rows' sample: this one, or the centre of the encoder window once it is full
@@ -191,9 +195,10 @@ def estimator_step(name: str, regressor: ca.Function, sensitivity: ca.Function, 
     start = ESTIMATOR_STATE.slices(dims)["window_theta"].start
     state_next = ca.vertcat(state_next[:count], S_["projections"] + ca.logic_and(accepted, projected),
                             state_next[count + 1:start], window)
-    diag = ca.vertcat(diag[:at["projected"].start], projected, diag[at["projected"].start + 1:])
-    return ca.Function(name, [state, qb, theta, nu, usable, ddtheta, p], [state_next, h, h_control, L, diag, A, b],
-                       list(INPUTS), list(OUTPUTS))
+    diag = ca.vertcat(diag[:at["projected"].start], projected, diag[at["projected"].start + 1:], state_reset,
+                      input_fault)
+    return ca.Function(name, [state_in, qb, theta, nu, usable_in, ddtheta, p],
+                       [state_next, h, h_control, L, diag, A, b], list(INPUTS), list(OUTPUTS))
 
 
 def _shift(window: ca.MX, newest: ca.MX) -> ca.MX:
@@ -335,7 +340,7 @@ def _estimator_core(name: str, from_reduced: ca.Function, n: int, nonzeros=None)
     diagnostics = {"xi2": ca.norm_2(r), "distance": distance, "outlier": outlier, "accepted": accept, "alarm": alarm,
                    "well_posed": posed_next, "projected": projected, "failed": failed,
                    "h_sigma": h_sigma, "L_sigma": L_sigma, "h_covariance": h_covariance}
-    diag = ca.vertcat(*[diagnostics[fld.name] for fld in ESTIMATOR_DIAGNOSTICS.fields])
+    diag = ca.vertcat(*[diagnostics[fld.name] for fld in ESTIMATOR_DIAGNOSTICS.fields if fld.name in diagnostics])
     outputs = [state_next, h, h_control, x_out[10:13], diag, A, b]
     return ca.Function(name, [state, yr, Psir, dyr_in, dPsir_in, usable, p], [ca.densify(out) for out in outputs],
                        {"cse": True})

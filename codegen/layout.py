@@ -218,6 +218,10 @@ CONTROLLER_DIAGNOSTICS = Layout((
     Field("hbo_indefinite", 1, "1", None, "1: Hbo_hat had a negative eigenvalue (Lambda_2 active)"),
     Field("holding", 1, "1", None, "1: no usable sample or a non-finite command; the command was held or braked"),
     Field("non_finite", 1, "1", None, "1: the law's command was not finite (NaN, or beyond 1e30); held instead"),
+    Field("state_reset", 1, "1", None, "1: the step's state had an entry not finite (or beyond 1e30): it started "
+                                       "over from the initial state"),
+    Field("input_fault", 1, "1", None, "1: a sample marked usable failed the screen's non_finite or quaternion "
+                                       "test: not used (held)"),
 ))
 # controller_qp_step's: controller_step's fields (same offsets), then the QP's.
 CONTROLLER_QP_DIAGNOSTICS = Layout(CONTROLLER_DIAGNOSTICS.fields + (
@@ -318,6 +322,10 @@ ESTIMATOR_DIAGNOSTICS = Layout((
     Field("L_sigma", 3, "N m s", None, "1-sigma of each entry of the angular momentum estimate L"),
     Field("h_covariance", 55, "products of h's units", None, "the covariance of h, J M^-1 J^T, packed (upper "
                                                              "triangle, column by column)"),
+    Field("state_reset", 1, "1", None, "1: the state had an entry not finite (or beyond 1e30): the step started "
+                                       "over from the initial state (x0, no data)"),
+    Field("input_fault", 1, "1", None, "1: a sample marked usable failed the screen's non_finite or quaternion "
+                                       "test: not used"),
 ))
 
 

@@ -36,6 +36,7 @@ FAULT_INPUTS = ("t", "sample", "previous_t", "previous", "has_previous", "fault"
 FAULT_OUTPUTS = ("t_out", "sample_out")
 ACTUATOR_INPUTS = ("t", "command", "dtheta", "fault_p")
 ACTUATOR_OUTPUTS = ("applied",)
+_DEFAULTS = {f.name: f.default for f in SCREEN_PARAMETERS.fields}
 
 
 def _all(conditions) -> ca.SX:
@@ -99,3 +100,25 @@ def actuator_faults(name: str, n: int) -> ca.Function:
     applied = ca.if_else(locked, -dtheta / dt, saturated, True)
     return ca.Function(name, [t, command, dtheta, p], [applied], list(ACTUATOR_INPUTS), list(ACTUATOR_OUTPUTS),
                        {"cse": True})
+
+
+def step_guard(name: str, n: int, state_size: int, p_size: int, initial_state) -> ca.Function:
+    """The guard a step runs on its own inputs, SX: (state, qb, theta, nu, usable, p) -> (state, usable,
+    state_reset, input_fault). A state with an entry that is not finite or beyond max_reading is replaced by
+    `initial_state(p)` (the step starts over, state_reset 1); a sample marked usable whose readings fail the
+    screen's non_finite or quaternion test (at SCREEN_PARAMETERS' defaults) is not used (input_fault 1). So a
+    caller that skips sample_screen, or a state corrupted in memory, cannot poison the step."""
+    state, p = ca.SX.sym("state", state_size), ca.SX.sym("p", p_size)
+    qb, theta, nu, usable = ca.SX.sym("qb", 7), ca.SX.sym("theta", n), ca.SX.sym("nu", 6 + n), ca.SX.sym("usable")
+    limit = _DEFAULTS["max_reading"]
+    finite = _all([ca.fabs(state[i]) <= limit for i in range(state_size)])
+    sample = ca.vertcat(qb, theta, nu)
+    readable = _all([ca.fabs(sample[i]) <= limit for i in range(sample.numel())])
+    unit = ca.fabs(ca.sqrt(ca.dot(qb[3:7], qb[3:7])) - 1.0) <= _DEFAULTS["quaternion_tol"]
+    good = ca.logic_and(readable, unit)
+    used = ca.logic_and(usable > 0, good)
+    return ca.Function(name, [state, qb, theta, nu, usable, p],
+                       [ca.if_else(finite, state, initial_state(p)), used, ca.logic_not(finite),
+                        ca.logic_and(usable > 0, ca.logic_not(good))],
+                       ["state", "qb", "theta", "nu", "usable", "p"],
+                       ["state_used", "usable_used", "state_reset", "input_fault"], {"cse": True})

@@ -145,6 +145,14 @@ FAULT_RUNS = {"sensor faults, nominal": Scenario().replace(duration=3.0, faults=
                   "nan_at": [0.0], "stale": [[0.0, 0.05], [1.0, 1.3]], "accel_limit": 0.05, "joint_lock": [2, 0.5]}),
               "actuator faults alone": Scenario().replace(duration=2.0, faults={"accel_limit": 0.05,
                                                                               "joint_lock": [2, 1.0]}),
+              "joint lock alone": Scenario().replace(duration=1.5, faults={"joint_lock": [2, 1.0]}),
+              "accel_limit alone": Scenario().replace(duration=1.5, faults={"accel_limit": 0.05}),
+              # two different rejected samples in a row: the stale ones repeat the NaN one, never accepted
+              "torque drive, NaN then stale": Scenario().replace(duration=1.2, drive="torque", faults={
+                  "nan_at": [1.0], "stale": [[1.01, 1.05]]}),
+              # a stale sample repeats one newer than the last accepted: an outlier, then a dropout between
+              "outlier, dropout, stale": Scenario().replace(duration=2.4, faults={
+                  "outlier_at": [2.2], "dropout": [[2.21, 2.23]], "stale": [[2.23, 2.26]]}),
               "concurrent, nominal, faults": PAPER.replace(duration=3.0, sensors={"preset": "nominal"},
                                                            estimator={"accelerations": "differenced"},
                                                            faults=SENSOR_FAULTS),
@@ -163,7 +171,7 @@ def test_with_faults_the_c_loop_gives_what_the_stepwise_loop_gives(paper_model, 
     scenario = FAULT_RUNS[run]
     ours, theirs = _c_loop(paper_model, scenario, how), simulate(paper_model, scenario, stepwise=True)
     rejected = theirs.summary["samples_rejected_by_reason"]
-    assert sum(rejected.values()) > 0 or run == "actuator faults alone"
+    assert sum(rejected.values()) > 0 or "alone" in run
     assert ours.summary["samples_rejected_by_reason"] == rejected
     actuators = scenario.faults.accel_limit is not None or scenario.faults.joint_lock is not None
     changed = (ours.series["ddtheta_applied"][:-1] != ours.series["ddtheta_cmd"][:-1]).any()

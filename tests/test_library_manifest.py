@@ -11,6 +11,7 @@ import shutil
 
 import pytest
 
+from spacecl import manifest_schema
 from spacecl.errors import LibraryError, StaleLibraryError
 from spacecl.runtime.model import Model
 from spacecl.paths import GENERATED_DIR
@@ -53,6 +54,9 @@ def test_a_shape_the_library_does_not_have_is_refused(copied):
         Model.load("paper6dof", generated_dir=generated)
     edit(lambda m: _function(m, "dynamics")["inputs"].pop())
     with pytest.raises(LibraryError, match=r"paper6dof_dynamics: the manifest lists 3 inputs, the library has 4"):
+        Model.load("paper6dof", generated_dir=generated)
+    edit(lambda m: _function(m, "dynamics")["inputs"].extend([{"name": "a", "shape": [1, 1]}] * 2))
+    with pytest.raises(LibraryError, match=r"paper6dof_dynamics: the manifest lists 5 inputs, the library has 4"):
         Model.load("paper6dof", generated_dir=generated)
 
 
@@ -127,3 +131,21 @@ def test_no_number_of_the_manifest_can_be_edited_unnoticed(copied):
             Model.load("paper6dof", generated_dir=generated)
         path.write_text(original)
     assert Model.load("paper6dof", generated_dir=generated).n == 6
+
+
+@pytest.mark.parametrize("text", ["model=abc layouts=0123456789abcdef", "a", "=0123456789abcdef", "a=b=c", ""])
+def test_a_string_that_is_not_a_digest_is_refused(text):
+    with pytest.raises(ValueError, match="not a manifest digest"):
+        manifest_schema.parse_digest_text(text)
+
+
+def test_a_library_whose_digest_cannot_be_read_is_stale(copied, monkeypatch):
+    """A library whose <model>_manifest_digest() does not give a digest (an older or foreign build) is refused
+    as stale, saying how to regenerate it, not with a bare ValueError."""
+    generated, _, _ = copied
+
+    def unreadable(text):
+        raise ValueError(f"not a manifest digest: {text[:8]!r}")
+    monkeypatch.setattr(manifest_schema, "parse_digest_text", unreadable)
+    with pytest.raises(StaleLibraryError, match="no manifest digest .*spacecl codegen"):
+        Model.load("paper6dof", generated_dir=generated)

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from spacecl.codegen.layout import vector
+from spacecl.codegen.layout import FAULT_CODES, REJECTION_REASONS, vector
 from spacecl.runtime import sensors
 from spacecl.runtime.scenario import SENSOR_PRESETS, Faults, Sensors
 from spacecl.runtime.sensors import Sample, Screen, SensorSuite, fault_parameters
@@ -304,3 +304,22 @@ def test_the_actuator_faults_saturate_and_lock(paper_model):
     np.testing.assert_array_equal(applied(0.99, p), [0.3, -0.3, 0.1, np.nan, -0.2, 0.3])
     np.testing.assert_array_equal(applied(0.995, p), [0.3, -dtheta[1] / DT, 0.1, np.nan, -0.2, 0.3])
     np.testing.assert_array_equal(applied(5.0, fault_parameters(paper_model, Faults(), DT)), command)
+
+
+def test_a_sample_with_one_channel_changed_is_not_frozen(paper_model):
+    """The frozen-sensor test compares every joint channel: one of them moved by 1e-6 makes a new reading."""
+    screen = _BothScreens(paper_model)
+    qb = np.r_[0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0]
+    last = Sample(0.99, qb, np.full(N, 0.1), np.full(6 + N, 0.2))
+    for i in range(7, 13 + 2 * N):
+        values = np.r_[last.qb, last.theta, last.nu]
+        values[i] += 1e-6
+        assert screen(Sample(1.0, values[:7], values[7:7 + N], values[7 + N:]), last, True) is None, i
+    assert screen(last._replace(t=1.0), last, True) == "stale"
+
+
+def test_the_codes_results_hold_do_not_move():
+    """Saved results keep the screen's verdicts and the fault codes as numbers (the "rejected" series, the C
+    loop's input): their order is part of the format."""
+    assert REJECTION_REASONS == ("dropout", "non_finite", "quaternion", "stale", "outlier")
+    assert FAULT_CODES == ("none", "dropout", "stale", "nan", "outlier")

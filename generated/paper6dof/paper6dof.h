@@ -309,7 +309,7 @@ int paper6dof_controller_step_work_bytes(casadi_int *sz_arg, casadi_int* sz_res,
 #define paper6dof_controller_step_SZ_ARG 27
 #define paper6dof_controller_step_SZ_RES 17
 #define paper6dof_controller_step_SZ_IW 0
-#define paper6dof_controller_step_SZ_W 457
+#define paper6dof_controller_step_SZ_W 481
 int paper6dof_estimator_step(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
 int paper6dof_estimator_step_checkout(void);
 void paper6dof_estimator_step_release(int mem);
@@ -327,7 +327,7 @@ int paper6dof_estimator_step_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, 
 #define paper6dof_estimator_step_SZ_ARG 14
 #define paper6dof_estimator_step_SZ_RES 14
 #define paper6dof_estimator_step_SZ_IW 0
-#define paper6dof_estimator_step_SZ_W 3248
+#define paper6dof_estimator_step_SZ_W 4493
 int paper6dof_qp_bounds(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
 int paper6dof_qp_bounds_checkout(void);
 void paper6dof_qp_bounds_release(int mem);
@@ -417,7 +417,7 @@ int paper6dof_controller_qp_step_work_bytes(casadi_int *sz_arg, casadi_int* sz_r
 #define paper6dof_controller_qp_step_SZ_ARG 49
 #define paper6dof_controller_qp_step_SZ_RES 25
 #define paper6dof_controller_qp_step_SZ_IW 0
-#define paper6dof_controller_qp_step_SZ_W 490
+#define paper6dof_controller_qp_step_SZ_W 514
 int paper6dof_concurrent_step(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
 int paper6dof_concurrent_step_checkout(void);
 void paper6dof_concurrent_step_release(int mem);

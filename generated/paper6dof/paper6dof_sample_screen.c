@@ -111,6 +111,9 @@ extern "C" {
 #define casadi_f71 CASADI_PREFIX(f71)
 #define casadi_f72 CASADI_PREFIX(f72)
 #define casadi_f73 CASADI_PREFIX(f73)
+#define casadi_f74 CASADI_PREFIX(f74)
+#define casadi_f75 CASADI_PREFIX(f75)
+#define casadi_f76 CASADI_PREFIX(f76)
 #define casadi_f8 CASADI_PREFIX(f8)
 #define casadi_f9 CASADI_PREFIX(f9)
 #define casadi_fabs CASADI_PREFIX(fabs)
@@ -138,7 +141,6 @@ extern "C" {
 #define casadi_s24 CASADI_PREFIX(s24)
 #define casadi_s25 CASADI_PREFIX(s25)
 #define casadi_s26 CASADI_PREFIX(s26)
-#define casadi_s27 CASADI_PREFIX(s27)
 #define casadi_s3 CASADI_PREFIX(s3)
 #define casadi_s4 CASADI_PREFIX(s4)
 #define casadi_s5 CASADI_PREFIX(s5)
@@ -189,10 +191,10 @@ static casadi_real casadi_fabs(casadi_real x) {
 
 static const casadi_int casadi_s5[3] = {3, 1, 1};
 static const casadi_int casadi_s15[3] = {1, 1, 1};
-static const casadi_int casadi_s27[3] = {25, 1, 1};
+static const casadi_int casadi_s26[3] = {25, 1, 1};
 
 /* paper6dof_sample_screen:(t,sample[25],present,last_t,last_sample[25],has_last,screen_p[3])->(reason) */
-static int casadi_f69(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f72(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
@@ -401,7 +403,7 @@ static int casadi_f69(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_sample_screen(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f69(arg, res, iw, w, mem);
+  return casadi_f72(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_sample_screen_checkout(void) {
@@ -451,10 +453,10 @@ CASADI_SYMBOL_EXPORT const char* paper6dof_sample_screen_name_out(casadi_int i) 
 CASADI_SYMBOL_EXPORT const casadi_int* paper6dof_sample_screen_sparsity_in(casadi_int i) {
   switch (i) {
     case 0: return casadi_s15;
-    case 1: return casadi_s27;
+    case 1: return casadi_s26;
     case 2: return casadi_s15;
     case 3: return casadi_s15;
-    case 4: return casadi_s27;
+    case 4: return casadi_s26;
     case 5: return casadi_s15;
     case 6: return casadi_s5;
     default: return 0;

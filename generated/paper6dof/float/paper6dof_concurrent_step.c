@@ -111,6 +111,9 @@ extern "C" {
 #define casadi_f71 CASADI_PREFIX(f71)
 #define casadi_f72 CASADI_PREFIX(f72)
 #define casadi_f73 CASADI_PREFIX(f73)
+#define casadi_f74 CASADI_PREFIX(f74)
+#define casadi_f75 CASADI_PREFIX(f75)
+#define casadi_f76 CASADI_PREFIX(f76)
 #define casadi_f8 CASADI_PREFIX(f8)
 #define casadi_f9 CASADI_PREFIX(f9)
 #define casadi_fabs CASADI_PREFIX(fabs)
@@ -138,7 +141,6 @@ extern "C" {
 #define casadi_s24 CASADI_PREFIX(s24)
 #define casadi_s25 CASADI_PREFIX(s25)
 #define casadi_s26 CASADI_PREFIX(s26)
-#define casadi_s27 CASADI_PREFIX(s27)
 #define casadi_s3 CASADI_PREFIX(s3)
 #define casadi_s4 CASADI_PREFIX(s4)
 #define casadi_s5 CASADI_PREFIX(s5)
@@ -234,9 +236,9 @@ static const casadi_int casadi_s2[3] = {12, 1, 1};
 static const casadi_int casadi_s3[3] = {10, 1, 1};
 static const casadi_int casadi_s6[3] = {6, 10, 1};
 static const casadi_int casadi_s15[3] = {1, 1, 1};
-static const casadi_int casadi_s24[3] = {2640, 1, 1};
-static const casadi_int casadi_s25[3] = {16, 1, 1};
-static const casadi_int casadi_s26[3] = {40, 1, 1};
+static const casadi_int casadi_s23[3] = {2640, 1, 1};
+static const casadi_int casadi_s24[3] = {16, 1, 1};
+static const casadi_int casadi_s25[3] = {40, 1, 1};
 static const casadi_real casadi_c0[55] = 
   {0.f, 1.f, 2.f, 3.f, 4.f, 5.f, 6.f, 7.f,
   8.f, 9.f, 10.f, 11.f, 12.f, 13.f, 14.f, 15.f,
@@ -265,7 +267,7 @@ static const casadi_real casadi_zeros[2640] =
 int paper6dof_regressor(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
 
 /* paper6dof_concurrent_step_arguments:(state[2640],t,qb[7],theta[6],nu[12],dnu[12],p[16])->(qb_r[7],theta_r[6],nu_r[12],dnu_r[12]) */
-static int casadi_f50(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f53(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
@@ -586,7 +588,7 @@ static int casadi_f50(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_point:(state[2640],z[6],Psi[6x10],usable,p[16])->(d[10],gram[55],rhs[10],has_data,update,want,threshold,xi2,p_now,ruled) */
-static int casadi_f51(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f54(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a000, a001, a002, a003, a004, a005, a006, a007, a008, a009, a010, a011;
   casadi_real a012, a013, a014, a015, a016, a017, a018, a019, a020, a021, a022, a023;
@@ -1727,7 +1729,7 @@ static int casadi_f51(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_rule_skip:(i0[2640],i1[16],i2[55],i3[10])->(o0[23]) */
-static int casadi_f53(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f56(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real *w0=w+0;
   casadi_clear(w0, 23);
@@ -1736,7 +1738,7 @@ static int casadi_f53(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_rule_weakest:(state[2640],p[16],d[10])->(stack[55],v[10],stack_lambda,weakest) */
-static int casadi_f55(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f58(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a0000, a0001, a0002, a0003, a0004, a0005, a0006, a0007, a0008, a0009, a0010, a0011;
   casadi_real a0012, a0013, a0014, a0015, a0016, a0017, a0018, a0019, a0020, a0021, a0022, a0023;
@@ -8383,7 +8385,7 @@ static int casadi_f55(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_rule_candidate:(stack[55],removed[55],gram[55],d[10],v[10],stack_lambda)->(replace,w[10]) */
-static int casadi_f56(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f59(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a000, a001, a002, a003, a004, a005, a006, a007, a008, a009, a010, a011;
   casadi_real a012, a013, a014, a015, a016, a017, a018, a019, a020, a021, a022, a023;
@@ -9995,7 +9997,7 @@ static int casadi_f56(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_rule:(i0[2640],i1[16],i2[55],i3[10])->(o0[23]) */
-static int casadi_f54(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f57(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real **res1=res+1, *w03=w+1150, *w04=w+1205, w05, w06, w07, w08, w09, *w12=w+1215;
   const casadi_real **arg1=arg+4, *wr00, *wr01, *wr02, *wr10, *wr11;
@@ -10009,7 +10011,7 @@ static int casadi_f54(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[1]=w04;
   res1[2]=(&w05);
   res1[3]=(&w06);
-  if (casadi_f55(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f58(arg1, res1, iw, w, 0)) return 1;
   if (res[0]) res[0][0] = w06;
   w07 = 55.f;
   w08 = 19.f;
@@ -10027,7 +10029,7 @@ static int casadi_f54(const casadi_real** arg, casadi_real** res, casadi_int* iw
   arg1[5]=(&w05);
   res1[0]=(&w07);
   res1[1]=w12;
-  if (casadi_f56(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f59(arg1, res1, iw, w, 0)) return 1;
   if (res[0]) res[0][1] = w07;
   if (res[0]) casadi_copy(w04, 10, res[0]+2);
   if (res[0]) casadi_copy(w12, 10, res[0]+12);
@@ -10036,18 +10038,18 @@ static int casadi_f54(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_rule_switch:(i0,i1[2640],i2[16],i3[55],i4[10])->(o0[23]) */
-static int casadi_f52(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f55(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   if (arg[0] ? casadi_to_int(*arg[0]) : 0) {
-    if (casadi_f54(arg+1, res, iw, w, 0)) return 1;
+    if (casadi_f57(arg+1, res, iw, w, 0)) return 1;
   } else {
-    if (casadi_f53(arg+1, res, iw, w, 0)) return 1;
+    if (casadi_f56(arg+1, res, iw, w, 0)) return 1;
   }
   return 0;
 }
 
 /* paper6dof_concurrent_step_select_ranked:(state[2640],p[16],Psi[6x10],threshold,p_now)->(selected[20],used,few,one) */
-static int casadi_f58(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f61(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a000, a001, a002, a003, a004, a005, a006, a007, a008, a009, a010, a011;
   casadi_real a012, a013, a014, a015, a016, a017, a018, a019, a020, a021, a022, a023;
@@ -14162,7 +14164,7 @@ static int casadi_f58(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_select_first:(state[2640],p[16],Psi[6x10],threshold,p_now)->(selected[20],used,few,one) */
-static int casadi_f59(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f62(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
@@ -17783,18 +17785,18 @@ static int casadi_f59(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_select:(i0,i1[2640],i2[16],i3[6x10],i4,i5)->(o0[20],o1,o2,o3) */
-static int casadi_f57(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f60(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   if (arg[0] ? casadi_to_int(*arg[0]) : 0) {
-    if (casadi_f59(arg+1, res, iw, w, 0)) return 1;
+    if (casadi_f62(arg+1, res, iw, w, 0)) return 1;
   } else {
-    if (casadi_f58(arg+1, res, iw, w, 0)) return 1;
+    if (casadi_f61(arg+1, res, iw, w, 0)) return 1;
   }
   return 0;
 }
 
 /* paper6dof_concurrent_step_sums_every:(i0[2640],i1[20],i2,i3)->(o0[65]) */
-static int casadi_f61(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f64(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22;
@@ -21369,7 +21371,7 @@ static int casadi_f61(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_sums_one:(i0[2640],i1[20],i2,i3)->(o0[65]) */
-static int casadi_f62(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f65(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_int i;
   casadi_real *rr, w0, w2, w3, w4, w5, *w8=w+0;
@@ -21400,18 +21402,18 @@ static int casadi_f62(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_sums:(i0,i1[2640],i2[20],i3,i4)->(o0[65]) */
-static int casadi_f60(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f63(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   if (arg[0] ? casadi_to_int(*arg[0]) : 0) {
-    if (casadi_f62(arg+1, res, iw, w, 0)) return 1;
+    if (casadi_f65(arg+1, res, iw, w, 0)) return 1;
   } else {
-    if (casadi_f61(arg+1, res, iw, w, 0)) return 1;
+    if (casadi_f64(arg+1, res, iw, w, 0)) return 1;
   }
   return 0;
 }
 
 /* paper6dof_concurrent_step_core:(i0[2640],i1,i2[7],i3[6],i4[12],i5[6x10],i6,i7[16],i8[10],i9[55],i10[10],i11,i12,i13,i14,i15,i16,i17,i18[23],i19[20],i20,i21[65])->(o0[120],o1[10],o2[40],o3) */
-static int casadi_f63(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f66(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a000, a001, a002, a003, a004, a005, a006, a007, a008, a009, a010, a011;
   casadi_real a012, a013, a014, a015, a016, a017, a018, a019, a020, a021, a022, a023;
@@ -24729,7 +24731,7 @@ static int casadi_f63(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_projection_check:(i0[10],i1,i2)->(o0[10],o1,o2) */
-static int casadi_f64(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f67(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12;
@@ -24800,7 +24802,7 @@ static int casadi_f64(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_projection_keep:(i0[10],i1)->(o0[7]) */
-static int casadi_f66(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f69(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a0;
   a0=arg[0]? arg[0][4] : 0;
@@ -24821,7 +24823,7 @@ static int casadi_f66(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_projection_clip:(i0[10],i1)->(o0[7]) */
-static int casadi_f67(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f70(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
@@ -25597,18 +25599,18 @@ static int casadi_f67(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_projection_switch:(i0,i1[10],i2)->(o0[7]) */
-static int casadi_f65(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f68(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   if (arg[0] ? casadi_to_int(*arg[0]) : 0) {
-    if (casadi_f67(arg+1, res, iw, w, 0)) return 1;
+    if (casadi_f70(arg+1, res, iw, w, 0)) return 1;
   } else {
-    if (casadi_f66(arg+1, res, iw, w, 0)) return 1;
+    if (casadi_f69(arg+1, res, iw, w, 0)) return 1;
   }
   return 0;
 }
 
 /* paper6dof_concurrent_step:(concurrent_state[2640],t,qb[7],theta[6],nu[12],dnu[12],usable,concurrent_p[16])->(concurrent_state_next[2640],h[10],h_control[10],concurrent_diagnostics[40],z[6],Psi[6x10]) */
-static int casadi_f49(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f52(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_int i;
   casadi_real **res1=res+6, *rr, w01, *w02=w+4006, *w03=w+4013, *w07=w+4019, *w08=w+4026, *w09=w+4032, *w10=w+4044, *w11=w+4056, *w12=w+4062, w13;
@@ -25635,7 +25637,7 @@ static int casadi_f49(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[1]=w08;
   res1[2]=w09;
   res1[3]=w10;
-  if (casadi_f50(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f53(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=w07;
   arg1[1]=w08;
   arg1[2]=w09;
@@ -25659,14 +25661,14 @@ static int casadi_f49(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[7]=(&w21);
   res1[8]=(&w22);
   res1[9]=(&w23);
-  if (casadi_f51(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f54(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=(&w23);
   arg1[1]=wr00;
   arg1[2]=wr06;
   arg1[3]=w15;
   arg1[4]=w14;
   res1[0]=w24;
-  if (casadi_f52(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f55(arg1, res1, iw, w, 0)) return 1;
   w25 = 1.f;
   w25  = (w22<=w25);
   arg1[0]=(&w25);
@@ -25679,14 +25681,14 @@ static int casadi_f49(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[1]=(&w27);
   res1[2]=(&w28);
   res1[3]=(&w29);
-  if (casadi_f57(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f60(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=(&w28);
   arg1[1]=wr00;
   arg1[2]=w26;
   arg1[3]=(&w29);
   arg1[4]=(&w27);
   res1[0]=w30;
-  if (casadi_f60(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f63(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=wr00;
   arg1[1]=(&w01);
   arg1[2]=w02;
@@ -25713,7 +25715,7 @@ static int casadi_f49(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[1]=w32;
   res1[2]=w33;
   res1[3]=(&w28);
-  if (casadi_f63(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f66(arg1, res1, iw, w, 0)) return 1;
   for (rr=w14, cs=w31+0; cs!=w31+10; cs+=1) *rr++ = *cs;
   casadi_copy(w14, 10, res[0]);
   wr34 = wr00+10;
@@ -25770,7 +25772,7 @@ static int casadi_f49(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[0]=w16;
   res1[1]=(&w13);
   res1[2]=(&w17);
-  if (casadi_f64(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f67(arg1, res1, iw, w, 0)) return 1;
   for (rr=w41, cs=w16+0; cs!=w16+4; cs+=1) *rr++ = *cs;
   casadi_copy(w41, 4, res[2]);
   w13 = (! w13 );
@@ -25778,7 +25780,7 @@ static int casadi_f49(const casadi_real** arg, casadi_real** res, casadi_int* iw
   arg1[1]=w32;
   arg1[2]=(&w28);
   res1[0]=w02;
-  if (casadi_f65(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f68(arg1, res1, iw, w, 0)) return 1;
   for (rr=w03, cs=w02+0; cs!=w02+6; cs+=1) *rr++ = *cs;
   if (res[2]) casadi_copy(w03, 6, res[2]+4);
   for (rr=w42, cs=w33+0; cs!=w33+39; cs+=1) *rr++ = *cs;
@@ -25792,7 +25794,7 @@ static int casadi_f49(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_concurrent_step(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f49(arg, res, iw, w, mem);
+  return casadi_f52(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_concurrent_step_checkout(void) {
@@ -25847,24 +25849,24 @@ CASADI_SYMBOL_EXPORT const char* paper6dof_concurrent_step_name_out(casadi_int i
 
 CASADI_SYMBOL_EXPORT const casadi_int* paper6dof_concurrent_step_sparsity_in(casadi_int i) {
   switch (i) {
-    case 0: return casadi_s24;
+    case 0: return casadi_s23;
     case 1: return casadi_s15;
     case 2: return casadi_s0;
     case 3: return casadi_s1;
     case 4: return casadi_s2;
     case 5: return casadi_s2;
     case 6: return casadi_s15;
-    case 7: return casadi_s25;
+    case 7: return casadi_s24;
     default: return 0;
   }
 }
 
 CASADI_SYMBOL_EXPORT const casadi_int* paper6dof_concurrent_step_sparsity_out(casadi_int i) {
   switch (i) {
-    case 0: return casadi_s24;
+    case 0: return casadi_s23;
     case 1: return casadi_s3;
     case 2: return casadi_s3;
-    case 3: return casadi_s26;
+    case 3: return casadi_s25;
     case 4: return casadi_s1;
     case 5: return casadi_s6;
     default: return 0;

@@ -111,6 +111,9 @@ extern "C" {
 #define casadi_f71 CASADI_PREFIX(f71)
 #define casadi_f72 CASADI_PREFIX(f72)
 #define casadi_f73 CASADI_PREFIX(f73)
+#define casadi_f74 CASADI_PREFIX(f74)
+#define casadi_f75 CASADI_PREFIX(f75)
+#define casadi_f76 CASADI_PREFIX(f76)
 #define casadi_f8 CASADI_PREFIX(f8)
 #define casadi_f9 CASADI_PREFIX(f9)
 #define casadi_fabs CASADI_PREFIX(fabs)
@@ -138,7 +141,6 @@ extern "C" {
 #define casadi_s24 CASADI_PREFIX(s24)
 #define casadi_s25 CASADI_PREFIX(s25)
 #define casadi_s26 CASADI_PREFIX(s26)
-#define casadi_s27 CASADI_PREFIX(s27)
 #define casadi_s3 CASADI_PREFIX(s3)
 #define casadi_s4 CASADI_PREFIX(s4)
 #define casadi_s5 CASADI_PREFIX(s5)
@@ -180,10 +182,10 @@ static casadi_real casadi_sq(casadi_real x) { return x*x;}
 
 static const casadi_int casadi_s3[3] = {10, 1, 1};
 static const casadi_int casadi_s15[3] = {1, 1, 1};
-static const casadi_int casadi_s27[3] = {25, 1, 1};
+static const casadi_int casadi_s26[3] = {25, 1, 1};
 
 /* paper6dof_sensor_fault:(t,sample[25],previous_t,previous[25],has_previous,fault,fault_p[10])->(t_out,sample_out[25]) */
-static int casadi_f70(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f73(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17;
@@ -535,7 +537,7 @@ static int casadi_f70(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_sensor_fault(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f70(arg, res, iw, w, mem);
+  return casadi_f73(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_sensor_fault_checkout(void) {
@@ -586,9 +588,9 @@ CASADI_SYMBOL_EXPORT const char* paper6dof_sensor_fault_name_out(casadi_int i) {
 CASADI_SYMBOL_EXPORT const casadi_int* paper6dof_sensor_fault_sparsity_in(casadi_int i) {
   switch (i) {
     case 0: return casadi_s15;
-    case 1: return casadi_s27;
+    case 1: return casadi_s26;
     case 2: return casadi_s15;
-    case 3: return casadi_s27;
+    case 3: return casadi_s26;
     case 4: return casadi_s15;
     case 5: return casadi_s15;
     case 6: return casadi_s3;
@@ -599,7 +601,7 @@ CASADI_SYMBOL_EXPORT const casadi_int* paper6dof_sensor_fault_sparsity_in(casadi
 CASADI_SYMBOL_EXPORT const casadi_int* paper6dof_sensor_fault_sparsity_out(casadi_int i) {
   switch (i) {
     case 0: return casadi_s15;
-    case 1: return casadi_s27;
+    case 1: return casadi_s26;
     default: return 0;
   }
 }

@@ -111,6 +111,9 @@ extern "C" {
 #define casadi_f71 CASADI_PREFIX(f71)
 #define casadi_f72 CASADI_PREFIX(f72)
 #define casadi_f73 CASADI_PREFIX(f73)
+#define casadi_f74 CASADI_PREFIX(f74)
+#define casadi_f75 CASADI_PREFIX(f75)
+#define casadi_f76 CASADI_PREFIX(f76)
 #define casadi_f8 CASADI_PREFIX(f8)
 #define casadi_f9 CASADI_PREFIX(f9)
 #define casadi_fabs CASADI_PREFIX(fabs)
@@ -138,7 +141,6 @@ extern "C" {
 #define casadi_s24 CASADI_PREFIX(s24)
 #define casadi_s25 CASADI_PREFIX(s25)
 #define casadi_s26 CASADI_PREFIX(s26)
-#define casadi_s27 CASADI_PREFIX(s27)
 #define casadi_s3 CASADI_PREFIX(s3)
 #define casadi_s4 CASADI_PREFIX(s4)
 #define casadi_s5 CASADI_PREFIX(s5)
@@ -183,10 +185,10 @@ static const casadi_int casadi_s1[3] = {6, 1, 1};
 static const casadi_int casadi_s2[3] = {12, 1, 1};
 static const casadi_int casadi_s5[3] = {3, 1, 1};
 static const casadi_int casadi_s16[3] = {24, 1, 1};
-static const casadi_int casadi_s27[3] = {25, 1, 1};
+static const casadi_int casadi_s26[3] = {25, 1, 1};
 
 /* paper6dof_sensor_sample:(qb[7],theta[6],nu[12],sensor_errors[24],encoder[6],sensor_p[3])->(sample[25],encoder_next[6]) */
-static int casadi_f68(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f71(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
@@ -508,7 +510,7 @@ static int casadi_f68(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_sensor_sample(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f68(arg, res, iw, w, mem);
+  return casadi_f71(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_sensor_sample_checkout(void) {
@@ -569,7 +571,7 @@ CASADI_SYMBOL_EXPORT const casadi_int* paper6dof_sensor_sample_sparsity_in(casad
 
 CASADI_SYMBOL_EXPORT const casadi_int* paper6dof_sensor_sample_sparsity_out(casadi_int i) {
   switch (i) {
-    case 0: return casadi_s27;
+    case 0: return casadi_s26;
     case 1: return casadi_s1;
     default: return 0;
   }
