@@ -47,7 +47,7 @@ from __future__ import annotations
 
 import casadi as ca
 
-from spacecl.codegen import linalg
+from spacecl.codegen import linalg, screening
 from spacecl.codegen.estimation import consistent_parameters_switch
 from spacecl.codegen.layout import (CAPACITY, CONCURRENT_DIAGNOSTICS, CONCURRENT_PARAMETERS, CONCURRENT_STATE,
                             PARAMETER_COUNT, dimensions)
@@ -77,7 +77,8 @@ def concurrent_step(name: str, regressor: ca.Function, n: int) -> ca.Function:
     structure = _Structure.of(regressor)
     state, p = ca.MX.sym("state", CONCURRENT_STATE.size(dims)), ca.MX.sym("p", CONCURRENT_PARAMETERS.size(dims))
     t, qb, theta, nu = ca.MX.sym("t"), ca.MX.sym("qb", 7), ca.MX.sym("theta", n), ca.MX.sym("nu", 6 + n)
-    dnu, usable = ca.MX.sym("dnu", 6 + n), ca.MX.sym("usable")
+    dnu, usable_in = ca.MX.sym("dnu", 6 + n), ca.MX.sym("usable")
+    usable, input_fault = screening.sample_guard(f"{name}_guard", n)(qb, theta, nu, usable_in)
     S_ = {k: state[v] for k, v in CONCURRENT_STATE.slices(dims).items()}
     P = {k: p[v] for k, v in CONCURRENT_PARAMETERS.slices(dims).items()}
     z, Psi = regressor(*_regressor_arguments(f"{name}_arguments", n)(state, t, qb, theta, nu, dnu, p))
@@ -93,7 +94,7 @@ def concurrent_step(name: str, regressor: ca.Function, n: int) -> ca.Function:
     h_control, projected = consistent_parameters_switch(f"{name}_projection", h, P["inv_mass_floor"],
                                                         P["inertia_margin"])
     at = CONCURRENT_DIAGNOSTICS.slices(dims)["projected"].start
-    diag = ca.vertcat(diag[:at], projected, diag[at + 1:])
+    diag = ca.vertcat(diag[:at], projected, diag[at + 1:], input_fault)
     recorded = dict(zip(RECORDED, (point[1], point[2], ca.vec(Psi), S_["count"] + 1)))
     pieces, run, offset = [], 0, 0    # the core's fields in runs: one copy into the output a run, not a field
     for fld in CONCURRENT_STATE.fields:
@@ -104,7 +105,7 @@ def concurrent_step(name: str, regressor: ca.Function, n: int) -> ca.Function:
         else:
             offset += fld.length(dims)
     pieces += [rest[run:offset]] if offset > run else []
-    return ca.Function(name, [state, t, qb, theta, nu, dnu, usable, p],
+    return ca.Function(name, [state, t, qb, theta, nu, dnu, usable_in, p],
                        [ca.vertcat(*pieces), h, h_control, diag, z, Psi], list(INPUTS), list(OUTPUTS))
 
 
@@ -452,6 +453,6 @@ def _core(name: str, n: int, structure: _Structure) -> ca.Function:
                    "lambda_min": ca.fmax(lambda_min, 0),
                    "stack_lambda": ca.if_else(ruled, stack_lambda, float("nan")), "d": d,
                    "failed": ca.logic_and(update, ca.logic_not(solvable)), "projected": 0}   # the caller's
-    diag = ca.vertcat(*[diagnostics[fld.name] for fld in CONCURRENT_DIAGNOSTICS.fields])
+    diag = ca.vertcat(*[diagnostics[fld.name] for fld in CONCURRENT_DIAGNOSTICS.fields if fld.name in diagnostics])
     return ca.Function(name, [state, t, qb, theta, nu, Psi_in, usable, p, *point, decision, selected_in, used, sums],
                        [ca.densify(out) for out in (rest, h_next, diag, slot_used)], {"cse": True})

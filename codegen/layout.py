@@ -390,6 +390,8 @@ CONCURRENT_DIAGNOSTICS = Layout((
     Field("d", PARAMETER_COUNT, "1", None, "the scaling D(t)"),
     Field("failed", 1, "1", None, "1: E + gamma dt Thetabar was not positive definite (non-finite data)"),
     Field("projected", 1, "1", None, "1: h_control is the projection of h"),
+    Field("input_fault", 1, "1", None, "1: a sample marked usable failed the screen's non_finite or quaternion "
+                                       "test: not used"),
 ))
 
 

@@ -110,15 +110,27 @@ def step_guard(name: str, n: int, state_size: int, p_size: int, initial_state) -
     caller that skips sample_screen, or a state corrupted in memory, cannot poison the step."""
     state, p = ca.SX.sym("state", state_size), ca.SX.sym("p", p_size)
     qb, theta, nu, usable = ca.SX.sym("qb", 7), ca.SX.sym("theta", n), ca.SX.sym("nu", 6 + n), ca.SX.sym("usable")
-    limit = _DEFAULTS["max_reading"]
-    finite = _all([ca.fabs(state[i]) <= limit for i in range(state_size)])
-    sample = ca.vertcat(qb, theta, nu)
-    readable = _all([ca.fabs(sample[i]) <= limit for i in range(sample.numel())])
-    unit = ca.fabs(ca.sqrt(ca.dot(qb[3:7], qb[3:7])) - 1.0) <= _DEFAULTS["quaternion_tol"]
-    good = ca.logic_and(readable, unit)
-    used = ca.logic_and(usable > 0, good)
+    finite = _all([ca.fabs(state[i]) <= _DEFAULTS["max_reading"] for i in range(state_size)])
+    used, input_fault = _readings(qb, theta, nu, usable)
     return ca.Function(name, [state, qb, theta, nu, usable, p],
-                       [ca.if_else(finite, state, initial_state(p)), used, ca.logic_not(finite),
-                        ca.logic_and(usable > 0, ca.logic_not(good))],
+                       [ca.if_else(finite, state, initial_state(p)), used, ca.logic_not(finite), input_fault],
                        ["state", "qb", "theta", "nu", "usable", "p"],
                        ["state_used", "usable_used", "state_reset", "input_fault"], {"cse": True})
+
+
+def sample_guard(name: str, n: int) -> ca.Function:
+    """step_guard's sample check alone, SX: (qb, theta, nu, usable) -> (usable, input_fault), for the concurrent
+    step (whose history stack it runs in place: a reset would copy it every step)."""
+    qb, theta, nu, usable = ca.SX.sym("qb", 7), ca.SX.sym("theta", n), ca.SX.sym("nu", 6 + n), ca.SX.sym("usable")
+    return ca.Function(name, [qb, theta, nu, usable], list(_readings(qb, theta, nu, usable)),
+                       ["qb", "theta", "nu", "usable"], ["usable_used", "input_fault"], {"cse": True})
+
+
+def _readings(qb, theta, nu, usable) -> tuple[ca.SX, ca.SX]:
+    """(usable and the sample readable, usable but not): the screen's non_finite and quaternion tests at
+    SCREEN_PARAMETERS' defaults."""
+    sample = ca.vertcat(qb, theta, nu)
+    readable = _all([ca.fabs(sample[i]) <= _DEFAULTS["max_reading"] for i in range(sample.numel())])
+    unit = ca.fabs(ca.sqrt(ca.dot(qb[3:7], qb[3:7])) - 1.0) <= _DEFAULTS["quaternion_tol"]
+    good = ca.logic_and(readable, unit)
+    return ca.logic_and(usable > 0, good), ca.logic_and(usable > 0, ca.logic_not(good))

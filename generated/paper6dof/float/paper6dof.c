@@ -114,6 +114,7 @@ extern "C" {
 #define casadi_f74 CASADI_PREFIX(f74)
 #define casadi_f75 CASADI_PREFIX(f75)
 #define casadi_f76 CASADI_PREFIX(f76)
+#define casadi_f77 CASADI_PREFIX(f77)
 #define casadi_f8 CASADI_PREFIX(f8)
 #define casadi_f9 CASADI_PREFIX(f9)
 #define casadi_fabs CASADI_PREFIX(fabs)
@@ -189,7 +190,7 @@ CASADI_SYMBOL_EXPORT int paper6dof__casadi_real_size(void) { return (int) sizeof
 
 CASADI_SYMBOL_EXPORT const char* paper6dof_model_hash(void) { return "45e58abdbad0d73574d227fc9f672054d17d6e4814a81397bdb25418d05182f0"; }
 
-CASADI_SYMBOL_EXPORT const char* paper6dof_manifest_digest(void) { return "bodies=aed76d8b593b0cdf description=665ed730e80f79f4 dimensions=8eacdf2defe3e393 format_version=d4735e3a265e16ee functions=57e47e51da377377 generator=4800b486b697b19f joint_limits=b29e36c0a1fcde0d layouts=c1c3d1495b622d9f model=cfc57fac046fb63e model_hash=d7a251c15dc21c71 parameters=9cd1a2a32517fa0b source=1f98e0bd67466f27"; }
+CASADI_SYMBOL_EXPORT const char* paper6dof_manifest_digest(void) { return "bodies=aed76d8b593b0cdf description=665ed730e80f79f4 dimensions=8eacdf2defe3e393 format_version=d4735e3a265e16ee functions=4b41d9f1ae60ddf8 generator=4800b486b697b19f joint_limits=b29e36c0a1fcde0d layouts=f835c5b3d0d2fd56 model=cfc57fac046fb63e model_hash=d7a251c15dc21c71 parameters=9cd1a2a32517fa0b source=1f98e0bd67466f27"; }
 
 #ifdef __cplusplus
 } /* extern "C" */

@@ -114,6 +114,7 @@ extern "C" {
 #define casadi_f74 CASADI_PREFIX(f74)
 #define casadi_f75 CASADI_PREFIX(f75)
 #define casadi_f76 CASADI_PREFIX(f76)
+#define casadi_f77 CASADI_PREFIX(f77)
 #define casadi_f8 CASADI_PREFIX(f8)
 #define casadi_f9 CASADI_PREFIX(f9)
 #define casadi_fabs CASADI_PREFIX(fabs)
@@ -238,7 +239,7 @@ static const casadi_int casadi_s6[3] = {6, 10, 1};
 static const casadi_int casadi_s15[3] = {1, 1, 1};
 static const casadi_int casadi_s23[3] = {2640, 1, 1};
 static const casadi_int casadi_s24[3] = {16, 1, 1};
-static const casadi_int casadi_s25[3] = {40, 1, 1};
+static const casadi_int casadi_s25[3] = {41, 1, 1};
 static const casadi_real casadi_c0[55] = 
   {0.f, 1.f, 2.f, 3.f, 4.f, 5.f, 6.f, 7.f,
   8.f, 9.f, 10.f, 11.f, 12.f, 13.f, 14.f, 15.f,
@@ -587,8 +588,137 @@ static int casadi_f53(const casadi_real** arg, casadi_real** res, casadi_int* iw
   return 0;
 }
 
-/* paper6dof_concurrent_step_point:(state[2640],z[6],Psi[6x10],usable,p[16])->(d[10],gram[55],rhs[10],has_data,update,want,threshold,xi2,p_now,ruled) */
+/* paper6dof_concurrent_step_guard:(qb[7],theta[6],nu[12],usable)->(usable_used,input_fault) */
 static int casadi_f54(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  (void)arg; (void)iw; (void)w; (void)mem;
+  casadi_real a0, a1, a2, a3, a4, a5, a6, a7;
+  a0=0.f;
+  a1=arg[3]? arg[3][0] : 0;
+  a0=(a0<a1);
+  a1=arg[0]? arg[0][0] : 0;
+  a1=casadi_fabs(a1);
+  a2=1.0000000000000000e+30f;
+  a1=(a1<=a2);
+  a3=arg[0]? arg[0][1] : 0;
+  a3=casadi_fabs(a3);
+  a3=(a3<=a2);
+  a1=(a1&&a3);
+  a3=arg[0]? arg[0][2] : 0;
+  a3=casadi_fabs(a3);
+  a3=(a3<=a2);
+  a1=(a1&&a3);
+  a3=arg[0]? arg[0][3] : 0;
+  a4=casadi_fabs(a3);
+  a4=(a4<=a2);
+  a1=(a1&&a4);
+  a4=arg[0]? arg[0][4] : 0;
+  a5=casadi_fabs(a4);
+  a5=(a5<=a2);
+  a1=(a1&&a5);
+  a5=arg[0]? arg[0][5] : 0;
+  a6=casadi_fabs(a5);
+  a6=(a6<=a2);
+  a1=(a1&&a6);
+  a6=arg[0]? arg[0][6] : 0;
+  a7=casadi_fabs(a6);
+  a7=(a7<=a2);
+  a1=(a1&&a7);
+  a7=arg[1]? arg[1][0] : 0;
+  a7=casadi_fabs(a7);
+  a7=(a7<=a2);
+  a1=(a1&&a7);
+  a7=arg[1]? arg[1][1] : 0;
+  a7=casadi_fabs(a7);
+  a7=(a7<=a2);
+  a1=(a1&&a7);
+  a7=arg[1]? arg[1][2] : 0;
+  a7=casadi_fabs(a7);
+  a7=(a7<=a2);
+  a1=(a1&&a7);
+  a7=arg[1]? arg[1][3] : 0;
+  a7=casadi_fabs(a7);
+  a7=(a7<=a2);
+  a1=(a1&&a7);
+  a7=arg[1]? arg[1][4] : 0;
+  a7=casadi_fabs(a7);
+  a7=(a7<=a2);
+  a1=(a1&&a7);
+  a7=arg[1]? arg[1][5] : 0;
+  a7=casadi_fabs(a7);
+  a7=(a7<=a2);
+  a1=(a1&&a7);
+  a7=arg[2]? arg[2][0] : 0;
+  a7=casadi_fabs(a7);
+  a7=(a7<=a2);
+  a1=(a1&&a7);
+  a7=arg[2]? arg[2][1] : 0;
+  a7=casadi_fabs(a7);
+  a7=(a7<=a2);
+  a1=(a1&&a7);
+  a7=arg[2]? arg[2][2] : 0;
+  a7=casadi_fabs(a7);
+  a7=(a7<=a2);
+  a1=(a1&&a7);
+  a7=arg[2]? arg[2][3] : 0;
+  a7=casadi_fabs(a7);
+  a7=(a7<=a2);
+  a1=(a1&&a7);
+  a7=arg[2]? arg[2][4] : 0;
+  a7=casadi_fabs(a7);
+  a7=(a7<=a2);
+  a1=(a1&&a7);
+  a7=arg[2]? arg[2][5] : 0;
+  a7=casadi_fabs(a7);
+  a7=(a7<=a2);
+  a1=(a1&&a7);
+  a7=arg[2]? arg[2][6] : 0;
+  a7=casadi_fabs(a7);
+  a7=(a7<=a2);
+  a1=(a1&&a7);
+  a7=arg[2]? arg[2][7] : 0;
+  a7=casadi_fabs(a7);
+  a7=(a7<=a2);
+  a1=(a1&&a7);
+  a7=arg[2]? arg[2][8] : 0;
+  a7=casadi_fabs(a7);
+  a7=(a7<=a2);
+  a1=(a1&&a7);
+  a7=arg[2]? arg[2][9] : 0;
+  a7=casadi_fabs(a7);
+  a7=(a7<=a2);
+  a1=(a1&&a7);
+  a7=arg[2]? arg[2][10] : 0;
+  a7=casadi_fabs(a7);
+  a7=(a7<=a2);
+  a1=(a1&&a7);
+  a7=arg[2]? arg[2][11] : 0;
+  a7=casadi_fabs(a7);
+  a7=(a7<=a2);
+  a1=(a1&&a7);
+  a3=casadi_sq(a3);
+  a4=casadi_sq(a4);
+  a3=(a3+a4);
+  a5=casadi_sq(a5);
+  a3=(a3+a5);
+  a6=casadi_sq(a6);
+  a3=(a3+a6);
+  a3=sqrtf(a3);
+  a6=1.f;
+  a3=(a3-a6);
+  a3=casadi_fabs(a3);
+  a6=1.0000000000000000e-03f;
+  a3=(a3<=a6);
+  a1=(a1&&a3);
+  a3=(a0&&a1);
+  if (res[0]!=0) res[0][0]=a3;
+  a1=(!a1);
+  a0=(a0&&a1);
+  if (res[1]!=0) res[1][0]=a0;
+  return 0;
+}
+
+/* paper6dof_concurrent_step_point:(state[2640],z[6],Psi[6x10],usable,p[16])->(d[10],gram[55],rhs[10],has_data,update,want,threshold,xi2,p_now,ruled) */
+static int casadi_f55(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a000, a001, a002, a003, a004, a005, a006, a007, a008, a009, a010, a011;
   casadi_real a012, a013, a014, a015, a016, a017, a018, a019, a020, a021, a022, a023;
@@ -1729,7 +1859,7 @@ static int casadi_f54(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_rule_skip:(i0[2640],i1[16],i2[55],i3[10])->(o0[23]) */
-static int casadi_f56(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f57(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real *w0=w+0;
   casadi_clear(w0, 23);
@@ -1738,7 +1868,7 @@ static int casadi_f56(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_rule_weakest:(state[2640],p[16],d[10])->(stack[55],v[10],stack_lambda,weakest) */
-static int casadi_f58(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f59(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a0000, a0001, a0002, a0003, a0004, a0005, a0006, a0007, a0008, a0009, a0010, a0011;
   casadi_real a0012, a0013, a0014, a0015, a0016, a0017, a0018, a0019, a0020, a0021, a0022, a0023;
@@ -8385,7 +8515,7 @@ static int casadi_f58(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_rule_candidate:(stack[55],removed[55],gram[55],d[10],v[10],stack_lambda)->(replace,w[10]) */
-static int casadi_f59(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f60(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a000, a001, a002, a003, a004, a005, a006, a007, a008, a009, a010, a011;
   casadi_real a012, a013, a014, a015, a016, a017, a018, a019, a020, a021, a022, a023;
@@ -9997,7 +10127,7 @@ static int casadi_f59(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_rule:(i0[2640],i1[16],i2[55],i3[10])->(o0[23]) */
-static int casadi_f57(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f58(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real **res1=res+1, *w03=w+1150, *w04=w+1205, w05, w06, w07, w08, w09, *w12=w+1215;
   const casadi_real **arg1=arg+4, *wr00, *wr01, *wr02, *wr10, *wr11;
@@ -10011,7 +10141,7 @@ static int casadi_f57(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[1]=w04;
   res1[2]=(&w05);
   res1[3]=(&w06);
-  if (casadi_f58(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f59(arg1, res1, iw, w, 0)) return 1;
   if (res[0]) res[0][0] = w06;
   w07 = 55.f;
   w08 = 19.f;
@@ -10029,7 +10159,7 @@ static int casadi_f57(const casadi_real** arg, casadi_real** res, casadi_int* iw
   arg1[5]=(&w05);
   res1[0]=(&w07);
   res1[1]=w12;
-  if (casadi_f59(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f60(arg1, res1, iw, w, 0)) return 1;
   if (res[0]) res[0][1] = w07;
   if (res[0]) casadi_copy(w04, 10, res[0]+2);
   if (res[0]) casadi_copy(w12, 10, res[0]+12);
@@ -10038,18 +10168,18 @@ static int casadi_f57(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_rule_switch:(i0,i1[2640],i2[16],i3[55],i4[10])->(o0[23]) */
-static int casadi_f55(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f56(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   if (arg[0] ? casadi_to_int(*arg[0]) : 0) {
-    if (casadi_f57(arg+1, res, iw, w, 0)) return 1;
+    if (casadi_f58(arg+1, res, iw, w, 0)) return 1;
   } else {
-    if (casadi_f56(arg+1, res, iw, w, 0)) return 1;
+    if (casadi_f57(arg+1, res, iw, w, 0)) return 1;
   }
   return 0;
 }
 
 /* paper6dof_concurrent_step_select_ranked:(state[2640],p[16],Psi[6x10],threshold,p_now)->(selected[20],used,few,one) */
-static int casadi_f61(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f62(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a000, a001, a002, a003, a004, a005, a006, a007, a008, a009, a010, a011;
   casadi_real a012, a013, a014, a015, a016, a017, a018, a019, a020, a021, a022, a023;
@@ -14164,7 +14294,7 @@ static int casadi_f61(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_select_first:(state[2640],p[16],Psi[6x10],threshold,p_now)->(selected[20],used,few,one) */
-static int casadi_f62(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f63(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
@@ -17785,18 +17915,18 @@ static int casadi_f62(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_select:(i0,i1[2640],i2[16],i3[6x10],i4,i5)->(o0[20],o1,o2,o3) */
-static int casadi_f60(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f61(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   if (arg[0] ? casadi_to_int(*arg[0]) : 0) {
-    if (casadi_f62(arg+1, res, iw, w, 0)) return 1;
+    if (casadi_f63(arg+1, res, iw, w, 0)) return 1;
   } else {
-    if (casadi_f61(arg+1, res, iw, w, 0)) return 1;
+    if (casadi_f62(arg+1, res, iw, w, 0)) return 1;
   }
   return 0;
 }
 
 /* paper6dof_concurrent_step_sums_every:(i0[2640],i1[20],i2,i3)->(o0[65]) */
-static int casadi_f64(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f65(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22;
@@ -21371,7 +21501,7 @@ static int casadi_f64(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_sums_one:(i0[2640],i1[20],i2,i3)->(o0[65]) */
-static int casadi_f65(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f66(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_int i;
   casadi_real *rr, w0, w2, w3, w4, w5, *w8=w+0;
@@ -21402,18 +21532,18 @@ static int casadi_f65(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_sums:(i0,i1[2640],i2[20],i3,i4)->(o0[65]) */
-static int casadi_f63(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f64(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   if (arg[0] ? casadi_to_int(*arg[0]) : 0) {
-    if (casadi_f65(arg+1, res, iw, w, 0)) return 1;
+    if (casadi_f66(arg+1, res, iw, w, 0)) return 1;
   } else {
-    if (casadi_f64(arg+1, res, iw, w, 0)) return 1;
+    if (casadi_f65(arg+1, res, iw, w, 0)) return 1;
   }
   return 0;
 }
 
 /* paper6dof_concurrent_step_core:(i0[2640],i1,i2[7],i3[6],i4[12],i5[6x10],i6,i7[16],i8[10],i9[55],i10[10],i11,i12,i13,i14,i15,i16,i17,i18[23],i19[20],i20,i21[65])->(o0[120],o1[10],o2[40],o3) */
-static int casadi_f66(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f67(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a000, a001, a002, a003, a004, a005, a006, a007, a008, a009, a010, a011;
   casadi_real a012, a013, a014, a015, a016, a017, a018, a019, a020, a021, a022, a023;
@@ -24731,7 +24861,7 @@ static int casadi_f66(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_projection_check:(i0[10],i1,i2)->(o0[10],o1,o2) */
-static int casadi_f67(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f68(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12;
@@ -24802,7 +24932,7 @@ static int casadi_f67(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_projection_keep:(i0[10],i1)->(o0[7]) */
-static int casadi_f69(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f70(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a0;
   a0=arg[0]? arg[0][4] : 0;
@@ -24823,7 +24953,7 @@ static int casadi_f69(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_projection_clip:(i0[10],i1)->(o0[7]) */
-static int casadi_f70(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f71(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
@@ -25599,26 +25729,26 @@ static int casadi_f70(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_projection_switch:(i0,i1[10],i2)->(o0[7]) */
-static int casadi_f68(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f69(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   if (arg[0] ? casadi_to_int(*arg[0]) : 0) {
-    if (casadi_f70(arg+1, res, iw, w, 0)) return 1;
+    if (casadi_f71(arg+1, res, iw, w, 0)) return 1;
   } else {
-    if (casadi_f69(arg+1, res, iw, w, 0)) return 1;
+    if (casadi_f70(arg+1, res, iw, w, 0)) return 1;
   }
   return 0;
 }
 
-/* paper6dof_concurrent_step:(concurrent_state[2640],t,qb[7],theta[6],nu[12],dnu[12],usable,concurrent_p[16])->(concurrent_state_next[2640],h[10],h_control[10],concurrent_diagnostics[40],z[6],Psi[6x10]) */
+/* paper6dof_concurrent_step:(concurrent_state[2640],t,qb[7],theta[6],nu[12],dnu[12],usable,concurrent_p[16])->(concurrent_state_next[2640],h[10],h_control[10],concurrent_diagnostics[41],z[6],Psi[6x10]) */
 static int casadi_f52(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_int i;
   casadi_real **res1=res+6, *rr, w01, *w02=w+4006, *w03=w+4013, *w07=w+4019, *w08=w+4026, *w09=w+4032, *w10=w+4044, *w11=w+4056, *w12=w+4062, w13;
-  casadi_real *w14=w+4122, *w15=w+4132, *w16=w+4187, w17, w18, w19, w20, w21, w22, w23, *w24=w+4197, w25;
-  casadi_real *w26=w+4220, w27, w28, w29, *w30=w+4240, *w31=w+4305, *w32=w+4425, *w33=w+4435, *w34=w+4475, *w35=w+5575, *w36=w+5630, *w37=w+5830;
-  casadi_real *w38=w+7030, *w39=w+7090, *w40=w+7150, *w41=w+7260, *w42=w+7264;
-  const casadi_real **arg1=arg+8, *cr, *cs, *wr00, *wr04, *wr05, *wr06, *wr14, *wr26, *wr34, *wr35, *wr36;
-  const casadi_real *wr37, *wr39;
+  casadi_real w14, w15, *w16=w+4122, *w17=w+4132, *w18=w+4187, w19, w20, w21, w22, w23, w24, *w25=w+4197;
+  casadi_real w26, *w27=w+4220, w28, w29, w30, *w31=w+4240, *w32=w+4305, *w33=w+4425, *w34=w+4435, *w35=w+4475, *w36=w+5575, *w37=w+5630;
+  casadi_real *w38=w+5830, *w39=w+7030, *w40=w+7090, *w41=w+7150, *w42=w+7260, *w43=w+7264;
+  const casadi_real **arg1=arg+8, *cr, *cs, *wr00, *wr04, *wr05, *wr06, *wr16, *wr27, *wr35, *wr36, *wr37;
+  const casadi_real *wr38, *wr40;
   wr00 = arg[0] ? arg[0] : casadi_zeros;
   w01 = arg[1] ? arg[1][0] : 0;
   casadi_copy(arg[2], 7, w02);
@@ -25646,148 +25776,156 @@ static int casadi_f52(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[1]=w12;
   if (paper6dof_regressor(arg1, res1, iw, w, 0)) return 1;
   w13 = arg[6] ? arg[6][0] : 0;
+  arg1[0]=w02;
+  arg1[1]=w03;
+  arg1[2]=wr04;
+  arg1[3]=(&w13);
+  res1[0]=(&w14);
+  res1[1]=(&w15);
+  if (casadi_f54(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=wr00;
   arg1[1]=w11;
   arg1[2]=w12;
-  arg1[3]=(&w13);
+  arg1[3]=(&w14);
   arg1[4]=wr06;
-  res1[0]=w14;
-  res1[1]=w15;
-  res1[2]=w16;
-  res1[3]=(&w17);
-  res1[4]=(&w18);
-  res1[5]=(&w19);
-  res1[6]=(&w20);
-  res1[7]=(&w21);
-  res1[8]=(&w22);
-  res1[9]=(&w23);
-  if (casadi_f54(arg1, res1, iw, w, 0)) return 1;
-  arg1[0]=(&w23);
+  res1[0]=w16;
+  res1[1]=w17;
+  res1[2]=w18;
+  res1[3]=(&w13);
+  res1[4]=(&w19);
+  res1[5]=(&w20);
+  res1[6]=(&w21);
+  res1[7]=(&w22);
+  res1[8]=(&w23);
+  res1[9]=(&w24);
+  if (casadi_f55(arg1, res1, iw, w, 0)) return 1;
+  arg1[0]=(&w24);
   arg1[1]=wr00;
   arg1[2]=wr06;
-  arg1[3]=w15;
-  arg1[4]=w14;
-  res1[0]=w24;
-  if (casadi_f55(arg1, res1, iw, w, 0)) return 1;
-  w25 = 1.f;
-  w25  = (w22<=w25);
-  arg1[0]=(&w25);
+  arg1[3]=w17;
+  arg1[4]=w16;
+  res1[0]=w25;
+  if (casadi_f56(arg1, res1, iw, w, 0)) return 1;
+  w26 = 1.f;
+  w26  = (w23<=w26);
+  arg1[0]=(&w26);
   arg1[1]=wr00;
   arg1[2]=wr06;
   arg1[3]=w12;
-  arg1[4]=(&w20);
-  arg1[5]=(&w22);
-  res1[0]=w26;
-  res1[1]=(&w27);
-  res1[2]=(&w28);
-  res1[3]=(&w29);
-  if (casadi_f60(arg1, res1, iw, w, 0)) return 1;
-  arg1[0]=(&w28);
+  arg1[4]=(&w21);
+  arg1[5]=(&w23);
+  res1[0]=w27;
+  res1[1]=(&w28);
+  res1[2]=(&w29);
+  res1[3]=(&w30);
+  if (casadi_f61(arg1, res1, iw, w, 0)) return 1;
+  arg1[0]=(&w29);
   arg1[1]=wr00;
-  arg1[2]=w26;
-  arg1[3]=(&w29);
-  arg1[4]=(&w27);
-  res1[0]=w30;
-  if (casadi_f63(arg1, res1, iw, w, 0)) return 1;
+  arg1[2]=w27;
+  arg1[3]=(&w30);
+  arg1[4]=(&w28);
+  res1[0]=w31;
+  if (casadi_f64(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=wr00;
   arg1[1]=(&w01);
   arg1[2]=w02;
   arg1[3]=w03;
   arg1[4]=wr04;
   arg1[5]=w12;
-  arg1[6]=(&w13);
+  arg1[6]=(&w14);
   arg1[7]=wr06;
-  arg1[8]=w14;
-  arg1[9]=w15;
-  arg1[10]=w16;
-  arg1[11]=(&w17);
-  arg1[12]=(&w18);
-  arg1[13]=(&w19);
-  arg1[14]=(&w20);
-  arg1[15]=(&w21);
-  arg1[16]=(&w22);
-  arg1[17]=(&w23);
-  arg1[18]=w24;
-  arg1[19]=w26;
-  arg1[20]=(&w27);
-  arg1[21]=w30;
-  res1[0]=w31;
-  res1[1]=w32;
-  res1[2]=w33;
-  res1[3]=(&w28);
-  if (casadi_f66(arg1, res1, iw, w, 0)) return 1;
-  for (rr=w14, cs=w31+0; cs!=w31+10; cs+=1) *rr++ = *cs;
-  casadi_copy(w14, 10, res[0]);
-  wr34 = wr00+10;
-  wr35 = casadi_c0;
-  (void)wr35;
-  w01 = 55.f;
-  w01 *= w28;
-  (void)w35; (void)w34;
-  if (res[0]) {
-    if (res[0]+10 != wr34) casadi_copy(wr34, 1100, res[0]+10);
-    i=(casadi_int)w01;
-    if (i>=0 && i<=1045) casadi_copy(w15, 55, res[0]+10+i);
-  }
-  wr36 = wr00+1110;
-  wr14 = casadi_c1;
-  (void)wr14;
-  w01 = 10.f;
-  w01 *= w28;
-  (void)w14; (void)w36;
-  if (res[0]) {
-    if (res[0]+1110 != wr36) casadi_copy(wr36, 200, res[0]+1110);
-    i=(casadi_int)w01;
-    if (i>=0 && i<=190) casadi_copy(w16, 10, res[0]+1110+i);
-  }
-  wr37 = wr00+1310;
-  casadi_copy(w12, 60, w38);
-  wr39 = casadi_c2;
-  (void)wr39;
-  w01 = 60.f;
-  w01 *= w28;
-  (void)w39; (void)w37;
-  if (res[0]) {
-    if (res[0]+1310 != wr37) casadi_copy(wr37, 1200, res[0]+1310);
-    i=(casadi_int)w01;
-    if (i>=0 && i<=1140) casadi_copy(w38, 60, res[0]+1310+i);
-  }
-  wr26 = wr00+2510;
-  w01 = 1.f;
-  w13 = wr00[2531];
-  w01 += w13;
-  (void)w26;
-  if (res[0]) {
-    if (res[0]+2510 != wr26) casadi_copy(wr26, 20, res[0]+2510);
-    for (cs=(&w01), cr=(&w28); cs!=(&w01)+1; ++cs) { i=(int) *cr++; if (i>=0 && i<20) res[0][2510+i] = *cs; }
-  }
-  for (rr=w40, cs=w31+10; cs!=w31+120; cs+=1) *rr++ = *cs;
-  if (res[0]) casadi_copy(w40, 110, res[0]+2530);
-  casadi_copy(w32, 10, res[1]);
-  w01 = wr06[14];
-  w28 = wr06[15];
-  arg1[0]=w32;
-  arg1[1]=(&w01);
-  arg1[2]=(&w28);
-  res1[0]=w16;
-  res1[1]=(&w13);
-  res1[2]=(&w17);
+  arg1[8]=w16;
+  arg1[9]=w17;
+  arg1[10]=w18;
+  arg1[11]=(&w13);
+  arg1[12]=(&w19);
+  arg1[13]=(&w20);
+  arg1[14]=(&w21);
+  arg1[15]=(&w22);
+  arg1[16]=(&w23);
+  arg1[17]=(&w24);
+  arg1[18]=w25;
+  arg1[19]=w27;
+  arg1[20]=(&w28);
+  arg1[21]=w31;
+  res1[0]=w32;
+  res1[1]=w33;
+  res1[2]=w34;
+  res1[3]=(&w29);
   if (casadi_f67(arg1, res1, iw, w, 0)) return 1;
-  for (rr=w41, cs=w16+0; cs!=w16+4; cs+=1) *rr++ = *cs;
-  casadi_copy(w41, 4, res[2]);
-  w13 = (! w13 );
-  arg1[0]=(&w13);
-  arg1[1]=w32;
-  arg1[2]=(&w28);
-  res1[0]=w02;
+  for (rr=w16, cs=w32+0; cs!=w32+10; cs+=1) *rr++ = *cs;
+  casadi_copy(w16, 10, res[0]);
+  wr35 = wr00+10;
+  wr36 = casadi_c0;
+  (void)wr36;
+  w01 = 55.f;
+  w01 *= w29;
+  (void)w36; (void)w35;
+  if (res[0]) {
+    if (res[0]+10 != wr35) casadi_copy(wr35, 1100, res[0]+10);
+    i=(casadi_int)w01;
+    if (i>=0 && i<=1045) casadi_copy(w17, 55, res[0]+10+i);
+  }
+  wr37 = wr00+1110;
+  wr16 = casadi_c1;
+  (void)wr16;
+  w01 = 10.f;
+  w01 *= w29;
+  (void)w16; (void)w37;
+  if (res[0]) {
+    if (res[0]+1110 != wr37) casadi_copy(wr37, 200, res[0]+1110);
+    i=(casadi_int)w01;
+    if (i>=0 && i<=190) casadi_copy(w18, 10, res[0]+1110+i);
+  }
+  wr38 = wr00+1310;
+  casadi_copy(w12, 60, w39);
+  wr40 = casadi_c2;
+  (void)wr40;
+  w01 = 60.f;
+  w01 *= w29;
+  (void)w40; (void)w38;
+  if (res[0]) {
+    if (res[0]+1310 != wr38) casadi_copy(wr38, 1200, res[0]+1310);
+    i=(casadi_int)w01;
+    if (i>=0 && i<=1140) casadi_copy(w39, 60, res[0]+1310+i);
+  }
+  wr27 = wr00+2510;
+  w01 = 1.f;
+  w14 = wr00[2531];
+  w01 += w14;
+  (void)w27;
+  if (res[0]) {
+    if (res[0]+2510 != wr27) casadi_copy(wr27, 20, res[0]+2510);
+    for (cs=(&w01), cr=(&w29); cs!=(&w01)+1; ++cs) { i=(int) *cr++; if (i>=0 && i<20) res[0][2510+i] = *cs; }
+  }
+  for (rr=w41, cs=w32+10; cs!=w32+120; cs+=1) *rr++ = *cs;
+  if (res[0]) casadi_copy(w41, 110, res[0]+2530);
+  casadi_copy(w33, 10, res[1]);
+  w01 = wr06[14];
+  w29 = wr06[15];
+  arg1[0]=w33;
+  arg1[1]=(&w01);
+  arg1[2]=(&w29);
+  res1[0]=w18;
+  res1[1]=(&w14);
+  res1[2]=(&w13);
   if (casadi_f68(arg1, res1, iw, w, 0)) return 1;
+  for (rr=w42, cs=w18+0; cs!=w18+4; cs+=1) *rr++ = *cs;
+  casadi_copy(w42, 4, res[2]);
+  w14 = (! w14 );
+  arg1[0]=(&w14);
+  arg1[1]=w33;
+  arg1[2]=(&w29);
+  res1[0]=w02;
+  if (casadi_f69(arg1, res1, iw, w, 0)) return 1;
   for (rr=w03, cs=w02+0; cs!=w02+6; cs+=1) *rr++ = *cs;
   if (res[2]) casadi_copy(w03, 6, res[2]+4);
-  for (rr=w42, cs=w33+0; cs!=w33+39; cs+=1) *rr++ = *cs;
-  casadi_copy(w42, 39, res[3]);
-  for (rr=(&w13), cs=w02+6; cs!=w02+7; cs+=1) *rr++ = *cs;
-  w17  = (w17||w13);
-  if (res[3]) res[3][39] = w17;
+  for (rr=w43, cs=w34+0; cs!=w34+39; cs+=1) *rr++ = *cs;
+  casadi_copy(w43, 39, res[3]);
+  for (rr=(&w14), cs=w02+6; cs!=w02+7; cs+=1) *rr++ = *cs;
+  w13  = (w13||w14);
+  if (res[3]) res[3][39] = w13;
+  if (res[3]) res[3][40] = w15;
   casadi_copy(w11, 6, res[4]);
   casadi_copy(w12, 60, res[5]);
   return 0;

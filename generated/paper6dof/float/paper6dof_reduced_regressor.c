@@ -114,6 +114,7 @@ extern "C" {
 #define casadi_f74 CASADI_PREFIX(f74)
 #define casadi_f75 CASADI_PREFIX(f75)
 #define casadi_f76 CASADI_PREFIX(f76)
+#define casadi_f77 CASADI_PREFIX(f77)
 #define casadi_f8 CASADI_PREFIX(f8)
 #define casadi_f9 CASADI_PREFIX(f9)
 #define casadi_fabs CASADI_PREFIX(fabs)
