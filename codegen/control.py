@@ -28,9 +28,9 @@ last command is repeated for fault_hold s, then the joints brake at braking x th
 the joint rates dead-reckoned from the commands (corrected by each usable sample's at dt / rate_time). The
 braking is reactionless (`hold_command`): the base rows' momentum Hbo w_b + Hbmo dtheta is conserved, so the
 joints brake under the attitude task that gives the base's share of it to the arm, and the base does not turn
-(with hold_reactionless = 0 each joint brakes on its own and the base turns with what the arm leaves it). A command that is not finite (NaN, or beyond
-COMMAND_CEILING: an estimate that overflows the arithmetic, as single precision's can) is not issued either: the
-step holds as without a usable sample and says so (non_finite).
+(with hold_reactionless = 0 each joint brakes on its own and the base turns with what the arm leaves it). A
+command that is not finite (NaN, or beyond COMMAND_CEILING: an estimate that overflows the arithmetic, as single
+precision's can) is not issued either: the step holds as without a usable sample and says so (non_finite).
 
     controller_qp_step(same inputs) -> (controller_state_next, ddtheta, controller_qp_diagnostics, Hbmo, b, bound)
 
@@ -233,7 +233,7 @@ class _Step:
         self.P = {k: self.p[v] for k, v in CONTROLLER_PARAMETERS.slices(dims).items()}
         self.h = h = ca.vertcat(ca.fmax(h_hat[0], self.P["inv_mass_floor"]), h_hat[1:])
         Hbo, self.Hbmo, cbo = attitude_dynamics(self.qb, self.theta, self.nu, h)
-        self.momentum = ca.mtimes(Hbo, self.nu[3:6]) + ca.mtimes(self.Hbmo, self.nu[6:])   # the base rows' (Eq. 5)
+        self.momentum = ca.mtimes(Hbo, self.nu[3:6]) + ca.mtimes(self.Hbmo, self.nu[6:])   # base rows of H nu
         self.command, self.b, self.bound, self.sigma, self.damped, self.indefinite = law(
             self.state, self.t, self.qb, self.theta, self.nu, Hbo, self.Hbmo, cbo, self.p)
 
@@ -345,9 +345,9 @@ def hold_command(rates, Hbmo, momentum, P: dict):
     at `braking` x its acceleration limit; with `hold_reactionless`, the rates braked along their own direction
     (-rates / s, s the smallest time, at least dt, that keeps every joint within its braking: so the rates' null
     space part shrinks) as the joint task of Eq. (32)-(33) under the attitude task Hbmo ddtheta = -k_hold (Hbmo
-    rates - momentum). The base rows' momentum Hbo w_b +
-    Hbmo dtheta is conserved, so the base turns at w_b = Hbo^-1 (momentum - Hbmo dtheta): the task takes the
-    base's rate into the arm at k_hold instead of letting the base turn. Clipped at the acceleration limits."""
+    rates - momentum). The base rows' momentum Hbo w_b + Hbmo dtheta is conserved, so the base turns at w_b =
+    Hbo^-1 (momentum - Hbmo dtheta): the task takes the base's rate into the arm at k_hold instead of letting the
+    base turn. Clipped at the acceleration limits."""
     brake = P["braking"] * P["acceleration_limit"]
     braking = ca.fmin(ca.fmax(-rates / P["dt"], -brake), brake)
     scale = P["dt"]                   # -rates / scale: the rates' direction, each joint within its braking
