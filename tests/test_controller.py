@@ -336,6 +336,10 @@ RUNS = {
         faults={"dropout": [[1.0, 1.5]], "stale": [[2.0, 2.05]], "nan_at": [3.0], "outlier_at": [3.5]}),
     "gains changed": PAPER.replace(duration=3.0, controller={"k_o1": 2.0, "xi4": 0.5, "sigma_min": 0.5,
                                                              "amplitude": 0.3, "period": 40.0}),
+    # the hold's gains away from 1 (braking 0.5 x 2 rad/s^2 and momentum_time 1 s hide a product for a quotient)
+    "hold gains changed, dropout": PAPER.replace(
+        duration=3.0, sensors={"preset": "nominal"}, faults={"dropout": [[1.0, 1.6]]},
+        controller={"qp_braking": 0.25, "momentum_time": 0.4, "rate_time": 0.3, "k_hold": 2.0}),
     "reference per joint": PAPER.replace(duration=3.0, controller={
         "amplitude": [0.3, 0.2, 0.1, 0.3, 0.2, 0.1], "harmonics": [1.0, 1.5, 2.0, 3.0, 0.5, 1.0], "period": 20.0}),
     "bent capture, homing": PAPER.replace(duration=4.0, capture={"theta": [0.4, -0.6, 0.9, -0.2, 0.5, -0.8]},
