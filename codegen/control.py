@@ -178,8 +178,8 @@ def controller_step(name: str, attitude_dynamics: ca.Function, law: ca.Function,
     (qb, theta, nu, h) -> (Hbo, Hbmo, cbo). Built in MX so that the C calls these functions instead of copies."""
     step = _Step(attitude_dynamics, law, n)
     issued = step.issued(step.command)
-    state_next, ddtheta = commit(step.state, step.t, step.nu, step.command, issued, step.Hbmo, step.momentum,
-                                 step.p)
+    state_next, ddtheta = commit(step.state, step.t, step.nu, step.command, issued, step.hold(issued),
+                                 step.momentum, step.p)
     diagnostics = step.pinv_diagnostics(issued, issued)
     return ca.Function(name, step.inputs, [state_next, ddtheta, _vector(CONTROLLER_DIAGNOSTICS, diagnostics),
                                            step.Hbmo, step.b, step.bound], list(INPUTS), list(OUTPUTS))
@@ -206,7 +206,8 @@ def controller_qp_step(name: str, attitude_dynamics: ca.Function, law: ca.Functi
     issued = step.issued(ca.if_else(solved, u, step.command))
     command, _ = effort(P["qp_effort"], step.qb, step.theta, step.nu, step.h, P["effort_limit"], lo, hi,
                         ca.if_else(solved, u, ca.fmin(ca.fmax(step.command, lo), hi)))
-    state_next, ddtheta = commit(step.state, step.t, step.nu, command, issued, step.Hbmo, step.momentum, step.p)
+    state_next, ddtheta = commit(step.state, step.t, step.nu, command, issued, step.hold(issued), step.momentum,
+                                 step.p)
     diagnostics = step.pinv_diagnostics(ca.logic_and(fallback, issued), issued)
     diagnostics.update(qp_slack=ca.if_else(solved, ca.mmax(ca.fabs(slack)), 0), qp_fallback=fallback,
                        qp_bound_conflict=ca.logic_and(ok, conflict), qp_iterations=ca.if_else(ok, iterations, 0))
@@ -226,6 +227,7 @@ class _Step:
         self.nu, h_hat = ca.MX.sym("nu", 6 + n), ca.MX.sym("h_hat", 10)
         self.inputs = [state, self.t, self.qb, self.theta, self.nu, h_hat, usable, self.p]
         size = CONTROLLER_STATE.size(dims)
+        self.name = law.name()
         guard = screening.step_guard(f"{law.name()}_guard", n, size, CONTROLLER_PARAMETERS.size(dims),
                                      lambda p: ca.SX.zeros(size))         # the initial state: all zeros
         self.state, self.usable, self.state_reset, self.input_fault = guard(state, self.qb, self.theta, self.nu,
@@ -236,6 +238,15 @@ class _Step:
         self.momentum = ca.mtimes(Hbo, self.nu[3:6]) + ca.mtimes(self.Hbmo, self.nu[6:])   # base rows of H nu
         self.command, self.b, self.bound, self.sigma, self.damped, self.indefinite = law(
             self.state, self.t, self.qb, self.theta, self.nu, Hbo, self.Hbmo, cbo, self.p)
+
+    def hold(self, issued) -> ca.MX:
+        """The hold's braking command (`hold_command`) from the state's dead-reckoned rates and momentum and this
+        sample's Hbmo (a hold's inputs are the last usable sample's), zeros when a command is `issued`: a Switch,
+        so that the C computes it only in a hold."""
+        dims = dimensions(self.theta.shape[0])
+        S = CONTROLLER_STATE.slices(dims)
+        return hold_switch(f"{self.name}_hold", self.theta.shape[0])(
+            issued, self.state[S["rates"]], self.Hbmo, self.state[S["momentum"]], self.p)
 
     def issued(self, command) -> ca.MX:
         """1 when `command` is issued: a usable sample and every entry finite, within COMMAND_CEILING (NaN compares
@@ -306,16 +317,16 @@ def _law_core(name: str, n: int) -> ca.Function:
 
 
 def controller_commit(name: str, n: int) -> ca.Function:
-    """The command issued and the state after it, SX: (state, t, nu, command, usable, Hbmo, momentum, p) ->
+    """The command issued and the state after it, SX: (state, t, nu, command, usable, hold, momentum, p) ->
     (state_next, ddtheta). From a usable sample ddtheta = command; without one the last command for fault_hold s,
-    then braking (`hold_command`, with the last usable sample's Hbmo and the state's `momentum`: the base rows'
-    momentum Hbo w_b + Hbmo dtheta of the usable samples, averaged over momentum_time, since it is conserved). The
-    state keeps ddtheta as `last` and dead-reckons `rates` with it."""
+    then `hold` (`hold_command` of the state's rates and momentum). The state keeps `momentum`, this sample's base
+    rows' momentum Hbo w_b + Hbmo dtheta averaged over the usable samples (momentum_time: it is conserved), keeps
+    ddtheta as `last` and dead-reckons `rates` with it."""
     dims = dimensions(n)
     state = ca.SX.sym("state", CONTROLLER_STATE.size(dims))
     p = ca.SX.sym("p", CONTROLLER_PARAMETERS.size(dims))
     t, usable, nu, command = ca.SX.sym("t"), ca.SX.sym("usable"), ca.SX.sym("nu", 6 + n), ca.SX.sym("command", n)
-    Hbmo, momentum = ca.SX.sym("Hbmo", 3, n), ca.SX.sym("momentum", 3)
+    hold, momentum = ca.SX.sym("hold", n), ca.SX.sym("momentum", 3)
     S = {k: state[v] for k, v in CONTROLLER_STATE.slices(dims).items()}
     P = {k: p[v] for k, v in CONTROLLER_PARAMETERS.slices(dims).items()}
     w_b, dtheta = nu[3:6], nu[6:]
@@ -326,18 +337,30 @@ def controller_commit(name: str, n: int) -> ca.Function:
         momentum - S["momentum"]), S["momentum"]))
     gain = ca.fmin(dt / P["rate_time"], 1.0)
     rates_now = ca.if_else(first, dtheta, ca.if_else(ok, S["rates"] + gain * (dtheta - S["rates"]), S["rates"]))
-    braking = hold_command(rates_now, Hbmo, averaged, P)
-    ddtheta = ca.if_else(ok, command, ca.if_else(held > P["fault_hold"], braking, S["last"]))
+    ddtheta = ca.if_else(ok, command, ca.if_else(held > P["fault_hold"], hold, S["last"]))
     rates = rates_now + dt * ddtheta
     fresh = ca.logic_and(ok, ca.logic_and(S["has_prev"] > 0, t > S["t_prev"]))
     dw_prev = ca.if_else(fresh, (w_b - S["w_prev"]) / (t - S["t_prev"]), S["dw_prev"])
     values = {"dw_prev": dw_prev, "w_prev": ca.if_else(ok, w_b, S["w_prev"]), "t_prev": ca.if_else(ok, t, S["t_prev"]),
               "has_prev": ca.fmax(S["has_prev"], ok), "last": ddtheta, "rates": rates, "held": held,
               "momentum": averaged}
-    return ca.Function(name, [state, t, nu, command, usable, Hbmo, momentum, p],
+    return ca.Function(name, [state, t, nu, command, usable, hold, momentum, p],
                        [_vector(CONTROLLER_STATE, values), ddtheta],
-                       ["state", "t", "nu", "command", "usable", "Hbmo", "momentum", "p"], ["state_next", "ddtheta"],
+                       ["state", "t", "nu", "command", "usable", "hold", "momentum", "p"], ["state_next", "ddtheta"],
                        {"cse": True})
+
+
+def hold_switch(name: str, n: int) -> ca.Function:
+    """(issued, rates, Hbmo, momentum, p) -> hold: zeros when `issued`, else `hold_command` (a Switch: the C runs
+    the hold's priority, a 3x3 eigensolve and solve, only without a command to issue)."""
+    dims = dimensions(n)
+    rates, Hbmo, momentum = ca.SX.sym("rates", n), ca.SX.sym("Hbmo", 3, n), ca.SX.sym("momentum", 3)
+    p = ca.SX.sym("p", CONTROLLER_PARAMETERS.size(dims))
+    P = {k: p[v] for k, v in CONTROLLER_PARAMETERS.slices(dims).items()}
+    inputs = [rates, Hbmo, momentum, p]
+    holding = ca.Function(f"{name}_braking", inputs, [hold_command(rates, Hbmo, momentum, P)])
+    nothing = ca.Function(f"{name}_none", inputs, [ca.DM.zeros(n)])
+    return ca.Function.if_else(name, nothing, holding)
 
 
 def hold_command(rates, Hbmo, momentum, P: dict):

@@ -30,6 +30,7 @@ import numpy as np
 from spacecl.codegen.layout import FAULT_CODES, REJECTION_REASONS, rate_window, vector
 from spacecl.runtime.scenario import Faults, Sensors
 
+NOT_REPEATED = (FAULT_CODES.index("dropout"), FAULT_CODES.index("stale"))   # samples a stale one never repeats
 NOISE_BLOCK = 1000       # samples whose noise is drawn at once (the same sequence as one draw per sample)
 
 
@@ -150,7 +151,8 @@ class SensorSuite:
                 return None
             if code == FAULT_CODES.index("stale"):
                 return Sample(t_out, out[0:7], out[7:7 + n], out[7 + n:])
-        if self._faulty:          # the sample a stale one repeats (a copy: `out` is a row of the caller's log)
+        if self._faulty:          # the sample a stale one repeats (codes not in NOT_REPEATED; a copy: `out` is a
+            # row of the caller's log)
             self._previous_t, self._previous = t, out.copy()
         return Sample(t, out[0:7], out[7:7 + n], out[7 + n:])
 
@@ -168,7 +170,7 @@ class SensorSuite:
             for i in range(count):
                 t = self._loop_row * self.dt
                 codes[i] = fault_code(self.faults, t, self.dt, self._loop_previous)
-                self._loop_previous |= codes[i, 0] not in (FAULT_CODES.index("dropout"), FAULT_CODES.index("stale"))
+                self._loop_previous |= codes[i, 0] not in NOT_REPEATED
                 self._loop_row += 1
             parts.append(codes)
         if not self.exact:

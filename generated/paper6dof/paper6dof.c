@@ -115,7 +115,13 @@ extern "C" {
 #define casadi_f75 CASADI_PREFIX(f75)
 #define casadi_f76 CASADI_PREFIX(f76)
 #define casadi_f77 CASADI_PREFIX(f77)
+#define casadi_f78 CASADI_PREFIX(f78)
+#define casadi_f79 CASADI_PREFIX(f79)
 #define casadi_f8 CASADI_PREFIX(f8)
+#define casadi_f80 CASADI_PREFIX(f80)
+#define casadi_f81 CASADI_PREFIX(f81)
+#define casadi_f82 CASADI_PREFIX(f82)
+#define casadi_f83 CASADI_PREFIX(f83)
 #define casadi_f9 CASADI_PREFIX(f9)
 #define casadi_fabs CASADI_PREFIX(fabs)
 #define casadi_fmax CASADI_PREFIX(fmax)
@@ -190,7 +196,7 @@ CASADI_SYMBOL_EXPORT int paper6dof__casadi_real_size(void) { return (int) sizeof
 
 CASADI_SYMBOL_EXPORT const char* paper6dof_model_hash(void) { return "45e58abdbad0d73574d227fc9f672054d17d6e4814a81397bdb25418d05182f0"; }
 
-CASADI_SYMBOL_EXPORT const char* paper6dof_manifest_digest(void) { return "bodies=aed76d8b593b0cdf description=665ed730e80f79f4 dimensions=8eacdf2defe3e393 format_version=d4735e3a265e16ee functions=4b41d9f1ae60ddf8 generator=4800b486b697b19f joint_limits=b29e36c0a1fcde0d layouts=f835c5b3d0d2fd56 model=cfc57fac046fb63e model_hash=d7a251c15dc21c71 parameters=9cd1a2a32517fa0b source=1f98e0bd67466f27"; }
+CASADI_SYMBOL_EXPORT const char* paper6dof_manifest_digest(void) { return "bodies=aed76d8b593b0cdf description=665ed730e80f79f4 dimensions=8eacdf2defe3e393 format_version=d4735e3a265e16ee functions=5f5ad931bca07383 generator=4800b486b697b19f joint_limits=b29e36c0a1fcde0d layouts=f835c5b3d0d2fd56 model=cfc57fac046fb63e model_hash=d7a251c15dc21c71 parameters=9cd1a2a32517fa0b source=1f98e0bd67466f27"; }
 
 #ifdef __cplusplus
 } /* extern "C" */

@@ -309,7 +309,7 @@ int paper6dof_controller_step_work_bytes(casadi_int *sz_arg, casadi_int* sz_res,
 #define paper6dof_controller_step_SZ_ARG 27
 #define paper6dof_controller_step_SZ_RES 17
 #define paper6dof_controller_step_SZ_IW 0
-#define paper6dof_controller_step_SZ_W 481
+#define paper6dof_controller_step_SZ_W 487
 int paper6dof_estimator_step(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
 int paper6dof_estimator_step_checkout(void);
 void paper6dof_estimator_step_release(int mem);

@@ -115,7 +115,13 @@ extern "C" {
 #define casadi_f75 CASADI_PREFIX(f75)
 #define casadi_f76 CASADI_PREFIX(f76)
 #define casadi_f77 CASADI_PREFIX(f77)
+#define casadi_f78 CASADI_PREFIX(f78)
+#define casadi_f79 CASADI_PREFIX(f79)
 #define casadi_f8 CASADI_PREFIX(f8)
+#define casadi_f80 CASADI_PREFIX(f80)
+#define casadi_f81 CASADI_PREFIX(f81)
+#define casadi_f82 CASADI_PREFIX(f82)
+#define casadi_f83 CASADI_PREFIX(f83)
 #define casadi_f9 CASADI_PREFIX(f9)
 #define casadi_fabs CASADI_PREFIX(fabs)
 #define casadi_fmax CASADI_PREFIX(fmax)
@@ -268,7 +274,7 @@ static const casadi_real casadi_zeros[2640] =
 int paper6dof_regressor(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
 
 /* paper6dof_concurrent_step_arguments:(state[2640],t,qb[7],theta[6],nu[12],dnu[12],p[16])->(qb_r[7],theta_r[6],nu_r[12],dnu_r[12]) */
-static int casadi_f53(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f59(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
@@ -589,7 +595,7 @@ static int casadi_f53(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_guard:(qb[7],theta[6],nu[12],usable)->(usable_used,input_fault) */
-static int casadi_f54(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f60(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a0, a1, a2, a3, a4, a5, a6, a7;
   a0=0.;
@@ -718,7 +724,7 @@ static int casadi_f54(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_point:(state[2640],z[6],Psi[6x10],usable,p[16])->(d[10],gram[55],rhs[10],has_data,update,want,threshold,xi2,p_now,ruled) */
-static int casadi_f55(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f61(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a000, a001, a002, a003, a004, a005, a006, a007, a008, a009, a010, a011;
   casadi_real a012, a013, a014, a015, a016, a017, a018, a019, a020, a021, a022, a023;
@@ -1859,7 +1865,7 @@ static int casadi_f55(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_rule_skip:(i0[2640],i1[16],i2[55],i3[10])->(o0[23]) */
-static int casadi_f57(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f63(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real *w0=w+0;
   casadi_clear(w0, 23);
@@ -1868,7 +1874,7 @@ static int casadi_f57(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_rule_weakest:(state[2640],p[16],d[10])->(stack[55],v[10],stack_lambda,weakest) */
-static int casadi_f59(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f65(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a0000, a0001, a0002, a0003, a0004, a0005, a0006, a0007, a0008, a0009, a0010, a0011;
   casadi_real a0012, a0013, a0014, a0015, a0016, a0017, a0018, a0019, a0020, a0021, a0022, a0023;
@@ -8515,7 +8521,7 @@ static int casadi_f59(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_rule_candidate:(stack[55],removed[55],gram[55],d[10],v[10],stack_lambda)->(replace,w[10]) */
-static int casadi_f60(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f66(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a000, a001, a002, a003, a004, a005, a006, a007, a008, a009, a010, a011;
   casadi_real a012, a013, a014, a015, a016, a017, a018, a019, a020, a021, a022, a023;
@@ -10127,7 +10133,7 @@ static int casadi_f60(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_rule:(i0[2640],i1[16],i2[55],i3[10])->(o0[23]) */
-static int casadi_f58(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f64(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real **res1=res+1, *w03=w+1150, *w04=w+1205, w05, w06, w07, w08, w09, *w12=w+1215;
   const casadi_real **arg1=arg+4, *wr00, *wr01, *wr02, *wr10, *wr11;
@@ -10141,7 +10147,7 @@ static int casadi_f58(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[1]=w04;
   res1[2]=(&w05);
   res1[3]=(&w06);
-  if (casadi_f59(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f65(arg1, res1, iw, w, 0)) return 1;
   if (res[0]) res[0][0] = w06;
   w07 = 55.;
   w08 = 19.;
@@ -10159,7 +10165,7 @@ static int casadi_f58(const casadi_real** arg, casadi_real** res, casadi_int* iw
   arg1[5]=(&w05);
   res1[0]=(&w07);
   res1[1]=w12;
-  if (casadi_f60(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f66(arg1, res1, iw, w, 0)) return 1;
   if (res[0]) res[0][1] = w07;
   if (res[0]) casadi_copy(w04, 10, res[0]+2);
   if (res[0]) casadi_copy(w12, 10, res[0]+12);
@@ -10168,18 +10174,18 @@ static int casadi_f58(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_rule_switch:(i0,i1[2640],i2[16],i3[55],i4[10])->(o0[23]) */
-static int casadi_f56(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f62(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   if (arg[0] ? casadi_to_int(*arg[0]) : 0) {
-    if (casadi_f58(arg+1, res, iw, w, 0)) return 1;
+    if (casadi_f64(arg+1, res, iw, w, 0)) return 1;
   } else {
-    if (casadi_f57(arg+1, res, iw, w, 0)) return 1;
+    if (casadi_f63(arg+1, res, iw, w, 0)) return 1;
   }
   return 0;
 }
 
 /* paper6dof_concurrent_step_select_ranked:(state[2640],p[16],Psi[6x10],threshold,p_now)->(selected[20],used,few,one) */
-static int casadi_f62(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f68(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a000, a001, a002, a003, a004, a005, a006, a007, a008, a009, a010, a011;
   casadi_real a012, a013, a014, a015, a016, a017, a018, a019, a020, a021, a022, a023;
@@ -14294,7 +14300,7 @@ static int casadi_f62(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_select_first:(state[2640],p[16],Psi[6x10],threshold,p_now)->(selected[20],used,few,one) */
-static int casadi_f63(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f69(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
@@ -17915,18 +17921,18 @@ static int casadi_f63(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_select:(i0,i1[2640],i2[16],i3[6x10],i4,i5)->(o0[20],o1,o2,o3) */
-static int casadi_f61(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f67(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   if (arg[0] ? casadi_to_int(*arg[0]) : 0) {
-    if (casadi_f63(arg+1, res, iw, w, 0)) return 1;
+    if (casadi_f69(arg+1, res, iw, w, 0)) return 1;
   } else {
-    if (casadi_f62(arg+1, res, iw, w, 0)) return 1;
+    if (casadi_f68(arg+1, res, iw, w, 0)) return 1;
   }
   return 0;
 }
 
 /* paper6dof_concurrent_step_sums_every:(i0[2640],i1[20],i2,i3)->(o0[65]) */
-static int casadi_f65(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f71(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22;
@@ -21501,7 +21507,7 @@ static int casadi_f65(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_sums_one:(i0[2640],i1[20],i2,i3)->(o0[65]) */
-static int casadi_f66(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f72(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_int i;
   casadi_real *rr, w0, w2, w3, w4, w5, *w8=w+0;
@@ -21532,18 +21538,18 @@ static int casadi_f66(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_sums:(i0,i1[2640],i2[20],i3,i4)->(o0[65]) */
-static int casadi_f64(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f70(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   if (arg[0] ? casadi_to_int(*arg[0]) : 0) {
-    if (casadi_f66(arg+1, res, iw, w, 0)) return 1;
+    if (casadi_f72(arg+1, res, iw, w, 0)) return 1;
   } else {
-    if (casadi_f65(arg+1, res, iw, w, 0)) return 1;
+    if (casadi_f71(arg+1, res, iw, w, 0)) return 1;
   }
   return 0;
 }
 
 /* paper6dof_concurrent_step_core:(i0[2640],i1,i2[7],i3[6],i4[12],i5[6x10],i6,i7[16],i8[10],i9[55],i10[10],i11,i12,i13,i14,i15,i16,i17,i18[23],i19[20],i20,i21[65])->(o0[120],o1[10],o2[40],o3) */
-static int casadi_f67(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f73(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a000, a001, a002, a003, a004, a005, a006, a007, a008, a009, a010, a011;
   casadi_real a012, a013, a014, a015, a016, a017, a018, a019, a020, a021, a022, a023;
@@ -24861,7 +24867,7 @@ static int casadi_f67(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_projection_check:(i0[10],i1,i2)->(o0[10],o1,o2) */
-static int casadi_f68(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f74(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12;
@@ -24932,7 +24938,7 @@ static int casadi_f68(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_projection_keep:(i0[10],i1)->(o0[7]) */
-static int casadi_f70(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f76(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a0;
   a0=arg[0]? arg[0][4] : 0;
@@ -24953,7 +24959,7 @@ static int casadi_f70(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_projection_clip:(i0[10],i1)->(o0[7]) */
-static int casadi_f71(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f77(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
@@ -25729,18 +25735,18 @@ static int casadi_f71(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_concurrent_step_projection_switch:(i0,i1[10],i2)->(o0[7]) */
-static int casadi_f69(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f75(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   if (arg[0] ? casadi_to_int(*arg[0]) : 0) {
-    if (casadi_f71(arg+1, res, iw, w, 0)) return 1;
+    if (casadi_f77(arg+1, res, iw, w, 0)) return 1;
   } else {
-    if (casadi_f70(arg+1, res, iw, w, 0)) return 1;
+    if (casadi_f76(arg+1, res, iw, w, 0)) return 1;
   }
   return 0;
 }
 
 /* paper6dof_concurrent_step:(concurrent_state[2640],t,qb[7],theta[6],nu[12],dnu[12],usable,concurrent_p[16])->(concurrent_state_next[2640],h[10],h_control[10],concurrent_diagnostics[41],z[6],Psi[6x10]) */
-static int casadi_f52(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f58(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_int i;
   casadi_real **res1=res+6, *rr, w01, *w02=w+4006, *w03=w+4013, *w07=w+4019, *w08=w+4026, *w09=w+4032, *w10=w+4044, *w11=w+4056, *w12=w+4062, w13;
@@ -25767,7 +25773,7 @@ static int casadi_f52(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[1]=w08;
   res1[2]=w09;
   res1[3]=w10;
-  if (casadi_f53(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f59(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=w07;
   arg1[1]=w08;
   arg1[2]=w09;
@@ -25782,7 +25788,7 @@ static int casadi_f52(const casadi_real** arg, casadi_real** res, casadi_int* iw
   arg1[3]=(&w13);
   res1[0]=(&w14);
   res1[1]=(&w15);
-  if (casadi_f54(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f60(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=wr00;
   arg1[1]=w11;
   arg1[2]=w12;
@@ -25798,14 +25804,14 @@ static int casadi_f52(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[7]=(&w22);
   res1[8]=(&w23);
   res1[9]=(&w24);
-  if (casadi_f55(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f61(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=(&w24);
   arg1[1]=wr00;
   arg1[2]=wr06;
   arg1[3]=w17;
   arg1[4]=w16;
   res1[0]=w25;
-  if (casadi_f56(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f62(arg1, res1, iw, w, 0)) return 1;
   w26 = 1.;
   w26  = (w23<=w26);
   arg1[0]=(&w26);
@@ -25818,14 +25824,14 @@ static int casadi_f52(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[1]=(&w28);
   res1[2]=(&w29);
   res1[3]=(&w30);
-  if (casadi_f61(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f67(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=(&w29);
   arg1[1]=wr00;
   arg1[2]=w27;
   arg1[3]=(&w30);
   arg1[4]=(&w28);
   res1[0]=w31;
-  if (casadi_f64(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f70(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=wr00;
   arg1[1]=(&w01);
   arg1[2]=w02;
@@ -25852,7 +25858,7 @@ static int casadi_f52(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[1]=w33;
   res1[2]=w34;
   res1[3]=(&w29);
-  if (casadi_f67(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f73(arg1, res1, iw, w, 0)) return 1;
   for (rr=w16, cs=w32+0; cs!=w32+10; cs+=1) *rr++ = *cs;
   casadi_copy(w16, 10, res[0]);
   wr35 = wr00+10;
@@ -25909,7 +25915,7 @@ static int casadi_f52(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[0]=w18;
   res1[1]=(&w14);
   res1[2]=(&w13);
-  if (casadi_f68(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f74(arg1, res1, iw, w, 0)) return 1;
   for (rr=w42, cs=w18+0; cs!=w18+4; cs+=1) *rr++ = *cs;
   casadi_copy(w42, 4, res[2]);
   w14 = (! w14 );
@@ -25917,7 +25923,7 @@ static int casadi_f52(const casadi_real** arg, casadi_real** res, casadi_int* iw
   arg1[1]=w33;
   arg1[2]=(&w29);
   res1[0]=w02;
-  if (casadi_f69(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f75(arg1, res1, iw, w, 0)) return 1;
   for (rr=w03, cs=w02+0; cs!=w02+6; cs+=1) *rr++ = *cs;
   if (res[2]) casadi_copy(w03, 6, res[2]+4);
   for (rr=w43, cs=w34+0; cs!=w34+39; cs+=1) *rr++ = *cs;
@@ -25932,7 +25938,7 @@ static int casadi_f52(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_concurrent_step(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f52(arg, res, iw, w, mem);
+  return casadi_f58(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_concurrent_step_checkout(void) {

@@ -115,7 +115,13 @@ extern "C" {
 #define casadi_f75 CASADI_PREFIX(f75)
 #define casadi_f76 CASADI_PREFIX(f76)
 #define casadi_f77 CASADI_PREFIX(f77)
+#define casadi_f78 CASADI_PREFIX(f78)
+#define casadi_f79 CASADI_PREFIX(f79)
 #define casadi_f8 CASADI_PREFIX(f8)
+#define casadi_f80 CASADI_PREFIX(f80)
+#define casadi_f81 CASADI_PREFIX(f81)
+#define casadi_f82 CASADI_PREFIX(f82)
+#define casadi_f83 CASADI_PREFIX(f83)
 #define casadi_f9 CASADI_PREFIX(f9)
 #define casadi_fabs CASADI_PREFIX(fabs)
 #define casadi_fmax CASADI_PREFIX(fmax)
@@ -242,7 +248,7 @@ int paper6dof_reduced_regressor(const casadi_real** arg, casadi_real** res, casa
 int paper6dof_reduced_sensitivity(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
 
 /* paper6dof_estimator_step_guard:(state[650],qb[7],theta[6],nu[12],usable,p[98])->(state_used[650],usable_used,state_reset,input_fault) */
-static int casadi_f32(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f35(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a000, a001, a002, a003, a004, a005, a006, a007, a008, a009, a010, a011;
   casadi_real a012, a013, a014, a015, a016, a017, a018, a019, a020, a021, a022, a023;
@@ -4365,7 +4371,7 @@ static int casadi_f32(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_estimator_step_window:(window_theta[120],window_u[114],window_qb[70],window_nu[120],theta[6],ddtheta[6],dt)->(qb_c[7],theta_c[6],nu_c[12]) */
-static int casadi_f33(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f36(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a000, a001, a002, a003, a004, a005, a006, a007, a008, a009, a010, a011;
   casadi_real a012, a013, a014, a015, a016, a017, a018, a019, a020, a021, a022, a023;
@@ -5830,7 +5836,7 @@ static int casadi_f33(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_estimator_step_core:(i0[650],i1[3],i2[3x10],i3[3x24],i4[30x24],i5,i6[98])->(o0[650],o1[10],o2[10],o3[3],o4[76],o5[3x13],o6[3]) */
-static int casadi_f34(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f37(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a0000, a0001, a0002, a0003, a0004, a0005, a0006, a0007, a0008, a0009, a0010, a0011;
   casadi_real a0012, a0013, a0014, a0015, a0016, a0017, a0018, a0019, a0020, a0021, a0022, a0023;
@@ -34465,7 +34471,7 @@ static int casadi_f34(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_estimator_step_projection_check:(i0[10],i1,i2)->(o0[10],o1,o2) */
-static int casadi_f35(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f38(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12;
@@ -34536,7 +34542,7 @@ static int casadi_f35(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_estimator_step_projection_keep:(i0[10],i1)->(o0[7]) */
-static int casadi_f37(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f40(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a0;
   a0=arg[0]? arg[0][4] : 0;
@@ -34557,7 +34563,7 @@ static int casadi_f37(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_estimator_step_projection_clip:(i0[10],i1)->(o0[7]) */
-static int casadi_f38(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f41(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
@@ -35333,18 +35339,18 @@ static int casadi_f38(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_estimator_step_projection_switch:(i0,i1[10],i2)->(o0[7]) */
-static int casadi_f36(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f39(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   if (arg[0] ? casadi_to_int(*arg[0]) : 0) {
-    if (casadi_f38(arg+1, res, iw, w, 0)) return 1;
+    if (casadi_f41(arg+1, res, iw, w, 0)) return 1;
   } else {
-    if (casadi_f37(arg+1, res, iw, w, 0)) return 1;
+    if (casadi_f40(arg+1, res, iw, w, 0)) return 1;
   }
   return 0;
 }
 
 /* paper6dof_estimator_step:(estimator_state[650],qb[7],theta[6],nu[12],usable,ddtheta[6],estimator_p[98])->(estimator_state_next[650],h[10],h_control[10],L[3],estimator_diagnostics[78],A[3x13],b[3]) */
-static int casadi_f31(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f34(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_int i;
   casadi_real **res1=res+7, *rr, *w00=w+1266, *w01=w+1916, *w02=w+1923, w04, *w06=w+1929, w07, w08, w09, w10, *w11=w+2579;
@@ -35368,7 +35374,7 @@ static int casadi_f31(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[1]=(&w07);
   res1[2]=(&w08);
   res1[3]=(&w09);
-  if (casadi_f32(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f35(arg1, res1, iw, w, 0)) return 1;
   w04 = 0.f;
   w10 = wr05[96];
   w04  = (w04<w10);
@@ -35388,7 +35394,7 @@ static int casadi_f31(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[0]=w16;
   res1[1]=w17;
   res1[2]=w18;
-  if (casadi_f33(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f36(arg1, res1, iw, w, 0)) return 1;
   for (i=0, rr=w16, cs=w16; i<7; ++i) (*rr++)  = (w04?cs[i]:0);
   w10 = (! w04 );
   for (i=0, rr=w19, cs=w01; i<7; ++i) (*rr++)  = (w10?cs[i]:0);
@@ -35437,7 +35443,7 @@ static int casadi_f31(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[4]=w30;
   res1[5]=w31;
   res1[6]=w32;
-  if (casadi_f34(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f37(arg1, res1, iw, w, 0)) return 1;
   for (rr=w33, cs=w00+0; cs!=w00+224; cs+=1) *rr++ = *cs;
   casadi_copy(w33, 224, res[0]);
   for (rr=(&w10), cs=w06+224; cs!=w06+225; cs+=1) *rr++ = *cs;
@@ -35450,13 +35456,13 @@ static int casadi_f31(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[0]=w35;
   res1[1]=(&w36);
   res1[2]=(&w37);
-  if (casadi_f35(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f38(arg1, res1, iw, w, 0)) return 1;
   w36 = (! w36 );
   arg1[0]=(&w36);
   arg1[1]=w28;
   arg1[2]=(&w34);
   res1[0]=w16;
-  if (casadi_f36(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f39(arg1, res1, iw, w, 0)) return 1;
   for (rr=(&w36), cs=w16+6; cs!=w16+7; cs+=1) *rr++ = *cs;
   w37  = (w37||w36);
   w04  = (w04&&w37);
@@ -35506,7 +35512,7 @@ static int casadi_f31(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_estimator_step(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f31(arg, res, iw, w, mem);
+  return casadi_f34(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_estimator_step_checkout(void) {

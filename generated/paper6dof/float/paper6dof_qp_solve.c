@@ -115,7 +115,13 @@ extern "C" {
 #define casadi_f75 CASADI_PREFIX(f75)
 #define casadi_f76 CASADI_PREFIX(f76)
 #define casadi_f77 CASADI_PREFIX(f77)
+#define casadi_f78 CASADI_PREFIX(f78)
+#define casadi_f79 CASADI_PREFIX(f79)
 #define casadi_f8 CASADI_PREFIX(f8)
+#define casadi_f80 CASADI_PREFIX(f80)
+#define casadi_f81 CASADI_PREFIX(f81)
+#define casadi_f82 CASADI_PREFIX(f82)
+#define casadi_f83 CASADI_PREFIX(f83)
 #define casadi_f9 CASADI_PREFIX(f9)
 #define casadi_fabs CASADI_PREFIX(fabs)
 #define casadi_fmax CASADI_PREFIX(fmax)
@@ -213,7 +219,7 @@ static const casadi_real casadi_zeros[2640] =
 int paper6dof_qp_iteration(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
 
 /* paper6dof_qp_solve_continue_advance:(i0[3x6],i1[3],i2[6],i3[6],i4[6],i5,i6,i7[3],i8,i9[6],i10[3],i11)->(o0[3],o1,o2[6],o3[3],o4) */
-static int casadi_f43(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f46(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real **res1=res+5, *w01=w+98, *w02=w+101, *w03=w+107, *w04=w+113, w05, w06, *w07=w+119, w08, *w09=w+122, w10, *w11=w+125;
   casadi_real *w12=w+131, w13;
@@ -251,7 +257,7 @@ static int casadi_f43(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_qp_solve_continue_keep:(i0[3x6],i1[3],i2[6],i3[6],i4[6],i5,i6,i7[3],i8,i9[6],i10[3],i11)->(o0[3],o1,o2[6],o3[3],o4) */
-static int casadi_f44(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f47(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real *w0=w+0, w1, *w2=w+3;
   casadi_copy(arg[7], 3, w0);
@@ -268,18 +274,18 @@ static int casadi_f44(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* paper6dof_qp_solve_continue:(i0,i1[3x6],i2[3],i3[6],i4[6],i5[6],i6,i7,i8[3],i9,i10[6],i11[3],i12)->(o0[3],o1,o2[6],o3[3],o4) */
-static int casadi_f42(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f45(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   if (arg[0] ? casadi_to_int(*arg[0]) : 0) {
-    if (casadi_f44(arg+1, res, iw, w, 0)) return 1;
+    if (casadi_f47(arg+1, res, iw, w, 0)) return 1;
   } else {
-    if (casadi_f43(arg+1, res, iw, w, 0)) return 1;
+    if (casadi_f46(arg+1, res, iw, w, 0)) return 1;
   }
   return 0;
 }
 
 /* paper6dof_qp_solve:(Hbmo[3x6],b[3],target[6],lo[6],hi[6],w,rel_tol)->(ddtheta[6],slack[3],converged,iterations) */
-static int casadi_f41(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f44(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)arg; (void)iw; (void)w; (void)mem;
   casadi_real **res1=res+4, *w01=w+157, *w02=w+160, *w03=w+166, *w04=w+172, w05, w06, *w07=w+178, w08, *w09=w+181, w10, *w11=w+184;
   casadi_real *w12=w+190, w13, *w14=w+193, *w15=w+199, w16;
@@ -326,7 +332,7 @@ static int casadi_f41(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[2]=w14;
   res1[3]=w15;
   res1[4]=(&w16);
-  if (casadi_f42(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f45(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=(&w16);
   arg1[1]=wr00;
   arg1[2]=w01;
@@ -345,7 +351,7 @@ static int casadi_f41(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[2]=w11;
   res1[3]=w12;
   res1[4]=(&w10);
-  if (casadi_f42(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f45(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=(&w10);
   arg1[1]=wr00;
   arg1[2]=w01;
@@ -364,7 +370,7 @@ static int casadi_f41(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[2]=w14;
   res1[3]=w15;
   res1[4]=(&w08);
-  if (casadi_f42(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f45(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=(&w08);
   arg1[1]=wr00;
   arg1[2]=w01;
@@ -383,7 +389,7 @@ static int casadi_f41(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[2]=w11;
   res1[3]=w12;
   res1[4]=(&w13);
-  if (casadi_f42(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f45(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=(&w13);
   arg1[1]=wr00;
   arg1[2]=w01;
@@ -402,7 +408,7 @@ static int casadi_f41(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[2]=w14;
   res1[3]=w15;
   res1[4]=(&w16);
-  if (casadi_f42(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f45(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=(&w16);
   arg1[1]=wr00;
   arg1[2]=w01;
@@ -421,7 +427,7 @@ static int casadi_f41(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[2]=w11;
   res1[3]=w12;
   res1[4]=(&w10);
-  if (casadi_f42(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f45(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=(&w10);
   arg1[1]=wr00;
   arg1[2]=w01;
@@ -440,7 +446,7 @@ static int casadi_f41(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[2]=w14;
   res1[3]=w15;
   res1[4]=(&w08);
-  if (casadi_f42(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f45(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=(&w08);
   arg1[1]=wr00;
   arg1[2]=w01;
@@ -459,7 +465,7 @@ static int casadi_f41(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[2]=w11;
   res1[3]=w12;
   res1[4]=(&w13);
-  if (casadi_f42(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f45(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=(&w13);
   arg1[1]=wr00;
   arg1[2]=w01;
@@ -478,7 +484,7 @@ static int casadi_f41(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[2]=w14;
   res1[3]=w15;
   res1[4]=(&w16);
-  if (casadi_f42(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f45(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=(&w16);
   arg1[1]=wr00;
   arg1[2]=w01;
@@ -497,7 +503,7 @@ static int casadi_f41(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[2]=w11;
   res1[3]=w12;
   res1[4]=(&w10);
-  if (casadi_f42(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f45(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=(&w10);
   arg1[1]=wr00;
   arg1[2]=w01;
@@ -516,7 +522,7 @@ static int casadi_f41(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[2]=w14;
   res1[3]=w15;
   res1[4]=(&w08);
-  if (casadi_f42(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f45(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=(&w08);
   arg1[1]=wr00;
   arg1[2]=w01;
@@ -535,7 +541,7 @@ static int casadi_f41(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[2]=w11;
   res1[3]=w12;
   res1[4]=(&w13);
-  if (casadi_f42(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f45(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=(&w13);
   arg1[1]=wr00;
   arg1[2]=w01;
@@ -554,7 +560,7 @@ static int casadi_f41(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[2]=w14;
   res1[3]=w15;
   res1[4]=(&w16);
-  if (casadi_f42(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f45(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=(&w16);
   arg1[1]=wr00;
   arg1[2]=w01;
@@ -573,7 +579,7 @@ static int casadi_f41(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[2]=w11;
   res1[3]=w12;
   res1[4]=(&w10);
-  if (casadi_f42(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f45(arg1, res1, iw, w, 0)) return 1;
   arg1[0]=(&w10);
   arg1[1]=wr00;
   arg1[2]=w01;
@@ -592,7 +598,7 @@ static int casadi_f41(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[2]=w14;
   res1[3]=w07;
   res1[4]=(&w08);
-  if (casadi_f42(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f45(arg1, res1, iw, w, 0)) return 1;
   casadi_copy(w14, 6, res[0]);
   casadi_copy(w07, 3, res[1]);
   if (res[2]) res[2][0] = w08;
@@ -604,7 +610,7 @@ static int casadi_f41(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_qp_solve(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f41(arg, res, iw, w, mem);
+  return casadi_f44(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int paper6dof_qp_solve_checkout(void) {
